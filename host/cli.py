@@ -115,6 +115,10 @@ def _add_denoise_args(p: argparse.ArgumentParser) -> None:
                          f"(default {d.beta})")
     sp.add_argument("--blur-mode", choices=BLUR_MODES, default=d.blur_mode,
                     help="aggressive weighs mean difference by range difference (default aggressive)")
+    sp.add_argument("--texture", type=float, default=d.texture, metavar="KAPPA",
+                    help="keep fine texture: a neighbour whose temporal mean lies more than "
+                         "KAPPA standard errors from the pixel's counts less (0 = off, the "
+                         f"paper's filter; default {d.texture:g}; normal mode only)")
     sp.add_argument("--mu", choices=MU_MODES, default=d.mu,
                     help="pixel centre: plain mean of samples, or the stage-3 blend (default mean)")
     sp.add_argument("--stats", dest="stats_mode", choices=STATS_MODES, default=d.stats_mode,
@@ -153,7 +157,7 @@ def settings_from_args(ns: argparse.Namespace) -> Settings:
                  id_threshold=ns.id_threshold, motion=ns.motion,
                  motion_convention=ns.motion_convention,
                  zero_motion=ns.zero_motion, radius=ns.radius, window=ns.window,
-                 alpha=ns.alpha, beta=ns.beta, blur_mode=ns.blur_mode, read=ns.read, mu=ns.mu,
+                 alpha=ns.alpha, beta=ns.beta, blur_mode=ns.blur_mode, texture=ns.texture, read=ns.read, mu=ns.mu,
                  stats_mode=ns.stats_mode, spatial=ns.spatial, device=ns.device,
                  skip_existing=ns.skip_existing, overwrite_input=ns.overwrite_input,
                  io_overlap=ns.io_overlap, max_memory=ns.max_memory, accept=ns.accept,

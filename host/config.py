@@ -45,7 +45,8 @@ _SCHEMA: dict[str | None, dict[str, tuple[str, str]]] = {
                "zero": (_STR, "zero_motion")},
     "defaults": {"radius": (_INT, "radius"), "window": (_INT, "window"),
                  "alpha": (_FLOAT, "alpha"), "beta": (_FLOAT, "beta"),
-                 "blur_mode": (_STR, "blur_mode"), "read": (_STR, "read"), "mu": (_STR, "mu"),
+                 "blur_mode": (_STR, "blur_mode"), "texture": (_FLOAT, "texture"),
+                 "read": (_STR, "read"), "mu": (_STR, "mu"),
                  "stats": (_STR, "stats_mode"), "temporal": (_BOOL, "temporal"),
                  "spatial": (_BOOL, "spatial"), "io_overlap": (_BOOL, "io_overlap"),
                  "accept": (_STR, "accept"), "confidence_aov": (_BOOL, "confidence_aov"),
@@ -61,7 +62,7 @@ _OPTION_KEY = {"--radius": "defaults.radius", "--window": "defaults.window",
                "--alpha": "defaults.alpha", "--beta": "defaults.beta",
                "--id-threshold": "identifier.threshold", "--id-mode": "identifier.mode",
                "--motion-convention": "motion.convention", "--zero-motion": "motion.zero",
-               "--blur-mode": "defaults.blur_mode",
+               "--blur-mode": "defaults.blur_mode", "--texture": "defaults.texture",
                "--read": "defaults.read", "--accept": "defaults.accept", "--mu": "defaults.mu", "--stats": "defaults.stats",
                "--pass": "passes"}
 # Per-pass knobs that an explicit shot-wide CLI flag overrides in every pass.

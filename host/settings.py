@@ -55,6 +55,7 @@ class Settings:
     alpha: float = 0.005                   # blur, 0..1
     beta: float = 5.0                      # contribution, >= 0
     blur_mode: str = "aggressive"
+    texture: float = 3.0                   # stage 4 texture term kappa (normal mode); 0 = off
     read: str = "nearest"
     mu: str = "mean"
     stats_mode: str = "normal"
@@ -85,6 +86,8 @@ class Settings:
             bad("--alpha", f"{self.alpha!r} is outside 0..1")
         if not 0.0 <= float(self.beta) < 1e6:
             bad("--beta", f"{self.beta!r} must be >= 0")
+        if not 0.0 <= float(self.texture) < 1e6:
+            bad("--texture", f"{self.texture!r} must be >= 0 (standard errors; 0 = off)")
         if not float(self.id_threshold) > 0.0:
             bad("--id-threshold", f"{self.id_threshold!r} must be > 0 (scene units)")
         for opt, val, allowed in (("--motion-convention", self.motion_convention, MOTION_CONVENTIONS),
@@ -132,7 +135,7 @@ class Settings:
         """The settings as the compact JSON stored in the output's `quieten` header attribute."""
         keep = ("passes", "ident", "id_mode", "id_threshold", "motion", "motion_convention",
                 "zero_motion",
-                "radius", "window", "alpha", "beta", "blur_mode", "read", "mu", "stats_mode",
+                "radius", "window", "alpha", "beta", "blur_mode", "texture", "read", "mu", "stats_mode",
                 "temporal", "spatial", "accept", "preset", "guides", "demodulate", "finish",
                 "finish_quality")
         return json.dumps({k: getattr(self, k) for k in keep}, sort_keys=True,

@@ -15,6 +15,9 @@
  *               NG > 0 each tap's exponent also gets -D(i,j), D = sum_g ((g_j - g_i) gscale_g)^2
  *               over the centre frame's guide planes guides[gslot]; gscale = 1 / (sqrt(2) h_f)
  *               from the host (quieten.guides). A non-finite g_j - g_i adds 0 (unknown guide).
+ *   TEXTURE     1: the texture term (normal mode): each tap's exponent also gets -T(i,j),
+ *               T = q^2 / 2, q = u^2, u = (mu_j - mu_i) inv_kappa / se,
+ *               se^2 = var_i / n_i + var_j / n_j (kernel argument inv_kappa = 1 / kappa)
  * Stats buffer: 5 planes (count, mean, var, min, max) as written by temporal_blend.cl.
  * G: (2R+1)^2 distance weights, row-major by (dy, dx), computed on the host in float64.
  * NDRange (W, H, C): get_global_id(0) = x.
@@ -43,6 +46,9 @@
 #ifndef NG
 #define NG 0
 #endif
+#ifndef TEXTURE
+#define TEXTURE 0
+#endif
 
 #define EXP_UNDERFLOW_F64 (-745.1332191019412f)
 
@@ -66,7 +72,7 @@ __kernel void spatial_filter(__global const float *samples, __global const uchar
                              const int C, const int H, const int W, const int R,
                              const float alpha, const float beta,
                              __global const float *guides, __constant float *gscale,
-                             const int gslot)
+                             const int gslot, const float inv_kappa)
 {
     const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
     if (x >= W || y >= H || c >= C) return;
@@ -80,6 +86,9 @@ __kernel void spatial_filter(__global const float *samples, __global const uchar
     const float mu_i = MU_AT(y, x);
     const float var_i = stats[RING(2, c, y, x, C, H, W)];
     const float rng_i = stats[RING(4, c, y, x, C, H, W)] - stats[RING(3, c, y, x, C, H, W)];
+#if TEXTURE
+    const float se2_i = var_i / fmax(stats[RING(0, c, y, x, C, H, W)], 1.0f);
+#endif
     float result = mu_i;
 
     if (var_i > 0.0f && stats[RING(0, c, y, x, C, H, W)] > 0.0f) {
@@ -119,14 +128,22 @@ __kernel void spatial_filter(__global const float *samples, __global const uchar
                 const float t = dmu == 0.0f ? 0.0f : dmu / sig_j;
 #endif
                 const float A = t * t / G[(dy + RAD) * K + (dx + RAD)];
+                float Dg = 0.0f;
 #if NG > 0
                 /* Guide distance, once per neighbour: features that differ make every sample of j count less. */
-                float Dg = 0.0f;
                 for (int g = 0; g < NG; ++g) {
                     float d = guides[RING(gslot, g, yj, xj, NG, H, W)] - guides[RING(gslot, g, y, x, NG, H, W)];
                     if (!finite_f(d)) continue;
                     d = d * gscale[g];
                     Dg += d * d;
+                }
+#endif
+#if TEXTURE
+                /* Texture: means apart by more than their own noise are different surface. */
+                if (dmu != 0.0f) {
+                    const float u = dmu * inv_kappa / sqrt(se2_i + var_j / fmax(cnt_j, 1.0f));
+                    const float q = u * u;
+                    Dg += 0.5f * q * q;
                 }
 #endif
 #if REFERENCE
@@ -155,7 +172,7 @@ __kernel void spatial_filter(__global const float *samples, __global const uchar
                     const float S = exp(-0.5f * (zi * zi + zj * zj));
                     const float contrib = fma(S, keep, alpha);
                     const float L = use_limit ? soft_step(a, lo_j, hi_j) : 1.0f;
-#if NG > 0
+#if NG > 0 || TEXTURE
                     const float e = (A == 0.0f ? 0.0f : -(A / (contrib * L))) - Dg;
 #else
                     const float e = A == 0.0f ? 0.0f : -(A / (contrib * L));
@@ -245,7 +262,7 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
                                  const int C, const int H, const int W, const int R,
                                  const float alpha, const float beta,
                                  __global const float *guides, __constant float *gscale,
-                                 const int gslot)
+                                 const int gslot, const float inv_kappa)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), c = get_global_id(2);
     if (x >= W || y >= H || c >= C) return;
@@ -259,7 +276,11 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
 #endif
     const floatN var_i = sf_ldv(stats + 2 * plane + row, x, W);
     const floatN rng_i = sf_ldv(stats + 4 * plane + row, x, W) - sf_ldv(stats + 3 * plane + row, x, W);
-    const intN live = (var_i > 0.0f) & (sf_ldv(stats + row, x, W) > 0.0f);
+    const floatN cnt_i = sf_ldv(stats + row, x, W);
+    const intN live = (var_i > 0.0f) & (cnt_i > 0.0f);
+#if TEXTURE
+    const floatN se2_i = var_i / fmax(cnt_i, 1.0f);
+#endif
     const floatN s_i = sqrt(var_i) * (1.0f + beta);
     const float keep = 1.0f - alpha;
 #if NG > 0
@@ -312,12 +333,19 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
 #endif
                 const floatN A = t * t / G[(dy + RAD) * K + (dx + RAD)];
                 const intN A0 = A == 0.0f;
-#if NG > 0
                 floatN Dg = (floatN)(0.0f);
+#if NG > 0
                 for (int g = 0; g < NG; ++g) {
                     floatN d = sf_ldv(guides + RING(gslot, g, yj, 0, NG, H, W), xj, W) - g_i[g];
                     d = select((floatN)(0.0f), d * gscale[g], sf_finite(d));   /* unknown: adds 0 */
                     Dg += d * d;
+                }
+#endif
+#if TEXTURE
+                {
+                    const floatN u = dmu * inv_kappa / sqrt(se2_i + var_j / fmax(cnt_j, 1.0f));
+                    const floatN q = u * u;
+                    Dg += select(0.5f * q * q, (floatN)(0.0f), dmu == 0.0f);
                 }
 #endif
                 const intN use_limit = cnt_j > 2.0f;
@@ -329,7 +357,7 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
                     const floatN S = exp(-0.5f * (zi * zi + zj * zj));
                     const floatN contrib = fma(S, (floatN)(keep), (floatN)(alpha));
                     const floatN L = select((floatN)(1.0f), sf_soft_step(a, lo_j, hi_j), use_limit);
-#if NG > 0
+#if NG > 0 || TEXTURE
                     const floatN e = select(-(A / (contrib * L)), (floatN)(0.0f), A0) - Dg;
 #else
                     const floatN e = select(-(A / (contrib * L)), (floatN)(0.0f), A0);

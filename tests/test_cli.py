@@ -27,6 +27,7 @@ def test_help_teaches_patterns_ranges_and_exit_codes():
     (["--radius", "-1"], "--radius"),
     (["--alpha", "1.5"], "--alpha"),
     (["--beta", "-2"], "--beta"),
+    (["--texture", "-1"], "--texture"),
     (["--id-threshold", "0"], "--id-threshold"),
     (["--blur-mode", "wild"], "blur-mode"),
     (["--radius", "two"], "radius"),
@@ -51,6 +52,9 @@ def test_no_frames_found_is_bad_input(tmp_path):
 def test_settings_defaults_are_the_authors():
     s = Settings()
     assert (s.window, s.alpha, s.beta, s.blur_mode, s.radius) == (7, 0.005, 5.0, "aggressive", 2)
+    # the texture term (issue 8) is on by default in normal mode, with stage 2b's kappa
+    from quieten.reference.sample_weights import KAPPA
+    assert s.texture == KAPPA and s.stats_mode == "normal"
     ns = cli.build_parser().parse_args(["denoise", "a.####.exr", "-o", "b.####.exr",
                                         "--pass", "ViewLayer.Diffuse Direct", "--pass", "x"])
     s = cli.settings_from_args(ns)

@@ -141,6 +141,7 @@ convention = "cycles"
 radius = 3
 window = 9
 alpha = 0
+texture = 2
 [passes."ViewLayer.Combined"]
 radius = 1
 [passes."ViewLayer.Diffuse Direct"]
@@ -164,6 +165,7 @@ def test_file_over_defaults(tmp_path):
     s = qc.apply_config(qc.load_config(path), path)
     assert (s.radius, s.window, s.alpha, s.beta) == (3, 9, 0.0, Settings().beta)
     assert isinstance(s.alpha, float)  # a TOML integer for a float knob is converted
+    assert s.texture == 2.0 and isinstance(s.texture, float)
     assert (s.device, s.frames, s.id_threshold) == ("gpu", "1001-1010", 0.02)
     assert s.passes == ["ViewLayer.Combined", "ViewLayer.Diffuse Direct"]
     assert s.pass_overrides["ViewLayer.Emit"].skip

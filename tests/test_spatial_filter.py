@@ -71,7 +71,8 @@ def _noisy(rng, shape, zeros=0.0):
 @pytest.mark.parametrize("shape,K", [((5, 3, 12, 13), 7), ((5, 1, 1, 1), 7), ((3, 2, 1, 9), 3),
                                      ((5, 1, 10, 1), 5), ((4, 1, 7, 5), 7)])
 @pytest.mark.parametrize("kw", [dict(), dict(blur_mode="gentle"), dict(mu="blend", edge="clamp"),
-                                dict(alpha=0.0, beta=1.0), dict(alpha=1.0)])
+                                dict(alpha=0.0, beta=1.0), dict(alpha=1.0), dict(texture=3.0),
+                                dict(texture=0.5, blur_mode="gentle", vector_width=1)])
 def test_normal_mode_random(device, shape, K, kw):
     rng = np.random.default_rng(shape[2] * 31 + shape[3])
     x = _noisy(rng, shape)
@@ -107,7 +108,8 @@ def test_hdr_range_nan_inf_half(device):
     x[3, 1, 4, 4] = np.inf
     x[0, 1, 5, 5] = -np.inf
     valid = np.ones((S, H, W), np.uint8)
-    for kw in (dict(), dict(blur_mode="gentle"), dict(mu="blend"), dict(stats_mode="reference")):
+    for kw in (dict(), dict(blur_mode="gentle"), dict(mu="blend"), dict(stats_mode="reference"),
+               dict(texture=3.0), dict(texture=3.0, vector_width=1), dict(texture=1e-30)):
         _check(device, x, valid, **kw)
 
 
@@ -201,7 +203,8 @@ def _guides(rng, H, W, NG=4):
 
 @pytest.mark.parametrize("shape,K", [((5, 3, 12, 13), 7), ((5, 1, 1, 1), 7), ((3, 2, 1, 9), 3),
                                      ((4, 1, 7, 5), 5)])
-@pytest.mark.parametrize("kw", [dict(), dict(blur_mode="gentle"), dict(mu="blend", edge="clamp")])
+@pytest.mark.parametrize("kw", [dict(), dict(blur_mode="gentle"), dict(mu="blend", edge="clamp"),
+                                dict(texture=3.0)])
 def test_guided_random(device, shape, K, kw):
     rng = np.random.default_rng(shape[2] * 17 + shape[3])
     x = _noisy(rng, shape)
@@ -226,6 +229,7 @@ def test_guided_adversarial(device):
     g[4] = 0.0                                                    # a constant guide
     for scale in ([1.0, 0.01, 100.0, 1e19, 5.0], [0.0] * 5, [1e-30] * 5):
         _check_guided(device, x, one, g, scale)
+        _check_guided(device, x, one, g, scale, texture=3.0)
     zero = np.zeros((S, 1, H, W), np.float32)
     got, _, _, _ = _check_guided(device, zero, one, g, [1.0] * 5)
     assert np.all(got == 0)
@@ -289,7 +293,8 @@ def test_reference_mode_refuses_guides(device):
 # and 1-pixel images go through the masked last work-item.
 @pytest.mark.parametrize("W", [1, 7, 9, 17])
 @pytest.mark.parametrize("vw", [1, 4, 8, 16])
-@pytest.mark.parametrize("kw", [dict(), dict(blur_mode="gentle"), dict(mu="blend", edge="clamp")])
+@pytest.mark.parametrize("kw", [dict(), dict(blur_mode="gentle"), dict(mu="blend", edge="clamp"),
+                                dict(texture=3.0)])
 def test_vector_widths_odd_widths(device, W, vw, kw):
     rng = np.random.default_rng(100 + W)
     H = 1 if W == 1 else 6
@@ -320,7 +325,8 @@ def test_vector_adversarial(device):
     g[1, 3, :] = np.inf
     g[2, 0, 0] = 3e38
     for vw in (1, 8, 16):
-        for kw in (dict(), dict(blur_mode="gentle"), dict(mu="blend"), dict(edge="clamp")):
+        for kw in (dict(), dict(blur_mode="gentle"), dict(mu="blend"), dict(edge="clamp"),
+                   dict(texture=3.0)):
             _check(device, x, valid, vector_width=vw, **kw)
             _check_guided(device, x, valid, g, [1.0, 1e19, 5.0], vector_width=vw, **kw)
 
@@ -371,3 +377,41 @@ def test_vector_width_is_checked_and_reference_mode_stays_scalar(device):
         SpatialFilter(device, vector_width=3)
     assert SpatialFilter(device, stats_mode="reference").vector_width == 1
     assert SpatialFilter(device).vector_width == 16
+
+
+# ------------------------------------------------------------------ the texture term
+def test_texture_term_keeps_fine_texture(device):
+    """A fine checker texture (1-pixel texels, contrast 4x the per-sample noise, equal ranges on
+    both texel kinds) under the aggressive filter: the range term alone sees no difference and
+    blurs the checker; with the texture term (kappa 3) the texels keep their means, and flat
+    noise is still smoothed."""
+    rng = np.random.default_rng(41)
+    S, H, W = 5, 20, 20
+    yy, xx = np.mgrid[0:H, 0:W]
+    clean = np.where((yy + xx) % 2 == 0, 0.5, 0.6)[None, None]
+    x = (clean + 0.025 * rng.standard_normal((S, 1, H, W))).astype(np.float32)
+    one = np.ones((S, H, W), np.uint8)
+    inner = (slice(None), slice(3, -3), slice(3, -3))
+    off, _, st = _check(device, x, one)
+    on, _, _ = _check(device, x, one, texture=3.0)
+    err = lambda a: float(np.mean((a - clean[0])[inner] ** 2))
+    assert err(off) > 4 * err(st.mean)          # the paper's aggressive filter blurs the texture
+    assert err(on) < err(st.mean)               # the texture term keeps it and still denoises
+    flat = (0.5 + 0.025 * rng.standard_normal((S, 1, H, W))).astype(np.float32)
+    got, _, stf = _check(device, flat, one, texture=3.0)
+    assert np.mean((got - 0.5)[inner] ** 2) < 0.5 * np.mean((stf.mean - 0.5)[inner] ** 2)
+
+
+def test_texture_term_is_checked(device):
+    with pytest.raises(ValueError):
+        SpatialFilter(device, texture=-1.0)
+    with pytest.raises(ValueError):
+        SpatialFilter(device, stats_mode="reference", texture=3.0)
+    rng = np.random.default_rng(3)
+    x = _noisy(rng, (5, 1, 4, 4)).astype(np.float64)
+    b, st = temporal_blend(x, np.ones((5, 4, 4), np.uint8), stats_mode="reference")
+    with pytest.raises(ValueError):
+        spatial_filter(x, np.ones((5, 4, 4), np.uint8), st, b, stats_mode="reference",
+                       texture=3.0)
+    with pytest.raises(ValueError):
+        spatial_filter(x, np.ones((5, 4, 4), np.uint8), st, b, texture=float("nan"))

@@ -27,6 +27,16 @@ multiplied by exp(-sum_f |g_f(j) - g_f(i)|^2 / (2 h_f^2)); a non-finite g_j - g_
 guide is unknown there). D and the exponent overflow to inf as in float32 (the kernel's
 arithmetic), so such taps count 0 on both sides.
 
+Texture term (normal mode only): ``texture`` = kappa > 0 (0 = off). The aggressive term weighs a
+neighbour by the difference of the sample ranges, so two texels of a fine texture whose ranges
+agree get full weight however far apart their means are, and the texture is blurred. With the
+term, each tap's exponent also gets -T(i,j), T = q^2 / 2, q = u^2, u = (mu_j - mu_i) / (kappa se),
+se^2 = var_i / n_i + var_j / n_j: the difference of the two temporal means against its own
+standard error (n = the counted samples). The weight is exp(-q^2 / 2), the smooth step of stage 2b
+(flat below ~2 standard errors, 0.61 at kappa, < 0.01 at 1.5 kappa), with the same kappa = 3: a
+neighbour whose mean lies outside the noise of the two means is different surface, not noise.
+Float32 range, as the kernel: T above FLT_MAX is +inf (the tap counts 0); mu_j == mu_i gives 0.
+
 Modes: ``stats_mode='reference'`` = the C++ exactly: stats from stage 3 in reference mode,
 samples zero-as-missing and replaced by the mean of the pixel's non-zero samples, all S slots
 are taps, clamped edges, mu = the (defective) mean. ``'normal'``: only the counted (valid,
@@ -55,6 +65,18 @@ def distance_weights(K: int) -> np.ndarray:
     return G_SIGMA * math.sqrt(2 * math.pi) * np.exp(-(d * d) / (2 * G_SIGMA * G_SIGMA))
 
 
+def texture_term(dmu, var_i, n_i, var_j, n_j, kappa: float):
+    """T(i,j) of the texture term (module doc): q^2 / 2, q = (dmu / (kappa se))^2; float32
+    overflow emulated (T > FLT_MAX -> inf); 0 where dmu == 0."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        se = np.sqrt(var_i / np.maximum(n_i, 1.0) + var_j / np.maximum(n_j, 1.0))
+        u = np.asarray(dmu, np.float64) / (kappa * se)
+        q = u * u
+        T = 0.5 * q * q
+    T = np.where((np.abs(u) > FLT_MAX) | (q > FLT_MAX) | (T > FLT_MAX) | np.isnan(T), np.inf, T)
+    return np.where(dmu == 0, 0.0, T)
+
+
 def soft_step(x, lo, hi):
     """The limit weight: 1 inside [lo, hi] away from the ends, x^2-shaped over the outer 10 %
     (x = 0.05 + 0.95 * position in the band), 0 outside. Same operation order as the C++."""
@@ -75,7 +97,7 @@ def spatial_filter(samples: np.ndarray, valid: np.ndarray, stats: Stats,
                    beta: float = 5.0, blur_mode: str = "aggressive", mu: str = "mean",
                    stats_mode: str = "normal", edge: str | None = None,
                    guides: np.ndarray | None = None, guide_scale=None,
-                   return_max_exponent: bool = False):
+                   return_max_exponent: bool = False, texture: float = 0.0):
     """-> filtered (C, H, W) float64 (and, with return_max_exponent, the largest weight exponent
     per pixel, -inf where no tap counted: the condition factor of the float32 weights).
     ``stats`` as made by stage 3 in the same ``stats_mode``."""
@@ -102,6 +124,11 @@ def spatial_filter(samples: np.ndarray, valid: np.ndarray, stats: Stats,
         gs = np.asarray(guide_scale, np.float64).reshape(-1)
         if gs.shape != (g.shape[0],):
             raise ValueError(f"guide_scale must hold {g.shape[0]} values, not {gs.shape}")
+    texture = float(texture)
+    if not texture >= 0.0:
+        raise ValueError(f"texture (kappa) must be >= 0, not {texture}")
+    if texture and ref:
+        raise ValueError("reference mode has no texture term (the author's C++ had none)")
     R = (K - 1) // 2
     st = Stats(*(np.asarray(a, np.float64) for a in stats))
     if ref:
@@ -154,6 +181,8 @@ def spatial_filter(samples: np.ndarray, valid: np.ndarray, stats: Stats,
                     d = np.where(np.isfinite(d), d, 0.0) * gs[:, None, None]
                     Dg = np.sum(d * d, axis=0)
                     Dg = np.where(Dg > FLT_MAX, np.inf, Dg)[None]   # float32 overflow
+            if texture:
+                Dg = Dg + texture_term(dmu, st.var, st.count, var_j, cnt_j, texture)
             for k in range(S):
                 x = nb(taps[k])
                 ok = use_j & nb(tap_ok[k])
@@ -165,7 +194,7 @@ def spatial_filter(samples: np.ndarray, valid: np.ndarray, stats: Stats,
                     L = np.where(nl_j <= 2, 1.0, soft_step(x, lo_j, hi_j))
                     ratio = np.where(A == 0, 0.0, A / (c * L))
                     e = -ratio - Dg
-                    if guides is not None:
+                    if guides is not None or texture:
                         e = np.where(e < -FLT_MAX, -np.inf, e)   # float32 overflow of the sum
                 ok &= ~np.isnan(e) & (e > -np.inf)
                 if ref:

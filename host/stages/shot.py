@@ -30,7 +30,9 @@ class _PassWork:
         self.blend = TemporalBlend(device, stats_mode=s.stats_mode)
         self.spatial = SpatialFilter(device, K=s.window, alpha=s.alpha, beta=s.beta,
                                      blur_mode=s.blur_mode, mu=s.mu,
-                                     stats_mode=s.stats_mode) if s.spatial else None
+                                     stats_mode=s.stats_mode,
+                                     texture=s.texture if s.stats_mode == "normal" else 0.0
+                                     ) if s.spatial else None
         self.samples = device.empty(self.S * self.C * px * 4)
         self.valid = device.empty(self.S * px)
         self.blend_buf = device.empty(self.C * px * 4)

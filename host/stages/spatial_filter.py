@@ -17,7 +17,12 @@ from quieten.stages.temporal_blend import stats_to_array
 
 class SpatialFilter:
     """``SpatialFilter(device, K=7, alpha=0.005, beta=5.0, blur_mode='aggressive', mu='mean',
-    stats_mode='normal', edge=None, fixed_window=False, vector_width=16)``.
+    stats_mode='normal', edge=None, fixed_window=False, vector_width=16, texture=0.0)``.
+
+    ``texture`` = kappa > 0 switches on the texture term (normal mode only; the reference's
+    module doc states it): a neighbour whose temporal mean differs from the pixel's by more than
+    kappa standard errors counts less. 0 builds the program without it (-DTEXTURE=0: the old
+    program). The pipeline passes ``Settings.texture`` (default 3, stage 2b's kappa).
 
     ``edge`` defaults to 'clamp' in reference mode and 'skip' otherwise. ``fixed_window`` builds
     the window radius into the program (-DFIXED_R) so the compiler can unroll the window loops;
@@ -36,7 +41,7 @@ class SpatialFilter:
     def __init__(self, device, K: int = 7, alpha: float = 0.005, beta: float = 5.0,
                  blur_mode: str = "aggressive", mu: str = "mean", stats_mode: str = "normal",
                  edge: str | None = None, fixed_window: bool = False,
-                 vector_width: int = 16):
+                 vector_width: int = 16, texture: float = 0.0):
         if K < 1 or K % 2 == 0:
             raise ValueError(f"window K must be odd and >= 1, not {K}")
         if blur_mode not in ("aggressive", "gentle"):
@@ -56,6 +61,11 @@ class SpatialFilter:
             raise ValueError(f"beta must be >= 0, not {beta}")
         if int(vector_width) not in (1, 2, 4, 8, 16):
             raise ValueError(f"vector_width must be 1, 2, 4, 8 or 16, not {vector_width}")
+        if not float(texture) >= 0.0:
+            raise ValueError(f"texture (kappa) must be >= 0, not {texture}")
+        if texture and stats_mode == "reference":
+            raise ValueError("reference mode has no texture term (the author's C++ had none)")
+        self.texture = float(texture)
         self.device = device
         # reference mode keeps the scalar kernel exactly (tests/test_goddard.py)
         self.vector_width = 1 if stats_mode == "reference" else int(vector_width)
@@ -74,6 +84,8 @@ class SpatialFilter:
             defines["FIXED_R"] = (self.K - 1) // 2
         if NG:
             defines["NG"] = int(NG)   # left out when 0, so the unguided program is the old one
+        if self.texture:
+            defines["TEXTURE"] = 1
         if self.vector_width > 1:
             defines["VW"] = self.vector_width
             return cl.Kernel(self.device.program("spatial_filter.cl", defines), "spatial_filter_vec")
@@ -114,7 +126,8 @@ class SpatialFilter:
         k = self._kernel(S, NG)
         k.set_args(samples, valid, stats, blend, self._g_buffer(), out, np.int32(C), np.int32(H),
                    np.int32(W), np.int32((self.K - 1) // 2), np.float32(self.alpha),
-                   np.float32(self.beta), gbuf, sbuf, np.int32(guide_slot))
+                   np.float32(self.beta), gbuf, sbuf, np.int32(guide_slot),
+                   np.float32(1.0 / self.texture if self.texture else 0.0))
         vw = self.vector_width
         return cl.enqueue_nd_range_kernel(self.device.queue, k, ((W + vw - 1) // vw, H, C), None,
                                           wait_for=wait_for)
