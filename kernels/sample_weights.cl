@@ -39,6 +39,66 @@ inline int sw_usable(__global const float *samples, __global const uchar *valid,
 
 inline float sw_step(float q2) { return exp(-0.5f * q2 * q2); }
 
+/* Power of two just above |a| (a = f 2^e, 0.5 <= f < 1: returns e), 0 when a is 0 or not finite,
+ * so that a / 2^e lies in [0.5, 1) and its square cannot underflow or overflow. */
+inline int sw_exp2_above(float a)
+{
+    int e = 0;
+    if (!(a > 0.0f && finite_f(a))) return 0;
+    (void)frexp(a, &e);
+    return e;
+}
+
+/* Spatial noise variance of the centre's luminance Y_r over the box (as noise_var below, on Y):
+ * half the smaller of the mean squared horizontal and vertical neighbour differences, pairs
+ * counted at their left / upper pixel, both usable as gathered. Returned divided by 2^(2 *nexp),
+ * nexp = sw_exp2_above(the box's largest |Y neighbour difference|), 0 where the box has no pair. */
+inline float sw_noise_y(__global const float *samples, __global const uchar *valid, int r, int y0,
+                        int y1, int x0, int x1, int H, int W, int *nexp)
+{
+    /* the centre's usable Y over the box plus one row and column (the pairs' second pixels) */
+    const int K = 2 * BOX + 2;
+    float yb[(2 * BOX + 2) * (2 * BOX + 2)];
+    uchar ub[(2 * BOX + 2) * (2 * BOX + 2)];
+    const int ny = min(y1 + 1, H - 1) - y0 + 1, nx = min(x1 + 1, W - 1) - x0 + 1;
+    for (int j = 0; j < ny; ++j)
+        for (int i = 0; i < nx; ++i) {
+            float t = 0.0f;
+            ub[j * K + i] = (uchar)sw_usable(samples, valid, r, y0 + j, x0 + i, H, W, &t);
+            yb[j * K + i] = t;
+        }
+    const int by = y1 - y0 + 1, bx = x1 - x0 + 1;
+    /* pass 1: the largest |difference|, for the scale */
+    float dmax = 0.0f;
+    for (int j = 0; j < by; ++j)
+        for (int i = 0; i < bx; ++i) {
+            if (!ub[j * K + i]) continue;
+            const float v0 = yb[j * K + i];
+            if (i + 1 < nx && ub[j * K + i + 1]) dmax = fmax(dmax, fabs(yb[j * K + i + 1] - v0));
+            if (j + 1 < ny && ub[(j + 1) * K + i]) dmax = fmax(dmax, fabs(yb[(j + 1) * K + i] - v0));
+        }
+    *nexp = sw_exp2_above(dmax);
+    const float sn = ldexp(1.0f, *nexp);
+    /* pass 2: the scaled squares */
+    float sh = 0.0f, nh = 0.0f, sv = 0.0f, nv = 0.0f;
+    for (int j = 0; j < by; ++j)
+        for (int i = 0; i < bx; ++i) {
+            if (!ub[j * K + i]) continue;
+            const float v0 = yb[j * K + i];
+            if (i + 1 < nx && ub[j * K + i + 1]) {
+                float d = (yb[j * K + i + 1] - v0) / sn;
+                sh += d * d; nh += 1.0f;
+            }
+            if (j + 1 < ny && ub[(j + 1) * K + i]) {
+                float d = (yb[(j + 1) * K + i] - v0) / sn;
+                sv += d * d; nv += 1.0f;
+            }
+        }
+    float eh = nh > 0.0f ? sh / nh : INFINITY, ev = nv > 0.0f ? sv / nv : INFINITY;
+    float nvar = 0.5f * fmin(eh, ev);
+    return finite_f(nvar) ? nvar : 0.0f;
+}
+
 __kernel void sample_weights(__global const float *samples, __global const uchar *valid,
                              __global const float *score, __global const float *ident,
                              __global float *weights, __global float *centre,
@@ -100,6 +160,9 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
 #endif
     const int y0 = max(y - BOX, 0), y1 = min(y + BOX, H - 1);
     const int x0 = max(x - BOX, 0), x1 = min(x + BOX, W - 1);
+    /* noise level of the centre's luminance, for the structure test (scaled by 2^(-2 nexp)) */
+    int nexp = 0;
+    const float nvy = sw_noise_y(samples, valid, r, y0, y1, x0, x1, H, W, &nexp);
     float s1w = 0.0f, s2w = 0.0f;
     for (int s = 0; s < NS; ++s) {
         float w = 0.0f, ys;
@@ -123,9 +186,8 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
                  * and huge ones do not overflow. z2 and cq are ratios of squares, so the scale
                  * cancels; a power of two makes every rescaling exact, so wherever the unscaled
                  * squares stayed in range the weights have the same bits as without it. */
-                int sexp = 0;
-                (void)frexp(dmax, &sexp);          /* dmax = f 2^sexp, 0.5 <= f < 1 */
-                const float sc = (dmax > 0.0f && finite_f(dmax)) ? ldexp(1.0f, sexp) : 1.0f;
+                const int sexp = sw_exp2_above(dmax);   /* dmax = f 2^sexp, 0.5 <= f < 1 */
+                const float sc = ldexp(1.0f, sexp);
                 const float mu = sd / n;
                 const float m = mu / sc;
                 /* pass 2: deviations from this box mean */
@@ -144,7 +206,12 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
                 float z2, cq;
                 if (var > 0.0f) { z2 = n * m * m / var; cq = e * e / (k2 * var); }
                 else { z2 = m == 0.0f ? 0.0f : INFINITY; cq = e == 0.0f ? 0.0f : INFINITY; }
-                w = sw_step(z2 / k2) * sw_step(cq);
+                /* structure: q = var_true / (2 nvY_true); var and nvy carry the scales
+                 * 2^(-2 sexp) and 2^(-2 nexp), put back exactly by ldexp (overflow: +inf) */
+                float q;
+                if (nvy > 0.0f) q = ldexp(var / (2.0f * nvy), 2 * (sexp - nexp));
+                else q = var == 0.0f ? 0.0f : INFINITY;
+                w = sw_step(z2 / k2) * sw_step(cq) * sw_step(q / kappa);
 #if HAS_REG
                 if (foot > 0.0f) {
                     float u = score[PIX(s, y, x, H, W)] / foot;

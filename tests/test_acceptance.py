@@ -4,7 +4,9 @@ Bounds (eps = float32 epsilon 2^-23):
   * weights: |d| <= 2e-4 on O(1) data. The box statistics are sums of <= 49 float32 terms
     (relative error <= 49 eps ~ 6e-6 of each sum); z^2 and the consistency ratio carry that
     relative error, and exp(-q^4/2) has |d/dq^2| <= 1.1, so a weight moves by <= ~1e-5 q^2,
-    and weights are ~0 once q^2 exceeds ~3. 2e-4 leaves room for the cancellation in d = Ys - Yr.
+    and weights are ~0 once q^2 exceeds ~3. The structure ratio q = v / (2 nvY) carries the
+    error of two such sums, and exp(-(q/3)^2/2) has |d/dq| <= 0.21: <= ~3e-6 q, ~0 past q ~ 10.
+    2e-4 leaves room for the cancellation in d = Ys - Yr.
   * centre: |d| <= S eps max|v| (a mean of <= S-1 samples, each addition rounding once).
   * noise_var: relative 1e-5 + FLT_MIN (means of <= 49 squared differences).
   * confidence: |d| <= 1e-5 S (sums of S weights that agree to the above).
@@ -186,3 +188,72 @@ def test_weights_scale_free_under_powers_of_two(device, k):
     assert np.mean((w1 > 0.01) & (w1 < 0.99)) > 0.02 and np.mean(w1 < 0.5) > 0.05  # not all 0/1
     np.testing.assert_array_equal(w2, w1)
     np.testing.assert_array_equal(f2, f1)
+
+
+def _stripes(S, C, H, W, shifts, sigma, seed):
+    """Vertical stripes of period 7 (= the box width, so a box mean of any shift of them is 0
+    away from the image edges), slot s shifted by shifts[s] pixels, plus independent noise."""
+    rng = np.random.default_rng(seed)
+    X = np.arange(W)[None, None, :]
+    x = np.stack([np.broadcast_to(1.0 + 0.4 * np.sin(2 * np.pi * (X + sh) / 7.0), (C, H, W))
+                  for sh in shifts])
+    return x + rng.normal(0.0, sigma, (S, C, H, W))
+
+
+def test_structured_change_rejected_noise_kept(device):
+    """Slot 0 shows the centre's texture 3 pixels off (a misregistered texture / a highlight that
+    moved): the box mean of d is ~0, so the light and consistency tests accept it, but its box
+    variance is ~1000x the centre's noise variance (times 2). Slots 1, 3, 4 are the same image
+    with independent noise of the same level: q ~ 1, weights kept."""
+    S, C, H, W = 5, 3, 32, 32
+    x = _stripes(S, C, H, W, [3, 0, 0, 0, 0], 0.02, seed=41).astype(np.float32)
+    valid = np.ones((S, H, W), np.uint8)
+    kw, rw = _close(device, x, valid)
+    old = ref.sample_weights(x.astype(np.float64), valid, use_struct=False)[0]
+    inner = (slice(ref.BOX, -ref.BOX), slice(ref.BOX, -ref.BOX))   # full boxes: mean of d ~ 0
+    assert old[0][inner].min() > 0.9                   # the old rules accepted the ghost
+    assert kw[0].max() < 0.1 and rw[0].max() < 0.1     # the structure test rejects it
+    for s in (1, 3, 4):
+        struct = rw[s] / old[s]                        # w_struct alone (old[s] > 0 here)
+        assert struct.min() > 0.5, (s, struct.min())
+        assert np.median(struct) > 0.85
+        assert (kw[s] >= 0.5).mean() > 0.97 and kw[s].mean() > 0.85
+    assert np.all(kw[2] == 1.0)
+
+
+def test_structure_null_on_noise_only(device):
+    """A flat noise-only image (64 x 64, 4 samples): q = v / (2 nvY) ~ 1 (median w_struct ~0.93:
+    nvY is the smaller of two estimates), so the structure factor stays above 1/2 wherever the box
+    is whole; at the image edges (a 4 x 4 box in a corner) both estimates are noisier and it may
+    dip lower at a few pixels. The kernel accepts (nearly) every sample, as the old rules did."""
+    rng = np.random.default_rng(43)
+    S, C, H, W = 5, 3, 64, 64
+    x = (1.0 + rng.normal(0.0, 0.02, (S, C, H, W))).astype(np.float32)
+    valid = np.ones((S, H, W), np.uint8)
+    kw, rw = _close(device, x, valid)
+    old = ref.sample_weights(x.astype(np.float64), valid, use_struct=False)[0]
+    struct = np.delete(rw / old, 2, axis=0)
+    B = ref.BOX
+    assert struct[:, B:-B, B:-B].min() > 0.5 and (struct < 0.5).mean() < 0.002
+    assert np.quantile(struct, 0.01) > 0.7 and np.median(struct) > 0.85
+    acc_new = (np.delete(kw, 2, axis=0) >= 0.5).mean()
+    acc_old = (np.delete(old, 2, axis=0) >= 0.5).mean()
+    assert acc_new > 0.99 and acc_new >= acc_old - 0.003, (acc_new, acc_old)
+
+
+def test_structure_flat_centre(device):
+    """nvY = 0 (a constant centre): q = 0 when the box variance is 0 too (identical frames keep
+    weight 1), +inf otherwise (a zero-mean checkerboard in slot 0: weight 0, though the old rules
+    gave it ~1)."""
+    S, C, H, W = 5, 3, 10, 12
+    x = np.full((S, C, H, W), 0.75, np.float32)
+    valid = np.ones((S, H, W), np.uint8)
+    kw, rw = _close(device, x, valid, wbound=0.0)
+    assert np.all(kw == 1.0) and np.all(rw == 1.0)
+    chk = np.where((np.add.outer(np.arange(H), np.arange(W)) % 2) == 0, 0.2, -0.2)
+    x[0] += chk[None].astype(np.float32)
+    kw, rw = _close(device, x, valid, wbound=0.0)
+    old = ref.sample_weights(x.astype(np.float64), valid, use_struct=False)[0]
+    assert old[0].min() > 0.9
+    assert np.all(kw[0] == 0.0) and np.all(rw[0] == 0.0)
+    assert np.all(kw[1:] == 1.0) and np.all(rw[1:] == 1.0)

@@ -23,10 +23,19 @@ Rules (kernels/sample_weights.cl follows them line for line):
   v = 0 with m = 0 gives 1 (identical frames).
 - Consistency: e = Y_s(p) - median of the pixel's usable Y (centre included), compared with the spread of such differences around p:
   c = e^2 / (KAPPA^2 v); w_cons = exp(-c^2 / 2) (the same smooth step). v = 0: 1 if e = 0 else 0.
+- Structure: nvY (H, W) = the spatial noise variance of the centre's luminance Y_r, computed as
+  noise_var below but on Y instead of one channel (the gathered centre, usable pixels). Under
+  "same light, same surface" d is the difference of two independent noisy values, so v ~ 2 nvY.
+  A structured change (a highlight moving across a glossy floor, a shadow edge, a misregistered
+  texture) leaves m ~ 0, hence z^2 small, but inflates v. q = v / (2 nvY) (~1 under the null);
+  w_struct = exp(-(q / KAPPA)^2 / 2): 0.95 at q = 1, 0.61 at q = KAPPA, 0.32 at 1.5 KAPPA,
+  0.14 at 2 KAPPA. nvY = 0: q = 0 if v = 0 else +inf (a flat centre admits only an identical
+  sample).
 - Registration (only with score and foot, foot > 0): u = score / foot is the sample's
   misregistration in pixels of the source surface; w_reg = exp(-u^2 / 2) (one pixel = one sigma:
   a read one pixel off samples the neighbour's texture, half a pixel off still mostly the pixel).
-- w_s = w_light * w_cons * w_reg for usable samples, 0 otherwise; centre w_r = 1 when usable.
+- w_s = w_light * w_cons * w_struct * w_reg for usable samples with n >= 2, 0 otherwise; centre
+  w_r = 1 when usable.
 - noise_var (C, H, W): per channel, the spatial noise variance of the centre frame: over the box,
   the mean of the squared differences of horizontal and of vertical neighbours (both usable), half
   of the smaller of the two (a textured axis inflates only its own estimate). 0 where the box has
@@ -37,6 +46,11 @@ The float64 squares here cannot underflow or overflow for float32 inputs, so the
 them as they are; the float32 kernel divides d - m and e by sc, the power of two just above the
 box's largest |d|, before squaring (denormal-sized samples squared to var = 0 and every non-centre
 sample was rejected), which gives the unscaled bits wherever those stayed in float32 range.
+q is a ratio of squares as well: the kernel computes nvY once per pixel on the Y neighbour
+differences divided by their own power of two sn = 2^nexp (just above the box's largest |Y
+neighbour difference|; 1 when that is 0 or not finite), and with sc = 2^sexp forms
+q = (var / (2 nvY)) 2^(2 (sexp - nexp)) (its var and nvY being the scaled ones) by ldexp, an exact
+power of two; an overflow to +inf gives w_struct = 0, as the true ratio would.
 noise_var is a variance stored in float32 and is not scaled: below FLT_MIN it is a denormal or 0.
 """
 from __future__ import annotations
@@ -111,7 +125,8 @@ def noise_variance(centre, ok, R: int = BOX):
 
 
 def sample_weights(samples, valid, score=None, foot=None, *, kappa: float = KAPPA,
-                   box: int = BOX, use_light=True, use_cons=True, use_reg=True):
+                   box: int = BOX, use_light=True, use_cons=True, use_struct=True,
+                   use_reg=True):
     """-> (weights (S,H,W), centre (C,H,W) repaired, noise_var (C,H,W), confidence (H,W)).
 
     The box statistics and the noise variance use the samples as gathered (usable ones only); the
@@ -133,6 +148,8 @@ def sample_weights(samples, valid, score=None, foot=None, *, kappa: float = KAPP
     Yall = Y.copy()
     Yall[r] = Yc
     Ym = _nanmedian(np.where(okc, Yall, np.nan))
+    # noise level of the centre's luminance (gathered values, zeros where unusable)
+    nvY = noise_variance(Y[r][None], ok[r], box)[0]
     w = np.zeros((S, H, W))
     w[r] = centre_ok
     k2 = kappa * kappa
@@ -155,11 +172,14 @@ def sample_weights(samples, valid, score=None, foot=None, *, kappa: float = KAPP
             z2 = np.where(var > 0, n * m * m / var, np.where(m == 0, 0.0, np.inf))
             e = Y[s] - Ym
             c = np.where(var > 0, e * e / (k2 * var), np.where(e == 0, 0.0, np.inf))
+            q = np.where(nvY > 0, var / (2.0 * nvY), np.where(var == 0, 0.0, np.inf))
         ws = np.where(n >= 2, 1.0, 0.0)
         if use_light:
             ws = ws * smooth_step(z2 / k2)
         if use_cons:
             ws = ws * smooth_step(c)
+        if use_struct:
+            ws = ws * smooth_step(q / kappa)
         if use_reg and score is not None and foot is not None:
             with np.errstate(invalid="ignore", divide="ignore"):
                 u = np.where(foot > 0, np.asarray(score, np.float64)[s] / foot, 0.0)
