@@ -33,8 +33,13 @@ def _rgb(pattern, f, layer="ViewLayer.Combined"):
 
 def cycles(shot: str, out: str, frames=range(3, 13)):
     D = CYC / shot
-    A = [_rgb(D / "reference" / "a" / f"{shot}.####.exr", f) for f in frames]
-    B = [_rgb(D / "reference" / "b" / f"{shot}.####.exr", f) for f in frames]
+    # two groups as the shots' README defines: a|b, or a+b|c+d for four parts
+    parts = sorted(p.name for p in (D / "reference").iterdir() if p.is_dir())
+    half = len(parts) // 2
+    group = lambda ps, f: np.mean([_rgb(D / "reference" / p / f"{shot}.####.exr", f)
+                                   for p in ps], axis=0)
+    A = [group(parts[:half], f) for f in frames]
+    B = [group(parts[half:], f) for f in frames]
     tr = [exr.read_exr(FramePattern(str(D / "truth" / f"{shot}.####.exr")).path(f)) for f in frames]
     bw = [t.get_pass("backward") for t in tr]
     bv = [(t.get_pass("backward.valid")[0] > 0.5).astype(np.uint8) for t in tr]
