@@ -16,7 +16,8 @@ figure is the median over --repeat frames; the machine is shared, so the load av
 recorded and the peak is re-measured in the same process (--peak-quick) next to the stages.
 
 Work models (minimum work; what "fraction of peak" divides):
-  spatial_filter   2 exp per (pixel, channel, tap, valid sample): the sample weight and the
+  spatial_filter   (and spatial_filter_vec, the normal mode's vectorised kernel)
+                   2 exp per (pixel, channel, tap, valid sample): the sample weight and the
                    running log-sum-exp rescale; ~25 flops per sample; DRAM bytes = its inputs
                    read once + output written
   other kernels    bytes = every buffer they read once + every buffer they write (DRAM bound)
@@ -160,12 +161,17 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
     for name, t in res["kernels"].items():
         t = max(t, 1e-9)                  # a launch too short for the profiling clock
         exps = flops = 0.0
-        if name == "spatial_filter":
+        if name in ("spatial_filter", "spatial_filter_vec"):   # scalar (reference mode) / vector
             n = P * C * (K * K - 1) * S * res["valid_fraction"]
             exps, flops = 2 * n, FLOPS_PER_SAMPLE * n
             nbytes = S * fl + S * P + 5 * fl + fl
         elif name == "temporal_gather":
             nbytes = S * fl + S * (2 * 2 * 4 * P + 2 * P) + S * CI * 4 * P + S * fl + S * P
+        elif name == "sample_weights":
+            # stage 2b: samples and masks in, weights + centre + noise variance + confidence out;
+            # per (pixel, sample) 2 box passes of (2 BOX + 1)^2 taps; exps: one per sample
+            exps = S * P
+            nbytes = S * fl + S * P + S * 4 * P + 2 * fl + 4 * P
         elif name == "temporal_blend":
             exps = S * P * C
             nbytes = S * fl + S * P + fl + 5 * fl
@@ -630,7 +636,7 @@ def _rest(rep: dict) -> str:
                 "|---|---|---|---|---|---|---|"]
         for r in rep["scaling"]:
             mp = r["h"] * r["w"] / 1e6
-            s4 = r["kernels"].get("spatial_filter", float("nan"))
+            s4 = r["kernels"].get("spatial_filter_vec", r["kernels"].get("spatial_filter", float("nan")))
             norm = s4 / (mp * (2 * r["radius"] + 1) * (r["window"] ** 2 - 1))
             out.append(f"| {r['axis']} | {r['w']}x{r['h']} ({mp:.2f} MP) | {r['radius']} | {r['window']} | "
                        f"{r['wall_median']:.3f} | {s4:.3f} | {1e3 * norm:.3f} ms |")
