@@ -259,7 +259,7 @@ def device_bytes(plan: Plan, rows: int | None = None) -> int:
         sp, c = 2 * p.settings.radius + 1, len(p.channels)
         total += (sp * c * 4 + sp + c * 4 * 7) * px
         if plan.gather or plan.radius > 0:  # stage 2b: scores, weights, centre, noise, confidence
-            total += (sp * 4 * 2 + c * 4 * 2 + 4) * px
+            total += (sp * 4 * 2 + c * 4 * 2 + 4 + sp * 5) * px   # + its luminance pre-pass
     if plan.derive_backward:
         total += (2 * 8 + 2 + 8 * max(plan.id_channels, 1) + 48) * px
     return total

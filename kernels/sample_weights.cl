@@ -7,7 +7,10 @@
  * Outputs: weights (S,H,W), centre (C,H,W) the repaired centre, noise_var (C,H,W),
  * conf (H,W) the effective number of samples.
  * Defines: NS (slots), NC (channels), BOX (box radius), HAS_REG (score/ident given).
- * NDRange (W, H).
+ * Two kernels, launched in order: sample_luma (NDRange (W, H, NS)) writes each sample's
+ * luminance and usability once, so that the box loops of sample_weights (NDRange (W, H)) read
+ * one float and one byte per tap instead of the mask and every channel (the same values, bit for
+ * bit: the box statistics read ~50 taps per sample, each of which was re-derived every time).
  */
 #ifndef NS
 #error "NS must be defined"
@@ -37,6 +40,28 @@ inline int sw_usable(__global const float *samples, __global const uchar *valid,
     return 1;
 }
 
+/* Pre-pass: luma[s, y, x] = Y of the sample, luma_ok = whether it is usable (luma 0 if not). */
+__kernel void sample_luma(__global const float *samples, __global const uchar *valid,
+                          __global float *luma, __global uchar *luma_ok, const int H, const int W)
+{
+    const int x = get_global_id(0), y = get_global_id(1), s = get_global_id(2);
+    if (x >= W || y >= H || s >= NS) return;
+    float t = 0.0f;
+    const int u = sw_usable(samples, valid, s, y, x, H, W, &t);
+    luma[PIX(s, y, x, H, W)] = u ? t : 0.0f;
+    luma_ok[PIX(s, y, x, H, W)] = (uchar)u;
+}
+
+/* sw_usable from the pre-pass's buffers. */
+inline int sw_luma(__global const float *luma, __global const uchar *luma_ok, int s, int y, int x,
+                   int H, int W, float *yv)
+{
+    const size_t i = PIX(s, y, x, H, W);
+    if (!luma_ok[i]) return 0;
+    *yv = luma[i];
+    return 1;
+}
+
 inline float sw_step(float q2) { return exp(-0.5f * q2 * q2); }
 
 /* Power of two just above |a| (a = f 2^e, 0.5 <= f < 1: returns e), 0 when a is 0 or not finite,
@@ -53,20 +78,24 @@ inline int sw_exp2_above(float a)
  * half the smaller of the mean squared horizontal and vertical neighbour differences, pairs
  * counted at their left / upper pixel, both usable as gathered. Returned divided by 2^(2 *nexp),
  * nexp = sw_exp2_above(the box's largest |Y neighbour difference|), 0 where the box has no pair. */
-inline float sw_noise_y(__global const float *samples, __global const uchar *valid, int r, int y0,
-                        int y1, int x0, int x1, int H, int W, int *nexp)
+/* The centre's Y and usability over the box plus one row and column (the noise pairs' second
+ * pixels), row stride SW_K: read once per pixel, used by every box loop below. */
+#define SW_K (2 * BOX + 2)
+inline void sw_centre_box(__global const float *luma, __global const uchar *luma_ok, int r, int y0,
+                          int x0, int ny, int nx, int H, int W, float *yb, uchar *ub)
 {
-    /* the centre's usable Y over the box plus one row and column (the pairs' second pixels) */
-    const int K = 2 * BOX + 2;
-    float yb[(2 * BOX + 2) * (2 * BOX + 2)];
-    uchar ub[(2 * BOX + 2) * (2 * BOX + 2)];
-    const int ny = min(y1 + 1, H - 1) - y0 + 1, nx = min(x1 + 1, W - 1) - x0 + 1;
     for (int j = 0; j < ny; ++j)
         for (int i = 0; i < nx; ++i) {
             float t = 0.0f;
-            ub[j * K + i] = (uchar)sw_usable(samples, valid, r, y0 + j, x0 + i, H, W, &t);
-            yb[j * K + i] = t;
+            ub[j * SW_K + i] = (uchar)sw_luma(luma, luma_ok, r, y0 + j, x0 + i, H, W, &t);
+            yb[j * SW_K + i] = t;
         }
+}
+
+inline float sw_noise_y(const float *yb, const uchar *ub, int y0, int y1, int x0, int x1, int ny,
+                        int nx, int *nexp)
+{
+    const int K = SW_K;
     const int by = y1 - y0 + 1, bx = x1 - x0 + 1;
     /* pass 1: the largest |difference|, for the scale */
     float dmax = 0.0f;
@@ -103,6 +132,7 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
                              __global const float *score, __global const float *ident,
                              __global float *weights, __global float *centre,
                              __global float *noise_var, __global float *conf,
+                             __global const float *luma, __global const uchar *luma_ok,
                              const int H, const int W, const int CI, const int s0,
                              const float kappa)
 {
@@ -113,7 +143,7 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
 
     /* centre and its repair: the mean of the usable temporal samples, slot order */
     float yr;
-    int ok_r = sw_usable(samples, valid, r, y, x, H, W, &yr);
+    int ok_r = sw_luma(luma, luma_ok, r, y, x, H, W, &yr);
     float cen[NC];
     float yc = 0.0f;
     int centre_ok = ok_r;
@@ -124,7 +154,7 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
         for (int c = 0; c < NC; ++c) cen[c] = 0.0f;
         for (int s = 0; s < NS; ++s) {
             float t;
-            if (s == r || !sw_usable(samples, valid, s, y, x, H, W, &t)) continue;
+            if (s == r || !sw_luma(luma, luma_ok, s, y, x, H, W, &t)) continue;
             for (int c = 0; c < NC; ++c) cen[c] += samples[RING(s, c, y, x, NC, H, W)];
             ++n;
         }
@@ -139,7 +169,7 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
     int nu = 0;
     for (int s = 0; s < NS; ++s) {
         float t;
-        int u = s == r ? centre_ok : sw_usable(samples, valid, s, y, x, H, W, &t);
+        int u = s == r ? centre_ok : sw_luma(luma, luma_ok, s, y, x, H, W, &t);
         if (s == r) t = yc;
         srt[s] = u ? t : INFINITY;
         nu += u;
@@ -161,21 +191,25 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
     const int y0 = max(y - BOX, 0), y1 = min(y + BOX, H - 1);
     const int x0 = max(x - BOX, 0), x1 = min(x + BOX, W - 1);
     /* noise level of the centre's luminance, for the structure test (scaled by 2^(-2 nexp)) */
+    const int ny = min(y1 + 1, H - 1) - y0 + 1, nx = min(x1 + 1, W - 1) - x0 + 1;
+    float yb[SW_K * SW_K];
+    uchar ub[SW_K * SW_K];
+    sw_centre_box(luma, luma_ok, r, y0, x0, ny, nx, H, W, yb, ub);
     int nexp = 0;
-    const float nvy = sw_noise_y(samples, valid, r, y0, y1, x0, x1, H, W, &nexp);
+    const float nvy = sw_noise_y(yb, ub, y0, y1, x0, x1, ny, nx, &nexp);
     float s1w = 0.0f, s2w = 0.0f;
     for (int s = 0; s < NS; ++s) {
         float w = 0.0f, ys;
         if (s == r) {
             w = centre_ok ? 1.0f : 0.0f;
-        } else if (sw_usable(samples, valid, s, y, x, H, W, &ys)) {
+        } else if (sw_luma(luma, luma_ok, s, y, x, H, W, &ys)) {
             /* pass 1: count and mean of d = Y_s - Y_r over the box */
             float n = 0.0f, sd = 0.0f, dmax = 0.0f;
             for (int yy = y0; yy <= y1; ++yy)
                 for (int xx = x0; xx <= x1; ++xx) {
-                    float a, b;
-                    if (sw_usable(samples, valid, s, yy, xx, H, W, &a) &&
-                        sw_usable(samples, valid, r, yy, xx, H, W, &b)) {
+                    const int bi = (yy - y0) * SW_K + (xx - x0);
+                    float a, b = yb[bi];
+                    if (ub[bi] && sw_luma(luma, luma_ok, s, yy, xx, H, W, &a)) {
                         n += 1.0f; sd += a - b; dmax = fmax(dmax, fabs(a - b));
                     }
                 }
@@ -194,9 +228,9 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
                 float dev2 = 0.0f;
                 for (int yy = y0; yy <= y1; ++yy)
                     for (int xx = x0; xx <= x1; ++xx) {
-                        float a, b;
-                        if (sw_usable(samples, valid, s, yy, xx, H, W, &a) &&
-                            sw_usable(samples, valid, r, yy, xx, H, W, &b)) {
+                        const int bi = (yy - y0) * SW_K + (xx - x0);
+                        float a, b = yb[bi];
+                        if (ub[bi] && sw_luma(luma, luma_ok, s, yy, xx, H, W, &a)) {
                             float e = ((a - b) - mu) / sc;
                             dev2 += e * e;
                         }
@@ -234,14 +268,14 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
         float sh = 0.0f, nh = 0.0f, sv = 0.0f, nv = 0.0f;
         for (int yy = y0; yy <= y1; ++yy)
             for (int xx = x0; xx <= x1; ++xx) {
-                float a, b;
-                if (!sw_usable(samples, valid, r, yy, xx, H, W, &a)) continue;
+                const int bi = (yy - y0) * SW_K + (xx - x0);
+                if (!ub[bi]) continue;
                 float v0 = samples[RING(r, c, yy, xx, NC, H, W)];
-                if (xx + 1 < W && sw_usable(samples, valid, r, yy, xx + 1, H, W, &b)) {
+                if (xx + 1 < W && ub[bi + 1]) {
                     float d = samples[RING(r, c, yy, xx + 1, NC, H, W)] - v0;
                     sh += d * d; nh += 1.0f;
                 }
-                if (yy + 1 < H && sw_usable(samples, valid, r, yy + 1, xx, H, W, &b)) {
+                if (yy + 1 < H && ub[bi + SW_K]) {
                     float d = samples[RING(r, c, yy + 1, xx, NC, H, W)] - v0;
                     sv += d * d; nv += 1.0f;
                 }

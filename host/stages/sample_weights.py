@@ -1,6 +1,8 @@
 """Stage 2b on the device: per-sample acceptance weights (kernels/sample_weights.cl).
 
 Rules: quieten.reference.sample_weights (the float64 reference the kernel is tested against).
+Two launches: a pre-pass (sample_luma) writes each sample's luminance and usability into
+scratch buffers that this object keeps (5 bytes per sample and pixel), then sample_weights.
 Inputs are the gather's outputs (window order) plus, for the registration weight, its score
 buffer and the identifier ring with the centre's ring slot. Outputs: weights (S,H,W), the
 repaired centre (C,H,W), the spatial noise variance (C,H,W) and the confidence (H,W), all float32;
@@ -23,11 +25,20 @@ class SampleWeights:
         self.device = device
         self.kappa, self.box = float(kappa), int(box)
         self._dummy = device.empty(4)
+        self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
 
-    def _kernel(self, S: int, C: int, reg: bool):
+    def _kernels(self, S: int, C: int, reg: bool):
         prog = self.device.program("sample_weights.cl", {
             "NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg)})
-        return cl.Kernel(prog, "sample_weights")
+        return cl.Kernel(prog, "sample_luma"), cl.Kernel(prog, "sample_weights")
+
+    def _luma(self, n: int):
+        """The pre-pass's (S, H, W) luminance and usability buffers, grown as needed (kept)."""
+        if self._luma_px < n:
+            self._luma_buf = self.device.empty(4 * n)
+            self._luma_ok = self.device.empty(n)
+            self._luma_px = n
+        return self._luma_buf, self._luma_ok
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
                 score=None, ident=None, ident_slot: int = 0, CI: int = 0, wait_for=None):
@@ -35,11 +46,14 @@ class SampleWeights:
         switch the registration weight on; either missing leaves it out."""
         reg = score is not None and ident is not None and CI > 0
         d = self._dummy
-        k = self._kernel(S, C, reg)
+        kl, k = self._kernels(S, C, reg)
+        luma, luma_ok = self._luma(S * H * W)
+        kl.set_args(samples, valid, luma, luma_ok, np.int32(H), np.int32(W))
+        ev = cl.enqueue_nd_range_kernel(self.device.queue, kl, (W, H, S), None, wait_for=wait_for)
         k.set_args(samples, valid, score if reg else d, ident if reg else d, weights, centre,
-                   noise_var, conf, np.int32(H), np.int32(W), np.int32(max(CI, 1)),
-                   np.int32(ident_slot), np.float32(self.kappa))
-        return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H), None, wait_for=wait_for)
+                   noise_var, conf, luma, luma_ok, np.int32(H), np.int32(W),
+                   np.int32(max(CI, 1)), np.int32(ident_slot), np.float32(self.kappa))
+        return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H), None, wait_for=[ev])
 
     def run(self, samples, valid, score=None, ident=None):
         """numpy in/out (tests); ident (CI,H,W) is the centre frame's identifier.
