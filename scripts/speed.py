@@ -246,192 +246,6 @@ def pocl_isa(kernel: str) -> list:
     return out
 
 
-def vec8_compare(device, h=180, w=320, radius=2, window=7, repeat=2, widths=(8, 16)) -> dict:
-    """VEC_SOURCE (VW pixels per work-item as floatVW) against the shipped
-    spatial_filter kernel on the same buffers: kernel time (median, interleaved runs) and the
-    largest output difference, for each width."""
-    import pyopencl as cl
-    from quieten.device import kernel_dir
-    b = Bench(device, h, w, radius, window)
-    b.frame(radius)
-    wk = b.stages.work[""]
-    sf = wk.spatial
-    if sf.stats_mode != "normal" or sf.mu != "mean" or sf.blur_mode != "aggressive" \
-            or sf.edge != "skip":
-        return {"skipped": "the prototype covers normal mode, mu=mean, aggressive, skip edges"}
-    src = VEC_SOURCE.replace(
-        '#include "common.h"', (kernel_dir() / "common.h").read_text())
-    shape = (wk.S, wk.C, h, w)
-    outs, kern = {}, {}
-    for vw in widths:
-        prog = cl.Program(device.context, src).build(
-            options=[f"-DNS={wk.S}", f"-DVW={vw}", "-cl-std=CL1.2"])
-        kern[vw] = cl.Kernel(prog, "spatial_filter_vec8")
-        outs[vw] = device.empty(wk.C * h * w * 4)
-        kern[vw].set_args(wk.samples, wk.valid, wk.stats, wk.blend_buf, sf._g_buffer(), outs[vw],
-                          np.int32(wk.C), np.int32(h), np.int32(w), np.int32((sf.K - 1) // 2),
-                          np.float32(sf.alpha), np.float32(sf.beta))
-    ts, tv = [], {vw: [] for vw in widths}
-    prof = lambda e: (e.profile.end - e.profile.start) * 1e-9
-    for i in range(repeat + 1):
-        # interleaved, so that the shared machine's load hits both alike
-        evt = sf.enqueue(wk.samples, wk.valid, wk.stats, wk.blend_buf, wk.out, shape)
-        evt.wait()
-        if i:
-            ts.append(prof(evt))
-        for vw in widths:
-            e2 = cl.enqueue_nd_range_kernel(device.queue, kern[vw], ((w + vw - 1) // vw, h, wk.C),
-                                            None)
-            e2.wait()
-            if i:
-                tv[vw].append(prof(e2))
-    a = device.read(wk.out, (wk.C, h, w)).astype(np.float64)
-    res = {"size": [w, h], "radius": radius, "window": window,
-           "scalar_s": statistics.median(ts), "widths": {}}
-    for vw in widths:
-        v = device.read(outs[vw], (wk.C, h, w))
-        diff = np.abs(a - v)
-        rel = diff / np.maximum(np.abs(a), 1e-6)
-        res["widths"][vw] = {"seconds": statistics.median(tv[vw]),
-                             "speedup": statistics.median(ts) / statistics.median(tv[vw]),
-                             "max_abs_diff": float(diff.max()), "max_rel_diff": float(rel.max()),
-                             "mean_rel_diff": float(rel.mean())}
-    res["isa"] = pocl_isa("spatial_filter_vec8")
-    return res
-
-
-# The vectorised stage 4 prototype: the change proposed for kernels/spatial_filter.cl (owned by
-# issue 7), kept here so that this script can measure it against the shipped kernel.
-VEC_SOURCE = r"""/* PROTOTYPE for issue 7's owner of kernels/spatial_filter.cl (measured by scripts/speed.py;
- * not used by quieten). Same maths as spatial_filter.cl in normal mode (REFERENCE 0,
- * AGGRESSIVE 1, MU_BLEND 0, EDGE_SKIP 1), but each work-item filters VW (8 or 16) x-adjacent
- * pixels as floatVW lanes: PoCL 3.1 leaves the scalar kernel's per-work-item loops scalar (objdump: only
- * *ss instructions) and only widens exp when it is written on vectors (docs/benchmarks.md,
- * Device peak). Branches become select(); the tap order and the running log-sum-exp are the
- * scalar kernel's, lane by lane. NDRange (ceil(W/VW), H, C). */
-#include "common.h"
-#ifndef NS
-#error "NS must be defined"
-#endif
-#ifndef VW
-#define VW 8                      /* lanes per work-item: 8 or 16 */
-#endif
-#define CAT_(a, b) a##b
-#define CAT(a, b) CAT_(a, b)
-#define floatN CAT(float, VW)
-#define intN CAT(int, VW)
-#define vloadN CAT(vload, VW)
-#define vstoreN CAT(vstore, VW)
-#define convert_intN CAT(convert_int, VW)
-
-inline floatN ld8(__global const float *p, int x, int W)
-{
-    if (x >= 0 && x + VW - 1 < W) return vloadN(0, p + x);
-    float v[VW];   /* the image edge: clamped reads (those lanes are masked out by inx) */
-    for (int l = 0; l < VW; ++l) v[l] = p[clamp_index(x + l, W)];
-    return vloadN(0, v);
-}
-
-inline intN ldm8(__global const uchar *p, int x, int W)
-{
-    if (x >= 0 && x + VW - 1 < W) return convert_intN(CAT(vload, VW)(0, p + x)) != 0;
-    int v[VW];
-    for (int l = 0; l < VW; ++l) v[l] = p[clamp_index(x + l, W)] != 0 ? -1 : 0;
-    return vloadN(0, v);
-}
-
-inline intN finite8(floatN v) { return (v == v) & (fabs(v) <= FLT_MAX); }
-
-inline floatN soft_step8(floatN x, floatN lo, floatN hi)
-{
-    floatN band = (hi - lo) * 0.1f;
-    floatN lower = lo + band, upper = hi - band;
-    floatN tl = (x - lo) / (lower - lo);
-    floatN tu = 1.0f - (x - upper) / (hi - upper);
-    intN below = x < lower, above = x > upper;
-    floatN t = select(tu, tl, below);
-    t = 0.05f + t * 0.95f;
-    floatN r = select((floatN)(1.0f), t * t, below | above);
-    return select(r, (floatN)(0.0f), (x < lo) | (x > hi));
-}
-
-__kernel void spatial_filter_vec8(__global const float *samples, __global const uchar *valid,
-                                  __global const float *stats, __global const float *blend,
-                                  __constant float *G, __global float *out,
-                                  const int C, const int H, const int W, const int R,
-                                  const float alpha, const float beta)
-{
-    const int x = VW * get_global_id(0), y = get_global_id(1), c = get_global_id(2);
-    if (x >= W || y >= H || c >= C) return;
-    const int K = 2 * R + 1;
-    const size_t plane = (size_t)C * H * W;
-    const size_t row = PIX(c, y, 0, H, W);
-    const floatN mu_i = ld8(stats + plane + row, x, W);
-    const floatN var_i = ld8(stats + 2 * plane + row, x, W);
-    const floatN rng_i = ld8(stats + 4 * plane + row, x, W) - ld8(stats + 3 * plane + row, x, W);
-    const intN live = (var_i > 0.0f) & (ld8(stats + row, x, W) > 0.0f);
-    const floatN s_i = sqrt(var_i) * (1.0f + beta);
-    const float keep = 1.0f - alpha;
-    int lanes[VW];
-    for (int l = 0; l < VW; ++l) lanes[l] = l;
-    const intN lane = vloadN(0, lanes);
-    floatN m = (floatN)(-INFINITY), Z = (floatN)(0.0f), V = (floatN)(0.0f);
-    for (int dy = -R; dy <= R; ++dy) {
-        const int yj = y + dy;
-        if (yj < 0 || yj >= H) continue;
-        const size_t rj = PIX(c, yj, 0, H, W);
-        for (int dx = -R; dx <= R; ++dx) {
-            if (dx == 0 && dy == 0) continue;
-            const int xj = x + dx;
-            const intN inx = ((xj + lane) >= 0) & ((xj + lane) < W);
-            const floatN var_j = ld8(stats + 2 * plane + rj, xj, W);
-            const floatN cnt_j = ld8(stats + rj, xj, W);
-            const intN ok_j = inx & live & (var_j > 0.0f) & (cnt_j > 0.0f);
-            if (!any(ok_j)) continue;
-            const floatN mu_j = ld8(stats + plane + rj, xj, W);
-            const floatN lo_j = ld8(stats + 3 * plane + rj, xj, W);
-            const floatN hi_j = ld8(stats + 4 * plane + rj, xj, W);
-            const floatN sig_j = sqrt(var_j);
-            const floatN rng_j = hi_j - lo_j;
-            const floatN dmu = mu_j - mu_i;
-            const floatN t = select(dmu / sig_j * (rng_j - rng_i), (floatN)(0.0f),
-                                    (dmu == 0.0f) | (rng_j == rng_i));
-            const floatN A = t * t / G[(dy + R) * K + (dx + R)];
-            const intN use_limit = cnt_j > 2.0f;
-            for (int s = 0; s < NS; ++s) {
-                const floatN a = ld8(samples + (size_t)s * plane + rj, xj, W);
-                const intN ok = ok_j & ldm8(valid + (size_t)s * H * W + (size_t)yj * W, xj, W)
-                                & finite8(a);
-                const floatN zi = (a - mu_i) / s_i;
-                const floatN zj = (a - mu_j) / sig_j;
-                const floatN S = exp(-0.5f * (zi * zi + zj * zj));
-                const floatN contrib = fma(S, (floatN)(keep), (floatN)(alpha));
-                const floatN L = select((floatN)(1.0f), soft_step8(a, lo_j, hi_j), use_limit);
-                const floatN e = select(-(A / (contrib * L)), (floatN)(0.0f), A == 0.0f);
-                const intN use = ok & (e > -INFINITY);
-                const floatN d = e - m;
-                const floatN q = exp(-fabs(d));
-                const floatN dev = a - mu_i;
-                const intN up = d > 0.0f;
-                const floatN Zn = select(Z + q, fma(Z, q, (floatN)(1.0f)), up);
-                const floatN Vn = select(fma(dev, q, V), fma(V, q, dev), up);
-                Z = select(Z, Zn, use);
-                V = select(V, Vn, use);
-                m = select(m, select(m, e, up), use);
-            }
-        }
-    }
-    floatN f = mu_i + V / Z;
-    floatN res = select(mu_i, f, live & (Z > 0.0f) & finite8(f));
-    __global float *o = out + row;
-    if (x + VW - 1 < W) vstoreN(res, 0, o + x);
-    else {
-        float r[VW];
-        vstoreN(res, 0, r);
-        for (int l = 0; x + l < W; ++l) o[x + l] = r[l];
-    }
-}
-"""
 
 
 # ----------------------------------------------------------------------------- OIDN
@@ -462,13 +276,11 @@ def main(argv=None) -> int:
     ap.add_argument("--mp", type=float, nargs="+", default=[0.0625, 0.25, 1.0],
                     help="resolutions (MP) of the scaling table's resolution rows")
     ap.add_argument("--quick", action="store_true", help="target and stage table only")
-    ap.add_argument("--sections", nargs="+", default=["vec8", "target", "oidn", "vector", "scaling"],
+    ap.add_argument("--sections", nargs="+", default=["target", "oidn", "vector", "scaling"],
                     help="which parts to run (a saved --json keeps the others)")
     ap.add_argument("--update-docs", action="store_true",
                     help="replace the stage speed section of docs/benchmarks.md")
     ap.add_argument("--markdown-only", action="store_true", help="tables of an existing --json")
-    ap.add_argument("--vec8-only", action="store_true",
-                    help="only compare the float8 stage 4 prototype with the shipped kernel")
     ap.add_argument("--no-peak", action="store_true", help="use the documented peak only")
     ap.add_argument("--scaling-base", type=float, default=0.0625,
                     help="MP of the radius and window rows of the scaling table")
@@ -487,12 +299,6 @@ def main(argv=None) -> int:
     print(f"device {rep['device']}\nload {os.getloadavg()}", flush=True)
     a.json.parent.mkdir(parents=True, exist_ok=True)
     save = lambda: a.json.write_text(json.dumps(rep, indent=1, default=float))
-    if "vec8" in a.sections or a.vec8_only:
-        rep["vec8"] = vec8_compare(device)
-        print(f"vec8 {json.dumps(rep['vec8'])}", flush=True)
-        save()
-    if a.vec8_only:
-        return 0
     peak_now = None
     if not a.no_peak:
         pk = measure_peak(device, repeat=3, quick=True, mem_mib=128)
@@ -619,15 +425,6 @@ def _rest(rep: dict) -> str:
                 "PoCL's compiled spatial_filter (objdump of the cached .so per work-group size): " +
                 "; ".join(f"{r['build']}: {r['packed_ymm_zmm_ps']} packed ymm/zmm, {r['scalar_ss']} scalar ss"
                           for r in v["isa"])]
-    v8 = rep.get("vec8")
-    if v8 and "widths" in v8:
-        out += ["", f"Stage 4 prototype (VEC_SOURCE in scripts/speed.py, {v8['size'][0]}x{v8['size'][1]}, r={v8['radius']}, "
-                f"K={v8['window']}, interleaved with the shipped kernel, median of the kernel times): shipped "
-                f"{v8['scalar_s']:.3f} s; " + "; ".join(
-                    f"float{vw}: {r['seconds']:.3f} s = {r['speedup']:.1f}x, max rel diff {r['max_rel_diff']:.1e}"
-                    for vw, r in v8["widths"].items()) + ". Compiled code: " + "; ".join(
-                    f"{r['build']}: {r['packed_ymm_zmm_ps']} packed, {r['scalar_ss']} scalar"
-                    for r in v8.get("isa", []))]
     if rep.get("scaling"):
         if rep.get("loadavg_scaling_run"):
             out += ["", "Scaling rows from a separate run (1-minute load average " + ", ".join(
