@@ -28,9 +28,18 @@ TINY = float(np.finfo(np.float32).tiny)
 
 
 def _run(device, x, valid, score=None, ident=None):
+    """Both kernels against the reference: returns the default (vector) kernel's outputs after
+    checking them against the scalar kernel's (vector_width=1): the same operations per lane,
+    so the same bits except the vector exp (weights within 4 float32 eps, confidence within
+    16 eps x S of their size)."""
     x = np.asarray(x, np.float32)
     valid = np.asarray(valid, np.uint8)
     k = SampleWeights(device).run(x, valid, score, ident)
+    s1 = SampleWeights(device, vector_width=1).run(x, valid, score, ident)
+    np.testing.assert_allclose(k[0], s1[0], rtol=0, atol=4 * EPS)
+    np.testing.assert_array_equal(k[1].view(np.uint32), s1[1].view(np.uint32))   # centre
+    np.testing.assert_array_equal(k[2].view(np.uint32), s1[2].view(np.uint32))   # noise_var
+    np.testing.assert_allclose(k[3], s1[3], rtol=16 * EPS * x.shape[0], atol=16 * EPS)
     foot = None if ident is None else ident_footprint(ident.astype(np.float64))
     r = ref.sample_weights(x.astype(np.float64), valid,
                            None if score is None else score.astype(np.float64), foot)
@@ -257,3 +266,26 @@ def test_structure_flat_centre(device):
     assert old[0].min() > 0.9
     assert np.all(kw[0] == 0.0) and np.all(rw[0] == 0.0)
     assert np.all(kw[1:] == 1.0) and np.all(rw[1:] == 1.0)
+
+
+@pytest.mark.parametrize("W", [1, 5, 15, 16, 17, 33])
+@pytest.mark.parametrize("vw", [2, 8, 16])
+def test_vector_widths_and_row_tails(device, W, vw):
+    """Every vector width on widths that leave a partial last work-item: the vector kernel
+    against the scalar one, with NaN samples, invalid masks and the registration weight."""
+    rng = np.random.default_rng(7 * W + vw)
+    S, C, H = 5, 3, 6
+    x = rng.gamma(2.0, 0.5, (S, C, H, W)).astype(np.float32)
+    x[rng.random(x.shape) < 0.03] = np.nan
+    valid = (rng.random((S, H, W)) < 0.8).astype(np.uint8)
+    score = rng.uniform(0.0, 0.02, (S, H, W)).astype(np.float32)
+    ident = rng.uniform(0.0, 1.0, (3, H, W)).astype(np.float32)
+    for sc, idt in ((None, None), (score, ident)):
+        a = SampleWeights(device, vector_width=1).run(x, valid, sc, idt)
+        b = SampleWeights(device, vector_width=vw).run(x, valid, sc, idt)
+        np.testing.assert_allclose(b[0], a[0], rtol=0, atol=4 * EPS)
+        np.testing.assert_array_equal(b[1].view(np.uint32), a[1].view(np.uint32))
+        np.testing.assert_array_equal(b[2].view(np.uint32), a[2].view(np.uint32))
+        np.testing.assert_allclose(b[3], a[3], rtol=16 * EPS * S, atol=16 * EPS)
+    with pytest.raises(ValueError):
+        SampleWeights(device, vector_width=3)

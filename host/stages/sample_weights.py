@@ -15,22 +15,39 @@ import pyopencl as cl
 
 from quieten.reference.sample_weights import BOX, KAPPA
 
+LOCAL_X = 4   # work-items per group of the vector kernel on CPU devices (see enqueue)
+
 
 class SampleWeights:
-    def __init__(self, device, kappa: float = KAPPA, box: int = BOX):
+    """``SampleWeights(device, kappa=KAPPA, box=BOX, vector_width=16)``.
+
+    ``vector_width`` (1, 2, 4, 8 or 16): each work-item of kernel sample_weights_vec handles that
+    many x-adjacent pixels as floatN lanes (PoCL compiles them to packed code; the scalar kernel's
+    box loops stay scalar); 1 selects the scalar kernel sample_weights. Same rules and the same
+    operations per lane (tests/test_acceptance.py compares both with the reference and with each
+    other). Measured in docs/benchmarks.md ("Stage speed against peak").
+    """
+
+    def __init__(self, device, kappa: float = KAPPA, box: int = BOX, vector_width: int = 16):
         if not kappa > 0:
             raise ValueError(f"kappa must be > 0, not {kappa}")
         if box < 1:
             raise ValueError(f"box radius must be >= 1, not {box}")
+        if int(vector_width) not in (1, 2, 4, 8, 16):
+            raise ValueError(f"vector_width must be 1, 2, 4, 8 or 16, not {vector_width}")
+        self.vector_width = int(vector_width)
         self.device = device
         self.kappa, self.box = float(kappa), int(box)
         self._dummy = device.empty(4)
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
 
     def _kernels(self, S: int, C: int, reg: bool):
-        prog = self.device.program("sample_weights.cl", {
-            "NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg)})
-        return cl.Kernel(prog, "sample_luma"), cl.Kernel(prog, "sample_weights")
+        defines = {"NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg)}
+        if self.vector_width > 1:
+            defines["VW"] = self.vector_width
+        prog = self.device.program("sample_weights.cl", defines)
+        main = "sample_weights_vec" if self.vector_width > 1 else "sample_weights"
+        return cl.Kernel(prog, "sample_luma"), cl.Kernel(prog, main)
 
     def _luma(self, n: int):
         """The pre-pass's (S, H, W) luminance and usability buffers, grown as needed (kept)."""
@@ -53,7 +70,17 @@ class SampleWeights:
         k.set_args(samples, valid, score if reg else d, ident if reg else d, weights, centre,
                    noise_var, conf, luma, luma_ok, np.int32(H), np.int32(W),
                    np.int32(max(CI, 1)), np.int32(ident_slot), np.float32(self.kappa))
-        return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H), None, wait_for=[ev])
+        vw = self.vector_width
+        gx = (W + vw - 1) // vw
+        local = None
+        if vw > 1 and self.device.info.type == "CPU":
+            # PoCL's CPU device otherwise picks work-groups as large as the grid (24 x 120 was
+            # seen) and keeps each work-item's private lane arrays for all of them on the
+            # worker's stack: a segfault. The lanes are the vectorisation, so small groups
+            # cost nothing there; the grid is padded (the kernel returns past W).
+            local = (LOCAL_X, 1)
+            gx = (gx + LOCAL_X - 1) // LOCAL_X * LOCAL_X
+        return cl.enqueue_nd_range_kernel(self.device.queue, k, (gx, H), local, wait_for=[ev])
 
     def run(self, samples, valid, score=None, ident=None):
         """numpy in/out (tests); ident (CI,H,W) is the centre frame's identifier.
