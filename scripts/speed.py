@@ -288,7 +288,13 @@ def main(argv=None) -> int:
                     help="MP of the radius and window rows of the scaling table")
     a = ap.parse_args(argv)
     if a.markdown_only:
-        md = markdown(json.loads(a.json.read_text()))
+        rep = json.loads(a.json.read_text())
+        if "target" in rep:   # rates from the stored times, with this script's work models
+            rep["target"]["rates_doc_peak"] = stage_rates(rep["target"], DOC_PEAK)
+            if rep.get("peak_same_process"):
+                rep["target"]["rates_same_process"] = stage_rates(rep["target"],
+                                                                  rep["peak_same_process"])
+        md = markdown(rep)
         print(md)
         if a.update_docs:
             update_docs(md, BEGIN, END, "Stage speed against peak")
