@@ -21,11 +21,23 @@ EPS = float(np.finfo(np.float32).eps)
 TINY = float(np.finfo(np.float32).tiny)
 
 
+def _same_as_scalar(vec, scalar):
+    """Vector (temporal_blend_vec) vs scalar kernel: the same operations per lane, so count,
+    mean, var, min and max are bit-identical; the blend may differ by the vector exp's rounding
+    (a weight's last bit: 8 eps of the blend's size)."""
+    (vb, vs), (sb, ss) = vec, scalar
+    for a, b in zip(vs, ss):
+        np.testing.assert_array_equal(a.view(np.uint32), b.view(np.uint32))
+    np.testing.assert_allclose(vb, sb, rtol=8 * EPS, atol=TINY)
+
+
 def _check(device, x, valid, stats_mode="normal", **kw):
     x = np.asarray(x, np.float32)
     valid = np.asarray(valid, np.uint8)
     S = x.shape[0]
     kb, ks = TemporalBlend(device, stats_mode=stats_mode, **kw).run(x, valid)
+    if stats_mode == "normal":   # the default vector kernel against the scalar one
+        _same_as_scalar((kb, ks), TemporalBlend(device, vector_width=1, **kw).run(x, valid))
     rb, rs = temporal_blend(x.astype(np.float64), valid, stats_mode=stats_mode, **kw)
     m = (valid != 0)[:, None] & np.isfinite(x)
     if stats_mode == "reference":
@@ -161,3 +173,23 @@ def test_blend_scales_exactly_by_powers_of_two(device, k):
     np.testing.assert_array_equal(s2.mean, s1.mean * f)
     if abs(k) <= 60:           # var * 2^2k still in float32 range
         np.testing.assert_array_equal(s2.var, s1.var * f * f)
+
+
+@pytest.mark.parametrize("W", [1, 7, 16, 17, 40])
+@pytest.mark.parametrize("vw", [2, 8, 16])
+@pytest.mark.parametrize("width", ["std", "mad", "mad_std"])
+def test_vector_widths_and_row_tails(device, W, vw, width):
+    """Every vector width on widths that leave a partial last work-item, NaN and invalid
+    samples, each width rule, with and without time falloff: vector == scalar kernel."""
+    rng = np.random.default_rng(3 * W + vw)
+    S, C, H = 5, 2, 5
+    x = rng.gamma(2.0, 0.5, (S, C, H, W)).astype(np.float32)
+    x[rng.random(x.shape) < 0.05] = np.nan
+    valid = (rng.random((S, H, W)) < 0.7).astype(np.uint8)
+    for ts in (None, 1.5):
+        kw = dict(width=width, time_sigma=ts)
+        _same_as_scalar(TemporalBlend(device, vector_width=vw, **kw).run(x, valid),
+                        TemporalBlend(device, vector_width=1, **kw).run(x, valid))
+    with pytest.raises(ValueError):
+        TemporalBlend(device, vector_width=5)
+    assert TemporalBlend(device, stats_mode="reference").vector_width == 1

@@ -12,6 +12,7 @@ import pyopencl as cl
 
 from quieten.reference.temporal_blend import (DEFAULT_SCALE, DEFAULT_WIDTH, STAT_FIELDS,
                                               WIDTH_RULES, Stats)
+from quieten.stages.sample_weights import LOCAL_X
 
 _WIDTH_CODE = {"mad": 0, "std": 1, "mad_std": 2}
 
@@ -29,14 +30,26 @@ def stats_to_array(stats) -> np.ndarray:
 
 
 class TemporalBlend:
-    """``TemporalBlend(device, stats_mode='normal', width=..., width_scale=..., time_sigma=None)``."""
+    """``TemporalBlend(device, stats_mode='normal', width=..., width_scale=..., time_sigma=None,
+    vector_width=16)``.
+
+    ``vector_width`` (1, 2, 4, 8 or 16): in normal mode each work-item of kernel
+    temporal_blend_vec blends that many x-adjacent pixels of one channel as floatN lanes, the
+    scalar kernel's operations per lane (tests/test_temporal_blend.py holds both to the reference
+    and to each other); 1 selects the scalar kernel, which reference mode always uses.
+    """
 
     def __init__(self, device, stats_mode: str = "normal", width: str = DEFAULT_WIDTH,
-                 width_scale: float = DEFAULT_SCALE, time_sigma: float | None = None):
+                 width_scale: float = DEFAULT_SCALE, time_sigma: float | None = None,
+                 vector_width: int = 16):
         if stats_mode not in ("normal", "reference"):
             raise ValueError(f"stats_mode must be 'normal' or 'reference', not {stats_mode!r}")
         if width not in WIDTH_RULES:
             raise ValueError(f"width must be one of {WIDTH_RULES}, not {width!r}")
+        if int(vector_width) not in (1, 2, 4, 8, 16):
+            raise ValueError(f"vector_width must be 1, 2, 4, 8 or 16, not {vector_width}")
+        # reference mode keeps the scalar kernel (the Goddard match)
+        self.vector_width = 1 if stats_mode == "reference" else int(vector_width)
         self.device = device
         self.stats_mode = stats_mode
         self.width = width
@@ -45,10 +58,12 @@ class TemporalBlend:
         self._dummy = device.empty(4)
 
     def _kernel(self, S: int, weighted: bool = False):
-        prog = self.device.program("temporal_blend.cl", {
-            "NS": int(S), "REFERENCE": int(self.stats_mode == "reference"),
-            "WIDTH_RULE": _WIDTH_CODE[self.width], "WEIGHTED": int(weighted)})
-        return cl.Kernel(prog, "temporal_blend")
+        defines = {"NS": int(S), "REFERENCE": int(self.stats_mode == "reference"),
+                   "WIDTH_RULE": _WIDTH_CODE[self.width], "WEIGHTED": int(weighted)}
+        if self.vector_width > 1:
+            defines["VW"] = self.vector_width
+            return cl.Kernel(self.device.program("temporal_blend.cl", defines), "temporal_blend_vec")
+        return cl.Kernel(self.device.program("temporal_blend.cl", defines), "temporal_blend")
 
     def enqueue(self, samples: cl.Buffer, valid: cl.Buffer, blend: cl.Buffer, stats: cl.Buffer,
                 shape: tuple[int, int, int, int], wait_for=None, *, weights=None, centre=None,
@@ -70,7 +85,16 @@ class TemporalBlend:
                    np.float32(self.width_scale), np.float32(self.time_sigma),
                    weights if weighted else d, centre if weighted else d,
                    noise_var if weighted else d)
-        return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None, wait_for=wait_for)
+        vw = self.vector_width
+        if vw == 1:
+            return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
+                                              wait_for=wait_for)
+        gx, local = (W + vw - 1) // vw, None
+        if self.device.info.type == "CPU":   # small groups: see quieten.stages.sample_weights
+            local = (LOCAL_X, 1, 1)
+            gx = (gx + LOCAL_X - 1) // LOCAL_X * LOCAL_X
+        return cl.enqueue_nd_range_kernel(self.device.queue, k, (gx, H, C), local,
+                                          wait_for=wait_for)
 
     def run_weighted(self, samples, weights, centre, noise_var):
         """numpy in/out for tests: -> (blend, Stats, accept (S,H,W) uint8, samples (S,C,H,W))."""
