@@ -174,7 +174,7 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
             # per (pixel, sample) 2 box passes of (2 BOX + 1)^2 taps; exps: one per sample
             exps = S * P
             nbytes = S * fl + S * P + S * 4 * P + 2 * fl + 4 * P
-        elif name == "temporal_blend":
+        elif name in ("temporal_blend", "temporal_blend_vec"):
             exps = S * P * C
             nbytes = S * fl + S * P + fl + 5 * fl
         elif name in ("bv_count", "bv_gather"):
