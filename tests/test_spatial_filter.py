@@ -113,21 +113,23 @@ def test_hdr_range_nan_inf_half(device):
         _check(device, x, valid, **kw)
 
 
-def test_degenerate_images(device):
+@pytest.mark.parametrize("texture", [0.0, 3.0])
+def test_degenerate_images(device, texture):
     S, H, W = 5, 6, 7
     one = np.ones((S, H, W), np.uint8)
     zero = np.zeros((S, 2, H, W), np.float32)
     for mode in ("normal", "reference"):
-        got, _, _ = _check(device, zero, one, stats_mode=mode)
+        got, _, _ = _check(device, zero, one, stats_mode=mode,
+                           **({"texture": texture} if mode == "normal" else {}))
         assert np.all(got == 0)                      # all-zero image stays 0
     const = np.full((S, 1, H, W), 0.25, np.float32)
-    got, _, _ = _check(device, const, one)
+    got, _, _ = _check(device, const, one, texture=texture)
     assert np.all(got == 0.25)                       # zero variance: output mu
     rng = np.random.default_rng(2)
     x = _noisy(rng, (S, 1, H, W))
     single = np.zeros((S, H, W), np.uint8)
     single[2] = 1                                    # one valid sample: variance 0 everywhere
-    got, _, st = _check(device, x, single)
+    got, _, st = _check(device, x, single, texture=texture)
     assert np.array_equal(got, st.mean)
 
 
