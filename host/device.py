@@ -27,6 +27,7 @@ except ImportError as exc:  # pragma: no cover - exercised only on broken instal
 
 ENV_DEVICE = "QUIETEN_DEVICE"
 ENV_CACHE = "QUIETEN_CACHE_DIR"
+VEC_GROUP = 4   # work-items per group of the *_vec kernels on CPU devices (Device.lanes_ndrange)
 
 
 def kernel_dir() -> Path:
@@ -188,6 +189,22 @@ class Device:
 
     def __repr__(self) -> str:
         return f"Device({self.info.platform} / {self.info.name})"
+
+    def lanes_ndrange(self, width: int, vw: int, *rest: int):
+        """(global, local) sizes of a kernel whose work-items take ``vw`` x-adjacent pixels of
+        rows ``width`` wide (the ``*_vec`` kernels): x items = ceil(width / vw), then ``rest``.
+
+        On CPU devices the groups are VEC_GROUP items along x (the grid padded to a multiple;
+        the kernels return past the row's end): PoCL otherwise chose groups as large as the grid
+        (24 x 120 was seen) and kept each item's private lane arrays for all of them on its
+        worker's stack, which overflowed (a segfault). The lanes are the vectorisation there, so
+        small groups cost nothing (stage 4, 1920x540: 0.86 s driver's choice, 0.84 s groups of 4).
+        Other devices keep the driver's choice."""
+        gx = (width + vw - 1) // vw
+        if self.info.type != "CPU":
+            return (gx,) + tuple(rest), None
+        gx = (gx + VEC_GROUP - 1) // VEC_GROUP * VEC_GROUP
+        return (gx,) + tuple(rest), (VEC_GROUP,) + (1,) * len(rest)
 
     def program(self, name: str, defines: dict[str, object] | None = None) -> "cl.Program":
         """Build (once per device and options) the kernel file ``name`` from ``kernels/``.

@@ -15,8 +15,6 @@ import pyopencl as cl
 
 from quieten.reference.sample_weights import BOX, KAPPA
 
-LOCAL_X = 4   # work-items per group of the vector kernel on CPU devices (see enqueue)
-
 
 class SampleWeights:
     """``SampleWeights(device, kappa=KAPPA, box=BOX, vector_width=16)``.
@@ -70,17 +68,10 @@ class SampleWeights:
         k.set_args(samples, valid, score if reg else d, ident if reg else d, weights, centre,
                    noise_var, conf, luma, luma_ok, np.int32(H), np.int32(W),
                    np.int32(max(CI, 1)), np.int32(ident_slot), np.float32(self.kappa))
-        vw = self.vector_width
-        gx = (W + vw - 1) // vw
-        local = None
-        if vw > 1 and self.device.info.type == "CPU":
-            # PoCL's CPU device otherwise picks work-groups as large as the grid (24 x 120 was
-            # seen) and keeps each work-item's private lane arrays for all of them on the
-            # worker's stack: a segfault. The lanes are the vectorisation, so small groups
-            # cost nothing there; the grid is padded (the kernel returns past W).
-            local = (LOCAL_X, 1)
-            gx = (gx + LOCAL_X - 1) // LOCAL_X * LOCAL_X
-        return cl.enqueue_nd_range_kernel(self.device.queue, k, (gx, H), local, wait_for=[ev])
+        if self.vector_width == 1:
+            return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H), None, wait_for=[ev])
+        glob, local = self.device.lanes_ndrange(W, self.vector_width, H)
+        return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=[ev])
 
     def run(self, samples, valid, score=None, ident=None):
         """numpy in/out (tests); ident (CI,H,W) is the centre frame's identifier.

@@ -128,9 +128,11 @@ class SpatialFilter:
                    np.int32(W), np.int32((self.K - 1) // 2), np.float32(self.alpha),
                    np.float32(self.beta), gbuf, sbuf, np.int32(guide_slot),
                    np.float32(1.0 / self.texture if self.texture else 0.0))
-        vw = self.vector_width
-        return cl.enqueue_nd_range_kernel(self.device.queue, k, ((W + vw - 1) // vw, H, C), None,
-                                          wait_for=wait_for)
+        if self.vector_width == 1:
+            return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
+                                              wait_for=wait_for)
+        glob, local = self.device.lanes_ndrange(W, self.vector_width, H, C)
+        return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
 
     def run(self, samples: np.ndarray, valid: np.ndarray, stats, blend: np.ndarray | None = None,
             guides: np.ndarray | None = None, guide_scale=None) -> np.ndarray:

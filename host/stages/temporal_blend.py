@@ -12,7 +12,6 @@ import pyopencl as cl
 
 from quieten.reference.temporal_blend import (DEFAULT_SCALE, DEFAULT_WIDTH, STAT_FIELDS,
                                               WIDTH_RULES, Stats)
-from quieten.stages.sample_weights import LOCAL_X
 
 _WIDTH_CODE = {"mad": 0, "std": 1, "mad_std": 2}
 
@@ -89,12 +88,8 @@ class TemporalBlend:
         if vw == 1:
             return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
                                               wait_for=wait_for)
-        gx, local = (W + vw - 1) // vw, None
-        if self.device.info.type == "CPU":   # small groups: see quieten.stages.sample_weights
-            local = (LOCAL_X, 1, 1)
-            gx = (gx + LOCAL_X - 1) // LOCAL_X * LOCAL_X
-        return cl.enqueue_nd_range_kernel(self.device.queue, k, (gx, H, C), local,
-                                          wait_for=wait_for)
+        glob, local = self.device.lanes_ndrange(W, vw, H, C)
+        return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
 
     def run_weighted(self, samples, weights, centre, noise_var):
         """numpy in/out for tests: -> (blend, Stats, accept (S,H,W) uint8, samples (S,C,H,W))."""
