@@ -592,6 +592,7 @@ def init_config(first: str | os.PathLike) -> str:
         "# window = 7           # spatial window K x K, odd (pixels)",
         "# alpha = 0.005        # blur, 0..1",
         "# beta = 5.0           # contribution, >= 0",
+        "# texture = 3.0        # keep fine texture: kappa standard errors; 0 = the paper's stage 4",
         "",
     ]
 
