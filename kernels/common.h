@@ -19,6 +19,17 @@
 
 inline int clamp_index(int v, int n) { return v < 0 ? 0 : (v >= n ? n - 1 : v); }
 
+/* Sorting network on the n entries of array a of type T (float or floatVW, lane-wise): fixed
+ * indices only (PoCL 3.1 miscompiled data-indexed sorts for work-groups of 1-2 items); entries
+ * to leave out hold +INF so that they sort last. One statement, for the scalar and the vector
+ * kernels of stages 2b and 3. */
+#define SORT_NETWORK(T, a, n)                                                    \
+    for (int i_ = 0; i_ < (n) - 1; ++i_)                                         \
+        for (int j_ = 0; j_ < (n) - 1 - i_; ++j_) {                              \
+            const T lo_ = fmin((a)[j_], (a)[j_ + 1]), hi_ = fmax((a)[j_], (a)[j_ + 1]); \
+            (a)[j_] = lo_; (a)[j_ + 1] = hi_;                                    \
+        }
+
 /* A float is usable when it is neither NaN nor +-Inf (written without isfinite() so that
  * -cl-fast-relaxed-math, should a user enable it, cannot fold the test away). */
 inline int finite_f(float v) { return (v == v) && (fabs(v) <= FLT_MAX); }

@@ -174,11 +174,7 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
         srt[s] = u ? t : INFINITY;
         nu += u;
     }
-    for (int i = 0; i < NS - 1; ++i)
-        for (int j = 0; j < NS - 1 - i; ++j) {
-            float lo = fmin(srt[j], srt[j + 1]), hi = fmax(srt[j], srt[j + 1]);
-            srt[j] = lo; srt[j + 1] = hi;
-        }
+    SORT_NETWORK(float, srt, NS);
     float mlo = 0.0f, mhi = 0.0f;
     for (int i = 0; i < NS; ++i) {
         if (i == (nu - 1) / 2) mlo = srt[i];
@@ -291,47 +287,75 @@ __kernel void sample_weights(__global const float *samples, __global const uchar
  * kernel above scalar (docs/benchmarks.md, "Stage speed against peak"), as it did stage 4's.
  * Per lane the operations and their order are the scalar kernel's: box taps in (dy, dx) order,
  * each lane's box clipped to the image by a mask instead of by loop bounds, branches become
- * select(). Lanes past W (the last work-item of a row) run on clamped reads and are not stored.
+ * select(). Lanes past W (the last work-item of a row) read 0 and are not stored.
  * NDRange (ceil(W / VW), H). */
 #ifndef VW
 #define VW 16
 #endif
-#define SW_CAT_(a, b) a##b
-#define SW_CAT(a, b) SW_CAT_(a, b)
-#define swfloatN SW_CAT(float, VW)
-#define swintN SW_CAT(int, VW)
-#define swvload SW_CAT(vload, VW)
-#define swvstore SW_CAT(vstore, VW)
-#define swconvert_int SW_CAT(convert_int, VW)
-#define swconvert_float SW_CAT(convert_float, VW)
+#include "lanes.h"
 
-/* Lanes xx .. xx + VW - 1 of plane p (row start): in-image lanes loaded, others 0. */
-inline swfloatN sw_ldv(__global const float *p, int xx, int W)
-{
-    if (xx >= 0 && xx + VW - 1 < W) return swvload(0, p + xx);
-    float v[VW];
-    for (int l = 0; l < VW; ++l) v[l] = (xx + l >= 0 && xx + l < W) ? p[xx + l] : 0.0f;
-    return swvload(0, v);
-}
-
-/* Usability lanes (-1 usable, 0 not or off the image) of row start p. */
-inline swintN sw_ldu(__global const uchar *p, int xx, int W)
-{
-    if (xx >= 0 && xx + VW - 1 < W) return swconvert_int(swvload(0, p + xx)) != 0;
-    int v[VW];
-    for (int l = 0; l < VW; ++l) v[l] = (xx + l >= 0 && xx + l < W && p[xx + l]) ? -1 : 0;
-    return swvload(0, v);
-}
-
-inline swintN sw_finite_v(swfloatN v) { return (v == v) & (fabs(v) <= FLT_MAX); }
-inline swfloatN sw_step_v(swfloatN q2) { return exp(-0.5f * q2 * q2); }
+inline floatN sw_step_v(floatN q2) { return exp(-0.5f * q2 * q2); }
 
 /* sw_exp2_above on lanes: e with a = f 2^e, 0.5 <= f < 1; 0 where a is 0 or not finite. */
-inline swintN sw_exp2_above_v(swfloatN a)
+inline intN sw_exp2_above_v(floatN a)
 {
-    swintN e;
+    intN e;
     (void)frexp(a, &e);
-    return select((swintN)(0), e, (a > 0.0f) & sw_finite_v(a));
+    return select((intN)(0), e, (a > 0.0f) & lanes_finite(a));
+}
+
+/* Neighbour pairs over each lane's box (as sw_noise_y: pairs counted at their left / upper pixel,
+ * both pixels usable by the masks m; v, m point at row 0 of their planes). want_max: the largest
+ * |difference|; else half the smaller of the mean squared horizontal and vertical differences,
+ * each divided by sn first (0 where the box has no pair or the result is not finite). */
+inline floatN sw_pairs_v(__global const float *v, __global const uchar *m, int y, int x, int H,
+                         int W, floatN sn, int want_max)
+{
+    floatN dmax = (floatN)(0.0f);
+    floatN sh = (floatN)(0.0f), nh = (floatN)(0.0f), sv = (floatN)(0.0f), nv = (floatN)(0.0f);
+    for (int dy = -BOX; dy <= BOX; ++dy) {
+        const int yy = y + dy;
+        if (yy < 0 || yy >= H) continue;
+        __global const float *row = v + (size_t)yy * W;
+        __global const uchar *mrow = m + (size_t)yy * W;
+        for (int dx = -BOX; dx <= BOX; ++dx) {
+            const int xx = x + dx;
+            const intN u0 = lanes_mask_or_zero(mrow, xx, W);
+            const floatN v0 = lanes_or_zero(row, xx, W);
+            const intN uh = u0 & lanes_mask_or_zero(mrow, xx + 1, W);
+            const floatN dh = lanes_or_zero(row, xx + 1, W) - v0;
+            intN uv = (intN)(0);
+            floatN dv = (floatN)(0.0f);
+            if (yy + 1 < H) {
+                uv = u0 & lanes_mask_or_zero(mrow + W, xx, W);
+                dv = lanes_or_zero(row + W, xx, W) - v0;
+            }
+            if (want_max) {
+                dmax = select(dmax, fmax(dmax, fabs(dh)), uh);
+                dmax = select(dmax, fmax(dmax, fabs(dv)), uv);
+            } else {
+                const floatN eh = dh / sn, ev = dv / sn;
+                sh += select((floatN)(0.0f), eh * eh, uh);
+                nh += select((floatN)(0.0f), (floatN)(1.0f), uh);
+                sv += select((floatN)(0.0f), ev * ev, uv);
+                nv += select((floatN)(0.0f), (floatN)(1.0f), uv);
+            }
+        }
+    }
+    if (want_max) return dmax;
+    const floatN eh = select((floatN)(INFINITY), sh / nh, nh > 0.0f);
+    const floatN ev = select((floatN)(INFINITY), sv / nv, nv > 0.0f);
+    const floatN r = 0.5f * fmin(eh, ev);
+    return select((floatN)(0.0f), r, lanes_finite(r));
+}
+
+/* d = Y_s - Y_r at tap xx of row yy and whether both are usable (*m). */
+inline floatN sw_diff_v(__global const float *luma, __global const uchar *luma_ok, int s, int r,
+                        int yy, int xx, int H, int W, intN *m)
+{
+    *m = lanes_mask_or_zero(luma_ok + PIX(r, yy, 0, H, W), xx, W) &
+         lanes_mask_or_zero(luma_ok + PIX(s, yy, 0, H, W), xx, W);
+    return lanes_or_zero(luma + PIX(s, yy, 0, H, W), xx, W) - lanes_or_zero(luma + PIX(r, yy, 0, H, W), xx, W);
 }
 
 __kernel void sample_weights_vec(__global const float *samples, __global const uchar *valid,
@@ -351,215 +375,130 @@ __kernel void sample_weights_vec(__global const float *samples, __global const u
 #define SW_CROW(s, c, yy) (samples + RING(s, c, yy, 0, NC, H, W))
 
     /* centre and its repair */
-    const swintN ok_r = sw_ldu(SW_UROW(r, y), x, W);
-    swfloatN cen[NC];
-    swfloatN fill[NC];
-    swintN nrep = (swintN)(0);
-    for (int c = 0; c < NC; ++c) fill[c] = (swfloatN)(0.0f);
+    const intN ok_r = lanes_mask_or_zero(SW_UROW(r, y), x, W);
+    floatN cen[NC];
+    floatN fill[NC];
+    intN nrep = (intN)(0);
+    for (int c = 0; c < NC; ++c) fill[c] = (floatN)(0.0f);
     for (int s = 0; s < NS; ++s) {
         if (s == r) continue;
-        const swintN u = sw_ldu(SW_UROW(s, y), x, W);
+        const intN u = lanes_mask_or_zero(SW_UROW(s, y), x, W);
         for (int c = 0; c < NC; ++c)
-            fill[c] += select((swfloatN)(0.0f), sw_ldv(SW_CROW(s, c, y), x, W), u);
+            fill[c] += select((floatN)(0.0f), lanes_or_zero(SW_CROW(s, c, y), x, W), u);
         nrep -= u;                                        /* u is -1 where usable */
     }
-    const swfloatN nf = swconvert_float(nrep);
-    swfloatN yc = (swfloatN)(0.0f);
+    const floatN nf = convert_floatN(nrep);
+    floatN yc = (floatN)(0.0f);
     for (int c = 0; c < NC; ++c) {
-        const swfloatN rep = select((swfloatN)(0.0f), fill[c] / nf, nrep > 0);
-        cen[c] = select(rep, sw_ldv(SW_CROW(r, c, y), x, W), ok_r);
+        const floatN rep = select((floatN)(0.0f), fill[c] / nf, nrep > 0);
+        cen[c] = select(rep, lanes_or_zero(SW_CROW(r, c, y), x, W), ok_r);
         yc += cen[c];
     }
     yc /= (float)NC;
-    const swintN centre_ok = ok_r | (nrep > 0);
+    const intN centre_ok = ok_r | (nrep > 0);
 
     /* robust centre: the median network on lanes */
-    swfloatN srt[NS];
-    swintN nu = (swintN)(0);
+    floatN srt[NS];
+    intN nu = (intN)(0);
     for (int s = 0; s < NS; ++s) {
-        const swintN u = s == r ? centre_ok : sw_ldu(SW_UROW(s, y), x, W);
-        const swfloatN t = s == r ? yc : sw_ldv(SW_ROW(s, y), x, W);
-        srt[s] = select((swfloatN)(INFINITY), t, u);
+        const intN u = s == r ? centre_ok : lanes_mask_or_zero(SW_UROW(s, y), x, W);
+        const floatN t = s == r ? yc : lanes_or_zero(SW_ROW(s, y), x, W);
+        srt[s] = select((floatN)(INFINITY), t, u);
         nu -= u;
     }
-    for (int i = 0; i < NS - 1; ++i)
-        for (int j = 0; j < NS - 1 - i; ++j) {
-            const swfloatN lo = fmin(srt[j], srt[j + 1]), hi = fmax(srt[j], srt[j + 1]);
-            srt[j] = lo; srt[j + 1] = hi;
-        }
-    swfloatN mlo = (swfloatN)(0.0f), mhi = (swfloatN)(0.0f);
-    const swintN ilo = (nu - 1) / 2, ihi = nu / 2;
+    SORT_NETWORK(floatN, srt, NS);
+    floatN mlo = (floatN)(0.0f), mhi = (floatN)(0.0f);
+    const intN ilo = (nu - 1) / 2, ihi = nu / 2;
     for (int i = 0; i < NS; ++i) {
         mlo = select(mlo, srt[i], ilo == i);
         mhi = select(mhi, srt[i], ihi == i);
     }
-    const swfloatN ym = select((swfloatN)(0.0f), 0.5f * (mlo + mhi), nu > 0);
+    const floatN ym = select((floatN)(0.0f), 0.5f * (mlo + mhi), nu > 0);
 #if HAS_REG
     float footv[VW];
     for (int l = 0; l < VW; ++l)
         footv[l] = x + l < W ? ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x + l, y, H, W, CI)
                              : 0.0f;
-    const swfloatN foot = swvload(0, footv);
+    const floatN foot = vloadN(0, footv);
 #endif
 
-    /* noise level of the centre's luminance (sw_noise_y on lanes): pass 1 the scale */
-    swfloatN dmaxn = (swfloatN)(0.0f);
-    for (int dy = -BOX; dy <= BOX; ++dy) {
-        const int yy = y + dy;
-        if (yy < 0 || yy >= H) continue;
-        for (int dx = -BOX; dx <= BOX; ++dx) {
-            const int xx = x + dx;
-            const swintN u0 = sw_ldu(SW_UROW(r, yy), xx, W);
-            const swfloatN v0 = sw_ldv(SW_ROW(r, yy), xx, W);
-            const swintN uh = u0 & sw_ldu(SW_UROW(r, yy), xx + 1, W);
-            dmaxn = select(dmaxn, fmax(dmaxn, fabs(sw_ldv(SW_ROW(r, yy), xx + 1, W) - v0)), uh);
-            if (yy + 1 < H) {
-                const swintN uv = u0 & sw_ldu(SW_UROW(r, yy + 1), xx, W);
-                dmaxn = select(dmaxn, fmax(dmaxn, fabs(sw_ldv(SW_ROW(r, yy + 1), xx, W) - v0)), uv);
-            }
-        }
-    }
-    const swintN nexp = sw_exp2_above_v(dmaxn);
-    const swfloatN sn = ldexp((swfloatN)(1.0f), nexp);
-    swfloatN shy = (swfloatN)(0.0f), nhy = (swfloatN)(0.0f), svy = (swfloatN)(0.0f), nvyc = (swfloatN)(0.0f);
-    for (int dy = -BOX; dy <= BOX; ++dy) {
-        const int yy = y + dy;
-        if (yy < 0 || yy >= H) continue;
-        for (int dx = -BOX; dx <= BOX; ++dx) {
-            const int xx = x + dx;
-            const swintN u0 = sw_ldu(SW_UROW(r, yy), xx, W);
-            const swfloatN v0 = sw_ldv(SW_ROW(r, yy), xx, W);
-            const swintN uh = u0 & sw_ldu(SW_UROW(r, yy), xx + 1, W);
-            const swfloatN dh = (sw_ldv(SW_ROW(r, yy), xx + 1, W) - v0) / sn;
-            shy += select((swfloatN)(0.0f), dh * dh, uh);
-            nhy += select((swfloatN)(0.0f), (swfloatN)(1.0f), uh);
-            if (yy + 1 < H) {
-                const swintN uv = u0 & sw_ldu(SW_UROW(r, yy + 1), xx, W);
-                const swfloatN dv = (sw_ldv(SW_ROW(r, yy + 1), xx, W) - v0) / sn;
-                svy += select((swfloatN)(0.0f), dv * dv, uv);
-                nvyc += select((swfloatN)(0.0f), (swfloatN)(1.0f), uv);
-            }
-        }
-    }
-    const swfloatN ehy = select((swfloatN)(INFINITY), shy / nhy, nhy > 0.0f);
-    const swfloatN evy = select((swfloatN)(INFINITY), svy / nvyc, nvyc > 0.0f);
-    const swfloatN nvy0 = 0.5f * fmin(ehy, evy);
-    const swfloatN nvy = select((swfloatN)(0.0f), nvy0, sw_finite_v(nvy0));
+    /* noise level of the centre's luminance (sw_noise_y on lanes): the scale, then the sums */
+    const intN nexp = sw_exp2_above_v(sw_pairs_v(SW_ROW(r, 0), SW_UROW(r, 0), y, x, H, W,
+                                                 (floatN)(1.0f), 1));
+    const floatN sn = ldexp((floatN)(1.0f), nexp);
+    const floatN nvy = sw_pairs_v(SW_ROW(r, 0), SW_UROW(r, 0), y, x, H, W, sn, 0);
 
-    swfloatN s1w = (swfloatN)(0.0f), s2w = (swfloatN)(0.0f);
+    floatN s1w = (floatN)(0.0f), s2w = (floatN)(0.0f);
     for (int s = 0; s < NS; ++s) {
-        swfloatN w;
+        floatN w;
         if (s == r) {
-            w = select((swfloatN)(0.0f), (swfloatN)(1.0f), centre_ok);
+            w = select((floatN)(0.0f), (floatN)(1.0f), centre_ok);
         } else {
-            const swintN us = sw_ldu(SW_UROW(s, y), x, W);
-            const swfloatN ys = sw_ldv(SW_ROW(s, y), x, W);
+            const intN us = lanes_mask_or_zero(SW_UROW(s, y), x, W);
+            const floatN ys = lanes_or_zero(SW_ROW(s, y), x, W);
             /* pass 1: count and mean of d = Y_s - Y_r over each lane's box */
-            swfloatN n = (swfloatN)(0.0f), sd = (swfloatN)(0.0f), dmax = (swfloatN)(0.0f);
+            floatN n = (floatN)(0.0f), sd = (floatN)(0.0f), dmax = (floatN)(0.0f);
             for (int dy = -BOX; dy <= BOX; ++dy) {
                 const int yy = y + dy;
                 if (yy < 0 || yy >= H) continue;
                 for (int dx = -BOX; dx <= BOX; ++dx) {
                     const int xx = x + dx;
-                    const swintN m2 = sw_ldu(SW_UROW(r, yy), xx, W) & sw_ldu(SW_UROW(s, yy), xx, W);
-                    const swfloatN d = sw_ldv(SW_ROW(s, yy), xx, W) - sw_ldv(SW_ROW(r, yy), xx, W);
-                    n += select((swfloatN)(0.0f), (swfloatN)(1.0f), m2);
-                    sd += select((swfloatN)(0.0f), d, m2);
+                    intN m2;
+                    const floatN d = sw_diff_v(luma, luma_ok, s, r, yy, xx, H, W, &m2);
+                    n += select((floatN)(0.0f), (floatN)(1.0f), m2);
+                    sd += select((floatN)(0.0f), d, m2);
                     dmax = select(dmax, fmax(dmax, fabs(d)), m2);
                 }
             }
-            const swintN sexp = sw_exp2_above_v(dmax);
-            const swfloatN sc = ldexp((swfloatN)(1.0f), sexp);
-            const swfloatN mu = sd / n;
-            const swfloatN m = mu / sc;
+            const intN sexp = sw_exp2_above_v(dmax);
+            const floatN sc = ldexp((floatN)(1.0f), sexp);
+            const floatN mu = sd / n;
+            const floatN m = mu / sc;
             /* pass 2: deviations from each lane's box mean */
-            swfloatN dev2 = (swfloatN)(0.0f);
+            floatN dev2 = (floatN)(0.0f);
             for (int dy = -BOX; dy <= BOX; ++dy) {
                 const int yy = y + dy;
                 if (yy < 0 || yy >= H) continue;
                 for (int dx = -BOX; dx <= BOX; ++dx) {
                     const int xx = x + dx;
-                    const swintN m2 = sw_ldu(SW_UROW(r, yy), xx, W) & sw_ldu(SW_UROW(s, yy), xx, W);
-                    const swfloatN d = sw_ldv(SW_ROW(s, yy), xx, W) - sw_ldv(SW_ROW(r, yy), xx, W);
-                    const swfloatN e = (d - mu) / sc;
-                    dev2 += select((swfloatN)(0.0f), e * e, m2);
+                    intN m2;
+                    const floatN d = sw_diff_v(luma, luma_ok, s, r, yy, xx, H, W, &m2);
+                    const floatN e = (d - mu) / sc;
+                    dev2 += select((floatN)(0.0f), e * e, m2);
                 }
             }
-            const swfloatN var = dev2 / (n - 1.0f);
-            const swfloatN e = (ys - ym) / sc;
-            const swintN vpos = var > 0.0f;
-            const swfloatN z2 = select(select((swfloatN)(INFINITY), (swfloatN)(0.0f), m == 0.0f),
+            const floatN var = dev2 / (n - 1.0f);
+            const floatN e = (ys - ym) / sc;
+            const intN vpos = var > 0.0f;
+            const floatN z2 = select(select((floatN)(INFINITY), (floatN)(0.0f), m == 0.0f),
                                        n * m * m / var, vpos);
-            const swfloatN cq = select(select((swfloatN)(INFINITY), (swfloatN)(0.0f), e == 0.0f),
+            const floatN cq = select(select((floatN)(INFINITY), (floatN)(0.0f), e == 0.0f),
                                        e * e / (k2 * var), vpos);
-            const swfloatN q = select(select((swfloatN)(INFINITY), (swfloatN)(0.0f), var == 0.0f),
+            const floatN q = select(select((floatN)(INFINITY), (floatN)(0.0f), var == 0.0f),
                                       ldexp(var / (2.0f * nvy), 2 * (sexp - nexp)), nvy > 0.0f);
             w = sw_step_v(z2 / k2) * sw_step_v(cq) * sw_step_v(q / kappa);
 #if HAS_REG
-            const swfloatN u = sw_ldv(score + PIX(s, y, 0, H, W), x, W) / foot;
+            const floatN u = lanes_or_zero(score + PIX(s, y, 0, H, W), x, W) / foot;
             w = select(w, w * exp(-0.5f * u * u), foot > 0.0f);
 #endif
-            w = select((swfloatN)(0.0f), w, sw_finite_v(w) & us & (n >= 2.0f));
+            w = select((floatN)(0.0f), w, lanes_finite(w) & us & (n >= 2.0f));
         }
-        __global float *o = weights + PIX(s, y, 0, H, W);
-        if (x + VW - 1 < W) swvstore(w, 0, o + x);
-        else {
-            float t[VW];
-            swvstore(w, 0, t);
-            for (int l = 0; l < VW && x + l < W; ++l) o[x + l] = t[l];
-        }
+        lanes_store(weights + PIX(s, y, 0, H, W), x, W, w);
         s1w += w;
         s2w += w * w;
     }
-    const swfloatN cf = select((swfloatN)(0.0f), s1w * s1w / s2w, s2w > 0.0f);
+    const floatN cf = select((floatN)(0.0f), s1w * s1w / s2w, s2w > 0.0f);
 
-    /* spatial noise variance of the centre frame, per channel (as the scalar kernel) */
-    swfloatN nvar_c[NC];
+    /* spatial noise variance of the centre frame, per channel (as the scalar kernel; / 1 is exact) */
+    floatN nvar_c[NC];
+    for (int c = 0; c < NC; ++c)
+        nvar_c[c] = sw_pairs_v(SW_CROW(r, c, 0), SW_UROW(r, 0), y, x, H, W, (floatN)(1.0f), 0);
+
     for (int c = 0; c < NC; ++c) {
-        swfloatN sh = (swfloatN)(0.0f), nh = (swfloatN)(0.0f), sv = (swfloatN)(0.0f), nv = (swfloatN)(0.0f);
-        for (int dy = -BOX; dy <= BOX; ++dy) {
-            const int yy = y + dy;
-            if (yy < 0 || yy >= H) continue;
-            for (int dx = -BOX; dx <= BOX; ++dx) {
-                const int xx = x + dx;
-                const swintN u0 = sw_ldu(SW_UROW(r, yy), xx, W);
-                const swfloatN v0 = sw_ldv(SW_CROW(r, c, yy), xx, W);
-                const swintN uh = u0 & sw_ldu(SW_UROW(r, yy), xx + 1, W);
-                const swfloatN dh = sw_ldv(SW_CROW(r, c, yy), xx + 1, W) - v0;
-                sh += select((swfloatN)(0.0f), dh * dh, uh);
-                nh += select((swfloatN)(0.0f), (swfloatN)(1.0f), uh);
-                if (yy + 1 < H) {
-                    const swintN uv = u0 & sw_ldu(SW_UROW(r, yy + 1), xx, W);
-                    const swfloatN dv = sw_ldv(SW_CROW(r, c, yy + 1), xx, W) - v0;
-                    sv += select((swfloatN)(0.0f), dv * dv, uv);
-                    nv += select((swfloatN)(0.0f), (swfloatN)(1.0f), uv);
-                }
-            }
-        }
-        const swfloatN eh = select((swfloatN)(INFINITY), sh / nh, nh > 0.0f);
-        const swfloatN ev = select((swfloatN)(INFINITY), sv / nv, nv > 0.0f);
-        const swfloatN nvar = 0.5f * fmin(eh, ev);
-        nvar_c[c] = select((swfloatN)(0.0f), nvar, sw_finite_v(nvar));
+        lanes_store(centre + PIX(c, y, 0, H, W), x, W, cen[c]);
+        lanes_store(noise_var + PIX(c, y, 0, H, W), x, W, nvar_c[c]);
     }
-
-    /* stores: lanes inside the image only */
-    if (x + VW - 1 < W) {
-        for (int c = 0; c < NC; ++c) {
-            swvstore(cen[c], 0, centre + PIX(c, y, x, H, W));
-            swvstore(nvar_c[c], 0, noise_var + PIX(c, y, x, H, W));
-        }
-        swvstore(cf, 0, conf + PIX(0, y, x, H, W));
-    } else {
-        float t[VW];
-        for (int c = 0; c < NC; ++c) {
-            swvstore(cen[c], 0, t);
-            for (int l = 0; l < VW && x + l < W; ++l) centre[PIX(c, y, x + l, H, W)] = t[l];
-            swvstore(nvar_c[c], 0, t);
-            for (int l = 0; l < VW && x + l < W; ++l) noise_var[PIX(c, y, x + l, H, W)] = t[l];
-        }
-        swvstore(cf, 0, t);
-        for (int l = 0; l < VW && x + l < W; ++l) conf[PIX(0, y, x + l, H, W)] = t[l];
-    }
+    lanes_store(conf + PIX(0, y, 0, H, W), x, W, cf);
 #undef SW_ROW
 #undef SW_UROW
 #undef SW_CROW

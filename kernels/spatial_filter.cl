@@ -214,33 +214,7 @@ __kernel void spatial_filter(__global const float *samples, __global const uchar
 #ifndef VW
 #define VW 8
 #endif
-#define SF_CAT_(a, b) a##b
-#define SF_CAT(a, b) SF_CAT_(a, b)
-#define floatN SF_CAT(float, VW)
-#define intN SF_CAT(int, VW)
-#define vloadN SF_CAT(vload, VW)
-#define vstoreN SF_CAT(vstore, VW)
-#define convert_intN SF_CAT(convert_int, VW)
-
-/* Lanes x .. x + VW - 1 of row p; at the image edge, clamped per-lane reads. */
-inline floatN sf_ldv(__global const float *p, int x, int W)
-{
-    if (x >= 0 && x + VW - 1 < W) return vloadN(0, p + x);
-    float v[VW];
-    for (int l = 0; l < VW; ++l) v[l] = p[clamp_index(x + l, W)];
-    return vloadN(0, v);
-}
-
-/* Mask lanes: -1 where the byte is non-zero, else 0. */
-inline intN sf_ldm(__global const uchar *p, int x, int W)
-{
-    if (x >= 0 && x + VW - 1 < W) return convert_intN(vloadN(0, p + x)) != 0;
-    int v[VW];
-    for (int l = 0; l < VW; ++l) v[l] = p[clamp_index(x + l, W)] != 0 ? -1 : 0;
-    return vloadN(0, v);
-}
-
-inline intN sf_finite(floatN v) { return (v == v) & (fabs(v) <= FLT_MAX); }
+#include "lanes.h"
 
 /* soft_step on lanes: same formulas and comparisons (a NaN bound gives 1, as in soft_step). */
 inline floatN sf_soft_step(floatN x, floatN lo, floatN hi)
@@ -270,13 +244,13 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
     const size_t plane = (size_t)C * H * W;
     const size_t row = PIX(c, y, 0, H, W);
 #if MU_BLEND
-    const floatN mu_i = sf_ldv(blend + row, x, W);
+    const floatN mu_i = lanes_clamped(blend + row, x, W);
 #else
-    const floatN mu_i = sf_ldv(stats + plane + row, x, W);
+    const floatN mu_i = lanes_clamped(stats + plane + row, x, W);
 #endif
-    const floatN var_i = sf_ldv(stats + 2 * plane + row, x, W);
-    const floatN rng_i = sf_ldv(stats + 4 * plane + row, x, W) - sf_ldv(stats + 3 * plane + row, x, W);
-    const floatN cnt_i = sf_ldv(stats + row, x, W);
+    const floatN var_i = lanes_clamped(stats + 2 * plane + row, x, W);
+    const floatN rng_i = lanes_clamped(stats + 4 * plane + row, x, W) - lanes_clamped(stats + 3 * plane + row, x, W);
+    const floatN cnt_i = lanes_clamped(stats + row, x, W);
     const intN live = (var_i > 0.0f) & (cnt_i > 0.0f);
 #if TEXTURE
     const floatN se2_i = var_i / fmax(cnt_i, 1.0f);
@@ -286,7 +260,7 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
 #if NG > 0
     floatN g_i[NG];
     for (int g = 0; g < NG; ++g)
-        g_i[g] = sf_ldv(guides + RING(gslot, g, y, 0, NG, H, W), x, W);
+        g_i[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W);
 #endif
 #if EDGE_SKIP
     int lanes[VW];
@@ -311,17 +285,17 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
 #else
                 const intN inx = (intN)(-1);   /* sf_ldv's clamped reads are the clamped taps */
 #endif
-                const floatN var_j = sf_ldv(stats + 2 * plane + rj, xj, W);
-                const floatN cnt_j = sf_ldv(stats + rj, xj, W);
+                const floatN var_j = lanes_clamped(stats + 2 * plane + rj, xj, W);
+                const floatN cnt_j = lanes_clamped(stats + rj, xj, W);
                 const intN ok_j = inx & live & (var_j > 0.0f) & (cnt_j > 0.0f);
                 if (!any(ok_j)) continue;
 #if MU_BLEND
-                const floatN mu_j = sf_ldv(blend + rj, xj, W);
+                const floatN mu_j = lanes_clamped(blend + rj, xj, W);
 #else
-                const floatN mu_j = sf_ldv(stats + plane + rj, xj, W);
+                const floatN mu_j = lanes_clamped(stats + plane + rj, xj, W);
 #endif
-                const floatN lo_j = sf_ldv(stats + 3 * plane + rj, xj, W);
-                const floatN hi_j = sf_ldv(stats + 4 * plane + rj, xj, W);
+                const floatN lo_j = lanes_clamped(stats + 3 * plane + rj, xj, W);
+                const floatN hi_j = lanes_clamped(stats + 4 * plane + rj, xj, W);
                 const floatN sig_j = sqrt(var_j);
                 const floatN rng_j = hi_j - lo_j;
                 const floatN dmu = mu_j - mu_i;
@@ -336,8 +310,8 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
                 floatN Dg = (floatN)(0.0f);
 #if NG > 0
                 for (int g = 0; g < NG; ++g) {
-                    floatN d = sf_ldv(guides + RING(gslot, g, yj, 0, NG, H, W), xj, W) - g_i[g];
-                    d = select((floatN)(0.0f), d * gscale[g], sf_finite(d));   /* unknown: adds 0 */
+                    floatN d = lanes_clamped(guides + RING(gslot, g, yj, 0, NG, H, W), xj, W) - g_i[g];
+                    d = select((floatN)(0.0f), d * gscale[g], lanes_finite(d));   /* unknown: adds 0 */
                     Dg += d * d;
                 }
 #endif
@@ -350,8 +324,8 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
 #endif
                 const intN use_limit = cnt_j > 2.0f;
                 for (int s = 0; s < NS; ++s) {
-                    const floatN a = sf_ldv(samples + (size_t)s * plane + rj, xj, W);
-                    const intN ok = ok_j & sf_ldm(valid + PIX(s, yj, 0, H, W), xj, W) & sf_finite(a);
+                    const floatN a = lanes_clamped(samples + (size_t)s * plane + rj, xj, W);
+                    const intN ok = ok_j & lanes_mask_clamped(valid + PIX(s, yj, 0, H, W), xj, W) & lanes_finite(a);
                     const floatN zi = (a - mu_i) / s_i;
                     const floatN zj = (a - mu_j) / sig_j;
                     const floatN S = exp(-0.5f * (zi * zi + zj * zj));
@@ -377,13 +351,7 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
         }
     }
     const floatN f = mu_i + V / Z;
-    const floatN res = select(mu_i, f, live & (Z > 0.0f) & sf_finite(f));
-    __global float *o = out + row;
-    if (x + VW - 1 < W) vstoreN(res, 0, o + x);
-    else {
-        float r[VW];
-        vstoreN(res, 0, r);
-        for (int l = 0; l < VW && x + l < W; ++l) o[x + l] = r[l];
-    }
+    const floatN res = select(mu_i, f, live & (Z > 0.0f) & lanes_finite(f));
+    lanes_store(out + row, x, W, res);
 }
 #endif

@@ -39,11 +39,7 @@
  * 1-2 items (NaN means), and a fixed network unrolls and vectorises anyway. */
 inline void sort_slots(float *a)
 {
-    for (int i = 0; i < NS - 1; ++i)
-        for (int j = 0; j < NS - 1 - i; ++j) {
-            float lo = fmin(a[j], a[j + 1]), hi = fmax(a[j], a[j + 1]);
-            a[j] = lo; a[j + 1] = hi;
-        }
+    SORT_NETWORK(float, a, NS);
 }
 
 /* Median of the first n sorted slots: the mean of the two middle values for an even count. */
@@ -191,48 +187,17 @@ __kernel void temporal_blend(__global float *samples, __global uchar *valid,
 #ifndef VW
 #define VW 16
 #endif
-#define TB_CAT_(a, b) a##b
-#define TB_CAT(a, b) TB_CAT_(a, b)
-#define tbfloatN TB_CAT(float, VW)
-#define tbintN TB_CAT(int, VW)
-#define tbucharN TB_CAT(uchar, VW)
-#define tbvload TB_CAT(vload, VW)
-#define tbvstore TB_CAT(vstore, VW)
-#define tbconvert_int TB_CAT(convert_int, VW)
-#define tbconvert_float TB_CAT(convert_float, VW)
-#define tbconvert_uchar TB_CAT(convert_uchar, VW)
+#include "lanes.h"
 
-inline tbfloatN tb_ldv(__global const float *p, int x, int W)
+inline void tb_sort(floatN *a)
 {
-    if (x + VW - 1 < W) return tbvload(0, p + x);
-    float v[VW];
-    for (int l = 0; l < VW; ++l) v[l] = p[clamp_index(x + l, W)];
-    return tbvload(0, v);
+    SORT_NETWORK(floatN, a, NS);
 }
 
-inline void tb_stv(__global float *p, int x, int W, tbfloatN v)
+inline floatN tb_median(const floatN *a, intN n)
 {
-    if (x + VW - 1 < W) { tbvstore(v, 0, p + x); return; }
-    float t[VW];
-    tbvstore(v, 0, t);
-    for (int l = 0; l < VW && x + l < W; ++l) p[x + l] = t[l];
-}
-
-inline tbintN tb_finite(tbfloatN v) { return (v == v) & (fabs(v) <= FLT_MAX); }
-
-inline void tb_sort(tbfloatN *a)
-{
-    for (int i = 0; i < NS - 1; ++i)
-        for (int j = 0; j < NS - 1 - i; ++j) {
-            tbfloatN lo = fmin(a[j], a[j + 1]), hi = fmax(a[j], a[j + 1]);
-            a[j] = lo; a[j + 1] = hi;
-        }
-}
-
-inline tbfloatN tb_median(const tbfloatN *a, tbintN n)
-{
-    tbfloatN lo = (tbfloatN)(0.0f), hi = (tbfloatN)(0.0f);
-    const tbintN ilo = (n - 1) / 2, ihi = n / 2;
+    floatN lo = (floatN)(0.0f), hi = (floatN)(0.0f);
+    const intN ilo = (n - 1) / 2, ihi = n / 2;
     for (int i = 0; i < NS; ++i) {
         lo = select(lo, a[i], ilo == i);
         hi = select(hi, a[i], ihi == i);
@@ -249,111 +214,94 @@ __kernel void temporal_blend_vec(__global float *samples, __global uchar *valid,
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), c = get_global_id(2);
     if (x >= W || y >= H || c >= C) return;
-    const tbfloatN zero = (tbfloatN)(0.0f);
+    const floatN zero = (floatN)(0.0f);
 
-    tbfloatN v[NS];
-    tbintN use[NS];
-    tbfloatN aw[NS];
-    tbintN n = (tbintN)(0);
-    tbfloatN shift = zero;
+    floatN v[NS];
+    intN use[NS];
+    floatN aw[NS];
+    intN n = (intN)(0);
+    floatN shift = zero;
     for (int s = 0; s < NS; ++s) {
 #if WEIGHTED
         const int rc = (NS - 1) / 2;
-        const tbfloatN a = s == rc ? tb_ldv(centre + PIX(c, y, 0, H, W), x, W)
-                                   : tb_ldv(samples + RING(s, c, y, 0, C, H, W), x, W);
-        aw[s] = tb_ldv(weights + PIX(s, y, 0, H, W), x, W);
-        const tbintN acc = aw[s] >= ACCEPT;
-        const tbintN ok = acc & tb_finite(a);
-        if (s == rc) tb_stv(samples + RING(s, c, y, 0, C, H, W), x, W, a);
-        if (c == 0) {
-            __global uchar *m = valid + PIX(s, y, 0, H, W);
-            const tbucharN mv = tbconvert_uchar(acc & 1);
-            if (x + VW - 1 < W) tbvstore(mv, 0, m + x);
-            else {
-                uchar t[VW];
-                tbvstore(mv, 0, t);
-                for (int l = 0; l < VW && x + l < W; ++l) m[x + l] = t[l];
-            }
-        }
+        const floatN a = s == rc ? lanes_clamped(centre + PIX(c, y, 0, H, W), x, W)
+                                   : lanes_clamped(samples + RING(s, c, y, 0, C, H, W), x, W);
+        aw[s] = lanes_clamped(weights + PIX(s, y, 0, H, W), x, W);
+        const intN acc = aw[s] >= ACCEPT;
+        const intN ok = acc & lanes_finite(a);
+        if (s == rc) lanes_store(samples + RING(s, c, y, 0, C, H, W), x, W, a);
+        if (c == 0) lanes_store_mask(valid + PIX(s, y, 0, H, W), x, W, acc);
 #else
-        const tbfloatN a = tb_ldv(samples + RING(s, c, y, 0, C, H, W), x, W);
-        __global const uchar *m = valid + PIX(s, y, 0, H, W);
-        tbintN mk;
-        if (x + VW - 1 < W) mk = tbconvert_int(tbvload(0, m + x)) != 0;
-        else {
-            int t[VW];
-            for (int l = 0; l < VW; ++l) t[l] = m[clamp_index(x + l, W)] != 0 ? -1 : 0;
-            mk = tbvload(0, t);
-        }
-        const tbintN ok = mk & tb_finite(a);
-        aw[s] = (tbfloatN)(1.0f);
+        const floatN a = lanes_clamped(samples + RING(s, c, y, 0, C, H, W), x, W);
+        const intN ok = lanes_mask_clamped(valid + PIX(s, y, 0, H, W), x, W) & lanes_finite(a);
+        aw[s] = (floatN)(1.0f);
 #endif
         shift = select(shift, a, ok & (n == 0));
         v[s] = a; use[s] = ok; n -= ok;                  /* ok is -1 where counted */
     }
-    const tbfloatN nf = tbconvert_float(n);
+    const floatN nf = convert_floatN(n);
 
-    tbfloatN dsum = zero;
+    floatN dsum = zero;
     for (int s = 0; s < NS; ++s) dsum += select(zero, v[s] - shift, use[s]);
-    const tbfloatN dmean = dsum / nf;
-    tbfloatN mean = shift + dmean;
-    tbfloatN amax = zero;
+    const floatN dmean = dsum / nf;
+    floatN mean = shift + dmean;
+    floatN amax = zero;
     for (int s = 0; s < NS; ++s) amax = select(amax, fmax(amax, fabs(v[s] - shift)), use[s]);
-    tbintN sexp;
+    intN sexp;
     (void)frexp(amax, &sexp);
-    const tbfloatN sc = select((tbfloatN)(1.0f), ldexp((tbfloatN)(1.0f), sexp),
-                               (amax > 0.0f) & tb_finite(amax));
-    tbfloatN dev2 = zero;
-    tbfloatN vmin = (tbfloatN)(INFINITY), vmax = (tbfloatN)(-INFINITY);
+    const floatN sc = select((floatN)(1.0f), ldexp((floatN)(1.0f), sexp),
+                               (amax > 0.0f) & lanes_finite(amax));
+    floatN dev2 = zero;
+    floatN vmin = (floatN)(INFINITY), vmax = (floatN)(-INFINITY);
     for (int s = 0; s < NS; ++s) {
-        const tbfloatN d = ((v[s] - shift) - dmean) / sc;
+        const floatN d = ((v[s] - shift) - dmean) / sc;
         dev2 += select(zero, d * d, use[s]);
         vmin = select(vmin, fmin(vmin, v[s]), use[s]);
         vmax = select(vmax, fmax(vmax, v[s]), use[s]);
     }
-    const tbfloatN std_dev = sc * sqrt(dev2 / nf);
-    tbfloatN var = ((dev2 / nf) * sc) * sc;
+    const floatN std_dev = sc * sqrt(dev2 / nf);
+    floatN var = ((dev2 / nf) * sc) * sc;
 #if WEIGHTED
-    var = select(var, tb_ldv(noise_var + PIX(c, y, 0, H, W), x, W), n < MIN_COUNT);
+    var = select(var, lanes_clamped(noise_var + PIX(c, y, 0, H, W), x, W), n < MIN_COUNT);
 #endif
-    tbfloatN srt[NS];
-    for (int s = 0; s < NS; ++s) srt[s] = select((tbfloatN)(INFINITY), v[s], use[s]);
+    floatN srt[NS];
+    for (int s = 0; s < NS; ++s) srt[s] = select((floatN)(INFINITY), v[s], use[s]);
     tb_sort(srt);
-    const tbfloatN med = tb_median(srt, n);
+    const floatN med = tb_median(srt, n);
 #if WIDTH_RULE == 1
-    const tbfloatN h = width_scale * std_dev;
+    const floatN h = width_scale * std_dev;
 #else
-    for (int s = 0; s < NS; ++s) srt[s] = select((tbfloatN)(INFINITY), fabs(v[s] - med), use[s]);
+    for (int s = 0; s < NS; ++s) srt[s] = select((floatN)(INFINITY), fabs(v[s] - med), use[s]);
     tb_sort(srt);
-    tbfloatN h = MAD_TO_SIGMA * tb_median(srt, n);
+    floatN h = MAD_TO_SIGMA * tb_median(srt, n);
 #if WIDTH_RULE == 2
     h = select(std_dev, h, h > 0.0f);
 #endif
     h *= width_scale;
 #endif
     const int r = (NS - 1) / 2;
-    tbfloatN wsum = zero, wdev = zero;
+    floatN wsum = zero, wdev = zero;
     for (int s = 0; s < NS; ++s) {
-        const tbfloatN z = (v[s] - med) / h;
-        tbfloatN w = select(select(zero, (tbfloatN)(1.0f), v[s] == med), exp(-0.5f * z * z),
+        const floatN z = (v[s] - med) / h;
+        floatN w = select(select(zero, (floatN)(1.0f), v[s] == med), exp(-0.5f * z * z),
                             h > 0.0f);
         if (time_sigma > 0.0f) { float q = (float)(s - r) / time_sigma; w *= exp(-0.5f * q * q); }
         w *= aw[s];
         wsum += select(zero, w, use[s]);
         wdev += select(zero, w * (v[s] - med), use[s]);
     }
-    tbfloatN t = select(med, med + wdev / wsum, wsum > 0.0f);
-    const tbintN live = n > 0;
+    floatN t = select(med, med + wdev / wsum, wsum > 0.0f);
+    const intN live = n > 0;
     t = select(zero, t, live);
     mean = select(zero, mean, live);
     var = select(zero, var, live);
     vmin = select(zero, vmin, live);
     vmax = select(zero, vmax, live);
-    tb_stv(blend + PIX(c, y, 0, H, W), x, W, t);
-    tb_stv(stats + RING(0, c, y, 0, C, H, W), x, W, nf);
-    tb_stv(stats + RING(1, c, y, 0, C, H, W), x, W, mean);
-    tb_stv(stats + RING(2, c, y, 0, C, H, W), x, W, var);
-    tb_stv(stats + RING(3, c, y, 0, C, H, W), x, W, vmin);
-    tb_stv(stats + RING(4, c, y, 0, C, H, W), x, W, vmax);
+    lanes_store(blend + PIX(c, y, 0, H, W), x, W, t);
+    lanes_store(stats + RING(0, c, y, 0, C, H, W), x, W, nf);
+    lanes_store(stats + RING(1, c, y, 0, C, H, W), x, W, mean);
+    lanes_store(stats + RING(2, c, y, 0, C, H, W), x, W, var);
+    lanes_store(stats + RING(3, c, y, 0, C, H, W), x, W, vmin);
+    lanes_store(stats + RING(4, c, y, 0, C, H, W), x, W, vmax);
 }
 #endif

@@ -1,0 +1,81 @@
+/* Lanes of the vectorised (*_vec) kernels: one work-item takes VW x-adjacent pixels of a row,
+ * x = VW * get_global_id(0) .. + VW - 1, as floatVW / intVW values, because PoCL's CPU device
+ * leaves per-work-item loops scalar and packs explicit vector types (docs/benchmarks.md, "Stage
+ * speed against peak"). Include after defining VW. The last work-item of a row has lanes past
+ * its end: loads give them the clamped pixel or 0 (as named), stores skip them.
+ * Masks are intVW: -1 (all bits) where true, as OpenCL's vector comparisons give. */
+#ifndef QUIETEN_LANES_H
+#define QUIETEN_LANES_H
+#ifndef VW
+#error "VW (lanes per work-item) must be defined before lanes.h"
+#endif
+
+#define LANES_CAT_(a, b) a##b
+#define LANES_CAT(a, b) LANES_CAT_(a, b)
+#define floatN LANES_CAT(float, VW)
+#define intN LANES_CAT(int, VW)
+#define ucharN LANES_CAT(uchar, VW)
+#define vloadN LANES_CAT(vload, VW)
+#define vstoreN LANES_CAT(vstore, VW)
+#define convert_intN LANES_CAT(convert_int, VW)
+#define convert_floatN LANES_CAT(convert_float, VW)
+#define convert_ucharN LANES_CAT(convert_uchar, VW)
+
+/* Pixels x .. x + VW - 1 of row p; lanes off the row read the nearest pixel of the row. */
+inline floatN lanes_clamped(__global const float *p, int x, int W)
+{
+    if (x >= 0 && x + VW - 1 < W) return vloadN(0, p + x);
+    float v[VW];
+    for (int l = 0; l < VW; ++l) v[l] = p[clamp_index(x + l, W)];
+    return vloadN(0, v);
+}
+
+/* The same, lanes off the row read 0. */
+inline floatN lanes_or_zero(__global const float *p, int x, int W)
+{
+    if (x >= 0 && x + VW - 1 < W) return vloadN(0, p + x);
+    float v[VW];
+    for (int l = 0; l < VW; ++l) v[l] = (x + l >= 0 && x + l < W) ? p[x + l] : 0.0f;
+    return vloadN(0, v);
+}
+
+/* Byte masks as lanes: -1 where non-zero; off the row: the nearest byte / false. */
+inline intN lanes_mask_clamped(__global const uchar *p, int x, int W)
+{
+    if (x >= 0 && x + VW - 1 < W) return convert_intN(vloadN(0, p + x)) != 0;
+    int v[VW];
+    for (int l = 0; l < VW; ++l) v[l] = p[clamp_index(x + l, W)] != 0 ? -1 : 0;
+    return vloadN(0, v);
+}
+
+inline intN lanes_mask_or_zero(__global const uchar *p, int x, int W)
+{
+    if (x >= 0 && x + VW - 1 < W) return convert_intN(vloadN(0, p + x)) != 0;
+    int v[VW];
+    for (int l = 0; l < VW; ++l) v[l] = (x + l >= 0 && x + l < W && p[x + l]) ? -1 : 0;
+    return vloadN(0, v);
+}
+
+/* Store the lanes that lie on the row (x >= 0). */
+inline void lanes_store(__global float *p, int x, int W, floatN v)
+{
+    if (x + VW - 1 < W) { vstoreN(v, 0, p + x); return; }
+    float t[VW];
+    vstoreN(v, 0, t);
+    for (int l = 0; l < VW && x + l < W; ++l) p[x + l] = t[l];
+}
+
+/* Store a mask as bytes 1 / 0. */
+inline void lanes_store_mask(__global uchar *p, int x, int W, intN m)
+{
+    const ucharN b = convert_ucharN(m & 1);
+    if (x + VW - 1 < W) { vstoreN(b, 0, p + x); return; }
+    uchar t[VW];
+    vstoreN(b, 0, t);
+    for (int l = 0; l < VW && x + l < W; ++l) p[x + l] = t[l];
+}
+
+/* finite_f on lanes (written without isfinite() for the reason given there). */
+inline intN lanes_finite(floatN v) { return (v == v) & (fabs(v) <= FLT_MAX); }
+
+#endif
