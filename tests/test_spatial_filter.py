@@ -34,17 +34,8 @@ def _inputs(x, valid, stats_mode):
     return b.astype(np.float32), type(st)(*(f.astype(np.float32) for f in st))
 
 
-def _check(device, x, valid, **kw):
-    x = np.asarray(x, np.float32)
-    valid = np.asarray(valid, np.uint8)
-    S = x.shape[0]
-    K = kw.get("K", 7)
-    stats_mode = kw.get("stats_mode", "normal")
-    blend, st = _inputs(x, valid, stats_mode)
-    got = SpatialFilter(device, **kw).run(x, valid, st, blend)
-    kw.pop("vector_width", None)                      # a kernel option, not a rule
-    want, m = spatial_filter(x, valid, st, blend, return_max_exponent=True, **kw)
-    mu = blend if kw.get("mu") == "blend" else st.mean
+def _assert_within_bound(got, want, m, st, mu, S, K):
+    """The module doc's bound; m: the reference's largest exponent per pixel."""
     hi = _window(st.max.astype(np.float64), K, np.max)
     lo = _window(st.min.astype(np.float64), K, np.min)
     spread = np.maximum(np.abs(hi - mu), np.abs(mu - lo))
@@ -55,6 +46,19 @@ def _check(device, x, valid, **kw):
     bad = err > bound
     assert not bad.any(), (f"{bad.sum()} over bound; worst err {err[bad].max()} "
                            f"bound {bound[bad][err[bad].argmax()]} at {np.argwhere(bad)[0]}")
+
+
+def _check(device, x, valid, **kw):
+    x = np.asarray(x, np.float32)
+    valid = np.asarray(valid, np.uint8)
+    S = x.shape[0]
+    K = kw.get("K", 7)
+    stats_mode = kw.get("stats_mode", "normal")
+    blend, st = _inputs(x, valid, stats_mode)
+    got = SpatialFilter(device, **kw).run(x, valid, st, blend)
+    kw.pop("vector_width", None)                      # a kernel option, not a rule
+    want, m = spatial_filter(x, valid, st, blend, return_max_exponent=True, **kw)
+    _assert_within_bound(got, want, m, st, blend if kw.get("mu") == "blend" else st.mean, S, K)
     return got, want, st
 
 
@@ -183,17 +187,7 @@ def _check_guided(device, x, valid, g, scale, **kw):
     kw.pop("vector_width", None)
     want, m = spatial_filter(x, valid, st, blend, guides=g, guide_scale=scale,
                              return_max_exponent=True, **kw)
-    mu = blend if kw.get("mu") == "blend" else st.mean
-    hi = _window(st.max.astype(np.float64), K, np.max)
-    lo = _window(st.min.astype(np.float64), K, np.min)
-    spread = np.maximum(np.abs(hi - mu), np.abs(mu - lo))
-    mm = np.where(np.isfinite(m), np.abs(m), 0.0)
-    bound = spread * EPS * (32 * (mm + 30) + 4 * S * K * K) + 4 * EPS * np.abs(want) + TINY
-    assert np.all(np.isfinite(got))
-    err = np.abs(got - want)
-    bad = err > bound
-    assert not bad.any(), (f"{bad.sum()} over bound; worst err {err[bad].max()} "
-                           f"bound {bound[bad][err[bad].argmax()]} at {np.argwhere(bad)[0]}")
+    _assert_within_bound(got, want, m, st, blend if kw.get("mu") == "blend" else st.mean, S, K)
     return got, want, st, blend
 
 

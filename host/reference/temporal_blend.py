@@ -146,8 +146,6 @@ def temporal_blend(samples: np.ndarray, valid: np.ndarray, *, stats_mode: str = 
                    time_sigma: float | None = None) -> tuple[np.ndarray, Stats]:
     """-> (blend (C, H, W) float64, Stats)."""
     v = np.asarray(samples, np.float64)
-    S = v.shape[0]
-    r = (S - 1) // 2
     stats = sample_stats(v, valid, stats_mode)
     m = counted_mask(v, valid, stats_mode)
     med = _nanmedian(np.where(m, v, np.nan))
@@ -155,19 +153,28 @@ def temporal_blend(samples: np.ndarray, valid: np.ndarray, *, stats_mode: str = 
     mean = np.where(n > 0, np.where(m, v, 0.0).sum(axis=0) / np.maximum(n, 1), 0.0)
     std = np.sqrt(np.where(n > 0, np.where(m, (v - mean) ** 2, 0.0).sum(axis=0) / np.maximum(n, 1), 0.0))
     h = blend_width(v, m, med, width, width_scale, std)
+    return _gaussian_blend(v, m, n, med, h, time_sigma), stats
+
+
+def _gaussian_blend(v, m, n, med, h, time_sigma, sample_weight=None):
+    """The blend of the counted samples m (n of them per pixel): Gaussian weights of width h
+    around the median (the h -> 0 limit: 1 at the median), times the time falloff and the
+    samples' own weights (S, H, W) if given; 0 where nothing is counted."""
+    S = v.shape[0]
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         z = (v - med) / h
         w = np.where(h > 0, np.exp(-0.5 * z * z), (v == med).astype(np.float64))
     if time_sigma is not None and time_sigma > 0:
-        k = np.arange(S, dtype=np.float64) - r
+        k = np.arange(S, dtype=np.float64) - (S - 1) // 2
         w = w * np.exp(-0.5 * (k / time_sigma) ** 2)[:, None, None, None]
+    if sample_weight is not None:
+        w = w * sample_weight[:, None]
     w = np.where(m, w, 0.0)
     wsum = w.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         t = np.where(m, w * (v - med), 0.0).sum(axis=0) / wsum + med   # offsets from med: no cancellation
     # The time factor can underflow every weight only for absurd time_sigma; fall back to the median.
-    t = np.where((n > 0) & (wsum > 0), t, np.where(n > 0, med, 0.0))
-    return t, stats
+    return np.where((n > 0) & (wsum > 0), t, np.where(n > 0, med, 0.0))
 
 
 ACCEPT = 0.5       # a sample with weight >= 1/2 counts as accepted (stats, stage 4's mask)
@@ -200,17 +207,7 @@ def temporal_blend_weighted(samples, weights, centre, noise_var, *, width: str =
     med = _nanmedian(np.where(m, v, np.nan))
     std = np.sqrt(st.var)
     h = blend_width(v, m, med, width, width_scale, std)
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        z = (v - med) / h
-        g = np.where(h > 0, np.exp(-0.5 * z * z), (v == med).astype(np.float64))
-    if time_sigma is not None and time_sigma > 0:
-        k = np.arange(S, dtype=np.float64) - r
-        g = g * np.exp(-0.5 * (k / time_sigma) ** 2)[:, None, None, None]
-    g = np.where(m, g * w[:, None], 0.0)
-    gs = g.sum(0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t = np.where(m, g * (v - med), 0.0).sum(0) / gs + med
-    t = np.where((st.count > 0) & (gs > 0), t, np.where(st.count > 0, med, 0.0))
+    t = _gaussian_blend(v, m, st.count, med, h, time_sigma, sample_weight=w)
     var = np.where(st.count < min_count, np.asarray(noise_var, np.float64), st.var)
     var = np.where(st.count > 0, var, 0.0)
     return t, Stats(st.count, st.mean, var, st.min, st.max), accept, v
