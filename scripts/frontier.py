@@ -17,9 +17,8 @@ import json
 import sys
 from pathlib import Path
 
-from docs_block import update_docs  # scripts/ is on sys.path when run as a script
+from harness import ROOT, update_docs  # scripts/ is on sys.path when run as a script
 
-ROOT = Path(__file__).resolve().parents[1]
 SHOTS = ("fast_object", "dynamic_light")
 METRICS = (("relmse", "relMSE (two-group)"), ("flicker", "flicker (two-group, true motion)"))
 
@@ -135,11 +134,10 @@ def main(argv=None) -> int:
         rel = a.png.resolve().relative_to(ROOT / "docs") if a.png.resolve().is_relative_to(ROOT / "docs") else a.png
         cmd = f"python scripts/frontier.py {a.json}" + (f" --sweep-json {a.sweep_json}" if a.sweep_json else "") + " --png docs/img/frontier.png --update-docs"
         update_docs(f"Command: `{cmd}` (after scripts/quality.py).\n\n![frontier]({rel})\n\n" + md,
-                    BEGIN, END, "Speed-accuracy frontier")
+                    "frontier", "Speed-accuracy frontier")
     return 0
 
 
-BEGIN, END = "<!-- frontier:begin (scripts/frontier.py --update-docs) -->", "<!-- frontier:end -->"
 
 
 if __name__ == "__main__":

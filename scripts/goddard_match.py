@@ -13,57 +13,14 @@ levels, plus PSNR against ground_truth. --normal adds normal mode (explicit mask
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "goddard"
-
-
-def read_exr_linear(path) -> np.ndarray:
-    """(3, H, W) float64 linear values of an RGB EXR."""
-    import OpenEXR
-    ch = OpenEXR.File(str(path)).channels()
-    rgb = ch["RGB"].pixels if "RGB" in ch else np.stack([ch[c].pixels for c in "RGB"], -1)
-    return np.moveaxis(np.asarray(rgb, np.float64), -1, 0)
-
-
-def encode8(x: np.ndarray) -> np.ndarray:
-    """The C++'s rounding encoder: round(255 clamp(x)^(1/2.2)) (int(... + 0.5))."""
-    return np.floor(np.clip(x, 0.0, 1.0) ** (1 / 2.2) * 255 + 0.5).clip(0, 255).astype(np.int32)
-
-
-def decode8(v: np.ndarray) -> np.ndarray:
-    return (np.asarray(v, np.float64) / 255) ** 2.2
-
-
-def read_ppm(path) -> np.ndarray:
-    """(3, H, W) int32 of a binary P6 PPM."""
-    data = Path(path).read_bytes()
-    parts, pos = [], 0
-    while len(parts) < 4:                       # magic, width, height, maxval
-        while data[pos:pos + 1].isspace():
-            pos += 1
-        if data[pos:pos + 1] == b"#":
-            pos = data.index(b"\n", pos) + 1
-            continue
-        end = pos
-        while not data[end:end + 1].isspace():
-            end += 1
-        parts.append(data[pos:end])
-        pos = end
-    pos += 1
-    w, h = int(parts[1]), int(parts[2])
-    img = np.frombuffer(data, np.uint8, w * h * 3, pos).reshape(h, w, 3)
-    return np.moveaxis(img.astype(np.int32), -1, 0)
-
-
-def load_samples(seq_dir: Path, n: int) -> np.ndarray:
-    """(n, 3, H, W) float64 linear values of cornell.0000.. through their 8-bit encoding."""
-    return np.stack([decode8(encode8(read_exr_linear(seq_dir / f"cornell.{i:04d}.exr")))
-                     for i in range(n)])
+from harness import DATA, encode8, goddard_samples, read_ppm, read_rgb  # scripts/ is on sys.path
 
 
 def psnr8(a8: np.ndarray, b8: np.ndarray) -> float:
@@ -107,11 +64,11 @@ def blend_study(seqs, data: Path, n: int = 5, mistrack: float = 0.0):
                                       for sc in (0.5, 1.0, 1.5, 2.0, 3.0)]
     for seq in seqs:
         d = data / f"seq{seq}"
-        x = load_samples(d, n)
+        x = goddard_samples(d, n)
         if mistrack > 0:
             pick = np.random.default_rng(seq).random(x.shape[2:]) < mistrack
             x[-1] = np.where(pick[None], np.roll(x[-1], -24, axis=-1), x[-1])
-        gt8 = encode8(read_exr_linear(d / "ground_truth.exr"))
+        gt8 = encode8(read_rgb(d / "ground_truth.exr"))
         valid = np.ones((n,) + x.shape[2:], np.uint8)
         row = []
         for label, w, sc in rules:
@@ -125,7 +82,7 @@ def blend_study(seqs, data: Path, n: int = 5, mistrack: float = 0.0):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--data", type=Path, default=DATA / "goddard")
     ap.add_argument("--seqs", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--n", type=int, nargs="+", default=[5, 10])
     ap.add_argument("--crop", type=int, default=0, help="only the top-left NxN (0 = full frame)")
@@ -133,6 +90,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-kernel", action="store_true")
     ap.add_argument("--normal", action="store_true", help="also PSNR of normal mode (mu=blend)")
     ap.add_argument("--blend-study", action="store_true")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="write each (seq, n) row's level differences here")
     a = ap.parse_args(argv)
     if not a.data.is_dir():
         print(f"no Goddard data at {a.data}", file=sys.stderr)
@@ -147,25 +106,30 @@ def main(argv=None) -> int:
         device = Device()
         print(f"device: {device.info.describe()}")
     c = a.crop or None
+    rows = []
     for seq in a.seqs:
         d = a.data / f"seq{seq}"
-        gt8 = encode8(read_exr_linear(d / "ground_truth.exr"))[:, :c, :c]
+        gt8 = encode8(read_rgb(d / "ground_truth.exr"))[:, :c, :c]
         for n in a.n:
-            x = load_samples(d, n)[:, :, :c, :c]
+            x = goddard_samples(d, n)[:, :, :c, :c]
             cpp8 = read_ppm(d / f"reference_cpp_n{n}.ppm")[:, :c, :c]
             # A crop has its own clamped edge; compare only pixels at least R=3 inside it.
             inner = (slice(None), slice(0, (c - 3) if c else None), slice(0, (c - 3) if c else None))
             line = [f"seq{seq} n={n:2d}: C++ PSNR {psnr8(cpp8, gt8):.2f}"]
+            row = {"seq": seq, "n": n, "elements": int(cpp8[inner].size)}
+            rows.append(row)
             if not a.no_reference:
                 t0 = time.perf_counter()
                 r8 = encode8(run_reference(x))
                 diff = np.abs(r8 - cpp8)[inner]
+                row["reference_max"], row["reference_differ"] = int(diff.max()), int(np.count_nonzero(diff))
                 line.append(f"float64 ref: max {diff.max()} mean {diff.mean():.5f} levels, "
                             f"PSNR {psnr8(r8, gt8):.2f} ({time.perf_counter() - t0:.1f}s)")
             if device is not None:
                 t0 = time.perf_counter()
                 k8 = encode8(run_kernel(device, x))
                 diff = np.abs(k8 - cpp8)[inner]
+                row["kernel_max"], row["kernel_differ"] = int(diff.max()), int(np.count_nonzero(diff))
                 line.append(f"kernel: max {diff.max()} mean {diff.mean():.5f} levels "
                             f"({np.count_nonzero(diff)} px-ch differ), PSNR {psnr8(k8, gt8):.2f} "
                             f"({time.perf_counter() - t0:.1f}s)")
@@ -174,6 +138,8 @@ def main(argv=None) -> int:
                         nm8 = encode8(run_kernel(device, x, stats_mode="normal", mu=mu))
                         line.append(f"normal mu={mu}: PSNR {psnr8(nm8, gt8):.2f}")
             print("; ".join(line), flush=True)
+    if a.json:
+        a.json.write_text(json.dumps(rows, indent=1))
     return 0
 
 

@@ -41,182 +41,25 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data"
-CYCLES_FRAMES = (3, 12)
-GODDARD_FRAMES = (2, 3)     # frame 2 = samples 0..4 at r=2, what the C++ n=5 output saw; 3 adds a flicker pair
+from harness import (DATA, ROOT, Gathered, Shot, cycles_shot, device_label, read_rgb, score,
+                     shot_by_key, shot_settings, update_docs)  # scripts/ is on sys.path
+
 CROP = 96                   # side of the square crops in the PNGs
 
 
-# ----------------------------------------------------------------------------- reading
-def read_layer(path, layer: str | None) -> np.ndarray:
-    """(C, H, W) float32 of a layer (None: the default RGB) via quieten.exr."""
-    from quieten import exr
-    return exr.read_exr(path).get_pass(layer if layer is not None else "")
-
-
-def read_rgb(path, layer=None) -> np.ndarray:
-    return np.asarray(read_layer(path, layer)[:3], np.float64)
-
-
-def read_ppm_linear(path) -> np.ndarray:
-    sys.path.insert(0, str(ROOT / "scripts"))
-    from goddard_match import read_ppm, decode8
-    return decode8(read_ppm(path))
-
-
-# ----------------------------------------------------------------------------- shots
-@dataclasses.dataclass
-class Shot:
-    name: str
-    kind: str                      # 'goddard' | 'cycles' | 'synthetic'
-    input: str                     # frame pattern of the noisy input
-    frames: list                   # frames scored
-    base: dict                     # Settings fields for this shot (passes, ident, motion...)
-    layer: str | None              # colour layer of the input
-    ref_a: dict = dataclasses.field(default_factory=dict)    # frame -> reference (group a)
-    ref_b: dict = dataclasses.field(default_factory=dict)    # frame -> group b, or absent
-    backward: dict = dataclasses.field(default_factory=dict)  # frame -> true B_t (2,H,W)
-    bvalid: dict = dataclasses.field(default_factory=dict)   # frame -> (H,W)
-    albedo: str | None = None
-    normal: str | None = None
-    cpp: dict = dataclasses.field(default_factory=dict)      # frame -> author's C++ output
-    static: bool = False
-
-    def reference(self, t):
-        a = self.ref_a[t]
-        return a if t not in self.ref_b else 0.5 * (a + self.ref_b[t])
-
-    @property
-    def size(self):
-        return self.ref_a[self.frames[0]].shape[1:]
-
-
-def goddard_shot(seq: int) -> Shot:
-    d = DATA / "goddard" / f"seq{seq}"
-    frames = list(range(GODDARD_FRAMES[0], GODDARD_FRAMES[1] + 1))
-    gt = read_rgb(d / "ground_truth.exr")
-    sh = Shot(f"goddard_seq{seq}", "goddard", str(d / "cornell.####.exr"), frames, {}, None,
-              static=True)
-    sh.ref_a = {t: gt for t in frames}
-    sh.cpp = {GODDARD_FRAMES[0]: read_ppm_linear(d / "reference_cpp_n5.ppm")}
-    return sh
-
-
-def _truth(path):
-    import OpenEXR
-    ch = OpenEXR.File(str(path)).parts[0].channels
-    b = np.stack([ch["backward.X"].pixels, ch["backward.Y"].pixels]).astype(np.float64)
-    v = np.asarray(ch["backward.valid"].pixels, np.float64)
-    return b, (v > 0).astype(np.uint8)
-
-
-CYCLES_BASE = dict(passes=["ViewLayer.Combined"], ident="ViewLayer.Pref",
-                   motion="ViewLayer.Vector", motion_convention="cycles")
-
-
-def cycles_shot(name: str, spp: int = 16) -> Shot:
-    d = DATA / "cycles" / name
-    base = json.loads((d / "baselines.json").read_text())
-    parts = base["reference_parts"]
-    ga, gb = parts[:len(parts) // 2], parts[len(parts) // 2:]
-    frames = list(range(CYCLES_FRAMES[0], CYCLES_FRAMES[1] + 1))
-    fn = lambda t: f"{name}.{t:04d}.exr"
-    sh = Shot(f"{name}" + ("" if spp == 16 else f"_{spp:03d}spp"), "cycles",
-              str(d / f"noisy_{spp:03d}spp" / f"{name}.####.exr"), frames, dict(CYCLES_BASE),
-              "ViewLayer.Combined", albedo="ViewLayer.Denoising Albedo",
-              normal="ViewLayer.Denoising Normal")
-    for t in frames:
-        sh.ref_a[t] = np.mean([read_rgb(d / "reference" / p / fn(t), "ViewLayer.Combined")
-                               for p in ga], 0)
-        sh.ref_b[t] = np.mean([read_rgb(d / "reference" / p / fn(t), "ViewLayer.Combined")
-                               for p in gb], 0)
-        sh.backward[t], sh.bvalid[t] = _truth(d / "truth" / fn(t))
-    return sh
-
-
-def synthetic_shot(workdir: Path) -> Shot:
-    from quieten.synthetic import make_shot
-    # 320x180 like the Cycles shots; a pan with occlusion, steady light, 16 spp
-    shot = make_shot(320, 180, 14, camera="pan", spp=16, light="steady", seed=5)
-    paths = shot.write(workdir / "synthetic", layout="cycles", reference=False, truth=False)
-    frames = list(range(CYCLES_FRAMES[0], CYCLES_FRAMES[1] + 1))
-    sh = Shot("synthetic_pan", "synthetic", str(paths["noisy"]), frames, dict(CYCLES_BASE),
-              "ViewLayer.Combined")
-    for t in frames:
-        i = t - shot.first_frame
-        sh.ref_a[t] = shot.clean[i].astype(np.float64)
-        sh.backward[t] = shot.backward[i].astype(np.float64)
-        sh.bvalid[t] = shot.backward_valid[i]
-    return sh
-
-
 # ----------------------------------------------------------------------------- methods
-def _settings(shot: Shot, out: str, **kw):
-    from quieten.settings import Settings
-    return Settings(input=shot.input, output=out, frames=f"{shot.frames[0]}-{shot.frames[-1]}",
-                    **(shot.base | kw))
-
-
 def run_pipeline(shot: Shot, device, workdir: Path, tag: str, settings_fn):
     """denoise() over the shot's frames; (frame -> image, seconds per frame)."""
     from quieten.frames import FramePattern
     from quieten.pipeline import denoise
     out = str(workdir / tag / "o.####.exr")
-    s = settings_fn(_settings(shot, out))
+    s = settings_fn(shot_settings(shot, out))
     # no warm-up frame: programs come from PoCL's/pyopencl's binary cache; a user pays that too
     t0 = time.perf_counter()
     res = denoise(s, device=device)
     sec = (time.perf_counter() - t0) / len(res.written)
     pat = FramePattern(out)
     return {t: read_rgb(pat.path(t), shot.layer) for t in shot.frames}, sec
-
-
-class Gathered:
-    """Stage 2's aligned window per frame, through the pipeline's own plan, ring and stages.
-
-    ``ident=False`` drops the identifier (no rejection: the textbook mean along the motion)."""
-
-    def __init__(self, shot: Shot, device, ident: bool = True, **kw):
-        from quieten import exr
-        from quieten.frames import FramePattern
-        from quieten.pipeline import FrameRing, load_frame, make_plan
-        from quieten.stages.shot import StageSet
-        s = _settings(shot, "unused.####.exr", spatial=False, **kw)
-        if not ident:
-            s = dataclasses.replace(s, ident=None)
-        s.validate()
-        self.device, self.s = device, s
-        self.pattern = FramePattern(s.input)
-        first = exr.read_exr(self.pattern.path(shot.frames[0]))
-        self.plan = make_plan(s, first, self.pattern.path(shot.frames[0]))
-        self.existing = set(self.pattern.existing_frames())
-        self.ring = FrameRing(device, self.plan)
-        self.stages = StageSet(device, self.plan, {k: 0 for k in
-                                                   ("backward_vectors", "temporal_gather",
-                                                    "temporal_blend", "spatial_filter")})
-        self.load_frame = load_frame
-
-    def window(self, f: int):
-        """(samples (S,C,H,W), valid (S,H,W)) of frame f, and the seconds the device took."""
-        plan, ring, r = self.plan, self.ring, self.plan.radius
-        needed = [f + k for k in range(-r, r + 1) if f + k in self.existing]
-        ring.evict_before(needed[0])
-        for g in needed:
-            if g not in ring.slot_of:
-                fi = self.load_frame(plan, self.s, self.pattern, g)
-                slot = ring.insert(fi)
-                if plan.derive_backward:
-                    self.stages.backward_vectors(ring, slot, ring.slot_of.get(g - 1))
-        p = plan.passes[0]
-        self.device.queue.finish()
-        t0 = time.perf_counter()
-        self.stages.denoise_pass(ring, p, ring.slots(f, p.settings.radius, 1))
-        wk = self.stages.work[p.name]
-        H, W = plan.height, plan.width
-        samples = self.device.read(wk.samples, (wk.S, wk.C, H, W))
-        valid = self.device.read(wk.valid, (wk.S, H, W), np.uint8)
-        return samples, valid, time.perf_counter() - t0
 
 
 def run_mean(shot: Shot, device):
@@ -272,35 +115,6 @@ def run_noisy(shot: Shot):
     from quieten.frames import FramePattern
     pat = FramePattern(shot.input)
     return {t: read_rgb(pat.path(t), shot.layer) for t in shot.frames}, 0.0
-
-
-# ----------------------------------------------------------------------------- scoring
-def score(shot: Shot, images: dict, with_flip: bool = True) -> dict:
-    from quieten import metrics as M
-    fr = [t for t in shot.frames if t in images]
-    rel, p, s, fl = [], [], [], []
-    for t in fr:
-        x, ref = images[t], shot.reference(t)
-        if t in shot.ref_b:
-            rel.append(M.relmse_unbiased(x, shot.ref_a[t], shot.ref_b[t]))
-        else:
-            rel.append(M.relmse(x, ref))
-        p.append(M.psnr(x, ref))
-        s.append(M.ssim(x, ref))
-        if with_flip:
-            fl.append(M.flip(x, ref))
-    res = {"relmse": float(np.mean(rel)), "psnr": float(np.mean(p)), "ssim": float(np.mean(s)),
-           "flip": float(np.mean(fl)) if fl else None, "frames": len(fr)}
-    if len(fr) >= 2 and fr == list(range(fr[0], fr[-1] + 1)):
-        two = bool(shot.ref_b)
-        res["flicker"] = M.flicker(
-            [images[t] for t in fr], [shot.ref_a[t] for t in fr],
-            None if shot.static else [shot.backward[t] for t in fr],
-            None if shot.static else [shot.bvalid[t] for t in fr],
-            [shot.ref_b[t] for t in fr] if two else None)
-    else:
-        res["flicker"] = None
-    return res
 
 
 # ----------------------------------------------------------------------------- crops
@@ -442,7 +256,7 @@ def main(argv=None) -> int:
         md = markdown(json.loads(a.json.read_text()))
         print(md)
         if a.update_docs:
-            update_docs(md)
+            update_docs(md, "quality", "Quality per shot")
         return 0
 
     from quieten import oidn
@@ -450,8 +264,7 @@ def main(argv=None) -> int:
     from quieten.presets import PRESET_NAMES, apply_preset
     device = Device()
     info = device.info
-    short = "PoCL" if "Portable" in info.platform else info.platform
-    dev_name = f"{short} {info.type} {info.compute_units} CU"   # the table's device column
+    dev_name = device_label(device)
     load0 = os.getloadavg()
     print(f"device: {dev_name}; load average {load0}", flush=True)
     work = Path(tempfile.mkdtemp(prefix="quieten-quality-"))
@@ -459,12 +272,7 @@ def main(argv=None) -> int:
               "shots": {}, "sweep": {}}
     crops = {}
     for key in a.shots:
-        if key.startswith("goddard"):
-            shot = goddard_shot(int(key[-1]))
-        elif key == "synthetic":
-            shot = synthetic_shot(work)
-        else:
-            shot = cycles_shot(key)
+        shot = shot_by_key(key, work)
         print(f"== {shot.name}: frames {shot.frames[0]}..{shot.frames[-1]}", flush=True)
         res = {}
 
@@ -537,7 +345,7 @@ def main(argv=None) -> int:
     md = markdown(report)
     print(md)
     if a.update_docs:
-        update_docs(md)
+        update_docs(md, "quality", "Quality per shot")
     return 0
 
 
@@ -584,20 +392,6 @@ def markdown(report: dict) -> str:
                        f"{r['flicker']:.5f} | {r['psnr']:.2f} | {r['seconds']:.3f} |")
         out.append("")
     return "\n".join(out)
-
-
-BEGIN, END = "<!-- quality:begin (scripts/quality.py --update-docs) -->", "<!-- quality:end -->"
-
-
-def update_docs(md: str, path: Path = ROOT / "docs" / "benchmarks.md") -> None:
-    """Replace only the text between this script's markers (the file is shared)."""
-    text = path.read_text()
-    block = f"{BEGIN}\n{md}\n{END}"
-    if BEGIN in text and END in text:
-        text = text[:text.index(BEGIN)] + block + text[text.index(END) + len(END):]
-    else:
-        text = text.rstrip("\n") + "\n\n## Quality per shot\n\n" + block + "\n"
-    path.write_text(text)
 
 
 if __name__ == "__main__":

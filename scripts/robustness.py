@@ -18,12 +18,13 @@ input (nf), mask elements that disagree (mask), outputs where only one side is f
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from harness import update_docs  # scripts/ is on sys.path when run as a script
 
 FLT_MIN = float(np.finfo(np.float32).tiny)
 CASES = ["hdr", "firefly", "all_equal", "denormal", "one_valid", "large", "half"]
@@ -186,9 +187,6 @@ def table(device) -> str:
     return "\n".join(lines)
 
 
-BEGIN, END = "<!-- robustness table: begin -->", "<!-- robustness table: end -->"
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default=None)
@@ -201,15 +199,10 @@ def main(argv=None) -> int:
     stamp = (f"Measured on {device.info.name} ({device.info.platform_version}), "
              f"{time.strftime('%Y-%m-%d')}, `python scripts/robustness.py` "
              f"({time.perf_counter() - t0:.0f} s). Cell: worst relative / worst absolute error.")
-    block = f"{BEGIN}\n{stamp}\n\n{text}\n{END}"
+    block = f"{stamp}\n\n{text}"
     print(block)
     if a.write:
-        path = Path(a.write)
-        doc = path.read_text()
-        if BEGIN not in doc:
-            raise SystemExit(f"{path}: no {BEGIN} marker")
-        path.write_text(re.sub(re.escape(BEGIN) + ".*?" + re.escape(END), lambda m: block, doc,
-                               flags=re.S))
+        update_docs(block, "robustness", "Kernels against their references", Path(a.write))
     return 0
 
 

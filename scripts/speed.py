@@ -33,11 +33,10 @@ import sys
 import time
 from pathlib import Path
 
-from docs_block import update_docs  # scripts/ is on sys.path when run as a script
+from harness import ROOT, update_docs  # scripts/ is on sys.path when run as a script
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
 DOC_PEAK = {"gflops": 232.0, "gexps": 6.9, "copy_gbs": 32.0}   # docs/benchmarks.md "Device peak"
 CPP_S_PER_512 = 12.3            # author's C++, n=5, 512x512, this machine class (goddard README)
 FLOPS_PER_SAMPLE = 25
@@ -297,10 +296,10 @@ def main(argv=None) -> int:
         md = markdown(rep)
         print(md)
         if a.update_docs:
-            update_docs(md, BEGIN, END, "Stage speed against peak")
+            update_docs(md, "speed", "Stage speed against peak")
         return 0
     from quieten.device import Device
-    from quieten.peak import measure_peak
+    from peak import measure_peak          # scripts/peak.py, beside this script
     device = Device(profiling=True)
     rep = json.loads(a.json.read_text()) if a.json.exists() else {}
     rep.update({"device": device.info.describe(), "loadavg": [os.getloadavg()], "doc_peak": DOC_PEAK})
@@ -335,7 +334,7 @@ def main(argv=None) -> int:
     md = markdown(rep)
     print(md)
     if a.update_docs:
-        update_docs(md, BEGIN, END, "Stage speed against peak")
+        update_docs(md, "speed", "Stage speed against peak")
     return 0
 
 
@@ -448,7 +447,6 @@ def _rest(rep: dict) -> str:
     return "\n".join(out)
 
 
-BEGIN, END = "<!-- speed:begin (scripts/speed.py --update-docs) -->", "<!-- speed:end -->"
 
 
 if __name__ == "__main__":

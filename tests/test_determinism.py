@@ -1,18 +1,13 @@
 """Same input, same bits: reruns, output-buffer prefill, work-group size, crops/bands, pipeline.
 
-The harness (forced local sizes, prefilled allocations, the stage cases) lives in
-scripts/determinism_stress.py, which runs the same checks in rounds under CPU load.
+The tools (forced local sizes, prefilled allocations, the stage cases) live in
+tests/determinism_cases.py; run this file under CPU load to stress them.
 """
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-_SPEC = importlib.util.spec_from_file_location(
-    "determinism_stress", Path(__file__).resolve().parents[1] / "scripts" / "determinism_stress.py")
-ds = importlib.util.module_from_spec(_SPEC)
-_SPEC.loader.exec_module(ds)
+import determinism_cases as ds
 
 H = 37
 STAGES = ["backward_vectors", "temporal_gather", "sample_weights", "temporal_blend", "spatial_filter"]

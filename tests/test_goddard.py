@@ -1,4 +1,5 @@
-"""Stage 4 in reference mode against the author's C++ outputs on a crop of the Goddard data.
+"""Stage 4 in reference mode against the author's C++ outputs on a crop of the Goddard data,
+through scripts/goddard_match.py as a user runs it (the script owns the 8-bit round trip).
 
 The crop (64 x 64 from the top-left, so it includes the image's own clamped top and left
 edges) is compared on the pixels at least R = 3 away from the crop's bottom/right cut, where
@@ -6,35 +7,28 @@ the C++ saw the same neighbours. The inputs go through 8-bit and back to linear 
 the C++ read its PPMs. Bounds: the float64 reference must match every 8-bit level exactly
 (same arithmetic as the C++, to ulps); the float32 kernel may differ by 1 level on at most
 0.1 % of pixel-channels (results that land within float32 rounding of a level boundary).
-The full-frame figures come from scripts/goddard_match.py.
 """
-import importlib.util
+import json
+import subprocess
+import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "goddard_match.py"
 
 
-@pytest.fixture(scope="module")
-def gm():
-    spec = importlib.util.spec_from_file_location("goddard_match", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.mark.parametrize("seq,n", [(0, 5), (2, 10)])
-def test_crop_matches_cpp(device, shared_data, gm, seq, n):
-    d = shared_data / "goddard" / f"seq{seq}"
-    if not d.is_dir():
-        pytest.skip(f"{d} missing")
-    c = 64
-    x = gm.load_samples(d, n)[:, :, :c, :c]
-    cpp8 = gm.read_ppm(d / f"reference_cpp_n{n}.ppm")[:, :c - 3, :c - 3]
-    ref8 = gm.encode8(gm.run_reference(x))[:, :c - 3, :c - 3]
-    assert np.array_equal(ref8, cpp8)
-    k8 = gm.encode8(gm.run_kernel(device, x))[:, :c - 3, :c - 3]
-    diff = np.abs(k8 - cpp8)
-    assert diff.max() <= 1 and np.count_nonzero(diff) <= 1e-3 * diff.size
+def test_crop_matches_cpp(shared_data, tmp_path, seq, n):
+    d = shared_data / "goddard"
+    if not (d / f"seq{seq}").is_dir():
+        pytest.skip(f"{d / f'seq{seq}'} missing")
+    out = tmp_path / "match.json"
+    run = subprocess.run([sys.executable, str(SCRIPT), "--data", str(d), "--seqs", str(seq),
+                          "--n", str(n), "--crop", "64", "--json", str(out)],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    (row,) = json.loads(out.read_text())
+    assert row["elements"] == 3 * 61 * 61
+    assert row["reference_max"] == 0 and row["reference_differ"] == 0
+    assert row["kernel_max"] <= 1 and row["kernel_differ"] <= 1e-3 * row["elements"]

@@ -1,12 +1,20 @@
-"""The device peak benchmark runs and reports positive, finite rates (smoke test; speed itself
-is measured by scripts/peak.py, never asserted in a test)."""
+"""The device peak benchmark (scripts/peak.py, run as a user runs it) reports positive, finite
+rates for every kernel it measures (a smoke test: speed itself is never asserted in a test)."""
+import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 
-from quieten.peak import measure_peak
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "peak.py"
 
 
-def test_quick_peak_reports_every_rate(device):
-    res = measure_peak(device, repeat=1, quick=True, mem_mib=16)
+def test_quick_peak_reports_every_rate(tmp_path):
+    out = tmp_path / "peak.json"
+    run = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--repeat", "1",
+                          "--mem-mib", "16", "--json", str(out)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    res = json.loads(out.read_text())
     flat = {}
 
     def walk(prefix, obj):
@@ -18,5 +26,8 @@ def test_quick_peak_reports_every_rate(device):
     walk("", res)
     rates = {k: v for k, v in flat.items() if k.endswith(".median")
              and any(u in k.lower() for u in ("gflop", "gexp", "gb"))}
-    assert rates, f"no rates found in {sorted(flat)}"
+    # each of the three limits the stage benchmarks divide by is measured
+    for unit in ("gflop", "gexp", "gb"):
+        assert any(unit in k.lower() for k in rates), f"no {unit} rate in {sorted(rates)}"
     assert all(math.isfinite(v) and v > 0 for v in rates.values()), rates
+    assert "GFLOP" in run.stdout or "gflop" in run.stdout.lower()

@@ -1,5 +1,5 @@
 /* Device peak microbenchmarks: FMA throughput, exp throughput, memory bandwidth.
- * Used by scripts/peak.py (quieten.peak); each stage's benchmark reports its rate against these.
+ * Used by scripts/peak.py; each stage's benchmark reports its rate against these.
  *
  * Build options:
  *   VW      vector width of each chain (1, 2, 4, 8, 16): float, float4, float8 ...

@@ -1,31 +1,18 @@
-#!/usr/bin/env python
-"""Determinism stress: the same input must give the same bits, run after run, whatever the
-work-group size, the prefill of the output buffers, the band or crop a frame is cut into, and
-whatever else the machine is doing.
+"""The determinism checks' inputs and tools, shared by tests/test_determinism.py.
 
-    python scripts/determinism_stress.py                 # stages + pipeline, 3 rounds, 2 loaders
-    python scripts/determinism_stress.py --rounds 10 --load 4 --width 2048
-
-Each stage wrapper's run() is called on fixed random inputs (HDR, fireflies, NaN/Inf, moving
-identifiers) with (a) the driver's work-group size, (b) forced local sizes, (c) output buffers
-pre-filled with NaN bytes and with zeros, (d) the rows of a crop vs the whole frame; then the
-pipeline runs a synthetic pan shot whole and in bands (--max-memory). CPU hogs (--load) run
-beside it, since the one failure seen (tests/test_tiling.py) happened on a loaded machine.
-Exit status 1 when any comparison differs; each difference is printed with its first pixel.
-
-The harness (forced local size, prefilled allocations) is imported by tests/test_determinism.py.
+Forced local sizes, prefilled allocations (an output element a kernel forgets to write shows up
+as a difference between 0xFF and 0x00 prefills), every stage as a function of a row range, and
+a whole-versus-banded pipeline run. To stress them, run that test file under CPU load.
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
-import multiprocessing
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import pyopencl as cl
+
 
 # Local sizes tried: 1-2 item groups (where PoCL 3.1 once miscompiled stage 3), odd shapes and
 # the vector-width multiples PoCL's work-group vectoriser prefers.
@@ -155,38 +142,6 @@ def _same(a, b) -> str | None:
     return None
 
 
-def check_stages(device, H=37, crop=(9, 30)) -> list[str]:
-    """Every comparison for every stage; returns the failures (empty = deterministic)."""
-    fails = []
-    for bilinear in (False, True):
-        for name, (fn, halo) in stage_cases(device, bilinear).items():
-            tag = f"{name}{' bilinear' if bilinear else ''}"
-            base = fn(0, H)
-            checks = [("rerun", lambda: fn(0, H))]
-            for loc in LOCAL_SIZES:
-                checks.append((f"local size {loc}", lambda loc=loc: _with(forced_local_size(loc), fn, H)))
-            for byte in (0xFF, 0x00):
-                checks.append((f"prefill 0x{byte:02X}",
-                               lambda byte=byte: _with(prefilled_allocations(device, byte), fn, H)))
-            for what, get in checks:
-                why = _same(base, get())
-                if why:
-                    fails.append(f"{tag}: {what}: {why}")
-            y0, y1 = crop
-            part = fn(y0, y1)
-            inner = slice(halo, (y1 - y0) - halo)
-            why = _same([np.asarray(b)[..., y0:y1, :][..., inner, :] for b in base],
-                        [np.asarray(p)[..., inner, :] for p in part])
-            if why:
-                fails.append(f"{tag}: crop rows {y0}..{y1} vs whole: {why}")
-    return fails
-
-
-def _with(ctx, fn, H):
-    with ctx:
-        return fn(0, H)
-
-
 def check_pipeline(device, width=512, height=80, read="bilinear") -> list[str]:
     """A pan shot denoised twice whole and once in bands: bit-identical EXRs."""
     from quieten import exr, synthetic
@@ -220,70 +175,3 @@ def check_pipeline(device, width=512, height=80, read="bilinear") -> list[str]:
                 if why:
                     fails.append(f"pipeline {read} {width}x{height}: {name} vs whole, frame {f + 1}: {why}")
     return fails
-
-
-def compare_devices(da, db) -> int:
-    print(f"A: {da.info.describe()}\nB: {db.info.describe()}")
-    for bilinear in (False, True):
-        ca, cb = stage_cases(da, bilinear), stage_cases(db, bilinear)
-        for name in ca:
-            worst, masks = 0.0, 0
-            for x, y in zip(ca[name][0](0, 37), cb[name][0](0, 37)):
-                x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-                if x.dtype != y.dtype or np.asarray(x).shape != np.asarray(y).shape:
-                    continue
-                both = np.isfinite(x) & np.isfinite(y)
-                masks += int((np.isfinite(x) != np.isfinite(y)).sum())
-                rel = np.abs(x - y)[both] / np.maximum(np.abs(y[both]), 1e-30)
-                worst = max(worst, float(rel.max(initial=0.0)))
-            print(f"{name}{' bilinear' if bilinear else ''}: worst relative difference "
-                  f"{worst:.2e}, finite on one side only {masks}")
-    return 0
-
-
-def _hog(stop):
-    x = 1.0
-    while not stop.is_set():
-        x = (x * 1.0000001) % 7.0
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--load", type=int, default=2, help="CPU hog processes beside the runs")
-    ap.add_argument("--width", type=int, default=512, help="pipeline shot width")
-    ap.add_argument("--device", default=None)
-    ap.add_argument("--no-pipeline", action="store_true")
-    ap.add_argument("--compare-devices", nargs=2, metavar=("A", "B"),
-                    help="largest relative difference of every stage between two devices "
-                         "(PoCL vs a GPU driver) on the same inputs, then exit")
-    a = ap.parse_args(argv)
-    from quieten.device import Device
-    if a.compare_devices:
-        return compare_devices(*(Device(spec) for spec in a.compare_devices))
-    device = Device(a.device)
-    print(f"device {device.info.describe()}")
-    stop = multiprocessing.Event()
-    hogs = [multiprocessing.Process(target=_hog, args=(stop,), daemon=True) for _ in range(a.load)]
-    for h in hogs:
-        h.start()
-    fails = []
-    try:
-        for i in range(a.rounds):
-            got = check_stages(device)
-            if not a.no_pipeline:
-                for read in ("nearest", "bilinear"):
-                    got += check_pipeline(device, a.width, read=read)
-            print(f"round {i + 1}: {'ok' if not got else f'{len(got)} difference(s)'}", flush=True)
-            for line in got:
-                print("  " + line)
-            fails += got
-    finally:
-        stop.set()
-        for h in hogs:
-            h.join()
-    return 1 if fails else 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
