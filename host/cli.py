@@ -6,13 +6,13 @@ means a bug (exit 1).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 
 from quieten import errors
 from quieten.errors import QuietenError
-from quieten.settings import (BLUR_MODES, ID_MODES, MOTION_CONVENTIONS, MU_MODES, READ_MODES,
-                              STATS_MODES, ZERO_MOTION, ACCEPT_MODES, Settings)
+from quieten.settings import RULES, RULES_ALIASES, Knob, knobs
 from quieten.version import __version__
 
 log = logging.getLogger("quieten")
@@ -54,116 +54,69 @@ examples:
 """
 
 
+GROUPS = {"io": "input and output", "temporal": "temporal stages",
+          "spatial": "spatial stage (temporally informed non-local means)", "device": "device"}
+
+
+def _help(f, k: Knob) -> str:
+    """The knob's help with its unit and default, as every option states them."""
+    if not k.show_default or isinstance(f.default, bool):
+        return k.help.replace("%", "%%")
+    unit = f"{k.unit}, " if k.unit else ""
+    default = f.default if not isinstance(f.default, float) else f"{f.default:g}"
+    return f"{k.help} ({unit}default {default})".replace("%", "%%")
+
+
+def _add_knob(group, f, k: Knob) -> None:
+    """One Settings knob as an argparse option (dest = the Settings field)."""
+    kw = dict(dest=f.name, help=_help(f, k))
+    if isinstance(f.default, bool):
+        kw["action"] = "store_false" if f.default else "store_true"
+    elif f.name in ("passes", "guides"):
+        kw.update(action="append", metavar=k.metavar)
+    else:
+        kind = {int: int, float: float}.get(type(f.default), str)
+        if f.default is not None:
+            kw["default"] = f.default
+        kw.update(type=kind, metavar=k.metavar)
+        if k.choices is not None:
+            kw["choices"] = k.choices
+    flags = ["-o", k.flag] if f.name == "output" else [k.flag]
+    group.add_argument(*flags, **kw)
+
+
+class _RulesAlias(argparse.Action):
+    """--stats reference|normal, the old spelling of --rules goddard|normal."""
+
+    def __call__(self, parser, ns, value, option_string=None):
+        setattr(ns, "rules", RULES_ALIASES.get(value, value))
+
+
 def _add_denoise_args(p: argparse.ArgumentParser) -> None:
-    d = Settings()
-    io = p.add_argument_group("input and output")
-    io.add_argument("input", metavar="IN", nargs="?",
-                    help="input frame pattern, e.g. render/shot.####.exr (or [input] pattern in --config)")
-    io.add_argument("-o", "--output", metavar="OUT",
-                    help="output frame pattern; every channel not denoised is copied bit-exact")
-    io.add_argument("--frames", metavar="SPEC",
-                    help="frames to write (default: every frame of IN found on disk)")
-    io.add_argument("--pass", dest="passes", action="append", metavar="NAME",
-                    help="layer to denoise, repeatable (default: the default layer's RGB(A)); "
-                         "names with spaces need quotes")
-    io.add_argument("--config", metavar="FILE",
-                    help="shot settings (TOML, docs/config.md); flags given here override it")
-    io.add_argument("--skip-existing", action="store_true",
-                    help="skip frames whose complete output already exists")
-    io.add_argument("--overwrite-input", action="store_true",
-                    help="allow OUT to equal IN (the input frames are replaced)")
-    tr = p.add_argument_group("temporal stages")
-    tr.add_argument("--radius", type=int, default=d.radius, metavar="R",
-                    help=f"frames used on each side of a frame: 2R+1 in all (frames, default {d.radius}; "
-                         "0 disables the temporal stages)")
-    tr.add_argument("--id", dest="ident", metavar="NAME",
-                    help="identifier layer (Pref, P, object id); samples whose identifier "
-                         "differs are rejected (default: none, no rejection)")
-    tr.add_argument("--id-mode", choices=ID_MODES, default=d.id_mode,
-                    help="distance (Pref/P) or exact (integer ids); auto picks exact for a "
-                         "single integer-valued channel (default auto)")
-    tr.add_argument("--id-threshold", type=float, default=d.id_threshold, metavar="D",
-                    help=f"largest identifier distance accepted, scene units (default {d.id_threshold})")
-    tr.add_argument("--motion", metavar="NAME",
-                    help="forward motion-vector layer (default: none, the shot is taken as static)")
-    tr.add_argument("--motion-convention", choices=MOTION_CONVENTIONS, default=d.motion_convention,
-                    help="forward: 2 channels, pixels, x right, y down in EXR rows; cycles: "
-                         "Blender's 4-channel Vector pass (default forward)")
-    tr.add_argument("--zero-motion", choices=ZERO_MOTION, default=d.zero_motion,
-                    help="exactly-zero vectors: trust them, or take them as unknown; auto = "
-                         "unknown for cycles, whose world background is always 0 (default auto)")
-    tr.add_argument("--accept", choices=ACCEPT_MODES, default=d.accept,
-                    help="per-sample acceptance: weigh each traced sample by light change, "
-                         "consistency with the noise level and Pref registration (default on)")
-    tr.add_argument("--confidence-aov", action="store_true",
-                    help="also write each pass's effective number of temporal samples as a "
-                         "channel <pass>.quieten_confidence")
-    tr.add_argument("--read", choices=READ_MODES, default=d.read,
-                    help="how traced samples are read (default nearest)")
+    groups = {name: p.add_argument_group(title) for name, title in GROUPS.items()}
+    groups["io"].add_argument("input", metavar="IN", nargs="?",
+                              help="input frame pattern, e.g. render/shot.####.exr (or [input] "
+                                   "pattern in --config)")
+    groups["io"].add_argument("--config", metavar="FILE",
+                              help="shot settings (TOML, docs/config.md); flags given here "
+                                   "override it")
     from quieten.presets import PRESET_NAMES
-    tr.add_argument("--preset", choices=PRESET_NAMES, default=None,
-                    help="speed/accuracy preset chosen by measurement (docs/benchmarks.md, "
-                         "Presets): radius, window, read mode; --config and typed flags override it")
-    sp = p.add_argument_group("spatial stage (temporally informed non-local means)")
-    sp.add_argument("--window", type=int, default=d.window, metavar="K",
-                    help=f"spatial window K x K, odd (pixels, default {d.window})")
-    sp.add_argument("--alpha", type=float, default=d.alpha, metavar="A",
-                    help=f"blur, 0..1: 0 lets sample overlap govern, 1 blurs everywhere "
-                         f"(default {d.alpha})")
-    sp.add_argument("--beta", type=float, default=d.beta, metavar="B",
-                    help=f"contribution: widens a pixel's range so others may contribute "
-                         f"(default {d.beta})")
-    sp.add_argument("--blur-mode", choices=BLUR_MODES, default=d.blur_mode,
-                    help="aggressive weighs mean difference by range difference (default aggressive)")
-    sp.add_argument("--texture", type=float, default=d.texture, metavar="KAPPA",
-                    help="keep fine texture: a neighbour whose temporal mean lies more than "
-                         "KAPPA standard errors from the pixel's counts less (0 = off, the "
-                         f"paper's filter; default {d.texture:g}; normal mode only)")
-    sp.add_argument("--mu", choices=MU_MODES, default=d.mu,
-                    help="pixel centre: plain mean of samples, or the stage-3 blend (default mean)")
-    sp.add_argument("--stats", dest="stats_mode", choices=STATS_MODES, default=d.stats_mode,
-                    help="reference: the author's C++ rules (zero samples as missing)")
-    sp.add_argument("--no-spatial", dest="spatial", action="store_false",
-                    help="skip stage 4 (write the temporal blend)")
-    sp.add_argument("--guide", dest="guides", action="append", metavar="LAYER",
-                    help="guide layer for stage 4 (albedo, normal, Pref/P, depth; repeat for "
-                         "several); default: the frame's albedo and normal layers when present")
-    sp.add_argument("--no-guides", dest="guides", action="store_const", const=[],
-                    help="stage 4 on colour alone (the paper's filter)")
-    sp.add_argument("--demodulate", metavar="ALBEDO", default=None,
-                    help="denoise colour / ALBEDO layer and multiply back (albedo < 0.02 is "
-                         "left undivided)")
-    sp.add_argument("--finish", choices=("none", "oidn"), default=d.finish,
-                    help="oidn: Intel Open Image Denoise with albedo and normal on the result "
-                         "of stages 1-3 (after stage 4 unless --no-spatial); needs "
-                         "pip install quieten[oidn] (default none)")
-    sp.add_argument("--finish-quality", choices=("fast", "balanced", "high", "default"),
-                    default=d.finish_quality, help="OIDN quality (default high)")
-    dv = p.add_argument_group("device")
-    dv.add_argument("--device", metavar="SPEC",
-                    help="device index or name substring (pocl, nvidia, gpu); default "
-                         "$QUIETEN_DEVICE, else the first GPU, else the first CPU")
-    dv.add_argument("--max-memory", metavar="SIZE",
-                    help="device memory cap such as 512M or 2G: frames are processed in bands "
-                         "(with halos, identical output) to fit (default: 80%% of the device)")
-    dv.add_argument("--no-io-overlap", dest="io_overlap", action="store_false",
-                    help="read and write frames in line with the device work (for measuring)")
+    for f, k in knobs():
+        if k.flag is None:
+            continue
+        if f.name == "preset":   # its names live in quieten.presets
+            k = dataclasses.replace(k, choices=PRESET_NAMES)
+        _add_knob(groups[k.group], f, k)
+        if f.name == "guides":
+            groups[k.group].add_argument("--no-guides", dest="guides", action="store_const",
+                                         const=[], help="stage 4 on colour alone (the paper's "
+                                                        "filter)")
+        if f.name == "rules":
+            groups[k.group].add_argument("--stats", dest="rules", action=_RulesAlias,
+                                         choices=tuple(RULES_ALIASES) + RULES,
+                                         help="alias of --rules (--stats reference = --rules "
+                                              "goddard), kept for existing farm scripts")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-
-
-def settings_from_args(ns: argparse.Namespace) -> Settings:
-    s = Settings(input=ns.input, output=ns.output, frames=ns.frames,
-                 passes=ns.passes or [""], ident=ns.ident, id_mode=ns.id_mode,
-                 id_threshold=ns.id_threshold, motion=ns.motion,
-                 motion_convention=ns.motion_convention,
-                 zero_motion=ns.zero_motion, radius=ns.radius, window=ns.window,
-                 alpha=ns.alpha, beta=ns.beta, blur_mode=ns.blur_mode, texture=ns.texture, read=ns.read, mu=ns.mu,
-                 stats_mode=ns.stats_mode, spatial=ns.spatial, device=ns.device,
-                 skip_existing=ns.skip_existing, overwrite_input=ns.overwrite_input,
-                 io_overlap=ns.io_overlap, max_memory=ns.max_memory, accept=ns.accept,
-                 confidence_aov=ns.confidence_aov, guides=ns.guides, demodulate=ns.demodulate,
-                 finish=ns.finish, finish_quality=ns.finish_quality, preset=ns.preset)
-    return s.validate()
 
 
 class _UsageError(errors.BadInputError):
@@ -227,11 +180,26 @@ def _cmd_devices(ns) -> int:
     return errors.EXIT_OK
 
 
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line as main() reads it: for denoise and farm, ``explicit`` names the flags
+    typed (they override --config, whatever their value)."""
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    if ns.command in ("denoise", "farm"):
+        from quieten.config import explicit_args
+        ns.explicit = explicit_args(parser, argv)
+    return ns
+
+
+def denoise_settings(ns: argparse.Namespace):
+    """The Settings a parsed ``quieten denoise`` runs with: defaults < --config < typed flags."""
+    from quieten.config import settings_with_config
+    return settings_with_config(ns.config, ns, ns.explicit)
+
+
 def _cmd_denoise(ns) -> int:
     from quieten.pipeline import denoise
-    from quieten.config import settings_with_config
-    settings = settings_with_config(ns.config, ns, ns.explicit)
-    result = denoise(settings)
+    result = denoise(denoise_settings(ns))
     return errors.EXIT_OK if result.complete else errors.EXIT_IO
 
 
@@ -253,17 +221,13 @@ def _cmd_demo(ns) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
     try:
-        ns = parser.parse_args(argv)
+        ns = parse(argv)
         logging.basicConfig(level=logging.DEBUG if getattr(ns, "verbose", False) else logging.INFO,
                             format="%(asctime)s quieten %(levelname)s: %(message)s",
                             datefmt="%Y-%m-%dT%H:%M:%S", stream=sys.stderr)
-        if ns.command in ("denoise", "farm"):  # which flags were typed: they override --config
-            from quieten.config import explicit_args
-            ns.explicit = explicit_args(parser, argv)
         if ns.command is None:
-            parser.print_help()
+            build_parser().print_help()
             return errors.EXIT_BAD_INPUT
         from quieten.farm import cmd_farm
         return {"denoise": _cmd_denoise, "devices": _cmd_devices, "demo": _cmd_demo,

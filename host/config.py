@@ -23,48 +23,72 @@ from typing import Any
 
 from quieten import channels as chan
 from quieten.errors import BadInputError, OutputError
-from quieten.settings import PassSettings, Settings
+from quieten.settings import RULES_ALIASES, PassSettings, Settings, knobs
 
 from quieten.presets import PRESET_NAMES, apply_preset
 
 _SETTINGS_FIELDS = {f.name for f in dataclasses.fields(Settings)}
 
-# Schema: section -> key -> (accepted type, Settings field). None = top level.
-# A float key accepts a TOML integer (alpha = 0); an int key never accepts a boolean.
+# Schema: section -> key -> (accepted type, Settings field). None = top level. Generated from
+# the knob declarations in quieten.settings; a float key accepts a TOML integer (alpha = 0);
+# an int key never accepts a boolean.
 _STR, _INT, _FLOAT, _BOOL, _STR_OR_INT = "string", "integer", "number", "boolean", "string or integer"
 _STR_LIST = "array of strings"
-_SCHEMA: dict[str | None, dict[str, tuple[str, str]]] = {
-    None: {"preset": (_STR, "preset"), "device": (_STR_OR_INT, "device")},
-    "input": {"pattern": (_STR, "input")},
-    "output": {"pattern": (_STR, "output"), "frames": (_STR_OR_INT, "frames"),
-               "skip_existing": (_BOOL, "skip_existing"),
-               "overwrite_input": (_BOOL, "overwrite_input")},
-    "identifier": {"layer": (_STR, "ident"), "mode": (_STR, "id_mode"),
-                   "threshold": (_FLOAT, "id_threshold")},
-    "motion": {"layer": (_STR, "motion"), "convention": (_STR, "motion_convention"),
-               "zero": (_STR, "zero_motion")},
-    "defaults": {"radius": (_INT, "radius"), "window": (_INT, "window"),
-                 "alpha": (_FLOAT, "alpha"), "beta": (_FLOAT, "beta"),
-                 "blur_mode": (_STR, "blur_mode"), "texture": (_FLOAT, "texture"),
-                 "read": (_STR, "read"), "mu": (_STR, "mu"),
-                 "stats": (_STR, "stats_mode"), "temporal": (_BOOL, "temporal"),
-                 "spatial": (_BOOL, "spatial"), "io_overlap": (_BOOL, "io_overlap"),
-                 "accept": (_STR, "accept"), "confidence_aov": (_BOOL, "confidence_aov"),
-                 "guides": (_STR_LIST, "guides"), "demodulate": (_STR, "demodulate"),
-                 "finish": (_STR, "finish"), "finish_quality": (_STR, "finish_quality"),
-                 "max_memory": (_STR, "max_memory")},
-}
+
+
+def _toml_kind(f, k) -> str:
+    if k.kind == "str_or_int":
+        return _STR_OR_INT
+    if isinstance(f.default, bool):
+        return _BOOL
+    if isinstance(f.default, int):
+        return _INT
+    if isinstance(f.default, float):
+        return _FLOAT
+    return _STR_LIST if f.name == "guides" else _STR
+
+
+def _schema() -> dict[str | None, dict[str, tuple[str, str]]]:
+    out: dict[str | None, dict[str, tuple[str, str]]] = {None: {}}
+    for f, k in knobs():
+        if k.toml is None:
+            continue
+        section, _, key = k.toml.rpartition(".")
+        out.setdefault(section or None, {})[key] = (_toml_kind(f, k), f.name)
+    return out
+
+
+_SCHEMA = _schema()
+# Old spellings a file may still use: [defaults] stats = "reference" is rules = "goddard".
+_KEY_ALIASES = {("defaults", "stats"): "rules"}
 _PASS_KEYS = {"radius": _INT, "window": _INT, "alpha": _FLOAT, "beta": _FLOAT, "skip": _BOOL}
 _TABLES = tuple(k for k in _SCHEMA if k is not None) + ("passes",)
 
 # Settings.validate() names CLI options; a file's errors must name the file's key instead.
-_OPTION_KEY = {"--radius": "defaults.radius", "--window": "defaults.window",
-               "--alpha": "defaults.alpha", "--beta": "defaults.beta",
-               "--id-threshold": "identifier.threshold", "--id-mode": "identifier.mode",
-               "--motion-convention": "motion.convention", "--zero-motion": "motion.zero",
-               "--blur-mode": "defaults.blur_mode", "--texture": "defaults.texture",
-               "--read": "defaults.read", "--accept": "defaults.accept", "--mu": "defaults.mu", "--stats": "defaults.stats",
-               "--pass": "passes"}
+_OPTION_KEY = {k.flag: k.toml for _, k in knobs() if k.flag and k.toml} | {"--pass": "passes"}
+
+
+def schema_table() -> str:
+    """The markdown table of every key (docs/config.md holds it; a test keeps the two equal)."""
+    rows = ["| key | type | Settings field | flag | meaning |", "|---|---|---|---|---|"]
+    for f, k in knobs():
+        if k.toml is None:
+            continue
+        section, _, key = k.toml.rpartition(".")
+        name = f"`[{section}] {key}`" if section else f"`{key}`"
+        flag = "`IN`" if f.name == "input" else f"`{k.flag}`" if k.flag else ""
+        meaning = k.help + (f"; one of {', '.join(f'`{c}`' for c in k.choices)}"
+                            if k.choices else "")
+        rows.append(f"| {name} | {_toml_kind(f, k)} | `{f.name}` | {flag} | {meaning} |")
+    rows += ['| `[passes."NAME"]` | table | `passes`, `pass_overrides` | `--pass` | a pass to '
+             'denoise (see below) |',
+             '| `[passes."NAME"] radius`, `window`, `alpha`, `beta` | as in `[defaults]` | '
+             '`PassSettings` | | this pass\'s own value |',
+             '| `[passes."NAME"] skip` | boolean | `PassSettings.skip` | | do not denoise: copy '
+             'untouched |']
+    return "\n".join(rows)
+
+
 # Per-pass knobs that an explicit shot-wide CLI flag overrides in every pass.
 _PASS_KNOBS = ("radius", "window", "alpha", "beta")
 
@@ -151,6 +175,11 @@ def loads_config(text: str | bytes, source: str | os.PathLike = "<config>") -> d
         config = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:  # its message carries "(at line N, column M)"
         raise BadInputError(f"{source}: not valid TOML: {exc}") from None
+    for (section, old), new in _KEY_ALIASES.items():  # an old key reads as its new one
+        table = config.get(section)
+        if isinstance(table, dict) and old in table and new not in table:
+            value = table.pop(old)
+            table[new] = RULES_ALIASES.get(value, value) if isinstance(value, str) else value
     _check_schema(config, source)
     return config
 
@@ -345,6 +374,15 @@ def settings_with_config(config_path: str | os.PathLike | None, ns: argparse.Nam
 
 
 # ---- writing a starting file -----------------------------------------------------------------
+def _commented_defaults() -> list[str]:
+    """The [defaults] knobs declared with an ``init`` comment, commented out at their defaults."""
+    lines = []
+    for f, k in knobs():
+        if k.init and k.toml and k.toml.startswith("defaults."):
+            assign = f"{k.toml.split('.', 1)[1]} = {f.default!r}"
+            lines.append(f"# {assign:<20} # {k.init}")
+    return lines
+
 def write_config(path: str | os.PathLike, text: str, overwrite: bool = False) -> None:
     """Write ``text`` to ``path`` atomically; an existing file is kept unless ``overwrite``."""
     path = Path(path)
@@ -588,13 +626,7 @@ def init_config(first: str | os.PathLike) -> str:
     lines += [
         "[defaults]",
         "# Left commented so that a preset and quieten's defaults apply; uncomment to fix one.",
-        "# radius = 2           # frames each side (2R+1 in all); 0 = no temporal stages",
-        "# window = 7           # spatial window K x K, odd (pixels)",
-        "# alpha = 0.005        # blur, 0..1",
-        "# beta = 5.0           # contribution, >= 0",
-        "# texture = 3.0        # keep fine texture: kappa standard errors; 0 = the paper's stage 4",
-        "",
-    ]
+    ] + _commented_defaults() + [""]
 
     denoise = [(n, chs, _classify(n)) for n, chs in cands if len(chs) >= 3]
     denoise = [(n, chs, c) for n, chs, c in denoise if c in ("beauty", "light")]

@@ -146,7 +146,7 @@ def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
     names = qguides.find_guides(first.layers()) if settings.guides is None else list(settings.guides)
     feats = qguides.features(first, names) if names else []
     scale = qguides.guide_scales(qguides.load_guides(first, feats), feats) if feats else None
-    guide_ring = bool(feats) and any(p.settings.spatial and p.settings.stats_mode == "normal"
+    guide_ring = bool(feats) and any(p.settings.spatial and p.settings.rules == "normal"
                                      for p in passes)
     if settings.finish == "oidn" and not any(f.kind == "albedo" for f in feats):
         log.warning("--finish oidn without an albedo guide: OIDN sees colour alone")

@@ -18,7 +18,8 @@ READ_MODES = ("nearest", "bilinear")
 ZERO_MOTION = ("auto", "trust", "invalid")
 ACCEPT_MODES = ("on", "off")
 MU_MODES = ("mean", "blend")
-STATS_MODES = ("normal", "reference")
+RULES = ("normal", "goddard")
+RULES_ALIASES = {"reference": "goddard"}   # --stats reference, the old spelling
 FINISHES = ("none", "oidn")
 OIDN_QUALITIES = ("fast", "balanced", "high", "default")
 
@@ -37,75 +38,186 @@ class PassSettings:
     skip: bool = False
 
 
+@dataclass(frozen=True)
+class Knob:
+    """How one Settings field meets the user: its flag, TOML key, help, unit and valid values.
+
+    The CLI's options, the config file's schema and error wording, ``validate()``, the settings
+    record in each output's header and ``config --init``'s commented defaults are all generated
+    from these declarations (quieten.cli, quieten.config): adding a knob is one field here."""
+    flag: str | None            # CLI option; a bool defaulting to True is given as its --no- form
+    toml: str | None            # "section.key" in a shot config, or a top-level "key"
+    help: str
+    group: str = "temporal"     # --help section: io, temporal, spatial, device
+    unit: str = ""
+    metavar: str | None = None
+    choices: tuple | None = None
+    low: float | None = None    # inclusive bounds of a number; low_open: strictly above low
+    high: float | None = None
+    low_open: bool = False
+    kind: str | None = None     # "str_or_int" where TOML may give either; else from the default
+    record: bool = False        # part of the settings record (changes the pixels)
+    init: str | None = None     # config --init lists it, commented, with this short comment
+    show_default: bool = True   # --help appends "(unit, default X)"
+
+
+def knob(default, *args, **kw):
+    """A Settings field with its :class:`Knob` (``default`` may be a list: a factory is made)."""
+    meta = {"knob": Knob(*args, **kw)}
+    if isinstance(default, list):
+        return field(default_factory=lambda d=default: list(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _odd(v):
+    return None if isinstance(v, int) and not isinstance(v, bool) and v % 2 == 1 \
+        else f"{v!r} is not an odd integer in 1..{MAX_WINDOW} (pixels)"
+
+
 @dataclass
 class Settings:
-    input: str = ""
-    output: str = ""
-    frames: str | None = None              # frame-range spec of the frames written
-    passes: list[str] = field(default_factory=lambda: [""])   # "" = default layer RGB(A)
-    pass_overrides: dict[str, PassSettings] = field(default_factory=dict)
-    ident: str | None = None               # identifier layer (Pref, P, object id)
-    id_mode: str = "auto"                  # auto: integer-valued single channel -> exact
-    id_threshold: float = 0.05             # scene units, for distance mode
-    motion: str | None = None              # forward-vector layer; None = static shot
-    motion_convention: str = "forward"
-    zero_motion: str = "auto"              # exactly-zero vectors: trust, invalid, auto (cycles: invalid)
-    radius: int = 2                        # frames each side: window of 2r+1 frames
-    window: int = 7                        # K: spatial window K x K pixels (odd)
-    alpha: float = 0.005                   # blur, 0..1
-    beta: float = 5.0                      # contribution, >= 0
-    blur_mode: str = "aggressive"
-    texture: float = 3.0                   # stage 4 texture term kappa (normal mode); 0 = off
-    read: str = "nearest"
-    mu: str = "mean"
-    stats_mode: str = "normal"
-    temporal: bool = True                  # stages 1-3 (with radius 0 they are skipped)
-    spatial: bool = True                   # stage 4
-    guides: list[str] | None = None        # stage 4 guide layers; None = auto (albedo, normal), [] = off
-    demodulate: str | None = None          # albedo layer: denoise colour / albedo, multiply back
-    finish: str = "none"                   # none | oidn: OIDN on the result of stages 1-3 (and 4)
-    finish_quality: str = "high"           # OIDN quality for --finish oidn
-    device: str | None = None
-    preset: str | None = None              # quieten.presets name; a config file and flags override it
-    accept: str = "on"                     # stage 2b per-sample acceptance (normal mode)
-    confidence_aov: bool = False           # write the effective sample count as a channel
-    max_memory: str | None = None          # device memory cap ("2G"); frames split into bands
-    io_overlap: bool = True                # decode/encode frames on threads while the device works
-    skip_existing: bool = False
-    overwrite_input: bool = False
+    input: str = knob("", None, "input.pattern", "input frame pattern", group="io")
+    output: str = knob("", "--output", "output.pattern",
+                       "output frame pattern; every channel not denoised is copied bit-exact",
+                       group="io", metavar="OUT", show_default=False)
+    frames: str | None = knob(None, "--frames", "output.frames",
+                              "frames to write (default: every frame of IN found on disk)",
+                              group="io", metavar="SPEC", kind="str_or_int", show_default=False)
+    passes: list[str] = knob([""], "--pass", None,
+                             "layer to denoise, repeatable (default: the default layer's RGB(A)); "
+                             "names with spaces need quotes", group="io", metavar="NAME",
+                             record=True, show_default=False)
+    pass_overrides: dict[str, PassSettings] = field(default_factory=dict)  # [passes.NAME] tables
+    skip_existing: bool = knob(False, "--skip-existing", "output.skip_existing",
+                               "skip frames whose complete output already exists", group="io")
+    overwrite_input: bool = knob(False, "--overwrite-input", "output.overwrite_input",
+                                 "allow OUT to equal IN (the input frames are replaced)", group="io")
+    radius: int = knob(2, "--radius", "defaults.radius",
+                       "frames used on each side of a frame: 2R+1 in all (0 disables the "
+                       "temporal stages)", unit="frames", metavar="R", low=0, high=MAX_RADIUS,
+                       record=True, init="frames each side (2R+1 in all); 0 = no temporal stages")
+    ident: str | None = knob(None, "--id", "identifier.layer",
+                             "identifier layer (Pref, P, object id); samples whose identifier "
+                             "differs are rejected (default: none, no rejection)", metavar="NAME",
+                             record=True, show_default=False)
+    id_mode: str = knob("auto", "--id-mode", "identifier.mode",
+                        "distance (Pref/P) or exact (integer ids); auto picks exact for a "
+                        "single integer-valued channel", choices=ID_MODES, record=True)
+    id_threshold: float = knob(0.05, "--id-threshold", "identifier.threshold",
+                               "largest identifier distance accepted", unit="scene units",
+                               metavar="D", low=0.0, low_open=True, record=True)
+    motion: str | None = knob(None, "--motion", "motion.layer",
+                              "forward motion-vector layer (default: none, the shot is taken as "
+                              "static)", metavar="NAME", record=True, show_default=False)
+    motion_convention: str = knob("forward", "--motion-convention", "motion.convention",
+                                  "forward: 2 channels, pixels, x right, y down in EXR rows; "
+                                  "cycles: Blender's 4-channel Vector pass",
+                                  choices=MOTION_CONVENTIONS, record=True)
+    zero_motion: str = knob("auto", "--zero-motion", "motion.zero",
+                            "exactly-zero vectors: trust them, or take them as unknown; auto = "
+                            "unknown for cycles, whose world background is always 0",
+                            choices=ZERO_MOTION, record=True)
+    accept: str = knob("on", "--accept", "defaults.accept",
+                       "per-sample acceptance: weigh each traced sample by light change, "
+                       "consistency with the noise level and Pref registration",
+                       choices=ACCEPT_MODES, record=True)
+    confidence_aov: bool = knob(False, "--confidence-aov", "defaults.confidence_aov",
+                                "also write each pass's effective number of temporal samples as "
+                                "a channel <pass>.quieten_confidence")
+    read: str = knob("nearest", "--read", "defaults.read", "how traced samples are read",
+                     choices=READ_MODES, record=True)
+    preset: str | None = knob(None, "--preset", "preset",
+                              "speed/accuracy preset chosen by measurement (docs/benchmarks.md, "
+                              "Presets): radius, window, read mode; --config and typed flags "
+                              "override it", record=True, show_default=False)
+    temporal: bool = knob(True, None, "defaults.temporal",
+                          "stages 1-3 (with radius 0 they are skipped)", record=True)
+    window: int = knob(7, "--window", "defaults.window", "spatial window K x K, odd",
+                       group="spatial", unit="pixels", metavar="K", low=1, high=MAX_WINDOW,
+                       record=True, init="spatial window K x K, odd (pixels)")
+    alpha: float = knob(0.005, "--alpha", "defaults.alpha",
+                        "blur, 0..1: 0 lets sample overlap govern, 1 blurs everywhere",
+                        group="spatial", metavar="A", low=0.0, high=1.0, record=True,
+                        init="blur, 0..1")
+    beta: float = knob(5.0, "--beta", "defaults.beta",
+                       "contribution: widens a pixel's range so others may contribute",
+                       group="spatial", metavar="B", low=0.0, high=1e6, record=True,
+                       init="contribution, >= 0")
+    blur_mode: str = knob("aggressive", "--blur-mode", "defaults.blur_mode",
+                          "aggressive weighs mean difference by range difference",
+                          group="spatial", choices=BLUR_MODES, record=True)
+    texture: float = knob(3.0, "--texture", "defaults.texture",
+                          "keep fine texture: a neighbour whose temporal mean lies more than "
+                          "KAPPA standard errors from the pixel's counts less (0 = off, the "
+                          "paper's filter; normal mode only)", group="spatial",
+                          unit="standard errors", metavar="KAPPA", low=0.0, high=1e6,
+                          record=True,
+                          init="keep fine texture: kappa standard errors; 0 = the paper's stage 4")
+    mu: str = knob("mean", "--mu", "defaults.mu",
+                   "pixel centre: plain mean of samples, or the stage-3 blend", group="spatial",
+                   choices=MU_MODES, record=True)
+    rules: str = knob("normal", "--rules", "defaults.rules",
+                           "goddard: the author's C++ rules (zero samples as missing, his "
+                           "stage 3 and 4); normal: quieten's", group="spatial",
+                           choices=RULES, record=True)
+    spatial: bool = knob(True, "--no-spatial", "defaults.spatial",
+                         "skip stage 4 (write the temporal blend)", group="spatial", record=True)
+    guides: list[str] | None = knob(None, "--guide", "defaults.guides",
+                                    "guide layer for stage 4 (albedo, normal, Pref/P, depth; "
+                                    "repeat for several); default: the frame's albedo and normal "
+                                    "layers when present", group="spatial", metavar="LAYER",
+                                    record=True, show_default=False)
+    demodulate: str | None = knob(None, "--demodulate", "defaults.demodulate",
+                                  "denoise colour / ALBEDO layer and multiply back (albedo < "
+                                  "0.02 is left undivided)", group="spatial", metavar="ALBEDO",
+                                  record=True, show_default=False)
+    finish: str = knob("none", "--finish", "defaults.finish",
+                       "oidn: Intel Open Image Denoise with albedo and normal on the result of "
+                       "stages 1-3 (after stage 4 unless --no-spatial); needs pip install "
+                       "quieten[oidn]", group="spatial", choices=FINISHES, record=True)
+    finish_quality: str = knob("high", "--finish-quality", "defaults.finish_quality",
+                               "OIDN quality", group="spatial", choices=OIDN_QUALITIES,
+                               record=True)
+    device: str | None = knob(None, "--device", "device",
+                              "device index or name substring (pocl, nvidia, gpu); default "
+                              "$QUIETEN_DEVICE, else the first GPU, else the first CPU",
+                              group="device", metavar="SPEC", kind="str_or_int",
+                              show_default=False)
+    max_memory: str | None = knob(None, "--max-memory", "defaults.max_memory",
+                                  "device memory cap such as 512M or 2G: frames are processed "
+                                  "in bands (with halos, identical output) to fit (default: 80% "
+                                  "of the device)", group="device", metavar="SIZE",
+                                  show_default=False)
+    io_overlap: bool = knob(True, "--no-io-overlap", "defaults.io_overlap",
+                            "read and write frames in line with the device work (for measuring)",
+                            group="device")
 
     def validate(self) -> "Settings":
         def bad(opt, msg):
             raise BadInputError(f"option {opt}: {msg}")
-        if not isinstance(self.radius, int) or not 0 <= self.radius <= MAX_RADIUS:
-            bad("--radius", f"{self.radius!r} is not an integer in 0..{MAX_RADIUS} (frames)")
-        if not isinstance(self.window, int) or self.window < 1 or self.window % 2 == 0 \
-                or self.window > MAX_WINDOW:
-            bad("--window", f"{self.window!r} is not an odd integer in 1..{MAX_WINDOW} (pixels)")
-        if not 0.0 <= float(self.alpha) <= 1.0:
-            bad("--alpha", f"{self.alpha!r} is outside 0..1")
-        if not 0.0 <= float(self.beta) < 1e6:
-            bad("--beta", f"{self.beta!r} must be >= 0")
-        if not 0.0 <= float(self.texture) < 1e6:
-            bad("--texture", f"{self.texture!r} must be >= 0 (standard errors; 0 = off)")
-        if not float(self.id_threshold) > 0.0:
-            bad("--id-threshold", f"{self.id_threshold!r} must be > 0 (scene units)")
-        for opt, val, allowed in (("--motion-convention", self.motion_convention, MOTION_CONVENTIONS),
-                                  ("--id-mode", self.id_mode, ID_MODES),
-                                  ("--blur-mode", self.blur_mode, BLUR_MODES),
-                                  ("--read", self.read, READ_MODES),
-                                  ("--zero-motion", self.zero_motion, ZERO_MOTION),
-                                  ("--accept", self.accept, ACCEPT_MODES),
-                                  ("--mu", self.mu, MU_MODES),
-                                  ("--stats", self.stats_mode, STATS_MODES),
-                                  ("--finish", self.finish, FINISHES),
-                                  ("--finish-quality", self.finish_quality, OIDN_QUALITIES)):
-            if val not in allowed:
-                bad(opt, f"{val!r} is not one of {', '.join(allowed)}")
-        if self.preset is not None:
-            from quieten.presets import PRESET_NAMES
-            if self.preset not in PRESET_NAMES:
-                bad("--preset", f"{self.preset!r} is not one of {', '.join(PRESET_NAMES)}")
+        for f, k in knobs():
+            v, opt = getattr(self, f.name), k.flag or k.toml
+            if k.choices is not None and not (v is None and f.default is None) \
+                    and v not in k.choices:
+                bad(opt, f"{v!r} is not one of {', '.join(k.choices)}")
+            if k.low is not None:
+                number = isinstance(v, (int, float)) and not isinstance(v, bool) \
+                    and (isinstance(f.default, float) or isinstance(v, int))
+                inside = number and (v > k.low if k.low_open else v >= k.low) \
+                    and (k.high is None or v <= k.high)
+                if not inside:
+                    unit = f" ({k.unit})" if k.unit else ""
+                    what = "an integer" if isinstance(f.default, int) else "a number"
+                    if k.low_open:
+                        rule = f"must be > {k.low:g}{unit}"
+                    elif k.high is not None and k.high < 1e6:
+                        rule = f"is not {what} in {k.low:g}..{k.high:g}{unit}"
+                    else:
+                        rule = f"must be >= {k.low:g}{unit}"
+                    bad(opt, f"{v!r} {rule}")
+        why = _odd(self.window)
+        if why:
+            bad("--window", why)
         if self.max_memory is not None and parse_bytes(self.max_memory) < 2 ** 20:
             bad("--max-memory", f"{self.max_memory!r} is below 1 MiB")
         if not self.passes:
@@ -132,14 +244,15 @@ class Settings:
         return dataclasses.replace(self, **changes).validate()
 
     def record(self) -> str:
-        """The settings as the compact JSON stored in the output's `quieten` header attribute."""
-        keep = ("passes", "ident", "id_mode", "id_threshold", "motion", "motion_convention",
-                "zero_motion",
-                "radius", "window", "alpha", "beta", "blur_mode", "texture", "read", "mu", "stats_mode",
-                "temporal", "spatial", "accept", "preset", "guides", "demodulate", "finish",
-                "finish_quality")
-        return json.dumps({k: getattr(self, k) for k in keep}, sort_keys=True,
-                          separators=(",", ":"))
+        """The settings that change the pixels, as the compact JSON stored in the output's
+        `quieten` header attribute (the knobs declared with ``record=True``)."""
+        return json.dumps({f.name: getattr(self, f.name) for f, k in knobs() if k.record},
+                          sort_keys=True, separators=(",", ":"))
+
+
+def knobs() -> list[tuple[dataclasses.Field, Knob]]:
+    """Every Settings field that is a knob, with its declaration, in declaration order."""
+    return [(f, f.metadata["knob"]) for f in dataclasses.fields(Settings) if "knob" in f.metadata]
 
 
 def parse_bytes(text: str) -> int:

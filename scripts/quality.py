@@ -80,9 +80,9 @@ def run_stage4_alone(shot: Shot, device):
     from quieten.stages.temporal_blend import TemporalBlend
     d = Settings()
     g = Gathered(shot, device, ident=True)
-    blend = TemporalBlend(device, stats_mode=d.stats_mode)
+    blend = TemporalBlend(device)              # the normal rules, as the defaults
     sf = SpatialFilter(device, K=d.window, alpha=d.alpha, beta=d.beta, blur_mode=d.blur_mode,
-                       mu="mean", stats_mode=d.stats_mode)
+                       mu="mean")
     out, secs = {}, []
     for i, t in enumerate(shot.frames):
         x, v, sec = g.window(t)

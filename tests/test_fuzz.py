@@ -104,10 +104,9 @@ OPTION = st.one_of(
 @given(tokens=st.lists(OPTION, max_size=8))
 def test_cli_parser_and_settings(tokens):
     from quieten import cli
-    parser = cli.build_parser()
-    try:
-        ns = parser.parse_args(["denoise", "in.####.exr", "-o", "out.####.exr", *tokens])
-        s = cli.settings_from_args(ns)
+    try:  # the path main() takes: parse, the typed flags over the defaults, validate
+        ns = cli.parse(["denoise", "in.####.exr", "-o", "out.####.exr", *tokens])
+        s = cli.denoise_settings(ns)
     except BadInputError:
         return
     except SystemExit as exc:  # only --help/--version exit; neither is generated here

@@ -27,11 +27,12 @@ class _PassWork:
         self.gather = TemporalGather(device, GatherOptions(
             bilinear=s.read == "bilinear", ident_mode=plan.id_mode or "distance",
             ident_threshold=s.id_threshold)) if plan.gather else None
-        self.blend = TemporalBlend(device, stats_mode=s.stats_mode)
+        stats_mode = "reference" if s.rules == "goddard" else "normal"  # the stages' word for it
+        self.blend = TemporalBlend(device, stats_mode=stats_mode)
         self.spatial = SpatialFilter(device, K=s.window, alpha=s.alpha, beta=s.beta,
                                      blur_mode=s.blur_mode, mu=s.mu,
-                                     stats_mode=s.stats_mode,
-                                     texture=s.texture if s.stats_mode == "normal" else 0.0
+                                     stats_mode=stats_mode,
+                                     texture=s.texture if s.rules == "normal" else 0.0
                                      ) if s.spatial else None
         self.samples = device.empty(self.S * self.C * px * 4)
         self.valid = device.empty(self.S * px)
@@ -41,7 +42,7 @@ class _PassWork:
         # Acceptance (stage 2b) in the normal mode whenever there are temporal samples, traced
         # or co-located (a static shot's light can change too); the reference mode keeps the
         # author's rules untouched (the Goddard match).
-        on = s.radius > 0 and s.stats_mode == "normal" and s.accept != "off"
+        on = s.radius > 0 and s.rules == "normal" and s.accept != "off"
         self.accept = SampleWeights(device) if on else None
         self.score = device.empty(self.S * px * 4) if on and plan.reject and plan.gather else None
         self.weights = device.empty(self.S * px * 4) if on else None
