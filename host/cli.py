@@ -68,10 +68,25 @@ def _add_denoise_args(p: argparse.ArgumentParser) -> None:
                          "names with spaces need quotes")
     io.add_argument("--config", metavar="FILE",
                     help="shot settings (TOML, docs/config.md); flags given here override it")
+    io.add_argument("--no-auto", dest="auto", action="store_false",
+                    help="without --config, do not recognise the renderer's layout (beauty, "
+                         "identifier, motion and its convention from the first frame, as "
+                         "'config --init' does): the default layer, static, no identifier")
     io.add_argument("--skip-existing", action="store_true",
                     help="skip frames whose complete output already exists")
     io.add_argument("--overwrite-input", action="store_true",
                     help="allow OUT to equal IN (the input frames are replaced)")
+    from quieten.settings import COMPRESSIONS
+    io.add_argument("--compression", choices=COMPRESSIONS, default=d.compression,
+                    metavar="CODEC",
+                    help="output compression: lossless-when-needed (default) keeps each "
+                         "part's codec except DWAA/DWAB, written as ZIP so that every channel "
+                         "and part not denoised keeps its bits (DWA files grow, about 2-3x: "
+                         "docs/robustness.md); keep: each part's own codec (DWAA/DWAB "
+                         "re-encoding changes untouched channels by up to a few %%); none, "
+                         "rle, zips, zip, piz, zstd: every part lossless (none/rle largest); "
+                         "pxr24, b44, b44a, dwaa, dwab: every part lossy, smaller, untouched "
+                         "channels change")
     tr = p.add_argument_group("temporal stages")
     tr.add_argument("--radius", type=int, default=d.radius, metavar="R",
                     help=f"frames used on each side of a frame: 2R+1 in all (frames, default {d.radius}; "
@@ -162,7 +177,8 @@ def settings_from_args(ns: argparse.Namespace) -> Settings:
                  skip_existing=ns.skip_existing, overwrite_input=ns.overwrite_input,
                  io_overlap=ns.io_overlap, max_memory=ns.max_memory, accept=ns.accept,
                  confidence_aov=ns.confidence_aov, guides=ns.guides, demodulate=ns.demodulate,
-                 finish=ns.finish, finish_quality=ns.finish_quality, preset=ns.preset)
+                 finish=ns.finish, finish_quality=ns.finish_quality, preset=ns.preset,
+                 compression=ns.compression)
     return s.validate()
 
 
@@ -231,6 +247,9 @@ def _cmd_denoise(ns) -> int:
     from quieten.pipeline import denoise
     from quieten.config import settings_with_config
     settings = settings_with_config(ns.config, ns, ns.explicit)
+    if ns.config is None and ns.auto:
+        from quieten.config import auto_settings
+        settings = auto_settings(settings, ns.explicit)
     result = denoise(settings)
     return errors.EXIT_OK if result.complete else errors.EXIT_IO
 

@@ -38,7 +38,8 @@ _SCHEMA: dict[str | None, dict[str, tuple[str, str]]] = {
     "input": {"pattern": (_STR, "input")},
     "output": {"pattern": (_STR, "output"), "frames": (_STR_OR_INT, "frames"),
                "skip_existing": (_BOOL, "skip_existing"),
-               "overwrite_input": (_BOOL, "overwrite_input")},
+               "overwrite_input": (_BOOL, "overwrite_input"),
+               "compression": (_STR, "compression")},
     "identifier": {"layer": (_STR, "ident"), "mode": (_STR, "id_mode"),
                    "threshold": (_FLOAT, "id_threshold")},
     "motion": {"layer": (_STR, "motion"), "convention": (_STR, "motion_convention"),
@@ -64,7 +65,7 @@ _OPTION_KEY = {"--radius": "defaults.radius", "--window": "defaults.window",
                "--motion-convention": "motion.convention", "--zero-motion": "motion.zero",
                "--blur-mode": "defaults.blur_mode", "--texture": "defaults.texture",
                "--read": "defaults.read", "--accept": "defaults.accept", "--mu": "defaults.mu", "--stats": "defaults.stats",
-               "--pass": "passes"}
+               "--pass": "passes", "--compression": "output.compression"}
 # Per-pass knobs that an explicit shot-wide CLI flag overrides in every pass.
 _PASS_KNOBS = ("radius", "window", "alpha", "beta")
 
@@ -494,12 +495,32 @@ def _toml_str(value: str) -> str:
     return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-def init_config(first: str | os.PathLike) -> str:
-    """A starting config (TOML text) for the shot whose first frame is ``first`` (a file, or a
-    frame pattern: its first existing frame is read). Only headers are read."""
-    from quieten.exr import read_header
-    path, pattern = _first_frame(first)
-    image = read_header(path)
+@dataclasses.dataclass
+class Layout:
+    """What :func:`recognise` finds in a shot's first frame (headers only): the one source of
+    ``config --init``'s proposals and of ``quieten denoise``'s choices without a config."""
+    renderer: str
+    why: str
+    ident: tuple | None            # (layer, mode, note)
+    motion: tuple | None           # (layer, convention, note)
+    other_motion: list             # vector-like layers in no known convention
+    denoise: list                  # (layer, channels, kind): kind beauty | light | colour
+    skips: list                    # (layer, channels): emission / environment
+    data: list                     # layers copied untouched
+
+    @property
+    def beauty(self) -> str | None:
+        """The beauty pass, else the first colour layer; None when neither was found."""
+        for kind in ("beauty", "colour"):
+            hit = next((n for n, _, k in self.denoise if k == kind), None)
+            if hit is not None:
+                return hit
+        return None
+
+
+def recognise(image) -> Layout:
+    """The renderer and the roles of a frame's layers (``image`` from ``read_header``)."""
+    path = image.path
     headers = [p.header for p in image.parts]
     cands = _candidates(image)
     layer_names = [n for n, _ in cands]
@@ -507,31 +528,14 @@ def init_config(first: str | os.PathLike) -> str:
         headers, layer_names + [c for p in image.parts for c in p.channel_types])
     by_norm = [(name, chs, _norm(name)) for name, chs in cands]
     blender = renderer.startswith("Blender")
+    uint = {c for p in image.parts for c, t in p.channel_types.items()
+            if t is not None and getattr(t, "name", str(t)).endswith("UINT")}
 
     def find(names, *, min_ch=1, max_ch=99):
         for wanted in names:  # preference order of the list, then file order
             for name, chs, n in by_norm:
                 if n == wanted and min_ch <= len(chs) <= max_ch:
                     yield name, chs
-
-    lines = [
-        "# quieten shot settings: written by `quieten config --init` from",
-        f"#   {path}",
-        *_comment(f"Renderer: {renderer} ({why})."),
-        "# Run: quieten denoise --config THIS.toml [-o OUT] [--frames A-B]; a flag given on the",
-        "# command line overrides the value here. Every key: docs/config.md.",
-        "",
-        f"# preset = \"balanced\"   # {' | '.join(PRESET_NAMES)}",
-        "# device = \"gpu\"        # index or name substring (default $QUIETEN_DEVICE, else the first GPU)",
-        "",
-        "[input]",
-        f"pattern = {_toml_str(pattern)}",
-        "",
-        "[output]",
-        "# pattern = \"denoised/shot.####.exr\"   # or -o OUT; channels not denoised are copied bit-exact",
-        "# frames = \"1001-1100\"                 # or --frames; default every frame of the input",
-        "",
-    ]
 
     # Identifier: Pref (constant on a rigid object) > world position > integer object id.
     ident = None
@@ -551,15 +555,6 @@ def init_config(first: str | os.PathLike) -> str:
         if crypto:
             ch = crypto[1][0]  # rank-0 id: the hash of the frontmost object, equal values match
             ident = (ch, "exact", "Cryptomatte rank-0 id (no Pref, P or object id found)")
-    if ident:
-        lines += ["[identifier]", *_comment(f"{ident[0]}: {ident[2]}."), f"layer = {_toml_str(ident[0])}",
-                  f"mode = {_toml_str(ident[1])}"]
-        if ident[1] == "distance":
-            lines.append("# threshold = 0.05   # largest distance accepted, scene units: "
-                         "set it from the scene's scale")
-        lines.append("")
-    else:
-        lines += ["# No identifier layer (Pref, P, object id): no sample rejection by identity.", ""]
 
     # Motion: Blender's 4-channel Vector -> cycles; a 2-channel forward layer -> forward.
     motion = None
@@ -573,16 +568,76 @@ def init_config(first: str | os.PathLike) -> str:
         if hit:
             motion = (hit[0], "forward", "2-channel forward vectors, read as pixels, x right, "
                                          "y down in EXR rows: check the sign convention")
+    others = [n for n, _, k in by_norm if k in _OTHER_MOTION and (motion is None or n != motion[0])]
+
+    denoise = [(n, chs, _classify(n)) for n, chs in cands if len(chs) >= 3]
+    denoise = [(n, chs, c) for n, chs, c in denoise if c in ("beauty", "light")
+               and not set(chs[:3]) & uint]
+    if blender and any(_norm(n) == "combined" for n, _, _ in denoise):
+        denoise = [(n, chs, c) for n, chs, c in denoise if n != ""]  # no stray default layer
+    skips = [(n, chs) for n, chs in cands if len(chs) >= 3 and _classify(n) == "skip"]
+    used = {ident[0] if ident else None, motion[0] if motion else None}
+    data = [n for n, chs in cands if n not in used and n not in {d[0] for d in denoise}
+            and n not in {s[0] for s in skips}]
+    if not denoise:
+        # Nothing looks like light: propose the first colour layer rather than an empty list.
+        colour = next(((n, chs) for n, chs in cands
+                       if [chan.split_channel(c)[1].upper() for c in chs[:3]] == ["R", "G", "B"]
+                       and not set(chs[:3]) & uint), None)
+        if colour is None:
+            raise BadInputError(f"{path}: no colour pass (R,G,B) to denoise; passes: "
+                                f"{image.describe_passes()}")
+        denoise = [(colour[0], colour[1], "colour")]
+        data = [n for n in data if n != colour[0]]
+    return Layout(renderer, why, ident, motion, others, denoise, skips, data)
+
+
+def init_config(first: str | os.PathLike) -> str:
+    """A starting config (TOML text) for the shot whose first frame is ``first`` (a file, or a
+    frame pattern: its first existing frame is read). Only headers are read."""
+    from quieten.exr import read_header
+    path, pattern = _first_frame(first)
+    image = read_header(path)
+    found = recognise(image)
+    renderer, why, ident, motion = found.renderer, found.why, found.ident, found.motion
+
+    lines = [
+        "# quieten shot settings: written by `quieten config --init` from",
+        f"#   {path}",
+        *_comment(f"Renderer: {renderer} ({why})."),
+        "# Run: quieten denoise --config THIS.toml [-o OUT] [--frames A-B]; a flag given on the",
+        "# command line overrides the value here. Every key: docs/config.md.",
+        "",
+        f"# preset = \"balanced\"   # {' | '.join(PRESET_NAMES)}",
+        "# device = \"gpu\"        # index or name substring (default $QUIETEN_DEVICE, else the first GPU)",
+        "",
+        "[input]",
+        f"pattern = {_toml_str(pattern)}",
+        "",
+        "[output]",
+        "# pattern = \"denoised/shot.####.exr\"   # or -o OUT; channels not denoised are copied bit-exact",
+        "# frames = \"1001-1100\"                 # or --frames; default every frame of the input",
+        "# compression = \"lossless-when-needed\"  # or --compression: keep, zip, piz, dwaa, ...",
+        "",
+    ]
+    if ident:
+        lines += ["[identifier]", *_comment(f"{ident[0]}: {ident[2]}."), f"layer = {_toml_str(ident[0])}",
+                  f"mode = {_toml_str(ident[1])}"]
+        if ident[1] == "distance":
+            lines.append("# threshold = 0.05   # largest distance accepted, scene units: "
+                         "set it from the scene's scale")
+        lines.append("")
+    else:
+        lines += ["# No identifier layer (Pref, P, object id): no sample rejection by identity.", ""]
     if motion:
         lines += ["[motion]", *_comment(f"{motion[0]}: {motion[2]}."), f"layer = {_toml_str(motion[0])}",
                   f"convention = {_toml_str(motion[1])}", ""]
     else:
-        others = [n for n, _, k in by_norm if k in _OTHER_MOTION]
         lines += _comment("No motion layer in a known convention: the shot is taken as static "
                           "(no tracing is run).")
-        if others:
-            lines += _comment(f"Found {', '.join(others)}: convention not verified; convert it to "
-                              "forward pixels (x right, y down) to use it.")
+        if found.other_motion:
+            lines += _comment(f"Found {', '.join(found.other_motion)}: convention not verified; "
+                              "convert it to forward pixels (x right, y down) to use it.")
         lines.append("")
 
     lines += [
@@ -595,36 +650,85 @@ def init_config(first: str | os.PathLike) -> str:
         "# texture = 3.0        # keep fine texture: kappa standard errors; 0 = the paper's stage 4",
         "",
     ]
-
-    denoise = [(n, chs, _classify(n)) for n, chs in cands if len(chs) >= 3]
-    denoise = [(n, chs, c) for n, chs, c in denoise if c in ("beauty", "light")]
-    if blender and any(_norm(n) == "combined" for n, _, _ in denoise):
-        denoise = [(n, chs, c) for n, chs, c in denoise if n != ""]  # no stray default layer
-    skips = [(n, chs) for n, chs in cands if len(chs) >= 3 and _classify(n) == "skip"]
-    used = {ident[0] if ident else None, motion[0] if motion else None}
-    data = [n for n, chs in cands if n not in used and n not in {d[0] for d in denoise}
-            and n not in {s[0] for s in skips}]
-    if not denoise:
-        # Nothing looks like light: propose the first colour layer rather than an empty list.
-        colour = next(((n, chs) for n, chs in cands
-                       if [chan.split_channel(c)[1].upper() for c in chs[:3]] == ["R", "G", "B"]),
-                      None)
-        if colour is None:
-            raise BadInputError(f"{path}: no colour pass (R,G,B) to denoise; passes: "
-                                f"{image.describe_passes()}")
-        denoise = [(colour[0], colour[1], "colour")]
     lines.append("# Passes to denoise, in order; per pass: radius, window, alpha, beta, or skip = true.")
-    for name, chs, kind in denoise:
+    for name, chs, kind in found.denoise:
         comps = ",".join(chan.split_channel(c)[1] for c in chs)
         note = {"beauty": "beauty", "light": "light pass",
                 "colour": "the first colour layer (no pass looked like beauty or light)"}[kind]
         lines += [f"[{dotted('passes', name)}]",
                   f"# {note} ({comps})" + (": the default layer" if name == "" else ""), ""]
-    for name, chs in skips:
+    for name, chs in found.skips:
         lines += [f"[{dotted('passes', name)}]",
                   "# emission / environment: seen directly, not sampled, so not noisy: copied untouched",
                   "skip = true", ""]
-    if data:
+    if found.data:
         lines.append("# Not denoised (data, colour and unrecognised passes: copied untouched):")
-        lines += [f"#   {n}" for n in data]
+        lines += [f"#   {n}" for n in found.data]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def auto_settings(settings: Settings, explicit: set[str], log=None) -> Settings:
+    """``quieten denoise`` without ``--config``: the roles :func:`recognise` finds in the first
+    frame fill the settings no flag gave (the beauty pass, identifier, motion layer and its
+    convention), each logged in one line with the flag that overrides it. A vector-like layer
+    left unused is said so (a moving shot is never taken as static silently). Where nothing is
+    recognised the settings are returned unchanged (the default layer, and its clear error)."""
+    import logging
+    from quieten.exr import read_header
+    from quieten.frames import FramePattern
+    log = log or logging.getLogger("quieten")
+    try:
+        frames = FramePattern(settings.input).existing_frames()
+    except BadInputError:
+        return settings  # the run reports the pattern's problem
+    if not frames:
+        return settings
+    try:
+        image = read_header(FramePattern(settings.input).path(frames[0]))
+        found = recognise(image)
+    except BadInputError:
+        return settings  # unreadable or no colour pass: the run gives today's clear error
+    changes: dict[str, Any] = {}
+    note = "layout of %s (%s)" % (found.renderer, image.path.name)
+    if "passes" not in explicit and found.beauty is not None:
+        if found.beauty != "" or "" not in image.layers():
+            changes["passes"] = [found.beauty]
+        log.info("auto: pass %r, the beauty of the %s (--pass NAME overrides; --no-auto "
+                 "turns recognition off)", found.beauty, note)
+    if "ident" not in explicit and found.ident is not None:
+        changes["ident"] = found.ident[0]
+        if "id_mode" not in explicit:
+            changes["id_mode"] = found.ident[1]
+        log.info("auto: identifier %r, %s match: %s (--id NAME overrides)",
+                 found.ident[0], changes.get("id_mode", settings.id_mode), found.ident[2])
+    if "motion" not in explicit:
+        if found.motion is not None:
+            changes["motion"] = found.motion[0]
+            if "motion_convention" not in explicit:
+                changes["motion_convention"] = found.motion[1]
+            log.info("auto: motion %r, convention %s: %s (--motion NAME and "
+                     "--motion-convention override)", found.motion[0],
+                     changes.get("motion_convention", settings.motion_convention), found.motion[2])
+        elif found.other_motion:
+            log.warning("auto: %s look like motion vectors in no known convention and are NOT "
+                        "used: the shot is taken as static (convert to forward pixels and give "
+                        "--motion NAME)", ", ".join(map(repr, found.other_motion)))
+    if "guides" not in explicit and settings.guides is None:
+        log.info("auto: stage 4 guides: the frame's albedo and normal layers when present "
+                 "(--guide LAYER or --no-guides override)")
+    return dataclasses.replace(settings, **changes).validate() if changes else settings
+
+
+def unused_motion_warning(settings: Settings, image, log) -> None:
+    """Say so when a shot is run static while its frame holds a vector layer (with --no-auto or
+    a config without [motion])."""
+    if settings.motion is not None:
+        return
+    try:
+        found = recognise(image)
+    except BadInputError:
+        return
+    layers = ([found.motion[0]] if found.motion else []) + found.other_motion
+    if layers:
+        log.warning("%s holds vector layer(s) %s but no --motion was given: the shot is taken "
+                    "as static (no tracing)", image.path.name, ", ".join(map(repr, layers)))

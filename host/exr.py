@@ -27,14 +27,21 @@ header dict as read (compression, windows, tiling, line order, every custom attr
 as on disk: double stays double, rational, timecode, keycode and opaque attributes pass
 through). It adds a ``quieten`` string attribute to every part.
 
-Lossy compressions: what is written is the re-encoding of the decoded pixels, so an untouched
-channel is bit-exact in the output when re-encoding is idempotent. Measured with OpenEXR 3.5
-(and tested): lossless codecs (NONE, RLE, ZIPS, ZIP, PIZ, ZSTD, HTJ2K256, HTJ2K32, LJ2K) are
-bit-exact; PXR24 (lossy for FLOAT) and B44/B44A (lossy for HALF) are idempotent, so untouched
-channels are bit-exact too; DWAA/DWAB are not: their lossy channels (R, G, B, Y, BY, RY of
-HALF/FLOAT type) drift a little on every re-encode. By default the compression is kept (the
-user chose a lossy codec and its file sizes); ``lossless=True`` writes DWAA/DWAB parts with
-ZIP instead so that every untouched channel is bit-exact.
+Lossy compressions: what is written is the re-encoding of the decoded pixels (the bindings
+cannot copy compressed chunks), so an untouched channel is bit-exact in the output when
+re-encoding is idempotent. Measured with OpenEXR 3.5 (and tested): lossless codecs (NONE, RLE,
+ZIPS, ZIP, PIZ, ZSTD, HTJ2K256, HTJ2K32, LJ2K) are bit-exact; PXR24 (lossy for FLOAT) and
+B44/B44A (lossy for HALF) are idempotent, so untouched channels are bit-exact too; DWAA/DWAB are
+not: their lossy channels (R, G, B, Y, BY, RY of HALF/FLOAT type) drift a little on every
+re-encode. The output compression is a policy (:data:`COMPRESSIONS`, ``--compression``):
+``lossless-when-needed`` (quieten's default) writes DWAA/DWAB parts with ZIP so that every
+untouched channel and every part not denoised keeps its bits, ``keep`` keeps every part's codec
+(DWA parts drift), a codec name writes every part with that codec. :func:`write_exr_atomic`'s
+own default is ``keep`` (a plain round trip).
+
+Single-part files: the writer always stores a ``type`` attribute; a single-part file read
+without one is written without one (the attribute is removed from the written header and the
+offset table shifted, :func:`_strip_type_attribute`).
 """
 from __future__ import annotations
 
@@ -43,6 +50,7 @@ import io
 import ctypes
 import json
 import os
+import re
 import sys
 import tempfile
 import threading
@@ -63,11 +71,56 @@ TEMP_PREFIX = ".quieten-tmp-"  # temp files: "<folder>/.quieten-tmp-<name>.<rand
 DRIFTING_COMPRESSIONS = frozenset({OpenEXR.DWAA_COMPRESSION, OpenEXR.DWAB_COMPRESSION})
 LOSSLESS_REPLACEMENT = OpenEXR.ZIP_COMPRESSION
 
+# Output compression policies (``--compression``): name -> None (a rule) or the codec of every part.
+KEEP, WHEN_NEEDED = "keep", "lossless-when-needed"
+COMPRESSIONS = {
+    WHEN_NEEDED: None, KEEP: None,
+    "none": OpenEXR.NO_COMPRESSION, "rle": OpenEXR.RLE_COMPRESSION,
+    "zips": OpenEXR.ZIPS_COMPRESSION, "zip": OpenEXR.ZIP_COMPRESSION,
+    "piz": OpenEXR.PIZ_COMPRESSION, "zstd": OpenEXR.ZSTD_COMPRESSION,
+    "pxr24": OpenEXR.PXR24_COMPRESSION, "b44": OpenEXR.B44_COMPRESSION,
+    "b44a": OpenEXR.B44A_COMPRESSION, "dwaa": OpenEXR.DWAA_COMPRESSION,
+    "dwab": OpenEXR.DWAB_COMPRESSION,
+}
+
+
+def output_compression(codec, policy: str = KEEP):
+    """The codec a part read with ``codec`` is written with under ``policy``."""
+    if policy not in COMPRESSIONS:
+        raise BadInputError(f"option --compression: {policy!r} is not one of "
+                            f"{', '.join(COMPRESSIONS)}")
+    if policy == KEEP:
+        return codec
+    if policy == WHEN_NEEDED:
+        return LOSSLESS_REPLACEMENT if codec in DRIFTING_COMPRESSIONS else codec
+    return COMPRESSIONS[policy]
+
+
+def codec_name(codec) -> str:
+    return getattr(codec, "name", str(codec)).replace("_COMPRESSION", "")
+
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+
+
+def printable(text) -> str:
+    """``text`` with control characters shown as escapes (\\x07), for one-line messages about
+    names read from a file."""
+    return _CONTROL.sub(lambda m: repr(m.group())[1:-1], str(text))
+
 _DTYPES = {
     OpenEXR.HALF: np.dtype(np.float16),
     OpenEXR.FLOAT: np.dtype(np.float32),
     OpenEXR.UINT: np.dtype(np.uint32),
 }
+
+
+def _is_colour(channel_types, layer: str) -> bool:
+    try:
+        names = chan.layer_channels(channel_types, layer)
+    except BadInputError:
+        return False
+    return [chan.split_channel(n)[1].upper() for n in names[:3]] == ["R", "G", "B"]
 
 
 def _window(box) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -129,6 +182,8 @@ class ExrImage:
                       for i, p in enumerate(exr_file.parts)]
         self.has_pixels = pixels
         self.modified: set[tuple[int, str]] = set()  # (part index, channel) set by set_pass
+        # a single-part file read without a `type` attribute is written without one
+        self.had_type = True
 
     # ---- naming -------------------------------------------------------------------------
     @property
@@ -166,7 +221,7 @@ class ExrImage:
         items = []
         for layer, names in self.layers().items():
             comps = ",".join(chan.split_channel(n)[1] for n in names)
-            items.append(f"{layer!r} ({comps})")
+            items.append(f"{layer!r} ({printable(comps)})")
         return ", ".join(items) if items else "none"
 
     def locate(self, layer: str | None) -> tuple[ExrPart, list[str]]:
@@ -181,6 +236,17 @@ class ExrImage:
             names = ", ".join(repr(p.label()) for p in hits)
             raise BadInputError(
                 f"{self.path}: pass {layer!r} is in several parts ({names}); address it by part name")
+        if hits and layer in chan.DEFAULT_ALIASES:
+            colour = [p for p in hits if _is_colour(p.channel_types, "")]
+            if colour:  # an aux part (Z, id) before the beauty's part is not the default pass
+                return colour[0], self._channels_of(colour[0], layer)
+            others = self.colour_passes()
+            if others:
+                default = ", ".join(printable(n) for n in chan.list_layers(
+                    hits[0].channel_types).get("", []))
+                raise BadInputError(
+                    f"{self.path}: the default layer ({hits[0].label()}: {default}) holds no "
+                    f"R,G,B; colour passes: {', '.join(map(repr, others))}: name one with --pass")
         if hits:
             return hits[0], self._channels_of(hits[0], layer)
         named = [p for p in self.parts if p.name is not None and p.name == layer]
@@ -195,6 +261,22 @@ class ExrImage:
                 "address one of them")
         shown = "'' (default layer)" if layer in chan.DEFAULT_ALIASES else repr(layer)
         raise BadInputError(f"{self.path}: no pass {shown}; passes: {self.describe_passes()}")
+
+    def colour_passes(self) -> list[str]:
+        """The pass names whose channels start with R,G,B, in file order."""
+        out = []
+        for name in self.layers():
+            if name == "":
+                if any(_is_colour(p.channel_types, "") for p in self.parts):
+                    out.append(name)
+                continue
+            try:
+                names = self.locate(name)[1]
+            except BadInputError:
+                continue
+            if [chan.split_channel(n)[1].upper() for n in names[:3]] == ["R", "G", "B"]:
+                out.append(name)
+        return out
 
     def _channels_of(self, part: ExrPart, layer: str | None) -> list[str]:
         try:
@@ -385,13 +467,17 @@ def _open(path: Path, header_only: bool):
     try:
         with _library_output_filtered():
             return OpenEXR.File(str(path), separate_channels=True, header_only=header_only)
+    except UnicodeDecodeError as exc:  # a name or string attribute that is not UTF-8
+        bad = exc.object[exc.start:exc.start + 1].hex() if isinstance(exc.object, bytes) else "?"
+        raise BadInputError(f"{path}: corrupt EXR header (a channel name or string attribute is "
+                            f"not UTF-8 text: byte 0x{bad})") from None
     except Exception as exc:  # the bindings raise RuntimeError/ValueError with a bare message
         raise BadInputError(f"{path}: corrupt or truncated EXR ({_first_line(exc)})") from None
 
 
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
+    return printable(text.splitlines()[0]) if text else type(exc).__name__
 
 
 def _check_layout(path: Path, exr_file) -> None:
@@ -457,6 +543,71 @@ def _raw_channel_types(path: Path, n_parts: int) -> list[dict]:
     return result
 
 
+def _single_part_layout(path: Path) -> tuple[list[str], int] | None:
+    """(attribute names, end offset of the header) of a single-part file, or None for a
+    multi-part file or one whose header cannot be walked (``_raw_channel_types`` layout)."""
+    names = []
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(4)
+            flags = int.from_bytes(fh.read(4), "little")
+            if flags & 0x1000 or flags & 0x800:  # multi-part or deep ("non-image")
+                return None
+            while True:
+                name = bytearray()
+                while (byte := fh.read(1)) not in (b"", b"\0"):
+                    name += byte
+                if not byte:
+                    return None
+                if not name:
+                    return names, fh.tell()
+                while (byte := fh.read(1)) not in (b"", b"\0"):
+                    pass
+                size = int.from_bytes(fh.read(4), "little", signed=True)
+                if not byte or size < 0:
+                    return None
+                fh.seek(size, os.SEEK_CUR)
+                names.append(name.decode("utf-8", "replace"))
+    except OSError:
+        return None
+
+
+def _strip_type_attribute(filename: str) -> None:
+    """Remove the ``type`` attribute from a single-part file just written: its bytes are cut
+    from the header and every chunk offset (absolute file positions) moves back by as many.
+    The offset table starts where the header ends and the first chunk starts where it ends, so
+    its length is read from the offsets themselves (the smallest one is the table's end)."""
+    with open(filename, "rb") as fh:
+        data = bytearray(fh.read())
+    layout = _single_part_layout(Path(filename))
+    if layout is None or "type" not in layout[0]:
+        return
+    pos = 8
+    while True:  # find the attribute's byte range
+        start = pos
+        end_name = data.index(b"\0", pos)
+        name = bytes(data[pos:end_name])
+        end_type = data.index(b"\0", end_name + 1)
+        size = int.from_bytes(data[end_type + 1:end_type + 5], "little", signed=True)
+        pos = end_type + 5 + size
+        if name == b"type":
+            cut = (start, pos)
+            break
+    header_end = layout[1]
+    offsets, table_end, q = [], None, header_end
+    while table_end is None or q < table_end:
+        value = int.from_bytes(data[q:q + 8], "little")
+        offsets.append(value)
+        table_end = value if table_end is None else min(table_end, value)
+        q += 8
+    n = cut[1] - cut[0]
+    for i, value in enumerate(offsets):
+        data[header_end + 8 * i:header_end + 8 * i + 8] = (value - n).to_bytes(8, "little")
+    del data[cut[0]:cut[1]]
+    with open(filename, "wb") as fh:
+        fh.write(data)
+
+
 def read_header(path: str | os.PathLike) -> ExrImage:
     """Headers only (fast): names, pixel types, windows, attributes; no pixels."""
     path = Path(path)
@@ -482,6 +633,8 @@ def read_exr(path: str | os.PathLike) -> ExrImage:
             f"{path}: corrupt or truncated EXR ({len(exr_file.parts)} of "
             f"{len(header.parts)} parts readable)")
     image = ExrImage(path, exr_file, pixels=True)
+    layout = _single_part_layout(path) if len(image.parts) == 1 else None
+    image.had_type = layout is None or "type" in layout[0]
     for part in image.parts:
         for name in part.channel_types:
             channel = part.channels.get(name)
@@ -527,15 +680,18 @@ def _umask() -> int:
 
 def write_exr_atomic(image: ExrImage, path: str | os.PathLike,
                      extra_attributes: Mapping | None = None, *,
-                     settings: Mapping | str | None = None, lossless: bool = False) -> Path:
+                     settings: Mapping | str | None = None, lossless: bool = False,
+                     compression: str | None = None) -> Path:
     """Write ``image`` to ``path`` through a temp file in the target folder and ``os.replace``.
 
     Every part gets ``quieten`` = :func:`quieten_attribute` (``settings``) plus any
     ``extra_attributes``. On any failure (including KeyboardInterrupt) the temp file is removed
     and an existing ``path`` is left untouched; ``OutputError`` names the file. A process killed
     outright (SIGKILL) can leave a ``.quieten-tmp-*`` file beside the target, never a truncated
-    target. ``lossless=True`` writes DWAA/DWAB parts as ZIP (see the module docstring).
+    target. ``compression`` is a :data:`COMPRESSIONS` policy (default ``keep``;
+    ``lossless=True`` means ``lossless-when-needed``: DWAA/DWAB parts as ZIP).
     """
+    policy = compression or (WHEN_NEEDED if lossless else KEEP)
     if not image.has_pixels:
         raise ValueError(f"{image.path}: only the header was read; cannot write it")
     path = Path(path)
@@ -550,8 +706,7 @@ def write_exr_atomic(image: ExrImage, path: str | os.PathLike,
         fd = None
         for part in image.parts:
             part.header.update(attributes)
-            if lossless and part.compression in DRIFTING_COMPRESSIONS:
-                part.header["compression"] = LOSSLESS_REPLACEMENT
+            part.header["compression"] = output_compression(part.compression, policy)
         _write_file(image, tmp_name)
         with open(tmp_name, "rb+") as fh:
             os.fsync(fh.fileno())  # the rename must not outlive the data on a power cut
@@ -580,3 +735,5 @@ def write_exr_atomic(image: ExrImage, path: str | os.PathLike,
 def _write_file(image: ExrImage, filename: str) -> None:
     """The one call that encodes; tests replace it to simulate a failure mid-write."""
     image._file.write(filename)
+    if not image.had_type and len(image.parts) == 1:
+        _strip_type_attribute(filename)

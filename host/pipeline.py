@@ -102,11 +102,29 @@ class Plan:
 
 
 def _denoised_channels(image: "exr.ExrImage", layer: str) -> list[str]:
-    channels = image.locate(layer)[1]
+    part, channels = image.locate(layer)
     # Alpha is coverage, not light: it passes through untouched.
     if len(channels) == 4 and channels[3].rsplit(".", 1)[-1] in ("A", "a"):
         channels = channels[:3]
+    uint = [c for c in channels if part.channel_types.get(c) == exr.OpenEXR.UINT]
+    if uint:  # integer ids are not light: averaging them would round and mix them
+        raise BadInputError(f"{image.path}: pass {layer!r} has UINT channel(s) "
+                            f"{', '.join(map(repr, uint))} (integer ids or masks): they are "
+                            "copied as read, not denoised; use it with --id, or name a colour pass")
     return channels
+
+
+def _log_compression(first: "exr.ExrImage", policy: str) -> None:
+    """One line per part whose output codec differs from its input's, with the flag."""
+    for part in first.parts:
+        was = part.compression
+        now = exr.output_compression(was, policy)
+        if now != was:
+            why = ("so that the channels and parts not denoised keep their bits "
+                   "(--compression keep keeps it)" if policy == exr.WHEN_NEEDED
+                   else f"(--compression {policy})")
+            log.info("%s: %s written as %s %s", part.label(), exr.codec_name(was),
+                     exr.codec_name(now), why)
 
 
 def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
@@ -457,6 +475,10 @@ class ShotDenoiser:
         result.plan = plan
         for line in plan.describe():
             log.info("%s", line)
+        _log_compression(first, s.compression)
+        if plan.motion is None and plan.radius > 0:
+            from quieten.config import unused_motion_warning
+            unused_motion_warning(s, first, log)
         if self.device is None:
             self.device = Device(s.device)
         log.info("device %s", self.device.info.describe())
@@ -543,8 +565,9 @@ class ShotDenoiser:
                     if s.finish != "none":
                         albedo, normal = split_guides(fi.guides, plan.guides)
                         d = finish(s.finish, d, albedo, normal, s.finish_quality)
-                    rest = fi.full[p.name][len(p.channels):]  # alpha: written back as read
-                    fi.image.set_pass(p.name, np.concatenate([d, rest]))
+                    # only the denoised channels are stored: alpha (HALF, FLOAT or UINT)
+                    # keeps the bits it was read with
+                    fi.image.set_channels(p.channels, d, fi.image.locate(p.name)[0].index)
                     if s.confidence_aov:
                         self._add_confidence(fi.image, p, confidence.get(p.name), plan)
                 seconds = time.perf_counter() - t0
@@ -625,7 +648,8 @@ class ShotDenoiser:
 
     def _write(self, image, path, frame, seconds) -> int:
         t0 = time.perf_counter()
-        exr.write_exr_atomic(image, path, settings=json.loads(self.settings.record()))
+        exr.write_exr_atomic(image, path, settings=json.loads(self.settings.record()),
+                             compression=self.settings.compression)
         log.info("frame %d written to %s (denoise %.2f s, write %.2f s)", frame, path, seconds,
                  time.perf_counter() - t0)
         return frame

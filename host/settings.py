@@ -21,6 +21,9 @@ MU_MODES = ("mean", "blend")
 STATS_MODES = ("normal", "reference")
 FINISHES = ("none", "oidn")
 OIDN_QUALITIES = ("fast", "balanced", "high", "default")
+# Output compression (quieten.exr.COMPRESSIONS maps each to its rule or codec).
+COMPRESSIONS = ("lossless-when-needed", "keep", "none", "rle", "zips", "zip", "piz", "zstd",
+                "pxr24", "b44", "b44a", "dwaa", "dwab")
 
 MAX_RADIUS = 16   # 33 frames in flight: beyond that memory, not quality, dominates
 MAX_WINDOW = 31
@@ -73,6 +76,7 @@ class Settings:
     io_overlap: bool = True                # decode/encode frames on threads while the device works
     skip_existing: bool = False
     overwrite_input: bool = False
+    compression: str = "lossless-when-needed"  # output codec policy (quieten.exr.COMPRESSIONS)
 
     def validate(self) -> "Settings":
         def bad(opt, msg):
@@ -99,7 +103,8 @@ class Settings:
                                   ("--mu", self.mu, MU_MODES),
                                   ("--stats", self.stats_mode, STATS_MODES),
                                   ("--finish", self.finish, FINISHES),
-                                  ("--finish-quality", self.finish_quality, OIDN_QUALITIES)):
+                                  ("--finish-quality", self.finish_quality, OIDN_QUALITIES),
+                                  ("--compression", self.compression, COMPRESSIONS)):
             if val not in allowed:
                 bad(opt, f"{val!r} is not one of {', '.join(allowed)}")
         if self.preset is not None:
