@@ -24,6 +24,7 @@ import pyopencl as cl
 from quieten import exr, motion
 from quieten import guides as qguides
 from quieten.finish import check_finish, finish, split_guides
+from quieten.nonfinite import describe as describe_nonfinite, fill_nonfinite
 from quieten.device import Device
 from quieten.errors import BadInputError, DeviceError, OutputError
 from quieten.frames import FramePattern, parse_frames
@@ -192,7 +193,7 @@ class FrameInputs:
     forward_valid: np.ndarray | None
     backward: np.ndarray | None
     backward_valid: np.ndarray | None
-    nonfinite: dict = field(default_factory=dict)  # pass -> pixels with a NaN/Inf channel
+    nonfinite: dict = field(default_factory=dict)  # pass -> quieten.nonfinite.Report
     bad_vectors: int = 0                           # NaN, Inf or absurd motion vectors
     guides: np.ndarray | None = None     # (G, H, W) guide planes (quieten.guides.load_guides)
     factors: dict | None = None          # pass -> demodulation factor (C, H, W)
@@ -214,47 +215,125 @@ class FrameInputs:
         return m
 
 
+def place(values: np.ndarray, window, canvas) -> np.ndarray:
+    """``values`` (C, h, w) of data window ``window`` on the canvas window ``canvas`` (both
+    ``((x0, y0), (x1, y1))`` in display-window pixel coordinates): pixels of the canvas outside
+    ``window`` are NaN, missing samples for every stage (the NaN policy), not zeros."""
+    if window == canvas:
+        return values
+    (cx0, cy0), (cx1, cy1) = canvas
+    (x0, y0), (x1, y1) = window
+    out = np.full(values.shape[:-2] + (cy1 - cy0 + 1, cx1 - cx0 + 1), np.nan, np.float32)
+    ix0, iy0, ix1, iy1 = max(x0, cx0), max(y0, cy0), min(x1, cx1), min(y1, cy1)
+    if ix0 <= ix1 and iy0 <= iy1:
+        out[..., iy0 - cy0:iy1 - cy0 + 1, ix0 - cx0:ix1 - cx0 + 1] = \
+            values[..., iy0 - y0:iy1 - y0 + 1, ix0 - x0:ix1 - x0 + 1]
+    return out
+
+
+def crop(values: np.ndarray, canvas, window) -> np.ndarray:
+    """The inverse of :func:`place`: the pixels of ``window`` from a canvas-sized array."""
+    if window == canvas:
+        return values
+    (cx0, cy0), _ = canvas
+    (x0, y0), (x1, y1) = window
+    return np.ascontiguousarray(values[..., y0 - cy0:y1 - cy0 + 1, x0 - cx0:x1 - cx0 + 1])
+
+
+def _inside(window, canvas) -> bool:
+    (x0, y0), (x1, y1) = window
+    (cx0, cy0), (cx1, cy1) = canvas
+    return cx0 <= x0 and cy0 <= y0 and x1 <= cx1 and y1 <= cy1
+
+
+def shot_canvas(plan: Plan, pattern: FramePattern, frames: list[int], first) -> tuple:
+    """The window every frame is placed on: the union of the data windows of the passes over
+    ``frames`` (headers only). A frame with another display window is another resolution:
+    ``BadInputError``. A frame whose header cannot be read is left to its own read."""
+    display = first.parts[0].display_window
+    x0, y0 = plan.data_window[0]
+    x1, y1 = plan.data_window[1]
+    for f in frames:
+        try:
+            head = exr.read_header(pattern.path(f))
+        except BadInputError:
+            continue  # reported (with its frame) when the frame is read
+        if head.parts[0].display_window != display:
+            (a, b), (c, d) = head.parts[0].display_window
+            (e, g), (h, i) = display
+            raise BadInputError(
+                f"{head.path}: frame size {c - a + 1}x{d - b + 1} (display window "
+                f"{head.parts[0].display_window}) differs from {first.path}: "
+                f"{h - e + 1}x{i - g + 1} (display window {display})")
+        for p in plan.passes:
+            try:
+                (a, b), (c, d) = head.locate(p.name)[0].data_window
+            except BadInputError:
+                continue  # an absent pass is reported when the frame is read
+            x0, y0, x1, y1 = min(x0, a), min(y0, b), max(x1, c), max(y1, d)
+    return (x0, y0), (x1, y1)
+
+
+def _placed_pass(image, layer, canvas) -> np.ndarray:
+    part = image.locate(layer)[0]
+    return place(image.get_pass(layer), part.data_window, canvas)
+
+
 def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int) -> FrameInputs:
     path = pattern.path(frame)
     image = exr.read_exr(path)
-    passes, full = {}, {}
+    canvas = plan.data_window
+    passes, full, reports = {}, {}, {}
     for p in plan.passes:
         window = image.locate(p.name)[0].data_window
-        if window != plan.data_window:
+        if not _inside(window, canvas):
             h, w = image.data_window_shape(p.name)
             raise BadInputError(f"{path}: pass {p.name!r} is {w}x{h} with data window {window}, "
-                                f"the shot's first frame is {plan.width}x{plan.height} with "
-                                f"{plan.data_window}")
-        full[p.name] = image.get_pass(p.name)
-        passes[p.name] = np.ascontiguousarray(full[p.name][:len(p.channels)])
+                                f"outside the shot's window {canvas} (of the frames read "
+                                "when the run started)")
+        raw = image.get_pass(p.name)
+        # per channel: a non-finite value is filled from its channel's finite neighbours, in its
+        # own frame and data window, so that the pixel's finite channels stay a sample
+        filled, reports[p.name] = fill_nonfinite(raw[:len(p.channels)])
+        full[p.name] = place(raw, window, canvas)
+        passes[p.name] = np.ascontiguousarray(place(filled, window, canvas))
     ident = None
     if plan.ident is not None:
-        ident = np.ascontiguousarray(image.get_pass(plan.ident)[:plan.id_channels], np.float32)
+        ident = np.ascontiguousarray(_placed_pass(image, plan.ident, canvas)[:plan.id_channels],
+                                     np.float32)
     fwd = fv = bwd = bv = None
     bad_vectors = 0
     if plan.motion is not None:
-        layer = image.get_pass(plan.motion)
+        raw = image.get_pass(plan.motion)
         conv = motion.convention(settings.motion_convention)
         with np.errstate(invalid="ignore", over="ignore"):
-            usable = np.isfinite(layer[:conv.channels]).all(axis=0) & (
-                np.abs(layer[:conv.channels]).max(axis=0) <= motion.DEFAULT_BOUND_FACTOR
+            usable = np.isfinite(raw[:conv.channels]).all(axis=0) & (
+                np.abs(raw[:conv.channels]).max(axis=0) <= motion.DEFAULT_BOUND_FACTOR
                 * max(plan.height, plan.width))
-        bad_vectors = int(usable.size - usable.sum())
+        bad_vectors = int(usable.size - usable.sum())  # inside the layer's own data window
         if bad_vectors == usable.size:
             raise BadInputError(f"{path}: motion layer {plan.motion!r} has no usable vector "
                                 f"(every one is NaN, Inf or longer than "
                                 f"{motion.DEFAULT_BOUND_FACTOR:g}x the frame size)")
+        # vectors are display-window pixel offsets: placing them moves no vector
+        layer = place(raw, image.locate(plan.motion)[0].data_window, canvas)
         m = motion.to_internal(conv.name, layer[:conv.channels], zero_vectors=settings.zero_vectors)
         fwd, fv, bwd, bv = m.forward, m.forward_valid, m.backward, m.backward_valid
-    g = qguides.load_guides(image, plan.guides) if plan.guides else None
+    g = None
+    if plan.guides:
+        g = qguides.load_guides(image, plan.guides) if all(
+            image.locate(f.layer)[0].data_window == canvas for f in plan.guides) else \
+            np.ascontiguousarray(np.concatenate(
+                [_placed_pass(image, f.layer, canvas)[:f.channels] for f in plan.guides]),
+                np.float32)
     factors = None
     if plan.demodulate is not None:
-        albedo = image.get_pass(plan.demodulate)
+        albedo = _placed_pass(image, plan.demodulate, canvas)
         factors = {}
         for p in plan.passes:
             factors[p.name] = qguides.demodulation_factor(albedo, len(p.channels))
             passes[p.name] = qguides.demodulate(passes[p.name], factors[p.name])
-    nonfinite = {name: int((~np.isfinite(a)).any(axis=0).sum()) for name, a in passes.items()}
+    nonfinite = {name: r for name, r in reports.items() if r.total}  # inside the data window
     return FrameInputs(frame, image, passes, full, ident, fwd, fv, bwd, bv, nonfinite,
                        bad_vectors, guides=g, factors=factors)
 
@@ -472,6 +551,17 @@ class ShotDenoiser:
 
         first = exr.read_exr(inp.path(todo[0]))
         plan = make_plan(s, first, inp.path(todo[0]))
+        step0 = step
+        needed_frames = sorted({f + k * step0 for f in todo for k in range(-plan.radius, plan.radius + 1)
+                                if f + k * step0 in set(existing)})
+        canvas = shot_canvas(plan, inp, needed_frames, first)
+        if canvas != plan.data_window:
+            (x0, y0), (x1, y1) = canvas
+            plan = dataclasses.replace(plan, data_window=canvas, height=y1 - y0 + 1,
+                                       width=x1 - x0 + 1)
+            log.info("data windows differ between frames: each frame is placed on their union "
+                     "%s (display-window pixels; outside its own data window a frame has no "
+                     "samples) and written back with its own data window", canvas)
         result.plan = plan
         for line in plan.describe():
             log.info("%s", line)
@@ -567,7 +657,9 @@ class ShotDenoiser:
                         d = finish(s.finish, d, albedo, normal, s.finish_quality)
                     # only the denoised channels are stored: alpha (HALF, FLOAT or UINT)
                     # keeps the bits it was read with
-                    fi.image.set_channels(p.channels, d, fi.image.locate(p.name)[0].index)
+                    part = fi.image.locate(p.name)[0]
+                    fi.image.set_channels(p.channels, crop(d, plan.data_window, part.data_window),
+                                          part.index)
                     if s.confidence_aov:
                         self._add_confidence(fi.image, p, confidence.get(p.name), plan)
                 seconds = time.perf_counter() - t0
@@ -643,8 +735,8 @@ class ShotDenoiser:
         if conf is None:  # no acceptance ran: every pixel used only its own sample
             conf = np.ones((plan.height, plan.width), np.float32)
         name = f"{p.name}.quieten_confidence" if p.name else "quieten.confidence"
-        part = image.locate(p.name)[0].index
-        image.add_channel(name, conf, part=part)
+        part = image.locate(p.name)[0]
+        image.add_channel(name, crop(conf, plan.data_window, part.data_window), part=part.index)
 
     def _write(self, image, path, frame, seconds) -> int:
         t0 = time.perf_counter()
@@ -656,12 +748,13 @@ class ShotDenoiser:
 
 
 def _log_input_defects(fi: FrameInputs, plan: Plan) -> None:
-    """Say per frame what the NaN policy did: non-finite pixels are missing samples (never
-    spread; a non-finite centre is rebuilt from its temporal samples)."""
-    for name, count in fi.nonfinite.items():
-        if count:
-            log.warning("frame %d: %d non-finite input pixel(s) in pass %r, treated as missing "
-                        "samples", fi.frame, count, name)
+    """Say per frame what the NaN policy did (quieten.nonfinite: each non-finite value filled
+    from its channel's finite neighbours, or left as a missing sample, never spread)."""
+    for p in plan.passes:
+        report = fi.nonfinite.get(p.name)
+        if report is not None and report.total:
+            log.warning("frame %d: pass %r: %s", fi.frame, p.name,
+                        describe_nonfinite(report, p.channels))
     if fi.bad_vectors:
         log.warning("frame %d: %d motion vector(s) in %r are NaN, Inf or absurd: those pixels "
                     "are not traced", fi.frame, fi.bad_vectors, plan.motion)

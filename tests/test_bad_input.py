@@ -88,25 +88,34 @@ def test_damaged_frame(shot, damage):
     assert not (out / "o.0004.exr").exists() and not (out / "o.0003.exr").exists()
 
 
-@pytest.mark.parametrize("other", ["resolution", "data_window"])
-def test_frame_of_another_size(shot, tmp_path, other):
+def test_frame_of_another_size(shot, tmp_path):
     src, out = shot
-    if other == "resolution":
-        synthetic.make_shot(20, 16, FRAMES, camera="pan", spp=4, seed=2).write(
-            tmp_path / "other", "w.####.exr", reference=False, truth=False)
-        shutil.copy(tmp_path / "other" / "w.0003.exr", src / "w.0003.exr")
-    else:  # same size, shifted data window
-        img = exr.read_exr(src / "w.0003.exr")
-        for part in img.parts:
-            (x0, y0), (x1, y1) = part.data_window
-            part.header["dataWindow"] = ((x0 + 2, y0), (x1 + 2, y1))
-        exr.write_exr_atomic(img, src / "w.0003.exr")
+    synthetic.make_shot(20, 16, FRAMES, camera="pan", spp=4, seed=2).write(
+        tmp_path / "other", "w.####.exr", reference=False, truth=False)
+    shutil.copy(tmp_path / "other" / "w.0003.exr", src / "w.0003.exr")
     r = cli(src, out)
     assert r.returncode == errors.EXIT_BAD_INPUT
     line = error_line(r)
-    assert "w.0003.exr" in line and ("data window" in line or "differs" in line), line
+    assert "w.0003.exr" in line and ("display window" in line or "differs" in line), line
     assert_nothing_half_written(out)
     assert not (out / "o.0003.exr").exists()
+
+
+def test_frame_with_a_shifted_data_window_is_denoised_in_place(shot):
+    """Same display window, the data window moved 2 px right (and past the display window's
+    edge): supported since issue 13 (tests/test_real_files.py covers it in depth); the frame
+    comes back with its own data window."""
+    src, out = shot
+    img = exr.read_exr(src / "w.0003.exr")
+    for part in img.parts:
+        (x0, y0), (x1, y1) = part.data_window
+        part.header["dataWindow"] = ((x0 + 2, y0), (x1 + 2, y1))
+    exr.write_exr_atomic(img, src / "w.0003.exr")
+    r = cli(src, out)
+    assert r.returncode == 0, r.stderr
+    back = exr.read_exr(out / "o.0003.exr")
+    assert back.parts[0].data_window == img.parts[0].data_window
+    assert np.isfinite(back.get_pass("")).all()
 
 
 @pytest.mark.parametrize("flag, name", [("--pass", "nosuch"), ("--id", "nosuch"),
