@@ -468,6 +468,7 @@ def _open(path: Path, header_only: bool):
         with _library_output_filtered():
             return OpenEXR.File(str(path), separate_channels=True, header_only=header_only)
     except UnicodeDecodeError as exc:  # a name or string attribute that is not UTF-8
+        _check_names_utf8(path, 64)  # names the attribute or channel when it can
         bad = exc.object[exc.start:exc.start + 1].hex() if isinstance(exc.object, bytes) else "?"
         raise BadInputError(f"{path}: corrupt EXR header (a channel name or string attribute is "
                             f"not UTF-8 text: byte 0x{bad})") from None
@@ -608,6 +609,51 @@ def _strip_type_attribute(filename: str) -> None:
         fh.write(data)
 
 
+def _check_names_utf8(path: Path, n_parts: int) -> None:
+    """``BadInputError`` naming the first attribute name, channel name or string attribute of
+    the headers that is not UTF-8 text (the bindings then raise a bare decode error or drop
+    the part); the walk is :func:`_raw_channel_types`'s."""
+    def cstring(fh) -> bytes:
+        out = bytearray()
+        while (byte := fh.read(1)) not in (b"", b"\0"):
+            out += byte
+        if not byte:
+            raise EOFError
+        return bytes(out)
+
+    def check(raw: bytes, what: str) -> None:
+        try:
+            raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            shown = printable(raw.decode("utf-8", "backslashreplace"))
+            raise BadInputError(f"{path}: corrupt EXR header ({what} {shown!r} is not UTF-8 "
+                                f"text: byte 0x{raw[exc.start]:02x})") from None
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(4)
+            multipart = bool(int.from_bytes(fh.read(4), "little") & 0x1000)
+            for part in range(n_parts if multipart else 1):
+                name = cstring(fh)
+                if not name:  # the empty header that ends a multi-part file's headers
+                    return
+                while name:
+                    check(name, f"part {part}: attribute name")
+                    kind = cstring(fh)
+                    size = int.from_bytes(fh.read(4), "little", signed=True)
+                    value = fh.read(max(size, 0))
+                    if kind == b"chlist":
+                        pos = 0
+                        while pos < len(value) and value[pos] != 0:
+                            end = value.index(b"\0", pos)
+                            check(value[pos:end], f"part {part}: channel name")
+                            pos = end + 17
+                    elif kind == b"string":
+                        check(value, f"part {part}: attribute {name.decode('utf-8', 'replace')}")
+                    name = cstring(fh)
+    except (EOFError, ValueError, OSError):
+        return  # a damaged layout: the bindings' own message says more
+
+
 def read_header(path: str | os.PathLike) -> ExrImage:
     """Headers only (fast): names, pixel types, windows, attributes; no pixels."""
     path = Path(path)
@@ -629,6 +675,7 @@ def read_exr(path: str | os.PathLike) -> ExrImage:
     _check_layout(path, header)
     exr_file = _open(path, header_only=False)
     if len(exr_file.parts) != len(header.parts):
+        _check_names_utf8(path, len(header.parts))
         raise BadInputError(
             f"{path}: corrupt or truncated EXR ({len(exr_file.parts)} of "
             f"{len(header.parts)} parts readable)")
