@@ -64,7 +64,8 @@ def _add_denoise_args(p: argparse.ArgumentParser) -> None:
     io.add_argument("--frames", metavar="SPEC",
                     help="frames to write (default: every frame of IN found on disk)")
     io.add_argument("--pass", dest="passes", action="append", metavar="NAME",
-                    help="layer to denoise, repeatable (default: the default layer's RGB(A)); "
+                    help="layer to denoise, repeatable (default: the beauty recognised in the first "
+                         "frame, else the default layer's RGB(A)); "
                          "names with spaces need quotes")
     io.add_argument("--config", metavar="FILE",
                     help="shot settings (TOML, docs/config.md); flags given here override it")
@@ -81,8 +82,8 @@ def _add_denoise_args(p: argparse.ArgumentParser) -> None:
                     metavar="CODEC",
                     help="output compression: lossless-when-needed (default) keeps each "
                          "part's codec except DWAA/DWAB, written as ZIP so that every channel "
-                         "and part not denoised keeps its bits (DWA files grow, about 2-3x: "
-                         "docs/robustness.md); keep: each part's own codec (DWAA/DWAB "
+                         "and part not denoised keeps its bits (DWA files grow: 1.3-1.6x on "
+                         "Cycles renders, docs/robustness.md); keep: each part's own codec (DWAA/DWAB "
                          "re-encoding changes untouched channels by up to a few %%); none, "
                          "rle, zips, zip, piz, zstd: every part lossless (none/rle largest); "
                          "pxr24, b44, b44a, dwaa, dwab: every part lossy, smaller, untouched "
@@ -93,14 +94,18 @@ def _add_denoise_args(p: argparse.ArgumentParser) -> None:
                          "0 disables the temporal stages)")
     tr.add_argument("--id", dest="ident", metavar="NAME",
                     help="identifier layer (Pref, P, object id); samples whose identifier "
-                         "differs are rejected (default: none, no rejection)")
+                         "differs are rejected (default: Pref, P or an object id recognised in "
+                         "the first frame, else none, no rejection)")
     tr.add_argument("--id-mode", choices=ID_MODES, default=d.id_mode,
                     help="distance (Pref/P) or exact (integer ids); auto picks exact for a "
                          "single integer-valued channel (default auto)")
     tr.add_argument("--id-threshold", type=float, default=d.id_threshold, metavar="D",
                     help=f"largest identifier distance accepted, scene units (default {d.id_threshold})")
     tr.add_argument("--motion", metavar="NAME",
-                    help="forward motion-vector layer (default: none, the shot is taken as static)")
+                    help="forward motion-vector layer (default: a vector layer in a known "
+                         "convention recognised in the first frame, e.g. Cycles' Vector; else "
+                         "none, the shot is taken as static, and a vector layer left unused is "
+                         "warned about)")
     tr.add_argument("--motion-convention", choices=MOTION_CONVENTIONS, default=d.motion_convention,
                     help="forward: 2 channels, pixels, x right, y down in EXR rows; cycles: "
                          "Blender's 4-channel Vector pass (default forward)")
