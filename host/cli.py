@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import sys
 
 from quieten import errors
@@ -292,8 +293,9 @@ def main(argv: list[str] | None = None) -> int:
         from quieten.farm import cmd_farm
         return {"denoise": _cmd_denoise, "devices": _cmd_devices, "demo": _cmd_demo,
                 "config": _cmd_config, "farm": cmd_farm}[ns.command](ns)
-    except QuietenError as exc:
-        print(f"quieten: error: {exc}", file=sys.stderr)
+    except QuietenError as exc:  # names read from files may hold control characters: escaped
+        text = re.sub(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]", lambda m: repr(m.group())[1:-1], str(exc))
+        print(f"quieten: error: {text}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("quieten: interrupted", file=sys.stderr)

@@ -489,7 +489,7 @@ def _check_layout(path: Path, exr_file) -> None:
         storage = header.get("type")
         if storage in (OpenEXR.deepscanline, OpenEXR.deeptile):
             raise BadInputError(f"{path}: part {i} is a deep image; deep EXRs are not supported")
-        sub = [f"{c.name} ({c.xSampling}x{c.ySampling})" for c in header["channels"]
+        sub = [f"{printable(c.name)} ({c.xSampling}x{c.ySampling})" for c in header["channels"]
                if (c.xSampling, c.ySampling) != (1, 1)]
         if sub:
             raise BadInputError(

@@ -551,10 +551,9 @@ class ShotDenoiser:
 
         first = exr.read_exr(inp.path(todo[0]))
         plan = make_plan(s, first, inp.path(todo[0]))
-        step0 = step
-        needed_frames = sorted({f + k * step0 for f in todo for k in range(-plan.radius, plan.radius + 1)
-                                if f + k * step0 in set(existing)})
-        canvas = shot_canvas(plan, inp, needed_frames, first)
+        # over every frame on disk, not only this run's: a chunk of a farm job must place its
+        # frames on the same canvas as the whole shot would (headers only, ~1 ms a frame)
+        canvas = shot_canvas(plan, inp, existing, first)
         if canvas != plan.data_window:
             (x0, y0), (x1, y1) = canvas
             plan = dataclasses.replace(plan, data_window=canvas, height=y1 - y0 + 1,

@@ -160,6 +160,13 @@ def test_compression_choices_are_one_list_and_explained_in_help():
         Settings(compression="jpeg").validate()
 
 
+def test_compression_in_a_shot_config():
+    s = config.apply_config(config.loads_config('[output]\ncompression = "piz"\n'))
+    assert s.compression == "piz"
+    with pytest.raises(BadInputError, match=r"<config>: output\.compression: 'jpeg'"):
+        config.apply_config(config.loads_config('[output]\ncompression = "jpeg"\n'))
+
+
 # ---- 2. UINT channels ------------------------------------------------------------------------
 def test_uint_alpha_and_ids_are_copied_as_read(tmp_path, device):
     big = np.array([0x1000001, 0xFFFFFFFF, 0, 0x7FFFFFFF], np.uint32)
