@@ -528,3 +528,41 @@ def test_real_cycles_render_without_flags(shared_data, tmp_path):
     assert "auto: motion 'ViewLayer.Vector', convention cycles" in r.stderr
     out = exr.read_exr(tmp_path / "out" / "shot.0002.exr")
     assert np.isfinite(out.get_pass("ViewLayer.Combined")).all()
+
+
+def test_multipart_frames_with_per_part_windows(tmp_path, device):
+    """As auto-cropping renderers write multi-part frames: every part has its own data window,
+    changing per frame (beauty, vectors and Pref cropped differently); each part comes back with
+    its window, the parts not denoised with their bits."""
+    synthetic.make_shot(40, 24, 3, camera="pan", spp=4, seed=9).write(
+        tmp_path / "in", "s.####.exr", layout="cycles", reference=False, truth=False)
+    crops = {"ViewLayer.Combined": [(1, 0, 0, 2), (0, 2, 1, 0), (3, 1, 0, 0)],
+             "ViewLayer.Vector": [(0, 0, 2, 1), (2, 0, 0, 3), (0, 3, 1, 1)],
+             "ViewLayer.Pref": [(2, 2, 0, 0), (0, 0, 0, 0), (1, 0, 3, 2)]}
+    for f in (1, 2, 3):
+        p = tmp_path / "in" / f"s.{f:04d}.exr"
+        img = exr.read_exr(p)
+        for part in img.parts:
+            if part.name not in crops:
+                continue
+            l, t, r, b = crops[part.name][f - 1]
+            (x0, y0), (x1, y1) = part.data_window
+            for ch in part.channels.values():
+                ch.pixels = np.ascontiguousarray(ch.pixels[t:y1 - y0 + 1 - b, l:x1 - x0 + 1 - r])
+            part.header["dataWindow"] = ((x0 + l, y0 + t), (x1 - r, y1 - b))
+        exr.write_exr_atomic(img, p)
+    denoise(config.auto_settings(Settings(input=str(tmp_path / "in" / "s.####.exr"),
+                                          output=str(tmp_path / "out" / "s.####.exr"), radius=1),
+                                 set()), device=device)
+    for f in (1, 2, 3):
+        src = exr.read_exr(tmp_path / "in" / f"s.{f:04d}.exr")
+        out = exr.read_exr(tmp_path / "out" / f"s.{f:04d}.exr")
+        for ps, po in zip(src.parts, out.parts):
+            assert po.data_window == ps.data_window, (f, ps.name)
+            for n in ps.channel_types:
+                if ps.name == "ViewLayer.Combined" and n[-1] in "RGB":
+                    continue
+                assert_bit_exact(po.pixels(n), ps.pixels(n), f"{f} {n}")
+        beauty = out.get_pass("ViewLayer.Combined")[:3]
+        assert np.isfinite(beauty).all()
+        assert not np.array_equal(beauty, src.get_pass("ViewLayer.Combined")[:3])
