@@ -43,6 +43,9 @@ shot settings in one file (docs/config.md):
   quieten denoise --config shot.toml --frames 1001-1050     # flags given override the file
 
 examples:
+  # any render without a config: the layout is recognised from the first frame as
+  # 'config --init' does (beauty, identifier, motion), each choice logged with its flag
+  quieten denoise render/shot.####.exr -o out/shot.####.exr
   # a Blender Cycles shot: beauty with Pref rejection and Cycles' motion vectors
   quieten denoise render/shot.####.exr -o denoised/shot.####.exr --frames 1001-1050 \\
       --pass ViewLayer.Combined --id ViewLayer.Pref --motion ViewLayer.Vector \\
