@@ -13,7 +13,9 @@ Pass addressing (see :mod:`quieten.channels` for the channel order of a layer):
 
 * a layer name (``''``/``'rgb'``/None for the default layer, ``diffuse``,
   ``ViewLayer.Diffuse Direct``) is looked up in every part; a layer found in exactly one part
-  is that pass. The default layer found in several parts means the first such part; any other
+  is that pass. The default layer found in several parts means the first such part whose
+  default layer is R,G,B(A) (an aux part of Z, id before the beauty's part is skipped; when no
+  default layer is colour but a named layer is, the error lists the colour passes); any other
   layer found in several parts is ambiguous and must be addressed by part name;
 * a part name (``ViewLayer.Combined`` also happens to be Blender's layer name; Nuke-style parts
   ``diffuse`` holding ``R,G,B``) selects that part's default layer, or its only layer;
