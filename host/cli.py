@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import re
 import sys
 
 from quieten import errors
@@ -42,6 +43,9 @@ shot settings in one file (docs/config.md):
   quieten denoise --config shot.toml --frames 1001-1050     # flags given override the file
 
 examples:
+  # any render without a config: the layout is recognised from the first frame as
+  # 'config --init' does (beauty, identifier, motion), each choice logged with its flag
+  quieten denoise render/shot.####.exr -o out/shot.####.exr
   # a Blender Cycles shot: beauty with Pref rejection and Cycles' motion vectors
   quieten denoise render/shot.####.exr -o denoised/shot.####.exr --frames 1001-1050 \\
       --pass ViewLayer.Combined --id ViewLayer.Pref --motion ViewLayer.Vector \\
@@ -100,6 +104,11 @@ def _add_denoise_args(p: argparse.ArgumentParser) -> None:
     groups["io"].add_argument("--config", metavar="FILE",
                               help="shot settings (TOML, docs/config.md); flags given here "
                                    "override it")
+    groups["io"].add_argument("--no-auto", dest="auto", action="store_false",
+                              help="without --config, do not recognise the renderer's layout "
+                                   "(beauty, identifier, motion and its convention from the first "
+                                   "frame, as 'config --init' does): the default layer, static, "
+                                   "no identifier")
     from quieten.presets import PRESET_NAMES
     for f, k in knobs():
         if k.flag is None:
@@ -192,9 +201,13 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def denoise_settings(ns: argparse.Namespace):
-    """The Settings a parsed ``quieten denoise`` runs with: defaults < --config < typed flags."""
-    from quieten.config import settings_with_config
-    return settings_with_config(ns.config, ns, ns.explicit)
+    """The Settings a parsed ``quieten denoise`` runs with: defaults < --config (else the
+    recognised layout) < typed flags."""
+    from quieten.config import auto_settings, settings_with_config
+    settings = settings_with_config(ns.config, ns, ns.explicit)
+    if ns.config is None and ns.auto:  # no shot file: recognise the layout as config --init does
+        settings = auto_settings(settings, ns.explicit)
+    return settings
 
 
 def _cmd_denoise(ns) -> int:
@@ -232,8 +245,9 @@ def main(argv: list[str] | None = None) -> int:
         from quieten.farm import cmd_farm
         return {"denoise": _cmd_denoise, "devices": _cmd_devices, "demo": _cmd_demo,
                 "config": _cmd_config, "farm": cmd_farm}[ns.command](ns)
-    except QuietenError as exc:
-        print(f"quieten: error: {exc}", file=sys.stderr)
+    except QuietenError as exc:  # names read from files may hold control characters: escaped
+        text = re.sub(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]", lambda m: repr(m.group())[1:-1], str(exc))
+        print(f"quieten: error: {text}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("quieten: interrupted", file=sys.stderr)

@@ -22,6 +22,9 @@ RULES = ("normal", "goddard")
 RULES_ALIASES = {"reference": "goddard"}   # --stats reference, the old spelling
 FINISHES = ("none", "oidn")
 OIDN_QUALITIES = ("fast", "balanced", "high", "default")
+# Output compression (quieten.exr.COMPRESSIONS maps each to its rule or codec).
+COMPRESSIONS = ("lossless-when-needed", "keep", "none", "rle", "zips", "zip", "piz", "zstd",
+                "pxr24", "b44", "b44a", "dwaa", "dwab")
 
 MAX_RADIUS = 16   # 33 frames in flight: beyond that memory, not quality, dominates
 MAX_WINDOW = 31
@@ -84,21 +87,32 @@ class Settings:
                               "frames to write (default: every frame of IN found on disk)",
                               group="io", metavar="SPEC", kind="str_or_int", show_default=False)
     passes: list[str] = knob([""], "--pass", None,
-                             "layer to denoise, repeatable (default: the default layer's RGB(A)); "
-                             "names with spaces need quotes", group="io", metavar="NAME",
+                             "layer to denoise, repeatable (default: the beauty recognised in the "
+                             "first frame, else the default layer's RGB(A)); names with spaces "
+                             "need quotes", group="io", metavar="NAME",
                              record=True, show_default=False)
     pass_overrides: dict[str, PassSettings] = field(default_factory=dict)  # [passes.NAME] tables
     skip_existing: bool = knob(False, "--skip-existing", "output.skip_existing",
                                "skip frames whose complete output already exists", group="io")
     overwrite_input: bool = knob(False, "--overwrite-input", "output.overwrite_input",
                                  "allow OUT to equal IN (the input frames are replaced)", group="io")
+    compression: str = knob("lossless-when-needed", "--compression", "output.compression",
+                            "output compression: lossless-when-needed keeps each part's codec "
+                            "except DWAA/DWAB, written as ZIP so that every channel and part not "
+                            "denoised keeps its bits (DWA files grow: 1.3-1.6x on Cycles renders, "
+                            "docs/robustness.md); keep: each part's own codec (DWAA/DWAB "
+                            "re-encoding changes untouched channels by up to a few %); none, rle, "
+                            "zips, zip, piz, zstd: every part lossless (none/rle largest); pxr24, "
+                            "b44, b44a, dwaa, dwab: every part lossy, smaller, untouched channels "
+                            "change", group="io", metavar="CODEC", choices=COMPRESSIONS)
     radius: int = knob(2, "--radius", "defaults.radius",
                        "frames used on each side of a frame: 2R+1 in all (0 disables the "
                        "temporal stages)", unit="frames", metavar="R", low=0, high=MAX_RADIUS,
                        record=True, init="frames each side (2R+1 in all); 0 = no temporal stages")
     ident: str | None = knob(None, "--id", "identifier.layer",
                              "identifier layer (Pref, P, object id); samples whose identifier "
-                             "differs are rejected (default: none, no rejection)", metavar="NAME",
+                             "differs are rejected (default: Pref, P or an object id recognised "
+                             "in the first frame, else none, no rejection)", metavar="NAME",
                              record=True, show_default=False)
     id_mode: str = knob("auto", "--id-mode", "identifier.mode",
                         "distance (Pref/P) or exact (integer ids); auto picks exact for a "
@@ -107,8 +121,10 @@ class Settings:
                                "largest identifier distance accepted", unit="scene units",
                                metavar="D", low=0.0, low_open=True, record=True)
     motion: str | None = knob(None, "--motion", "motion.layer",
-                              "forward motion-vector layer (default: none, the shot is taken as "
-                              "static)", metavar="NAME", record=True, show_default=False)
+                              "forward motion-vector layer (default: a vector layer in a known "
+                              "convention recognised in the first frame, e.g. Cycles' Vector; "
+                              "else none, the shot is taken as static, and a vector layer left "
+                              "unused is warned about)", metavar="NAME", record=True, show_default=False)
     motion_convention: str = knob("forward", "--motion-convention", "motion.convention",
                                   "forward: 2 channels, pixels, x right, y down in EXR rows; "
                                   "cycles: Blender's 4-channel Vector pass",
