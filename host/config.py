@@ -39,6 +39,10 @@ _SCHEMA: dict[str | None, dict[str, tuple[str, str]]] = {
     "output": {"pattern": (_STR, "output"), "frames": (_STR_OR_INT, "frames"),
                "skip_existing": (_BOOL, "skip_existing"),
                "overwrite_input": (_BOOL, "overwrite_input")},
+    "shot": {"range": (_STR_OR_INT, "shot_range"),
+             "allow_missing_handles": (_BOOL, "allow_missing_handles")},
+    "farm": {"tls_ca": (_STR, "tls_ca"), "tls_cert": (_STR, "tls_cert"),
+             "tls_key": (_STR, "tls_key"), "trust_network": (_BOOL, "trust_network")},
     "identifier": {"layer": (_STR, "ident"), "mode": (_STR, "id_mode"),
                    "threshold": (_FLOAT, "id_threshold")},
     "motion": {"layer": (_STR, "motion"), "convention": (_STR, "motion_convention"),
@@ -64,7 +68,7 @@ _OPTION_KEY = {"--radius": "defaults.radius", "--window": "defaults.window",
                "--motion-convention": "motion.convention", "--zero-motion": "motion.zero",
                "--blur-mode": "defaults.blur_mode", "--texture": "defaults.texture",
                "--read": "defaults.read", "--accept": "defaults.accept", "--mu": "defaults.mu", "--stats": "defaults.stats",
-               "--pass": "passes"}
+               "--pass": "passes", "--shot-range": "shot.range"}
 # Per-pass knobs that an explicit shot-wide CLI flag overrides in every pass.
 _PASS_KNOBS = ("radius", "window", "alpha", "beta")
 

@@ -57,7 +57,7 @@ from quieten.errors import BadInputError, OutputError
 from quieten.version import __version__
 
 QUIETEN_ATTRIBUTE = "quieten"
-TEMP_PREFIX = ".quieten-tmp-"  # temp files: "<folder>/.quieten-tmp-<name>.<random>"
+TEMP_PREFIX = ".quieten-tmp-"  # temp files: "<folder>/.quieten-tmp-<name>.<host>.<pid>.<random>"
 
 # Codecs whose re-encoding of decoded pixels is not idempotent (see the module docstring).
 DRIFTING_COMPRESSIONS = frozenset({OpenEXR.DWAA_COMPRESSION, OpenEXR.DWAB_COMPRESSION})
@@ -545,7 +545,7 @@ def write_exr_atomic(image: ExrImage, path: str | os.PathLike,
     saved = [dict(p.header) for p in image.parts]
     fd, tmp_name = None, None
     try:
-        fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=f"{TEMP_PREFIX}{path.name}.")
+        fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=temp_prefix(path.name))
         os.close(fd)
         fd = None
         for part in image.parts:
@@ -575,6 +575,87 @@ def write_exr_atomic(image: ExrImage, path: str | os.PathLike,
             part.header.clear()
             part.header.update(header)
     return path
+
+
+# ---- temp files and finished outputs (farm contract, docs/farm.md) ---------------------------
+
+def _host() -> str:
+    import re
+    import socket
+    return re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname() or "host")
+
+
+def temp_prefix(name: str) -> str:
+    """Prefix of the temp file that ``write_exr_atomic`` writes for target ``name``: it names its
+    writer (host and process id), so a cleanup can tell a live writer's temp from a dead one's."""
+    return f"{TEMP_PREFIX}{name}.{_host()}.{os.getpid()}."
+
+
+def temp_owner(entry: str, name: str) -> tuple[str, int] | None:
+    """(host, pid) of the writer of temp file ``entry`` for target ``name``; None when ``entry``
+    is not a temp of ``name`` or names no writer (a temp of an older quieten)."""
+    head = f"{TEMP_PREFIX}{name}."
+    if not entry.startswith(head):
+        return None
+    parts = entry[len(head):].rsplit(".", 2)  # host (no dots), pid, mkstemp's random part
+    if len(parts) != 3 or not parts[1].isdigit():
+        return None
+    return parts[0], int(parts[1])
+
+
+def temp_is_stale(folder: str | os.PathLike, entry: str, name: str, max_age_s: float) -> bool:
+    """True when temp file ``entry`` (a temp of target ``name``) may be deleted: its writer is a
+    process of this host that is gone, or the file was not touched for ``max_age_s`` seconds (a
+    writer on another host, or a temp that names none)."""
+    import time
+    head = f"{TEMP_PREFIX}{name}."
+    if not entry.startswith(head):
+        return False
+    owner = temp_owner(entry, name)
+    if owner is not None and owner[0] == _host():
+        if owner[1] == os.getpid():
+            return False  # this process's own writer thread
+        try:
+            os.kill(owner[1], 0)
+            return False  # alive (or another process reusing the id: left until it is old)
+        except ProcessLookupError:
+            return True
+        except PermissionError:
+            return False  # alive, another user's
+        except OSError:
+            pass
+    try:
+        age = time.time() - os.stat(os.path.join(folder, entry)).st_mtime
+    except OSError:
+        return False
+    return age > max_age_s
+
+
+def output_problem(path: str | os.PathLike) -> str | None:
+    """Why the finished output ``path`` cannot be kept by ``--skip-existing``, or None: it must
+    decode whole (every part and channel: a 0-byte or truncated file fails) and carry the
+    ``quieten`` attribute the writer stores. The caller compares the recorded settings."""
+    try:
+        read_exr(path)
+    except BadInputError as exc:
+        return str(exc)
+    return None
+
+
+def recorded_attribute(path: str | os.PathLike) -> dict | None:
+    """The parsed ``quieten`` attribute of ``path``'s first part (None when absent or not JSON)."""
+    try:
+        header = read_header(path).parts[0].header
+    except BadInputError:
+        return None
+    text = header.get(QUIETEN_ATTRIBUTE)
+    if isinstance(text, bytes):
+        text = text.decode("utf-8", "replace")
+    try:
+        value = json.loads(text) if isinstance(text, str) else None
+    except ValueError:
+        return None
+    return value if isinstance(value, dict) else None
 
 
 def _write_file(image: ExrImage, filename: str) -> None:

@@ -9,8 +9,11 @@ centre frame's guide features f (kernels/spatial_filter.cl, NG > 0). Here:
   each feature's channel count (albedo/normal/position 3, depth 1);
 * ``guide_scales(stack, features)``: per channel 1 / (sqrt(2) h_f) with h_f = k_f * spread_f,
   spread_f the feature's robust global spread (1.4826 x median absolute deviation per channel,
-  RMS over its channels; non-finite values ignored). Computed once per shot (from its first
-  frame) so the bandwidths do not change from frame to frame (which would itself flicker).
+  RMS over its channels; non-finite values ignored). The pipeline computes each frame's
+  spreads once (``feature_spreads``) and gives every written frame the scales of the mean
+  spread over its own window of 2r+1 frames (``window_scales``): the bandwidths change only
+  slowly from frame to frame (a per-frame choice would itself flicker), and a frame's output
+  depends on its window alone, never on where a run or a chunk started (docs/farm.md).
   A feature with zero spread (constant) gets scale 0: it cannot discriminate, so it is off.
 * ``demodulation_factor`` / ``demodulate`` / ``remodulate``: colour / albedo before the stages
   and x albedo after, with albedo below ``eps`` left undivided (factor 1): dividing by ~0 would
@@ -113,22 +116,38 @@ def spread(values: np.ndarray) -> float:
     return math.sqrt(sum(s2) / len(s2)) if s2 else 0.0
 
 
-def guide_scales(stack: np.ndarray, feats: list[Feature], k: dict | None = None) -> np.ndarray:
-    """(G,) float32 per-channel scale 1 / (sqrt(2) h_f), h_f = k_f * spread_f (see module doc).
-    ``k``: multipliers by kind (or by layer name), default DEFAULT_K; k = 0 or inf turns a
-    feature off."""
-    k = dict(DEFAULT_K, **(k or {}))
+def feature_spreads(stack: np.ndarray, feats: list[Feature]) -> list[float]:
+    """Each feature's robust spread (:func:`spread`) in one frame's (G, H, W) guide stack."""
     out, c0 = [], 0
     for f in feats:
-        part = stack[c0:c0 + f.channels]
+        out.append(spread(stack[c0:c0 + f.channels]))
         c0 += f.channels
-        kf = float(k.get(f.layer, k[f.kind]))
-        h = kf * spread(part)
-        s = 1.0 / (math.sqrt(2.0) * h) if h > 0 and math.isfinite(h) else 0.0
-        out += [s] * f.channels
     if c0 != stack.shape[0]:
         raise BadInputError(f"guide stack has {stack.shape[0]} channels, features describe {c0}")
+    return out
+
+
+def window_scales(spreads: list[list[float]], feats: list[Feature],
+                  k: dict | None = None) -> np.ndarray:
+    """(G,) float32 per-channel scale 1 / (sqrt(2) h_f) with h_f = k_f x the mean (float64, in
+    the order given) of the feature's spreads over the frames of a window. ``k``: multipliers
+    by kind (or by layer name), default DEFAULT_K; k = 0 or inf turns a feature off."""
+    k = dict(DEFAULT_K, **(k or {}))
+    if not spreads:
+        raise BadInputError("guide scales of an empty window")
+    out = []
+    for i, f in enumerate(feats):
+        kf = float(k.get(f.layer, k[f.kind]))
+        h = kf * (math.fsum(s[i] for s in spreads) / len(spreads))
+        s = 1.0 / (math.sqrt(2.0) * h) if h > 0 and math.isfinite(h) else 0.0
+        out += [s] * f.channels
     return np.asarray(out, np.float32)
+
+
+def guide_scales(stack: np.ndarray, feats: list[Feature], k: dict | None = None) -> np.ndarray:
+    """(G,) float32 per-channel scale 1 / (sqrt(2) h_f), h_f = k_f * spread_f of one stack (a
+    window of one frame, see :func:`window_scales`)."""
+    return window_scales([feature_spreads(stack, feats)], feats, k)
 
 
 # ------------------------------------------------------------------------- demodulation

@@ -56,9 +56,10 @@ class Plan:
     width: int
     data_window: tuple = ()
     guides: list = field(default_factory=list)   # quieten.guides.Feature per guide layer
-    guide_scale: np.ndarray | None = None         # (G,) 1 / (sqrt(2) h_f), from the first frame
+    guide_scale: np.ndarray | None = None         # unused: scales are per window (guides.window_scales)
     guide_ring: bool = False                      # stage 4 reads guides (normal-mode spatial pass)
     demodulate: str | None = None                 # albedo layer dividing the passes
+    id_auto: bool = False                         # --id-mode auto: decided per frame's window
 
     @property
     def guide_channels(self) -> int:
@@ -92,10 +93,18 @@ class Plan:
         else:
             how = "given by the renderer" if self.backward_given else "derived (stage 1)"
             lines.append(f"motion {self.motion!r}; backward vectors {how}")
-        lines.append(f"identifier {self.ident!r}, {self.id_mode} match" if self.ident
-                     else "no identifier layer: no rejection")
+        if self.ident and self.id_auto:
+            lines.append(f"identifier {self.ident!r}, match mode auto: decided for each frame "
+                         "from its own window (exact when every frame of it has one "
+                         "integer-valued channel, else distance)")
+        else:
+            lines.append(f"identifier {self.ident!r}, {self.id_mode} match (fixed by the "
+                         "settings)" if self.ident else "no identifier layer: no rejection")
         lines.append("guides " + ", ".join(f"{f.layer!r} ({f.kind})" for f in self.guides)
                      if self.guides else "no guide layers: stage 4 on colour alone")
+        if self.guide_ring:
+            lines.append("guide bandwidths: computed for each frame from the mean spread over "
+                         "its own window of frames (not fixed in the settings)")
         if self.demodulate:
             lines.append(f"passes demodulated by {self.demodulate!r}")
         return lines
@@ -124,14 +133,13 @@ def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
             p.settings = _replace(p.settings, radius=0)
     h, w = first.data_window_shape(passes[0].name)
     window = first.locate(passes[0].name)[0].data_window
-    ident, id_mode, id_ch = settings.ident, None, 0
+    ident, id_mode, id_ch, id_auto = settings.ident, None, 0, False
     if ident is not None:
         ids = first.get_pass(ident)
         id_ch = min(ids.shape[0], 3)
         id_mode = settings.id_mode
-        if id_mode == "auto":
-            integer = ids.shape[0] == 1 and bool(np.all(np.isfinite(ids) & (ids == np.round(ids))))
-            id_mode = "exact" if integer else "distance"
+        if id_mode == "auto":  # per frame's window (ShotDenoiser.run); the stages start with:
+            id_mode, id_auto = "distance", True
     fwd_given = bwd_given = False
     if settings.motion is not None:
         conv = motion.convention(settings.motion_convention)
@@ -145,7 +153,7 @@ def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
     check_finish(settings.finish, settings.finish_quality)  # missing pyoidn: before any frame
     names = qguides.find_guides(first.layers()) if settings.guides is None else list(settings.guides)
     feats = qguides.features(first, names) if names else []
-    scale = qguides.guide_scales(qguides.load_guides(first, feats), feats) if feats else None
+    scale = None  # per written frame, from its window (qguides.window_scales)
     guide_ring = bool(feats) and any(p.settings.spatial and p.settings.stats_mode == "normal"
                                      for p in passes)
     if settings.finish == "oidn" and not any(f.kind == "albedo" for f in feats):
@@ -153,7 +161,7 @@ def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
     if settings.demodulate is not None:
         first.get_pass(settings.demodulate)  # a missing layer fails here, not on frame 1
     return Plan(passes, radius, ident, id_mode, id_ch, settings.motion, fwd_given, bwd_given, h, w,
-                window, feats, scale, guide_ring, settings.demodulate)
+                window, feats, scale, guide_ring, settings.demodulate, id_auto)
 
 
 def _replace(s: Settings, **kw) -> Settings:
@@ -178,6 +186,8 @@ class FrameInputs:
     bad_vectors: int = 0                           # NaN, Inf or absurd motion vectors
     guides: np.ndarray | None = None     # (G, H, W) guide planes (quieten.guides.load_guides)
     factors: dict | None = None          # pass -> demodulation factor (C, H, W)
+    guide_spreads: list | None = None    # per guide feature, this frame's spread (whole frame)
+    id_integer: bool = False             # one finite integer-valued identifier channel
 
     def band(self, y0: int, rows: int) -> "FrameInputs":
         """Rows y0..y0+rows of every per-pixel array (for a frame processed in bands)."""
@@ -209,9 +219,13 @@ def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int
                                 f"{plan.data_window}")
         full[p.name] = image.get_pass(p.name)
         passes[p.name] = np.ascontiguousarray(full[p.name][:len(p.channels)])
-    ident = None
+    ident, id_integer = None, False
     if plan.ident is not None:
-        ident = np.ascontiguousarray(image.get_pass(plan.ident)[:plan.id_channels], np.float32)
+        whole = image.get_pass(plan.ident)
+        ident = np.ascontiguousarray(whole[:plan.id_channels], np.float32)
+        if plan.id_auto:
+            id_integer = whole.shape[0] == 1 and bool(
+                np.all(np.isfinite(whole) & (whole == np.round(whole))))
     fwd = fv = bwd = bv = None
     bad_vectors = 0
     if plan.motion is not None:
@@ -229,6 +243,7 @@ def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int
         m = motion.to_internal(conv.name, layer[:conv.channels], zero_vectors=settings.zero_vectors)
         fwd, fv, bwd, bv = m.forward, m.forward_valid, m.backward, m.backward_valid
     g = qguides.load_guides(image, plan.guides) if plan.guides else None
+    spreads = qguides.feature_spreads(g, plan.guides) if plan.guide_ring else None
     factors = None
     if plan.demodulate is not None:
         albedo = image.get_pass(plan.demodulate)
@@ -238,7 +253,8 @@ def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int
             passes[p.name] = qguides.demodulate(passes[p.name], factors[p.name])
     nonfinite = {name: int((~np.isfinite(a)).any(axis=0).sum()) for name, a in passes.items()}
     return FrameInputs(frame, image, passes, full, ident, fwd, fv, bwd, bv, nonfinite,
-                       bad_vectors, guides=g, factors=factors)
+                       bad_vectors, guides=g, factors=factors, guide_spreads=spreads,
+                       id_integer=id_integer)
 
 
 # ------------------------------------------------------------------------ memory and bands
@@ -424,25 +440,31 @@ class ShotDenoiser:
         s = self.settings
         inp, out = FramePattern(s.input), FramePattern(s.output)
         existing = inp.existing_frames()
-        if not existing:
-            raise BadInputError(f"{inp}: no frames found")
-        step = _sequence_step(existing)
-        for a, b in zip(existing, existing[1:]):
-            if b - a > step:
-                raise BadInputError(f"{inp.path(a + step)}: frame missing in the middle of the "
-                                    f"sequence ({existing[0]}-{existing[-1]}x{step})")
-        requested = parse_frames(s.frames) if s.frames else list(existing)
-        missing = [f for f in requested if f not in set(existing)]
+        have = set(existing)
+        shot, step = shot_frames(s, inp, existing)
+        in_shot = set(shot)
+        requested = parse_frames(s.frames) if s.frames else list(shot)
+        outside = [f for f in requested if f not in in_shot]
+        if outside:
+            raise BadInputError(f"{inp.path(outside[0])}: requested frame {outside[0]} is not a "
+                                f"frame of the shot range {_frames_text(shot)}")
+        missing = [f for f in requested if f not in have]
         if missing:
+            on_disk = f"{existing[0]}-{existing[-1]}" if existing else "none"
             raise BadInputError(f"{inp.path(missing[0])}: requested frame {missing[0]} does not "
-                                f"exist (frames on disk: {existing[0]}-{existing[-1]})")
+                                f"exist (frames on disk: {on_disk})")
         _check_output(s, inp, out)
         result = RunResult(requested=requested)
+        self.result = result  # what was written so far, also when the run raises
+        record = json.loads(s.record())
         todo = []
         for f in requested:
-            if s.skip_existing and out.path(f).is_file():
+            why = _existing_output_problem(out.path(f), record, inp) if s.skip_existing else "-"
+            if why is None:
                 result.skipped.append(f)
             else:
+                if why not in ("-", "absent"):
+                    log.warning("frame %d: existing output %s is redone: %s", f, out.path(f), why)
                 todo.append(f)
         if result.skipped:
             log.info("skipping %d frame(s) whose output exists: %s", len(result.skipped),
@@ -474,15 +496,33 @@ class ShotDenoiser:
         log.info("host memory bound: %d decoded frames of %.1f MiB (whole file as read)",
                  host_frames_max, first_bytes(first) / 2 ** 20)
 
-        # The frames each written frame needs, in the order they are first needed.
-        have = set(existing)
-        window = lambda f: [f + k * step for k in range(-plan.radius, plan.radius + 1)
-                            if f + k * step in have]
+        # The frames each written frame needs, in the order they are first needed: the
+        # frames of the shot range within r steps, each of which must be on disk.
+        span = lambda f: [f + k * step for k in range(-plan.radius, plan.radius + 1)
+                          if f + k * step in in_shot]
+        absent = {f: [g for g in span(f) if g not in have] for f in todo}
+        absent = {f: a for f, a in absent.items() if a}
+        if absent:
+            f0 = min(absent)
+            g0 = absent[f0][0]
+            if not s.allow_missing_handles:
+                raise BadInputError(
+                    f"{inp.path(g0)}: handle frame {g0} of frame {f0} is missing (shot range "
+                    f"{_frames_text(shot)}); render it first, or pass --allow-missing-handles "
+                    "to denoise without it (the output then differs from a run that has it)")
+            gone = sorted({g for a in absent.values() for g in a})
+            log.warning("--allow-missing-handles: handle frame(s) %s of the shot range are not "
+                        "on disk; frame(s) %s are denoised without them (recorded in their "
+                        "header as %s)", _frames_text(gone), _frames_text(sorted(absent)),
+                        MISSING_HANDLES_ATTRIBUTE)
+        window = lambda f: [g for g in span(f) if g in have]
         load_order: list[int] = []
         for f in todo:
             for g in window(f):
                 if g not in load_order:
                     load_order.append(g)
+        if s.overwrite_input:
+            _check_overwrite_input(inp, requested, load_order)
         progress = progress or Progress(len(todo))
         reader = ThreadPoolExecutor(1, thread_name_prefix="quieten-read")
         writer = ThreadPoolExecutor(1, thread_name_prefix="quieten-write")
@@ -523,10 +563,19 @@ class ShotDenoiser:
                     if not banded:  # whole frames: each is uploaded once, as it enters
                         slot = ring.insert(fi)
                         if plan.derive_backward:
+                            if plan.id_auto:
+                                stages.set_id_mode(_pair_id_mode(host_frames, g, g - step))
                             stages.backward_vectors(ring, slot, ring.slot_of.get(g - step))
                 schedule_reads(upto)
                 t0 = time.perf_counter()
                 fi = host_frames[f]
+                # the shot-level choices of this frame, from its own window (docs/farm.md)
+                if plan.id_auto:
+                    stages.set_id_mode("exact" if all(host_frames[g].id_integer for g in needed)
+                                       else "distance")
+                if plan.guide_ring:
+                    ring.guide_scale = qguides.window_scales(
+                        [host_frames[g].guide_spreads for g in needed], plan.guides)
                 if banded:
                     denoised, confidence = self._denoise_in_bands(plan, rows, ring, stages,
                                                                   host_frames, needed, f, step)
@@ -549,7 +598,7 @@ class ShotDenoiser:
                         self._add_confidence(fi.image, p, confidence.get(p.name), plan)
                 seconds = time.perf_counter() - t0
                 pending_writes.append(writer.submit(self._write, fi.image, out.path(f), f,
-                                                    seconds))
+                                                    seconds, absent.get(f)))
                 # a bounded number of frames wait on the writer: memory stays O(window)
                 while len(pending_writes) > max_pending_writes:
                     result.written.append(pending_writes.pop(0).result())
@@ -564,6 +613,11 @@ class ShotDenoiser:
                 fut.cancel()
             reader.shutdown(wait=True, cancel_futures=True)
             writer.shutdown(wait=True)
+            # a run that fails still reports the frames it did write (farm.run_chunk)
+            for fut in pending_writes:
+                if not fut.cancelled() and fut.exception() is None:
+                    result.written.append(fut.result())
+            pending_writes.clear()
         result.launches = dict(self.launches)
         result.seconds = time.perf_counter() - t_start
         progress.done()
@@ -604,7 +658,12 @@ class ShotDenoiser:
             for g in needed:
                 slot = ring.insert(host_frames[g].band(start, rows))
                 if plan.derive_backward:
+                    if plan.id_auto:
+                        stages.set_id_mode(_pair_id_mode(host_frames, g, g - step))
                     stages.backward_vectors(ring, slot, ring.slot_of.get(g - step))
+            if plan.id_auto:  # the frame's own choice again (stage 1 used each pair's)
+                stages.set_id_mode("exact" if all(host_frames[g].id_integer for g in needed)
+                                   else "distance")
             for p in plan.passes:
                 res = stages.denoise_pass(ring, p, ring.slots(f, p.settings.radius, step))
                 out[p.name][:, own0:own1] = res[:, own0 - start:own1 - start]
@@ -623,9 +682,11 @@ class ShotDenoiser:
         part = image.locate(p.name)[0].index
         image.add_channel(name, conf, part=part)
 
-    def _write(self, image, path, frame, seconds) -> int:
+    def _write(self, image, path, frame, seconds, missing_handles=None) -> int:
         t0 = time.perf_counter()
-        exr.write_exr_atomic(image, path, settings=json.loads(self.settings.record()))
+        extra = ({MISSING_HANDLES_ATTRIBUTE: ",".join(map(str, missing_handles))}
+                 if missing_handles else None)
+        exr.write_exr_atomic(image, path, extra, settings=json.loads(self.settings.record()))
         log.info("frame %d written to %s (denoise %.2f s, write %.2f s)", frame, path, seconds,
                  time.perf_counter() - t0)
         return frame
@@ -649,7 +710,9 @@ def first_bytes(image) -> int:
 
 
 def _remove_stale_temps(out: FramePattern, frames: list[int]) -> None:
-    """Delete temp files a killed run left beside the frames this run is about to write."""
+    """Delete temp files a killed run left beside the frames this run is about to write: only
+    those whose writer (named in the temp's name) is a gone process of this host, or that were
+    not touched for STALE_TEMP_S (docs/farm.md). A live writer's temp is never touched."""
     folder = out.directory if str(out.directory) else None
     names = {out.path(f).name for f in frames}
     try:
@@ -657,13 +720,96 @@ def _remove_stale_temps(out: FramePattern, frames: list[int]) -> None:
     except OSError:
         return
     for entry in entries:
-        if entry.startswith(exr.TEMP_PREFIX) and any(
-                entry.startswith(f"{exr.TEMP_PREFIX}{n}.") for n in names):
-            try:
-                os.unlink(os.path.join(folder or ".", entry))
-                log.info("removed %s, left by an interrupted run", entry)
-            except OSError:
-                pass
+        if not entry.startswith(exr.TEMP_PREFIX):
+            continue
+        for n in names:
+            if exr.temp_is_stale(folder or ".", entry, n, STALE_TEMP_S):
+                try:
+                    os.unlink(os.path.join(folder or ".", entry))
+                    log.info("removed %s, left by an interrupted run", entry)
+                except OSError:
+                    pass
+                break
+
+
+# ----------------------------------------------------------------- the farm contract (docs/farm.md)
+MISSING_HANDLES_ATTRIBUTE = "quieten.missing_handles"  # frames a --allow-missing-handles run lacked
+STALE_TEMP_S = 3600.0  # a temp whose writer cannot be checked (another host) is stale after this
+
+
+def shot_frames(s: Settings, inp: FramePattern, existing: list[int]) -> tuple[list[int], int]:
+    """(the shot's frames, its step): from ``--shot-range`` / ``[shot] range`` when given, else
+    the frames on disk (said in the log: a handle frame not rendered yet is then invisible)."""
+    if s.shot_range is not None:
+        shot = parse_frames(s.shot_range)
+        step = _sequence_step(shot)
+        log.info("shot range %s (step %d) from the settings", _frames_text(shot), step)
+        return shot, step
+    if not existing:
+        raise BadInputError(f"{inp}: no frames found")
+    step = _sequence_step(existing)
+    for a, b in zip(existing, existing[1:]):
+        if b - a > step:
+            raise BadInputError(f"{inp.path(a + step)}: frame missing in the middle of the "
+                                f"sequence ({existing[0]}-{existing[-1]}x{step})")
+    log.info("shot range %d-%dx%d from the frames on disk (no --shot-range or [shot] range: "
+             "a frame whose handles are not rendered yet is denoised without them)",
+             existing[0], existing[-1], step)
+    return existing, step
+
+
+def _existing_output_problem(path, record: dict, inp: FramePattern) -> str | None:
+    """None when ``--skip-existing`` may keep ``path``; else why it is redone ('absent' when
+    there is no file): it must decode whole and carry this version's and these settings'
+    record, and no handle frame it was denoised without may exist now."""
+    from quieten.version import __version__
+    if not path.is_file():
+        return "absent"
+    problem = exr.output_problem(path)
+    if problem is not None:
+        return f"incomplete or unreadable ({problem})"
+    attr = exr.recorded_attribute(path)
+    if attr is None:
+        return "it carries no quieten record (not written by quieten)"
+    if attr.get("version") != __version__:
+        return f"written by quieten {attr.get('version')}, this is {__version__}"
+    if attr.get("settings") != record:
+        theirs = attr.get("settings") or {}
+        diff = sorted(k for k in set(theirs) | set(record) if theirs.get(k) != record.get(k))
+        return f"written with other settings ({', '.join(diff)})"
+    lacked = exr.read_header(path).parts[0].header.get(MISSING_HANDLES_ATTRIBUTE)
+    if lacked:
+        lacked = lacked.decode() if isinstance(lacked, bytes) else str(lacked)
+        now = [int(g) for g in lacked.split(",") if g.strip() and inp.path(int(g)).is_file()]
+        if now:
+            return f"denoised without handle frame(s) {_frames_text(now)}, which exist now"
+    return None
+
+
+def _check_overwrite_input(inp: FramePattern, requested: list[int], reads: list[int]) -> None:
+    """--overwrite-input is safe only when every frame read is read before this run replaces
+    it: no handle frame outside the run (another run may have replaced it already) and no
+    input that a quieten run has already replaced."""
+    outside = sorted(set(reads) - set(requested))
+    if outside:
+        raise BadInputError(
+            f"--overwrite-input: frame(s) {_frames_text(outside)} are read as handles but not "
+            "written by this run, and another run over them may already have replaced them "
+            "with denoised frames; denoise the whole shot in one run, or write to another "
+            "output pattern")
+    for g in reads:
+        path = inp.path(g)
+        if exr.QUIETEN_ATTRIBUTE in exr.read_header(path).parts[0].header:
+            raise BadInputError(
+                f"{path}: --overwrite-input, but this input was written by quieten (header "
+                f"attribute {exr.QUIETEN_ATTRIBUTE!r}): it is already denoised (an earlier "
+                "overwrite run); restore the renders first")
+
+
+def _pair_id_mode(frames: dict, g: int, prev: int) -> str:
+    """--id-mode auto for stage 1 of frame ``g`` (from ``prev``): exact when both are integer."""
+    pair = [frames[x] for x in (g, prev) if x in frames]
+    return "exact" if all(fi.id_integer for fi in pair) else "distance"
 
 
 def _frames_text(frames: list[int]) -> str:

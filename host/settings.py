@@ -73,6 +73,16 @@ class Settings:
     io_overlap: bool = True                # decode/encode frames on threads while the device works
     skip_existing: bool = False
     overwrite_input: bool = False
+    # the shot's frames and step ("1001-1100x1"): which handle frames exist by contract; None =
+    # the frames found on disk (logged as such; docs/farm.md)
+    shot_range: str | None = None
+    allow_missing_handles: bool = False    # a handle frame of the shot range not on disk: proceed
+    # quieten farm with --scheduler: Dask TLS (distributed.security.Security) and the opt-in to
+    # a plain tcp:// scheduler on another machine
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    trust_network: bool = False
 
     def validate(self) -> "Settings":
         def bad(opt, msg):
@@ -110,6 +120,16 @@ class Settings:
             bad("--max-memory", f"{self.max_memory!r} is below 1 MiB")
         if not self.passes:
             bad("--pass", "no pass to denoise")
+        if self.shot_range is not None:
+            from quieten.frames import parse_frames
+            try:
+                parse_frames(self.shot_range)
+            except BadInputError as exc:
+                bad("--shot-range", str(exc))
+        if self.overwrite_input and self.skip_existing:
+            bad("--skip-existing", "cannot be combined with --overwrite-input: every input frame "
+                "exists as its own output, so nothing would be denoised (and a frame already "
+                "replaced cannot be told from an input by its name)")
         return self
 
     @property

@@ -1,6 +1,8 @@
 """`quieten denoise` end to end on synthetic shots the test writes itself."""
+import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import OpenEXR
@@ -9,7 +11,7 @@ import pytest
 from quieten import exr, metrics, synthetic
 from quieten.errors import BadInputError
 from quieten.frames import FramePattern
-from quieten.pipeline import denoise
+from quieten.pipeline import STALE_TEMP_S, denoise
 from quieten.settings import Settings
 
 
@@ -157,5 +159,10 @@ def test_temp_files_of_a_killed_run_are_cleaned(pan_shot, tmp_path, device):
     other = tmp_path / ".quieten-tmp-unrelated.exr.x"
     stale.write_bytes(b"half a file")
     other.write_bytes(b"not ours")
+    # a temp that names no writer (an older quieten's) is stale once old (tests/test_farm_contract
+    # covers temps that name their writer)
+    old = time.time() - 2 * STALE_TEMP_S
+    os.utime(stale, (old, old))
+    os.utime(other, (old, old))
     denoise(Settings(input=str(paths["noisy"]), output=str(out), frames="2"), device=device)
     assert not stale.exists() and other.exists()

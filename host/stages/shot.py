@@ -69,6 +69,16 @@ class StageSet:
             self.bv_out = device.empty(2 * self.px * 4)
             self.bv_valid = device.empty(self.px)
 
+    def set_id_mode(self, mode: str) -> None:
+        """The identifier match of the next launches ('distance' | 'exact'): --id-mode auto
+        is decided per frame's window by the pipeline; each mode's program is built once."""
+        import dataclasses
+        for wk in self.work.values():
+            if wk.gather is not None and wk.gather.options.ident_mode != mode:
+                wk.gather.options = dataclasses.replace(wk.gather.options, ident_mode=mode)
+        if self.backward is not None and self.backward.options.ident_mode != mode:
+            self.backward.options = dataclasses.replace(self.backward.options, ident_mode=mode)
+
     # ------------------------------------------------------------------------ stage 1
     def backward_vectors(self, ring, slot: int, prev_slot: int | None) -> None:
         """Backward vectors of the frame in ``slot`` from the forward vectors of the one before."""
