@@ -72,6 +72,12 @@ def _add_denoise_args(p: argparse.ArgumentParser) -> None:
                     help="skip frames whose complete output already exists")
     io.add_argument("--overwrite-input", action="store_true",
                     help="allow OUT to equal IN (the input frames are replaced)")
+    io.add_argument("--shot-range", metavar="SPEC",
+                    help="the shot's frames and step, e.g. 1001-1100x1: handle frames in it "
+                         "must be on disk (default: the frames found on disk; docs/farm.md)")
+    io.add_argument("--allow-missing-handles", action="store_true",
+                    help="denoise even when a handle frame of the shot range is not on disk "
+                         "(logged, and recorded in the output's header)")
     tr = p.add_argument_group("temporal stages")
     tr.add_argument("--radius", type=int, default=d.radius, metavar="R",
                     help=f"frames used on each side of a frame: 2R+1 in all (frames, default {d.radius}; "
@@ -162,7 +168,8 @@ def settings_from_args(ns: argparse.Namespace) -> Settings:
                  skip_existing=ns.skip_existing, overwrite_input=ns.overwrite_input,
                  io_overlap=ns.io_overlap, max_memory=ns.max_memory, accept=ns.accept,
                  confidence_aov=ns.confidence_aov, guides=ns.guides, demodulate=ns.demodulate,
-                 finish=ns.finish, finish_quality=ns.finish_quality, preset=ns.preset)
+                 finish=ns.finish, finish_quality=ns.finish_quality, preset=ns.preset,
+                 shot_range=ns.shot_range, allow_missing_handles=ns.allow_missing_handles)
     return s.validate()
 
 

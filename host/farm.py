@@ -53,6 +53,8 @@ def requested_frames(settings: Settings) -> list[int]:
     from quieten.frames import FramePattern, parse_frames
     if settings.frames:
         return parse_frames(settings.frames)
+    if settings.shot_range:
+        return parse_frames(settings.shot_range)
     existing = FramePattern(settings.input).existing_frames()
     if not existing:
         raise BadInputError(f"{settings.input}: no frames found")
@@ -144,14 +146,16 @@ def run_chunk(settings: Settings, index: int, frames: str, attempt: int) -> dict
     report = {"index": index, "attempt": attempt, "worker": worker, "ok": False, "written": [],
               "skipped": [], "device": "", "error": None, "exit_code": errors.EXIT_OK,
               "traceback": None}
+    den = None
     try:
-        from quieten.pipeline import denoise
+        from quieten.pipeline import ShotDenoiser
         device = _worker_device(spec)
         report["device"] = device.info.describe()
         # a retry keeps the frames the failed attempt completed (atomic renames: whole files)
         run = dataclasses.replace(settings, frames=frames,
                                   skip_existing=settings.skip_existing or attempt > 1)
-        res = denoise(run, device=device, progress=_Silent())
+        den = ShotDenoiser(run, device=device)
+        res = den.run(progress=_Silent())
         report.update(written=list(res.written), skipped=list(res.skipped), ok=res.complete)
         if not res.complete:
             missing = sorted(set(res.requested) - set(res.written) - set(res.skipped))
@@ -164,6 +168,9 @@ def run_chunk(settings: Settings, index: int, frames: str, attempt: int) -> dict
     except Exception as exc:  # a bug: keep the traceback for the report
         report.update(error=f"internal error: {type(exc).__name__}: {exc}",
                       exit_code=errors.EXIT_INTERNAL, traceback=traceback.format_exc())
+    partial = getattr(den, "result", None)
+    if not report["ok"] and partial is not None:  # what the failed attempt did write
+        report.update(written=list(partial.written), skipped=list(partial.skipped))
     report["seconds"] = time.perf_counter() - t0
     return report
 
@@ -228,11 +235,71 @@ def _local_device_specs(settings: Settings) -> list[str | None]:
     return [str(i.index) for i in (gpus or devices)]
 
 
+LOCAL_HOST = "127.0.0.1"  # a local cluster's scheduler, workers (and no dashboard) bind here only
+
+
+def _is_this_machine(host: str) -> bool:
+    """True when ``host`` resolves only to loopback addresses or to this machine's own."""
+    import ipaddress
+    import socket
+    try:
+        addrs = {a[4][0] for a in socket.getaddrinfo(host, None)}
+    except OSError:
+        return False
+    own = set()
+    try:
+        own |= {a[4][0] for a in socket.getaddrinfo(socket.gethostname(), None)}
+    except OSError:
+        pass
+    if not addrs:
+        return False
+    return all(ipaddress.ip_address(a.split("%")[0]).is_loopback or a in own for a in addrs)
+
+
+def scheduler_security(scheduler: str, settings: Settings):
+    """The ``distributed.security.Security`` to reach ``scheduler`` with, or None for a plain
+    connection; ``BadInputError`` for a plain address on another machine without
+    ``--trust-network`` (an open scheduler runs any code a client sends), for TLS files
+    without a tls:// address, or for a tls:// address without all three files."""
+    import os
+    proto, sep, rest = scheduler.partition("://")
+    if not sep:
+        proto, rest = "tcp", scheduler
+    files = {"--tls-ca": settings.tls_ca, "--tls-cert": settings.tls_cert,
+             "--tls-key": settings.tls_key}
+    if proto in ("tls", "wss"):
+        lacking = [k for k, v in files.items() if not v]
+        if lacking:
+            raise BadInputError(f"--scheduler {scheduler}: a TLS scheduler needs "
+                                f"{', '.join(lacking)} (or [farm] tls_ca/tls_cert/tls_key)")
+        for k, v in files.items():
+            if not os.path.isfile(v):
+                raise BadInputError(f"option {k}: {v}: no such file")
+        from distributed.security import Security
+        return Security(tls_ca_file=settings.tls_ca, tls_client_cert=settings.tls_cert,
+                        tls_client_key=settings.tls_key, require_encryption=True)
+    if any(files.values()):
+        raise BadInputError(f"--scheduler {scheduler}: --tls-ca/--tls-cert/--tls-key need a "
+                            "tls:// scheduler address")
+    if proto == "inproc":
+        return None
+    host = rest.rsplit(":", 1)[0] if ":" in rest else rest
+    host = host.strip("[]")
+    if not settings.trust_network and not _is_this_machine(host):
+        raise BadInputError(
+            f"--scheduler {scheduler}: a plain {proto}:// scheduler on another machine is "
+            "unauthenticated and runs any code a client sends; use a tls:// scheduler with "
+            "--tls-ca/--tls-cert/--tls-key, or pass --trust-network if this network is trusted "
+            "(docs/farm.md)")
+    return None
+
+
 def _open_cluster(distributed, scheduler, workers, settings):
     """(client, cluster or None, device spec per worker or None)."""
     if scheduler:
+        security = scheduler_security(scheduler, settings)
         try:
-            client = distributed.Client(scheduler, timeout="30s")
+            client = distributed.Client(scheduler, timeout="30s", security=security)
         except (OSError, TimeoutError) as exc:
             raise DeviceError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
         try:
@@ -245,8 +312,9 @@ def _open_cluster(distributed, scheduler, workers, settings):
         return client, None, None
     specs = _local_device_specs(settings)
     n = workers or len(specs)
+    # loopback only: no other machine can reach the scheduler, a worker or a dashboard
     cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                       dashboard_address=None)
+                                       host=LOCAL_HOST, dashboard_address=None)
     client = distributed.Client(cluster)
     return client, cluster, specs
 
@@ -263,6 +331,18 @@ def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str
         raise BadInputError(f"option --retries: {retries!r} is not an integer >= 0")
     if workers is not None and (not isinstance(workers, int) or workers < 1):
         raise BadInputError(f"option --workers: {workers!r} is not a positive integer")
+    if settings.overwrite_input:
+        raise BadInputError("quieten farm: --overwrite-input is refused: a chunk reads handle "
+                            "frames that another chunk may already have replaced with denoised "
+                            "ones; write to another output pattern (docs/farm.md)")
+    if settings.shot_range is None:
+        # every chunk must see one shot range: fixed here, once, from the frames on disk
+        from quieten.frames import FramePattern
+        from quieten.pipeline import shot_frames
+        inp = FramePattern(settings.input)
+        shot, step = shot_frames(settings, inp, inp.existing_frames())
+        settings = dataclasses.replace(settings, shot_range=f"{shot[0]}-{shot[-1]}x{step}")
+        log.info("farm: every chunk runs with --shot-range %s", settings.shot_range)
     frames = requested_frames(settings)
     chunks = [ChunkResult(i + 1, c, frames_text(c))
               for i, c in enumerate(split_chunks(frames, chunk_size))]
@@ -387,6 +467,16 @@ def add_farm_parser(subparsers) -> argparse.ArgumentParser:
                         "with --scheduler: workers to wait for (default 1)")
     g.add_argument("--retries", type=int, default=1, metavar="N",
                    help="run a failed chunk again up to N times (default 1)")
+    g.add_argument("--tls-ca", metavar="FILE",
+                   help="with a tls:// --scheduler: the CA certificate (PEM) the cluster's "
+                        "certificates are signed by (or [farm] tls_ca)")
+    g.add_argument("--tls-cert", metavar="FILE",
+                   help="with a tls:// --scheduler: this client's certificate (PEM)")
+    g.add_argument("--tls-key", metavar="FILE",
+                   help="with a tls:// --scheduler: this client's private key (PEM)")
+    g.add_argument("--trust-network", action="store_true",
+                   help="allow a plain tcp:// --scheduler on another machine (unauthenticated: "
+                        "anyone who reaches it can run code on the workers)")
     # what each flag defaults to, so cmd_farm can tell typed flags from defaults on its own
     p.set_defaults(farm_defaults={a.dest: a.default for a in p._actions
                                   if a.dest not in ("help", "input")})

@@ -137,37 +137,63 @@ class Scene:
         z = np.where(oid == 2, z + dome, z)
         return np.stack([ux * u, uy * u, z])
 
-    def _shade(self, t, oid, ux, uy):
-        """Clean radiance (3, ...) of object points: albedo x (ambient + light x direct) + emission."""
+    def _albedo(self, oid, ux, uy):
+        """Scalar albedo of object points (times the object's colour: what a renderer's
+        Denoising Albedo holds); 0 on the emitter."""
         s = self.s
         tau = 2 * np.pi
         alb = np.empty(oid.shape)
-        direct = np.empty(oid.shape)
-        emit = np.zeros(oid.shape)
         g = oid == 0
         # ground: broad tiles, plus a fine grating (period ~3.1 px: detail a denoiser must keep)
         alb[g] = (0.35 + 0.2 * np.sin(tau * ux[g] / (11.3 * s)) * np.sin(tau * uy[g] / (7.7 * s))
                   + 0.12 * self.detail * np.sin(tau * (ux[g] + 0.6 * uy[g]) / 3.1))
-        sx, sy, sr = 0.7 * self.width, 0.3 * self.height, 0.35 * self.width
-        direct[g] = 3.0 * np.exp(-((ux[g] - sx) ** 2 + (uy[g] - sy) ** 2) / (2 * sr * sr))
         m = oid == 1  # crate: wood rings, fine grain
         alb[m] = (0.4 + 0.2 * np.sin(tau * np.hypot(ux[m] + 9 * s, uy[m] - 4 * s) / (5.0 * s))
                   + 0.06 * self.detail * np.sin(tau * uy[m] / 2.6))
-        direct[m] = 1.0
-        m = oid == 2  # ball: soft checker plus fine speckle, a baked lambert term and a highlight
-        r = self.objects[1][2][0]
+        m = oid == 2  # ball: soft checker plus fine speckle
         alb[m] = (0.55 + 0.25 * np.tanh(3 * np.sin(tau * ux[m] / (6 * s)) * np.sin(tau * uy[m] / (6 * s)))
                   + 0.08 * self.detail * np.sin(tau * ux[m] / 2.7) * np.cos(tau * uy[m] / 3.3))
+        m = oid == 3  # slab: stripes
+        alb[m] = 0.2 + 0.5 * (0.5 + 0.5 * np.sin(tau * ux[m] / 4.5))
+        alb[oid == 4] = 0.0
+        return alb
+
+    def surface(self, t, oid, ux, uy):
+        """(albedo (3, ...), normal (3, ...)) of object points, as Cycles' Denoising Albedo and
+        Denoising Normal: the ball's normal is its dome's (turning with it), the others face
+        the camera (0, 0, 1); the emitter's albedo is its colour."""
+        col = _COLOUR[oid]
+        alb = self._albedo(oid, ux, uy)[..., None] * col
+        alb = np.where((oid == 4)[..., None], col, alb)
+        n = np.zeros(oid.shape + (3,))
+        n[..., 2] = 1.0
+        m = oid == 2
+        r = self.objects[1][2][0]
+        nx, ny = _rot(self.objects[1][4](t), ux[m] / r, uy[m] / r)
+        n[m, 0], n[m, 1] = nx, ny
+        n[m, 2] = np.sqrt(np.maximum(1 - (ux[m] ** 2 + uy[m] ** 2) / (r * r), 0.0))
+        return np.moveaxis(alb, -1, 0), np.moveaxis(n, -1, 0)
+
+    def _shade(self, t, oid, ux, uy):
+        """Clean radiance (3, ...) of object points: albedo x (ambient + light x direct) + emission."""
+        alb = self._albedo(oid, ux, uy)
+        direct = np.empty(oid.shape)
+        emit = np.zeros(oid.shape)
+        g = oid == 0
+        sx, sy, sr = 0.7 * self.width, 0.3 * self.height, 0.35 * self.width
+        direct[g] = 3.0 * np.exp(-((ux[g] - sx) ** 2 + (uy[g] - sy) ** 2) / (2 * sr * sr))
+        m = oid == 1
+        direct[m] = 1.0
+        m = oid == 2  # ball: a baked lambert term and a highlight
+        r = self.objects[1][2][0]
         nz = np.sqrt(np.maximum(1 - (ux[m] ** 2 + uy[m] ** 2) / (r * r), 0.0))
         lam = np.maximum(0.0, (-0.5 * ux[m] / r - 0.4 * uy[m] / r + 0.77 * nz))
         hl = 6.0 * np.exp(-((ux[m] + 0.35 * r) ** 2 + (uy[m] + 0.3 * r) ** 2) / (2 * (0.15 * r) ** 2))
         direct[m] = 2.5 * lam + hl
-        m = oid == 3  # slab: stripes
-        alb[m] = 0.2 + 0.5 * (0.5 + 0.5 * np.sin(tau * ux[m] / 4.5))
+        m = oid == 3  # slab
         direct[m] = 1.5
         m = oid == 4  # lamp: HDR emitter, up to 24
         rl = self.objects[3][2][0]
-        alb[m] = 0.0
         direct[m] = 0.0
         emit[m] = 24.0 * (1 - 0.5 * (ux[m] ** 2 + uy[m] ** 2) / (rl * rl))
         col = _COLOUR[oid]                                  # (..., 3)
@@ -181,8 +207,13 @@ class Scene:
         x = np.asarray(x, np.float64)
         y = np.asarray(y, np.float64)
         oid, ux, uy = self._hit(t, x, y)
-        return {"id": oid, "pref": self._pref(oid, ux, uy), "clean": self._shade(t, oid, ux, uy),
-                "u": (ux, uy)}
+        albedo, normal = self.surface(t, oid, ux, uy)
+        cx, cy = self.camera_offset(t)
+        pref = self._pref(oid, ux, uy)
+        u = 1.0 / (100.0 * self.s)
+        position = np.stack([(x + cx) * u, (y + cy) * u, pref[2]])  # world, scene units
+        return {"id": oid, "pref": pref, "clean": self._shade(t, oid, ux, uy),
+                "u": (ux, uy), "albedo": albedo, "normal": normal, "position": position}
 
     def inside(self, x, y):
         """Within the image area: pixel (i, j) covers [j - 0.5, j + 0.5) x [i - 0.5, i + 0.5)."""
@@ -238,6 +269,9 @@ class Shot:
     light_scale: np.ndarray      # (N,) key light intensity per frame
     first_frame: int = 1
     written: dict = field(default_factory=dict)
+    albedo: np.ndarray | None = None     # (N, 3, H, W) float32, Denoising Albedo
+    normal: np.ndarray | None = None     # (N, 3, H, W) float32, Denoising Normal / Normal
+    position: np.ndarray | None = None   # (N, 3, H, W) float32, world position
 
     @property
     def frames(self):
@@ -248,7 +282,7 @@ class Shot:
         return self.clean.shape[2:]
 
     def write(self, directory, pattern="shot.####.exr", layout="simple", *, id_type="float",
-              half=False, reference=True, truth=True):
+              half=False, reference=True, truth=True, guides=False):
         """Write the noisy sequence like a renderer would, plus ``reference/`` (clean) and
         ``truth/`` (exact motion and validity, the layout of ../shared/data/cycles/*/truth).
 
@@ -256,7 +290,11 @@ class Shot:
         convention), ``id`` (float32, or uint32 with id_type='uint').
         layout 'cycles': Blender-like multi-part: ``ViewLayer.Combined`` (RGBA),
         ``ViewLayer.Vector`` (XYZW, Blender's convention), ``ViewLayer.Pref`` (RGBA),
-        ``ViewLayer.Object Index`` (X, float32), with Blender's header attributes.
+        ``ViewLayer.Object Index`` (X, float32), with Blender's header attributes; with
+        ``guides=True`` also every other layer a Cycles render of the shared shots carries
+        that the scene defines: ``ViewLayer.Denoising Albedo`` (RGB), ``ViewLayer.Denoising
+        Normal`` (XYZ), ``ViewLayer.Normal`` (XYZ) and ``ViewLayer.Position`` (XYZ), one part
+        each (half when ``half``, as in ../shared/data/cycles).
         Returns a dict of frame pattern paths: ``noisy``, and ``reference`` / ``truth`` if written.
         """
         if layout not in ("simple", "cycles"):
@@ -294,6 +332,14 @@ class Shot:
                      | {L + "Pref.A": one}),
                     (L + "Object Index", {L + "Object Index.X": self.object_id[i].astype(np.float32)}),
                 ]
+                if guides:
+                    for layer, arr, comps in (("Denoising Albedo", self.albedo, "RGB"),
+                                              ("Denoising Normal", self.normal, "XYZ"),
+                                              ("Normal", self.normal, "XYZ"),
+                                              ("Position", self.position, "XYZ")):
+                        a = arr[i].astype(colour)
+                        parts.append((L + layer, {f"{L}{layer}.{c}": a[k]
+                                                  for k, c in enumerate(comps)}))
                 _write_exr(_frame_path(out["noisy"], n), parts, self._attrs(n, blender=True))
             if reference:
                 c = self.clean[i]
@@ -377,12 +423,16 @@ def make_shot(width=64, height=48, frames=8, *, camera="static", spp=16, light="
     bval = np.zeros_like(fval)
     pref = np.empty((N, 3, H, W), np.float32)
     oids = np.empty((N, H, W), np.uint32)
+    albedo = np.empty((N, 3, H, W), np.float32)
+    normal = np.empty_like(albedo)
+    position = np.empty_like(albedo)
     for t in range(N):
         e = sc.evaluate(t, xs, ys)
         oid, (ux, uy) = e["id"], e["u"]
         clean[t] = e["clean"]
         pref[t] = e["pref"]
         oids[t] = oid
+        albedo[t], normal[t], position[t] = e["albedo"], e["normal"], e["position"]
         # vector = (where the point is at t+dt) - (where it is now), both through the same
         # transform, so an object that does not move gets exactly 0, as from a renderer
         px, py = sc.to_screen(t, oid, ux, uy)
@@ -398,4 +448,5 @@ def make_shot(width=64, height=48, frames=8, *, camera="static", spp=16, light="
         noisy[t] = render_noise(e["clean"], spp, rng, _SIGMA[oid],
                                 firefly_fraction=firefly_fraction, firefly_prob=firefly_prob)
     light = np.array([sc.light_scale(t) for t in range(N)])
-    return Shot(sc, spp, seed, clean, noisy, fwd, bwd, fval, bval, pref, oids, light, first_frame)
+    return Shot(sc, spp, seed, clean, noisy, fwd, bwd, fval, bval, pref, oids, light, first_frame,
+                albedo=albedo, normal=normal, position=position)
