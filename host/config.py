@@ -490,6 +490,36 @@ def _first_frame(first: str | os.PathLike) -> tuple[Path, str]:
     return path, proposed
 
 
+def _shot_section(pattern: str) -> list[str]:
+    """``[shot] range`` from the frames of ``pattern`` on disk now: fixed here, so that a handle
+    frame not rendered yet stops a later run instead of being dropped (docs/farm.md)."""
+    from quieten.frames import FramePattern
+    try:
+        frames = FramePattern(pattern).existing_frames()
+    except BadInputError:
+        frames = []
+    lines = ["[shot]", *_comment(
+        "The shot's frames and step. A handle frame inside this range that is not on disk "
+        "stops a run (exit 2) instead of being dropped, so every chunk of a farm run sees the "
+        "same shot; guide bandwidths and --id-mode auto are decided per frame from its own "
+        "window (docs/farm.md).")]
+    if not frames:
+        return lines + ["# range = \"1001-1100\"", "# allow_missing_handles = false", ""]
+    import math
+    step = math.gcd(*[b - a for a, b in zip(frames, frames[1:])]) or 1 if len(frames) > 1 else 1
+    spec = f"{frames[0]}-{frames[-1]}" + (f"x{step}" if step > 1 else "")
+    expected = set(range(frames[0], frames[-1] + 1, step))
+    if len(frames) == 1:
+        spec = str(frames[0])
+    lines.append(f"range = {_toml_str(spec)}")
+    gaps = sorted(expected - set(frames))
+    if gaps:
+        lines += _comment(f"Not on disk when this file was written: {len(gaps)} frame(s), "
+                          f"first {gaps[0]}.")
+    return lines + ["# allow_missing_handles = false   # true: denoise without a missing "
+                    "handle (logged, recorded in the output header)", ""]
+
+
 def _comment(text: str) -> list[str]:
     return textwrap.wrap(text, 96, initial_indent="# ", subsequent_indent="#   ")
 
@@ -536,6 +566,7 @@ def init_config(first: str | os.PathLike) -> str:
         "# frames = \"1001-1100\"                 # or --frames; default every frame of the input",
         "",
     ]
+    lines += _shot_section(pattern)
 
     # Identifier: Pref (constant on a rigid object) > world position > integer object id.
     ident = None

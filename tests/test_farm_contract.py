@@ -295,7 +295,10 @@ def test_id_mode_auto_is_decided_per_window_not_by_the_runs_first_frame(tmp_path
     ch = idx.channels[L + "Object Index.X"]
     ch.pixels[5, 7] = np.nan
     f.write(str(p4))
-    st = _settings(shot, tmp_path / "w" / "o.####.exr", ident=L + "Object Index", id_mode="auto")
+    # a threshold of 1.5 makes distance matching accept neighbouring ids (0 vs 1), so the two
+    # modes differ visibly on this shot
+    st = _settings(shot, tmp_path / "w" / "o.####.exr", ident=L + "Object Index", id_mode="auto",
+                   id_threshold=1.5)
     denoise(st, device=device)
     chunked = dataclasses.replace(st, output=str(tmp_path / "c" / "o.####.exr"))
     _run_chunks(chunked, device, ["1-3", "4-7"])   # the second chunk starts at the NaN frame
@@ -489,3 +492,16 @@ def test_a_plain_remote_scheduler_is_refused_unless_the_network_is_trusted(cyc_s
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == errors.EXIT_BAD_INPUT and "--trust-network" in run.stderr
     assert not (tmp_path / "o.0001.exr").exists()
+
+
+# ------------------------------------------------------------- config --init fixes the shot
+def test_config_init_fixes_the_shot_range_and_the_identifier_mode(cyc_shot, tmp_path):
+    from quieten import config as qc
+    text = qc.init_config(cyc_shot)
+    assert 'range = "1-7"' in text and 'mode = "distance"' in text
+    path = tmp_path / "shot.toml"
+    path.write_text(text + '\n[farm]\ntls_ca = "ca.pem"\ntls_cert = "c.pem"\n'
+                           'tls_key = "k.pem"\n')
+    s = qc.apply_config(qc.load_config(path), path)
+    assert s.shot_range == "1-7" and s.id_mode == "distance"
+    assert (s.tls_ca, s.tls_cert, s.tls_key) == ("ca.pem", "c.pem", "k.pem")
