@@ -7,7 +7,9 @@ shared output path (atomic renames); only small per-chunk reports travel back to
 
 - ``scheduler=None``: a ``distributed.LocalCluster`` with one worker process per OpenCL device
   (GPUs if there are any, else every device), or ``workers`` processes, one thread each.
-- ``scheduler='tcp://host:8786'``: an existing cluster; ``workers`` = how many to wait for.
+- ``scheduler='tls://host:8786'``: an existing cluster, with TLS (``settings.tls_*``); a plain
+  ``tcp://`` address on another machine needs ``settings.trust_network`` (docs/farm.md,
+  Security); ``workers`` = how many to wait for. A local cluster listens on 127.0.0.1 only.
 - Every worker process opens its own OpenCL context (a ``Device`` is never pickled), once per
   worker thread, and keeps it for the chunks that follow (kernel programs are built once).
 - A failed chunk is run again up to ``retries`` times, with ``skip_existing`` so the frames its
@@ -436,8 +438,10 @@ same on every worker (a shared file system). See docs/farm.md.
 examples:
   # one machine, one worker per OpenCL device
   quieten farm render/shot.####.exr -o out/shot.####.exr --chunk-size 10 --skip-existing
-  # a cluster: `dask scheduler` on one host, `dask worker tcp://HOST:8786 --nthreads 1` on each
-  quieten farm render/shot.####.exr -o out/shot.####.exr --scheduler tcp://HOST:8786
+  # a cluster over TLS: `dask scheduler --protocol tls --tls-ca-file ...` on one host,
+  # `dask worker tls://HOST:8786 --nthreads 1 --tls-ca-file ...` on each (docs/farm.md, Security)
+  quieten farm render/shot.####.exr -o out/shot.####.exr --scheduler tls://HOST:8786 \\
+      --tls-ca ca.pem --tls-cert me.pem --tls-key me.key
 
 exit status:
   {errors.EXIT_OK}    every chunk succeeded
@@ -461,7 +465,8 @@ def add_farm_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK, metavar="N",
                    help=f"frames per chunk (default {DEFAULT_CHUNK})")
     g.add_argument("--scheduler", metavar="ADDRESS",
-                   help="Dask scheduler, e.g. tcp://host:8786 (default: a local cluster)")
+                   help="Dask scheduler, e.g. tls://host:8786 (default: a local cluster on "
+                        "127.0.0.1)")
     g.add_argument("--workers", type=int, metavar="N",
                    help="local cluster: worker processes (default one per OpenCL device); "
                         "with --scheduler: workers to wait for (default 1)")

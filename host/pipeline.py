@@ -444,15 +444,15 @@ class ShotDenoiser:
         shot, step = shot_frames(s, inp, existing)
         in_shot = set(shot)
         requested = parse_frames(s.frames) if s.frames else list(shot)
-        outside = [f for f in requested if f not in in_shot]
-        if outside:
-            raise BadInputError(f"{inp.path(outside[0])}: requested frame {outside[0]} is not a "
-                                f"frame of the shot range {_frames_text(shot)}")
         missing = [f for f in requested if f not in have]
         if missing:
             on_disk = f"{existing[0]}-{existing[-1]}" if existing else "none"
             raise BadInputError(f"{inp.path(missing[0])}: requested frame {missing[0]} does not "
                                 f"exist (frames on disk: {on_disk})")
+        outside = [f for f in requested if f not in in_shot]
+        if outside:
+            raise BadInputError(f"{inp.path(outside[0])}: requested frame {outside[0]} is not a "
+                                f"frame of the shot range {_frames_text(shot)}")
         _check_output(s, inp, out)
         result = RunResult(requested=requested)
         self.result = result  # what was written so far, also when the run raises
