@@ -297,8 +297,9 @@ def test_id_mode_auto_is_decided_per_window_not_by_the_runs_first_frame(tmp_path
     f.write(str(p4))
     # a threshold of 1.5 makes distance matching accept neighbouring ids (0 vs 1), so the two
     # modes differ visibly on this shot
+    # (no guides: this test isolates the identifier mode from the guide bandwidths)
     st = _settings(shot, tmp_path / "w" / "o.####.exr", ident=L + "Object Index", id_mode="auto",
-                   id_threshold=1.5)
+                   id_threshold=1.5, guides=[])
     denoise(st, device=device)
     chunked = dataclasses.replace(st, output=str(tmp_path / "c" / "o.####.exr"))
     _run_chunks(chunked, device, ["1-3", "4-7"])   # the second chunk starts at the NaN frame
