@@ -89,6 +89,13 @@ def _add_knob(group, f, k: Knob) -> None:
     group.add_argument(*flags, **kw)
 
 
+def add_knob_group(group, name: str) -> None:
+    """The knobs of one group (``farm``: the farm command's own) as options of ``group``."""
+    for f, k in knobs():
+        if k.flag is not None and k.group == name:
+            _add_knob(group, f, k)
+
+
 class _RulesAlias(argparse.Action):
     """--stats reference|normal, the old spelling of --rules goddard|normal."""
 
@@ -111,7 +118,7 @@ def _add_denoise_args(p: argparse.ArgumentParser) -> None:
                                    "no identifier")
     from quieten.presets import PRESET_NAMES
     for f, k in knobs():
-        if k.flag is None:
+        if k.flag is None or k.group == "farm":
             continue
         if f.name == "preset":   # its names live in quieten.presets
             k = dataclasses.replace(k, choices=PRESET_NAMES)

@@ -7,7 +7,9 @@ shared output path (atomic renames); only small per-chunk reports travel back to
 
 - ``scheduler=None``: a ``distributed.LocalCluster`` with one worker process per OpenCL device
   (GPUs if there are any, else every device), or ``workers`` processes, one thread each.
-- ``scheduler='tcp://host:8786'``: an existing cluster; ``workers`` = how many to wait for.
+- ``scheduler='tls://host:8786'``: an existing cluster, with TLS (``settings.tls_*``); a plain
+  ``tcp://`` address on another machine needs ``settings.trust_network`` (docs/farm.md,
+  Security); ``workers`` = how many to wait for. A local cluster listens on 127.0.0.1 only.
 - Every worker process opens its own OpenCL context (a ``Device`` is never pickled), once per
   worker thread, and keeps it for the chunks that follow (kernel programs are built once).
 - A failed chunk is run again up to ``retries`` times, with ``skip_existing`` so the frames its
@@ -53,6 +55,8 @@ def requested_frames(settings: Settings) -> list[int]:
     from quieten.frames import FramePattern, parse_frames
     if settings.frames:
         return parse_frames(settings.frames)
+    if settings.shot_range:
+        return parse_frames(settings.shot_range)
     existing = FramePattern(settings.input).existing_frames()
     if not existing:
         raise BadInputError(f"{settings.input}: no frames found")
@@ -144,14 +148,16 @@ def run_chunk(settings: Settings, index: int, frames: str, attempt: int) -> dict
     report = {"index": index, "attempt": attempt, "worker": worker, "ok": False, "written": [],
               "skipped": [], "device": "", "error": None, "exit_code": errors.EXIT_OK,
               "traceback": None}
+    den = None
     try:
-        from quieten.pipeline import denoise
+        from quieten.pipeline import ShotDenoiser
         device = _worker_device(spec)
         report["device"] = device.info.describe()
         # a retry keeps the frames the failed attempt completed (atomic renames: whole files)
         run = dataclasses.replace(settings, frames=frames,
                                   skip_existing=settings.skip_existing or attempt > 1)
-        res = denoise(run, device=device, progress=_Silent())
+        den = ShotDenoiser(run, device=device)
+        res = den.run(progress=_Silent())
         report.update(written=list(res.written), skipped=list(res.skipped), ok=res.complete)
         if not res.complete:
             missing = sorted(set(res.requested) - set(res.written) - set(res.skipped))
@@ -164,6 +170,9 @@ def run_chunk(settings: Settings, index: int, frames: str, attempt: int) -> dict
     except Exception as exc:  # a bug: keep the traceback for the report
         report.update(error=f"internal error: {type(exc).__name__}: {exc}",
                       exit_code=errors.EXIT_INTERNAL, traceback=traceback.format_exc())
+    partial = getattr(den, "result", None)
+    if not report["ok"] and partial is not None:  # what the failed attempt did write
+        report.update(written=list(partial.written), skipped=list(partial.skipped))
     report["seconds"] = time.perf_counter() - t0
     return report
 
@@ -228,11 +237,71 @@ def _local_device_specs(settings: Settings) -> list[str | None]:
     return [str(i.index) for i in (gpus or devices)]
 
 
+LOCAL_HOST = "127.0.0.1"  # a local cluster's scheduler, workers (and no dashboard) bind here only
+
+
+def _is_this_machine(host: str) -> bool:
+    """True when ``host`` resolves only to loopback addresses or to this machine's own."""
+    import ipaddress
+    import socket
+    try:
+        addrs = {a[4][0] for a in socket.getaddrinfo(host, None)}
+    except OSError:
+        return False
+    own = set()
+    try:
+        own |= {a[4][0] for a in socket.getaddrinfo(socket.gethostname(), None)}
+    except OSError:
+        pass
+    if not addrs:
+        return False
+    return all(ipaddress.ip_address(a.split("%")[0]).is_loopback or a in own for a in addrs)
+
+
+def scheduler_security(scheduler: str, settings: Settings):
+    """The ``distributed.security.Security`` to reach ``scheduler`` with, or None for a plain
+    connection; ``BadInputError`` for a plain address on another machine without
+    ``--trust-network`` (an open scheduler runs any code a client sends), for TLS files
+    without a tls:// address, or for a tls:// address without all three files."""
+    import os
+    proto, sep, rest = scheduler.partition("://")
+    if not sep:
+        proto, rest = "tcp", scheduler
+    files = {"--tls-ca": settings.tls_ca, "--tls-cert": settings.tls_cert,
+             "--tls-key": settings.tls_key}
+    if proto in ("tls", "wss"):
+        lacking = [k for k, v in files.items() if not v]
+        if lacking:
+            raise BadInputError(f"--scheduler {scheduler}: a TLS scheduler needs "
+                                f"{', '.join(lacking)} (or [farm] tls_ca/tls_cert/tls_key)")
+        for k, v in files.items():
+            if not os.path.isfile(v):
+                raise BadInputError(f"option {k}: {v}: no such file")
+        from distributed.security import Security
+        return Security(tls_ca_file=settings.tls_ca, tls_client_cert=settings.tls_cert,
+                        tls_client_key=settings.tls_key, require_encryption=True)
+    if any(files.values()):
+        raise BadInputError(f"--scheduler {scheduler}: --tls-ca/--tls-cert/--tls-key need a "
+                            "tls:// scheduler address")
+    if proto == "inproc":
+        return None
+    host = rest.rsplit(":", 1)[0] if ":" in rest else rest
+    host = host.strip("[]")
+    if not settings.trust_network and not _is_this_machine(host):
+        raise BadInputError(
+            f"--scheduler {scheduler}: a plain {proto}:// scheduler on another machine is "
+            "unauthenticated and runs any code a client sends; use a tls:// scheduler with "
+            "--tls-ca/--tls-cert/--tls-key, or pass --trust-network if this network is trusted "
+            "(docs/farm.md)")
+    return None
+
+
 def _open_cluster(distributed, scheduler, workers, settings):
     """(client, cluster or None, device spec per worker or None)."""
     if scheduler:
+        security = scheduler_security(scheduler, settings)
         try:
-            client = distributed.Client(scheduler, timeout="30s")
+            client = distributed.Client(scheduler, timeout="30s", security=security)
         except (OSError, TimeoutError) as exc:
             raise DeviceError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
         try:
@@ -245,8 +314,9 @@ def _open_cluster(distributed, scheduler, workers, settings):
         return client, None, None
     specs = _local_device_specs(settings)
     n = workers or len(specs)
+    # loopback only: no other machine can reach the scheduler, a worker or a dashboard
     cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                       dashboard_address=None)
+                                       host=LOCAL_HOST, dashboard_address=None)
     client = distributed.Client(cluster)
     return client, cluster, specs
 
@@ -263,6 +333,18 @@ def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str
         raise BadInputError(f"option --retries: {retries!r} is not an integer >= 0")
     if workers is not None and (not isinstance(workers, int) or workers < 1):
         raise BadInputError(f"option --workers: {workers!r} is not a positive integer")
+    if settings.overwrite_input:
+        raise BadInputError("quieten farm: --overwrite-input is refused: a chunk reads handle "
+                            "frames that another chunk may already have replaced with denoised "
+                            "ones; write to another output pattern (docs/farm.md)")
+    if settings.shot_range is None:
+        # every chunk must see one shot range: fixed here, once, from the frames on disk
+        from quieten.frames import FramePattern
+        from quieten.pipeline import shot_frames
+        inp = FramePattern(settings.input)
+        shot, step = shot_frames(settings, inp, inp.existing_frames())
+        settings = dataclasses.replace(settings, shot_range=f"{shot[0]}-{shot[-1]}x{step}")
+        log.info("farm: every chunk runs with --shot-range %s", settings.shot_range)
     frames = requested_frames(settings)
     chunks = [ChunkResult(i + 1, c, frames_text(c))
               for i, c in enumerate(split_chunks(frames, chunk_size))]
@@ -356,8 +438,10 @@ same on every worker (a shared file system). See docs/farm.md.
 examples:
   # one machine, one worker per OpenCL device
   quieten farm render/shot.####.exr -o out/shot.####.exr --chunk-size 10 --skip-existing
-  # a cluster: `dask scheduler` on one host, `dask worker tcp://HOST:8786 --nthreads 1` on each
-  quieten farm render/shot.####.exr -o out/shot.####.exr --scheduler tcp://HOST:8786
+  # a cluster over TLS: `dask scheduler --protocol tls --tls-ca-file ...` on one host,
+  # `dask worker tls://HOST:8786 --nthreads 1 --tls-ca-file ...` on each (docs/farm.md, Security)
+  quieten farm render/shot.####.exr -o out/shot.####.exr --scheduler tls://HOST:8786 \\
+      --tls-ca ca.pem --tls-cert me.pem --tls-key me.key
 
 exit status:
   {errors.EXIT_OK}    every chunk succeeded
@@ -381,12 +465,14 @@ def add_farm_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK, metavar="N",
                    help=f"frames per chunk (default {DEFAULT_CHUNK})")
     g.add_argument("--scheduler", metavar="ADDRESS",
-                   help="Dask scheduler, e.g. tcp://host:8786 (default: a local cluster)")
+                   help="Dask scheduler, e.g. tls://host:8786 (default: a local cluster on "
+                        "127.0.0.1)")
     g.add_argument("--workers", type=int, metavar="N",
                    help="local cluster: worker processes (default one per OpenCL device); "
                         "with --scheduler: workers to wait for (default 1)")
     g.add_argument("--retries", type=int, default=1, metavar="N",
                    help="run a failed chunk again up to N times (default 1)")
+    cli.add_knob_group(g, "farm")   # --tls-ca/--tls-cert/--tls-key, --trust-network
     # what each flag defaults to, so cmd_farm can tell typed flags from defaults on its own
     p.set_defaults(farm_defaults={a.dest: a.default for a in p._actions
                                   if a.dest not in ("help", "input")})
@@ -399,14 +485,15 @@ def _quiet_dask(record: logging.LogRecord) -> bool:
 
 def cmd_farm(ns: argparse.Namespace) -> int:
     """The ``farm`` subcommand: settings as for denoise (defaults < --config < flags)."""
-    from quieten.config import settings_with_config
+    from quieten import cli
     explicit = getattr(ns, "explicit", None)
     if explicit is None:  # main() did not compute it: flags whose value is not the default
         defaults = getattr(ns, "farm_defaults", {})
         explicit = {d for d, v in defaults.items() if getattr(ns, d, v) != v}
         if ns.input is not None:
             explicit.add("input")
-    settings = settings_with_config(ns.config, ns, explicit)
+    ns.explicit = explicit
+    settings = cli.denoise_settings(ns)  # as denoise: --config, else the recognised layout
     if not getattr(ns, "verbose", False):  # Dask's own INFO chatter would bury the chunk lines
         for handler in logging.getLogger().handlers:
             handler.addFilter(_quiet_dask)

@@ -51,7 +51,7 @@ class Knob:
     flag: str | None            # CLI option; a bool defaulting to True is given as its --no- form
     toml: str | None            # "section.key" in a shot config, or a top-level "key"
     help: str
-    group: str = "temporal"     # --help section: io, temporal, spatial, device
+    group: str = "temporal"     # --help section: io, temporal, spatial, device; farm (quieten farm only)
     unit: str = ""
     metavar: str | None = None
     choices: tuple | None = None
@@ -96,6 +96,31 @@ class Settings:
                                "skip frames whose complete output already exists", group="io")
     overwrite_input: bool = knob(False, "--overwrite-input", "output.overwrite_input",
                                  "allow OUT to equal IN (the input frames are replaced)", group="io")
+    shot_range: str | None = knob(None, "--shot-range", "shot.range",
+                                  "the shot's frames and step, e.g. 1001-1100x1: handle frames in "
+                                  "it must be on disk (default: the frames found on disk; "
+                                  "docs/farm.md)", group="io", metavar="SPEC", kind="str_or_int",
+                                  show_default=False)
+    allow_missing_handles: bool = knob(False, "--allow-missing-handles",
+                                       "shot.allow_missing_handles",
+                                       "denoise even when a handle frame of the shot range is not "
+                                       "on disk (logged, and recorded in the output's header)",
+                                       group="io")
+    # quieten farm with --scheduler: Dask TLS (distributed.security.Security) and the opt-in to
+    # a plain tcp:// scheduler on another machine (options of `quieten farm` only)
+    tls_ca: str | None = knob(None, "--tls-ca", "farm.tls_ca",
+                              "with a tls:// --scheduler: the CA certificate (PEM) the cluster's "
+                              "certificates are signed by", group="farm", metavar="FILE",
+                              show_default=False)
+    tls_cert: str | None = knob(None, "--tls-cert", "farm.tls_cert",
+                                "with a tls:// --scheduler: this client's certificate (PEM)",
+                                group="farm", metavar="FILE", show_default=False)
+    tls_key: str | None = knob(None, "--tls-key", "farm.tls_key",
+                               "with a tls:// --scheduler: this client's private key (PEM)",
+                               group="farm", metavar="FILE", show_default=False)
+    trust_network: bool = knob(False, "--trust-network", "farm.trust_network",
+                               "allow a plain tcp:// --scheduler on another machine (unauthenticated: "
+                               "anyone who reaches it can run code on the workers)", group="farm")
     compression: str = knob("lossless-when-needed", "--compression", "output.compression",
                             "output compression: lossless-when-needed keeps each part's codec "
                             "except DWAA/DWAB, written as ZIP so that every channel and part not "
@@ -238,6 +263,16 @@ class Settings:
             bad("--max-memory", f"{self.max_memory!r} is below 1 MiB")
         if not self.passes:
             bad("--pass", "no pass to denoise")
+        if self.shot_range is not None:
+            from quieten.frames import parse_frames
+            try:
+                parse_frames(self.shot_range)
+            except BadInputError as exc:
+                bad("--shot-range", str(exc))
+        if self.overwrite_input and self.skip_existing:
+            bad("--skip-existing", "cannot be combined with --overwrite-input: every input frame "
+                "exists as its own output, so nothing would be denoised (and a frame already "
+                "replaced cannot be told from an input by its name)")
         return self
 
     @property

@@ -19,11 +19,13 @@ def _settings(*flags):
 
 
 def test_every_flag_is_in_help_and_every_key_in_the_schema():
-    out = subprocess.run([sys.executable, "-m", "quieten", "denoise", "--help"],
-                         capture_output=True, text=True).stdout
+    helps = {cmd: subprocess.run([sys.executable, "-m", "quieten", cmd, "--help"],
+                                 capture_output=True, text=True).stdout
+             for cmd in ("denoise", "farm")}
     for f, k in knobs():
-        if k.flag:
-            assert k.flag in out, k.flag
+        if k.flag:   # the farm group is the farm command's own; the rest are on both
+            assert k.flag in helps["farm"], k.flag
+            assert (k.flag in helps["denoise"]) == (k.group != "farm"), k.flag
         if k.toml:
             section, _, key = k.toml.rpartition(".")
             assert config._SCHEMA[section or None][key][1] == f.name
