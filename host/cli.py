@@ -1,4 +1,4 @@
-"""The ``quieten`` command line: denoise, devices, demo.
+"""The ``quieten`` command line: denoise, devices, demo, config, farm, report.
 
 Every user-facing failure is one line on stderr and a documented exit status; a traceback
 means a bug (exit 1).
@@ -204,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--device", metavar="SPEC", help="device, as for denoise")
     from quieten.farm import add_farm_parser
     add_farm_parser(sub)
+    from quieten.report import add_report_parser
+    add_report_parser(sub)
     cf = sub.add_parser("config", help="write a starting shot config from a shot's first frame",
                         description="Inspect the first frame of IN (headers only): recognise the "
                                     "renderer, list the passes, propose identifier and motion; "
@@ -252,6 +254,11 @@ def _cmd_demo(ns) -> int:
     return errors.EXIT_OK
 
 
+def _cmd_report(ns) -> int:
+    from quieten.report import cmd_report
+    return cmd_report(ns)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -267,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
             return errors.EXIT_BAD_INPUT
         from quieten.farm import cmd_farm
         return {"denoise": _cmd_denoise, "devices": _cmd_devices, "demo": _cmd_demo,
-                "config": _cmd_config, "farm": cmd_farm}[ns.command](ns)
+                "config": _cmd_config, "farm": cmd_farm, "report": _cmd_report}[ns.command](ns)
     except QuietenError as exc:
         print(f"quieten: error: {exc}", file=sys.stderr)
         return exc.exit_code

@@ -21,7 +21,8 @@ def run_demo(folder: str | Path = "quieten-demo", device: str | None = None,
     paths = shot.write(folder / "input", "demo.####.exr", layout="simple")
     out = folder / "denoised" / "demo.####.exr"
     settings = Settings(input=str(paths["noisy"]), output=str(out), ident="Pref",
-                        motion="motion", motion_convention="forward", device=device)
+                        motion="motion", motion_convention="forward", device=device,
+                        confidence_aov=True)
     result = denoise(settings)
     ref_pat, noisy_pat, out_pat = (FramePattern(paths["reference"]), FramePattern(paths["noisy"]),
                                    FramePattern(out))
@@ -33,6 +34,7 @@ def run_demo(folder: str | Path = "quieten-demo", device: str | None = None,
     summary = {"input": str(paths["noisy"]), "output": str(out), "reference": str(paths["reference"]),
                "frames": len(result.written), "relmse_before": float(np.mean(before)),
                "relmse_after": float(np.mean(after)), "seconds": result.seconds}
+    summary["report"] = _report(paths, out, folder / "report.html")
     print(f"input:     {summary['input']} ({summary['frames']} frames, {width}x{height})")
     print(f"output:    {summary['output']}")
     print(f"reference: {summary['reference']}")
@@ -40,4 +42,19 @@ def run_demo(folder: str | Path = "quieten-demo", device: str | None = None,
           f"{summary['relmse_after']:.5f} denoised "
           f"({summary['relmse_before'] / max(summary['relmse_after'], 1e-12):.1f}x lower), "
           f"{summary['seconds']:.1f} s")
+    if summary["report"]:
+        print(f"report:    {summary['report']}")
     return summary
+
+
+def _report(paths, out, page):
+    """The review page of the demo shot (quieten report), or None without matplotlib."""
+    from quieten import plots
+    from quieten.errors import BadInputError
+    from quieten.report import build_report
+    try:
+        plots.pyplot()
+    except BadInputError:
+        log.warning("no review page: %s", plots.MISSING)
+        return None
+    return str(build_report(paths["noisy"], out, page, reference=paths["reference"]).path)

@@ -302,3 +302,31 @@ def flicker(result: Sequence, reference: Sequence, backward: Sequence | None = N
         if not math.isnan(v):
             values.append(v)
     return float(np.mean(values)) if values else float("nan")
+
+
+def temporal_change_pair(prev, cur, backward=None, valid=None, norm_prev=None, norm_cur=None,
+                         mode: str = "bilinear", eps: float = EPS) -> float:
+    """How much an image sequence changes from frame t-1 to t along the motion, with no
+    reference: ``d = cur - warp(prev)`` (warped as in ``flicker_pair``), the mean over valid
+    pixels of ``d^2 / ((n_t^2 + warp(n_{t-1})^2) / 2 + eps)``, per channel, then the channel mean.
+    ``norm_prev``/``norm_cur`` give the brightness ``n`` of the normaliser (default: the images
+    themselves); pass the same ones to compare two sequences (noisy and denoised) on one scale.
+    It is ``flicker_pair`` with the reference's change taken as 0. NaN when no pixel is valid."""
+    xp, xc = _as_image(prev, "image[t-1]"), _as_image(cur, "image[t]")
+    _same_shape("image[t-1]", xp, "image[t]", xc)
+    np_ = xp if norm_prev is None else _as_image(norm_prev, "norm[t-1]")
+    nc = xc if norm_cur is None else _as_image(norm_cur, "norm[t]")
+    _same_shape("image[t-1]", xp, "norm[t-1]", np_)
+    _same_shape("image[t-1]", xp, "norm[t]", nc)
+    h, w = xp.shape[1:]
+    ok = np.ones((h, w), bool)
+    if backward is not None:
+        (xw, inside), (nw, _) = warp_backward(xp, backward, mode), warp_backward(np_, backward, mode)
+        ok &= inside
+    else:
+        xw, nw = xp, np_
+    m = _as_mask(valid, (h, w), "valid")
+    if m is not None:
+        ok &= m
+    err = (xc - xw) ** 2 / (0.5 * (nc * nc + nw * nw) + eps)
+    return _masked_channel_mean(err, ok)

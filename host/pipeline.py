@@ -619,16 +619,28 @@ class ShotDenoiser:
         layer), so a lighter can see where the temporal stages helped."""
         if conf is None:  # no acceptance ran: every pixel used only its own sample
             conf = np.ones((plan.height, plan.width), np.float32)
-        name = f"{p.name}.quieten_confidence" if p.name else "quieten.confidence"
+        name = confidence_channel(p.name)
         part = image.locate(p.name)[0].index
         image.add_channel(name, conf, part=part)
 
     def _write(self, image, path, frame, seconds) -> int:
         t0 = time.perf_counter()
-        exr.write_exr_atomic(image, path, settings=json.loads(self.settings.record()))
+        timing = {TIMING_ATTRIBUTE: json.dumps({"denoise_seconds": round(seconds, 4),
+                                                "device": self.device.info.name})}
+        exr.write_exr_atomic(image, path, timing, settings=json.loads(self.settings.record()))
         log.info("frame %d written to %s (denoise %.2f s, write %.2f s)", frame, path, seconds,
                  time.perf_counter() - t0)
         return frame
+
+
+def confidence_channel(pass_name: str) -> str:
+    """The output channel ``--confidence-aov`` writes for a pass (read back by quieten.report)."""
+    return f"{pass_name}.quieten_confidence" if pass_name else "quieten.confidence"
+
+
+# Each output frame's header: the seconds its denoising took on the device (JSON, read back by
+# quieten.report); the settings are in the ``quieten`` attribute (quieten.exr).
+TIMING_ATTRIBUTE = "quieten.timing"
 
 
 def _log_input_defects(fi: FrameInputs, plan: Plan) -> None:

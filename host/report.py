@@ -1,0 +1,696 @@
+"""``quieten report``: one self-contained HTML page a supervisor looks at before approving a
+denoised shot (docs/report.md).
+
+The page holds, for the frames of DENOISED (or ``--frames``):
+
+* a sheet of a few frames, noisy / denoised (/ reference), through one fixed view transform
+  (:data:`VIEW_TRANSFORM`, stated on the page);
+* crops at 4x where the denoiser changed the image most and where its confidence is lowest;
+* flicker over time: per frame pair, the change along the motion vectors of the noisy and of
+  the denoised sequence (:func:`quieten.metrics.temporal_change_pair`), and with a reference
+  the flicker against the reference's own change (:func:`quieten.metrics.flicker_pair`) and
+  the relMSE per frame (:func:`quieten.metrics.relmse`);
+* the confidence map (effective temporal samples, written by ``--confidence-aov``) and where
+  samples were rejected (the frames of the window minus the effective samples);
+* the settings and the per-frame timings recorded in DENOISED's headers.
+
+Every image is embedded as base64 PNG: the page needs no network and no other file. The page is
+written atomically (temp file + rename): a failure leaves no page, or the previous one.
+
+Motion: the layer and convention recorded in DENOISED's ``quieten`` header, read from IN through
+:func:`quieten.motion.to_internal`. With backward vectors frame t-1 is warped onto t along
+``B_t``; with forward vectors only, frame t onto t-1 along ``F_{t-1}`` (the same pixels matched,
+measured on frame t-1's grid); with none the shot is taken as static.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import logging
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from quieten import exr, metrics, motion, plots
+from quieten.errors import BadInputError, OutputError
+from quieten.frames import FramePattern, parse_frames
+
+log = logging.getLogger("quieten")
+
+SHEET_FRAMES = 3     # frames on the before/after sheet: first, middle, last
+CROP = 40            # crop side in pixels (smaller frames: the frame's shorter side)
+ZOOM = 4             # crops are shown at 4x, each pixel a 4x4 block
+CROPS_EACH = 2       # crops per criterion (largest change, lowest confidence)
+NAN_COLOUR = (255, 0, 255)  # non-finite pixels on the sheet and crops
+
+VIEW_TRANSFORM = ("display = sRGB(clip(2^EV &times; linear, 0, 1)) with the sRGB transfer curve "
+                  "of IEC 61966-2-1 (12.92&nbsp;x below 0.0031308, 1.055&nbsp;x<sup>1/2.4</sup>"
+                  "&nbsp;&minus;&nbsp;0.055 above), 8 bits; the first three channels of the pass "
+                  "(a one-channel pass as grey); NaN/Inf pixels in magenta")
+
+
+# ----------------------------------------------------------------------------- view transform
+def srgb_oetf(x: np.ndarray) -> np.ndarray:
+    """The sRGB transfer curve on [0, 1] (IEC 61966-2-1)."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+
+
+def view(img: np.ndarray, exposure: float = 0.0) -> np.ndarray:
+    """(C, H, W) linear -> (H, W, 3) uint8 through :data:`VIEW_TRANSFORM`."""
+    a = np.asarray(img, np.float64)
+    a = np.repeat(a[:1], 3, axis=0) if a.shape[0] < 3 else a[:3]
+    bad = ~np.isfinite(a).all(axis=0)
+    with np.errstate(invalid="ignore", over="ignore"):
+        d = srgb_oetf(np.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0) * 2.0 ** exposure)
+    out = np.rint(d * 255.0).astype(np.uint8).transpose(1, 2, 0).copy()
+    out[bad] = NAN_COLOUR
+    return out
+
+
+def png_data_uri(rgb: np.ndarray) -> str:
+    """(H, W, 3|4) uint8 -> a ``data:image/png;base64,`` URI."""
+    plt = plots.pyplot()
+    buf = io.BytesIO()
+    plt.imsave(buf, np.ascontiguousarray(rgb), format="png")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def figure_data_uri(fig) -> str:
+    plt = plots.pyplot()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=fig.dpi)
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def zoom(rgb: np.ndarray, k: int = ZOOM) -> np.ndarray:
+    """Each pixel as a k x k block (no resampling: what the pixels are is what is seen)."""
+    return np.repeat(np.repeat(rgb, k, axis=0), k, axis=1)
+
+
+# ----------------------------------------------------------------------------- windows
+def box_means(plane: np.ndarray, c: int) -> np.ndarray:
+    """Mean of every c x c window of ``plane`` (H, W): (H-c+1, W-c+1), window at its top-left."""
+    p = np.pad(np.asarray(plane, np.float64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+    return (p[c:, c:] - p[:-c, c:] - p[c:, :-c] + p[:-c, :-c]) / (c * c)
+
+
+def best_windows(plane: np.ndarray, c: int, n: int, largest: bool = True) -> list:
+    """Up to ``n`` non-overlapping c x c windows with the largest (or smallest) mean of
+    ``plane``: [(mean, y, x)] in order, non-finite values counted as 0."""
+    m = box_means(np.nan_to_num(plane, nan=0.0, posinf=0.0, neginf=0.0), c)
+    score = m.copy() if largest else -m
+    out = []
+    for _ in range(n):
+        k = int(np.argmax(score))
+        y, x = divmod(k, score.shape[1])
+        if not np.isfinite(score[y, x]):
+            break
+        out.append((float(m[y, x]), y, x))
+        score[max(0, y - c + 1):y + c, max(0, x - c + 1):x + c] = -np.inf
+    return out
+
+
+# ----------------------------------------------------------------------------- inputs
+@dataclass
+class Inputs:
+    inp: FramePattern
+    den: FramePattern
+    ref: FramePattern | None
+    frames: list[int]
+    pass_name: str
+    step: int
+    in_frames: list[int]
+    ref_missing: list[int] = field(default_factory=list)
+
+
+def _attr_text(header: dict, name: str):
+    v = header.get(name)
+    if isinstance(v, bytes):
+        v = v.decode("utf-8", "replace")
+    return v if isinstance(v, str) else None
+
+
+def _json_attr(header: dict, name: str):
+    text = _attr_text(header, name)
+    if text is None:
+        return None
+    try:
+        return json.loads(text)
+    except ValueError:
+        return None
+
+
+def resolve_inputs(inp, denoised, reference=None, frames=None, pass_name="") -> Inputs:
+    """Patterns, frames and the checks that need no pixels; ``BadInputError`` naming what does
+    not match."""
+    from quieten.pipeline import _sequence_step  # the pipeline's own rule for the frame step
+    ip, dp = FramePattern(inp), FramePattern(denoised)
+    rp = FramePattern(reference) if reference else None
+    in_frames = ip.existing_frames()
+    if not in_frames:
+        raise BadInputError(f"{ip}: no input frames found")
+    if frames:
+        wanted = parse_frames(frames)
+        have = set(dp.existing_frames())
+        missing = [f for f in wanted if f not in have]
+        if missing:
+            raise BadInputError(f"{dp.path(missing[0])}: denoised frame {missing[0]} does not exist "
+                                f"({len(missing)} of the {len(wanted)} frames asked for are missing)")
+    else:
+        wanted = dp.existing_frames()
+        if not wanted:
+            raise BadInputError(f"{dp}: no denoised frames found")
+    have_in = set(in_frames)
+    missing = [f for f in wanted if f not in have_in]
+    if missing:
+        raise BadInputError(f"{ip.path(missing[0])}: input frame {missing[0]} of the denoised "
+                            f"sequence does not exist (input frames on disk: {in_frames[0]}-"
+                            f"{in_frames[-1]}; {len(missing)} denoised frame(s) without input)")
+    ref_missing = []
+    if rp is not None:
+        have_ref = set(rp.existing_frames())
+        ref_missing = [f for f in wanted if f not in have_ref]
+        if len(ref_missing) == len(wanted):
+            raise BadInputError(f"{rp.path(wanted[0])}: no reference frame of the report's "
+                                f"frames exists ({wanted[0]}-{wanted[-1]})")
+    return Inputs(ip, dp, rp, wanted, pass_name or "", _sequence_step(in_frames), in_frames,
+                  ref_missing)
+
+
+def _pass(image: exr.ExrImage, layer: str, what: str, channels: int | None = None) -> np.ndarray:
+    a = image.get_pass(layer)
+    if channels is not None:
+        if a.shape[0] < channels:
+            raise BadInputError(f"{image.path}: {what} pass {layer or 'default layer'!r} has "
+                                f"{a.shape[0]} channels, the input's has {channels}")
+        a = a[:channels]
+    return a
+
+
+# ----------------------------------------------------------------------------- the report
+@dataclass
+class Report:
+    path: Path
+    data: dict
+
+
+def _finite(v):
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def build_report(inp, denoised, output, reference=None, frames=None, pass_name="",
+                 exposure: float = 0.0) -> Report:
+    """Read the shot, measure it, write the page to ``output`` atomically; returns its path and
+    every number it shows (``data``, also embedded in the page as JSON)."""
+    plt = plots.pyplot()  # first: no matplotlib, no work done
+    from quieten.pipeline import TIMING_ATTRIBUTE, _denoised_channels, confidence_channel
+    from quieten.settings import Settings
+    io_ = resolve_inputs(inp, denoised, reference, frames, pass_name)
+    layer = io_.pass_name
+    first_in = exr.read_header(io_.inp.path(io_.frames[0]))
+    channels = _denoised_channels(first_in, layer)  # what the pipeline denoises (alpha kept out)
+    nch = len(channels)
+    first_den = exr.read_header(io_.den.path(io_.frames[0]))
+    den_part = first_den.locate(layer)[0]
+    record = _json_attr(den_part.header, exr.QUIETEN_ATTRIBUTE) or {}
+    settings = record.get("settings") if isinstance(record.get("settings"), dict) else {}
+    notes: list[str] = []
+    if not record:
+        notes.append(f"{io_.den.path(io_.frames[0])} has no '{exr.QUIETEN_ATTRIBUTE}' header: "
+                     "no settings recorded (not written by quieten denoise?)")
+    motion_layer = settings.get("motion")
+    conv = settings.get("motion_convention", "forward")
+    zero = Settings(motion=motion_layer, motion_convention=conv,
+                    zero_motion=settings.get("zero_motion", "auto")).zero_vectors
+    radius = int(settings.get("radius", 0) or 0) if settings.get("temporal", True) else 0
+    conf_name = confidence_channel(layer)
+    if io_.ref_missing:
+        notes.append(f"reference frame(s) missing: {_frames_text(io_.ref_missing)} "
+                     f"(e.g. {io_.ref.path(io_.ref_missing[0])}); relMSE and flicker against the "
+                     "reference are left out there")
+
+    n = len(io_.frames)
+    sheet_idx = sorted({0, n // 2, n - 1}) if n >= SHEET_FRAMES else list(range(n))
+    sheet_frames = [io_.frames[i] for i in sheet_idx]
+    per_frame, pairs, sheet, change_cands, conf_cands, conf_maps = [], [], [], [], [], []
+    shape = None
+    prev = None
+    motion_note = None
+    for f in io_.frames:
+        im_in = exr.read_exr(io_.inp.path(f))
+        im_den = exr.read_exr(io_.den.path(f))
+        exr.require_same_size(first_in, im_in, layer)
+        exr.require_same_size(im_in, im_den, layer)
+        try:
+            den_channels = im_den.pass_channels(layer)
+        except BadInputError as exc:
+            raise BadInputError(f"{exc} (the input has it: denoised with another --pass?)") from None
+        if [c for c in channels if c not in den_channels]:
+            raise BadInputError(f"{im_den.path}: pass {layer or 'default layer'!r} has channels "
+                                f"{', '.join(den_channels)}, the input's {', '.join(channels)}")
+        noisy = im_in.get_channels(channels, im_in.locate(layer)[0].index)
+        den = im_den.get_channels(channels, im_den.locate(layer)[0].index)
+        shape = noisy.shape[1:]
+        ref = None
+        if io_.ref is not None and f not in io_.ref_missing:
+            im_ref = exr.read_exr(io_.ref.path(f))
+            rl = layer if _has_pass(im_ref, layer) else ""
+            if im_ref.data_window_shape(rl) != shape:
+                raise BadInputError(f"{im_ref.path}: reference size {im_ref.data_window_shape(rl)[1]}"
+                                    f"x{im_ref.data_window_shape(rl)[0]} differs from the input's "
+                                    f"{shape[1]}x{shape[0]}")
+            ref = _pass(im_ref, rl, "reference", nch)
+        conf = None
+        dpart = im_den.locate(layer)[0]
+        if conf_name in dpart.channel_types:
+            conf = im_den.get_channels([conf_name], dpart.index)[0].astype(np.float64)
+        timing = _json_attr(dpart.header, TIMING_ATTRIBUTE) or {}
+        mot = None
+        if motion_layer:
+            if _has_pass(im_in, motion_layer):
+                c = motion.convention(conv)
+                mot = motion.to_internal(conv, im_in.get_pass(motion_layer)[:c.channels],
+                                         zero_vectors=zero)
+            elif motion_note is None:
+                motion_note = (f"{im_in.path}: motion layer {motion_layer!r} (from the settings "
+                               "header) is not in the input: flicker is measured as for a "
+                               "static shot")
+                notes.append(motion_note)
+        row = {"frame": f,
+               "relmse_noisy": _finite(metrics.relmse(noisy, ref)) if ref is not None else None,
+               "relmse_denoised": _finite(metrics.relmse(den, ref)) if ref is not None else None,
+               "denoise_seconds": _finite(timing.get("denoise_seconds"))
+               if isinstance(timing.get("denoise_seconds"), (int, float)) else None,
+               "device": timing.get("device")}
+        if conf is not None:
+            window = sum(1 for k in range(-radius, radius + 1)
+                         if f + k * io_.step in set(io_.in_frames))
+            rejected = np.maximum(window - conf, 0.0)
+            row |= {"confidence_mean": _finite(float(np.nanmean(conf))),
+                    "no_history_share": float(np.mean(conf < 1.5)), "window_frames": window,
+                    "rejected_mean": _finite(float(np.nanmean(rejected)))}
+        per_frame.append(row)
+        v_noisy, v_den = view(noisy, exposure), view(den, exposure)
+        v_ref = view(ref, exposure) if ref is not None else None
+        if f in sheet_frames:
+            sheet.append((f, v_noisy, v_den, v_ref))
+            if conf is not None:
+                conf_maps.append((f, conf, rejected, window))
+        c = min(CROP, *shape)
+        change = np.abs(v_den.astype(np.float64) - v_noisy.astype(np.float64)).mean(axis=2)
+        for score, y, x in best_windows(change, c, CROPS_EACH, largest=True):
+            change_cands.append((score, f, y, x, _crops(v_noisy, v_den, v_ref, conf, y, x, c)))
+        if conf is not None:
+            for score, y, x in best_windows(conf, c, CROPS_EACH, largest=False):
+                conf_cands.append((score, f, y, x, _crops(v_noisy, v_den, v_ref, conf, y, x, c)))
+        if prev is not None and f - prev["frame"] == io_.step:
+            pairs.append(_pair(prev, {"frame": f, "noisy": noisy, "den": den, "ref": ref,
+                                      "motion": mot}))
+        prev = {"frame": f, "noisy": noisy, "den": den, "ref": ref, "motion": mot}
+
+    change_cands.sort(key=lambda t: -t[0])
+    conf_cands.sort(key=lambda t: t[0])
+    crops = {"change": [t[:4] + (t[4],) for t in change_cands[:CROPS_EACH]],
+             "confidence": [t[:4] + (t[4],) for t in conf_cands[:CROPS_EACH]]}
+    if not any(r.get("confidence_mean") is not None for r in per_frame):
+        notes.append(f"no confidence channel '{conf_name}' in the denoised frames (denoise with "
+                     "--confidence-aov to see where the denoiser was unsure)")
+    data = {"input": str(io_.inp), "denoised": str(io_.den),
+            "reference": str(io_.ref) if io_.ref else None, "pass": layer,
+            "channels": channels, "frames": io_.frames, "size": [int(shape[1]), int(shape[0])],
+            "exposure": exposure, "settings": settings, "version": record.get("version"),
+            "motion": {"layer": motion_layer if motion_note is None else None,
+                       "convention": conv if motion_layer and motion_note is None else None},
+            "per_frame": per_frame, "pairs": pairs, "notes": notes,
+            "crops": {k: [{"frame": f, "x": x, "y": y, "size": min(CROP, *shape), "mean": s}
+                          for s, f, y, x, _ in v] for k, v in crops.items()}}
+    page = _html(data, sheet, crops, conf_maps, plt)
+    path = write_text_atomic(output, page)
+    return Report(path, data)
+
+
+def _has_pass(image: exr.ExrImage, layer: str) -> bool:
+    try:
+        image.locate(layer)
+        return True
+    except BadInputError:
+        return False
+
+
+def _crops(v_noisy, v_den, v_ref, conf, y, x, c):
+    sl = (slice(y, y + c), slice(x, x + c))
+    return {"noisy": v_noisy[sl], "denoised": v_den[sl],
+            "reference": v_ref[sl] if v_ref is not None else None,
+            "confidence": conf[sl].copy() if conf is not None else None}
+
+
+def _pair(a: dict, b: dict) -> dict:
+    """The numbers of one frame pair (a = t-1, b = t), on the grid the motion allows."""
+    fwd_only = False
+    mb = b["motion"]
+    ma = a["motion"]
+    if mb is not None and mb.backward is not None:
+        prev, cur, vec, valid = a, b, mb.backward, mb.backward_valid
+    elif ma is not None and ma.forward is not None:  # frame t onto t-1 along F_{t-1}
+        prev, cur, vec, valid, fwd_only = b, a, ma.forward, ma.forward_valid, True
+    else:
+        prev, cur, vec, valid = a, b, None, None
+    norm_p = prev["ref"] if prev["ref"] is not None and cur["ref"] is not None else prev["den"]
+    norm_c = cur["ref"] if prev["ref"] is not None and cur["ref"] is not None else cur["den"]
+    out = {"from": a["frame"], "to": b["frame"],
+           "motion": "none" if vec is None else ("forward" if fwd_only else "backward"),
+           "change_noisy": _finite(metrics.temporal_change_pair(prev["noisy"], cur["noisy"], vec,
+                                                                valid, norm_p, norm_c)),
+           "change_denoised": _finite(metrics.temporal_change_pair(prev["den"], cur["den"], vec,
+                                                                   valid, norm_p, norm_c)),
+           "change_normaliser": "reference" if norm_p is prev["ref"] and prev["ref"] is not None
+           else "denoised",
+           "flicker_noisy": None, "flicker_denoised": None}
+    if prev["ref"] is not None and cur["ref"] is not None:
+        for key, name in (("noisy", "flicker_noisy"), ("den", "flicker_denoised")):
+            out[name] = _finite(metrics.flicker_pair(prev[key], cur[key], prev["ref"], cur["ref"],
+                                                     vec, valid))
+    return out
+
+
+def _frames_text(frames: list[int]) -> str:
+    from quieten.pipeline import _frames_text as text
+    return text(frames)
+
+
+# ----------------------------------------------------------------------------- figures
+def _series(ax, xs, ys, label, **kw):
+    pts = [(x, y) for x, y in zip(xs, ys) if y is not None and y > 0]
+    if pts:
+        ax.plot(*zip(*pts), marker="o", ms=3.5, lw=1.2, label=label, **kw)
+    return len(pts)
+
+
+def flicker_figure(data: dict, plt):
+    """Flicker over time (and relMSE per frame with a reference); None when there is nothing
+    to plot."""
+    from matplotlib import ticker
+    pairs, rows = data["pairs"], data["per_frame"]
+    has_ref = data["reference"] is not None
+    panels = []
+    if pairs:
+        panels.append("change")
+        if has_ref and any(p["flicker_denoised"] is not None for p in pairs):
+            panels.append("flicker")
+    if has_ref and any(r["relmse_denoised"] is not None for r in rows):
+        panels.append("relmse")
+    if not panels:
+        return None
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7.2, 2.3 * len(panels)), dpi=100,
+                             squeeze=False, layout="constrained")
+    to = [p["to"] for p in pairs]
+    for ax, kind in zip(axes[:, 0], panels):
+        if kind == "change":
+            _series(ax, to, [p["change_noisy"] for p in pairs], "noisy", color="tab:gray")
+            _series(ax, to, [p["change_denoised"] for p in pairs], "denoised", color="tab:red")
+            ax.set_title("temporal change along the motion vectors, pair (t-1, t) at t",
+                         fontsize=8)
+            ax.set_ylabel("relative squared\nchange", fontsize=7)
+        elif kind == "flicker":
+            _series(ax, to, [p["flicker_noisy"] for p in pairs], "noisy", color="tab:gray")
+            _series(ax, to, [p["flicker_denoised"] for p in pairs], "denoised", color="tab:red")
+            ax.set_title("flicker against the reference's change, pair (t-1, t) at t", fontsize=8)
+            ax.set_ylabel("flicker\n(relMSE of change)", fontsize=7)
+        else:
+            xs = [r["frame"] for r in rows]
+            _series(ax, xs, [r["relmse_noisy"] for r in rows], "noisy", color="tab:gray")
+            _series(ax, xs, [r["relmse_denoised"] for r in rows], "denoised", color="tab:red")
+            ax.set_title("relMSE against the reference, per frame", fontsize=8)
+            ax.set_ylabel("relMSE", fontsize=7)
+        if ax.lines:
+            plots.readable_log_axis(ax, "y", fontsize=7)
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+        ax.xaxis.set_major_locator(ticker.MaxNLocator(nbins=10, integer=True))
+        ax.tick_params(axis="x", labelsize=7)
+        ax.grid(True, which="major", lw=0.3, alpha=0.6)
+        ax.set_xlabel("frame", fontsize=7)
+    return fig
+
+
+def confidence_figure(conf_maps, plt):
+    """Per sheet frame: effective temporal samples, and samples rejected from the window."""
+    n = len(conf_maps)
+    h, w = conf_maps[0][1].shape
+    width = 7.2
+    fig, axes = plt.subplots(n, 2, figsize=(width, 0.25 + n * (width / 2 * h / w + 0.45)),
+                             dpi=100, squeeze=False, layout="constrained")
+    vmax = max(cm[3] for cm in conf_maps)
+    for (f, conf, rejected, window), row in zip(conf_maps, axes):
+        for ax, plane, title, cmap in (
+                (row[0], conf, f"frame {f}: effective samples (of {window})", "viridis"),
+                (row[1], rejected, f"frame {f}: samples rejected", "magma")):
+            im = ax.imshow(np.nan_to_num(plane), cmap=cmap, vmin=0, vmax=max(vmax, 1),
+                           interpolation="nearest")
+            ax.set_title(title, fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            cb = fig.colorbar(im, ax=ax, shrink=0.9, pad=0.02)
+            cb.ax.tick_params(labelsize=7)
+    return fig
+
+
+def _colour_conf(conf, vmax, plt):
+    cmap = plt.get_cmap("viridis")
+    return (cmap(np.clip(np.nan_to_num(conf) / max(vmax, 1), 0, 1))[..., :3] * 255).astype(np.uint8)
+
+
+# ----------------------------------------------------------------------------- HTML
+CSS = """
+body{font:14px/1.45 system-ui,sans-serif;margin:24px;color:#222;background:#fafafa;max-width:1400px}
+h1{font-size:22px;margin:0 0 4px} h2{font-size:17px;margin:28px 0 8px;border-bottom:1px solid #ccc}
+.meta{color:#555} .note{background:#fff4d6;border-left:4px solid #e0a800;padding:6px 10px;margin:6px 0}
+.row{display:flex;flex-wrap:wrap;gap:12px;align-items:flex-start;margin:8px 0}
+figure{margin:0;background:#fff;border:1px solid #ddd;padding:6px}
+figcaption{font-size:12px;color:#444;margin-top:4px;max-width:100%}
+img{display:block;image-rendering:pixelated}
+table{border-collapse:collapse;font-size:12px;background:#fff;margin:6px 0}
+td,th{border:1px solid #ddd;padding:3px 8px;text-align:right} th{background:#f0f0f0}
+td.k,th.k{text-align:left} code{font-size:12px}
+"""
+
+
+def _fmt(v, digits=4):
+    if v is None:
+        return "&ndash;"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return html.escape(str(v))
+
+
+def _img(uri, alt, width=None):
+    w = f' width="{width}"' if width else ""
+    return f'<img src="{uri}" alt="{html.escape(alt)}"{w}>'
+
+
+def _html(data, sheet, crops, conf_maps, plt) -> str:
+    e = html.escape
+    w, h = data["size"]
+    parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+             f"<title>quieten report: {e(data['denoised'])}</title><style>{CSS}</style></head><body>"]
+    parts.append(f"<h1>Shot review: {e(Path(data['denoised']).name)}</h1>")
+    parts.append(f"<p class='meta'>input <code>{e(data['input'])}</code><br>denoised "
+                 f"<code>{e(data['denoised'])}</code>"
+                 + (f"<br>reference <code>{e(data['reference'])}</code>" if data["reference"] else "")
+                 + f"<br>pass {e(repr(data['pass']) if data['pass'] else 'default layer')} "
+                 f"({e(', '.join(data['channels']))}), {len(data['frames'])} frame(s) "
+                 f"{e(_frames_text(data['frames']))}, {w}x{h}</p>")
+    for note in data["notes"]:
+        parts.append(f"<p class='note'>{e(note)}</p>")
+    parts.append("<p class='meta'>View transform (every picture on this page): "
+                 f"{VIEW_TRANSFORM}; EV = {data['exposure']:g}.</p>")
+
+    # sheet
+    cols = ["noisy", "denoised"] + (["reference"] if data["reference"] else [])
+    parts.append("<h2>Before / after</h2>")
+    for f, vn, vd, vr in sheet:
+        parts.append("<div class='row'>")
+        for name, v in zip(cols, (vn, vd, vr)):
+            if v is None:
+                parts.append(f"<figure><figcaption>frame {f}: {name} missing</figcaption></figure>")
+                continue
+            parts.append(f"<figure>{_img(png_data_uri(v), f'frame {f} {name}')}"
+                         f"<figcaption>frame {f}: {name}</figcaption></figure>")
+        parts.append("</div>")
+
+    # crops
+    vmax = max([cm[3] for cm in conf_maps] or [1])
+    for key, title, what in (("change", "Where the denoiser changed the image most",
+                              "mean display change"),
+                             ("confidence", "Where the denoiser was least sure",
+                              "mean effective samples")):
+        parts.append(f"<h2>{title} (crops at {ZOOM}x)</h2>")
+        if not crops[key]:
+            parts.append("<p class='meta'>No confidence channel: nothing to show "
+                         "(denoise with <code>--confidence-aov</code>).</p>" if key == "confidence"
+                         else "<p class='meta'>No crop.</p>")
+            continue
+        for score, f, y, x, cr in crops[key]:
+            c = cr["noisy"].shape[0]
+            label = (f"frame {f}, x {x}-{x + c - 1}, y {y}-{y + c - 1} (EXR rows from the top "
+                     f"of the data window); {what} {score:.3g}")
+            parts.append(f"<p class='meta'>{e(label)}</p><div class='row'>")
+            shown = [("noisy", cr["noisy"]), ("denoised", cr["denoised"])]
+            if cr["reference"] is not None:
+                shown.append(("reference", cr["reference"]))
+            if cr["confidence"] is not None:
+                shown.append((f"effective samples (0 dark .. {vmax} yellow)",
+                              _colour_conf(cr["confidence"], vmax, plt)))
+            for name, v in shown:
+                parts.append(f"<figure>{_img(png_data_uri(zoom(v)), f'crop frame {f} {name}')}"
+                             f"<figcaption>{e(name)}</figcaption></figure>")
+            parts.append("</div>")
+
+    # flicker
+    parts.append("<h2>Flicker over time</h2>")
+    fig = flicker_figure(data, plt)
+    if fig is None:
+        parts.append("<p class='meta'>Needs two consecutive frames (or a reference for relMSE)."
+                     "</p>")
+    else:
+        mo = data["motion"]
+        how = (f"along the motion layer {mo['layer']!r} ({mo['convention']} convention)"
+               if mo["layer"] else "with no motion vectors (as a static shot)")
+        norm = data["pairs"][0]["change_normaliser"] if data["pairs"] else "denoised"
+        parts.append(f"<figure>{_img(figure_data_uri(fig), 'flicker over time')}<figcaption>"
+                     f"Temporal change: frame t-1 warped onto t {e(how)}, mean of d<sup>2</sup> / "
+                     f"(brightness<sup>2</sup> + 0.01) with d = frame t &minus; warped t-1 and the "
+                     f"{e(norm)} frames' brightness (quieten.metrics.temporal_change_pair). "
+                     "Flicker: the relMSE of that change against the reference's change "
+                     "(quieten.metrics.flicker_pair). relMSE: quieten.metrics.relmse."
+                     "</figcaption></figure>")
+
+    # confidence
+    parts.append("<h2>Confidence and rejected samples</h2>")
+    if conf_maps:
+        parts.append(f"<figure>{_img(figure_data_uri(confidence_figure(conf_maps, plt)), 'confidence maps')}"
+                     "<figcaption>Effective number of temporal samples each pixel used "
+                     "(Kish: (&Sigma;w)<sup>2</sup>/&Sigma;w<sup>2</sup>, the "
+                     "<code>--confidence-aov</code> channel), and the frames of its window that "
+                     "did not count (window frames &minus; effective samples).</figcaption></figure>")
+    else:
+        parts.append("<p class='meta'>No confidence channel in the denoised frames (denoise with "
+                     "<code>--confidence-aov</code>).</p>")
+
+    # numbers
+    parts.append("<h2>Numbers</h2><table><tr><th>frame</th><th>relMSE noisy</th>"
+                 "<th>relMSE denoised</th><th>mean effective samples</th>"
+                 "<th>no history (&lt; 1.5)</th><th>denoise s</th></tr>")
+    for r in data["per_frame"]:
+        nh = r.get("no_history_share")
+        parts.append(f"<tr><td>{r['frame']}</td><td>{_fmt(r['relmse_noisy'])}</td>"
+                     f"<td>{_fmt(r['relmse_denoised'])}</td><td>{_fmt(r.get('confidence_mean'), 3)}</td>"
+                     f"<td>{'&ndash;' if nh is None else f'{100 * nh:.1f} %'}</td>"
+                     f"<td>{_fmt(r['denoise_seconds'], 3)}</td></tr>")
+    parts.append("</table>")
+    if data["pairs"]:
+        parts.append("<table><tr><th>pair</th><th>motion</th><th>change noisy</th>"
+                     "<th>change denoised</th><th>flicker noisy</th><th>flicker denoised</th></tr>")
+        for p in data["pairs"]:
+            parts.append(f"<tr><td>{p['from']}&rarr;{p['to']}</td><td>{e(p['motion'])}</td>"
+                         f"<td>{_fmt(p['change_noisy'])}</td><td>{_fmt(p['change_denoised'])}</td>"
+                         f"<td>{_fmt(p['flicker_noisy'])}</td><td>{_fmt(p['flicker_denoised'])}</td></tr>")
+        parts.append("</table>")
+
+    # settings and timings
+    parts.append("<h2>Settings and timings (from the denoised frames' headers)</h2>")
+    if data["settings"]:
+        parts.append(f"<p class='meta'>quieten {e(str(data['version']))}</p><table>"
+                     "<tr><th class='k'>setting</th><th class='k'>value</th></tr>")
+        for k in sorted(data["settings"]):
+            parts.append(f"<tr><td class='k'>{e(k)}</td><td class='k'><code>"
+                         f"{e(json.dumps(data['settings'][k]))}</code></td></tr>")
+        parts.append("</table>")
+    else:
+        parts.append("<p class='meta'>No settings recorded.</p>")
+    secs = [r["denoise_seconds"] for r in data["per_frame"] if r["denoise_seconds"] is not None]
+    devices = sorted({r["device"] for r in data["per_frame"] if r.get("device")})
+    if secs:
+        parts.append(f"<p>Denoising took {sum(secs):.2f} s over {len(secs)} frame(s) "
+                     f"(median {float(np.median(secs)):.3f} s a frame) on "
+                     f"{e(', '.join(devices) or 'an unrecorded device')}; reading and writing "
+                     "the files are not included.</p>")
+    else:
+        parts.append("<p class='meta'>No timings recorded (frames written before timings were "
+                     "recorded, or not by quieten).</p>")
+    blob = json.dumps(data, sort_keys=True).replace("</", "<\\/")
+    parts.append(f"<script type='application/json' id='quieten-report-data'>{blob}</script>")
+    parts.append("</body></html>\n")
+    return "".join(parts)
+
+
+# ----------------------------------------------------------------------------- writing
+def write_text_atomic(path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temp file beside it and ``os.replace``: the page is
+    whole or absent (an existing page stays as it was on failure)."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    tmp = None
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f"{exr.TEMP_PREFIX}{path.name}.")
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~exr._umask())
+        os.replace(tmp, path)
+        tmp = None
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write the report ({exc.strerror or exc})") from None
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+    return path
+
+
+# ----------------------------------------------------------------------------- CLI
+def add_report_parser(sub) -> None:
+    import argparse
+    p = sub.add_parser(
+        "report", formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="write an HTML review page of a denoised shot",
+        description="One self-contained HTML page for approving a denoised shot: before/after "
+                    "sheet, 4x crops where the change is largest and the confidence lowest, "
+                    "flicker over time, relMSE with a reference, the confidence map, the "
+                    "settings and timings from the headers (docs/report.md). Needs "
+                    "pip install 'quieten[report]'.")
+    p.add_argument("input", metavar="IN", help="the noisy input frame pattern")
+    p.add_argument("-d", "--denoised", metavar="DENOISED", required=True,
+                   help="the denoised frame pattern (quieten denoise -o)")
+    p.add_argument("-o", "--output", metavar="HTML", required=True, help="the page to write")
+    p.add_argument("--reference", metavar="REF",
+                   help="clean reference frame pattern: adds relMSE and flicker against it")
+    p.add_argument("--frames", metavar="SPEC", help="frames (default: every denoised frame)")
+    p.add_argument("--pass", dest="pass_name", default="", metavar="NAME",
+                   help="the pass to review (default: the default layer's RGB)")
+    p.add_argument("--exposure", type=float, default=0.0, metavar="EV",
+                   help="exposure of the view transform in stops (default 0)")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def cmd_report(ns) -> int:
+    from quieten import errors
+    if not math.isfinite(ns.exposure):
+        raise BadInputError(f"option --exposure: {ns.exposure} is not a finite number")
+    rep = build_report(ns.input, ns.denoised, ns.output, ns.reference, ns.frames, ns.pass_name,
+                       ns.exposure)
+    for note in rep.data["notes"]:
+        log.warning("%s", note)
+    print(rep.path)
+    return errors.EXIT_OK
