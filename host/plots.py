@@ -32,27 +32,46 @@ def _plain(value: float) -> str:
     return f"{value:.3g}"
 
 
+# Label sets tried in turn on a log axis (multiples of each decade): the first that puts at
+# least three labels in view wins, and decades are thinned when there are more than eight.
+_LOG_LABEL_SUBS = ((1.0,), (1.0, 2.0, 5.0), (1.0, 1.5, 2.0, 3.0, 5.0, 7.0),
+                   (1.0, 1.2, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0))
+
+
+def _log_label_ticks(vmin: float, vmax: float) -> list[float]:
+    if not (vmin > 0 and vmax > vmin and math.isfinite(vmin) and math.isfinite(vmax)):
+        return []
+    lo, hi = math.floor(math.log10(vmin)), math.ceil(math.log10(vmax))
+    eps = 1e-9 * (vmax - vmin)
+    for subs in _LOG_LABEL_SUBS:
+        ticks = [m * 10.0 ** k for k in range(lo - 1, hi + 1) for m in subs]
+        ticks = [t for t in ticks if vmin - eps <= t <= vmax + eps]
+        if len(ticks) >= 3:
+            break
+    if len(ticks) > 8:  # many decades: every n-th decade
+        n = math.ceil(len(ticks) / 8)
+        ticks = [t for t in ticks if round(math.log10(t)) % n == 0]
+    return ticks
+
+
 def readable_log_axis(ax, which: str = "y", fontsize: float = 7) -> None:
-    """Log scale on ``which`` ('x' or 'y') with labels a reader can take in at once: at decades
-    when the data span 1.5 decades or more, at 1-2-5 steps below that (plain numbers, same font
-    size as the other tick labels); unlabelled minor ticks at 2..9."""
+    """Log scale on ``which`` ('x' or 'y') with labels a reader can take in at once: three to
+    eight plain numbers (decades, else 1-2-5 steps, else finer), chosen from the limits at draw
+    time, in the same font size as the other tick labels; unlabelled minor ticks at 2..9."""
     from matplotlib import ticker
+
+    class _Labels(ticker.Locator):
+        def __call__(self):
+            return self.tick_values(*self.axis.get_view_interval())
+
+        def tick_values(self, vmin, vmax):
+            return _log_label_ticks(min(vmin, vmax), max(vmin, vmax))
+
     axis = ax.xaxis if which == "x" else ax.yaxis
     (ax.set_xscale if which == "x" else ax.set_yscale)("log")
-    lo, hi = (ax.get_xlim() if which == "x" else ax.get_ylim())
-    span = math.log10(hi / lo) if lo > 0 and hi > lo else 0.0
-    if span >= 4.5:
-        subs = None  # matplotlib thins decade labels itself
-    elif span >= 1.5:
-        subs = (1.0,)
-    elif span >= 0.6:
-        subs = (1.0, 2.0, 5.0)
-    else:
-        subs = (1.0, 1.5, 2.0, 3.0, 5.0, 7.0)
-    axis.set_major_locator(ticker.LogLocator(base=10, subs=subs, numticks=12) if subs
-                           else ticker.LogLocator(base=10, numticks=6))
+    axis.set_major_locator(_Labels())
     axis.set_major_formatter(ticker.FuncFormatter(lambda v, _: _plain(v)))
-    axis.set_minor_locator(ticker.LogLocator(base=10, subs=tuple(range(2, 10)), numticks=12))
+    axis.set_minor_locator(ticker.LogLocator(base=10, subs=tuple(range(2, 10)), numticks=30))
     axis.set_minor_formatter(ticker.NullFormatter())
     ax.tick_params(axis=which, which="both", labelsize=fontsize)
 
@@ -65,15 +84,18 @@ _OFFSETS = [(4, 3), (4, -9), (-4, 3), (-4, -9), (0, 8), (0, -14),
             (-26, -18), (0, 30), (0, -36), (34, 2), (-34, 2)]
 
 
-def place_labels(ax, xs, ys, labels, fontsize: float = 6, marker_px: float = 5.0) -> list:
+def place_labels(ax, xs, ys, labels, fontsize: float = 6, marker_px: float = 5.0,
+                 avoid=()) -> list:
     """Annotate points (data coordinates) so that no label overlaps another label, a marker of
-    these points or the axes' edge, trying the offsets of ``_OFFSETS`` in turn (the first free
-    one wins; a label set off further gets a leader line). Returns the text artists."""
+    these points (or of the (x, y) points in ``avoid``) or the axes' edge, trying the offsets of
+    ``_OFFSETS`` in turn (the first free one wins; a label set off further gets a leader line).
+    Returns the text artists."""
     from matplotlib.transforms import Bbox
     fig = ax.figure
     renderer = fig.canvas.get_renderer()
     pts = [ax.transData.transform((x, y)) for x, y in zip(xs, ys)]
     r = marker_px * fig.dpi / 72.0
+    pts += [ax.transData.transform(p) for p in avoid]
     taken = [Bbox.from_extents(px - r, py - r, px + r, py + r) for px, py in pts]
     frame = ax.get_window_extent(renderer)
     texts = []
@@ -113,6 +135,7 @@ def place_labels(ax, xs, ys, labels, fontsize: float = 6, marker_px: float = 5.0
 def overlapping_texts(fig) -> list[tuple[str, str]]:
     """Pairs of visible, non-empty text artists of ``fig`` whose boxes overlap (tick labels,
     axis labels, titles, annotations, legends), after a draw. Empty when the figure is clean."""
+    from matplotlib.text import Text
     fig.canvas.draw()
     renderer = fig.canvas.get_renderer()
     tick_labels, drawn = set(), []
@@ -131,7 +154,7 @@ def overlapping_texts(fig) -> list[tuple[str, str]]:
             continue
         if t.axes is not None and not t.axes.get_visible():
             continue
-        box = t.get_window_extent(renderer)
+        box = Text.get_window_extent(t, renderer)  # the text, not an annotation's arrow
         if box.width <= 0 or box.height <= 0:
             continue
         boxes.append((text, box))

@@ -219,7 +219,7 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
     channels = _denoised_channels(first_in, layer)  # what the pipeline denoises (alpha kept out)
     nch = len(channels)
     first_den = exr.read_header(io_.den.path(io_.frames[0]))
-    den_part = first_den.locate(layer)[0]
+    den_part = _locate_denoised(first_den, layer)
     record = _json_attr(den_part.header, exr.QUIETEN_ATTRIBUTE) or {}
     settings = record.get("settings") if isinstance(record.get("settings"), dict) else {}
     notes: list[str] = []
@@ -247,12 +247,10 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
     for f in io_.frames:
         im_in = exr.read_exr(io_.inp.path(f))
         im_den = exr.read_exr(io_.den.path(f))
+        dpart = _locate_denoised(im_den, layer)
+        den_channels = im_den.pass_channels(layer)
         exr.require_same_size(first_in, im_in, layer)
         exr.require_same_size(im_in, im_den, layer)
-        try:
-            den_channels = im_den.pass_channels(layer)
-        except BadInputError as exc:
-            raise BadInputError(f"{exc} (the input has it: denoised with another --pass?)") from None
         if [c for c in channels if c not in den_channels]:
             raise BadInputError(f"{im_den.path}: pass {layer or 'default layer'!r} has channels "
                                 f"{', '.join(den_channels)}, the input's {', '.join(channels)}")
@@ -269,7 +267,6 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
                                     f"{shape[1]}x{shape[0]}")
             ref = _pass(im_ref, rl, "reference", nch)
         conf = None
-        dpart = im_den.locate(layer)[0]
         if conf_name in dpart.channel_types:
             conf = im_den.get_channels([conf_name], dpart.index)[0].astype(np.float64)
         timing = _json_attr(dpart.header, TIMING_ATTRIBUTE) or {}
@@ -335,6 +332,13 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
     page = _html(data, sheet, crops, conf_maps, plt)
     path = write_text_atomic(output, page)
     return Report(path, data)
+
+
+def _locate_denoised(image: exr.ExrImage, layer: str):
+    try:
+        return image.locate(layer)[0]
+    except BadInputError as exc:
+        raise BadInputError(f"{exc} (the input has it: denoised with another --pass?)") from None
 
 
 def _has_pass(image: exr.ExrImage, layer: str) -> bool:

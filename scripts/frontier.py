@@ -59,13 +59,14 @@ def dominance(pts: dict, metric: str) -> dict:
     return out
 
 
-def plot(report: dict, png: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def figure(report: dict):
+    """The frontier figure: labels placed clear of each other and of the markers, log axes
+    labelled with plain numbers (quieten.plots)."""
+    from quieten import plots
+    plt = plots.pyplot()
     shots = [s for s in SHOTS if s in report["shots"]]
-    fig, axes = plt.subplots(len(METRICS), len(shots), figsize=(4.2 * len(shots), 6.4),
-                             dpi=90, squeeze=False)
+    fig, axes = plt.subplots(len(METRICS), len(shots), figsize=(4.8 * len(shots), 7.2),
+                             dpi=90, squeeze=False, layout="constrained")
     for j, shot in enumerate(shots):
         pts = points(report, shot)
         floor = min(v["spmp"] for v in pts.values() if v["spmp"] > 0) / 4
@@ -74,28 +75,50 @@ def plot(report: dict, png: Path) -> None:
             sweep = [(v["spmp"], v[metric]) for m, v in pts.items() if m.startswith("sweep:")]
             if sweep:
                 ax.scatter(*zip(*sweep), s=10, c="0.75")   # grey: the preset sweep (other frames)
-            for m, v in pts.items():
-                if m.startswith("sweep:"):
-                    continue
-                x = max(v["spmp"], floor)
+            named = [(m, v) for m, v in pts.items() if not m.startswith("sweep:")]
+            xs = [max(v["spmp"], floor) for _, v in named]
+            ys = [v[metric] for _, v in named]
+            for (m, v), x, y in zip(named, xs, ys):
                 q = is_quieten(m)
-                ax.scatter([x], [v[metric]], s=36 if q else 28, marker="o" if q else "s",
+                ax.scatter([x], [y], s=36 if q else 28, marker="o" if q else "s",
                            c="tab:red" if q else "tab:blue", zorder=3)
-                ax.annotate(m.replace("preset:", "") + (" (0 s)" if v["spmp"] == 0 else ""),
-                            (x, v[metric]), fontsize=6, xytext=(3, 2), textcoords="offset points")
+            # room for the labels at the edges, then the log ticks for the final limits
             ax.set_xscale("log")
             ax.set_yscale("log")
+            ax.margins(x=0.18, y=0.15)
+            ax.autoscale_view()
+            plots.readable_log_axis(ax, "x", fontsize=7)
+            plots.readable_log_axis(ax, "y", fontsize=7)
             ax.set_xlabel("seconds per megapixel (this machine)", fontsize=7)
             ax.set_ylabel(label, fontsize=7)
             ax.set_title(shot, fontsize=8)
-            ax.tick_params(labelsize=6)
             ax.grid(True, which="both", lw=0.3, alpha=0.5)
     fig.suptitle(f"error vs cost: red = quieten (defaults, presets), blue = peers, grey = sweep "
                  f"(frames {report.get('sweep_frames', '-')}); {report.get('device', '')}",
                  fontsize=7)
-    fig.tight_layout()
+    # the final layout first, then frozen: labels are placed in display space
+    fig.canvas.draw()
+    fig.set_layout_engine("none")
+    for j, shot in enumerate(shots):
+        pts = points(report, shot)
+        floor = min(v["spmp"] for v in pts.values() if v["spmp"] > 0) / 4
+        for i, (metric, _) in enumerate(METRICS):
+            ax = axes[i][j]
+            named = [(m, v) for m, v in pts.items() if not m.startswith("sweep:")]
+            plots.place_labels(ax, [max(v["spmp"], floor) for _, v in named],
+                               [v[metric] for _, v in named],
+                               [m.replace("preset:", "") + (" (0 s)" if v["spmp"] == 0 else "")
+                                for m, v in named], fontsize=6.5,
+                               avoid=[(v["spmp"], v[metric]) for m, v in pts.items()
+                                      if m.startswith("sweep:")])
+    return fig
+
+
+def plot(report: dict, png: Path) -> None:
+    fig = figure(report)
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=90)
+    import matplotlib.pyplot as plt
     plt.close(fig)
 
 

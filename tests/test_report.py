@@ -1,0 +1,405 @@
+"""``quieten report``: the numbers the page shows, the page in a real browser, bad input.
+
+What is asserted and why:
+* the per-pair flicker and temporal change and the per-frame relMSE in the page (its embedded
+  JSON and its table) equal quieten.metrics called here on the synthetic shot's own arrays and
+  vectors (to 1e-9 relative: the same float64 functions on the same float32 data), for a shot
+  with forward vectors only (warped t -> t-1 along F_{t-1}) and for one with Blender's 4-channel
+  vectors (t-1 -> t along B_t); and the denoised sequence changes less than the noisy one on
+  every pair (what the denoiser is for; by a factor > 2 on these shots);
+* headless Chromium (Debian's ``chromium``; skipped with the reason when absent) opens the
+  page: every <img> has loaded (naturalWidth > 0) and is not one flat colour, the page logs no
+  console error, and a screenshot is taken and is not blank;
+* the figures have no overlapping text (quieten.plots.overlapping_texts, itself checked to find
+  an overlap it is shown), also the frontier plot of scripts/frontier.py on clustered points;
+* bad input is exit 2 with one line naming what is wrong and no page written (frames, size,
+  pass, all reference frames missing, matplotlib missing); a missing reference frame gives a
+  page that says which; a failing write leaves the previous page and no temp file.
+Shots are 40x24, 4-5 frames: the module's denoise runs take a few seconds on PoCL.
+"""
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("matplotlib")
+
+from quieten import exr, metrics, synthetic  # noqa: E402
+from quieten.cli import main  # noqa: E402
+from quieten.frames import FramePattern  # noqa: E402
+from quieten.pipeline import denoise  # noqa: E402
+from quieten.settings import Settings  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+W, H = 40, 24
+
+
+def _make(tmp, layout, frames=5, seed=3):
+    shot = synthetic.make_shot(W, H, frames, camera="pan", spp=4, seed=seed)
+    paths = shot.write(tmp / "in", "s.####.exr", layout=layout)
+    return shot, paths
+
+
+@pytest.fixture(scope="module")
+def simple(tmp_path_factory, device):
+    tmp = tmp_path_factory.mktemp("report_simple")
+    shot, paths = _make(tmp, "simple")
+    out = tmp / "den" / "s.####.exr"
+    denoise(Settings(input=str(paths["noisy"]), output=str(out), ident="Pref", motion="motion",
+                     confidence_aov=True), device)
+    return shot, paths, out, tmp
+
+
+@pytest.fixture(scope="module")
+def cycles(tmp_path_factory, device):
+    tmp = tmp_path_factory.mktemp("report_cycles")
+    shot, paths = _make(tmp, "cycles", frames=4, seed=5)
+    out = tmp / "den" / "s.####.exr"
+    denoise(Settings(input=str(paths["noisy"]), output=str(out), passes=["ViewLayer.Combined"],
+                     ident="ViewLayer.Pref", motion="ViewLayer.Vector",
+                     motion_convention="cycles"), device)
+    return shot, paths, out, tmp
+
+
+def page_data(page: Path) -> dict:
+    text = page.read_text()
+    m = re.search(r"<script type='application/json' id='quieten-report-data'>(.*?)</script>",
+                  text, re.S)
+    assert m, "no data block in the page"
+    return json.loads(m.group(1).replace("<\\/", "</"))
+
+
+def _report(args, capsys=None):
+    rc = main(["report"] + [str(a) for a in args])
+    return rc
+
+
+def _read(pattern, frame, layer=""):
+    return exr.read_exr(FramePattern(pattern).path(frame)).get_pass(layer)[:3]
+
+
+# ----------------------------------------------------------------------------- numbers
+def test_numbers_match_metrics_forward_vectors(simple, tmp_path, capsys):
+    shot, paths, out, _ = simple
+    page = tmp_path / "r.html"
+    assert _report([paths["noisy"], "-d", out, "-o", page, "--reference", paths["reference"]]) == 0
+    assert capsys.readouterr().out.strip() == str(page)
+    data = page_data(page)
+    frames = list(range(1, shot.frames + 1))
+    assert data["frames"] == frames and data["motion"] == {"layer": "motion",
+                                                          "convention": "forward"}
+    text = page.read_text()
+    den = [_read(out, f).astype(np.float64) for f in frames]
+    ref = [shot.clean[i] for i in range(shot.frames)]
+    for i, row in enumerate(data["per_frame"]):
+        assert row["relmse_noisy"] == pytest.approx(metrics.relmse(shot.noisy[i], ref[i]), rel=1e-9)
+        assert row["relmse_denoised"] == pytest.approx(metrics.relmse(den[i], ref[i]), rel=1e-9)
+        assert row["denoise_seconds"] > 0 and row["window_frames"] == min(i, 2) + 1 + min(
+            shot.frames - 1 - i, 2)
+        assert f"{row['relmse_denoised']:.4g}" in text
+    assert len(data["pairs"]) == shot.frames - 1
+    for p in data["pairs"]:
+        a, b = p["from"] - 1, p["to"] - 1
+        assert p["motion"] == "forward"
+        # forward vectors only: frame t is warped onto t-1 along F_{t-1}
+        fwd = shot.forward[a]
+        exp_fl = metrics.flicker_pair(den[b], den[a], ref[b], ref[a], fwd)
+        exp_fl_noisy = metrics.flicker_pair(shot.noisy[b], shot.noisy[a], ref[b], ref[a], fwd)
+        exp_ch = metrics.temporal_change_pair(den[b], den[a], fwd, None, ref[b], ref[a])
+        exp_ch_noisy = metrics.temporal_change_pair(shot.noisy[b], shot.noisy[a], fwd, None,
+                                                    ref[b], ref[a])
+        assert p["flicker_denoised"] == pytest.approx(exp_fl, rel=1e-9)
+        assert p["flicker_noisy"] == pytest.approx(exp_fl_noisy, rel=1e-9)
+        assert p["change_denoised"] == pytest.approx(exp_ch, rel=1e-9)
+        assert p["change_noisy"] == pytest.approx(exp_ch_noisy, rel=1e-9)
+        assert p["flicker_denoised"] * 2 < p["flicker_noisy"]
+        assert p["change_denoised"] * 2 < p["change_noisy"]
+        assert f"{p['flicker_denoised']:.4g}" in text and f"{p['change_noisy']:.4g}" in text
+
+
+def test_numbers_match_metrics_backward_vectors(cycles, tmp_path):
+    """Blender's Vector pass has backward vectors: frame t-1 onto t along B_t; exactly-zero
+    vectors count as unknown (the cycles convention's default, as the denoiser read them)."""
+    shot, paths, out, _ = cycles
+    page = tmp_path / "r.html"
+    assert _report([paths["noisy"], "-d", out, "-o", page, "--pass", "ViewLayer.Combined",
+                    "--reference", paths["reference"]]) == 0
+    data = page_data(page)
+    assert data["motion"]["convention"] == "cycles"
+    den = [_read(out, f, "ViewLayer.Combined").astype(np.float64) for f in data["frames"]]
+    ref = shot.clean
+    for p in data["pairs"]:
+        a, b = p["from"] - 1, p["to"] - 1
+        assert p["motion"] == "backward"
+        layer = exr.read_exr(FramePattern(paths["noisy"]).path(p["to"])).get_pass("ViewLayer.Vector")
+        known = ~(layer == 0).all(axis=0)
+        exp = metrics.flicker_pair(den[a], den[b], ref[a], ref[b], shot.backward[b], known)
+        assert p["flicker_denoised"] == pytest.approx(exp, rel=1e-9)
+        exp = metrics.temporal_change_pair(shot.noisy[a], shot.noisy[b], shot.backward[b], known,
+                                           ref[a], ref[b])
+        assert p["change_noisy"] == pytest.approx(exp, rel=1e-9)
+        assert p["change_denoised"] * 2 < p["change_noisy"]
+    # denoised without --confidence-aov: the page says so instead of showing a map
+    assert any("--confidence-aov" in n for n in data["notes"])
+    assert data["crops"]["confidence"] == [] and len(data["crops"]["change"]) == 2
+
+
+def test_without_reference_change_is_normalised_by_the_denoised_frames(simple, tmp_path):
+    shot, paths, out, _ = simple
+    page = tmp_path / "r.html"
+    assert _report([paths["noisy"], "-d", out, "-o", page, "--frames", "2-4"]) == 0
+    data = page_data(page)
+    assert data["frames"] == [2, 3, 4] and [p["to"] for p in data["pairs"]] == [3, 4]
+    p = data["pairs"][0]
+    d2, d3 = _read(out, 2), _read(out, 3)
+    assert p["change_normaliser"] == "denoised" and p["flicker_denoised"] is None
+    exp = metrics.temporal_change_pair(d3, d2, shot.forward[1], None, d3, d2)
+    assert p["change_denoised"] == pytest.approx(exp, rel=1e-9)
+    assert all(r["relmse_denoised"] is None for r in data["per_frame"])
+
+
+def test_temporal_change_pair_definition():
+    """temporal_change_pair is flicker_pair against a reference that does not change; zero for
+    an image moved exactly along its vectors; scale-free."""
+    rng = np.random.default_rng(1)
+    a, b = rng.random((3, 9, 11)), rng.random((3, 9, 11))
+    vec = rng.normal(size=(2, 9, 11))
+    c = np.full_like(a, 0.4)
+    assert metrics.temporal_change_pair(a, b, vec, None, c, c) == pytest.approx(
+        metrics.flicker_pair(a, b, c, c, vec), rel=1e-12)
+    moved = np.roll(a, 2, axis=2)  # pixel x of `moved` came from x - 2 in `a`
+    back = np.zeros((2, 9, 11))
+    back[0] = -2.0
+    assert metrics.temporal_change_pair(a, moved, back) == 0.0
+    assert metrics.temporal_change_pair(a, b) == pytest.approx(
+        metrics.temporal_change_pair(10 * a, 10 * b, eps=metrics.EPS * 100), rel=1e-12)
+    assert np.isnan(metrics.temporal_change_pair(a, b, valid=np.zeros((9, 11))))
+
+
+# ----------------------------------------------------------------------------- the browser
+def _chromium():
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        path = shutil.which(name)
+        if path:
+            return path
+    pytest.skip("no chromium on PATH (Debian: apt-get install chromium; scripts/bootstrap.sh "
+                "installs it when run as root)")
+
+
+PROBE = """<script>
+window.__errors = [];
+window.addEventListener('error', e => window.__errors.push('error: ' + (e.message || e.target && e.target.src || '?').slice(0, 80)), true);
+const origError = console.error;
+console.error = function(...a) { window.__errors.push('console.error: ' + a.join(' ')); origError.apply(console, a); };
+window.addEventListener('load', () => {
+  const out = [];
+  for (const img of document.images) {
+    let flat = null;
+    if (img.complete && img.naturalWidth > 0) {
+      const c = document.createElement('canvas');
+      c.width = img.naturalWidth; c.height = img.naturalHeight;
+      const g = c.getContext('2d');
+      g.drawImage(img, 0, 0);
+      const d = g.getImageData(0, 0, c.width, c.height).data;
+      flat = true;
+      for (let i = 4; i < d.length; i += 4) {
+        if (d[i] !== d[0] || d[i + 1] !== d[1] || d[i + 2] !== d[2]) { flat = false; break; }
+      }
+    }
+    out.push({alt: img.alt, complete: img.complete, w: img.naturalWidth, h: img.naturalHeight, flat: flat});
+  }
+  const pre = document.createElement('pre');
+  pre.id = 'probe';
+  pre.textContent = JSON.stringify({images: out, errors: window.__errors});
+  document.body.appendChild(pre);
+});
+</script>"""
+
+
+def test_page_in_headless_chromium(simple, tmp_path):
+    browser = _chromium()
+    shot, paths, out, _ = simple
+    page = tmp_path / "r.html"
+    assert _report([paths["noisy"], "-d", out, "-o", page, "--reference", paths["reference"]]) == 0
+    probe = tmp_path / "probe.html"  # the page with the probe script first in <head>
+    probe.write_text(page.read_text().replace("<head>", "<head>" + PROBE, 1))
+    profile = tmp_path / "profile"
+    base = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+            f"--user-data-dir={profile}", "--hide-scrollbars", "--window-size=1280,2400",
+            "--virtual-time-budget=10000"]
+    dom = subprocess.run(base + ["--enable-logging=stderr", "--v=0", "--dump-dom",
+                                 probe.as_uri()], capture_output=True, text=True, timeout=120)
+    m = re.search(r'<pre id="probe">(.*?)</pre>', dom.stdout, re.S)
+    assert m, f"probe did not run: {dom.stderr[-2000:]}"
+    import html as _html
+    result = json.loads(_html.unescape(m.group(1)))
+    n_img = 3 * 3 + 2 * 4 + 2 * 4 + 2  # sheet, change crops, confidence crops, two figures
+    assert len(result["images"]) == n_img
+    for img in result["images"]:
+        assert img["complete"] and img["w"] > 0 and img["h"] > 0, img
+        assert img["flat"] is False, f"blank image: {img}"
+    assert result["errors"] == []
+    console = [ln for ln in dom.stderr.splitlines() if "CONSOLE" in ln or "Uncaught" in ln]
+    assert console == [], console
+    shot_png = tmp_path / "page.png"
+    res = subprocess.run(base + [f"--screenshot={shot_png}", page.as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    assert shot_png.is_file(), res.stderr[-2000:]
+    import matplotlib.image as mpimg
+    px = mpimg.imread(str(shot_png))
+    assert px.shape[:2] == (2400, 1280) and float(px[..., :3].std()) > 0.05
+
+
+# ----------------------------------------------------------------------------- readability
+def test_figures_have_no_overlapping_text(simple, tmp_path):
+    from quieten import plots, report
+    shot, paths, out, _ = simple
+    page = tmp_path / "r.html"
+    rep = report.build_report(paths["noisy"], out, page, reference=paths["reference"])
+    plt = plots.pyplot()
+    fig = report.flicker_figure(rep.data, plt)
+    assert plots.overlapping_texts(fig) == []
+    plt.close(fig)
+    conf = np.linspace(0, 5, W * H).reshape(H, W)
+    fig = report.confidence_figure([(1, conf, 5 - conf, 5), (3, conf, 5 - conf, 5)], plt)
+    assert plots.overlapping_texts(fig) == []
+    plt.close(fig)
+    fig, ax = plt.subplots()  # the check finds what it is meant to find
+    ax.text(0.5, 0.5, "overlapping")
+    ax.text(0.5, 0.5, "labels")
+    assert ("overlapping", "labels") in plots.overlapping_texts(fig)
+    plt.close(fig)
+
+
+def test_frontier_plot_labels_and_log_ticks_do_not_overlap(tmp_path, monkeypatch):
+    """scripts/frontier.py on a made-up report whose points cluster like the recorded one
+    (four quieten points within a few percent of each other)."""
+    monkeypatch.syspath_prepend(str(ROOT / "scripts"))
+    import frontier
+    from quieten import plots
+    methods = {"noisy": (0.0, 0.022, 0.03), "mean": (0.05, 0.0058, 0.0045),
+               "stage3": (0.09, 0.0061, 0.0047), "stage4": (0.11, 0.0027, 0.0021),
+               "oidn": (0.08, 0.0059, 0.0062), "quieten": (0.2, 0.0149, 0.0160),
+               "preset:fast": (0.1, 0.0273, 0.0280), "preset:balanced": (0.18, 0.0156, 0.0162),
+               "preset:quality": (0.21, 0.0147, 0.0158), "quieten+oidn": (0.3, 0.0073, 0.0085)}
+    shot = {"size": [180, 320], "methods": {m: {"seconds": s, "metrics": {"relmse": r, "flicker": f}}
+                                           for m, (s, r, f) in methods.items()}}
+    rep = {"shots": {"fast_object": shot, "dynamic_light": shot}, "device": "test",
+           "sweep": {"fast_object": {f"r{i}": {"seconds": 0.1 + 0.03 * i, "relmse": 0.01 + 0.001 * i,
+                                              "flicker": 0.012} for i in range(5)}},
+           "sweep_frames": "6-9"}
+    fig = frontier.figure(rep)
+    assert plots.overlapping_texts(fig) == []
+    png = tmp_path / "f.png"
+    frontier.plot(rep, png)
+    assert png.stat().st_size > 10_000
+
+
+# ----------------------------------------------------------------------------- bad input
+def _err(capsys):
+    err = capsys.readouterr().err.strip().splitlines()
+    return err[-1] if err else ""
+
+
+def test_denoised_frames_without_input_are_bad_input(simple, tmp_path, capsys):
+    shot, paths, out, _ = simple
+    den = tmp_path / "den"
+    shutil.copytree(Path(out).parent, den)
+    shutil.copy(den / "s.0005.exr", den / "s.0009.exr")
+    page = tmp_path / "r.html"
+    assert _report([paths["noisy"], "-d", den / "s.####.exr", "-o", page]) == 2
+    assert "input frame 9" in _err(capsys) and not page.exists()
+    assert _report([paths["noisy"], "-d", out, "-o", page, "--frames", "3-7"]) == 2
+    assert "denoised frame 6 does not exist" in _err(capsys) and not page.exists()
+    empty = tmp_path / "none" / "s.####.exr"
+    assert _report([paths["noisy"], "-d", empty, "-o", page]) == 2
+    assert "no denoised frames" in _err(capsys)
+
+
+def test_size_and_pass_mismatch_are_bad_input(simple, tmp_path, capsys):
+    shot, paths, out, _ = simple
+    page = tmp_path / "r.html"
+    small = synthetic.make_shot(W - 8, H, shot.frames, camera="pan", spp=4, seed=3)
+    p = small.write(tmp_path / "small", "s.####.exr", reference=False, truth=False)
+    assert _report([paths["noisy"], "-d", p["noisy"], "-o", page]) == 2
+    assert "frame size 32x24" in _err(capsys) and not page.exists()
+    assert _report([paths["noisy"], "-d", out, "-o", page, "--pass", "diffuse"]) == 2
+    assert "no pass 'diffuse'" in _err(capsys) and not page.exists()
+
+
+def test_denoised_without_pass_names_it(simple, tmp_path, capsys):
+    shot, paths, out, _ = simple
+    den = tmp_path / "den"
+    den.mkdir()
+    for f in range(1, shot.frames + 1):  # denoised frames holding only an 'other' layer
+        im = exr.read_exr(FramePattern(out).path(f))
+        rgb = im.get_pass("")
+        synthetic._write_exr(den / f"s.{f:04d}.exr",
+                             [("", {f"other.{c}": rgb[k] for k, c in enumerate("RGB")})], {})
+    page = tmp_path / "r.html"
+    assert _report([paths["noisy"], "-d", den / "s.####.exr", "-o", page]) == 2
+    line = _err(capsys)
+    assert "s.0001.exr" in line and "no pass" in line and "another --pass" in line
+    assert not page.exists()
+
+
+def test_missing_reference_frames(simple, tmp_path, capsys, caplog):
+    shot, paths, out, _ = simple
+    ref = tmp_path / "ref"
+    shutil.copytree(Path(paths["reference"]).parent, ref)
+    (ref / "s.0003.exr").unlink()
+    page = tmp_path / "r.html"
+    assert _report([paths["noisy"], "-d", out, "-o", page, "--reference", ref / "s.####.exr"]) == 0
+    data = page_data(page)
+    assert any("reference frame(s) missing: 3" in n for n in data["notes"])
+    assert "reference frame(s) missing: 3" in page.read_text()
+    row3 = data["per_frame"][2]
+    assert row3["relmse_denoised"] is None and data["per_frame"][1]["relmse_denoised"] is not None
+    assert [p["flicker_denoised"] is None for p in data["pairs"]] == [False, True, True, False]
+    assert "reference frame(s) missing: 3" in caplog.text  # also said on stderr
+    page2 = tmp_path / "r2.html"
+    assert _report([paths["noisy"], "-d", out, "-o", page2, "--reference",
+                    tmp_path / "nothing" / "s.####.exr"]) == 2
+    assert "no reference frame" in _err(capsys) and not page2.exists()
+
+
+def test_matplotlib_missing_is_exit_2(simple, tmp_path, capsys, monkeypatch):
+    shot, paths, out, _ = simple
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
+    page = tmp_path / "r.html"
+    assert _report([paths["noisy"], "-d", out, "-o", page]) == 2
+    assert "pip install 'quieten[report]'" in _err(capsys) and not page.exists()
+
+
+def test_write_is_atomic(simple, tmp_path, capsys, monkeypatch):
+    from quieten import report
+    shot, paths, out, _ = simple
+    page = tmp_path / "r.html"
+    page.write_text("previous page")
+    # bad input after an existing page: the page stays as it was
+    assert _report([paths["noisy"], "-d", out, "-o", page, "--frames", "1-9"]) == 2
+    assert page.read_text() == "previous page"
+
+    def broken(src, dst):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(report.os, "replace", broken)
+    assert _report([paths["noisy"], "-d", out, "-o", page]) == 4
+    assert "No space left on device" in _err(capsys)
+    assert page.read_text() == "previous page"
+    assert [p.name for p in tmp_path.iterdir()] == ["r.html"]  # no temp file left
+
+
+def test_demo_writes_a_report(tmp_path, capsys, device):
+    from quieten.demo import run_demo
+    summary = run_demo(tmp_path / "demo", device=None, width=W, height=H, frames=4)
+    printed = capsys.readouterr().out
+    assert f"report:    {summary['report']}" in printed
+    data = page_data(Path(summary["report"]))
+    assert data["reference"] and data["per_frame"][0]["confidence_mean"] is not None
