@@ -308,6 +308,8 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
         if conf is not None:
             for score, y, x in best_windows(conf, c, CROPS_EACH, largest=False):
                 conf_cands.append((score, f, y, x, _crops(v_noisy, v_den, v_ref, conf, y, x, c)))
+        change_cands = sorted(change_cands, key=lambda t: -t[0])[:CROPS_EACH]
+        conf_cands = sorted(conf_cands, key=lambda t: t[0])[:CROPS_EACH]
         if prev is not None and f - prev["frame"] == io_.step:
             pairs.append(_pair(prev, {"frame": f, "noisy": noisy, "den": den, "ref": ref,
                                       "motion": mot}))

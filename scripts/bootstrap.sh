@@ -54,6 +54,14 @@ fi
 has_opencl || { say "still no OpenCL device after installing PoCL"; exit 1; }
 "$venv/bin/quieten" devices >&2
 
+# 4. Headless Chromium for the browser test of `quieten report` (tests/test_report.py skips
+#    without it): only as root with apt-get, for the test and env jobs (not demo), and not fatal.
+if { [ "$job" = test ] || [ "$job" = env ]; } && ! command -v chromium >/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+  say "installing Debian's chromium (browser test of quieten report)"
+  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } \
+    || say "could not install chromium: the browser test will skip"
+fi
+
 case "$job" in
   demo) exec "$venv/bin/quieten" demo "$@" ;;
   test) exec "$vpy" -m pytest -q -rs -p no:cacheprovider "$@" tests ;;
