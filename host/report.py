@@ -44,6 +44,7 @@ from quieten.frames import FramePattern, parse_frames
 log = logging.getLogger("quieten")
 
 SHEET_FRAMES = 3     # frames on the before/after sheet: first, middle, last
+SHEET_WIDTH = 960    # wider frames are shown on the sheet as every k-th pixel (the crops are 1:1)
 CROP = 40            # crop side in pixels (smaller frames: the frame's shorter side)
 ZOOM = 4             # crops are shown at 4x, each pixel a 4x4 block
 CROPS_EACH = 2       # crops per criterion (largest change, lowest confidence)
@@ -88,6 +89,12 @@ def figure_data_uri(fig) -> str:
     fig.savefig(buf, format="png", dpi=fig.dpi)
     plt.close(fig)
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def sheet_step(width: int) -> int:
+    """Every k-th pixel on the sheet: 1 up to SHEET_WIDTH pixels wide (subsampled, not
+    averaged, so that the noise looks as it does at 1:1)."""
+    return max(1, math.ceil(width / SHEET_WIDTH))
 
 
 def zoom(rgb: np.ndarray, k: int = ZOOM) -> np.ndarray:
@@ -243,6 +250,7 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
     per_frame, pairs, sheet, change_cands, conf_cands, conf_maps = [], [], [], [], [], []
     shape = None
     prev = None
+    have_in = set(io_.in_frames)
     motion_note = None
     for f in io_.frames:
         im_in = exr.read_exr(io_.inp.path(f))
@@ -289,7 +297,7 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
                "device": timing.get("device")}
         if conf is not None:
             window = sum(1 for k in range(-radius, radius + 1)
-                         if f + k * io_.step in set(io_.in_frames))
+                         if f + k * io_.step in have_in)
             rejected = np.maximum(window - conf, 0.0)
             row |= {"confidence_mean": _finite(float(np.nanmean(conf))),
                     "no_history_share": float(np.mean(conf < 1.5)), "window_frames": window,
@@ -298,7 +306,9 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
         v_noisy, v_den = view(noisy, exposure), view(den, exposure)
         v_ref = view(ref, exposure) if ref is not None else None
         if f in sheet_frames:
-            sheet.append((f, v_noisy, v_den, v_ref))
+            k = sheet_step(shape[1])
+            sheet.append((f,) + tuple(None if v is None else v[::k, ::k].copy()
+                                      for v in (v_noisy, v_den, v_ref)))
             if conf is not None:
                 conf_maps.append((f, conf, rejected, window))
         c = min(CROP, *shape)
@@ -520,7 +530,11 @@ def _html(data, sheet, crops, conf_maps, plt) -> str:
 
     # sheet
     cols = ["noisy", "denoised"] + (["reference"] if data["reference"] else [])
-    parts.append("<h2>Before / after</h2>")
+    k = sheet_step(w)
+    parts.append("<h2>Before / after</h2>" + (
+        "" if k == 1 else f"<p class='meta'>Shown as every {k}th pixel (subsampled, not "
+                          "averaged: the noise looks as at 1:1); the crops below are 1:1 at "
+                          f"{ZOOM}x.</p>"))
     for f, vn, vd, vr in sheet:
         parts.append("<div class='row'>")
         for name, v in zip(cols, (vn, vd, vr)):

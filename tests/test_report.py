@@ -223,11 +223,24 @@ window.addEventListener('load', () => {
 </script>"""
 
 
-def test_page_in_headless_chromium(simple, tmp_path):
+@pytest.mark.parametrize("variant", ["full", "bare"])
+def test_page_in_headless_chromium(simple, cycles, tmp_path, variant):
+    """full: reference and confidence, 5 frames; bare: one frame, no reference, no confidence
+    channel (no plots: the page says why instead of showing an empty picture)."""
     browser = _chromium()
-    shot, paths, out, _ = simple
     page = tmp_path / "r.html"
-    assert _report([paths["noisy"], "-d", out, "-o", page, "--reference", paths["reference"]]) == 0
+    if variant == "full":
+        shot, paths, out, _ = simple
+        args = ["--reference", paths["reference"]]
+        per_crop, n_img = 4, 3 * 3 + 2  # noisy, denoised, reference, confidence; sheet, 2 figures
+    else:
+        shot, paths, out, _ = cycles
+        args = ["--pass", "ViewLayer.Combined", "--frames", "2"]
+        per_crop, n_img = 2, 1 * 2  # noisy, denoised; the sheet
+    assert _report([paths["noisy"], "-d", out, "-o", page] + args) == 0
+    crops = page_data(page)["crops"]
+    n_img += per_crop * (len(crops["change"]) + len(crops["confidence"]))
+    assert len(crops["change"]) >= 1
     probe = tmp_path / "probe.html"  # the page with the probe script first in <head>
     probe.write_text(page.read_text().replace("<head>", "<head>" + PROBE, 1))
     profile = tmp_path / "profile"
@@ -240,7 +253,6 @@ def test_page_in_headless_chromium(simple, tmp_path):
     assert m, f"probe did not run: {dom.stderr[-2000:]}"
     import html as _html
     result = json.loads(_html.unescape(m.group(1)))
-    n_img = 3 * 3 + 2 * 4 + 2 * 4 + 2  # sheet, change crops, confidence crops, two figures
     assert len(result["images"]) == n_img
     for img in result["images"]:
         assert img["complete"] and img["w"] > 0 and img["h"] > 0, img
@@ -403,3 +415,32 @@ def test_demo_writes_a_report(tmp_path, capsys, device):
     assert f"report:    {summary['report']}" in printed
     data = page_data(Path(summary["report"]))
     assert data["reference"] and data["per_frame"][0]["confidence_mean"] is not None
+
+
+def test_view_transform_windows_and_sheet_step():
+    """The documented view transform (sRGB curve, 2^EV, NaN in magenta), the crop search (finds
+    a planted patch, non-overlapping), and the sheet's subsampling step."""
+    from quieten import report
+    img = np.zeros((3, 4, 5), np.float32)
+    img[:, 0, 0] = 0.18
+    img[:, 0, 1] = np.nan
+    img[:, 0, 2] = 0.002  # the linear segment: 12.92 x
+    img[:, 0, 3] = 0.09
+    v = report.view(img)
+    assert v.shape == (4, 5, 3) and v.dtype == np.uint8
+    assert tuple(v[0, 0]) == (118,) * 3  # 1.055 * 0.18^(1/2.4) - 0.055 = 0.4614
+    assert tuple(v[0, 1]) == report.NAN_COLOUR
+    assert tuple(v[0, 2]) == (round(12.92 * 0.002 * 255),) * 3
+    assert tuple(report.view(img, exposure=1.0)[0, 3]) == (118,) * 3  # 2^1 x 0.09 = 0.18
+    assert tuple(report.view(img[:1])[0, 0]) == (118,) * 3  # one channel: grey
+    plane = np.zeros((30, 40))
+    plane[5:13, 20:28] = 1.0
+    plane[20:26, 2:8] = 0.5
+    wins = report.best_windows(plane, 8, 3)
+    assert wins[0] == (1.0, 5, 20)
+    assert wins[1][0] == pytest.approx(36 * 0.5 / 64)  # the 0.5 patch, whole in a window
+    for a in wins:
+        for b in wins:
+            assert a is b or abs(a[1] - b[1]) >= 8 or abs(a[2] - b[2]) >= 8  # no overlap
+    assert report.best_windows(-plane, 8, 1, largest=False)[0] == (-1.0, 5, 20)
+    assert [report.sheet_step(w) for w in (40, 960, 961, 1920, 3840)] == [1, 1, 2, 2, 4]
