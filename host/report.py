@@ -363,8 +363,8 @@ def _has_pass(image: exr.ExrImage, layer: str) -> bool:
 
 def _crops(v_noisy, v_den, v_ref, conf, y, x, c):
     sl = (slice(y, y + c), slice(x, x + c))
-    return {"noisy": v_noisy[sl], "denoised": v_den[sl],
-            "reference": v_ref[sl] if v_ref is not None else None,
+    return {"noisy": v_noisy[sl].copy(), "denoised": v_den[sl].copy(),  # not views: the
+            "reference": v_ref[sl].copy() if v_ref is not None else None,  # frames are let go
             "confidence": conf[sl].copy() if conf is not None else None}
 
 

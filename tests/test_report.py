@@ -444,3 +444,25 @@ def test_view_transform_windows_and_sheet_step():
             assert a is b or abs(a[1] - b[1]) >= 8 or abs(a[2] - b[2]) >= 8  # no overlap
     assert report.best_windows(-plane, 8, 1, largest=False)[0] == (-1.0, 5, 20)
     assert [report.sheet_step(w) for w in (40, 960, 961, 1920, 3840)] == [1, 1, 2, 2, 4]
+
+
+def test_frontier_tables_rebuild_the_recorded_frontier(tmp_path, monkeypatch):
+    """scripts/frontier_tables.py reads the figures docs/benchmarks.md prints; the dominance
+    lines frontier.py computes from them are the ones the docs' frontier block states (from the
+    run's own JSON)."""
+    monkeypatch.syspath_prepend(str(ROOT / "scripts"))
+    import frontier
+    import frontier_tables
+    out = tmp_path / "f.json"
+    assert frontier_tables.main(["-o", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    for shot in frontier_tables.SHOTS:
+        methods = rep["shots"][shot]["methods"]
+        assert {"noisy", "mean", "stage3", "stage4", "quieten", "oidn"} <= set(methods)
+        assert methods["noisy"]["seconds"] == 0 and all(
+            m["seconds"] > 0 for k, m in methods.items() if k != "noisy")
+        assert len(rep["sweep"][shot]) >= 3
+    docs = (ROOT / "docs" / "benchmarks.md").read_text()
+    block = docs[docs.index(frontier.BEGIN):docs.index(frontier.END)]
+    for line in frontier.summary(rep).splitlines():
+        assert line in block
