@@ -681,9 +681,8 @@ def write_text_atomic(path, text: str) -> Path:
 
 # ----------------------------------------------------------------------------- CLI
 def add_report_parser(sub) -> None:
-    import argparse
     p = sub.add_parser(
-        "report", formatter_class=argparse.RawDescriptionHelpFormatter,
+        "report",
         help="write an HTML review page of a denoised shot",
         description="One self-contained HTML page for approving a denoised shot: before/after "
                     "sheet, 4x crops where the change is largest and the confidence lowest, "
