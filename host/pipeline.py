@@ -792,19 +792,34 @@ class ShotDenoiser:
         layer), so a lighter can see where the temporal stages helped."""
         if conf is None:  # no acceptance ran: every pixel used only its own sample
             conf = np.ones((plan.height, plan.width), np.float32)
-        name = f"{p.name}.quieten_confidence" if p.name else "quieten.confidence"
+        name = confidence_channel(p.name)
         part = image.locate(p.name)[0]
         image.add_channel(name, crop(conf, plan.data_window, part.data_window), part=part.index)
 
     def _write(self, image, path, frame, seconds, missing_handles=None) -> int:
         t0 = time.perf_counter()
-        extra = ({MISSING_HANDLES_ATTRIBUTE: ",".join(map(str, missing_handles))}
-                 if missing_handles else None)
-        exr.write_exr_atomic(image, path, extra, settings=json.loads(self.settings.record()),
+        extra = {}
+        if missing_handles:
+            extra[MISSING_HANDLES_ATTRIBUTE] = ",".join(map(str, missing_handles))
+        if self.settings.record_timing:  # off by default: reruns and chunks write equal bytes
+            extra[TIMING_ATTRIBUTE] = json.dumps({"denoise_seconds": round(seconds, 4),
+                                                  "device": self.device.info.name})
+        exr.write_exr_atomic(image, path, extra or None,
+                             settings=json.loads(self.settings.record()),
                              compression=self.settings.compression)
         log.info("frame %d written to %s (denoise %.2f s, write %.2f s)", frame, path, seconds,
                  time.perf_counter() - t0)
         return frame
+
+
+def confidence_channel(pass_name: str) -> str:
+    """The output channel ``--confidence-aov`` writes for a pass (read back by quieten.report)."""
+    return f"{pass_name}.quieten_confidence" if pass_name else "quieten.confidence"
+
+
+# Each output frame's header: the seconds its denoising took on the device (JSON, read back by
+# quieten.report); the settings are in the ``quieten`` attribute (quieten.exr).
+TIMING_ATTRIBUTE = "quieten.timing"
 
 
 def _log_input_defects(fi: FrameInputs, plan: Plan) -> None:

@@ -229,6 +229,10 @@ class Settings:
                                   "in bands (with halos, identical output) to fit (default: 80% "
                                   "of the device)", group="device", metavar="SIZE",
                                   show_default=False)
+    record_timing: bool = knob(False, "--record-timing", "output.record_timing",
+                               "write each frame's denoising seconds and device into its header "
+                               "(quieten.timing, shown by quieten report); off by default so that "
+                               "reruns, chunks and resumes write identical bytes", group="io")
     io_overlap: bool = knob(True, "--no-io-overlap", "defaults.io_overlap",
                             "read and write frames in line with the device work (for measuring)",
                             group="device")
