@@ -1,15 +1,54 @@
-/* Lanes of the vectorised (*_vec) kernels: one work-item takes VW x-adjacent pixels of a row,
- * x = VW * get_global_id(0) .. + VW - 1, as floatVW / intVW values, because PoCL's CPU device
+/* Lanes: the one body of each normal-mode kernel (stages 2b, 3 and 4), written once for every
+ * width. A work-item takes VW x-adjacent pixels of a row, x = VW * get_global_id(0) .. + VW - 1,
+ * as floatN / intN values: VW = 16 (or 2, 4, 8) gives floatVW / intVW, because PoCL's CPU device
  * leaves per-work-item loops scalar and packs explicit vector types (docs/benchmarks.md, "Stage
- * speed against peak"). Include after defining VW. The last work-item of a row has lanes past
- * its end: loads give them the clamped pixel or 0 (as named), stores skip them.
- * Masks are intVW: -1 (all bits) where true, as OpenCL's vector comparisons give. */
+ * speed against peak"); VW = 1 gives float / int, the same body as a scalar kernel (one pixel per
+ * work-item). Include after defining VW. The last work-item of a row has lanes past its end:
+ * loads give them the clamped pixel or 0 (as named), stores skip them.
+ *
+ * Masks are intN, true lanes nonzero: -1 (all bits) for vectors, as OpenCL's vector comparisons
+ * give, and 1 for VW = 1, as its scalar comparisons give. So that one body serves both, masks
+ * are combined only with & and |, negated with (m == 0), tested with lanes_any(m) and counted
+ * with lanes_one(m) (1 where true); LANES_TRUE is the true mask; select(a, b, m) picks b where m
+ * is true for either. */
 #ifndef QUIETEN_LANES_H
 #define QUIETEN_LANES_H
 #ifndef VW
 #error "VW (lanes per work-item) must be defined before lanes.h"
 #endif
 
+#if VW == 1
+#define floatN float
+#define intN int
+#define convert_floatN convert_float
+
+inline float lanes_clamped(__global const float *p, int x, int W) { return p[clamp_index(x, W)]; }
+inline float lanes_or_zero(__global const float *p, int x, int W)
+{
+    return (x >= 0 && x < W) ? p[x] : 0.0f;
+}
+inline int lanes_mask_clamped(__global const uchar *p, int x, int W)
+{
+    return p[clamp_index(x, W)] != 0;
+}
+inline int lanes_mask_or_zero(__global const uchar *p, int x, int W)
+{
+    return x >= 0 && x < W && p[x] != 0;
+}
+inline void lanes_store(__global float *p, int x, int W, float v) { if (x < W) p[x] = v; }
+inline void lanes_store_mask(__global uchar *p, int x, int W, int m)
+{
+    if (x < W) p[x] = (uchar)(m != 0);
+}
+inline float lanes_from_array(const float *a) { return a[0]; }
+/* lane l holds l */
+inline int lanes_iota(void) { return 0; }
+#define LANES_TRUE 1
+#define lanes_any(m) ((m) != 0)
+#define lanes_one(m) (m)
+#define lanes_finite(v) finite_f(v)
+
+#else /* VW > 1 */
 #define LANES_CAT_(a, b) a##b
 #define LANES_CAT(a, b) LANES_CAT_(a, b)
 #define floatN LANES_CAT(float, VW)
@@ -75,7 +114,22 @@ inline void lanes_store_mask(__global uchar *p, int x, int W, intN m)
     for (int l = 0; l < VW && x + l < W; ++l) p[x + l] = t[l];
 }
 
+/* VW floats of a private array as lanes. */
+inline floatN lanes_from_array(const float *a) { return vloadN(0, a); }
+
+/* lane l holds l */
+inline intN lanes_iota(void)
+{
+    int v[VW];
+    for (int l = 0; l < VW; ++l) v[l] = l;
+    return vloadN(0, v);
+}
+
+#define LANES_TRUE (-1)
+#define lanes_any(m) any(m)
+#define lanes_one(m) (-(m))
 /* finite_f on lanes (written without isfinite() for the reason given there). */
 inline intN lanes_finite(floatN v) { return (v == v) & (fabs(v) <= FLT_MAX); }
+#endif
 
 #endif

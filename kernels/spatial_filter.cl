@@ -5,7 +5,11 @@
  * Build defines:
  *   NS          number of slots S
  *   REFERENCE   1: the author's C++ rules (zero samples replaced by the mean of the non-zero
- *               ones, all NS slots are taps, limit weight by NS, float64 exp underflow emulated)
+ *               ones, all NS slots are taps, limit weight by NS, float64 exp underflow emulated;
+ *               mu = mean, clamped edges, no guides, no texture), a scalar kernel of its own
+ *               (NDRange (W, H, C)); 0: the normal mode's one body, built at every width
+ *   VW          normal mode: lanes per work-item (kernels/lanes.h; 1 builds the body as a scalar
+ *               kernel), NDRange (ceil(W / VW), H, C)
  *   AGGRESSIVE  1: B = ((mu_j - mu_i)(C_j - C_i))^2, 0: B = (mu_j - mu_i)^2
  *   MU_BLEND    1: mu = stage 3 blend, 0: mu = stats mean
  *   EDGE_SKIP   1: taps off the image add nothing, 0: clamped coordinates
@@ -20,7 +24,8 @@
  *               se^2 = var_i / n_i + var_j / n_j (kernel argument inv_kappa = 1 / kappa)
  * Stats buffer: 5 planes (count, mean, var, min, max) as written by temporal_blend.cl.
  * G: (2R+1)^2 distance weights, row-major by (dy, dx), computed on the host in float64.
- * NDRange (W, H, C): get_global_id(0) = x.
+ * Both kernels are named spatial_filter; get_global_id(0) indexes x (by VW in normal mode).
+ * No float depends on absolute coordinates, so results do not depend on band position.
  */
 #ifndef NS
 #error "NS (number of temporal slots) must be defined"
@@ -50,6 +55,18 @@
 #define TEXTURE 0
 #endif
 
+/* The arguments of both kernels (the host sets them the same way for either). */
+#define SF_ARGS \
+    __global const float *samples, __global const uchar *valid, \
+    __global const float *stats, __global const float *blend, \
+    __constant float *G, __global float *out, \
+    const int C, const int H, const int W, const int R, \
+    const float alpha, const float beta, \
+    __global const float *guides, __constant float *gscale, \
+    const int gslot, const float inv_kappa
+
+#if REFERENCE
+/* ---- The author's rules: one pixel of one channel per work-item. */
 #define EXP_UNDERFLOW_F64 (-745.1332191019412f)
 
 /* The limit weight: 1 inside [lo, hi] away from the ends, x^2-shaped over the outer 10 %
@@ -66,87 +83,40 @@ inline float soft_step(float x, float lo, float hi)
     return t * t;
 }
 
-__kernel void spatial_filter(__global const float *samples, __global const uchar *valid,
-                             __global const float *stats, __global const float *blend,
-                             __constant float *G, __global float *out,
-                             const int C, const int H, const int W, const int R,
-                             const float alpha, const float beta,
-                             __global const float *guides, __constant float *gscale,
-                             const int gslot, const float inv_kappa)
+__kernel void spatial_filter(SF_ARGS)
 {
     const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
     if (x >= W || y >= H || c >= C) return;
     const int K = 2 * RAD + 1;
-
-#if MU_BLEND
-#define MU_AT(yy, xx) blend[PIX(c, yy, xx, H, W)]
-#else
-#define MU_AT(yy, xx) stats[RING(1, c, yy, xx, C, H, W)]
-#endif
-    const float mu_i = MU_AT(y, x);
+    const float mu_i = stats[RING(1, c, y, x, C, H, W)];
     const float var_i = stats[RING(2, c, y, x, C, H, W)];
     const float rng_i = stats[RING(4, c, y, x, C, H, W)] - stats[RING(3, c, y, x, C, H, W)];
-#if TEXTURE
-    const float se2_i = var_i / fmax(stats[RING(0, c, y, x, C, H, W)], 1.0f);
-#endif
     float result = mu_i;
 
     if (var_i > 0.0f && stats[RING(0, c, y, x, C, H, W)] > 0.0f) {
-        const float s_i = sqrt(var_i) * (1.0f + beta);   /* pixel i's widened deviation */
+        const float s_i = sqrt(var_i) * (1.0f + beta);
         const float keep = 1.0f - alpha;
-        /* Running log-sum-exp: weights stay relative to the largest exponent seen, so a window
-         * whose weights all lie below the float32 range still normalises correctly. */
-        float m = -INFINITY, Z = 0.0f, V = 0.0f;
+        float m = -INFINITY, Z = 0.0f, V = 0.0f;   /* running log-sum-exp, as the normal mode */
         for (int dy = -RAD; dy <= RAD; ++dy) {
-            int yj = y + dy;
-#if EDGE_SKIP
-            if (yj < 0 || yj >= H) continue;
-#else
-            yj = clamp_index(yj, H);
-#endif
+            const int yj = clamp_index(y + dy, H);
             for (int dx = -RAD; dx <= RAD; ++dx) {
                 if (dx == 0 && dy == 0) continue;     /* centre skipped: it would bias the deviations */
-                int xj = x + dx;
-#if EDGE_SKIP
-                if (xj < 0 || xj >= W) continue;
-#else
-                xj = clamp_index(xj, W);
-#endif
+                const int xj = clamp_index(x + dx, W);
                 const float var_j = stats[RING(2, c, yj, xj, C, H, W)];
                 const float cnt_j = stats[RING(0, c, yj, xj, C, H, W)];
                 if (!(var_j > 0.0f && cnt_j > 0.0f)) continue;   /* zero variance: NaN weights in the C++ */
-                const float mu_j = MU_AT(yj, xj);
+                const float mu_j = stats[RING(1, c, yj, xj, C, H, W)];
                 const float lo_j = stats[RING(3, c, yj, xj, C, H, W)];
                 const float hi_j = stats[RING(4, c, yj, xj, C, H, W)];
                 const float sig_j = sqrt(var_j);
                 const float rng_j = hi_j - lo_j;
                 const float dmu = mu_j - mu_i;
-                /* t^2 = B / sigma_j^2 without forming a value^4 product that leaves float range. */
 #if AGGRESSIVE
                 const float t = (dmu == 0.0f || rng_j == rng_i) ? 0.0f : dmu / sig_j * (rng_j - rng_i);
 #else
                 const float t = dmu == 0.0f ? 0.0f : dmu / sig_j;
 #endif
                 const float A = t * t / G[(dy + RAD) * K + (dx + RAD)];
-                float Dg = 0.0f;
-#if NG > 0
-                /* Guide distance, once per neighbour: features that differ make every sample of j count less. */
-                for (int g = 0; g < NG; ++g) {
-                    float d = guides[RING(gslot, g, yj, xj, NG, H, W)] - guides[RING(gslot, g, y, x, NG, H, W)];
-                    if (!finite_f(d)) continue;
-                    d = d * gscale[g];
-                    Dg += d * d;
-                }
-#endif
-#if TEXTURE
-                /* Texture: means apart by more than their own noise are different surface. */
-                if (dmu != 0.0f) {
-                    const float u = dmu * inv_kappa / sqrt(se2_i + var_j / fmax(cnt_j, 1.0f));
-                    const float q = u * u;
-                    Dg += 0.5f * q * q;
-                }
-#endif
-#if REFERENCE
                 /* The C++ replaced each zero sample by the mean of the pixel's non-zero ones. */
                 float fill = 0.0f;
                 int nnz = 0;
@@ -155,33 +125,16 @@ __kernel void spatial_filter(__global const float *samples, __global const uchar
                     if (valid[PIX(s, yj, xj, H, W)] != 0 && finite_f(a) && a != 0.0f) { fill += a; ++nnz; }
                 }
                 fill = nnz > 0 ? fill / (float)nnz : 0.0f;
-                const int use_limit = NS > 2;
-#else
-                const int use_limit = cnt_j > 2.0f;
-#endif
                 for (int s = 0; s < NS; ++s) {
                     float a = samples[RING(s, c, yj, xj, C, H, W)];
-                    int ok = valid[PIX(s, yj, xj, H, W)] != 0 && finite_f(a);
-#if REFERENCE
-                    if (!ok || a == 0.0f) a = fill;
-#else
-                    if (!ok) continue;
-#endif
+                    if (!(valid[PIX(s, yj, xj, H, W)] != 0 && finite_f(a)) || a == 0.0f) a = fill;
                     const float zi = (a - mu_i) / s_i;
                     const float zj = (a - mu_j) / sig_j;
                     const float S = exp(-0.5f * (zi * zi + zj * zj));
                     const float contrib = fma(S, keep, alpha);
-                    const float L = use_limit ? soft_step(a, lo_j, hi_j) : 1.0f;
-#if NG > 0 || TEXTURE
-                    const float e = (A == 0.0f ? 0.0f : -(A / (contrib * L))) - Dg;
-#else
+                    const float L = NS > 2 ? soft_step(a, lo_j, hi_j) : 1.0f;
                     const float e = A == 0.0f ? 0.0f : -(A / (contrib * L));
-#endif
-#if REFERENCE
                     if (!(e >= EXP_UNDERFLOW_F64)) continue;   /* where the C++'s pow(e, x) is 0; NaN too */
-#else
-                    if (!(e > -INFINITY)) continue;            /* weight 0, or NaN counted as 0 */
-#endif
                     const float d = e - m;
                     const float q = exp(-fabs(d));
                     const float dev = a - mu_i;
@@ -198,25 +151,19 @@ __kernel void spatial_filter(__global const float *samples, __global const uchar
     out[PIX(c, y, x, H, W)] = result;
 }
 
-/* ---- The vectorised variant (normal mode only; REFERENCE 1 builds just the scalar kernel).
- * Same rules as spatial_filter above, written on floatVW lanes: each work-item filters VW
- * x-adjacent pixels (x = VW * get_global_id(0) .. + VW - 1), because PoCL leaves the scalar
- * kernel's per-work-item tap and sample loops scalar (docs/benchmarks.md, "Stage speed against
- * peak"). Rows are vloadVW'd; only windows that cross the image's left or right edge take
- * per-lane clamped scalar loads (lanes off the image are then masked for EDGE_SKIP 1, and are
- * exactly the clamped coordinates for EDGE_SKIP 0). Branches become select(); the tap order
- * (dy, dx, s) and the running log-sum-exp are the scalar kernel's, lane by lane, so results
- * differ from it only by rounding (vector vs scalar exp/sqrt/divide). Lanes past W (the last
- * work-item of a row when W % VW != 0) are computed on clamped data and never stored. No float
- * depends on absolute coordinates, so results do not depend on band position.
- * NDRange (ceil(W / VW), H, C). */
-#if !REFERENCE
+#else
+/* ---- Normal mode: VW x-adjacent pixels per work-item as lanes. Rows are loaded as lanes; only
+ * windows that cross the image's left or right edge take per-lane clamped loads (lanes off the
+ * image are then masked for EDGE_SKIP 1, and are exactly the clamped coordinates for EDGE_SKIP
+ * 0). Branches are select(); taps in (dy, dx, s) order. Lanes past W (the last work-item of a
+ * row) are computed on clamped data and never stored. */
 #ifndef VW
-#define VW 8
+#define VW 16
 #endif
 #include "lanes.h"
 
-/* soft_step on lanes: same formulas and comparisons (a NaN bound gives 1, as in soft_step). */
+/* The limit weight: 1 inside [lo, hi] away from the ends, x^2-shaped over the outer 10 %
+ * (x = 0.05 + 0.95 * position in the band), 0 outside (a NaN bound gives 1). */
 inline floatN sf_soft_step(floatN x, floatN lo, floatN hi)
 {
     const floatN band = (hi - lo) * 0.1f;
@@ -230,13 +177,7 @@ inline floatN sf_soft_step(floatN x, floatN lo, floatN hi)
     return select(r, (floatN)(0.0f), (x < lo) | (x > hi));
 }
 
-__kernel void spatial_filter_vec(__global const float *samples, __global const uchar *valid,
-                                 __global const float *stats, __global const float *blend,
-                                 __constant float *G, __global float *out,
-                                 const int C, const int H, const int W, const int R,
-                                 const float alpha, const float beta,
-                                 __global const float *guides, __constant float *gscale,
-                                 const int gslot, const float inv_kappa)
+__kernel void spatial_filter(SF_ARGS)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), c = get_global_id(2);
     if (x >= W || y >= H || c >= C) return;
@@ -255,7 +196,7 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
 #if TEXTURE
     const floatN se2_i = var_i / fmax(cnt_i, 1.0f);
 #endif
-    const floatN s_i = sqrt(var_i) * (1.0f + beta);
+    const floatN s_i = sqrt(var_i) * (1.0f + beta);   /* pixel i's widened deviation */
     const float keep = 1.0f - alpha;
 #if NG > 0
     floatN g_i[NG];
@@ -263,12 +204,12 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
         g_i[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W);
 #endif
 #if EDGE_SKIP
-    int lanes[VW];
-    for (int l = 0; l < VW; ++l) lanes[l] = l;
-    const intN lane = vloadN(0, lanes);
+    const intN lane = lanes_iota();
 #endif
+    /* Running log-sum-exp: weights stay relative to the largest exponent seen, so a window whose
+     * weights all lie below the float32 range still normalises correctly. */
     floatN m = (floatN)(-INFINITY), Z = (floatN)(0.0f), V = (floatN)(0.0f);
-    if (any(live)) {
+    if (lanes_any(live)) {
         for (int dy = -RAD; dy <= RAD; ++dy) {
             int yj = y + dy;
 #if EDGE_SKIP
@@ -278,17 +219,18 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
 #endif
             const size_t rj = PIX(c, yj, 0, H, W);
             for (int dx = -RAD; dx <= RAD; ++dx) {
-                if (dx == 0 && dy == 0) continue;
+                if (dx == 0 && dy == 0) continue;     /* centre skipped: it would bias the deviations */
                 const int xj = x + dx;
 #if EDGE_SKIP
                 const intN inx = ((xj + lane) >= 0) & ((xj + lane) < W);
 #else
-                const intN inx = (intN)(-1);   /* sf_ldv's clamped reads are the clamped taps */
+                const intN inx = (intN)(LANES_TRUE);   /* the clamped loads are the clamped taps */
 #endif
                 const floatN var_j = lanes_clamped(stats + 2 * plane + rj, xj, W);
                 const floatN cnt_j = lanes_clamped(stats + rj, xj, W);
+                /* zero variance: no weights (NaN in the C++) */
                 const intN ok_j = inx & live & (var_j > 0.0f) & (cnt_j > 0.0f);
-                if (!any(ok_j)) continue;
+                if (!lanes_any(ok_j)) continue;
 #if MU_BLEND
                 const floatN mu_j = lanes_clamped(blend + rj, xj, W);
 #else
@@ -299,6 +241,7 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
                 const floatN sig_j = sqrt(var_j);
                 const floatN rng_j = hi_j - lo_j;
                 const floatN dmu = mu_j - mu_i;
+                /* t^2 = B / sigma_j^2 without forming a value^4 product that leaves float range. */
 #if AGGRESSIVE
                 const floatN t = select(dmu / sig_j * (rng_j - rng_i), (floatN)(0.0f),
                                         (dmu == 0.0f) | (rng_j == rng_i));
@@ -309,6 +252,8 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
                 const intN A0 = A == 0.0f;
                 floatN Dg = (floatN)(0.0f);
 #if NG > 0
+                /* Guide distance, once per neighbour: features that differ make every sample of j
+                 * count less. */
                 for (int g = 0; g < NG; ++g) {
                     floatN d = lanes_clamped(guides + RING(gslot, g, yj, 0, NG, H, W), xj, W) - g_i[g];
                     d = select((floatN)(0.0f), d * gscale[g], lanes_finite(d));   /* unknown: adds 0 */
@@ -316,6 +261,7 @@ __kernel void spatial_filter_vec(__global const float *samples, __global const u
                 }
 #endif
 #if TEXTURE
+                /* Texture: means apart by more than their own noise are different surface. */
                 {
                     const floatN u = dmu * inv_kappa / sqrt(se2_i + var_j / fmax(cnt_j, 1.0f));
                     const floatN q = u * u;

@@ -5,16 +5,21 @@
  *
  * Build defines:
  *   NS         number of slots S (private arrays are sized by it)
- *   REFERENCE  1: the author's C++ rules (exact zero = missing, 1/N variance, the mean defect)
+ *   REFERENCE  1: the author's C++ rules (exact zero = missing, 1/N variance, the mean defect),
+ *              a scalar kernel of its own (NDRange (W, H, C)); 0: the normal mode's one body,
+ *              built at every width
+ *   VW         normal mode: lanes per work-item (kernels/lanes.h; 1 builds the body as a scalar
+ *              kernel), NDRange (ceil(W / VW), H, C)
  *   WIDTH_RULE 0: 1.4826 MAD, 1: std, 2: MAD falling back to std where the MAD is 0
- *   WEIGHTED   1: the acceptance of kernels/sample_weights.cl (weights, repaired centre, noise
- *              variance; reference: temporal_blend_weighted): counted = weight >= ACCEPT, the
- *              blend weights times the acceptance weight, var = noise_var below MIN_COUNT
- *              samples; writes the accepted mask into valid and the repaired centre into
- *              samples (each work-item only its own pixel's slots, so no item reads another's)
+ *   WEIGHTED   1 (normal mode): the acceptance of kernels/sample_weights.cl (weights, repaired
+ *              centre, noise variance; reference: temporal_blend_weighted): counted = weight >=
+ *              ACCEPT, the blend weights times the acceptance weight, var = noise_var below
+ *              MIN_COUNT samples; writes the accepted mask into valid and the repaired centre
+ *              into samples (each work-item only its own pixels' slots, so no item reads
+ *              another's)
  * Stats buffer: 5 planes (count, mean, var, min, max), each planar (C, H, W):
  *   stats[RING(f, c, y, x, C, H, W)].
- * NDRange (W, H, C): get_global_id(0) = x.
+ * Both kernels are named temporal_blend; get_global_id(0) indexes x (by VW in normal mode).
  */
 #ifndef NS
 #error "NS (number of temporal slots) must be defined"
@@ -34,13 +39,17 @@
 
 #define MAD_TO_SIGMA 1.482602218505602f
 
-/* Sorting network on all NS slots (uncounted ones hold +INF, so they sort last). Fixed indices
- * only: PoCL 3.1 miscompiled the data-indexed insertion sort and compaction for work-groups of
- * 1-2 items (NaN means), and a fixed network unrolls and vectorises anyway. */
-inline void sort_slots(float *a)
-{
-    SORT_NETWORK(float, a, NS);
-}
+/* The arguments of both kernels (the host sets them the same way for either). */
+#define TB_ARGS \
+    __global float *samples, __global uchar *valid, \
+    __global float *blend, __global float *stats, \
+    const int C, const int H, const int W, \
+    const float width_scale, const float time_sigma, \
+    __global const float *weights, __global const float *centre, \
+    __global const float *noise_var
+
+#if REFERENCE
+/* ---- The author's rules: one pixel of one channel per work-item. */
 
 /* Median of the first n sorted slots: the mean of the two middle values for an even count. */
 inline float median_sorted(const float *a, int n)
@@ -53,62 +62,35 @@ inline float median_sorted(const float *a, int n)
     return 0.5f * (lo + hi);
 }
 
-__kernel void temporal_blend(__global float *samples, __global uchar *valid,
-                             __global float *blend, __global float *stats,
-                             const int C, const int H, const int W,
-                             const float width_scale, const float time_sigma,
-                             __global const float *weights, __global const float *centre,
-                             __global const float *noise_var)
+__kernel void temporal_blend(TB_ARGS)
 {
     const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
     if (x >= W || y >= H || c >= C) return;
 
     float v[NS];
     int use[NS];
-    float aw[NS];
     int n = 0;
     float shift = 0.0f;
     for (int s = 0; s < NS; ++s) {
-#if WEIGHTED
-        const int rc = (NS - 1) / 2;
-        float a = s == rc ? centre[PIX(c, y, x, H, W)] : samples[RING(s, c, y, x, C, H, W)];
-        aw[s] = weights[PIX(s, y, x, H, W)];
-        int ok = aw[s] >= ACCEPT && finite_f(a);
-        if (s == rc) samples[RING(s, c, y, x, C, H, W)] = a;
-        if (c == 0) valid[PIX(s, y, x, H, W)] = (uchar)(aw[s] >= ACCEPT ? 1 : 0);
-#else
-        float a = samples[RING(s, c, y, x, C, H, W)];
-        int ok = valid[PIX(s, y, x, H, W)] != 0 && finite_f(a);
-        aw[s] = 1.0f;
-#endif
-#if REFERENCE
-        ok = ok && a != 0.0f;
-#endif
+        const float a = samples[RING(s, c, y, x, C, H, W)];
+        const int ok = valid[PIX(s, y, x, H, W)] != 0 && finite_f(a) && a != 0.0f;
         if (ok && n == 0) shift = a;
         v[s] = a; use[s] = ok; n += ok;
     }
 
     float mean = 0.0f, var = 0.0f, vmin = 0.0f, vmax = 0.0f, t = 0.0f, cnt = (float)n;
     if (n > 0) {
-        /* Shifted two-pass: offsets from the first counted sample are exact for nearby values,
-         * so the mean of the offsets and the deviations from it keep full precision on
-         * 1e6 + noise. */
+        /* mean and std as the normal mode's (shifted two-pass, scaled squares) */
         float dsum = 0.0f;
         for (int s = 0; s < NS; ++s) if (use[s]) dsum += v[s] - shift;
         const float dmean = dsum / (float)n;
         mean = shift + dmean;
-        /* Scaled squares: the deviations are divided by sc, the power of two just above the
-         * largest |v - shift|, before squaring, so that d * d neither underflows (values below
-         * ~1e-19: the std became 0 and the blend collapsed to the median) nor overflows (above
-         * ~1e19). sc is a power of two, so d / sc, the sum, dev2 / n, sqrt and the products with
-         * sc are exact rescalings: wherever the unscaled squares did not underflow or overflow,
-         * std_dev and var have the same bits as without the scale. */
         float amax = 0.0f;
         for (int s = 0; s < NS; ++s) if (use[s]) amax = fmax(amax, fabs(v[s] - shift));
         int sexp = 0;
-        (void)frexp(amax, &sexp);                  /* amax = m 2^sexp, 0.5 <= m < 1 */
+        (void)frexp(amax, &sexp);
         const float sc = (amax > 0.0f && finite_f(amax)) ? ldexp(1.0f, sexp) : 1.0f;
-        float dev2 = 0.0f;                         /* sum of ((v - mean) / sc)^2 */
+        float dev2 = 0.0f;
         vmin = INFINITY; vmax = -INFINITY;
         for (int s = 0; s < NS; ++s) {
             if (!use[s]) continue;
@@ -117,10 +99,8 @@ __kernel void temporal_blend(__global float *samples, __global uchar *valid,
             vmin = fmin(vmin, v[s]);
             vmax = fmax(vmax, v[s]);
         }
-        float std_dev = sc * sqrt(dev2 / (float)n);
-#if REFERENCE
+        const float std_dev = sc * sqrt(dev2 / (float)n);
         const float norm = 1.0f / (float)NS;
-        var = 0.0f;
         for (int s = 0; s < NS; ++s) if (use[s]) { float d = (v[s] - shift) - dmean; var += d * d * norm; }
         vmax = fmax(vmax, FLT_MIN);            /* the C++ starts its max at the smallest normal */
         if (n < NS) {                          /* the C++'s mean defect: (zeros / N) * mean */
@@ -128,27 +108,15 @@ __kernel void temporal_blend(__global float *samples, __global uchar *valid,
             for (int s = 0; s < NS; ++s) if (!use[s]) defect += mean * norm;
             mean = defect;
         }
-#else
-        /* The var plane is float32 and cannot hold every variance std_dev has: below FLT_MIN
-         * (std below ~1.1e-19) it is stored as a denormal with fewer bits, and below ~7e-46
-         * (std below ~2.6e-23) as 0, although std_dev (and so the blend width) keeps it. Stage 4
-         * (kernels/spatial_filter.cl) passes a pixel with var 0 through as its mu_i unfiltered
-         * and skips it as a neighbour, as for a zero-variance window. */
-        var = ((dev2 / (float)n) * sc) * sc;
-#if WEIGHTED
-        if (n < MIN_COUNT) var = noise_var[PIX(c, y, x, H, W)];
-#endif
-#endif
-        /* Blend: Gaussian weights around the median, width from the rule chosen at build time. */
         float srt[NS];
         for (int s = 0; s < NS; ++s) srt[s] = use[s] ? v[s] : INFINITY;
-        sort_slots(srt);
+        SORT_NETWORK(float, srt, NS);
         const float med = median_sorted(srt, n);
 #if WIDTH_RULE == 1
         float h = width_scale * std_dev;
 #else
         for (int s = 0; s < NS; ++s) srt[s] = use[s] ? fabs(v[s] - med) : INFINITY;
-        sort_slots(srt);
+        SORT_NETWORK(float, srt, NS);
         float h = MAD_TO_SIGMA * median_sorted(srt, n);
 #if WIDTH_RULE == 2
         h = h > 0.0f ? h : std_dev;
@@ -161,11 +129,10 @@ __kernel void temporal_blend(__global float *samples, __global uchar *valid,
             if (!use[s]) continue;
             float w;
             if (h > 0.0f) { float z = (v[s] - med) / h; w = exp(-0.5f * z * z); }
-            else w = v[s] == med ? 1.0f : 0.0f;   /* the h -> 0 limit */
+            else w = v[s] == med ? 1.0f : 0.0f;
             if (time_sigma > 0.0f) { float q = (float)(s - r) / time_sigma; w *= exp(-0.5f * q * q); }
-            w *= aw[s];
             wsum += w;
-            wdev += w * (v[s] - med);           /* offsets from the median: no cancellation */
+            wdev += w * (v[s] - med);
         }
         t = wsum > 0.0f ? med + wdev / wsum : med;
     }
@@ -177,13 +144,10 @@ __kernel void temporal_blend(__global float *samples, __global uchar *valid,
     stats[RING(4, c, y, x, C, H, W)] = vmax;
 }
 
-/* ---- The vectorised variant (normal mode; REFERENCE 1 builds only the scalar kernel above):
- * the same rules, VW x-adjacent pixels of one channel per work-item as floatVW lanes, because
- * PoCL runs the scalar kernel's per-item slot loops and private arrays one pixel at a time.
- * Per lane the operations and their order are the scalar kernel's (a skipped slot becomes a
- * select() that adds 0); lanes past W (the last work-item of a row) read clamped pixels and
- * are not stored. NDRange (ceil(W / VW), H, C). */
-#if !REFERENCE
+#else
+/* ---- Normal mode: VW x-adjacent pixels of one channel per work-item as lanes. A skipped slot
+ * is a select() that adds 0; lanes past W (the last work-item of a row) read clamped pixels and
+ * are not stored. */
 #ifndef VW
 #define VW 16
 #endif
@@ -205,12 +169,7 @@ inline floatN tb_median(const floatN *a, intN n)
     return 0.5f * (lo + hi);
 }
 
-__kernel void temporal_blend_vec(__global float *samples, __global uchar *valid,
-                                 __global float *blend, __global float *stats,
-                                 const int C, const int H, const int W,
-                                 const float width_scale, const float time_sigma,
-                                 __global const float *weights, __global const float *centre,
-                                 __global const float *noise_var)
+__kernel void temporal_blend(TB_ARGS)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), c = get_global_id(2);
     if (x >= W || y >= H || c >= C) return;
@@ -225,7 +184,7 @@ __kernel void temporal_blend_vec(__global float *samples, __global uchar *valid,
 #if WEIGHTED
         const int rc = (NS - 1) / 2;
         const floatN a = s == rc ? lanes_clamped(centre + PIX(c, y, 0, H, W), x, W)
-                                   : lanes_clamped(samples + RING(s, c, y, 0, C, H, W), x, W);
+                                 : lanes_clamped(samples + RING(s, c, y, 0, C, H, W), x, W);
         aw[s] = lanes_clamped(weights + PIX(s, y, 0, H, W), x, W);
         const intN acc = aw[s] >= ACCEPT;
         const intN ok = acc & lanes_finite(a);
@@ -237,20 +196,28 @@ __kernel void temporal_blend_vec(__global float *samples, __global uchar *valid,
         aw[s] = (floatN)(1.0f);
 #endif
         shift = select(shift, a, ok & (n == 0));
-        v[s] = a; use[s] = ok; n -= ok;                  /* ok is -1 where counted */
+        v[s] = a; use[s] = ok; n += lanes_one(ok);
     }
     const floatN nf = convert_floatN(n);
 
+    /* Shifted two-pass: offsets from the first counted sample are exact for nearby values, so
+     * the mean of the offsets and the deviations from it keep full precision on 1e6 + noise. */
     floatN dsum = zero;
     for (int s = 0; s < NS; ++s) dsum += select(zero, v[s] - shift, use[s]);
     const floatN dmean = dsum / nf;
     floatN mean = shift + dmean;
+    /* Scaled squares: the deviations are divided by sc, the power of two just above the largest
+     * |v - shift|, before squaring, so that d * d neither underflows (values below ~1e-19: the
+     * std became 0 and the blend collapsed to the median) nor overflows (above ~1e19). sc is a
+     * power of two, so d / sc, the sum, dev2 / n, sqrt and the products with sc are exact
+     * rescalings: wherever the unscaled squares did not underflow or overflow, std_dev and var
+     * have the same bits as without the scale. */
     floatN amax = zero;
     for (int s = 0; s < NS; ++s) amax = select(amax, fmax(amax, fabs(v[s] - shift)), use[s]);
     intN sexp;
-    (void)frexp(amax, &sexp);
+    (void)frexp(amax, &sexp);                    /* amax = m 2^sexp, 0.5 <= m < 1 */
     const floatN sc = select((floatN)(1.0f), ldexp((floatN)(1.0f), sexp),
-                               (amax > 0.0f) & lanes_finite(amax));
+                             (amax > 0.0f) & lanes_finite(amax));
     floatN dev2 = zero;
     floatN vmin = (floatN)(INFINITY), vmax = (floatN)(-INFINITY);
     for (int s = 0; s < NS; ++s) {
@@ -260,10 +227,16 @@ __kernel void temporal_blend_vec(__global float *samples, __global uchar *valid,
         vmax = select(vmax, fmax(vmax, v[s]), use[s]);
     }
     const floatN std_dev = sc * sqrt(dev2 / nf);
+    /* The var plane is float32 and cannot hold every variance std_dev has: below FLT_MIN (std
+     * below ~1.1e-19) it is stored as a denormal with fewer bits, and below ~7e-46 (std below
+     * ~2.6e-23) as 0, although std_dev (and so the blend width) keeps it. Stage 4
+     * (kernels/spatial_filter.cl) passes a pixel with var 0 through as its mu_i unfiltered and
+     * skips it as a neighbour, as for a zero-variance window. */
     floatN var = ((dev2 / nf) * sc) * sc;
 #if WEIGHTED
     var = select(var, lanes_clamped(noise_var + PIX(c, y, 0, H, W), x, W), n < MIN_COUNT);
 #endif
+    /* Blend: Gaussian weights around the median, width from the rule chosen at build time. */
     floatN srt[NS];
     for (int s = 0; s < NS; ++s) srt[s] = select((floatN)(INFINITY), v[s], use[s]);
     tb_sort(srt);
@@ -284,11 +257,11 @@ __kernel void temporal_blend_vec(__global float *samples, __global uchar *valid,
     for (int s = 0; s < NS; ++s) {
         const floatN z = (v[s] - med) / h;
         floatN w = select(select(zero, (floatN)(1.0f), v[s] == med), exp(-0.5f * z * z),
-                            h > 0.0f);
+                          h > 0.0f);                       /* h -> 0: the limit */
         if (time_sigma > 0.0f) { float q = (float)(s - r) / time_sigma; w *= exp(-0.5f * q * q); }
         w *= aw[s];
         wsum += select(zero, w, use[s]);
-        wdev += select(zero, w * (v[s] - med), use[s]);
+        wdev += select(zero, w * (v[s] - med), use[s]);   /* offsets from the median */
     }
     floatN t = select(med, med + wdev / wsum, wsum > 0.0f);
     const intN live = n > 0;

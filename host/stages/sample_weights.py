@@ -19,11 +19,11 @@ from quieten.reference.sample_weights import BOX, KAPPA
 class SampleWeights:
     """``SampleWeights(device, kappa=KAPPA, box=BOX, vector_width=16)``.
 
-    ``vector_width`` (1, 2, 4, 8 or 16): each work-item of kernel sample_weights_vec handles that
-    many x-adjacent pixels as floatN lanes (PoCL compiles them to packed code; the scalar kernel's
-    box loops stay scalar); 1 selects the scalar kernel sample_weights. Same rules and the same
-    operations per lane (tests/test_acceptance.py compares both with the reference and with each
-    other). Measured in docs/benchmarks.md ("Stage speed against peak").
+    ``vector_width`` (1, 2, 4, 8 or 16): each work-item of kernel sample_weights handles that
+    many x-adjacent pixels as lanes (-DVW; PoCL compiles VW > 1 to packed code). One kernel body
+    serves every width, 1 building it as a scalar kernel (kernels/lanes.h);
+    tests/test_acceptance.py compares the widths with the reference and with each other.
+    Measured in docs/benchmarks.md ("Stage speed against peak").
     """
 
     def __init__(self, device, kappa: float = KAPPA, box: int = BOX, vector_width: int = 16):
@@ -40,12 +40,10 @@ class SampleWeights:
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
 
     def _kernels(self, S: int, C: int, reg: bool):
-        defines = {"NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg)}
-        if self.vector_width > 1:
-            defines["VW"] = self.vector_width
+        defines = {"NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg),
+                   "VW": self.vector_width}
         prog = self.device.program("sample_weights.cl", defines)
-        main = "sample_weights_vec" if self.vector_width > 1 else "sample_weights"
-        return cl.Kernel(prog, "sample_luma"), cl.Kernel(prog, main)
+        return cl.Kernel(prog, "sample_luma"), cl.Kernel(prog, "sample_weights")
 
     def _luma(self, n: int):
         """The pre-pass's (S, H, W) luminance and usability buffers, grown as needed (kept)."""
@@ -68,8 +66,6 @@ class SampleWeights:
         k.set_args(samples, valid, score if reg else d, ident if reg else d, weights, centre,
                    noise_var, conf, luma, luma_ok, np.int32(H), np.int32(W),
                    np.int32(max(CI, 1)), np.int32(ident_slot), np.float32(self.kappa))
-        if self.vector_width == 1:
-            return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H), None, wait_for=[ev])
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H)
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=[ev])
 

@@ -30,10 +30,10 @@ class SpatialFilter:
     0.67 s, best of 4), so the default builds one program per S for every K.
 
     ``vector_width`` (1, 2, 4, 8 or 16): in normal mode each work-item filters that many
-    x-adjacent pixels as floatN lanes (kernel spatial_filter_vec, NDRange (ceil(W / VW), H, C)),
-    which PoCL compiles to packed code; same rules, results differ from the scalar kernel only by
-    float rounding. 1 selects the scalar kernel (spatial_filter, NDRange (W, H, C)); reference
-    mode always uses the scalar kernel, unchanged. Default 16: measured on PoCL 3.1 (512x512x3,
+    x-adjacent pixels as lanes (-DVW, NDRange (ceil(W / VW), H, C)), which PoCL compiles to
+    packed code for VW > 1. One kernel body serves every width, 1 building it as a scalar kernel
+    (kernels/lanes.h); widths differ only by float rounding (vector vs scalar exp). Reference
+    mode (the author's rules) builds its own scalar kernel, and its vector_width is 1. Default 16: measured on PoCL 3.1 (512x512x3,
     S=5, K=7, SpatialFilter.run, median of 5, same process) scalar 6.02 s, VW=8 1.17 s (5.2x),
     VW=16 0.49 s (12.2x).
     """
@@ -86,9 +86,8 @@ class SpatialFilter:
             defines["NG"] = int(NG)   # left out when 0, so the unguided program is the old one
         if self.texture:
             defines["TEXTURE"] = 1
-        if self.vector_width > 1:
+        if self.stats_mode == "normal":
             defines["VW"] = self.vector_width
-            return cl.Kernel(self.device.program("spatial_filter.cl", defines), "spatial_filter_vec")
         return cl.Kernel(self.device.program("spatial_filter.cl", defines), "spatial_filter")
 
     def _g_buffer(self) -> cl.Buffer:
@@ -128,7 +127,7 @@ class SpatialFilter:
                    np.int32(W), np.int32((self.K - 1) // 2), np.float32(self.alpha),
                    np.float32(self.beta), gbuf, sbuf, np.int32(guide_slot),
                    np.float32(1.0 / self.texture if self.texture else 0.0))
-        if self.vector_width == 1:
+        if self.stats_mode == "reference":
             return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
                                               wait_for=wait_for)
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H, C)

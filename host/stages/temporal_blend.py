@@ -33,9 +33,10 @@ class TemporalBlend:
     vector_width=16)``.
 
     ``vector_width`` (1, 2, 4, 8 or 16): in normal mode each work-item of kernel
-    temporal_blend_vec blends that many x-adjacent pixels of one channel as floatN lanes, the
-    scalar kernel's operations per lane (tests/test_temporal_blend.py holds both to the reference
-    and to each other); 1 selects the scalar kernel, which reference mode always uses.
+    temporal_blend blends that many x-adjacent pixels of one channel as lanes (-DVW): one kernel
+    body for every width, 1 building it as a scalar kernel (kernels/lanes.h;
+    tests/test_temporal_blend.py holds the widths to the reference and to each other). Reference
+    mode (the author's rules) builds its own scalar kernel, and its vector_width is 1.
     """
 
     def __init__(self, device, stats_mode: str = "normal", width: str = DEFAULT_WIDTH,
@@ -59,9 +60,8 @@ class TemporalBlend:
     def _kernel(self, S: int, weighted: bool = False):
         defines = {"NS": int(S), "REFERENCE": int(self.stats_mode == "reference"),
                    "WIDTH_RULE": _WIDTH_CODE[self.width], "WEIGHTED": int(weighted)}
-        if self.vector_width > 1:
+        if self.stats_mode == "normal":
             defines["VW"] = self.vector_width
-            return cl.Kernel(self.device.program("temporal_blend.cl", defines), "temporal_blend_vec")
         return cl.Kernel(self.device.program("temporal_blend.cl", defines), "temporal_blend")
 
     def enqueue(self, samples: cl.Buffer, valid: cl.Buffer, blend: cl.Buffer, stats: cl.Buffer,
@@ -84,11 +84,10 @@ class TemporalBlend:
                    np.float32(self.width_scale), np.float32(self.time_sigma),
                    weights if weighted else d, centre if weighted else d,
                    noise_var if weighted else d)
-        vw = self.vector_width
-        if vw == 1:
+        if self.stats_mode == "reference":
             return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
                                               wait_for=wait_for)
-        glob, local = self.device.lanes_ndrange(W, vw, H, C)
+        glob, local = self.device.lanes_ndrange(W, self.vector_width, H, C)
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
 
     def run_weighted(self, samples, weights, centre, noise_var):
