@@ -21,8 +21,8 @@ inline int clamp_index(int v, int n) { return v < 0 ? 0 : (v >= n ? n - 1 : v); 
 
 /* Sorting network on the n entries of array a of type T (float or floatVW, lane-wise): fixed
  * indices only (PoCL 3.1 miscompiled data-indexed sorts for work-groups of 1-2 items); entries
- * to leave out hold +INF so that they sort last. One statement, for the scalar and the vector
- * kernels of stages 2b and 3. */
+ * to leave out hold +INF so that they sort last. One statement, for stage 2b and for both
+ * kernels of stage 3 (T = float, or floatN of kernels/lanes.h). */
 #define SORT_NETWORK(T, a, n)                                                    \
     for (int i_ = 0; i_ < (n) - 1; ++i_)                                         \
         for (int j_ = 0; j_ < (n) - 1 - i_; ++j_) {                              \

@@ -28,8 +28,8 @@ TINY = float(np.finfo(np.float32).tiny)
 
 
 def _run(device, x, valid, score=None, ident=None):
-    """Both kernels against the reference: returns the default (vector) kernel's outputs after
-    checking them against the scalar kernel's (vector_width=1): the same operations per lane,
+    """Both widths against the reference: returns the default (VW=16) build's outputs after
+    checking them against the VW=1 build of the same body: the same operations per lane,
     so the same bits except the vector exp (weights within 4 float32 eps, confidence within
     16 eps x S of their size)."""
     x = np.asarray(x, np.float32)

@@ -284,8 +284,9 @@ def test_reference_mode_refuses_guides(device):
 
 
 # ------------------------------------------------------------------ the vectorised kernel
-# Normal mode runs spatial_filter_vec (VW pixels per work-item) by default; vector_width=1 is the
-# scalar kernel. Both are held to the same float64 bound as above; the tail of a row (W % VW)
+# Normal mode runs the kernel body built for VW pixels per work-item (16 by default);
+# vector_width=1 builds the same body as a scalar kernel. Both are held to the same float64
+# bound as above; the tail of a row (W % VW)
 # and 1-pixel images go through the masked last work-item.
 @pytest.mark.parametrize("W", [1, 7, 9, 17])
 @pytest.mark.parametrize("vw", [1, 4, 8, 16])

@@ -22,7 +22,7 @@ TINY = float(np.finfo(np.float32).tiny)
 
 
 def _same_as_scalar(vec, scalar):
-    """Vector (temporal_blend_vec) vs scalar kernel: the same operations per lane, so count,
+    """VW=16 vs VW=1 build of the one kernel body: the same operations per lane, so count,
     mean, var, min and max are bit-identical; the blend may differ by the vector exp's rounding
     (a weight's last bit: 8 eps of the blend's size)."""
     (vb, vs), (sb, ss) = vec, scalar
