@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 from quieten import errors
 from quieten.errors import BadInputError, DeviceError, QuietenError
+from quieten.frames import frames_text
 from quieten.settings import Settings
 
 log = logging.getLogger("quieten")
@@ -68,12 +69,6 @@ def split_chunks(frames: list[int], chunk_size: int) -> list[list[int]]:
     if not isinstance(chunk_size, int) or chunk_size < 1:
         raise BadInputError(f"option --chunk-size: {chunk_size!r} is not a positive integer (frames)")
     return [frames[i:i + chunk_size] for i in range(0, len(frames), chunk_size)]
-
-
-def frames_text(frames: list[int]) -> str:
-    """A frame-range spec the pipeline parses back to exactly ``frames`` (1-10, 1-9x2, 1,5,9)."""
-    import fileseq
-    return str(fileseq.FrameSet(frames))
 
 
 # ----------------------------------------------------------------------------- on the worker

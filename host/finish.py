@@ -12,8 +12,8 @@ import numpy as np
 
 from quieten import oidn
 from quieten.errors import BadInputError
+from quieten.settings import FINISHES
 
-FINISHES = ("none", "oidn")
 
 
 def check_finish(name: str, quality: str = "high") -> None:

@@ -149,3 +149,9 @@ class FramePattern:
         if not isinstance(other, FramePattern):
             other = FramePattern(other)
         return self._key() == other._key()
+
+
+def frames_text(frames: list[int]) -> str:
+    """A frame-range spec parse_frames reads back to exactly ``frames`` (1-10, 1-9x2, 1,5,9)."""
+    import fileseq
+    return str(fileseq.FrameSet(frames))

@@ -27,7 +27,7 @@ from quieten.finish import check_finish, finish, split_guides
 from quieten.nonfinite import describe as describe_nonfinite, fill_nonfinite
 from quieten.device import Device
 from quieten.errors import BadInputError, DeviceError, OutputError
-from quieten.frames import FramePattern, parse_frames
+from quieten.frames import FramePattern, frames_text, parse_frames
 from quieten.progress import Progress
 from quieten.settings import Settings, parse_bytes
 
@@ -549,7 +549,7 @@ class ShotDenoiser:
         outside = [f for f in requested if f not in in_shot]
         if outside:
             raise BadInputError(f"{inp.path(outside[0])}: requested frame {outside[0]} is not a "
-                                f"frame of the shot range {_frames_text(shot)}")
+                                f"frame of the shot range {frames_text(shot)}")
         _check_output(s, inp, out)
         result = RunResult(requested=requested)
         self.result = result  # what was written so far, also when the run raises
@@ -565,7 +565,7 @@ class ShotDenoiser:
                 todo.append(f)
         if result.skipped:
             log.info("skipping %d frame(s) whose output exists: %s", len(result.skipped),
-                     _frames_text(result.skipped))
+                     frames_text(result.skipped))
         _remove_stale_temps(out, todo)
         if not todo:
             result.seconds = time.perf_counter() - t_start
@@ -619,12 +619,12 @@ class ShotDenoiser:
             if not s.allow_missing_handles:
                 raise BadInputError(
                     f"{inp.path(g0)}: handle frame {g0} of frame {f0} is missing (shot range "
-                    f"{_frames_text(shot)}); render it first, or pass --allow-missing-handles "
+                    f"{frames_text(shot)}); render it first, or pass --allow-missing-handles "
                     "to denoise without it (the output then differs from a run that has it)")
             gone = sorted({g for a in absent.values() for g in a})
             log.warning("--allow-missing-handles: handle frame(s) %s of the shot range are not "
                         "on disk; frame(s) %s are denoised without them (recorded in their "
-                        "header as %s)", _frames_text(gone), _frames_text(sorted(absent)),
+                        "header as %s)", frames_text(gone), frames_text(sorted(absent)),
                         MISSING_HANDLES_ATTRIBUTE)
         window = lambda f: [g for g in span(f) if g in have]
         load_order: list[int] = []
@@ -874,7 +874,7 @@ def shot_frames(s: Settings, inp: FramePattern, existing: list[int]) -> tuple[li
     if s.shot_range is not None:
         shot = parse_frames(s.shot_range)
         step = _sequence_step(shot)
-        log.info("shot range %s (step %d) from the settings", _frames_text(shot), step)
+        log.info("shot range %s (step %d) from the settings", frames_text(shot), step)
         return shot, step
     if not existing:
         raise BadInputError(f"{inp}: no frames found")
@@ -913,7 +913,7 @@ def _existing_output_problem(path, record: dict, inp: FramePattern) -> str | Non
         lacked = lacked.decode() if isinstance(lacked, bytes) else str(lacked)
         now = [int(g) for g in lacked.split(",") if g.strip() and inp.path(int(g)).is_file()]
         if now:
-            return f"denoised without handle frame(s) {_frames_text(now)}, which exist now"
+            return f"denoised without handle frame(s) {frames_text(now)}, which exist now"
     return None
 
 
@@ -924,7 +924,7 @@ def _check_overwrite_input(inp: FramePattern, requested: list[int], reads: list[
     outside = sorted(set(reads) - set(requested))
     if outside:
         raise BadInputError(
-            f"--overwrite-input: frame(s) {_frames_text(outside)} are read as handles but not "
+            f"--overwrite-input: frame(s) {frames_text(outside)} are read as handles but not "
             "written by this run, and another run over them may already have replaced them "
             "with denoised frames; denoise the whole shot in one run, or write to another "
             "output pattern")
@@ -941,14 +941,6 @@ def _pair_id_mode(frames: dict, g: int, prev: int) -> str:
     """--id-mode auto for stage 1 of frame ``g`` (from ``prev``): exact when both are integer."""
     pair = [frames[x] for x in (g, prev) if x in frames]
     return "exact" if all(fi.id_integer for fi in pair) else "distance"
-
-
-def _frames_text(frames: list[int]) -> str:
-    try:
-        import fileseq
-        return str(fileseq.FrameSet(frames))
-    except Exception:  # pragma: no cover - formatting only
-        return ",".join(map(str, frames))
 
 
 def denoise(settings: Settings, device: Device | None = None,

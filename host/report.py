@@ -39,7 +39,7 @@ import numpy as np
 
 from quieten import exr, metrics, motion, plots
 from quieten.errors import BadInputError, OutputError
-from quieten.frames import FramePattern, parse_frames
+from quieten.frames import FramePattern, frames_text, parse_frames
 
 log = logging.getLogger("quieten")
 
@@ -240,7 +240,7 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
     radius = int(settings.get("radius", 0) or 0) if settings.get("temporal", True) else 0
     conf_name = confidence_channel(layer)
     if io_.ref_missing:
-        notes.append(f"reference frame(s) missing: {_frames_text(io_.ref_missing)} "
+        notes.append(f"reference frame(s) missing: {frames_text(io_.ref_missing)} "
                      f"(e.g. {io_.ref.path(io_.ref_missing[0])}); relMSE and flicker against the "
                      "reference are left out there")
 
@@ -397,11 +397,6 @@ def _pair(a: dict, b: dict) -> dict:
     return out
 
 
-def _frames_text(frames: list[int]) -> str:
-    from quieten.pipeline import _frames_text as text
-    return text(frames)
-
-
 # ----------------------------------------------------------------------------- figures
 def _series(ax, xs, ys, label, **kw):
     pts = [(x, y) for x, y in zip(xs, ys) if y is not None and y > 0]
@@ -522,7 +517,7 @@ def _html(data, sheet, crops, conf_maps, plt) -> str:
                  + (f"<br>reference <code>{e(data['reference'])}</code>" if data["reference"] else "")
                  + f"<br>pass {e(repr(data['pass']) if data['pass'] else 'default layer')} "
                  f"({e(', '.join(data['channels']))}), {len(data['frames'])} frame(s) "
-                 f"{e(_frames_text(data['frames']))}, {w}x{h}</p>")
+                 f"{e(frames_text(data['frames']))}, {w}x{h}</p>")
     for note in data["notes"]:
         parts.append(f"<p class='note'>{e(note)}</p>")
     parts.append("<p class='meta'>View transform (every picture on this page): "

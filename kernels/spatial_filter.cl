@@ -13,7 +13,6 @@
  *   AGGRESSIVE  1: B = ((mu_j - mu_i)(C_j - C_i))^2, 0: B = (mu_j - mu_i)^2
  *   MU_BLEND    1: mu = stage 3 blend, 0: mu = stats mean
  *   EDGE_SKIP   1: taps off the image add nothing, 0: clamped coordinates
- *   FIXED_R     when defined, the window radius is this constant (loops can unroll);
  *               otherwise the kernel argument R is used
  *   NG          number of guide channels (0: no guides, the unguided filter unchanged). With
  *               NG > 0 each tap's exponent also gets -D(i,j), D = sum_g ((g_j - g_i) gscale_g)^2
@@ -42,11 +41,7 @@
 #ifndef EDGE_SKIP
 #define EDGE_SKIP 0
 #endif
-#ifdef FIXED_R
-#define RAD FIXED_R
-#else
 #define RAD R
-#endif
 
 #ifndef NG
 #define NG 0

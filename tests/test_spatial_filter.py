@@ -151,16 +151,6 @@ def test_gentle_mode_is_scale_invariant(device):
     assert np.allclose(outs[0], outs[1], rtol=1e-3) and np.allclose(outs[2], outs[1], rtol=1e-3)
 
 
-def test_fixed_and_runtime_window_agree(device):
-    rng = np.random.default_rng(6)
-    x = _noisy(rng, (5, 2, 9, 11))
-    one = np.ones((5, 9, 11), np.uint8)
-    blend, st = _inputs(x, one, "normal")
-    a = SpatialFilter(device, K=5, fixed_window=True).run(x, one, st, blend)
-    b = SpatialFilter(device, K=5, fixed_window=False).run(x, one, st, blend)
-    assert np.allclose(a, b, rtol=16 * EPS, atol=TINY)   # same operations; only unrolling differs
-
-
 def test_filter_reduces_noise(device):
     rng = np.random.default_rng(8)
     S, C, H, W = 5, 1, 24, 24

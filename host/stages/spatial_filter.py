@@ -17,17 +17,14 @@ from quieten.stages.temporal_blend import stats_to_array
 
 class SpatialFilter:
     """``SpatialFilter(device, K=7, alpha=0.005, beta=5.0, blur_mode='aggressive', mu='mean',
-    stats_mode='normal', edge=None, fixed_window=False, vector_width=16, texture=0.0)``.
+    stats_mode='normal', edge=None, vector_width=16, texture=0.0)``.
 
     ``texture`` = kappa > 0 switches on the texture term (normal mode only; the reference's
     module doc states it): a neighbour whose temporal mean differs from the pixel's by more than
     kappa standard errors counts less. 0 builds the program without it (-DTEXTURE=0: the old
     program). The pipeline passes ``Settings.texture`` (default 3, stage 2b's kappa).
 
-    ``edge`` defaults to 'clamp' in reference mode and 'skip' otherwise. ``fixed_window`` builds
-    the window radius into the program (-DFIXED_R) so the compiler can unroll the window loops;
-    measured on PoCL 3.1 (256x256x3, S=5, K=7, 2 shared cores) it gained nothing (0.66 s vs
-    0.67 s, best of 4), so the default builds one program per S for every K.
+    ``edge`` defaults to 'clamp' in reference mode and 'skip' otherwise.
 
     ``vector_width`` (1, 2, 4, 8 or 16): in normal mode each work-item filters that many
     x-adjacent pixels as lanes (-DVW, NDRange (ceil(W / VW), H, C)), which PoCL compiles to
@@ -40,7 +37,7 @@ class SpatialFilter:
 
     def __init__(self, device, K: int = 7, alpha: float = 0.005, beta: float = 5.0,
                  blur_mode: str = "aggressive", mu: str = "mean", stats_mode: str = "normal",
-                 edge: str | None = None, fixed_window: bool = False,
+                 edge: str | None = None,
                  vector_width: int = 16, texture: float = 0.0):
         if K < 1 or K % 2 == 0:
             raise ValueError(f"window K must be odd and >= 1, not {K}")
@@ -71,7 +68,6 @@ class SpatialFilter:
         self.vector_width = 1 if stats_mode == "reference" else int(vector_width)
         self.K, self.alpha, self.beta = int(K), float(alpha), float(beta)
         self.blur_mode, self.mu, self.stats_mode, self.edge = blur_mode, mu, stats_mode, edge
-        self.fixed_window = fixed_window
         self._G = None
         self._dummy = None
         self._scales = {}
@@ -80,8 +76,6 @@ class SpatialFilter:
         defines = {"NS": int(S), "REFERENCE": int(self.stats_mode == "reference"),
                    "AGGRESSIVE": int(self.blur_mode == "aggressive"),
                    "MU_BLEND": int(self.mu == "blend"), "EDGE_SKIP": int(self.edge == "skip")}
-        if self.fixed_window:
-            defines["FIXED_R"] = (self.K - 1) // 2
         if NG:
             defines["NG"] = int(NG)   # left out when 0, so the unguided program is the old one
         if self.texture:
