@@ -527,7 +527,7 @@ def _raw_channel_types(path: Path, n_parts: int) -> list[dict]:
             fh.seek(8)
             for _ in range(n_parts):
                 types = {}
-                while name := cstring(fh):
+                while cstring(fh):  # an attribute name; only the channel lists matter
                     kind = cstring(fh)
                     size = int.from_bytes(fh.read(4), "little", signed=True)
                     if kind != b"chlist":

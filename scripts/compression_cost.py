@@ -17,12 +17,12 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import OpenEXR
 
 from quieten import exr
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data" / "cycles"
+from harness import DATA  # noqa: E402 (scripts/ is on sys.path when run as a script)
+
+DATA = DATA / "cycles"
 
 
 def main() -> int:
@@ -66,8 +66,8 @@ def main() -> int:
                     same += np.array_equal(ps.pixels(n).view(np.uint8), pd.pixels(n).view(np.uint8))
             exact[policy] = f"{same}/{total}"
     print(f"{a.shot}, {a.frames} frames, every part {a.codec.upper()}; mean size per frame:")
-    print(f"| output | KiB | x input | untouched channels bit-exact |")
-    print(f"|---|---|---|---|")
+    print("| output | KiB | x input | untouched channels bit-exact |")
+    print("|---|---|---|---|")
     print(f"| input ({a.codec.upper()}) | {sizes['input'] / 1024:.0f} | 1.00 | - |")
     for policy in a.policies.split(","):
         print(f"| --compression {policy} | {sizes[policy] / 1024:.0f} | "

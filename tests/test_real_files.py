@@ -17,7 +17,6 @@ Bounds asserted, and why:
 """
 import json
 import logging
-import re
 import subprocess
 import sys
 from pathlib import Path

@@ -236,7 +236,7 @@ def test_crop_rows_bit_identical_to_whole_frame(device, bilinear):
     start pixel, never an absolute float position), on the device and in the reference."""
     rng = np.random.default_rng(41)
     values, fw, bw, ident = _subpixel_case(rng)
-    S, H = values.shape[0], values.shape[2]
+    S = values.shape[0]
     present = np.ones(S, bool)
     y0, y1, halo = 7, 24, 4             # chains move < 1 px a frame, r = 2: 4 rows is ample
     cut = lambda a: np.ascontiguousarray(a[..., y0:y1, :])

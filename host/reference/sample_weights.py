@@ -57,8 +57,7 @@ from __future__ import annotations
 
 import numpy as np
 
-KAPPA = 3.0
-BOX = 3  # box radius: 7 x 7 = 49 pixels, so a t statistic's own noise is small (dof 48)
+from quieten.method import BOX, KAPPA  # noqa: F401 (re-exported for the tests)
 
 
 def _boxsum(a: np.ndarray, R: int) -> np.ndarray:

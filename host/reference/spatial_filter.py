@@ -45,26 +45,14 @@ finite) samples are taps; ``edge`` 'clamp' or 'skip' (taps off the image add not
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
+from quieten.method import G_SIGMA, distance_weights  # noqa: F401 (G_SIGMA: re-exported)
 from quieten.reference.temporal_blend import Stats, counted_mask, reference_fill
 
 EXP_UNDERFLOW_F64 = -745.1332191019412  # below this, exp() in float64 returns 0
 FLT_MAX = float(np.finfo(np.float32).max)
-G_SIGMA = 0.7
-
-
-def distance_weights(K: int) -> np.ndarray:
-    """(K, K) G(i, j) of the C++: 0.7 sqrt(2 pi) exp(-d^2 / (2 0.7^2)), d = |offset| / (sqrt(2) R)."""
-    R = (K - 1) // 2
-    ky, kx = np.mgrid[-R:R + 1, -R:R + 1].astype(np.float64)
-    corner = math.sqrt(R * R + R * R) if R > 0 else 1.0
-    d = np.sqrt(kx * kx + ky * ky) / corner
-    return G_SIGMA * math.sqrt(2 * math.pi) * np.exp(-(d * d) / (2 * G_SIGMA * G_SIGMA))
-
-
 def texture_term(dmu, var_i, n_i, var_j, n_j, kappa: float):
     """T(i,j) of the texture term (module doc): q^2 / 2, q = (dmu / (kappa se))^2; float32
     overflow emulated (T > FLT_MAX -> inf); 0 where dmu == 0."""

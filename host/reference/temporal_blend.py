@@ -42,26 +42,12 @@ Range of the squares
 """
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 
-STAT_FIELDS = ("count", "mean", "var", "min", "max")
-WIDTH_RULES = ("mad", "std", "mad_std")
-DEFAULT_WIDTH = "std"
-DEFAULT_SCALE = 2.0
-MAD_TO_SIGMA = 1.482602218505602  # 1 / Phi^-1(3/4): MAD of a normal distribution -> its sigma
+from quieten.method import (ACCEPT, DEFAULT_SCALE, DEFAULT_WIDTH, MAD_TO_SIGMA,  # noqa: F401
+                            MIN_COUNT, STAT_FIELDS, WIDTH_RULES, Stats)
 # The C++ starts its running max at std::numeric_limits<double>::min().
 REF_MAX_START = np.finfo(np.float64).tiny
-
-
-class Stats(NamedTuple):
-    """Per-pixel, per-channel statistics of the temporal samples, each (C, H, W)."""
-    count: np.ndarray
-    mean: np.ndarray
-    var: np.ndarray
-    min: np.ndarray
-    max: np.ndarray
 
 
 def counted_mask(samples: np.ndarray, valid: np.ndarray, stats_mode: str = "normal") -> np.ndarray:
@@ -177,8 +163,6 @@ def _gaussian_blend(v, m, n, med, h, time_sigma, sample_weight=None):
     return np.where((n > 0) & (wsum > 0), t, np.where(n > 0, med, 0.0))
 
 
-ACCEPT = 0.5       # a sample with weight >= 1/2 counts as accepted (stats, stage 4's mask)
-MIN_COUNT = 3      # fewer accepted samples than this: the var plane holds the spatial noise variance
 
 
 def temporal_blend_weighted(samples, weights, centre, noise_var, *, width: str = DEFAULT_WIDTH,

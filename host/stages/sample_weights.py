@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
-from quieten.reference.sample_weights import BOX, KAPPA
+from quieten.method import BOX, KAPPA
 
 
 class SampleWeights:

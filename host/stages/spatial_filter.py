@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
-from quieten.reference.spatial_filter import distance_weights
+from quieten.method import distance_weights
 from quieten.stages.temporal_blend import stats_to_array
 
 

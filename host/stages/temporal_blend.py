@@ -10,8 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
-from quieten.reference.temporal_blend import (DEFAULT_SCALE, DEFAULT_WIDTH, STAT_FIELDS,
-                                              WIDTH_RULES, Stats)
+from quieten.method import DEFAULT_SCALE, DEFAULT_WIDTH, STAT_FIELDS, WIDTH_RULES, Stats
 
 _WIDTH_CODE = {"mad": 0, "std": 1, "mad_std": 2}
 
