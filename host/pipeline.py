@@ -23,13 +23,15 @@ import pyopencl as cl
 
 from quieten import exr, motion
 from quieten import guides as qguides
-from quieten.finish import check_finish, finish, split_guides
+from quieten.finish import check_finish
 from quieten.nonfinite import describe as describe_nonfinite, fill_nonfinite
 from quieten.device import Device
 from quieten.errors import BadInputError, DeviceError, OutputError
 from quieten.frames import FramePattern, frames_text, parse_frames
 from quieten.progress import Progress
 from quieten.settings import Settings, parse_bytes
+from quieten.stages.finishing import finish_frame
+from quieten.window import Window, denoise_in_bands
 
 log = logging.getLogger("quieten")
 
@@ -214,7 +216,8 @@ class FrameInputs:
         return FrameInputs(self.frame, self.image, {k: cut(v) for k, v in self.passes.items()},
                            {}, cut(self.ident), cut(self.forward), cut(self.forward_valid),
                            cut(self.backward), cut(self.backward_valid), self.nonfinite,
-                           self.bad_vectors, cut(self.guides))
+                           self.bad_vectors, cut(self.guides), guide_spreads=self.guide_spreads,
+                           id_integer=self.id_integer)
 
     def max_motion_y(self) -> float:
         """Largest vertical motion of a valid vector, in pixels (what a band's halo must cover)."""
@@ -357,25 +360,10 @@ def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int
 # ------------------------------------------------------------------------ memory and bands
 def device_bytes(plan: Plan, rows: int | None = None) -> int:
     """Device memory a shot needs for frames of ``rows`` rows (default: whole frames): the
-    ring of 2r+1 frames, each pass's work buffers and stage 1's scratch."""
+    ring of 2r+1 frames and what every stage declares (quieten.stages.Needs)."""
+    from quieten.stages.shot import bytes_per_pixel
     px = (plan.height if rows is None else rows) * plan.width
-    s = 2 * plan.radius + 1
-    per_frame = sum(4 * len(p.channels) for p in plan.passes)
-    if plan.reject:
-        per_frame += 4 * plan.id_channels
-    if plan.guide_ring:
-        per_frame += 4 * plan.guide_channels
-    if plan.gather:
-        per_frame += 2 * (8 + 1)
-    total = s * per_frame * px
-    for p in plan.passes:
-        sp, c = 2 * p.settings.radius + 1, len(p.channels)
-        total += (sp * c * 4 + sp + c * 4 * 7) * px
-        if plan.gather or plan.radius > 0:  # stage 2b: scores, weights, centre, noise, confidence
-            total += (sp * 4 * 2 + c * 4 * 2 + 4 + sp * 5) * px   # + its luminance pre-pass
-    if plan.derive_backward:
-        total += (2 * 8 + 2 + 8 * max(plan.id_channels, 1) + 48) * px
-    return total
+    return px * (FrameRing.bytes_per_pixel(plan) + bytes_per_pixel(plan))
 
 
 def largest_buffer(plan: Plan, rows: int | None = None) -> int:
@@ -386,15 +374,9 @@ def largest_buffer(plan: Plan, rows: int | None = None) -> int:
 
 def band_halo(plan: Plan, max_motion_y: float) -> int:
     """Rows a band needs beyond the rows it owns so that they come out exactly as in a whole
-    frame: the spatial window, each neighbour's traced path (r steps of at most the largest
-    motion, plus a bilinear tap), stage 1's scatter reach (motion + its radius) and the
-    identifier footprint's one-pixel neighbours, with two rows to spare."""
-    from quieten.reference.sample_weights import BOX
-    k = max(p.settings.window for p in plan.passes) // 2
-    m = int(math.ceil(max_motion_y)) if plan.trace else 0
-    # stage 2b's acceptance statistics are box sums of radius BOX, plus one row of noise pairs
-    accept = BOX + 1 if plan.gather or plan.radius > 0 else 0
-    return k + accept + plan.radius * (m + 2) + (m + 2 if plan.derive_backward else 0) + 3
+    frame: the stages' reaches (quieten.stages.shot.halo_rows), with three rows to spare."""
+    from quieten.stages.shot import halo_rows
+    return halo_rows(plan, max_motion_y) + 3
 
 
 def band_layout(height: int, rows: int, halo: int) -> list[tuple[int, int, int]]:
@@ -445,6 +427,15 @@ class FrameRing:
                 cl.enqueue_fill_buffer(q, buf, pattern, 0, buf.size)
         self.slot_of: dict[int, int] = {}
         self.free = list(range(s))
+
+    @staticmethod
+    def bytes_per_pixel(plan: Plan) -> int:
+        """Per pixel of a frame: every slot's passes, identifier, guides and vectors."""
+        per_frame = sum(4 * len(p.channels) for p in plan.passes)
+        per_frame += 4 * plan.id_channels if plan.reject else 0
+        per_frame += 4 * plan.guide_channels if plan.guide_ring else 0
+        per_frame += 2 * (8 + 1) if plan.gather else 0   # forward and backward, with masks
+        return (2 * plan.radius + 1) * per_frame
 
     def nbytes(self) -> int:
         bufs = list(self.values.values()) + [self.ident, self.forward, self.forward_valid,
@@ -522,6 +513,20 @@ def _check_output(settings: Settings, inp: FramePattern, out: FramePattern) -> N
         raise OutputError(f"{folder}: output folder is not writable")
 
 
+@dataclass
+class Job:
+    """What one run is asked to do: the shot's frames and step, the frames requested, the ones
+    to denoise and the ones whose complete output is kept."""
+    inp: FramePattern
+    out: FramePattern
+    existing: list[int]
+    shot: list[int]
+    step: int
+    requested: list[int]
+    todo: list[int]
+    skipped: list[int]
+
+
 class ShotDenoiser:
     """Owns the device, the stage programs, the ring and the order of work for one shot."""
 
@@ -534,48 +539,71 @@ class ShotDenoiser:
 
     def run(self, progress: Progress | None = None) -> RunResult:
         t_start = time.perf_counter()
+        job = self._job()
+        result = self.result = RunResult(requested=job.requested, skipped=job.skipped)
+        if not job.todo:
+            result.seconds = time.perf_counter() - t_start
+            return result
+        plan, first = self._plan(job)
+        result.plan = plan
+        rows = self._band_rows(plan)
+        window = Window(self.device, dataclasses.replace(plan, height=rows), self.launches)
+        log.info("device memory %.1f MiB (ring of %d frames %.1f MiB)%s",
+                 device_bytes(window.plan) / 2 ** 20, window.size, window.ring.nbytes() / 2 ** 20,
+                 f"; frames processed in bands of {rows} rows" if rows < plan.height else "")
+        # host: the window's decoded frames, two prefetched, two waiting on the writer
+        log.info("host memory bound: %d decoded frames of %.1f MiB (whole file as read)",
+                 window.size + (4 if self.settings.io_overlap else 0), first_bytes(first) / 2 ** 20)
+        self._denoise_frames(job, plan, window, result, progress or Progress(len(job.todo)))
+        result.launches = dict(self.launches)
+        result.seconds = time.perf_counter() - t_start
+        log.info("%d frame(s) written in %.2f s", len(result.written), result.seconds)
+        return result
+
+    # ------------------------------------------------------------------ what the run is to do
+    def _job(self) -> Job:
+        """The frames: the shot's range and step, the requested ones (each on disk and in the
+        shot), and which of them a --skip-existing run keeps (complete, same settings)."""
         s = self.settings
         inp, out = FramePattern(s.input), FramePattern(s.output)
         existing = inp.existing_frames()
         have = set(existing)
         shot, step = shot_frames(s, inp, existing)
-        in_shot = set(shot)
         requested = parse_frames(s.frames) if s.frames else list(shot)
         missing = [f for f in requested if f not in have]
         if missing:
             on_disk = f"{existing[0]}-{existing[-1]}" if existing else "none"
             raise BadInputError(f"{inp.path(missing[0])}: requested frame {missing[0]} does not "
                                 f"exist (frames on disk: {on_disk})")
-        outside = [f for f in requested if f not in in_shot]
+        outside = [f for f in requested if f not in set(shot)]
         if outside:
             raise BadInputError(f"{inp.path(outside[0])}: requested frame {outside[0]} is not a "
                                 f"frame of the shot range {frames_text(shot)}")
         _check_output(s, inp, out)
-        result = RunResult(requested=requested)
-        self.result = result  # what was written so far, also when the run raises
         record = json.loads(s.record())
-        todo = []
+        todo, skipped = [], []
         for f in requested:
             why = _existing_output_problem(out.path(f), record, inp) if s.skip_existing else "-"
             if why is None:
-                result.skipped.append(f)
+                skipped.append(f)
             else:
                 if why not in ("-", "absent"):
                     log.warning("frame %d: existing output %s is redone: %s", f, out.path(f), why)
                 todo.append(f)
-        if result.skipped:
-            log.info("skipping %d frame(s) whose output exists: %s", len(result.skipped),
-                     frames_text(result.skipped))
+        if skipped:
+            log.info("skipping %d frame(s) whose output exists: %s", len(skipped),
+                     frames_text(skipped))
         _remove_stale_temps(out, todo)
-        if not todo:
-            result.seconds = time.perf_counter() - t_start
-            return result
+        return Job(inp, out, existing, shot, step, requested, todo, skipped)
 
-        first = exr.read_exr(inp.path(todo[0]))
-        plan = make_plan(s, first, inp.path(todo[0]))
-        # over every frame on disk, not only this run's: a chunk of a farm job must place its
-        # frames on the same canvas as the whole shot would (headers only, ~1 ms a frame)
-        canvas = shot_canvas(plan, inp, existing, first)
+    def _plan(self, job: Job) -> tuple[Plan, "exr.ExrImage"]:
+        """The plan from the first frame to denoise, placed on the canvas of every frame on
+        disk (a chunk of a farm job places its frames as the whole shot would), logged; the
+        device opened."""
+        s = self.settings
+        first = exr.read_exr(job.inp.path(job.todo[0]))
+        plan = make_plan(s, first, job.inp.path(job.todo[0]))
+        canvas = shot_canvas(plan, job.inp, job.existing, first)   # headers only, ~1 ms a frame
         if canvas != plan.data_window:
             (x0, y0), (x1, y1) = canvas
             plan = dataclasses.replace(plan, data_window=canvas, height=y1 - y0 + 1,
@@ -583,7 +611,6 @@ class ShotDenoiser:
             log.info("data windows differ between frames: each frame is placed on their union "
                      "%s (display-window pixels; outside its own data window a frame has no "
                      "samples) and written back with its own data window", canvas)
-        result.plan = plan
         for line in plan.describe():
             log.info("%s", line)
         _log_compression(first, s.compression)
@@ -593,126 +620,79 @@ class ShotDenoiser:
         if self.device is None:
             self.device = Device(s.device)
         log.info("device %s", self.device.info.describe())
-        rows = self._band_rows(plan)
-        work_plan = dataclasses.replace(plan, height=rows)  # what the device holds at once
-        from quieten.stages.shot import StageSet
-        stages = StageSet(self.device, work_plan, self.launches)
-        ring = FrameRing(self.device, work_plan)
-        banded = rows < plan.height
-        log.info("device memory %.1f MiB (ring of %d frames %.1f MiB)%s",
-                 device_bytes(work_plan) / 2 ** 20, ring.size, ring.nbytes() / 2 ** 20,
-                 f"; frames processed in bands of {rows} rows" if banded else "")
-        # host: the window's decoded frames, two prefetched, two waiting on the writer
-        host_frames_max = ring.size + (4 if s.io_overlap else 0)
-        log.info("host memory bound: %d decoded frames of %.1f MiB (whole file as read)",
-                 host_frames_max, first_bytes(first) / 2 ** 20)
+        return plan, first
 
-        # The frames each written frame needs, in the order they are first needed: the
-        # frames of the shot range within r steps, each of which must be on disk.
-        span = lambda f: [f + k * step for k in range(-plan.radius, plan.radius + 1)
-                          if f + k * step in in_shot]
-        absent = {f: [g for g in span(f) if g not in have] for f in todo}
+    def _windows(self, job: Job, plan: Plan) -> tuple[dict, list[int], dict]:
+        """Each frame to denoise -> the frames of its window on disk (the frames of the shot
+        range within r steps, each of which must be on disk unless --allow-missing-handles),
+        the order frames are first needed in, and each frame's missing handles."""
+        s, have, in_shot, step = self.settings, set(job.existing), set(job.shot), job.step
+        span = {f: [f + k * step for k in range(-plan.radius, plan.radius + 1)
+                    if f + k * step in in_shot] for f in job.todo}
+        absent = {f: [g for g in span[f] if g not in have] for f in job.todo}
         absent = {f: a for f, a in absent.items() if a}
         if absent:
             f0 = min(absent)
             g0 = absent[f0][0]
             if not s.allow_missing_handles:
                 raise BadInputError(
-                    f"{inp.path(g0)}: handle frame {g0} of frame {f0} is missing (shot range "
-                    f"{frames_text(shot)}); render it first, or pass --allow-missing-handles "
+                    f"{job.inp.path(g0)}: handle frame {g0} of frame {f0} is missing (shot range "
+                    f"{frames_text(job.shot)}); render it first, or pass --allow-missing-handles "
                     "to denoise without it (the output then differs from a run that has it)")
             gone = sorted({g for a in absent.values() for g in a})
             log.warning("--allow-missing-handles: handle frame(s) %s of the shot range are not "
                         "on disk; frame(s) %s are denoised without them (recorded in their "
                         "header as %s)", frames_text(gone), frames_text(sorted(absent)),
                         MISSING_HANDLES_ATTRIBUTE)
-        window = lambda f: [g for g in span(f) if g in have]
+        needed = {f: [g for g in span[f] if g in have] for f in job.todo}
         load_order: list[int] = []
-        for f in todo:
-            for g in window(f):
-                if g not in load_order:
-                    load_order.append(g)
+        for f in job.todo:
+            load_order += [g for g in needed[f] if g not in load_order]
         if s.overwrite_input:
-            _check_overwrite_input(inp, requested, load_order)
-        progress = progress or Progress(len(todo))
+            _check_overwrite_input(job.inp, job.requested, load_order)
+        return needed, load_order, absent
+
+    # ------------------------------------------------------------------ the frames
+    def _denoise_frames(self, job: Job, plan: Plan, window: Window, result: RunResult,
+                        progress: Progress) -> None:
+        """Each frame in turn: its window loaded (each frame read once, prefetched), stages
+        1-4 on the device (whole or in bands), the steps after them, written on a thread."""
+        s, step = self.settings, job.step
+        needed, load_order, absent = self._windows(job, plan)
+        banded = window.plan.height < plan.height
         reader = ThreadPoolExecutor(1, thread_name_prefix="quieten-read")
         writer = ThreadPoolExecutor(1, thread_name_prefix="quieten-write")
-        pending_reads = {}
-        pending_writes = []
-        host_frames: dict[int, FrameInputs] = {}
+        pending_reads, pending_writes, frames = {}, [], {}
         # with overlap, the next frames decode and the last result encodes while the device works
-        prefetch = 2 if s.io_overlap else 0
-        max_pending_writes = 2 if s.io_overlap else 0
-
+        prefetch = max_pending_writes = 2 if s.io_overlap else 0
         next_read = 0  # load_order[:next_read] are read or being read: each frame once per run
-
-        def schedule_reads(upto: int):
-            nonlocal next_read
-            while next_read < min(upto, len(load_order)):
-                g = load_order[next_read]
-                pending_reads[g] = reader.submit(load_frame, plan, s, inp, g)
-                next_read += 1
-
         try:
-            loaded = 0
-            for f in todo:
-                needed = window(f)
-                ring.evict_before(needed[0])
-                for g in list(host_frames):
-                    if g < needed[0]:
-                        del host_frames[g]
-                # prefetch the frames of this and the next windows while the device works
-                upto = max(load_order.index(g) for g in needed) + 1 + prefetch
-                schedule_reads(upto)
-                for g in needed:
-                    if g in host_frames:
-                        continue
-                    fi = pending_reads.pop(g).result()
-                    host_frames[g] = fi
-                    _log_input_defects(fi, plan)
-                    loaded += 1
-                    if not banded:  # whole frames: each is uploaded once, as it enters
-                        slot = ring.insert(fi)
-                        if plan.derive_backward:
-                            if plan.id_auto:
-                                stages.set_id_mode(_pair_id_mode(host_frames, g, g - step))
-                            stages.backward_vectors(ring, slot, ring.slot_of.get(g - step))
-                schedule_reads(upto)
+            for f in job.todo:
+                window.evict_before(needed[f][0])
+                frames = {g: fi for g, fi in frames.items() if g >= needed[f][0]}
+                upto = min(max(load_order.index(g) for g in needed[f]) + 1 + prefetch,
+                           len(load_order))
+                while next_read < upto:
+                    g = load_order[next_read]
+                    pending_reads[g] = reader.submit(load_frame, plan, s, job.inp, g)
+                    next_read += 1
+                for g in needed[f]:
+                    if g not in frames:
+                        frames[g] = pending_reads.pop(g).result()
+                        _log_input_defects(frames[g], plan)
+                        if not banded:  # whole frames: each is uploaded once, as it enters
+                            window.insert(frames[g], step, frames.get(g - step))
                 t0 = time.perf_counter()
-                fi = host_frames[f]
-                # the shot-level choices of this frame, from its own window (docs/farm.md)
-                if plan.id_auto:
-                    stages.set_id_mode("exact" if all(host_frames[g].id_integer for g in needed)
-                                       else "distance")
-                if plan.guide_ring:
-                    ring.guide_scale = qguides.window_scales(
-                        [host_frames[g].guide_spreads for g in needed], plan.guides)
+                window.choose([frames[g] for g in needed[f]])  # from its own window (farm.md)
                 if banded:
-                    denoised, confidence = self._denoise_in_bands(plan, rows, ring, stages,
-                                                                  host_frames, needed, f, step)
+                    denoised, confidence = denoise_in_bands(window, plan, frames, needed[f], f,
+                                                            step)
                 else:
-                    denoised, confidence = {}, {}
-                    for p in plan.passes:
-                        denoised[p.name] = stages.denoise_pass(ring, p, ring.slots(
-                            f, p.settings.radius, step))
-                        confidence[p.name] = stages.confidence(p.name)
-                for p in plan.passes:
-                    d = denoised[p.name]
-                    if fi.factors is not None:  # albedo demodulation: multiply back
-                        d = qguides.remodulate(d, fi.factors[p.name])
-                    if s.finish != "none":
-                        albedo, normal = split_guides(fi.guides, plan.guides)
-                        d = finish(s.finish, d, albedo, normal, s.finish_quality)
-                    # only the denoised channels are stored: alpha (HALF, FLOAT or UINT)
-                    # keeps the bits it was read with
-                    part = fi.image.locate(p.name)[0]
-                    fi.image.set_channels(p.channels, crop(d, plan.data_window, part.data_window),
-                                          part.index)
-                    if s.confidence_aov:
-                        self._add_confidence(fi.image, p, confidence.get(p.name), plan)
-                seconds = time.perf_counter() - t0
-                pending_writes.append(writer.submit(self._write, fi.image, out.path(f), f,
-                                                    seconds, absent.get(f)))
+                    denoised, confidence = window.denoise(f, step)
+                finish_frame(plan, s, frames[f], denoised, confidence)
+                pending_writes.append(writer.submit(
+                    self._write, frames[f].image, job.out.path(f), f, time.perf_counter() - t0,
+                    absent.get(f)))
                 # a bounded number of frames wait on the writer: memory stays O(window)
                 while len(pending_writes) > max_pending_writes:
                     result.written.append(pending_writes.pop(0).result())
@@ -731,12 +711,7 @@ class ShotDenoiser:
             for fut in pending_writes:
                 if not fut.cancelled() and fut.exception() is None:
                     result.written.append(fut.result())
-            pending_writes.clear()
-        result.launches = dict(self.launches)
-        result.seconds = time.perf_counter() - t_start
         progress.done()
-        log.info("%d frame(s) written in %.2f s", len(result.written), result.seconds)
-        return result
 
     def _band_rows(self, plan: Plan) -> int:
         """Rows of a frame the device holds at once: all of them unless --max-memory or the
@@ -754,47 +729,6 @@ class ShotDenoiser:
             raise BadInputError(f"memory limit {limit / 2 ** 20:.1f} MiB is too small: one row "
                                 f"of this shot needs {device_bytes(plan, 1) / 2 ** 20:.2f} MiB")
         return int(min(rows, plan.height))
-
-    def _denoise_in_bands(self, plan, rows, ring, stages, host_frames, needed, f, step):
-        """One frame in horizontal bands: each band's frames are uploaded, traced and filtered
-        with a halo wide enough that the rows it owns equal a whole-frame run bit for bit."""
-        motion_y = max(host_frames[g].max_motion_y() for g in needed)
-        halo = band_halo(plan, motion_y)
-        if 2 * halo + 1 > rows:
-            raise BadInputError(
-                f"frame {f}: motion of {motion_y:.0f} px needs bands of at least {2 * halo + 1} "
-                f"rows ({device_bytes(plan, 2 * halo + 1) / 2 ** 20:.0f} MiB); raise --max-memory")
-        out = {p.name: np.empty((len(p.channels), plan.height, plan.width), np.float32)
-               for p in plan.passes}
-        conf = {p.name: np.zeros((plan.height, plan.width), np.float32) for p in plan.passes}
-        for start, own0, own1 in band_layout(plan.height, rows, halo):
-            ring.reset()
-            for g in needed:
-                slot = ring.insert(host_frames[g].band(start, rows))
-                if plan.derive_backward:
-                    if plan.id_auto:
-                        stages.set_id_mode(_pair_id_mode(host_frames, g, g - step))
-                    stages.backward_vectors(ring, slot, ring.slot_of.get(g - step))
-            if plan.id_auto:  # the frame's own choice again (stage 1 used each pair's)
-                stages.set_id_mode("exact" if all(host_frames[g].id_integer for g in needed)
-                                   else "distance")
-            for p in plan.passes:
-                res = stages.denoise_pass(ring, p, ring.slots(f, p.settings.radius, step))
-                out[p.name][:, own0:own1] = res[:, own0 - start:own1 - start]
-                c = stages.confidence(p.name)
-                if c is not None:
-                    conf[p.name][own0:own1] = c[own0 - start:own1 - start]
-        return out, conf
-
-    def _add_confidence(self, image, p, conf, plan) -> None:
-        """The effective number of temporal samples each pixel used, as an output channel
-        beside the pass (``<pass>.quieten_confidence``; ``quieten.confidence`` for the default
-        layer), so a lighter can see where the temporal stages helped."""
-        if conf is None:  # no acceptance ran: every pixel used only its own sample
-            conf = np.ones((plan.height, plan.width), np.float32)
-        name = confidence_channel(p.name)
-        part = image.locate(p.name)[0]
-        image.add_channel(name, crop(conf, plan.data_window, part.data_window), part=part.index)
 
     def _write(self, image, path, frame, seconds, missing_handles=None) -> int:
         t0 = time.perf_counter()
@@ -935,12 +869,6 @@ def _check_overwrite_input(inp: FramePattern, requested: list[int], reads: list[
                 f"{path}: --overwrite-input, but this input was written by quieten (header "
                 f"attribute {exr.QUIETEN_ATTRIBUTE!r}): it is already denoised (an earlier "
                 "overwrite run); restore the renders first")
-
-
-def _pair_id_mode(frames: dict, g: int, prev: int) -> str:
-    """--id-mode auto for stage 1 of frame ``g`` (from ``prev``): exact when both are integer."""
-    pair = [frames[x] for x in (g, prev) if x in frames]
-    return "exact" if all(fi.id_integer for fi in pair) else "distance"
 
 
 def denoise(settings: Settings, device: Device | None = None,

@@ -234,15 +234,15 @@ def score(shot: Shot, images: dict, with_flip: bool = True) -> dict:
 
 # ----------------------------------------------------------------------------- the window loop
 class Gathered:
-    """Stage 2's aligned window per frame, through the pipeline's own plan, ring and stages.
-
-    ``ident=False`` drops the identifier (no rejection: the textbook mean along the motion)."""
+    """Stage 2's aligned window per frame, through the pipeline's own plan and window
+    (quieten.window.Window, the one window loop). ``ident=False`` drops the identifier (no
+    rejection: the textbook mean along the motion)."""
 
     def __init__(self, shot: Shot, device, ident: bool = True, **kw):
         from quieten import exr
         from quieten.frames import FramePattern
-        from quieten.pipeline import FrameRing, load_frame, make_plan
-        from quieten.stages.shot import StageSet
+        from quieten.pipeline import make_plan
+        from quieten.window import Window
         s = shot_settings(shot, "unused.####.exr", spatial=False, **kw)
         if not ident:
             s = dataclasses.replace(s, ident=None)
@@ -252,29 +252,23 @@ class Gathered:
         first = exr.read_exr(self.pattern.path(shot.frames[0]))
         self.plan = make_plan(s, first, self.pattern.path(shot.frames[0]))
         self.existing = set(self.pattern.existing_frames())
-        self.ring = FrameRing(device, self.plan)
-        self.stages = StageSet(device, self.plan, {k: 0 for k in
-                                                   ("backward_vectors", "temporal_gather",
-                                                    "temporal_blend", "spatial_filter")})
-        self.load_frame = load_frame
+        self.win = Window(device, self.plan)
+        self.frames = {}
 
     def window(self, f: int):
         """(samples (S,C,H,W), valid (S,H,W)) of frame f, and the seconds the device took."""
-        plan, ring, r = self.plan, self.ring, self.plan.radius
+        from quieten.pipeline import load_frame
+        r = self.plan.radius
         needed = [f + k for k in range(-r, r + 1) if f + k in self.existing]
-        ring.evict_before(needed[0])
+        self.win.evict_before(needed[0])
         for g in needed:
-            if g not in ring.slot_of:
-                fi = self.load_frame(plan, self.s, self.pattern, g)
-                slot = ring.insert(fi)
-                if plan.derive_backward:
-                    self.stages.backward_vectors(ring, slot, ring.slot_of.get(g - 1))
-        p = plan.passes[0]
+            if g not in self.frames:
+                self.frames[g] = load_frame(self.plan, self.s, self.pattern, g)
+            if g not in self.win:
+                self.win.insert(self.frames[g], 1, self.frames.get(g - 1))
+        self.win.choose([self.frames[g] for g in needed])
         self.device.queue.finish()
         t0 = time.perf_counter()
-        self.stages.denoise_pass(ring, p, ring.slots(f, p.settings.radius, 1))
-        wk = self.stages.work[p.name]
-        H, W = plan.height, plan.width
-        samples = self.device.read(wk.samples, (wk.S, wk.C, H, W))
-        valid = self.device.read(wk.valid, (wk.S, H, W), np.uint8)
+        self.win.denoise(f)
+        samples, valid = self.win.samples(self.plan.passes[0].name)
         return samples, valid, time.perf_counter() - t0

@@ -6,7 +6,7 @@ and the bound it hits; the 200x-the-author's-C++ target; OIDN per frame; a scali
     python scripts/speed.py --mp 0.25 1 4                       # the issue's resolutions (much longer)
     python scripts/speed.py --quick                             # target row + stage table only
 
-How: the pipeline's own plan, frame ring and StageSet (quieten.pipeline, quieten.stages.shot)
+How: the pipeline's own plan and window (quieten.pipeline, quieten.window)
 on an in-memory synthetic shot (smooth texture x log-normal noise, a uniform 1.3, 0.4 px/frame
 pan, Pref constant on the moving surface, forward vectors only, so stage 1 runs), one pass, RGB.
 A written frame in steady state costs one frame entering the ring (upload + stage 1) and stages
@@ -62,12 +62,13 @@ def make_frames(h, w, n, seed=0, vx=1.3, vy=0.4):
 
 
 class Bench:
-    """One (size, radius, window) configuration on the pipeline's StageSet."""
+    """One (size, radius, window) configuration on the pipeline's own window
+    (quieten.window.Window: the ring and the stages on it)."""
 
     def __init__(self, device, h, w, radius, window, read="nearest", spatial=True, temporal=True):
-        from quieten.pipeline import FrameRing, PassPlan, Plan
+        from quieten.pipeline import PassPlan, Plan
         from quieten.settings import Settings
-        from quieten.stages.shot import StageSet
+        from quieten.window import Window
         s = Settings(input="x.####.exr", output="y.####.exr", ident="Pref", motion="motion",
                      radius=radius, window=window, read=read, spatial=spatial,
                      temporal=temporal).validate()
@@ -75,38 +76,32 @@ class Bench:
         self.plan = Plan([PassPlan("", ["R", "G", "B"], s)], radius, "Pref", "distance", 3,
                          "motion", True, False, h, w, ((0, 0), (w - 1, h - 1)))
         self.device = device
-        self.ring = FrameRing(device, self.plan)
-        self.stages = StageSet(device, self.plan, {k: 0 for k in (
-            "backward_vectors", "temporal_gather", "temporal_blend", "spatial_filter")})
+        self.win = Window(device, self.plan)
         self.frames = make_frames(h, w, 2 * radius + 1 + 8)
 
     def _insert(self, t):
         from quieten.pipeline import FrameInputs
         vals, fwd, fv, pref = self.frames[t]
-        fi = FrameInputs(t, None, {"": vals}, {}, pref, fwd, fv, None, None)
-        slot = self.ring.insert(fi)
-        self.stages.backward_vectors(self.ring, slot, self.ring.slot_of.get(t - 1))
+        self.win.insert(FrameInputs(t, None, {"": vals}, {}, pref, fwd, fv, None, None))
 
     def frame(self, t):
         """Frame t written: frame t+r enters, stages 2-4 run; returns wall seconds, kernels."""
-        r, ring = self.r, self.ring
-        if not ring.slot_of:                      # fill the window before timing
+        r = self.r
+        if t + r - 1 not in self.win:             # fill the window before timing
             for g in range(0, t + r):
                 self._insert(g)
-        ring.evict_before(t - r)
+        self.win.evict_before(t - r)
         self.device.queue.finish()
         with Recorder() as rec:
             t0 = time.perf_counter()
             self._insert(t + r)
-            self.stages.denoise_pass(ring, self.plan.passes[0], ring.slots(t, r, 1))
+            self.win.denoise(t)
             self.device.queue.finish()
             wall = time.perf_counter() - t0
         return wall, rec.times()
 
     def valid_fraction(self) -> float:
-        wk = self.stages.work[""]
-        v = self.device.read(wk.valid, (wk.S, self.h, self.w), np.uint8)
-        return float(v.mean())
+        return float(self.win.samples("")[1].mean())
 
 
 class Recorder:

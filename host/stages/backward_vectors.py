@@ -16,6 +16,7 @@ from quieten.device import Device
 from quieten.stages.identifier import MODE_DEFINE as _MODE_DEFINE
 from quieten.stages.identifier import mask_prefill as _mask_fill
 from quieten.stages.identifier import or_placeholder as _or
+from quieten.stages import Needs, motion_rows
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,12 @@ class BackwardVectors:
                               entries=e(H * W * 4))
             self._scratch_shape = (H, W)
         return self._bufs
+
+    @staticmethod
+    def needs(plan, motion_y: float = 0.0) -> Needs:
+        """Whole-frame copies in and out (vectors, masks, identifiers) and the sort's scratch;
+        its scatter reaches the largest motion plus its radius."""
+        return Needs(2 * 8 + 2 + 8 * max(plan.id_channels, 1) + 48, motion_rows(plan, motion_y) + 2)
 
     def enqueue(self, forward_prev, ident_prev, ident_cur, backward, valid, *, H: int, W: int,
                 CI: int = 0, forward_valid_prev=None, wait_for=None):

@@ -14,6 +14,7 @@ import numpy as np
 import pyopencl as cl
 
 from quieten.method import BOX, KAPPA
+from quieten.stages import Needs
 
 
 class SampleWeights:
@@ -52,6 +53,13 @@ class SampleWeights:
             self._luma_ok = self.device.empty(n)
             self._luma_px = n
         return self._luma_buf, self._luma_ok
+
+    @staticmethod
+    def needs(plan, p, motion_y: float = 0.0) -> Needs:
+        """Scores and weights (S float32 each), centre and noise variance (C each), confidence,
+        the luminance pre-pass (S float32 + S bytes); its box statistics reach BOX + 1 rows."""
+        S, C = 2 * p.settings.radius + 1, len(p.channels)
+        return Needs(S * 4 * 2 + C * 4 * 2 + 4 + S * 5, BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
                 score=None, ident=None, ident_slot: int = 0, CI: int = 0, wait_for=None):

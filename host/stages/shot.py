@@ -16,6 +16,33 @@ from quieten.stages.temporal_blend import TemporalBlend
 from quieten.stages.temporal_gather import GatherOptions, TemporalGather
 
 
+def accepts(s) -> bool:
+    """Acceptance (stage 2b) runs in the normal rules whenever there are temporal samples."""
+    return s.radius > 0 and s.rules == "normal" and s.accept != "off"
+
+
+def pass_stages(p) -> list:
+    """The stage classes one pass runs, in order (stage 2 owns the gathered window also when a
+    static shot copies it without a kernel)."""
+    s = p.settings
+    return [TemporalGather] + ([SampleWeights] if accepts(s) else []) + [TemporalBlend] + \
+        ([SpatialFilter] if s.spatial else [])
+
+
+def bytes_per_pixel(plan) -> int:
+    """Device bytes per pixel of every stage's work buffers, all passes and stage 1."""
+    total = sum(st.needs(plan, p).bytes_per_pixel for p in plan.passes for st in pass_stages(p))
+    return total + (BackwardVectors.needs(plan).bytes_per_pixel if plan.derive_backward else 0)
+
+
+def halo_rows(plan, motion_y: float) -> int:
+    """Rows a band needs beyond its own so that they come out as in a whole frame: the reach of
+    each stage in a pass's chain added up (the widest pass), and stage 1's scatter."""
+    chain = max(sum(st.needs(plan, p, motion_y).halo_rows for st in pass_stages(p))
+                for p in plan.passes)
+    return chain + (BackwardVectors.needs(plan, motion_y).halo_rows if plan.derive_backward else 0)
+
+
 class _PassWork:
     """A pass's stage objects and device buffers."""
 
@@ -42,7 +69,7 @@ class _PassWork:
         # Acceptance (stage 2b) in the normal mode whenever there are temporal samples, traced
         # or co-located (a static shot's light can change too); the reference mode keeps the
         # author's rules untouched (the Goddard match).
-        on = s.radius > 0 and s.rules == "normal" and s.accept != "off"
+        on = accepts(s)
         self.accept = SampleWeights(device) if on else None
         self.score = device.empty(self.S * px * 4) if on and plan.reject and plan.gather else None
         self.weights = device.empty(self.S * px * 4) if on else None

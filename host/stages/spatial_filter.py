@@ -13,6 +13,7 @@ import pyopencl as cl
 
 from quieten.method import distance_weights
 from quieten.stages.temporal_blend import stats_to_array
+from quieten.stages import Needs
 
 
 class SpatialFilter:
@@ -94,6 +95,11 @@ class SpatialFilter:
         if key not in self._scales:   # one upload per distinct set of bandwidths (per shot)
             self._scales[key] = self.device.to_device(np.frombuffer(key, np.float32).copy())
         return self._scales[key]
+
+    @staticmethod
+    def needs(plan, p, motion_y: float = 0.0) -> Needs:
+        """Its output (C float32); its window reaches K // 2 rows."""
+        return Needs(len(p.channels) * 4, p.settings.window // 2)
 
     def enqueue(self, samples: cl.Buffer, valid: cl.Buffer, stats: cl.Buffer,
                 blend: cl.Buffer | None, out: cl.Buffer, shape: tuple[int, int, int, int],

@@ -11,6 +11,7 @@ import numpy as np
 import pyopencl as cl
 
 from quieten.method import DEFAULT_SCALE, DEFAULT_WIDTH, STAT_FIELDS, WIDTH_RULES, Stats
+from quieten.stages import Needs
 
 _WIDTH_CODE = {"mad": 0, "std": 1, "mad_std": 2}
 
@@ -62,6 +63,11 @@ class TemporalBlend:
         if self.stats_mode == "normal":
             defines["VW"] = self.vector_width
         return cl.Kernel(self.device.program("temporal_blend.cl", defines), "temporal_blend")
+
+    @staticmethod
+    def needs(plan, p, motion_y: float = 0.0) -> Needs:
+        """The blend (C float32) and its five statistics planes; per pixel, no halo."""
+        return Needs(len(p.channels) * 4 * (1 + len(STAT_FIELDS)))
 
     def enqueue(self, samples: cl.Buffer, valid: cl.Buffer, blend: cl.Buffer, stats: cl.Buffer,
                 shape: tuple[int, int, int, int], wait_for=None, *, weights=None, centre=None,

@@ -17,6 +17,7 @@ from quieten.device import Device
 from quieten.stages.identifier import MODE_DEFINE as _MODE_DEFINE
 from quieten.stages.identifier import mask_prefill as _mask_fill
 from quieten.stages.identifier import or_placeholder as _or
+from quieten.stages import Needs, motion_rows
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,13 @@ class TemporalGather:
         prog = self.device.program("temporal_gather.cl", {
             "BILINEAR": int(bool(self.options.bilinear)), "IDENT_MODE": _MODE_DEFINE[mode]})
         return cl.Kernel(prog, "temporal_gather")
+
+    @staticmethod
+    def needs(plan, p, motion_y: float = 0.0) -> Needs:
+        """The pass's gathered window (samples (S,C) float32, valid (S) bytes) and the rows its
+        traced paths cross: r steps of the largest motion, plus a bilinear tap."""
+        S, C = 2 * p.settings.radius + 1, len(p.channels)
+        return Needs(S * C * 4 + S, plan.radius * (motion_rows(plan, motion_y) + 2))
 
     def enqueue(self, values, slots, forward, forward_valid, backward, backward_valid, ident,
                 samples, valid, *, S: int, C: int, H: int, W: int, CI: int = 0, score=None,

@@ -1,0 +1,97 @@
+"""The steps after stage 4, on the host, in order: remodulation (albedo demodulation multiplied
+back), the OIDN finisher, storing the denoised channels into the frame's image, and the
+confidence AOV. Each declares what it asks of a band (nothing: they run on the whole frame
+after the bands are put together) and applies to one pass of one frame.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from quieten import guides as qguides
+from quieten.finish import finish, split_guides
+from quieten.stages import Needs
+
+
+class Remodulate:
+    """--demodulate: the pass was denoised divided by albedo; multiply it back."""
+    @staticmethod
+    def needs(plan, p, motion_y: float = 0.0) -> Needs:
+        return Needs()
+
+    @staticmethod
+    def enabled(plan, settings) -> bool:
+        return settings.demodulate is not None
+
+    @staticmethod
+    def apply(plan, settings, fi, p, d, confidence):
+        return d if fi.factors is None else qguides.remodulate(d, fi.factors[p.name])
+
+
+class OidnFinish:
+    """--finish oidn: Intel Open Image Denoise with the frame's albedo and normal."""
+    @staticmethod
+    def needs(plan, p, motion_y: float = 0.0) -> Needs:
+        return Needs()
+
+    @staticmethod
+    def enabled(plan, settings) -> bool:
+        return settings.finish != "none"
+
+    @staticmethod
+    def apply(plan, settings, fi, p, d, confidence):
+        albedo, normal = split_guides(fi.guides, plan.guides)
+        return finish(settings.finish, d, albedo, normal, settings.finish_quality)
+
+
+class Store:
+    """The denoised channels into the frame's image, cut to the part's own data window; alpha
+    (HALF, FLOAT or UINT) and every other channel keep the bits they were read with."""
+    @staticmethod
+    def needs(plan, p, motion_y: float = 0.0) -> Needs:
+        return Needs()
+
+    @staticmethod
+    def enabled(plan, settings) -> bool:
+        return True
+
+    @staticmethod
+    def apply(plan, settings, fi, p, d, confidence):
+        from quieten.pipeline import crop
+        part = fi.image.locate(p.name)[0]
+        fi.image.set_channels(p.channels, crop(d, plan.data_window, part.data_window), part.index)
+        return d
+
+
+class ConfidenceAOV:
+    """--confidence-aov: the effective number of temporal samples each pixel used, as a channel
+    beside the pass (quieten.pipeline.confidence_channel), so a lighter sees where the temporal
+    stages helped."""
+    @staticmethod
+    def needs(plan, p, motion_y: float = 0.0) -> Needs:
+        return Needs()
+
+    @staticmethod
+    def enabled(plan, settings) -> bool:
+        return settings.confidence_aov
+
+    @staticmethod
+    def apply(plan, settings, fi, p, d, confidence):
+        from quieten.pipeline import confidence_channel, crop
+        if confidence is None:  # no acceptance ran: every pixel used only its own sample
+            confidence = np.ones((plan.height, plan.width), np.float32)
+        part = fi.image.locate(p.name)[0]
+        fi.image.add_channel(confidence_channel(p.name),
+                             crop(confidence, plan.data_window, part.data_window), part=part.index)
+        return d
+
+
+STEPS = (Remodulate, OidnFinish, Store, ConfidenceAOV)
+
+
+def finish_frame(plan, settings, fi, denoised: dict, confidence: dict) -> None:
+    """Every enabled step, in order, on every pass of the frame ``fi``."""
+    steps = [st for st in STEPS if st.enabled(plan, settings)]
+    for p in plan.passes:
+        d = denoised[p.name]
+        for st in steps:
+            d = st.apply(plan, settings, fi, p, d, confidence.get(p.name))
