@@ -32,8 +32,7 @@ class SpatialFilter:
     packed code for VW > 1. One kernel body serves every width, 1 building it as a scalar kernel
     (kernels/lanes.h); widths differ only by float rounding (vector vs scalar exp). Reference
     mode (the author's rules) builds its own scalar kernel, and its vector_width is 1. Default
-    16: measured on PoCL 3.1 (512x512x3, S=5, K=7, SpatialFilter.run, median of 5, same process)
-    the former separate scalar kernel 6.02 s, VW=8 1.17 s (5.2x), VW=16 0.49 s (12.2x).
+    16, the width PoCL packs best on a CPU (figures: docs/benchmarks.md, "Stage speed").
     """
 
     def __init__(self, device, K: int = 7, alpha: float = 0.005, beta: float = 5.0,
