@@ -504,6 +504,16 @@ def _check_layout(path: Path, exr_file) -> None:
                 "EXRs are supported (the OpenEXR bindings cannot write mip/rip levels)")
 
 
+def _cstring(fh) -> bytes:
+    """A NUL-terminated string of an EXR header (EOFError at the end of the file)."""
+    out = bytearray()
+    while (byte := fh.read(1)) not in (b"", b"\0"):
+        out += byte
+    if not byte:
+        raise EOFError
+    return bytes(out)
+
+
 def _raw_channel_types(path: Path, n_parts: int) -> list[dict]:
     """Pixel type of every channel of every part, parsed from the ``chlist`` attributes.
 
@@ -513,22 +523,14 @@ def _raw_channel_types(path: Path, n_parts: int) -> list[dict]:
     """
     by_code = {0: OpenEXR.UINT, 1: OpenEXR.HALF, 2: OpenEXR.FLOAT}
 
-    def cstring(fh) -> bytes:
-        out = bytearray()
-        while (byte := fh.read(1)) not in (b"", b"\0"):
-            out += byte
-        if not byte:
-            raise EOFError
-        return bytes(out)
-
     result = []
     try:
         with open(path, "rb") as fh:
             fh.seek(8)
             for _ in range(n_parts):
                 types = {}
-                while cstring(fh):  # an attribute name; only the channel lists matter
-                    kind = cstring(fh)
+                while _cstring(fh):  # an attribute name; only the channel lists matter
+                    kind = _cstring(fh)
                     size = int.from_bytes(fh.read(4), "little", signed=True)
                     if kind != b"chlist":
                         fh.seek(size, os.SEEK_CUR)
@@ -615,14 +617,6 @@ def _check_names_utf8(path: Path, n_parts: int) -> None:
     """``BadInputError`` naming the first attribute name, channel name or string attribute of
     the headers that is not UTF-8 text (the bindings then raise a bare decode error or drop
     the part); the walk is :func:`_raw_channel_types`'s."""
-    def cstring(fh) -> bytes:
-        out = bytearray()
-        while (byte := fh.read(1)) not in (b"", b"\0"):
-            out += byte
-        if not byte:
-            raise EOFError
-        return bytes(out)
-
     def check(raw: bytes, what: str) -> None:
         try:
             raw.decode("utf-8")
@@ -635,12 +629,12 @@ def _check_names_utf8(path: Path, n_parts: int) -> None:
             fh.seek(4)
             multipart = bool(int.from_bytes(fh.read(4), "little") & 0x1000)
             for part in range(n_parts if multipart else 1):
-                name = cstring(fh)
+                name = _cstring(fh)
                 if not name:  # the empty header that ends a multi-part file's headers
                     return
                 while name:
                     check(name, f"part {part}: attribute name")
-                    kind = cstring(fh)
+                    kind = _cstring(fh)
                     size = int.from_bytes(fh.read(4), "little", signed=True)
                     value = fh.read(max(size, 0))
                     if kind == b"chlist":
@@ -651,7 +645,7 @@ def _check_names_utf8(path: Path, n_parts: int) -> None:
                             pos = end + 17
                     elif kind == b"string":
                         check(value, f"part {part}: attribute {name.decode('utf-8', 'replace')}")
-                    name = cstring(fh)
+                    name = _cstring(fh)
     except (EOFError, ValueError, OSError):
         return  # a damaged layout: the bindings' own message says more
 

@@ -12,12 +12,15 @@ from quieten.finish import finish, split_guides
 from quieten.stages import Needs
 
 
-class Remodulate:
-    """--demodulate: the pass was denoised divided by albedo; multiply it back."""
+class HostStep:
+    """A step on the host after the bands are put together: it asks nothing of a band."""
     @staticmethod
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         return Needs()
 
+
+class Remodulate(HostStep):
+    """--demodulate: the pass was denoised divided by albedo; multiply it back."""
     @staticmethod
     def enabled(plan, settings) -> bool:
         return settings.demodulate is not None
@@ -27,12 +30,8 @@ class Remodulate:
         return d if fi.factors is None else qguides.remodulate(d, fi.factors[p.name])
 
 
-class OidnFinish:
+class OidnFinish(HostStep):
     """--finish oidn: Intel Open Image Denoise with the frame's albedo and normal."""
-    @staticmethod
-    def needs(plan, p, motion_y: float = 0.0) -> Needs:
-        return Needs()
-
     @staticmethod
     def enabled(plan, settings) -> bool:
         return settings.finish != "none"
@@ -43,13 +42,9 @@ class OidnFinish:
         return finish(settings.finish, d, albedo, normal, settings.finish_quality)
 
 
-class Store:
+class Store(HostStep):
     """The denoised channels into the frame's image, cut to the part's own data window; alpha
     (HALF, FLOAT or UINT) and every other channel keep the bits they were read with."""
-    @staticmethod
-    def needs(plan, p, motion_y: float = 0.0) -> Needs:
-        return Needs()
-
     @staticmethod
     def enabled(plan, settings) -> bool:
         return True
@@ -62,14 +57,10 @@ class Store:
         return d
 
 
-class ConfidenceAOV:
+class ConfidenceAOV(HostStep):
     """--confidence-aov: the effective number of temporal samples each pixel used, as a channel
     beside the pass (quieten.pipeline.confidence_channel), so a lighter sees where the temporal
     stages helped."""
-    @staticmethod
-    def needs(plan, p, motion_y: float = 0.0) -> Needs:
-        return Needs()
-
     @staticmethod
     def enabled(plan, settings) -> bool:
         return settings.confidence_aov
