@@ -1,0 +1,97 @@
+"""The one window loop (quieten.window.Window) and the stages' declared needs.
+
+- Driving the Window by hand, as scripts do (evict, insert, choose, denoise), gives the bytes
+  the pipeline writes: there is no second loop that could drift.
+- The memory plan is the sum of what each stage declares (quieten.stages.Needs): the device
+  buffers a window really allocates for a whole denoise never exceed it, and it is no more than
+  a few percent above them (so --max-memory bands are sized on real figures).
+- The band halo is the sum of the stages' reaches, and grows with the motion and the window.
+"""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from quieten import exr, synthetic
+from quieten.frames import FramePattern
+from quieten.pipeline import band_halo, denoise, device_bytes, load_frame, make_plan
+from quieten.settings import Settings
+from quieten.window import Window
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory):
+    d = tmp_path_factory.mktemp("win")
+    s = synthetic.make_shot(40, 24, 5, camera="pan", spp=8, seed=11)
+    return s.write(d, "c.####.exr", layout="cycles", guides=True, reference=False, truth=False)
+
+
+def _settings(paths, out, **kw):
+    return Settings(input=str(paths["noisy"]), output=str(out), passes=["ViewLayer.Combined"],
+                    ident="ViewLayer.Pref", motion="ViewLayer.Vector",
+                    motion_convention="cycles", **kw).validate()
+
+
+@pytest.mark.parametrize("kw", [{}, {"confidence_aov": True, "read": "bilinear"},
+                                {"spatial": False, "radius": 1}])
+def test_window_by_hand_equals_the_pipeline(shot, tmp_path, device, kw):
+    s = _settings(shot, tmp_path / "o.####.exr", **kw)
+    denoise(s, device=device)
+    pattern = FramePattern(s.input)
+    first = exr.read_exr(pattern.path(1))
+    plan = make_plan(s, first, pattern.path(1))
+    win = Window(device, plan)
+    frames = {g: load_frame(plan, s, pattern, g) for g in range(1, 6)}
+    r = plan.radius
+    for f in range(1, 6):
+        needed = [g for g in range(f - r, f + r + 1) if g in frames]
+        win.evict_before(needed[0])
+        for g in needed:
+            if g not in win:
+                win.insert(frames[g], 1, frames.get(g - 1))
+        win.choose([frames[g] for g in needed])
+        by_hand, _ = win.denoise(f)
+        written = exr.read_exr(FramePattern(s.output).path(f)).get_pass("ViewLayer.Combined")[:3]
+        assert np.array_equal(by_hand["ViewLayer.Combined"].view(np.uint32),
+                              written.view(np.uint32)), f
+
+
+@pytest.mark.parametrize("kw", [{}, {"spatial": False}, {"accept": "off"}, {"radius": 0}])
+def test_memory_plan_bounds_what_a_window_allocates(shot, device, kw):
+    s = _settings(shot, "unused.####.exr", **kw)
+    pattern = FramePattern(s.input)
+    plan = make_plan(s, exr.read_exr(pattern.path(1)), pattern.path(1))
+    sizes = []
+    empty = device.empty
+
+    def counted(nbytes):
+        sizes.append(max(int(nbytes), 4))
+        return empty(nbytes)
+    device.empty = counted
+    try:
+        win = Window(device, plan)
+        frames = {g: load_frame(plan, s, pattern, g)
+                  for g in range(max(1, 2 - plan.radius), 3 + plan.radius)}
+        for g in frames:
+            win.insert(frames[g], 1, frames.get(g - 1))
+        win.choose(list(frames.values()))
+        win.denoise(2)
+    finally:
+        del device.empty
+    # per-pixel buffers only: the few small constant ones (slot tables, dummies) are not planned
+    allocated = sum(n for n in sizes if n >= plan.height * plan.width)
+    planned = device_bytes(plan)
+    assert allocated <= planned, (allocated, planned)
+    assert planned <= 1.05 * allocated + 64 * plan.height * plan.width, (allocated, planned)
+
+
+def test_band_halo_is_the_stages_reach(shot):
+    s = _settings(shot, "unused.####.exr")
+    pattern = FramePattern(s.input)
+    plan = make_plan(s, exr.read_exr(pattern.path(1)), pattern.path(1))
+    still, moving = band_halo(plan, 0.0), band_halo(plan, 6.0)
+    # every traced step (r of them) and stage 1's scatter cross the motion once more
+    assert moving - still == 6 * (plan.radius + int(plan.derive_backward))
+    wide = dataclasses.replace(plan, passes=[dataclasses.replace(
+        plan.passes[0], settings=dataclasses.replace(plan.passes[0].settings, window=11))])
+    assert band_halo(wide, 0.0) - still == 11 // 2 - 7 // 2
