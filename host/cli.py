@@ -146,6 +146,10 @@ def _add_denoise_args(p: argparse.ArgumentParser) -> None:
     dv.add_argument("--max-memory", metavar="SIZE",
                     help="device memory cap such as 512M or 2G: frames are processed in bands "
                          "(with halos, identical output) to fit (default: 80%% of the device)")
+    dv.add_argument("--vector-width", type=int, default=None, metavar="N",
+                    help="pixels per work-item of the vector kernels (1, 2, 4, 8, 16; 1 = "
+                         "the scalar kernels); default: the device's shape, shown by "
+                         "`quieten devices` (16 on CPUs with 16-float SIMD, 1 on GPUs)")
     dv.add_argument("--no-io-overlap", dest="io_overlap", action="store_false",
                     help="read and write frames in line with the device work (for measuring)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -161,6 +165,7 @@ def settings_from_args(ns: argparse.Namespace) -> Settings:
                  stats_mode=ns.stats_mode, spatial=ns.spatial, device=ns.device,
                  skip_existing=ns.skip_existing, overwrite_input=ns.overwrite_input,
                  io_overlap=ns.io_overlap, max_memory=ns.max_memory, accept=ns.accept,
+                 vector_width=ns.vector_width,
                  confidence_aov=ns.confidence_aov, guides=ns.guides, demodulate=ns.demodulate,
                  finish=ns.finish, finish_quality=ns.finish_quality, preset=ns.preset)
     return s.validate()
@@ -218,7 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _cmd_devices(ns) -> int:
     from quieten.device import Device, all_devices
     for info, _ in all_devices():
-        line = info.describe()
+        from quieten.device import choose_shape
+        line = info.describe() + "\n    shape: " + choose_shape(info).describe()
         if ns.check:
             dev = Device(str(info.index))
             from quieten.device import self_test

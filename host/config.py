@@ -52,7 +52,7 @@ _SCHEMA: dict[str | None, dict[str, tuple[str, str]]] = {
                  "accept": (_STR, "accept"), "confidence_aov": (_BOOL, "confidence_aov"),
                  "guides": (_STR_LIST, "guides"), "demodulate": (_STR, "demodulate"),
                  "finish": (_STR, "finish"), "finish_quality": (_STR, "finish_quality"),
-                 "max_memory": (_STR, "max_memory")},
+                 "max_memory": (_STR, "max_memory"), "vector_width": (_INT, "vector_width")},
 }
 _PASS_KEYS = {"radius": _INT, "window": _INT, "alpha": _FLOAT, "beta": _FLOAT, "skip": _BOOL}
 _TABLES = tuple(k for k in _SCHEMA if k is not None) + ("passes",)
@@ -64,7 +64,7 @@ _OPTION_KEY = {"--radius": "defaults.radius", "--window": "defaults.window",
                "--motion-convention": "motion.convention", "--zero-motion": "motion.zero",
                "--blur-mode": "defaults.blur_mode", "--texture": "defaults.texture",
                "--read": "defaults.read", "--accept": "defaults.accept", "--mu": "defaults.mu", "--stats": "defaults.stats",
-               "--pass": "passes"}
+               "--pass": "passes", "--vector-width": "defaults.vector_width"}
 # Per-pass knobs that an explicit shot-wide CLI flag overrides in every pass.
 _PASS_KNOBS = ("radius", "window", "alpha", "beta")
 

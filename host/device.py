@@ -27,7 +27,12 @@ except ImportError as exc:  # pragma: no cover - exercised only on broken instal
 
 ENV_DEVICE = "QUIETEN_DEVICE"
 ENV_CACHE = "QUIETEN_CACHE_DIR"
+ENV_VECTOR_WIDTH = "QUIETEN_VECTOR_WIDTH"        # overrides the device shape's lanes per item
+ENV_KERNEL_TRANSFERS = "QUIETEN_KERNEL_TRANSFERS"  # 1: uploads/copies/fills by kernels (Device.write)
 VEC_GROUP = 4   # work-items per group of the *_vec kernels on CPU devices (Device.lanes_ndrange)
+VECTOR_WIDTHS = (1, 2, 4, 8, 16)   # lanes per work-item the *_vec kernels are built for
+GPU_GROUP_ITEMS = 256   # work-items per group on GPU-type devices (DeviceShape)
+GPU_GROUP_X = 32        # of which along x: one warp / half a wavefront of adjacent pixels
 
 
 def kernel_dir() -> Path:
@@ -95,6 +100,9 @@ class DeviceInfo:
     max_work_group: int
     fp16: bool
     fp64: bool
+    preferred_float_width: int = 1   # CL_DEVICE_PREFERRED_VECTOR_WIDTH_FLOAT (OpenCL 1.0)
+    native_float_width: int = 1      # CL_DEVICE_NATIVE_VECTOR_WIDTH_FLOAT (OpenCL 1.1)
+    max_item_sizes: tuple[int, ...] = (1, 1, 1)  # CL_DEVICE_MAX_WORK_ITEM_SIZES
 
     def describe(self) -> str:
         gib = 1024 ** 3
@@ -102,7 +110,9 @@ class DeviceInfo:
                 f"({self.type}), {self.version}, "
                 f"{self.compute_units} compute units, {self.global_mem / gib:.1f} GiB memory, "
                 f"max alloc {self.max_alloc / gib:.1f} GiB, local {self.local_mem // 1024} KiB, "
-                f"work-group <= {self.max_work_group}, fp16 {'yes' if self.fp16 else 'no'}, "
+                f"work-group <= {self.max_work_group}, float vector width preferred "
+                f"{self.preferred_float_width} / native {self.native_float_width}, "
+                f"fp16 {'yes' if self.fp16 else 'no'}, "
                 f"fp64 {'yes' if self.fp64 else 'no'}")
 
 
@@ -115,6 +125,76 @@ def _type_name(dev) -> str:
     if t & cl.device_type.ACCELERATOR:
         return "accelerator"
     return "other"
+
+
+def _cl_version(text: str) -> tuple[int, int]:
+    """(major, minor) of a version string "OpenCL 1.2 ..." (CL_DEVICE_VERSION's format)."""
+    m = re.match(r"\s*OpenCL\s+(\d+)\.(\d+)", text)
+    return (int(m.group(1)), int(m.group(2))) if m else (1, 0)
+
+
+@dataclass(frozen=True)
+class DeviceShape:
+    """How the kernels are laid out on one device: lanes per work-item and work-group sizes.
+
+    ``vector_width``: x-adjacent pixels per work-item of the ``*_vec`` kernels of stages 2b, 3
+    and 4 (1 = their scalar kernels). ``group``: (x, y) work-group of every image kernel on a
+    GPU-type device, None = the driver's choice (CPU devices: the *_vec kernels take VEC_GROUP
+    items along x, see Device.lanes_ndrange). ``source`` says where the width came from."""
+    vector_width: int
+    group: tuple[int, int] | None
+    source: str = "device"
+    why: str = ""
+
+    def describe(self) -> str:
+        g = f"work-groups {self.group[0]}x{self.group[1]}" if self.group else \
+            f"work-groups: driver's choice (vector kernels {VEC_GROUP} items along x)"
+        lanes = "1 lane per work-item (scalar kernels)" if self.vector_width == 1 else \
+            f"{self.vector_width} lanes per work-item"
+        return f"{lanes} [{self.source}], {g}" + (f"; {self.why}" if self.why else "")
+
+
+def check_vector_width(value, what: str = "--vector-width") -> int:
+    try:
+        vw = int(value)
+    except (TypeError, ValueError):
+        vw = -1
+    if vw not in VECTOR_WIDTHS or isinstance(value, bool) or (isinstance(value, float) and value != vw):
+        raise DeviceError(f"{what} must be one of {', '.join(map(str, VECTOR_WIDTHS))}, not {value!r}")
+    return vw
+
+
+def choose_shape(info: DeviceInfo, vector_width: int | None = None, source: str = "") -> DeviceShape:
+    """The device's shape from what it reports; ``vector_width`` (with its ``source``, such as
+    "--vector-width") overrides the lanes only.
+
+    * CPU devices: lanes = the native float vector width, clamped to 4..16 (PoCL's AVX-512
+      device reports 16; 16 lanes measured fastest there, docs/benchmarks.md); the lanes are the
+      SIMD, so work-groups stay small (VEC_GROUP items, Device.lanes_ndrange).
+    * GPU-type (and accelerator) devices: 1 lane, the scalar build of each kernel (SIMT
+      hardware vectorises across work-items: NVIDIA and AMD report native width 1), with
+      work-groups of GPU_GROUP_ITEMS (at most the device's work-group limit) as GPU_GROUP_X
+      along x times rows; a launch with fewer groups than compute units halves the rows per
+      group until it has them (lanes_ndrange). The kernels use no local memory, so the local
+      memory size does not bound the groups.
+    """
+    if info.type == "CPU":
+        native = max(int(info.native_float_width), int(info.preferred_float_width), 1)
+        vw = max(w for w in VECTOR_WIDTHS if w <= max(4, min(16, native)))
+        group = None
+        why = f"CPU, native float width {info.native_float_width}"
+    else:
+        vw = 1
+        items = max(1, min(GPU_GROUP_ITEMS, int(info.max_work_group)))
+        gx = max(1, min(GPU_GROUP_X, items, int(info.max_item_sizes[0])))
+        gy = max(1, min(items // gx, int(info.max_item_sizes[1]) if len(info.max_item_sizes) > 1 else 1))
+        group = (gx, gy)
+        why = (f"{info.type}, native float width {info.native_float_width}, "
+               f"{info.compute_units} compute units, work-group <= {info.max_work_group}")
+    if vector_width is not None:
+        return DeviceShape(check_vector_width(vector_width, source or "vector width"), group,
+                           source or "override", why)
+    return DeviceShape(vw, group, "device", why)
 
 
 def all_devices() -> list[tuple[DeviceInfo, "cl.Device"]]:
@@ -140,7 +220,13 @@ def all_devices() -> list[tuple[DeviceInfo, "cl.Device"]]:
                 compute_units=dev.max_compute_units, global_mem=dev.global_mem_size,
                 max_alloc=dev.max_mem_alloc_size, local_mem=dev.local_mem_size,
                 max_work_group=dev.max_work_group_size,
-                fp16="cl_khr_fp16" in ext, fp64="cl_khr_fp64" in ext or dev.double_fp_config != 0)
+                fp16="cl_khr_fp16" in ext, fp64="cl_khr_fp64" in ext or dev.double_fp_config != 0,
+                preferred_float_width=dev.preferred_vector_width_float,
+                # NATIVE_VECTOR_WIDTH is OpenCL 1.1: an OpenCL 1.0 device is not asked for it
+                native_float_width=(dev.native_vector_width_float
+                                    if _cl_version(dev.version) >= (1, 1)
+                                    else dev.preferred_vector_width_float),
+                max_item_sizes=tuple(int(v) for v in dev.max_work_item_sizes))
             out.append((info, dev))
     if not out:
         raise DeviceError("OpenCL platforms exist but expose no device")
@@ -175,8 +261,16 @@ def find_device(spec: str | None = None) -> tuple[DeviceInfo, "cl.Device"]:
 class Device:
     """One OpenCL device with its context, an in-order queue and a per-device program cache."""
 
-    def __init__(self, spec: str | None = None, profiling: bool = False):
+    def __init__(self, spec: str | None = None, profiling: bool = False,
+                 vector_width: int | None = None):
         self.info, self.cl_device = find_device(spec)
+        env_vw = os.environ.get(ENV_VECTOR_WIDTH) or None
+        self.shape = choose_shape(self.info, vector_width if vector_width is not None else env_vw,
+                                  "--vector-width" if vector_width is not None else ENV_VECTOR_WIDTH)
+        # Oclgrind tracks what a kernel stores exactly but re-creates a buffer's shadow on each
+        # host write or fill (docs/gpu.md): there, transfers at an offset go through kernels
+        self.kernel_transfers = (self.info.platform.lower().startswith("oclgrind")
+                                 or os.environ.get(ENV_KERNEL_TRANSFERS, "") == "1")
         try:
             self.context = cl.Context([self.cl_device])
             props = cl.command_queue_properties.PROFILING_ENABLE if profiling else 0
@@ -190,21 +284,51 @@ class Device:
     def __repr__(self) -> str:
         return f"Device({self.info.platform} / {self.info.name})"
 
+    def set_vector_width(self, vector_width: int | None, source: str = "--vector-width") -> None:
+        """Override the lanes of this device's shape (None: back to the device's choice)."""
+        self.shape = choose_shape(self.info, vector_width, source if vector_width is not None else "")
+
     def lanes_ndrange(self, width: int, vw: int, *rest: int):
         """(global, local) sizes of a kernel whose work-items take ``vw`` x-adjacent pixels of
-        rows ``width`` wide (the ``*_vec`` kernels): x items = ceil(width / vw), then ``rest``.
+        rows ``width`` wide (the ``*_vec`` kernels; vw = 1: one pixel per item): x items =
+        ceil(width / vw), then ``rest`` (rows, then channels or samples). Every kernel returns
+        for items past the image, so the grid may be padded to whole groups.
+
+        GPU-type devices (a ``group`` in the shape): groups of the shape's (x, y) items, the
+        rows per group halved while the launch has fewer groups than the device has compute
+        units (a small image still spreads over the device), the grid padded to whole groups.
 
         On CPU devices the groups are VEC_GROUP items along x (the grid padded to a multiple;
         the kernels return past the row's end): PoCL otherwise chose groups as large as the grid
         (24 x 120 was seen) and kept each item's private lane arrays for all of them on its
         worker's stack, which overflowed (a segfault). The lanes are the vectorisation there, so
         small groups cost nothing (stage 4, 1920x540: 0.86 s driver's choice, 0.84 s groups of 4).
-        Other devices keep the driver's choice."""
+        The scalar kernels (vw = 1) keep the driver's choice on CPU devices."""
         gx = (width + vw - 1) // vw
-        if self.info.type != "CPU":
-            return (gx,) + tuple(rest), None
-        gx = (gx + VEC_GROUP - 1) // VEC_GROUP * VEC_GROUP
-        return (gx,) + tuple(rest), (VEC_GROUP,) + (1,) * len(rest)
+        rest = tuple(int(r) for r in rest)
+        group = self.shape.group
+        if group is None:
+            if vw == 1:
+                return (gx,) + rest, None
+            gx = (gx + VEC_GROUP - 1) // VEC_GROUP * VEC_GROUP
+            return (gx,) + rest, (VEC_GROUP,) + (1,) * len(rest)
+        lx = max(1, min(group[0], _pow2_at_least(gx)))
+        ly = max(1, min(group[1], _pow2_at_least(rest[0]))) if rest else 1
+        cu = max(1, int(self.info.compute_units))
+        n_other = 1
+        for r in rest[1:]:
+            n_other *= r
+
+        def groups(ly_):
+            return -(-gx // lx) * (-(-rest[0] // ly_) if rest else 1) * n_other
+        while ly > 1 and groups(ly) < cu:
+            ly //= 2
+        glob = ((gx + lx - 1) // lx * lx,)
+        local = (lx,)
+        if rest:
+            glob += ((rest[0] + ly - 1) // ly * ly,) + rest[1:]
+            local += (ly,) + (1,) * (len(rest) - 1)
+        return glob, local
 
     def program(self, name: str, defines: dict[str, object] | None = None) -> "cl.Program":
         """Build (once per device and options) the kernel file ``name`` from ``kernels/``.
@@ -237,6 +361,60 @@ class Device:
         return cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a) if a.nbytes \
             else cl.Buffer(self.context, mf.READ_WRITE, 4)
 
+    # Transfers into part of a buffer. Natively the OpenCL calls; with kernel_transfers (Oclgrind)
+    # copies and fills are kernel stores from a whole-buffer staging upload (kernels/transfer.cl).
+    def write(self, buf: "cl.Buffer", array: np.ndarray, offset: int = 0) -> None:
+        """Upload ``array`` into ``buf`` at byte ``offset``."""
+        a = np.ascontiguousarray(array)
+        if not a.nbytes:
+            return
+        if not self.kernel_transfers or (offset == 0 and a.nbytes == buf.size):
+            cl.enqueue_copy(self.queue, buf, a, dst_offset=int(offset))
+            return
+        self.copy(buf, self.to_device(a), int(offset), 0, a.nbytes)
+
+    def copy(self, dst: "cl.Buffer", src: "cl.Buffer", dst_offset: int = 0, src_offset: int = 0,
+             nbytes: int | None = None) -> None:
+        """Device-to-device copy of ``nbytes`` (default: all of ``src`` after ``src_offset``)."""
+        n = int(src.size - src_offset if nbytes is None else nbytes)
+        if n <= 0:
+            return
+        if not self.kernel_transfers:
+            cl.enqueue_copy(self.queue, dst, src, dst_offset=int(dst_offset),
+                            src_offset=int(src_offset), byte_count=n)
+            return
+        prog = self.program("transfer.cl")
+        if dst_offset % 4 == 0 and src_offset % 4 == 0 and n % 4 == 0:
+            k, unit = prog.copy_words, 4
+        else:
+            k, unit = prog.copy_bytes, 1
+        cnt = n // unit
+        k(self.queue, (cnt,), None, dst, np.uint64(dst_offset // unit), src,
+          np.uint64(src_offset // unit), np.uint64(cnt))
+
+    def fill(self, buf: "cl.Buffer", value, offset: int = 0, nbytes: int | None = None,
+             wait_for=None) -> None:
+        """Fill ``nbytes`` (default: the rest of the buffer) from byte ``offset`` with the numpy
+        scalar ``value`` (its bytes repeated)."""
+        pattern = np.asarray(value)
+        n = int(buf.size - offset if nbytes is None else nbytes)
+        if n <= 0:
+            return
+        if not self.kernel_transfers:
+            cl.enqueue_fill_buffer(self.queue, buf, pattern, int(offset), n, wait_for=wait_for)
+            return
+        raw = pattern.tobytes()
+        if len(raw) not in (1, 2, 4) or n % len(raw) or offset % len(raw):
+            raise ValueError(f"fill pattern of {len(raw)} bytes at {offset}+{n}")
+        word = int.from_bytes(raw * (4 // len(raw)), "little")
+        prog = self.program("transfer.cl")
+        if offset % 4 == 0 and n % 4 == 0:
+            prog.fill_words(self.queue, (n // 4,), None, buf, np.uint64(offset // 4),
+                            np.uint64(n // 4), np.uint32(word), wait_for=wait_for)
+        else:
+            prog.fill_bytes(self.queue, (n,), None, buf, np.uint64(offset), np.uint64(n),
+                            np.uint32(word), np.uint32(4), wait_for=wait_for)
+
     def empty(self, nbytes: int) -> "cl.Buffer":
         return cl.Buffer(self.context, cl.mem_flags.READ_WRITE, max(int(nbytes), 4))
 
@@ -245,6 +423,13 @@ class Device:
         if out.nbytes:
             cl.enqueue_copy(self.queue, out, buf)
         return out
+
+
+def _pow2_at_least(n: int) -> int:
+    p = 1
+    while p < n:
+        p *= 2
+    return p
 
 
 def source_hash(name: str) -> str:

@@ -325,11 +325,10 @@ class FrameRing:
         self.backward = device.empty(s * 2 * px * 4) if vectors else None
         self.backward_valid = device.empty(s * px) if vectors else None
         if vectors and not plan.trace:  # rejection on a static shot: zero motion, all valid
-            q = device.queue
             for buf, pattern in ((self.forward, np.float32(0)), (self.backward, np.float32(0)),
                                  (self.forward_valid, np.uint8(1)),
                                  (self.backward_valid, np.uint8(1))):
-                cl.enqueue_fill_buffer(q, buf, pattern, 0, buf.size)
+                device.fill(buf, pattern)
         self.slot_of: dict[int, int] = {}
         self.free = list(range(s))
 
@@ -348,7 +347,7 @@ class FrameRing:
 
     def _upload(self, buf, slot: int, array: np.ndarray) -> None:
         a = np.ascontiguousarray(array)
-        cl.enqueue_copy(self.device.queue, buf, a, dst_offset=slot * a.nbytes)
+        self.device.write(buf, a, slot * a.nbytes)  # Device.write: tracked on Oclgrind too
 
     def insert(self, fi: FrameInputs) -> int:
         if not self.free:
@@ -458,8 +457,11 @@ class ShotDenoiser:
         for line in plan.describe():
             log.info("%s", line)
         if self.device is None:
-            self.device = Device(s.device)
+            self.device = Device(s.device, vector_width=s.vector_width)
+        elif s.vector_width is not None:
+            self.device.set_vector_width(s.vector_width)
         log.info("device %s", self.device.info.describe())
+        log.info("device shape: %s", self.device.shape.describe())
         rows = self._band_rows(plan)
         work_plan = dataclasses.replace(plan, height=rows)  # what the device holds at once
         from quieten.stages.shot import StageSet

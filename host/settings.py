@@ -70,6 +70,7 @@ class Settings:
     accept: str = "on"                     # stage 2b per-sample acceptance (normal mode)
     confidence_aov: bool = False           # write the effective sample count as a channel
     max_memory: str | None = None          # device memory cap ("2G"); frames split into bands
+    vector_width: int | None = None        # lanes per work-item; None = the device's shape
     io_overlap: bool = True                # decode/encode frames on threads while the device works
     skip_existing: bool = False
     overwrite_input: bool = False
@@ -106,6 +107,9 @@ class Settings:
             from quieten.presets import PRESET_NAMES
             if self.preset not in PRESET_NAMES:
                 bad("--preset", f"{self.preset!r} is not one of {', '.join(PRESET_NAMES)}")
+        if self.vector_width is not None and (isinstance(self.vector_width, bool) or
+                                              self.vector_width not in (1, 2, 4, 8, 16)):
+            bad("--vector-width", f"{self.vector_width!r} is not one of 1, 2, 4, 8, 16")
         if self.max_memory is not None and parse_bytes(self.max_memory) < 2 ** 20:
             bad("--max-memory", f"{self.max_memory!r} is below 1 MiB")
         if not self.passes:

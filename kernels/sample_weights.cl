@@ -68,10 +68,8 @@ inline float sw_step(float q2) { return exp(-0.5f * q2 * q2); }
  * so that a / 2^e lies in [0.5, 1) and its square cannot underflow or overflow. */
 inline int sw_exp2_above(float a)
 {
-    int e = 0;
     if (!(a > 0.0f && finite_f(a))) return 0;
-    (void)frexp(a, &e);
-    return e;
+    return ilogb(a) + 1;  /* = frexp's exponent (exact); no pointer argument (docs/gpu.md) */
 }
 
 /* Spatial noise variance of the centre's luminance Y_r over the box (as noise_var below, on Y):
@@ -299,9 +297,9 @@ inline floatN sw_step_v(floatN q2) { return exp(-0.5f * q2 * q2); }
 /* sw_exp2_above on lanes: e with a = f 2^e, 0.5 <= f < 1; 0 where a is 0 or not finite. */
 inline intN sw_exp2_above_v(floatN a)
 {
-    intN e;
-    (void)frexp(a, &e);
-    return select((intN)(0), e, (a > 0.0f) & lanes_finite(a));
+    const intN ok = (a > 0.0f) & lanes_finite(a);
+    /* ilogb + 1 = frexp's exponent (exact), on 1 where the lane is 0 or not finite */
+    return select((intN)(0), ilogb(select((floatN)(1.0f), a, ok)) + 1, ok);
 }
 
 /* Neighbour pairs over each lane's box (as sw_noise_y: pairs counted at their left / upper pixel,

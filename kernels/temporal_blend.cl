@@ -105,9 +105,9 @@ __kernel void temporal_blend(__global float *samples, __global uchar *valid,
          * std_dev and var have the same bits as without the scale. */
         float amax = 0.0f;
         for (int s = 0; s < NS; ++s) if (use[s]) amax = fmax(amax, fabs(v[s] - shift));
-        int sexp = 0;
-        (void)frexp(amax, &sexp);                  /* amax = m 2^sexp, 0.5 <= m < 1 */
-        const float sc = (amax > 0.0f && finite_f(amax)) ? ldexp(1.0f, sexp) : 1.0f;
+        const int amax_ok = amax > 0.0f && finite_f(amax);
+        const int sexp = amax_ok ? ilogb(amax) + 1 : 0; /* amax = m 2^sexp, 0.5 <= m < 1 (frexp's) */
+        const float sc = amax_ok ? ldexp(1.0f, sexp) : 1.0f;
         float dev2 = 0.0f;                         /* sum of ((v - mean) / sc)^2 */
         vmin = INFINITY; vmax = -INFINITY;
         for (int s = 0; s < NS; ++s) {
@@ -247,10 +247,10 @@ __kernel void temporal_blend_vec(__global float *samples, __global uchar *valid,
     floatN mean = shift + dmean;
     floatN amax = zero;
     for (int s = 0; s < NS; ++s) amax = select(amax, fmax(amax, fabs(v[s] - shift)), use[s]);
-    intN sexp;
-    (void)frexp(amax, &sexp);
-    const floatN sc = select((floatN)(1.0f), ldexp((floatN)(1.0f), sexp),
-                               (amax > 0.0f) & lanes_finite(amax));
+    const intN amax_ok = (amax > 0.0f) & lanes_finite(amax);
+    /* frexp's exponent as ilogb + 1 (exact; no pointer argument, docs/gpu.md), 1 on other lanes */
+    const intN sexp = ilogb(select((floatN)(1.0f), amax, amax_ok)) + 1;
+    const floatN sc = select((floatN)(1.0f), ldexp((floatN)(1.0f), sexp), amax_ok);
     floatN dev2 = zero;
     floatN vmin = (floatN)(INFINITY), vmax = (floatN)(-INFINITY);
     for (int s = 0; s < NS; ++s) {

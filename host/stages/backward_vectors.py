@@ -93,8 +93,9 @@ class BackwardVectors:
         prog = self._program(ident_prev is not None)
         d = self._dummy
         zero = np.int32(0)
-        cl.enqueue_fill_buffer(q, b["counts"], zero, 0, GW * GH * 4, wait_for=wait_for)
-        cl.enqueue_fill_buffer(q, b["cursor"], zero, 0, GW * GH * 4)
+        self.device.fill(b["counts"], zero, 0, GW * GH * 4,  # Device.fill: tracked on Oclgrind
+                         wait_for=wait_for)
+        self.device.fill(b["cursor"], zero, 0, GW * GH * 4)
         k = cl.Kernel(prog, "bv_count")
         k.set_args(forward_prev, _or(forward_valid_prev, d), np.int32(forward_valid_prev is not None),
                    np.int32(H), np.int32(W), np.int32(M), np.float32(o.max_motion),

@@ -64,12 +64,11 @@ class SampleWeights:
         kl, k = self._kernels(S, C, reg)
         luma, luma_ok = self._luma(S * H * W)
         kl.set_args(samples, valid, luma, luma_ok, np.int32(H), np.int32(W))
-        ev = cl.enqueue_nd_range_kernel(self.device.queue, kl, (W, H, S), None, wait_for=wait_for)
+        glob, local = self.device.lanes_ndrange(W, 1, H, S)  # the device's shape (quieten.device)
+        ev = cl.enqueue_nd_range_kernel(self.device.queue, kl, glob, local, wait_for=wait_for)
         k.set_args(samples, valid, score if reg else d, ident if reg else d, weights, centre,
                    noise_var, conf, luma, luma_ok, np.int32(H), np.int32(W),
                    np.int32(max(CI, 1)), np.int32(ident_slot), np.float32(self.kappa))
-        if self.vector_width == 1:
-            return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H), None, wait_for=[ev])
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H)
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=[ev])
 

@@ -7,7 +7,6 @@ each pass (samples, masks, stats, blend, output: allocated once per shot). The p
 from __future__ import annotations
 
 import numpy as np
-import pyopencl as cl
 
 from quieten.stages.backward_vectors import BackwardOptions, BackwardVectors
 from quieten.stages.sample_weights import SampleWeights
@@ -27,12 +26,13 @@ class _PassWork:
         self.gather = TemporalGather(device, GatherOptions(
             bilinear=s.read == "bilinear", ident_mode=plan.id_mode or "distance",
             ident_threshold=s.id_threshold)) if plan.gather else None
-        self.blend = TemporalBlend(device, stats_mode=s.stats_mode)
+        vw = device.shape.vector_width  # lanes per work-item: the device's shape (quieten.device)
+        self.blend = TemporalBlend(device, stats_mode=s.stats_mode, vector_width=vw)
         self.spatial = SpatialFilter(device, K=s.window, alpha=s.alpha, beta=s.beta,
                                      blur_mode=s.blur_mode, mu=s.mu,
                                      stats_mode=s.stats_mode,
-                                     texture=s.texture if s.stats_mode == "normal" else 0.0
-                                     ) if s.spatial else None
+                                     texture=s.texture if s.stats_mode == "normal" else 0.0,
+                                     vector_width=vw) if s.spatial else None
         self.samples = device.empty(self.S * self.C * px * 4)
         self.valid = device.empty(self.S * px)
         self.blend_buf = device.empty(self.C * px * 4)
@@ -42,7 +42,7 @@ class _PassWork:
         # or co-located (a static shot's light can change too); the reference mode keeps the
         # author's rules untouched (the Goddard match).
         on = s.radius > 0 and s.stats_mode == "normal" and s.accept != "off"
-        self.accept = SampleWeights(device) if on else None
+        self.accept = SampleWeights(device, vector_width=vw) if on else None
         self.score = device.empty(self.S * px * 4) if on and plan.reject and plan.gather else None
         self.weights = device.empty(self.S * px * 4) if on else None
         self.centre = device.empty(self.C * px * 4) if on else None
@@ -72,45 +72,40 @@ class StageSet:
     # ------------------------------------------------------------------------ stage 1
     def backward_vectors(self, ring, slot: int, prev_slot: int | None) -> None:
         """Backward vectors of the frame in ``slot`` from the forward vectors of the one before."""
-        q, px = self.device.queue, self.px
+        dev, px = self.device, self.px  # Device.fill/copy: tracked on Oclgrind too
         if prev_slot is None:  # the first frame of what is loaded has no past: nothing valid
-            cl.enqueue_fill_buffer(q, ring.backward_valid, np.uint8(0), slot * px, px)
-            cl.enqueue_fill_buffer(q, ring.backward, np.float32(0), slot * 2 * px * 4, 2 * px * 4)
+            dev.fill(ring.backward_valid, np.uint8(0), slot * px, px)
+            dev.fill(ring.backward, np.float32(0), slot * 2 * px * 4, 2 * px * 4)
             return
-        cl.enqueue_copy(q, self.bv_fprev, ring.forward, src_offset=prev_slot * 2 * px * 4,
-                        byte_count=2 * px * 4)
-        cl.enqueue_copy(q, self.bv_fvprev, ring.forward_valid, src_offset=prev_slot * px,
-                        byte_count=px)
+        dev.copy(self.bv_fprev, ring.forward, 0, prev_slot * 2 * px * 4, 2 * px * 4)
+        dev.copy(self.bv_fvprev, ring.forward_valid, 0, prev_slot * px, px)
         ident_prev = ident_cur = None
         CI = 0
         if self.plan.reject:
             CI = self.plan.id_channels
             n = CI * px * 4
-            cl.enqueue_copy(q, self.bv_idprev, ring.ident, src_offset=prev_slot * n, byte_count=n)
-            cl.enqueue_copy(q, self.bv_idcur, ring.ident, src_offset=slot * n, byte_count=n)
+            dev.copy(self.bv_idprev, ring.ident, 0, prev_slot * n, n)
+            dev.copy(self.bv_idcur, ring.ident, 0, slot * n, n)
             ident_prev, ident_cur = self.bv_idprev, self.bv_idcur
         self.backward.enqueue(self.bv_fprev, ident_prev, ident_cur, self.bv_out, self.bv_valid,
                               H=self.plan.height, W=self.plan.width, CI=CI,
                               forward_valid_prev=self.bv_fvprev)
         self.launches["backward_vectors"] += 1
-        cl.enqueue_copy(q, ring.backward, self.bv_out, dst_offset=slot * 2 * px * 4,
-                        byte_count=2 * px * 4)
-        cl.enqueue_copy(q, ring.backward_valid, self.bv_valid, dst_offset=slot * px,
-                        byte_count=px)
+        dev.copy(ring.backward, self.bv_out, slot * 2 * px * 4, 0, 2 * px * 4)
+        dev.copy(ring.backward_valid, self.bv_valid, slot * px, 0, px)
 
     # ------------------------------------------------------------------------ stages 2-4
     def _samples_without_gather(self, ring, name: str, wk: _PassWork, slots: np.ndarray) -> None:
         """Static shot, no identifier: the samples are the co-located pixels, copied, no kernel."""
-        q, n = self.device.queue, wk.C * self.px * 4
+        dev, n = self.device, wk.C * self.px * 4
         mask = np.zeros((wk.S, self.px), np.uint8)
         for k, slot in enumerate(slots):
             if slot >= 0:
-                cl.enqueue_copy(q, wk.samples, ring.values[name], src_offset=int(slot) * n,
-                                dst_offset=k * n, byte_count=n)
+                dev.copy(wk.samples, ring.values[name], k * n, int(slot) * n, n)
                 mask[k] = 1
             else:  # absent frame: zeros, so that even the zero-as-missing rules see "missing"
-                cl.enqueue_fill_buffer(q, wk.samples, np.float32(0), k * n, n)
-        cl.enqueue_copy(q, wk.valid, mask)
+                dev.fill(wk.samples, np.float32(0), k * n, n)
+        dev.write(wk.valid, mask)
 
     def denoise_pass(self, ring, p, slots: np.ndarray) -> np.ndarray:
         """Stages 2-4 for one pass of the frame at the window centre; returns (C, H, W) float32."""

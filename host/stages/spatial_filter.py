@@ -128,9 +128,7 @@ class SpatialFilter:
                    np.int32(W), np.int32((self.K - 1) // 2), np.float32(self.alpha),
                    np.float32(self.beta), gbuf, sbuf, np.int32(guide_slot),
                    np.float32(1.0 / self.texture if self.texture else 0.0))
-        if self.vector_width == 1:
-            return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
-                                              wait_for=wait_for)
+        # vector_width 1: the scalar kernel, same launch rule (quieten.device.Device.lanes_ndrange)
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H, C)
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
 

@@ -84,10 +84,7 @@ class TemporalBlend:
                    np.float32(self.width_scale), np.float32(self.time_sigma),
                    weights if weighted else d, centre if weighted else d,
                    noise_var if weighted else d)
-        vw = self.vector_width
-        if vw == 1:
-            return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
-                                              wait_for=wait_for)
+        vw = self.vector_width  # vw = 1: the scalar kernel, same launch rule (quieten.device)
         glob, local = self.device.lanes_ndrange(W, vw, H, C)
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
 

@@ -81,7 +81,8 @@ class TemporalGather:
                    np.int32(backward is not None), np.int32(backward_valid is not None),
                    np.int32(score is not None), np.float32(self.options.ident_threshold),
                    np.float32(self.options.ident_relative))
-        return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H), None, wait_for=wait_for)
+        glob, local = self.device.lanes_ndrange(W, 1, H)  # the device's shape (quieten.device)
+        return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
 
     def run(self, values, present, forward, forward_valid, backward, backward_valid, ident,
             *, return_score: bool = False, prefill: float | None = None):
