@@ -42,7 +42,8 @@ inline int bv_point(__global const float *fwd, __global const uchar *fvalid, int
  * is outside the grid. The bound test is done in float so that far-off points never overflow. */
 inline int bv_bin(int q, float fx, float fy, int H, int W, int M, int *bx, int *by)
 {
-    float gx = (float)(q % W) + floor(fx + 0.5f), gy = (float)(q / W) + floor(fy + 0.5f);
+    int qy = q / W, qx = q - qy * W;  /* not q % W beside q / W: see bv_gather */
+    float gx = (float)qx + floor(fx + 0.5f), gy = (float)qy + floor(fy + 0.5f);
     if (!(gx >= (float)(-M) && gx <= (float)(W - 1 + M) && gy >= (float)(-M) && gy <= (float)(H - 1 + M)))
         return 0;
     *bx = (int)gx + M;
@@ -166,8 +167,11 @@ __kernel void bv_gather(__global const float *fwd, __global const float *ident_p
             for (int i = 0; i < cnt; ++i) {
                 int q = e[i];
                 float fx = fwd[q], fy = fwd[n + (size_t)q];
-                float ex = (float)(q % W - x) + fx;  /* exact int offset first: see bv_point */
-                float ey = (float)(q / W - y) + fy;
+                /* q's row and column as q / W and q - row W: a '%' beside the '/' is fused by
+                 * clang into a form with LLVM's 'freeze', which Oclgrind cannot run (docs/gpu.md) */
+                int qy = q / W, qx = q - qy * W;
+                float ex = (float)(qx - x) + fx;  /* exact int offset first: see bv_point */
+                float ey = (float)(qy - y) + fy;
                 float d = sqrt(ex * ex + ey * ey);
                 if (!(d < R)) continue;
 #if IDENT_MODE != IDENT_NONE

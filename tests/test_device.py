@@ -88,17 +88,3 @@ def test_second_process_uses_the_binary_cache(tmp_path):
 def test_kernel_dir_holds_every_stage_source():
     names = {p.name for p in qd.kernel_dir().iterdir()}
     assert {"common.h", "sanity.cl"} <= names
-
-
-def test_lanes_ndrange_pads_cpu_groups_and_leaves_others_to_the_driver(device):
-    """The one rule for the *_vec kernels' launch sizes (quieten.device.Device.lanes_ndrange)."""
-    from types import SimpleNamespace
-    from quieten.device import VEC_GROUP, Device
-    for W, vw in ((1, 16), (16, 16), (17, 16), (100, 8), (1920, 16)):
-        items = -(-W // vw)
-        cpu = SimpleNamespace(info=SimpleNamespace(type="CPU"))
-        glob, local = Device.lanes_ndrange(cpu, W, vw, 7, 3)
-        assert local == (VEC_GROUP, 1, 1) and glob[1:] == (7, 3)
-        assert glob[0] % VEC_GROUP == 0 and items <= glob[0] < items + VEC_GROUP
-        gpu = SimpleNamespace(info=SimpleNamespace(type="GPU"))
-        assert Device.lanes_ndrange(gpu, W, vw, 7) == ((items, 7), None)

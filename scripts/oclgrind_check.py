@@ -1,0 +1,284 @@
+#!/usr/bin/env python3
+"""Run quieten under Oclgrind's checkers and fail on any report (docs/gpu.md).
+
+    python scripts/oclgrind_check.py [--json FILE] [--only NAME ...] [--keep DIR]
+
+Oclgrind (Debian package ``oclgrind``) is a second OpenCL implementation: a simulator that
+presents one GPU-type device and checks every memory access. ``oclgrind CMD`` runs CMD with
+its runtime preloaded, so the process sees only the platform "Oclgrind" (no ICD file is
+needed). Each case below is a whole ``quieten denoise`` of a tiny synthetic shot run under
+``oclgrind --check-api --data-races --uninitialized``, plus one case that runs the kernels the
+pipeline does not (sanity.cl, peak.cl's exp probe) and the vector builds of stages 2b-4.
+
+A report is any kernel error Oclgrind prints (uninitialised value, data race, invalid memory
+access, out of bounds, a fatal plugin error) or any API error other than pyopencl's own probe:
+pyopencl asks every device for CL_DEVICE_COMPUTE_CAPABILITY_MAJOR_NV (0x4000) when it builds a
+program or makes a kernel, which a non-NVIDIA device answers with CL_INVALID_VALUE (benign: it
+falls back). quieten's own device queries run first, between markers, and must raise none.
+
+Each case's output is compared with the same run on the default OpenCL device (PoCL) in the
+same process tree: the largest relative difference (|a - b| / max(|b|, 1e-3)) must be <= 1e-5.
+Exit status 0 when every case is clean and agrees, 1 otherwise, 2 when Oclgrind is missing.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+AGREE_REL = 1e-5     # PoCL vs Oclgrind, relative to max(|PoCL|, AGREE_FLOOR)
+AGREE_FLOOR = 1e-3
+MARK_BEGIN = "@@quieten-device-queries-begin"
+MARK_END = "@@quieten-device-queries-end"
+
+# name -> (layout, make_shot kwargs, denoise args, band rows or None)
+CYC = ["--pass", "ViewLayer.Combined", "--motion", "ViewLayer.Vector", "--motion-convention",
+       "cycles"]
+CASES = {
+    # renderer's backward vectors, Pref rejection (distance), Pref as a stage 4 guide,
+    # bilinear reads, the confidence AOV; every frame written, so the ends of the shot (absent
+    # window slots) are run too
+    "cycles-guides-bilinear-aov": ("cycles", dict(width=16, height=12, frames=3),
+                                   CYC + ["--id", "ViewLayer.Pref", "--guide", "ViewLayer.Pref",
+                                          "--read", "bilinear", "--confidence-aov",
+                                          "--radius", "1"], None),
+    # stage 1 derives backward vectors from forward ones; exact ids; the Goddard rules
+    "forward-exact-reference": ("simple", dict(width=16, height=12, frames=3),
+                                ["--motion", "motion", "--id", "id", "--id-mode", "exact",
+                                 "--stats", "reference", "--radius", "1", "--frames", "2"], None),
+    # bands (what --max-memory does to a larger frame): the rows per band forced down to the
+    # smallest the halo allows, so that an 8x32 frame is processed in two overlapping bands
+    "cycles-bands": ("cycles", dict(width=8, height=32, frames=3),
+                     CYC + ["--id", "ViewLayer.Pref", "--radius", "1", "--window", "3",
+                            "--frames", "2"], "min"),
+    # a static shot: with rejection (ring vectors filled in) and without (samples copied)
+    "static-reject": ("simple", dict(width=16, height=12, frames=3, camera="static"),
+                      ["--id", "Pref", "--radius", "1", "--frames", "2"], None),
+    "static-copy": ("simple", dict(width=16, height=12, frames=3, camera="static"),
+                    ["--radius", "1", "--no-guides", "--frames", "2"], None),
+}
+KERNEL_CASE = "kernels"   # sanity.cl, peak.cl exp probe, the vector builds at each width
+
+
+# --------------------------------------------------------------------------- the driver side
+def _driver(argv: list[str]) -> int:
+    """Runs inside the checked process: quieten's own queries between markers, then the case."""
+    band = None
+    if argv and argv[0].startswith("--band-rows="):
+        band = argv.pop(0).split("=", 1)[1]
+    os.write(2, (MARK_BEGIN + "\n").encode())
+    from quieten.device import Device, all_devices, choose_shape
+    for info, _ in all_devices():
+        choose_shape(info)
+    dev = Device()
+    os.write(2, (MARK_END + "\n").encode())
+    if argv and argv[0] == KERNEL_CASE:
+        return _kernels(dev)
+    if band is not None:
+        import math
+        from quieten import pipeline
+
+        def rows(self, plan):  # the smallest band the halo allows (as a tight --max-memory)
+            halo = pipeline.band_halo(plan, 1.0)  # the synthetic pan: < 1 px per frame
+            return min(plan.height - 1, 2 * halo + 1 + 2)
+        pipeline.ShotDenoiser._band_rows = rows
+    from quieten.cli import main
+    return main(argv)
+
+
+def _kernels(dev) -> int:
+    import numpy as np
+    from quieten.device import self_test
+    from quieten import peak
+    print("sanity:", self_test(dev))
+    acc = peak._exp_accuracy(dev, n=256)
+    print("exp probe:", json.dumps(acc))
+    from quieten.stages.sample_weights import SampleWeights
+    from quieten.stages.spatial_filter import SpatialFilter
+    from quieten.stages.temporal_blend import TemporalBlend
+    rng = np.random.default_rng(3)
+    S, C, H, W = 3, 3, 5, 11  # W = 11: a partial last work-item at every width
+    x = rng.lognormal(0, 1, (S, C, H, W)).astype(np.float32)
+    x[0, 0, 1, 2] = np.nan
+    valid = (rng.random((S, H, W)) > 0.2).astype(np.uint8)
+    valid[(S - 1) // 2] = 1
+    for vw in (1, 4, 16):
+        w = SampleWeights(dev, vector_width=vw).run(x, valid)
+        blend, stats = TemporalBlend(dev, vector_width=vw).run(x, valid)
+        SpatialFilter(dev, K=3, vector_width=vw).run(x, valid, stats, blend)
+        print(f"vector width {vw}: ok ({len(w)} outputs)")
+    return 0
+
+
+# --------------------------------------------------------------------------- the check side
+_KERNEL_ERR = re.compile(r"^(Uninitialized value|Controlflow depends on uninitialized|"
+                         r"Invalid (read|write)|Read-write data race|Write-write data race|"
+                         r"Data race|.*out of bounds|OCLGRIND FATAL ERROR|Work item needed|"
+                         r"Uniform|Unsupported|Barrier divergence|Division by zero|"
+                         r"Work-group divergence)", re.I)
+
+
+def parse_log(text: str) -> dict:
+    """Oclgrind's stderr -> counts: kernel reports, pyopencl's probes, other API errors."""
+    lines = text.splitlines()
+    out = {"kernel_reports": 0, "kernel_report_kinds": {}, "api_errors_quieten": 0,
+           "api_errors_pyopencl_probe": 0, "api_errors_other": 0, "examples": []}
+    in_queries = False
+    i = 0
+    while i < len(lines):
+        ln = lines[i]
+        if ln.startswith(MARK_BEGIN):
+            in_queries = True
+        elif ln.startswith(MARK_END):
+            in_queries = False
+        elif ln.startswith("Oclgrind - OpenCL runtime error detected"):
+            block = "\n".join(lines[i:i + 4])
+            probe = "clGetDeviceInfo" in block and "CL_INVALID_VALUE" in block \
+                and "param_name" in block
+            if in_queries:
+                out["api_errors_quieten"] += 1
+            elif probe:
+                out["api_errors_pyopencl_probe"] += 1
+            else:
+                out["api_errors_other"] += 1
+            if in_queries or not probe:
+                out["examples"].append(block)
+        elif _KERNEL_ERR.match(ln.strip()):
+            kind = re.sub(r"0x[0-9a-f]+", "ADDR", ln.strip())
+            out["kernel_reports"] += 1
+            out["kernel_report_kinds"][kind] = out["kernel_report_kinds"].get(kind, 0) + 1
+            if len(out["examples"]) < 6:
+                out["examples"].append("\n".join(lines[i:i + 7]))
+        i += 1
+    out["clean"] = (out["kernel_reports"] == 0 and out["api_errors_quieten"] == 0
+                    and out["api_errors_other"] == 0)
+    return out
+
+
+def _make_shot(root: Path, layout: str, kw: dict) -> Path:
+    from quieten.synthetic import make_shot
+    kw = dict(kw)
+    camera = kw.pop("camera", "pan")
+    shot = make_shot(camera=camera, seed=1, **kw)
+    return Path(shot.write(root, layout=layout, reference=False, truth=False)["noisy"])
+
+
+def _max_rel_diff(a_dir: Path, b_dir: Path) -> float:
+    import numpy as np
+    from quieten import exr
+    worst = 0.0
+    files = sorted(b_dir.glob("*.exr"))
+    if not files:
+        raise RuntimeError(f"no output in {b_dir}")
+    for fb in files:
+        fa = a_dir / fb.name
+        ia, ib = exr.read_exr(fa), exr.read_exr(fb)
+        for layer, chans in ib.layers().items():
+            x = ia.get_channels(chans).astype(np.float64)
+            y = ib.get_channels(chans).astype(np.float64)
+            if not np.array_equal(np.isfinite(x), np.isfinite(y)):
+                return float("inf")
+            m = np.isfinite(y)
+            if m.any():
+                d = np.abs(x[m] - y[m]) / np.maximum(np.abs(y[m]), AGREE_FLOOR)
+                worst = max(worst, float(d.max()))
+    return worst
+
+
+def run_case(name: str, root: Path, oclgrind: str, env: dict) -> dict:
+    me = [sys.executable, str(Path(__file__).resolve()), "--driver"]
+    res = {"case": name}
+    t0 = time.perf_counter()
+    if name == KERNEL_CASE:
+        cmd = me + [KERNEL_CASE]
+    else:
+        layout, kw, args, band = CASES[name]
+        shot = _make_shot(root / name / "in", layout, kw)
+        res["shot"] = f"{kw['width']}x{kw['height']}, {kw['frames']} frames, {layout}"
+        res["args"] = args
+        cmd = me + ([f"--band-rows={band}"] if band else []) + ["denoise", str(shot)] + args
+    out_og = root / name / "oclgrind"
+    full = cmd + (["-o", str(out_og / "f.####.exr")] if name != KERNEL_CASE else [])
+    p = subprocess.run([oclgrind, "--check-api", "--data-races", "--uninitialized"] + full,
+                       env=env, capture_output=True, text=True)
+    res["seconds_oclgrind"] = round(time.perf_counter() - t0, 1)
+    res["rc"] = p.returncode
+    log = p.stdout + "\n" + p.stderr
+    res.update(parse_log(log))
+    res["banded"] = "processed in bands" in log
+    res["device"] = next((ln.split("device ", 1)[1][:80] for ln in log.splitlines()
+                          if " INFO: device [" in ln), None)
+    if p.returncode != 0 or (name in CASES and CASES[name][3] and not res["banded"]):
+        res["clean"] = False
+        res["examples"].append(log[-3000:])
+    if name != KERNEL_CASE and p.returncode == 0:
+        out_ref = root / name / "pocl"
+        q = subprocess.run(cmd + ["-o", str(out_ref / "f.####.exr")], env=env,
+                           capture_output=True, text=True)
+        if q.returncode != 0:
+            res["agree"] = False
+            res["examples"].append(q.stderr[-2000:])
+        else:
+            res["max_rel_diff_vs_default_device"] = _max_rel_diff(out_og, out_ref)
+            res["agree"] = res["max_rel_diff_vs_default_device"] <= AGREE_REL
+    res["ok"] = res["clean"] and res.get("agree", True)
+    return res
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--driver"]:
+        return _driver(argv[1:])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", help="write the per-case results here")
+    ap.add_argument("--only", nargs="*", help=f"cases to run (default all: "
+                    f"{', '.join(list(CASES) + [KERNEL_CASE])})")
+    ap.add_argument("--keep", help="keep the shots and outputs in this folder")
+    a = ap.parse_args(argv)
+    oclgrind = shutil.which("oclgrind")
+    if not oclgrind:
+        print("oclgrind_check: oclgrind not found (apt-get install oclgrind)", file=sys.stderr)
+        return 2
+    names = a.only or (list(CASES) + [KERNEL_CASE])
+    for n in names:
+        if n not in CASES and n != KERNEL_CASE:
+            print(f"oclgrind_check: unknown case {n!r}", file=sys.stderr)
+            return 2
+    env = dict(os.environ)
+    # a private kernel cache: binaries built for PoCL must not be offered to Oclgrind
+    tmp = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="quieten-oclgrind-"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    env.setdefault("QUIETEN_CACHE_DIR", str(tmp / "kernel-cache"))
+    env.pop("QUIETEN_DEVICE", None)
+    env.pop("QUIETEN_VECTOR_WIDTH", None)
+    results = []
+    try:
+        for n in names:
+            r = run_case(n, tmp, oclgrind, env)
+            results.append(r)
+            diff = r.get("max_rel_diff_vs_default_device")
+            print(f"{n:28s} {'ok  ' if r['ok'] else 'FAIL'} {r['seconds_oclgrind']:6.1f} s  "
+                  f"kernel reports {r['kernel_reports']}, quieten API errors "
+                  f"{r['api_errors_quieten'] + r['api_errors_other']}, pyopencl probes "
+                  f"{r['api_errors_pyopencl_probe']}"
+                  + (f", max rel diff vs PoCL {diff:.2e}" if diff is not None else ""))
+            if not r["ok"]:
+                for ex in r["examples"][:4]:
+                    print("    " + ex.replace("\n", "\n    "))
+    finally:
+        if not a.keep:
+            shutil.rmtree(tmp, ignore_errors=True)
+    if a.json:
+        Path(a.json).write_text(json.dumps(results, indent=1))
+    return 0 if all(r["ok"] for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
