@@ -278,6 +278,7 @@ class Device:
         except cl.Error as exc:
             raise DeviceError(f"cannot open device {self.info.describe()}: {exc}") from exc
         self._programs: dict[tuple[str, tuple[str, ...]], cl.Program] = {}
+        self._transfer_kernels: dict[str, cl.Kernel] = {}
         self._lock = threading.Lock()
         self.builds = 0  # programs built (from source or binary cache) in this process
 
@@ -383,11 +384,10 @@ class Device:
             cl.enqueue_copy(self.queue, dst, src, dst_offset=int(dst_offset),
                             src_offset=int(src_offset), byte_count=n)
             return
-        prog = self.program("transfer.cl")
         if dst_offset % 4 == 0 and src_offset % 4 == 0 and n % 4 == 0:
-            k, unit = prog.copy_words, 4
+            k, unit = self._transfer_kernel("copy_words"), 4
         else:
-            k, unit = prog.copy_bytes, 1
+            k, unit = self._transfer_kernel("copy_bytes"), 1
         cnt = n // unit
         k(self.queue, (cnt,), None, dst, np.uint64(dst_offset // unit), src,
           np.uint64(src_offset // unit), np.uint64(cnt))
@@ -407,13 +407,21 @@ class Device:
         if len(raw) not in (1, 2, 4) or n % len(raw) or offset % len(raw):
             raise ValueError(f"fill pattern of {len(raw)} bytes at {offset}+{n}")
         word = int.from_bytes(raw * (4 // len(raw)), "little")
-        prog = self.program("transfer.cl")
         if offset % 4 == 0 and n % 4 == 0:
-            prog.fill_words(self.queue, (n // 4,), None, buf, np.uint64(offset // 4),
+            self._transfer_kernel("fill_words")(self.queue, (n // 4,), None, buf, np.uint64(offset // 4),
                             np.uint64(n // 4), np.uint32(word), wait_for=wait_for)
         else:
-            prog.fill_bytes(self.queue, (n,), None, buf, np.uint64(offset), np.uint64(n),
+            self._transfer_kernel("fill_bytes")(self.queue, (n,), None, buf, np.uint64(offset), np.uint64(n),
                             np.uint32(word), np.uint32(4), wait_for=wait_for)
+
+    def _transfer_kernel(self, name: str) -> "cl.Kernel":
+        with self._lock:
+            k = self._transfer_kernels.get(name)
+        if k is None:
+            k = cl.Kernel(self.program("transfer.cl"), name)
+            with self._lock:
+                self._transfer_kernels[name] = k
+        return k
 
     def empty(self, nbytes: int) -> "cl.Buffer":
         return cl.Buffer(self.context, cl.mem_flags.READ_WRITE, max(int(nbytes), 4))
