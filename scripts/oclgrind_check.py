@@ -58,6 +58,13 @@ CASES = {
     "cycles-bands": ("cycles", dict(width=8, height=32, frames=3),
                      CYC + ["--id", "ViewLayer.Pref", "--radius", "1", "--window", "3",
                             "--frames", "2"], "min"),
+    # the first case in the CPU-like shape (16 lanes per work-item): Oclgrind runs the vector
+    # builds too, and tests/test_oclgrind.py compares the two shapes' pixels (every frame
+    # written in both: the guide bandwidths come from the first frame written)
+    "cycles-vw16": ("cycles", dict(width=16, height=12, frames=3),
+                    CYC + ["--id", "ViewLayer.Pref", "--guide", "ViewLayer.Pref", "--read",
+                           "bilinear", "--confidence-aov", "--radius", "1",
+                           "--vector-width", "16"], None),
     # a static shot: with rejection (ring vectors filled in) and without (samples copied)
     "static-reject": ("simple", dict(width=16, height=12, frames=3, camera="static"),
                       ["--id", "Pref", "--radius", "1", "--frames", "2"], None),
