@@ -52,6 +52,18 @@ if ! has_opencl; then
   [ -d "$vendors" ] && export OCL_ICD_VENDORS="$vendors"
 fi
 has_opencl || { say "still no OpenCL device after installing PoCL"; exit 1; }
+
+# 4. For the test job: Oclgrind, the second OpenCL implementation tests/test_oclgrind.py checks
+#    the kernels on (it skips without it). Debian's package; only as root with apt-get.
+if [ "$job" = test ] && ! command -v oclgrind >/dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    say "installing Debian's oclgrind (tests/test_oclgrind.py)"
+    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq oclgrind >/dev/null; } \
+      || say "could not install oclgrind: tests/test_oclgrind.py will skip"
+  else
+    say "oclgrind not installed and not root: tests/test_oclgrind.py will skip"
+  fi
+fi
 "$venv/bin/quieten" devices >&2
 
 case "$job" in
