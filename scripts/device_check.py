@@ -352,6 +352,8 @@ def child(args) -> int:
             ok = False
     # 5-6. stage timings and agreement
     sizes = FAST_SIZES if args.fast else SIZES
+    if args.sizes:
+        sizes = {k: v for k, v in sizes.items() if k in args.sizes.split(",")}
     rep["sizes"] = {k: list(v) for k, v in sizes.items()}
     rep["timings"] = {}
     rep["agreement"] = {}
@@ -373,10 +375,9 @@ def child(args) -> int:
             t = run_stages(tdev, H, W, args.reps, x)
             row = {"target": t["seconds"]}
             if rdev is not None:
-                left = args.budget - (time.perf_counter() - t_start)
-                # PoCL is much slower: one timed run after the warm-up when time is short
-                r_reps = args.reps if left > 8 * (1 + args.reps) * max(t["seconds"]["total"], 0.5) \
-                    else 1
+                # PoCL is the slow side (about 6 s per 1080p frame on 2 cores): at most two
+                # timed runs after its warm-up, so that the check stays inside its budget
+                r_reps = min(args.reps, 2)
                 r = run_stages(rdev, H, W, r_reps, x)
                 row["reference"] = r["seconds"]
                 row["reference_reps"] = r_reps
@@ -455,6 +456,7 @@ def main(argv=None) -> int:
     ap.add_argument("--fast", action="store_true", help="tiny sizes and one test file")
     ap.add_argument("--reps", type=int, default=None, help="timed runs per stage (default 5, fast 1)")
     ap.add_argument("--no-tests", action="store_true", help="skip the test step")
+    ap.add_argument("--sizes", help=f"comma-separated subset of {', '.join(SIZES)} (default all)")
     ap.add_argument("--budget", type=float, default=270.0, help="seconds before sizes are skipped")
     ap.add_argument("--test-timeout", type=float, default=150.0)
     ap.add_argument("--site", help=argparse.SUPPRESS)
@@ -463,6 +465,10 @@ def main(argv=None) -> int:
         a.reps = 1 if a.fast else 5
     if a.reps < 1:
         print("device_check: --reps must be >= 1", file=sys.stderr)
+        return 2
+    if a.sizes and not set(a.sizes.split(",")) <= set(FAST_SIZES if a.fast else SIZES):
+        print(f"device_check: --sizes {a.sizes!r}: choose from "
+              f"{', '.join(FAST_SIZES if a.fast else SIZES)}", file=sys.stderr)
         return 2
     if a.prepare_wheels:
         return prepare_wheels(Path(a.prepare_wheels), a.with_pocl)
