@@ -72,6 +72,9 @@ CASES = {
                     ["--radius", "1", "--no-guides", "--frames", "2"], None),
 }
 KERNEL_CASE = "kernels"   # sanity.cl, peak.cl exp probe, the vector builds at each width
+PEAK_CASE = "peak"        # peak.cl's throughput kernels: --check-api --data-races only
+BUILDS_CASE = "builds"    # stage 1 with distance ids, stage 2 exact + bilinear
+EXTRA_CASES = (KERNEL_CASE, PEAK_CASE, BUILDS_CASE)
 
 
 # --------------------------------------------------------------------------- the driver side
@@ -88,6 +91,10 @@ def _driver(argv: list[str]) -> int:
     os.write(2, (MARK_END + "\n").encode())
     if argv and argv[0] == KERNEL_CASE:
         return _kernels(dev)
+    if argv and argv[0] == PEAK_CASE:
+        return _peak(dev)
+    if argv and argv[0] == BUILDS_CASE:
+        return _builds(dev)
     if band is not None:
         import math
         from quieten import pipeline
@@ -107,6 +114,8 @@ def _kernels(dev) -> int:
     print("sanity:", self_test(dev))
     acc = peak._exp_accuracy(dev, n=256)
     print("exp probe:", json.dumps(acc))
+
+
     from quieten.stages.sample_weights import SampleWeights
     from quieten.stages.spatial_filter import SpatialFilter
     from quieten.stages.temporal_blend import TemporalBlend
@@ -121,6 +130,58 @@ def _kernels(dev) -> int:
         blend, stats = TemporalBlend(dev, vector_width=vw).run(x, valid)
         SpatialFilter(dev, K=3, vector_width=vw).run(x, valid, stats, blend)
         print(f"vector width {vw}: ok ({len(w)} outputs)")
+    return 0
+
+
+def _builds(dev) -> int:
+    """Stage 1 with distance identifiers and stage 2 with exact ids read bilinearly: builds
+    the denoise cases leave out. Its own process: run before the stage 2b-4 calls of
+    _kernels in one process, Oclgrind reported stage 2b's reads of its own scratch buffers
+    as unwritten, which the whole denoises (stage 1 then 2b in one process) do not show."""
+    import numpy as np
+    # stage 1 and stage 2 in the builds the denoise cases leave out: stage 1 with distance
+    # identifiers, stage 2 with exact ids read bilinearly
+    from quieten.stages.backward_vectors import BackwardVectors
+    from quieten.stages.temporal_gather import GatherOptions, TemporalGather
+    H, W = 6, 9
+    fw = np.full((2, H, W), 0.6, np.float32)
+    fw[0, 2, 3] = np.nan
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    pref = np.stack([xs * 0.01, ys * 0.01, np.ones_like(xs)]).astype(np.float32)
+    BackwardVectors(dev).run(fw, pref, pref + 0.006)
+    S = 3
+    vals = np.random.default_rng(5).random((S, 2, H, W)).astype(np.float32)
+    vec = np.full((S, 2, H, W), 0.4, np.float32)
+    ok = np.ones((S, H, W), np.uint8)
+    ids = np.zeros((S, 1, H, W), np.float32)
+    ids[:, :, :, 5:] = 2.0
+    TemporalGather(dev, GatherOptions(bilinear=True, ident_mode="exact")).run(
+        vals, [True, True, False], vec, ok, -vec, ok, ids, return_score=True)
+    print("stage 1 (distance), stage 2 (exact, bilinear): ok")
+    return 0
+
+
+def _peak(dev) -> int:
+    """peak.cl's throughput kernels (scripts/peak.py), a few items and iterations each. Run
+    without --uninitialized: Oclgrind 21.10's plugin crashes (a segfault) on fma_peak,
+    exp_peak and read_mem, which keep vectors in private arrays (docs/gpu.md)."""
+    import numpy as np
+    import pyopencl as cl
+    n = 16  # peak.cl's throughput kernels, a few items and iterations each
+    out = dev.empty(4 * n)
+    for defs in ({}, {"WG_BARRIER": 1}):
+        prog = dev.program("peak.cl", {"VW": 4, "CHAINS": 2, **defs})
+        cl.Kernel(prog, "fma_peak")(dev.queue, (n,), (4,), out, np.float32(0.999),
+                                    np.float32(1e-3), np.int32(3))
+        cl.Kernel(prog, "exp_peak")(dev.queue, (n,), (4,), out, np.int32(3))
+    for mw, strided in ((4, 0), (16, 1)):
+        prog = dev.program("peak.cl", {"MW": mw, "STRIDED": strided})
+        src = dev.to_device(np.ones(n * 4 * mw, np.float32))
+        dst = dev.empty(n * 4 * mw * 4)
+        cl.Kernel(prog, "copy_mem")(dev.queue, (n,), None, src, dst)
+        cl.Kernel(prog, "read_mem")(dev.queue, (n,), None, src, out, np.int32(4))
+    dev.queue.finish()
+    print("peak kernels: ok", dev.read(out, n)[:2])
     return 0
 
 
@@ -203,8 +264,8 @@ def run_case(name: str, root: Path, oclgrind: str, env: dict) -> dict:
     me = [sys.executable, str(Path(__file__).resolve()), "--driver"]
     res = {"case": name}
     t0 = time.perf_counter()
-    if name == KERNEL_CASE:
-        cmd = me + [KERNEL_CASE]
+    if name in EXTRA_CASES:
+        cmd = me + [name]
     else:
         layout, kw, args, band = CASES[name]
         shot = _make_shot(root / name / "in", layout, kw)
@@ -212,8 +273,10 @@ def run_case(name: str, root: Path, oclgrind: str, env: dict) -> dict:
         res["args"] = args
         cmd = me + ([f"--band-rows={band}"] if band else []) + ["denoise", str(shot)] + args
     out_og = root / name / "oclgrind"
-    full = cmd + (["-o", str(out_og / "f.####.exr")] if name != KERNEL_CASE else [])
-    p = subprocess.run([oclgrind, "--check-api", "--data-races", "--uninitialized"] + full,
+    full = cmd + (["-o", str(out_og / "f.####.exr")] if name not in EXTRA_CASES else [])
+    checks = ["--check-api", "--data-races"] + ([] if name == PEAK_CASE else ["--uninitialized"])
+    res["checks"] = checks
+    p = subprocess.run([oclgrind] + checks + full,
                        env=env, capture_output=True, text=True)
     res["seconds_oclgrind"] = round(time.perf_counter() - t0, 1)
     res["rc"] = p.returncode
@@ -225,7 +288,7 @@ def run_case(name: str, root: Path, oclgrind: str, env: dict) -> dict:
     if p.returncode != 0 or (name in CASES and CASES[name][3] and not res["banded"]):
         res["clean"] = False
         res["examples"].append(log[-3000:])
-    if name != KERNEL_CASE and p.returncode == 0:
+    if name not in EXTRA_CASES and p.returncode == 0:
         out_ref = root / name / "pocl"
         q = subprocess.run(cmd + ["-o", str(out_ref / "f.####.exr")], env=env,
                            capture_output=True, text=True)
@@ -246,16 +309,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", help="write the per-case results here")
     ap.add_argument("--only", nargs="*", help=f"cases to run (default all: "
-                    f"{', '.join(list(CASES) + [KERNEL_CASE])})")
+                    f"{', '.join(list(CASES) + list(EXTRA_CASES))})")
     ap.add_argument("--keep", help="keep the shots and outputs in this folder")
     a = ap.parse_args(argv)
     oclgrind = shutil.which("oclgrind")
     if not oclgrind:
         print("oclgrind_check: oclgrind not found (apt-get install oclgrind)", file=sys.stderr)
         return 2
-    names = a.only or (list(CASES) + [KERNEL_CASE])
+    names = a.only or (list(CASES) + list(EXTRA_CASES))
     for n in names:
-        if n not in CASES and n != KERNEL_CASE:
+        if n not in CASES and n not in EXTRA_CASES:
             print(f"oclgrind_check: unknown case {n!r}", file=sys.stderr)
             return 2
     env = dict(os.environ)

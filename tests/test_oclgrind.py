@@ -67,11 +67,11 @@ def test_quieten_is_clean_under_oclgrind_and_agrees_with_pocl(tmp_path):
                        capture_output=True, text=True, timeout=600)
     assert out.is_file(), p.stdout + p.stderr
     res = {r["case"]: r for r in json.loads(out.read_text())}
-    assert set(res) == set(oc.CASES) | {oc.KERNEL_CASE}
+    assert set(res) == set(oc.CASES) | set(oc.EXTRA_CASES)
     for name, r in res.items():
         assert r["rc"] == 0 and r["kernel_reports"] == 0, (name, r["examples"][:3])
         assert r["api_errors_quieten"] == 0 and r["api_errors_other"] == 0, (name, r["examples"][:3])
-        if name != oc.KERNEL_CASE:
+        if name not in oc.EXTRA_CASES:
             assert "Oclgrind" in (r["device"] or ""), r
             assert r["max_rel_diff_vs_default_device"] <= oc.AGREE_REL, (name, r)
     assert res["cycles-bands"]["banded"]
