@@ -221,15 +221,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_devices(ns) -> int:
-    from quieten.device import Device, all_devices
+    from quieten.device import Device, all_devices, choose_shape
     for info, _ in all_devices():
-        from quieten.device import choose_shape
-        line = info.describe() + "\n    shape: " + choose_shape(info).describe()
+        line = info.describe()
         if ns.check:
             dev = Device(str(info.index))
             from quieten.device import self_test
             line += f"  check: {self_test(dev)}"
-        print(line)
+        print(line + "\n    shape: " + choose_shape(info).describe())
     return errors.EXIT_OK
 
 
