@@ -79,7 +79,7 @@ def _add_knob(group, f, k: Knob) -> None:
     elif f.name in ("passes", "guides"):
         kw.update(action="append", metavar=k.metavar)
     else:
-        kind = {int: int, float: float}.get(type(f.default), str)
+        kind = int if k.kind == "int" else {int: int, float: float}.get(type(f.default), str)
         if f.default is not None:
             kw["default"] = f.default
         kw.update(type=kind, metavar=k.metavar)
@@ -187,14 +187,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_devices(ns) -> int:
-    from quieten.device import Device, all_devices
+    from quieten.device import Device, all_devices, choose_shape
     for info, _ in all_devices():
         line = info.describe()
         if ns.check:
             dev = Device(str(info.index))
             from quieten.device import self_test
             line += f"  check: {self_test(dev)}"
-        print(line)
+        print(line + "\n    shape: " + choose_shape(info).describe())
     return errors.EXIT_OK
 
 

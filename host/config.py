@@ -39,6 +39,8 @@ _STR_LIST = "array of strings"
 def _toml_kind(f, k) -> str:
     if k.kind == "str_or_int":
         return _STR_OR_INT
+    if k.kind == "int":
+        return _INT
     if isinstance(f.default, bool):
         return _BOOL
     if isinstance(f.default, int):

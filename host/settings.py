@@ -58,7 +58,7 @@ class Knob:
     low: float | None = None    # inclusive bounds of a number; low_open: strictly above low
     high: float | None = None
     low_open: bool = False
-    kind: str | None = None     # "str_or_int" where TOML may give either; else from the default
+    kind: str | None = None     # "str_or_int" (TOML may give either), "int" (default None); else from the default
     record: bool = False        # part of the settings record (changes the pixels)
     init: str | None = None     # config --init lists it, commented, with this short comment
     show_default: bool = True   # --help appends "(unit, default X)"
@@ -233,6 +233,12 @@ class Settings:
                                "write each frame's denoising seconds and device into its header "
                                "(quieten.timing, shown by quieten report); off by default so that "
                                "reruns, chunks and resumes write identical bytes", group="io")
+    vector_width: int | None = knob(None, "--vector-width", "defaults.vector_width",
+                                    "pixels per work-item of the vector kernels (1 = the scalar "
+                                    "build); default: the device's shape, shown by `quieten "
+                                    "devices` (16 on CPUs with 16-float SIMD, 1 on GPUs)",
+                                    group="device", metavar="N", choices=(1, 2, 4, 8, 16),
+                                    kind="int", show_default=False)
     io_overlap: bool = knob(True, "--no-io-overlap", "defaults.io_overlap",
                             "read and write frames in line with the device work (for measuring)",
                             group="device")
@@ -244,7 +250,7 @@ class Settings:
             v, opt = getattr(self, f.name), k.flag or k.toml
             if k.choices is not None and not (v is None and f.default is None) \
                     and v not in k.choices:
-                bad(opt, f"{v!r} is not one of {', '.join(k.choices)}")
+                bad(opt, f"{v!r} is not one of {', '.join(map(str, k.choices))}")
             if k.low is not None:
                 number = isinstance(v, (int, float)) and not isinstance(v, bool) \
                     and (isinstance(f.default, float) or isinstance(v, int))

@@ -68,9 +68,9 @@ inline floatN sw_step(floatN q2) { return exp(-0.5f * q2 * q2); }
  * finite, so that a / 2^e lies in [0.5, 1) and its square cannot underflow or overflow. */
 inline intN sw_exp2_above(floatN a)
 {
-    intN e;
-    (void)frexp(a, &e);
-    return select((intN)(0), e, (a > 0.0f) & lanes_finite(a));
+    const intN ok = (a > 0.0f) & lanes_finite(a);
+    /* frexp's exponent as ilogb + 1 (exact; no pointer argument, docs/gpu.md), 1 on other lanes */
+    return select((intN)(0), ilogb(select((floatN)(1.0f), a, ok)) + 1, ok);
 }
 
 /* Neighbour pairs over each lane's box (pairs counted at their left / upper pixel,

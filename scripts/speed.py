@@ -16,7 +16,7 @@ figure is the median over --repeat frames; the machine is shared, so the load av
 recorded and the peak is re-measured in the same process (--peak-quick) next to the stages.
 
 Work models (minimum work; what "fraction of peak" divides):
-  spatial_filter   (and spatial_filter_vec, the normal mode's vectorised kernel)
+  spatial_filter   (both rule sets: the normal-mode lane kernel and the Goddard scalar one)
                    2 exp per (pixel, channel, tap, valid sample): the sample weight and the
                    running log-sum-exp rescale; ~25 flops per sample; DRAM bytes = its inputs
                    read once + output written
