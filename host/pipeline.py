@@ -401,6 +401,16 @@ def band_layout(height: int, rows: int, halo: int) -> list[tuple[int, int, int]]
 
 
 # -------------------------------------------------------------------------------- device ring
+@dataclass(frozen=True)
+class SlotView:
+    """One frame's slot of a ring buffer: where it lies and what it holds."""
+    buffer: "cl.Buffer"
+    offset: int
+    nbytes: int
+    shape: tuple
+    dtype: type
+
+
 class FrameRing:
     """2r+1 frame slots on the device, allocated once; a frame is uploaded when it enters."""
 
@@ -449,9 +459,27 @@ class FrameRing:
         for f in [f for f in self.slot_of if f < first_needed]:
             self.free.append(self.slot_of.pop(f))
 
-    def _upload(self, buf, slot: int, array: np.ndarray) -> None:
-        a = np.ascontiguousarray(array)
-        self.device.write(buf, a, slot * a.nbytes)  # Device.write: tracked on Oclgrind too
+    def view(self, name: str, slot: int, pass_name: str | None = None) -> "SlotView":
+        """Frame slot ``slot`` of the ring buffer ``name`` (values of ``pass_name``, ident,
+        guides, forward, forward_valid, backward, backward_valid), shaped."""
+        h, w, plan = self.plan.height, self.plan.width, self.plan
+        planes = {"ident": plan.id_channels, "guides": plan.guide_channels, "forward": 2,
+                  "backward": 2, "forward_valid": 0, "backward_valid": 0}
+        if name == "values":
+            buf = self.values[pass_name]
+            shape = (len(next(p.channels for p in plan.passes if p.name == pass_name)), h, w)
+        else:
+            buf = getattr(self, name)
+            shape = (planes[name], h, w) if planes[name] else (h, w)
+        dtype = np.uint8 if name.endswith("_valid") else np.float32
+        nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        return SlotView(buf, slot * nbytes, nbytes, shape, dtype)
+
+    def _upload(self, view: "SlotView", array: np.ndarray) -> None:
+        a = np.ascontiguousarray(array, view.dtype)
+        if a.shape != view.shape:
+            raise ValueError(f"frame of shape {a.shape} for a ring slot of {view.shape}")
+        self.device.write(view.buffer, a, view.offset)  # Device.write: tracked on Oclgrind too
 
     def insert(self, fi: FrameInputs) -> int:
         if not self.free:
@@ -459,17 +487,17 @@ class FrameRing:
         slot = self.free.pop(0)
         self.slot_of[fi.frame] = slot
         for name, arr in fi.passes.items():
-            self._upload(self.values[name], slot, arr)
+            self._upload(self.view("values", slot, name), arr)
         if self.ident is not None:
-            self._upload(self.ident, slot, fi.ident)
+            self._upload(self.view("ident", slot), fi.ident)
         if self.guides is not None:
-            self._upload(self.guides, slot, fi.guides)
+            self._upload(self.view("guides", slot), fi.guides)
         if self.plan.trace:
-            self._upload(self.forward, slot, fi.forward)
-            self._upload(self.forward_valid, slot, fi.forward_valid)
+            self._upload(self.view("forward", slot), fi.forward)
+            self._upload(self.view("forward_valid", slot), fi.forward_valid)
             if fi.backward is not None:
-                self._upload(self.backward, slot, fi.backward)
-                self._upload(self.backward_valid, slot, fi.backward_valid)
+                self._upload(self.view("backward", slot), fi.backward)
+                self._upload(self.view("backward_valid", slot), fi.backward_valid)
         return slot
 
     def slots(self, frame: int, radius: int, step: int) -> np.ndarray:

@@ -110,27 +110,29 @@ class StageSet:
     # ------------------------------------------------------------------------ stage 1
     def backward_vectors(self, ring, slot: int, prev_slot: int | None) -> None:
         """Backward vectors of the frame in ``slot`` from the forward vectors of the one before."""
-        dev, px = self.device, self.px  # Device.fill/copy: tracked on Oclgrind too
+        dev = self.device  # Device.fill/copy: tracked on Oclgrind too
+        back, back_ok = ring.view("backward", slot), ring.view("backward_valid", slot)
         if prev_slot is None:  # the first frame of what is loaded has no past: nothing valid
-            dev.fill(ring.backward_valid, np.uint8(0), slot * px, px)
-            dev.fill(ring.backward, np.float32(0), slot * 2 * px * 4, 2 * px * 4)
+            dev.fill(back_ok.buffer, np.uint8(0), back_ok.offset, back_ok.nbytes)
+            dev.fill(back.buffer, np.float32(0), back.offset, back.nbytes)
             return
-        dev.copy(self.bv_fprev, ring.forward, 0, prev_slot * 2 * px * 4, 2 * px * 4)
-        dev.copy(self.bv_fvprev, ring.forward_valid, 0, prev_slot * px, px)
+        for dst, v in ((self.bv_fprev, ring.view("forward", prev_slot)),
+                       (self.bv_fvprev, ring.view("forward_valid", prev_slot))):
+            dev.copy(dst, v.buffer, 0, v.offset, v.nbytes)
         ident_prev = ident_cur = None
         CI = 0
         if self.plan.reject:
             CI = self.plan.id_channels
-            n = CI * px * 4
-            dev.copy(self.bv_idprev, ring.ident, 0, prev_slot * n, n)
-            dev.copy(self.bv_idcur, ring.ident, 0, slot * n, n)
+            for dst, v in ((self.bv_idprev, ring.view("ident", prev_slot)),
+                           (self.bv_idcur, ring.view("ident", slot))):
+                dev.copy(dst, v.buffer, 0, v.offset, v.nbytes)
             ident_prev, ident_cur = self.bv_idprev, self.bv_idcur
         self.backward.enqueue(self.bv_fprev, ident_prev, ident_cur, self.bv_out, self.bv_valid,
                               H=self.plan.height, W=self.plan.width, CI=CI,
                               forward_valid_prev=self.bv_fvprev)
         self.launches["backward_vectors"] += 1
-        dev.copy(ring.backward, self.bv_out, slot * 2 * px * 4, 0, 2 * px * 4)
-        dev.copy(ring.backward_valid, self.bv_valid, slot * px, 0, px)
+        dev.copy(back.buffer, self.bv_out, back.offset, 0, back.nbytes)
+        dev.copy(back_ok.buffer, self.bv_valid, back_ok.offset, 0, back_ok.nbytes)
 
     # ------------------------------------------------------------------------ stages 2-4
     def _samples_without_gather(self, ring, name: str, wk: _PassWork, slots: np.ndarray) -> None:
@@ -139,7 +141,8 @@ class StageSet:
         mask = np.zeros((wk.S, self.px), np.uint8)
         for k, slot in enumerate(slots):
             if slot >= 0:
-                dev.copy(wk.samples, ring.values[name], k * n, int(slot) * n, n)
+                v = ring.view("values", int(slot), name)
+                dev.copy(wk.samples, v.buffer, k * n, v.offset, v.nbytes)
                 mask[k] = 1
             else:  # absent frame: zeros, so that even the zero-as-missing rules see "missing"
                 dev.fill(wk.samples, np.float32(0), k * n, n)
