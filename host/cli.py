@@ -212,7 +212,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 def denoise_settings(ns: argparse.Namespace):
     """The Settings a parsed ``quieten denoise`` runs with: defaults < --config (else the
     recognised layout) < typed flags."""
-    from quieten.config import auto_settings, settings_with_config
+    from quieten.config import settings_with_config
+    from quieten.recognise import auto_settings
     settings = settings_with_config(ns.config, ns, ns.explicit)
     if ns.config is None and ns.auto:  # no shot file: recognise the layout as config --init does
         settings = auto_settings(settings, ns.explicit)

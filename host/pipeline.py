@@ -642,7 +642,7 @@ class ShotDenoiser:
             log.info("%s", line)
         _log_compression(first, s.compression)
         if plan.motion is None and plan.radius > 0:
-            from quieten.config import unused_motion_warning
+            from quieten.recognise import unused_motion_warning
             unused_motion_warning(s, first, log)
         if self.device is None:
             self.device = Device(s.device, vector_width=s.vector_width)

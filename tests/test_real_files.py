@@ -25,7 +25,7 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from quieten import cli, config, exr, nonfinite, synthetic
+from quieten import cli, config, exr, nonfinite, recognise, synthetic
 from quieten.errors import BadInputError
 from quieten.frames import FramePattern
 from quieten.pipeline import denoise
@@ -450,7 +450,7 @@ def test_default_pass_skips_an_aux_first_part(tmp_path):
                                              "beauty.B": noisy()})])
     with pytest.raises(BadInputError, match=r"holds no R,G,B; colour passes: 'beauty'.*--pass"):
         exr.read_exr(p).locate("")
-    assert config.recognise(exr.read_header(p)).beauty == "beauty"
+    assert recognise.recognise(exr.read_header(p)).beauty == "beauty"
 
 
 # ---- 6. the first command on a renderer's layout ---------------------------------------------
@@ -484,9 +484,9 @@ def test_flags_override_recognition_and_no_auto_warns_of_unused_vectors(cycles_l
                  passes=["ViewLayer.Combined"], motion=None)
     handler = _collect()
     try:
-        got = config.auto_settings(s, explicit)
+        got = recognise.auto_settings(s, explicit)
         img = exr.read_exr(FramePattern(s.input).path(1))
-        config.unused_motion_warning(got, img, logging.getLogger("quieten"))
+        recognise.unused_motion_warning(got, img, logging.getLogger("quieten"))
     finally:
         handler.close()
     assert got.motion is None and got.ident == "ViewLayer.Pref"  # only what no flag gave
@@ -494,12 +494,12 @@ def test_flags_override_recognition_and_no_auto_warns_of_unused_vectors(cycles_l
 
 
 def test_config_init_and_denoise_share_one_recognition(cycles_like, monkeypatch):
-    fake = config.Layout("Test", "monkeypatched", ("ViewLayer.Object Index", "exact", "n"),
+    fake = recognise.Layout("Test", "monkeypatched", ("ViewLayer.Object Index", "exact", "n"),
                          None, ["ViewLayer.Vector"], [("ViewLayer.Pref", [], "beauty")], [], [])
-    monkeypatch.setattr(config, "recognise", lambda image: fake)
+    monkeypatch.setattr(recognise, "recognise", lambda image: fake)
     text = config.init_config(cycles_like / "shot.0001.exr")
     assert '[passes."ViewLayer.Pref"]' in text and 'layer = "ViewLayer.Object Index"' in text
-    got = config.auto_settings(Settings(input=str(cycles_like / "shot.####.exr"), output="o"), set())
+    got = recognise.auto_settings(Settings(input=str(cycles_like / "shot.####.exr"), output="o"), set())
     assert got.passes == ["ViewLayer.Pref"] and got.ident == "ViewLayer.Object Index"
     assert got.motion is None
 
@@ -550,7 +550,7 @@ def test_multipart_frames_with_per_part_windows(tmp_path, device):
                 ch.pixels = np.ascontiguousarray(ch.pixels[t:y1 - y0 + 1 - b, l:x1 - x0 + 1 - r])
             part.header["dataWindow"] = ((x0 + l, y0 + t), (x1 - r, y1 - b))
         exr.write_exr_atomic(img, p)
-    denoise(config.auto_settings(Settings(input=str(tmp_path / "in" / "s.####.exr"),
+    denoise(recognise.auto_settings(Settings(input=str(tmp_path / "in" / "s.####.exr"),
                                           output=str(tmp_path / "out" / "s.####.exr"), radius=1),
                                  set()), device=device)
     for f in (1, 2, 3):
