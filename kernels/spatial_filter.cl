@@ -4,7 +4,7 @@
  *
  * Build defines:
  *   NS          number of slots S
- *   REFERENCE   1: the author's C++ rules (zero samples replaced by the mean of the non-zero
+ *   GODDARD   1: the author's C++ rules (zero samples replaced by the mean of the non-zero
  *               ones, all NS slots are taps, limit weight by NS, float64 exp underflow emulated;
  *               mu = mean, clamped edges, no guides, no texture), a scalar kernel of its own
  *               (NDRange (W, H, C)); 0: the normal mode's one body, built at every width
@@ -29,8 +29,8 @@
 #ifndef NS
 #error "NS (number of temporal slots) must be defined"
 #endif
-#ifndef REFERENCE
-#define REFERENCE 0
+#ifndef GODDARD
+#define GODDARD 0
 #endif
 #ifndef AGGRESSIVE
 #define AGGRESSIVE 1
@@ -60,7 +60,7 @@
     __global const float *guides, __constant float *gscale, \
     const int gslot, const float inv_kappa
 
-#if REFERENCE
+#if GODDARD
 /* ---- The author's rules: one pixel of one channel per work-item. */
 #define EXP_UNDERFLOW_F64 (-745.1332191019412f)
 

@@ -5,7 +5,7 @@
  *
  * Build defines:
  *   NS         number of slots S (private arrays are sized by it)
- *   REFERENCE  1: the author's C++ rules (exact zero = missing, 1/N variance, the mean defect),
+ *   GODDARD  1: the author's C++ rules (exact zero = missing, 1/N variance, the mean defect),
  *              a scalar kernel of its own (NDRange (W, H, C)); 0: the normal mode's one body,
  *              built at every width
  *   VW         normal mode: lanes per work-item (kernels/lanes.h; 1 builds the body as a scalar
@@ -24,8 +24,8 @@
 #ifndef NS
 #error "NS (number of temporal slots) must be defined"
 #endif
-#ifndef REFERENCE
-#define REFERENCE 0
+#ifndef GODDARD
+#define GODDARD 0
 #endif
 #ifndef WIDTH_RULE
 #define WIDTH_RULE 1
@@ -48,7 +48,7 @@
     __global const float *weights, __global const float *centre, \
     __global const float *noise_var
 
-#if REFERENCE
+#if GODDARD
 /* ---- The author's rules: one pixel of one channel per work-item. */
 
 /* Median of the first n sorted slots: the mean of the two middle values for an even count. */

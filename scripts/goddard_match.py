@@ -29,7 +29,7 @@ def psnr8(a8: np.ndarray, b8: np.ndarray) -> float:
 
 
 REF_SETTINGS = dict(K=7, alpha=0.005, beta=5.0, blur_mode="aggressive", mu="mean",
-                    stats_mode="reference")
+                    rules="goddard")
 
 
 def run_reference(samples: np.ndarray, **settings) -> np.ndarray:
@@ -37,7 +37,7 @@ def run_reference(samples: np.ndarray, **settings) -> np.ndarray:
     from quieten.reference.temporal_blend import temporal_blend
     s = dict(REF_SETTINGS, **settings)
     valid = np.ones((samples.shape[0],) + samples.shape[2:], np.uint8)
-    blend, stats = temporal_blend(samples, valid, stats_mode=s["stats_mode"])
+    blend, stats = temporal_blend(samples, valid, rules=s["rules"])
     return spatial_filter(samples, valid, stats, blend, **s)
 
 
@@ -47,9 +47,9 @@ def run_kernel(device, samples: np.ndarray, **settings) -> np.ndarray:
     s = dict(REF_SETTINGS, **settings)
     valid = np.ones((samples.shape[0],) + samples.shape[2:], np.uint8)
     x = samples.astype(np.float32)
-    blend, stats = TemporalBlend(device, stats_mode=s.pop("stats_mode")).run(x, valid)
-    stats_mode = REF_SETTINGS["stats_mode"] if "stats_mode" not in settings else settings["stats_mode"]
-    return SpatialFilter(device, stats_mode=stats_mode, **s).run(x, valid, stats, blend)
+    blend, stats = TemporalBlend(device, rules=s.pop("rules")).run(x, valid)
+    rules = REF_SETTINGS["rules"] if "rules" not in settings else settings["rules"]
+    return SpatialFilter(device, rules=rules, **s).run(x, valid, stats, blend)
 
 
 def blend_study(seqs, data: Path, n: int = 5, mistrack: float = 0.0):
@@ -135,7 +135,7 @@ def main(argv=None) -> int:
                             f"({time.perf_counter() - t0:.1f}s)")
                 if a.normal:
                     for mu in ("mean", "blend"):
-                        nm8 = encode8(run_kernel(device, x, stats_mode="normal", mu=mu))
+                        nm8 = encode8(run_kernel(device, x, rules="normal", mu=mu))
                         line.append(f"normal mu={mu}: PSNR {psnr8(nm8, gt8):.2f}")
             print("; ".join(line), flush=True)
     if a.json:

@@ -1,4 +1,4 @@
-"""Stage 4 in reference mode against the author's C++ outputs on a crop of the Goddard data,
+"""Stage 4 under the Goddard rules against the author's C++ outputs on a crop of the Goddard data,
 through scripts/goddard_match.py as a user runs it (the script owns the 8-bit round trip).
 
 The crop (64 x 64 from the top-left, so it includes the image's own clamped top and left

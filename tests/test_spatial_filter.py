@@ -29,8 +29,8 @@ def _window(a, K, reduce):
 TINY = float(np.finfo(np.float32).tiny)
 
 
-def _inputs(x, valid, stats_mode):
-    b, st = temporal_blend(x.astype(np.float64), valid, stats_mode=stats_mode)
+def _inputs(x, valid, rules):
+    b, st = temporal_blend(x.astype(np.float64), valid, rules=rules)
     return b.astype(np.float32), type(st)(*(f.astype(np.float32) for f in st))
 
 
@@ -53,8 +53,8 @@ def _check(device, x, valid, **kw):
     valid = np.asarray(valid, np.uint8)
     S = x.shape[0]
     K = kw.get("K", 7)
-    stats_mode = kw.get("stats_mode", "normal")
-    blend, st = _inputs(x, valid, stats_mode)
+    rules = kw.get("rules", "normal")
+    blend, st = _inputs(x, valid, rules)
     got = SpatialFilter(device, **kw).run(x, valid, st, blend)
     kw.pop("vector_width", None)                      # a kernel option, not a rule
     want, m = spatial_filter(x, valid, st, blend, return_max_exponent=True, **kw)
@@ -91,7 +91,7 @@ def test_reference_mode_random(device, shape, K):
     x = _noisy(rng, shape, zeros=0.25)                # zero samples: the reference's "missing"
     x[:, :, :2, :2] = 0.0                             # all-zero background pixels
     valid = np.ones((shape[0],) + shape[2:], np.uint8)
-    _check(device, x, valid, K=K, stats_mode="reference")
+    _check(device, x, valid, K=K, rules="goddard")
 
 
 def test_reference_mode_matches_8bit_quantised_data(device):
@@ -99,7 +99,7 @@ def test_reference_mode_matches_8bit_quantised_data(device):
     rng = np.random.default_rng(11)
     x = _noisy(rng, (5, 3, 16, 16), zeros=0.05)
     x = ((np.round(255 * np.clip(x, 0, 1) ** (1 / 2.2)) / 255) ** 2.2).astype(np.float32)
-    _check(device, x, np.ones((5, 16, 16), np.uint8), stats_mode="reference")
+    _check(device, x, np.ones((5, 16, 16), np.uint8), rules="goddard")
 
 
 def test_hdr_range_nan_inf_half(device):
@@ -112,7 +112,7 @@ def test_hdr_range_nan_inf_half(device):
     x[3, 1, 4, 4] = np.inf
     x[0, 1, 5, 5] = -np.inf
     valid = np.ones((S, H, W), np.uint8)
-    for kw in (dict(), dict(blur_mode="gentle"), dict(mu="blend"), dict(stats_mode="reference"),
+    for kw in (dict(), dict(blur_mode="gentle"), dict(mu="blend"), dict(rules="goddard"),
                dict(texture=3.0), dict(texture=3.0, vector_width=1), dict(texture=1e-30)):
         _check(device, x, valid, **kw)
 
@@ -122,8 +122,8 @@ def test_degenerate_images(device, texture):
     S, H, W = 5, 6, 7
     one = np.ones((S, H, W), np.uint8)
     zero = np.zeros((S, 2, H, W), np.float32)
-    for mode in ("normal", "reference"):
-        got, _, _ = _check(device, zero, one, stats_mode=mode,
+    for mode in ("normal", "goddard"):
+        got, _, _ = _check(device, zero, one, rules=mode,
                            **({"texture": texture} if mode == "normal" else {}))
         assert np.all(got == 0)                      # all-zero image stays 0
     const = np.full((S, 1, H, W), 0.25, np.float32)
@@ -263,13 +263,13 @@ def test_guides_keep_an_albedo_edge(device):
 def test_reference_mode_refuses_guides(device):
     x = np.ones((5, 1, 3, 3), np.float32)
     one = np.ones((5, 3, 3), np.uint8)
-    blend, st = _inputs(x, one, "reference")
+    blend, st = _inputs(x, one, "goddard")
     with pytest.raises(ValueError):
-        SpatialFilter(device, stats_mode="reference").run(x, one, st, blend,
+        SpatialFilter(device, rules="goddard").run(x, one, st, blend,
                                                           guides=np.ones((1, 3, 3), np.float32),
                                                           guide_scale=[1.0])
     with pytest.raises(ValueError):
-        spatial_filter(x, one, st, blend, stats_mode="reference",
+        spatial_filter(x, one, st, blend, rules="goddard",
                        guides=np.ones((1, 3, 3)), guide_scale=[1.0])
 
 
@@ -362,7 +362,7 @@ def test_vector_does_not_depend_on_band_position(device):
 def test_vector_width_is_checked_and_reference_mode_stays_scalar(device):
     with pytest.raises(ValueError):
         SpatialFilter(device, vector_width=3)
-    assert SpatialFilter(device, stats_mode="reference").vector_width == 1
+    assert SpatialFilter(device, rules="goddard").vector_width == 1
     assert SpatialFilter(device).vector_width == 16
 
 
@@ -393,12 +393,12 @@ def test_texture_term_is_checked(device):
     with pytest.raises(ValueError):
         SpatialFilter(device, texture=-1.0)
     with pytest.raises(ValueError):
-        SpatialFilter(device, stats_mode="reference", texture=3.0)
+        SpatialFilter(device, rules="goddard", texture=3.0)
     rng = np.random.default_rng(3)
     x = _noisy(rng, (5, 1, 4, 4)).astype(np.float64)
-    b, st = temporal_blend(x, np.ones((5, 4, 4), np.uint8), stats_mode="reference")
+    b, st = temporal_blend(x, np.ones((5, 4, 4), np.uint8), rules="goddard")
     with pytest.raises(ValueError):
-        spatial_filter(x, np.ones((5, 4, 4), np.uint8), st, b, stats_mode="reference",
+        spatial_filter(x, np.ones((5, 4, 4), np.uint8), st, b, rules="goddard",
                        texture=3.0)
     with pytest.raises(ValueError):
         spatial_filter(x, np.ones((5, 4, 4), np.uint8), st, b, texture=float("nan"))

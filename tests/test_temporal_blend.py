@@ -31,16 +31,16 @@ def _same_as_scalar(vec, scalar):
     np.testing.assert_allclose(vb, sb, rtol=8 * EPS, atol=TINY)
 
 
-def _check(device, x, valid, stats_mode="normal", **kw):
+def _check(device, x, valid, rules="normal", **kw):
     x = np.asarray(x, np.float32)
     valid = np.asarray(valid, np.uint8)
     S = x.shape[0]
-    kb, ks = TemporalBlend(device, stats_mode=stats_mode, **kw).run(x, valid)
-    if stats_mode == "normal":   # the default vector kernel against the scalar one
+    kb, ks = TemporalBlend(device, rules=rules, **kw).run(x, valid)
+    if rules == "normal":   # the default vector kernel against the scalar one
         _same_as_scalar((kb, ks), TemporalBlend(device, vector_width=1, **kw).run(x, valid))
-    rb, rs = temporal_blend(x.astype(np.float64), valid, stats_mode=stats_mode, **kw)
+    rb, rs = temporal_blend(x.astype(np.float64), valid, rules=rules, **kw)
     m = (valid != 0)[:, None] & np.isfinite(x)
-    if stats_mode == "reference":
+    if rules == "goddard":
         m &= x != 0
     xa = np.where(m, np.abs(x.astype(np.float64)), 0.0)
     vmax = xa.max(axis=0)
@@ -60,15 +60,15 @@ def _check(device, x, valid, stats_mode="normal", **kw):
 
 
 @pytest.mark.parametrize("shape", [(5, 3, 9, 13), (3, 1, 1, 1), (5, 2, 1, 17), (7, 1, 11, 1)])
-@pytest.mark.parametrize("stats_mode", ["normal", "reference"])
-def test_random_shapes(device, shape, stats_mode):
+@pytest.mark.parametrize("rules", ["normal", "goddard"])
+def test_random_shapes(device, shape, rules):
     rng = np.random.default_rng(sum(shape))
     x = rng.gamma(1.5, 1.0, shape).astype(np.float32)
     valid = (rng.random((shape[0],) + shape[2:]) < 0.7).astype(np.uint8)
     valid[(shape[0] - 1) // 2] = 1
-    if stats_mode == "reference":
-        x[rng.random(shape) < 0.3] = 0.0     # zero samples are the reference mode's "missing"
-    _check(device, x, valid, stats_mode)
+    if rules == "goddard":
+        x[rng.random(shape) < 0.3] = 0.0     # zero samples are the Goddard rules' "missing"
+    _check(device, x, valid, rules)
 
 
 @pytest.mark.parametrize("width", ["mad", "std", "mad_std"])
@@ -102,7 +102,7 @@ def test_degenerate_pixels(device):
     x[:, :, 1, 0] = 7.0
     valid[:, 1, 1] = 0                        # no valid sample at all -> zeros
     x[:, 1] = np.float16(np.random.default_rng(1).random((S, H, W)) * 100)  # half-rounded
-    for mode in ("normal", "reference"):
+    for mode in ("normal", "goddard"):
         kb, ks, rb, rs = _check(device, x, valid, mode)
     kb, ks, _, _ = _check(device, x, valid, "normal")
     assert ks.count[0, 0, 1] == 2 and ks.mean[0, 0, 1] == 1.5
@@ -115,13 +115,13 @@ def test_reference_rules_by_hand(device):
     """The author's rules on one pixel: zeros missing, 1/N variance, the mean defect."""
     x = np.array([0.0, 2.0, 0.0, 4.0, 6.0], np.float32).reshape(5, 1, 1, 1)
     valid = np.ones((5, 1, 1), np.uint8)
-    _, ks = TemporalBlend(device, stats_mode="reference").run(x, valid)
+    _, ks = TemporalBlend(device, rules="goddard").run(x, valid)
     # non-zero mean 4; zeros replaced by 4 add nothing; var = (4 + 0 + 4) / 5; mean = 2/5 * 4
     assert ks.count[0, 0, 0] == 3 and ks.min[0, 0, 0] == 2 and ks.max[0, 0, 0] == 6
     assert ks.var[0, 0, 0] == pytest.approx(8 / 5, rel=1e-6)
     assert ks.mean[0, 0, 0] == pytest.approx(1.6, rel=1e-6)
     zero = np.zeros((5, 1, 1, 1), np.float32)
-    _, kz = TemporalBlend(device, stats_mode="reference").run(zero, valid)
+    _, kz = TemporalBlend(device, rules="goddard").run(zero, valid)
     assert all(getattr(kz, f)[0, 0, 0] == 0 for f in kz._fields)
 
 
@@ -192,4 +192,4 @@ def test_vector_widths_and_row_tails(device, W, vw, width):
                         TemporalBlend(device, vector_width=1, **kw).run(x, valid))
     with pytest.raises(ValueError):
         TemporalBlend(device, vector_width=5)
-    assert TemporalBlend(device, stats_mode="reference").vector_width == 1
+    assert TemporalBlend(device, rules="goddard").vector_width == 1

@@ -11,13 +11,13 @@ How it is computed (the device kernel does the same, in float32):
   * The weights are normalised with a running maximum of the exponents (log-sum-exp), so a
     window whose weights are all below the float range still gives its weighted mean instead
     of falling back to mu_i. A tap whose exponent is NaN or -inf counts 0.
-  * ``stats_mode='reference'`` also drops taps whose exponent is below float64's exp underflow
+  * ``rules='goddard'`` also drops taps whose exponent is below float64's exp underflow
     (-745.13), where the C++'s pow(e, x) returns 0, so the two agree even there.
 
 Rules (both modes): a neighbour with variance 0 (this covers the C++'s skip of empty
 background, and its NaN weights from a zero deviation) or no counted sample adds nothing; the
 centre tap is skipped; if pixel i's variance is 0 or no weight is left the output is mu_i.
-Limit weight L: 1 when the neighbour has <= 2 samples (N = S slots in reference mode, the
+Limit weight L: 1 when the neighbour has <= 2 samples (N = S slots under the Goddard rules, the
 counted samples in normal mode), else the soft step of the C++.
 
 Guides (normal mode only): ``guides`` (NG, H, W), the centre frame's guide planes (albedo,
@@ -37,7 +37,7 @@ standard error (n = the counted samples). The weight is exp(-q^2 / 2), the smoot
 neighbour whose mean lies outside the noise of the two means is different surface, not noise.
 Float32 range, as the kernel: T above FLT_MAX is +inf (the tap counts 0); mu_j == mu_i gives 0.
 
-Modes: ``stats_mode='reference'`` = the C++ exactly: stats from stage 3 in reference mode,
+Modes: ``rules='goddard'`` = the C++ exactly: stats from stage 3 under the Goddard rules,
 samples zero-as-missing and replaced by the mean of the pixel's non-zero samples, all S slots
 are taps, clamped edges, mu = the (defective) mean. ``'normal'``: only the counted (valid,
 finite) samples are taps; ``edge`` 'clamp' or 'skip' (taps off the image add nothing);
@@ -83,29 +83,29 @@ def soft_step(x, lo, hi):
 def spatial_filter(samples: np.ndarray, valid: np.ndarray, stats: Stats,
                    blend: np.ndarray | None = None, *, K: int = 7, alpha: float = 0.005,
                    beta: float = 5.0, blur_mode: str = "aggressive", mu: str = "mean",
-                   stats_mode: str = "normal", edge: str | None = None,
+                   rules: str = "normal", edge: str | None = None,
                    guides: np.ndarray | None = None, guide_scale=None,
                    return_max_exponent: bool = False, texture: float = 0.0):
     """-> filtered (C, H, W) float64 (and, with return_max_exponent, the largest weight exponent
     per pixel, -inf where no tap counted: the condition factor of the float32 weights).
-    ``stats`` as made by stage 3 in the same ``stats_mode``."""
+    ``stats`` as made by stage 3 in the same ``rules``."""
     if K < 1 or K % 2 == 0:
         raise ValueError(f"window K must be odd and >= 1, not {K}")
     if blur_mode not in ("aggressive", "gentle"):
         raise ValueError(f"blur_mode must be 'aggressive' or 'gentle', not {blur_mode!r}")
     if mu not in ("mean", "blend"):
         raise ValueError(f"mu must be 'mean' or 'blend', not {mu!r}")
-    ref = stats_mode == "reference"
+    ref = rules == "goddard"
     if ref and mu != "mean":
-        raise ValueError("reference mode uses the plain (defective) mean: mu='mean'")
+        raise ValueError("the Goddard rules use the plain (defective) mean: mu='mean'")
     edge = edge or ("clamp" if ref else "skip")
     if ref and edge != "clamp":
-        raise ValueError("reference mode reads clamped edges")
+        raise ValueError("the Goddard rules read clamped edges")
     v = np.asarray(samples, np.float64)
     S, C, H, W = v.shape
     if guides is not None:
         if ref:
-            raise ValueError("reference mode takes no guides (the C++ had none)")
+            raise ValueError("the Goddard rules take no guides (the C++ had none)")
         g = np.asarray(guides, np.float64)
         if g.ndim != 3 or g.shape[1:] != (H, W):
             raise ValueError(f"guides must be (NG, {H}, {W}), not {g.shape}")
@@ -116,7 +116,7 @@ def spatial_filter(samples: np.ndarray, valid: np.ndarray, stats: Stats,
     if not texture >= 0.0:
         raise ValueError(f"texture (kappa) must be >= 0, not {texture}")
     if texture and ref:
-        raise ValueError("reference mode has no texture term (the author's C++ had none)")
+        raise ValueError("the Goddard rules have no texture term (the author's C++ had none)")
     R = (K - 1) // 2
     st = Stats(*(np.asarray(a, np.float64) for a in stats))
     if ref:

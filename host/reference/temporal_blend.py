@@ -5,8 +5,8 @@ Inputs follow docs/architecture.md: ``samples`` (S, C, H, W), ``valid`` (S, H, W
 (C, H, W) float64.
 
 Which samples count
-  * ``stats_mode='normal'``: a sample counts when its mask is 1 and its value is finite.
-  * ``stats_mode='reference'``: the author's C++ rules (goddardl/temporalDenoise): a sample that
+  * ``rules='normal'``: a sample counts when its mask is 1 and its value is finite.
+  * ``rules='goddard'``: the author's C++ rules (goddardl/temporalDenoise): a sample that
     is exactly 0 is missing (a rejected sample arrives as black); invalid and non-finite samples
     are treated as such zeros too (the C++ reads 8-bit files and never sees NaN). min, max and
     the mean are over the non-zero samples; each zero is replaced by that mean and the variance
@@ -50,21 +50,21 @@ from quieten.method import (ACCEPT, DEFAULT_SCALE, DEFAULT_WIDTH, MAD_TO_SIGMA, 
 REF_MAX_START = np.finfo(np.float64).tiny
 
 
-def counted_mask(samples: np.ndarray, valid: np.ndarray, stats_mode: str = "normal") -> np.ndarray:
+def counted_mask(samples: np.ndarray, valid: np.ndarray, rules: str = "normal") -> np.ndarray:
     """(S, C, H, W) bool: which samples the statistics use (see module doc)."""
-    if stats_mode not in ("normal", "reference"):
-        raise ValueError(f"stats_mode must be 'normal' or 'reference', not {stats_mode!r}")
+    if rules not in ("normal", "goddard"):
+        raise ValueError(f"rules must be 'normal' or 'goddard', not {rules!r}")
     v = np.asarray(samples, np.float64)
     m = (np.asarray(valid) != 0)[:, None, :, :] & np.isfinite(v)
-    if stats_mode == "reference":
+    if rules == "goddard":
         m &= v != 0.0
     return m
 
 
-def sample_stats(samples: np.ndarray, valid: np.ndarray, stats_mode: str = "normal") -> Stats:
+def sample_stats(samples: np.ndarray, valid: np.ndarray, rules: str = "normal") -> Stats:
     v = np.asarray(samples, np.float64)
     S = v.shape[0]
-    m = counted_mask(v, valid, stats_mode)
+    m = counted_mask(v, valid, rules)
     n = m.sum(axis=0).astype(np.float64)
     total = np.zeros(v.shape[1:])
     for s in range(S):                                  # slot order, as the C++ sums
@@ -75,7 +75,7 @@ def sample_stats(samples: np.ndarray, valid: np.ndarray, stats_mode: str = "norm
     dev2 = np.where(m, (v - mean) ** 2, 0.0)            # two-pass: deviations from the mean
     vmin = np.where(m, v, np.inf).min(axis=0)
     vmax = np.where(m, v, -np.inf).max(axis=0)
-    if stats_mode == "normal":
+    if rules == "normal":
         with np.errstate(invalid="ignore", divide="ignore"):
             var = dev2.sum(axis=0) / n
     else:
@@ -97,7 +97,7 @@ def reference_fill(samples: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """(S, C, H, W) samples as the C++'s stage 4 sees them: each missing sample replaced by the
     mean of the pixel's non-zero samples (all-zero pixels stay 0)."""
     v = np.asarray(samples, np.float64)
-    m = counted_mask(v, valid, "reference")
+    m = counted_mask(v, valid, "goddard")
     n = m.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         mnz = np.where(m, v, 0.0).sum(axis=0) / n
@@ -127,13 +127,13 @@ def blend_width(v: np.ndarray, m: np.ndarray, med: np.ndarray, width: str, scale
     return scale * mad
 
 
-def temporal_blend(samples: np.ndarray, valid: np.ndarray, *, stats_mode: str = "normal",
+def temporal_blend(samples: np.ndarray, valid: np.ndarray, *, rules: str = "normal",
                    width: str = DEFAULT_WIDTH, width_scale: float = DEFAULT_SCALE,
                    time_sigma: float | None = None) -> tuple[np.ndarray, Stats]:
     """-> (blend (C, H, W) float64, Stats)."""
     v = np.asarray(samples, np.float64)
-    stats = sample_stats(v, valid, stats_mode)
-    m = counted_mask(v, valid, stats_mode)
+    stats = sample_stats(v, valid, rules)
+    m = counted_mask(v, valid, rules)
     med = _nanmedian(np.where(m, v, np.nan))
     n = m.sum(axis=0)
     mean = np.where(n > 0, np.where(m, v, 0.0).sum(axis=0) / np.maximum(n, 1), 0.0)

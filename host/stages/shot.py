@@ -53,12 +53,12 @@ class _PassWork:
         self.gather = TemporalGather(device, GatherOptions(
             bilinear=s.read == "bilinear", ident_mode=plan.id_mode or "distance",
             ident_threshold=s.id_threshold)) if plan.gather else None
-        stats_mode = "reference" if s.rules == "goddard" else "normal"  # the stages' word for it
+        rules = s.rules
         vw = device.shape.vector_width  # lanes per work-item: the device's shape (quieten.device)
-        self.blend = TemporalBlend(device, stats_mode=stats_mode, vector_width=vw)
+        self.blend = TemporalBlend(device, rules=rules, vector_width=vw)
         self.spatial = SpatialFilter(device, K=s.window, alpha=s.alpha, beta=s.beta,
                                      blur_mode=s.blur_mode, mu=s.mu,
-                                     stats_mode=stats_mode,
+                                     rules=rules,
                                      texture=s.texture if s.rules == "normal" else 0.0,
                                      vector_width=vw) if s.spatial else None
         self.samples = device.empty(self.S * self.C * px * 4)
@@ -67,7 +67,7 @@ class _PassWork:
         self.stats = device.empty(5 * self.C * px * 4)
         self.out = device.empty(self.C * px * 4) if self.spatial else None
         # Acceptance (stage 2b) in the normal mode whenever there are temporal samples, traced
-        # or co-located (a static shot's light can change too); the reference mode keeps the
+        # or co-located (a static shot's light can change too); the Goddard rules keep the
         # author's rules untouched (the Goddard match).
         on = accepts(s)
         self.accept = SampleWeights(device, vector_width=vw) if on else None
@@ -179,7 +179,7 @@ class StageSet:
             return self.device.read(wk.blend_buf, (wk.C, h, w))
         # feature-guided stage 4 when the ring holds guides (normal mode only: the reference
         # mode is the author's unguided filter); they are read at the centre frame's slot
-        guides = getattr(ring, "guides", None) if wk.spatial.stats_mode == "normal" else None
+        guides = getattr(ring, "guides", None) if wk.spatial.rules == "normal" else None
         wk.spatial.enqueue(wk.samples, wk.valid, wk.stats, wk.blend_buf, wk.out, shape,
                            guides=guides, guide_scale=getattr(ring, "guide_scale", None),
                            guide_slot=int(slots[(wk.S - 1) // 2]))

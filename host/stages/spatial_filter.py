@@ -18,14 +18,14 @@ from quieten.stages import Needs
 
 class SpatialFilter:
     """``SpatialFilter(device, K=7, alpha=0.005, beta=5.0, blur_mode='aggressive', mu='mean',
-    stats_mode='normal', edge=None, vector_width=16, texture=0.0)``.
+    rules='normal', edge=None, vector_width=16, texture=0.0)``.
 
     ``texture`` = kappa > 0 switches on the texture term (normal mode only; the reference's
     module doc states it): a neighbour whose temporal mean differs from the pixel's by more than
     kappa standard errors counts less. 0 builds the program without it (-DTEXTURE=0: the old
     program). The pipeline passes ``Settings.texture`` (default 3, stage 2b's kappa).
 
-    ``edge`` defaults to 'clamp' in reference mode and 'skip' otherwise.
+    ``edge`` defaults to 'clamp' under the Goddard rules and 'skip' otherwise.
 
     ``vector_width`` (1, 2, 4, 8 or 16): in normal mode each work-item filters that many
     x-adjacent pixels as lanes (-DVW, NDRange (ceil(W / VW), H, C)), which PoCL compiles to
@@ -36,7 +36,7 @@ class SpatialFilter:
     """
 
     def __init__(self, device, K: int = 7, alpha: float = 0.005, beta: float = 5.0,
-                 blur_mode: str = "aggressive", mu: str = "mean", stats_mode: str = "normal",
+                 blur_mode: str = "aggressive", mu: str = "mean", rules: str = "normal",
                  edge: str | None = None,
                  vector_width: int = 16, texture: float = 0.0):
         if K < 1 or K % 2 == 0:
@@ -45,13 +45,13 @@ class SpatialFilter:
             raise ValueError(f"blur_mode must be 'aggressive' or 'gentle', not {blur_mode!r}")
         if mu not in ("mean", "blend"):
             raise ValueError(f"mu must be 'mean' or 'blend', not {mu!r}")
-        if stats_mode not in ("normal", "reference"):
-            raise ValueError(f"stats_mode must be 'normal' or 'reference', not {stats_mode!r}")
-        edge = edge or ("clamp" if stats_mode == "reference" else "skip")
+        if rules not in ("normal", "goddard"):
+            raise ValueError(f"rules must be 'normal' or 'goddard', not {rules!r}")
+        edge = edge or ("clamp" if rules == "goddard" else "skip")
         if edge not in ("clamp", "skip"):
             raise ValueError(f"edge must be 'clamp' or 'skip', not {edge!r}")
-        if stats_mode == "reference" and (mu != "mean" or edge != "clamp"):
-            raise ValueError("reference mode uses the plain mean and clamped edges")
+        if rules == "goddard" and (mu != "mean" or edge != "clamp"):
+            raise ValueError("the Goddard rules use the plain mean and clamped edges")
         if not 0.0 <= alpha <= 1.0:
             raise ValueError(f"alpha must be in 0..1, not {alpha}")
         if beta < 0:
@@ -60,27 +60,27 @@ class SpatialFilter:
             raise ValueError(f"vector_width must be 1, 2, 4, 8 or 16, not {vector_width}")
         if not float(texture) >= 0.0:
             raise ValueError(f"texture (kappa) must be >= 0, not {texture}")
-        if texture and stats_mode == "reference":
-            raise ValueError("reference mode has no texture term (the author's C++ had none)")
+        if texture and rules == "goddard":
+            raise ValueError("the Goddard rules have no texture term (the author's C++ had none)")
         self.texture = float(texture)
         self.device = device
-        # reference mode keeps the scalar kernel exactly (tests/test_goddard.py)
-        self.vector_width = 1 if stats_mode == "reference" else int(vector_width)
+        # the Goddard rules keep the scalar kernel exactly (tests/test_goddard.py)
+        self.vector_width = 1 if rules == "goddard" else int(vector_width)
         self.K, self.alpha, self.beta = int(K), float(alpha), float(beta)
-        self.blur_mode, self.mu, self.stats_mode, self.edge = blur_mode, mu, stats_mode, edge
+        self.blur_mode, self.mu, self.rules, self.edge = blur_mode, mu, rules, edge
         self._G = None
         self._dummy = None
         self._scales = {}
 
     def _kernel(self, S: int, NG: int = 0):
-        defines = {"NS": int(S), "REFERENCE": int(self.stats_mode == "reference"),
+        defines = {"NS": int(S), "GODDARD": int(self.rules == "goddard"),
                    "AGGRESSIVE": int(self.blur_mode == "aggressive"),
                    "MU_BLEND": int(self.mu == "blend"), "EDGE_SKIP": int(self.edge == "skip")}
         if NG:
             defines["NG"] = int(NG)   # left out when 0, so the unguided program is the old one
         if self.texture:
             defines["TEXTURE"] = 1
-        if self.stats_mode == "normal":
+        if self.rules == "normal":
             defines["VW"] = self.vector_width
         return cl.Kernel(self.device.program("spatial_filter.cl", defines), "spatial_filter")
 
@@ -113,8 +113,8 @@ class SpatialFilter:
                 raise ValueError("mu='blend' needs the stage 3 blend buffer")
             blend = stats  # unread by a MU_BLEND=0 program
         NG = 0 if guides is None or guide_scale is None else int(np.size(guide_scale))
-        if NG and self.stats_mode == "reference":
-            raise ValueError("reference mode takes no guides (the author's C++ had none)")
+        if NG and self.rules == "goddard":
+            raise ValueError("the Goddard rules take no guides (the author's C++ had none)")
         if NG:
             gbuf, sbuf = guides, self._scale_buffer(guide_scale)
         else:
@@ -126,7 +126,7 @@ class SpatialFilter:
                    np.int32(W), np.int32((self.K - 1) // 2), np.float32(self.alpha),
                    np.float32(self.beta), gbuf, sbuf, np.int32(guide_slot),
                    np.float32(1.0 / self.texture if self.texture else 0.0))
-        if self.stats_mode == "reference":
+        if self.rules == "goddard":
             return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
                                               wait_for=wait_for)
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H, C)

@@ -29,7 +29,7 @@ def stats_to_array(stats) -> np.ndarray:
 
 
 class TemporalBlend:
-    """``TemporalBlend(device, stats_mode='normal', width=..., width_scale=..., time_sigma=None,
+    """``TemporalBlend(device, rules='normal', width=..., width_scale=..., time_sigma=None,
     vector_width=16)``.
 
     ``vector_width`` (1, 2, 4, 8 or 16): in normal mode each work-item of kernel
@@ -39,28 +39,28 @@ class TemporalBlend:
     mode (the author's rules) builds its own scalar kernel, and its vector_width is 1.
     """
 
-    def __init__(self, device, stats_mode: str = "normal", width: str = DEFAULT_WIDTH,
+    def __init__(self, device, rules: str = "normal", width: str = DEFAULT_WIDTH,
                  width_scale: float = DEFAULT_SCALE, time_sigma: float | None = None,
                  vector_width: int = 16):
-        if stats_mode not in ("normal", "reference"):
-            raise ValueError(f"stats_mode must be 'normal' or 'reference', not {stats_mode!r}")
+        if rules not in ("normal", "goddard"):
+            raise ValueError(f"rules must be 'normal' or 'goddard', not {rules!r}")
         if width not in WIDTH_RULES:
             raise ValueError(f"width must be one of {WIDTH_RULES}, not {width!r}")
         if int(vector_width) not in (1, 2, 4, 8, 16):
             raise ValueError(f"vector_width must be 1, 2, 4, 8 or 16, not {vector_width}")
-        # reference mode keeps the scalar kernel (the Goddard match)
-        self.vector_width = 1 if stats_mode == "reference" else int(vector_width)
+        # the Goddard rules keep the scalar kernel (the Goddard match)
+        self.vector_width = 1 if rules == "goddard" else int(vector_width)
         self.device = device
-        self.stats_mode = stats_mode
+        self.rules = rules
         self.width = width
         self.width_scale = float(width_scale)
         self.time_sigma = float(time_sigma) if time_sigma else 0.0  # <= 0: no time falloff
         self._dummy = device.empty(4)
 
     def _kernel(self, S: int, weighted: bool = False):
-        defines = {"NS": int(S), "REFERENCE": int(self.stats_mode == "reference"),
+        defines = {"NS": int(S), "GODDARD": int(self.rules == "goddard"),
                    "WIDTH_RULE": _WIDTH_CODE[self.width], "WEIGHTED": int(weighted)}
-        if self.stats_mode == "normal":
+        if self.rules == "normal":
             defines["VW"] = self.vector_width
         return cl.Kernel(self.device.program("temporal_blend.cl", defines), "temporal_blend")
 
@@ -81,15 +81,15 @@ class TemporalBlend:
         """
         S, C, H, W = (int(v) for v in shape)
         weighted = weights is not None
-        if weighted and self.stats_mode == "reference":
-            raise ValueError("weighted blending is the normal mode's; reference mode has no weights")
+        if weighted and self.rules == "goddard":
+            raise ValueError("weighted blending is the normal mode's; the Goddard rules have no weights")
         k = self._kernel(S, weighted)
         d = self._dummy
         k.set_args(samples, valid, blend, stats, np.int32(C), np.int32(H), np.int32(W),
                    np.float32(self.width_scale), np.float32(self.time_sigma),
                    weights if weighted else d, centre if weighted else d,
                    noise_var if weighted else d)
-        if self.stats_mode == "reference":
+        if self.rules == "goddard":
             return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
                                               wait_for=wait_for)
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H, C)
