@@ -361,7 +361,7 @@ def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int
 def device_bytes(plan: Plan, rows: int | None = None) -> int:
     """Device memory a shot needs for frames of ``rows`` rows (default: whole frames): the
     ring of 2r+1 frames and what every stage declares (quieten.stages.Needs)."""
-    from quieten.stages.shot import bytes_per_pixel
+    from quieten.stages.stage_set import bytes_per_pixel
     px = (plan.height if rows is None else rows) * plan.width
     return px * (FrameRing.bytes_per_pixel(plan) + bytes_per_pixel(plan))
 
@@ -374,8 +374,8 @@ def largest_buffer(plan: Plan, rows: int | None = None) -> int:
 
 def band_halo(plan: Plan, max_motion_y: float) -> int:
     """Rows a band needs beyond the rows it owns so that they come out exactly as in a whole
-    frame: the stages' reaches (quieten.stages.shot.halo_rows), with three rows to spare."""
-    from quieten.stages.shot import halo_rows
+    frame: the stages' reaches (quieten.stages.stage_set.halo_rows), with three rows to spare."""
+    from quieten.stages.stage_set import halo_rows
     return halo_rows(plan, max_motion_y) + 3
 
 
@@ -421,7 +421,7 @@ class FrameRing:
         px = h * w
         self.values = {p.name: device.empty(s * len(p.channels) * px * 4) for p in plan.passes}
         self.ident = device.empty(s * plan.id_channels * px * 4) if plan.reject else None
-        # stage 4's guides: (s, G, H, W), read at the centre frame's slot (quieten.stages.shot)
+        # stage 4's guides: (s, G, H, W), read at the centre frame's slot (quieten.stages.stage_set)
         self.guides = device.empty(s * plan.guide_channels * px * 4) if plan.guide_ring else None
         self.guide_scale = plan.guide_scale if plan.guide_ring else None
         vectors = plan.gather
@@ -561,7 +561,7 @@ class ShotDenoiser:
         self.settings = settings.validate()
         self.device = device
         self.launches: dict[str, int] = {"backward_vectors": 0, "temporal_gather": 0,
-                                         "sample_weights": 0, "temporal_blend": 0,
+                                         "acceptance": 0, "temporal_blend": 0,
                                          "spatial_filter": 0}
 
     def run(self, progress: Progress | None = None) -> RunResult:

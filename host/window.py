@@ -20,10 +20,10 @@ from quieten.device import Device
 class Window:
     def __init__(self, device: Device, plan, launches: dict[str, int] | None = None):
         from quieten.pipeline import FrameRing
-        from quieten.stages.shot import StageSet
+        from quieten.stages.stage_set import StageSet
         self.device, self.plan = device, plan
         self.launches = launches if launches is not None else {}
-        for name in ("backward_vectors", "temporal_gather", "sample_weights", "temporal_blend",
+        for name in ("backward_vectors", "temporal_gather", "acceptance", "temporal_blend",
                      "spatial_filter"):
             self.launches.setdefault(name, 0)
         self.ring = FrameRing(device, plan)

@@ -11,7 +11,7 @@
  *   VW         normal mode: lanes per work-item (kernels/lanes.h; 1 builds the body as a scalar
  *              kernel), NDRange (ceil(W / VW), H, C)
  *   WIDTH_RULE 0: 1.4826 MAD, 1: std, 2: MAD falling back to std where the MAD is 0
- *   WEIGHTED   1 (normal mode): the acceptance of kernels/sample_weights.cl (weights, repaired
+ *   WEIGHTED   1 (normal mode): the acceptance of kernels/acceptance.cl (weights, repaired
  *              centre, noise variance; reference: temporal_blend_weighted): counted = weight >=
  *              ACCEPT, the blend weights times the acceptance weight, var = noise_var below
  *              MIN_COUNT samples; writes the accepted mask into valid and the repaired centre

@@ -56,7 +56,7 @@ DEVICE_TESTS = ["tests/test_device.py", "tests/test_device_shape.py",
 FAST_TESTS = ["tests/test_device.py"]
 SIZES = {"1080p": (1920, 1080), "4K": (3840, 2160)}
 FAST_SIZES = {"tiny": (64, 36), "small": (128, 72)}
-STAGES = ("backward_vectors", "temporal_gather", "sample_weights", "temporal_blend",
+STAGES = ("backward_vectors", "temporal_gather", "acceptance", "temporal_blend",
           "spatial_filter")
 NVIDIA_DIRS = ["/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/nvidia/lib64",
                "/usr/local/nvidia/lib", "/run/nvidia/driver/usr/lib/x86_64-linux-gnu",
@@ -212,7 +212,7 @@ def run_stages(dev, H: int, W: int, reps: int, inputs=None) -> dict:
     """Per-stage wall-clock seconds (median of reps after a warm-up) and the outputs."""
     import numpy as np
     from quieten.stages.backward_vectors import BackwardVectors
-    from quieten.stages.sample_weights import SampleWeights
+    from quieten.stages.acceptance import Acceptance
     from quieten.stages.spatial_filter import SpatialFilter
     from quieten.stages.temporal_blend import TemporalBlend
     from quieten.stages.temporal_gather import TemporalGather
@@ -231,7 +231,7 @@ def run_stages(dev, H: int, W: int, reps: int, inputs=None) -> dict:
              noise=e(C * px * 4), conf=e(px * 4), blend=e(C * px * 4), stats=e(5 * C * px * 4),
              out=e(C * px * 4))
     st = dict(backward_vectors=BackwardVectors(dev), temporal_gather=TemporalGather(dev),
-              sample_weights=SampleWeights(dev, vector_width=vw),
+              acceptance=Acceptance(dev, vector_width=vw),
               temporal_blend=TemporalBlend(dev, vector_width=vw),
               spatial_filter=SpatialFilter(dev, K=7, vector_width=vw, texture=3.0))
     shape = (S, C, H, W)
@@ -241,7 +241,7 @@ def run_stages(dev, H: int, W: int, reps: int, inputs=None) -> dict:
         "temporal_gather": lambda: st["temporal_gather"].enqueue(
             b["values"], b["slots"], b["fwd"], b["fv"], b["bwd"], b["bv"], b["ident"],
             o["samples"], o["valid"], S=S, C=C, H=H, W=W, CI=CI, score=o["score"]),
-        "sample_weights": lambda: st["sample_weights"].enqueue(
+        "acceptance": lambda: st["acceptance"].enqueue(
             o["samples"], o["valid"], o["weights"], o["centre"], o["noise"], o["conf"], S=S, C=C,
             H=H, W=W, score=o["score"], ident=b["ident"], ident_slot=R, CI=CI),
         "temporal_blend": lambda: st["temporal_blend"].enqueue(
@@ -268,7 +268,7 @@ def run_stages(dev, H: int, W: int, reps: int, inputs=None) -> dict:
                       "temporal_gather": gathered,
                       "temporal_blend": dev.read(o["blend"], (C, H, W)),
                       "spatial_filter": dev.read(o["out"], (C, H, W)),
-                      "sample_weights": dev.read(o["weights"], (S, H, W))}
+                      "acceptance": dev.read(o["weights"], (S, H, W))}
     return res
 
 

@@ -115,7 +115,7 @@ def _kernels(dev) -> int:
     print("exp probe:", json.dumps(acc))
 
 
-    from quieten.stages.sample_weights import SampleWeights
+    from quieten.stages.acceptance import Acceptance
     from quieten.stages.spatial_filter import SpatialFilter
     from quieten.stages.temporal_blend import TemporalBlend
     rng = np.random.default_rng(3)
@@ -125,7 +125,7 @@ def _kernels(dev) -> int:
     valid = (rng.random((S, H, W)) > 0.2).astype(np.uint8)
     valid[(S - 1) // 2] = 1
     for vw in (1, 4, 16):
-        w = SampleWeights(dev, vector_width=vw).run(x, valid)
+        w = Acceptance(dev, vector_width=vw).run(x, valid)
         blend, stats = TemporalBlend(dev, vector_width=vw).run(x, valid)
         SpatialFilter(dev, K=3, vector_width=vw).run(x, valid, stats, blend)
         print(f"vector width {vw}: ok ({len(w)} outputs)")

@@ -116,18 +116,18 @@ class Cell:
         return f"{self.rel:.1e} / {self.abs:.1e}" + (f" [{extra}]" if extra else "")
 
 
-STAGES = ["1 backward_vectors", "2 temporal_gather", "2b sample_weights", "3 blend",
+STAGES = ["1 backward_vectors", "2 temporal_gather", "2b acceptance", "3 blend",
           "3 stats", "4 spatial_filter"]
 
 
 def measure(device, name, seed=1):
     from quieten.reference.backward_vectors import backward_vectors as ref_bv
-    from quieten.reference.sample_weights import sample_weights as ref_sw
+    from quieten.reference.acceptance import acceptance as ref_sw
     from quieten.reference.spatial_filter import spatial_filter as ref_sf
     from quieten.reference.temporal_blend import Stats, temporal_blend as ref_tb
     from quieten.reference.temporal_gather import temporal_gather as ref_tg
     from quieten.stages.backward_vectors import BackwardVectors
-    from quieten.stages.sample_weights import SampleWeights
+    from quieten.stages.acceptance import Acceptance
     from quieten.stages.spatial_filter import SpatialFilter
     from quieten.stages.temporal_blend import TemporalBlend
     from quieten.stages.temporal_gather import GatherOptions, TemporalGather
@@ -154,11 +154,11 @@ def measure(device, name, seed=1):
     cells["2 temporal_gather"].add(np.where(both[:, None], gs, 0), np.where(both[:, None], rs, 0))
     cells["2 temporal_gather"].mask(gv, rv2)
 
-    sw = SampleWeights(device)
+    sw = Acceptance(device)
     w, cen, nv, conf = sw.run(samples, valid)
     rw, rcen, rnv, rconf = ref_sw(samples, valid)
     for dv, rf in ((w, rw), (cen, rcen), (nv, rnv), (conf, rconf)):
-        cells["2b sample_weights"].add(dv, rf)
+        cells["2b acceptance"].add(dv, rf)
 
     tb = TemporalBlend(device)
     blend, stats = tb.run(samples, valid)

@@ -161,9 +161,9 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
             nbytes = S * fl + S * P + 5 * fl + fl
         elif name == "temporal_gather":
             nbytes = S * fl + S * (2 * 2 * 4 * P + 2 * P) + S * CI * 4 * P + S * fl + S * P
-        elif name == "sample_luma":      # stage 2b's pre-pass: samples + masks in, Y + flag out
+        elif name == "acceptance_luma":      # stage 2b's pre-pass: samples + masks in, Y + flag out
             nbytes = S * fl + S * P + S * 4 * P + S * P
-        elif name in ("sample_weights", "sample_weights_vec"):
+        elif name in ("acceptance", "acceptance_vec"):
             # stage 2b: samples and masks in, weights + centre + noise variance + confidence out;
             # per (pixel, sample) 2 box passes of (2 BOX + 1)^2 taps; exps: one per sample
             exps = S * P

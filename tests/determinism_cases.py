@@ -83,7 +83,7 @@ def stage_cases(device, bilinear=True):
     """name -> (function of a row range (y0, y1) returning a tuple of numpy outputs for those
     input rows, rows a crop loses at each cut edge). Every output is per pixel: (..., H, W)."""
     from quieten.stages.backward_vectors import BackwardVectors
-    from quieten.stages.sample_weights import SampleWeights
+    from quieten.stages.acceptance import Acceptance
     from quieten.stages.spatial_filter import SpatialFilter
     from quieten.stages.temporal_blend import TemporalBlend
     from quieten.stages.temporal_gather import GatherOptions, TemporalGather
@@ -112,7 +112,7 @@ def stage_cases(device, bilinear=True):
         b, stt = tb.run(cut(samples, y0, y1), cut(valid, y0, y1))
         return (b,) + tuple(np.asarray(f) for f in stt)
 
-    sw = SampleWeights(device)
+    sw = Acceptance(device)
 
     def s2b(y0, y1):
         return sw.run(cut(samples, y0, y1), cut(valid, y0, y1), ident=cut(d["ident"][2], y0, y1))
@@ -124,7 +124,7 @@ def stage_cases(device, bilinear=True):
     # halos: stage 1 scatter reach (|F| + R + footprint), stage 2 the chained path, 2b its box
     # (BOX 3) plus the neighbour pair, stage 4 K/2
     return {"backward_vectors": (s1, 4), "temporal_gather": (s2, 6),
-            "sample_weights": (s2b, 5), "temporal_blend": (s3, 0),
+            "acceptance": (s2b, 5), "temporal_blend": (s3, 0),
             "spatial_filter": (s4, 3)}
 
 

@@ -1,4 +1,4 @@
-"""Stage 2b (kernels/sample_weights.cl) and stage 3's weighted mode vs their float64 references.
+"""Stage 2b (kernels/acceptance.cl) and stage 3's weighted mode vs their float64 references.
 
 Bounds (eps = float32 epsilon 2^-23):
   * weights: |d| <= 2e-4 on O(1) data. The box statistics are sums of <= 49 float32 terms
@@ -17,10 +17,10 @@ policy exactly (a non-finite sample gets weight 0, outputs finite, weights in [0
 import numpy as np
 import pytest
 
-from quieten.reference import sample_weights as ref
+from quieten.reference import acceptance as ref
 from quieten.reference.temporal_blend import temporal_blend_weighted
 from quieten.reference.temporal_gather import ident_footprint
-from quieten.stages.sample_weights import SampleWeights
+from quieten.stages.acceptance import Acceptance
 from quieten.stages.temporal_blend import TemporalBlend
 
 EPS = float(np.finfo(np.float32).eps)
@@ -34,14 +34,14 @@ def _run(device, x, valid, score=None, ident=None):
     16 eps x S of their size)."""
     x = np.asarray(x, np.float32)
     valid = np.asarray(valid, np.uint8)
-    k = SampleWeights(device).run(x, valid, score, ident)
-    s1 = SampleWeights(device, vector_width=1).run(x, valid, score, ident)
+    k = Acceptance(device).run(x, valid, score, ident)
+    s1 = Acceptance(device, vector_width=1).run(x, valid, score, ident)
     np.testing.assert_allclose(k[0], s1[0], rtol=0, atol=4 * EPS)
     np.testing.assert_array_equal(k[1].view(np.uint32), s1[1].view(np.uint32))   # centre
     np.testing.assert_array_equal(k[2].view(np.uint32), s1[2].view(np.uint32))   # noise_var
     np.testing.assert_allclose(k[3], s1[3], rtol=16 * EPS * x.shape[0], atol=16 * EPS)
     foot = None if ident is None else ident_footprint(ident.astype(np.float64))
-    r = ref.sample_weights(x.astype(np.float64), valid,
+    r = ref.acceptance(x.astype(np.float64), valid,
                            None if score is None else score.astype(np.float64), foot)
     return k, r
 
@@ -198,7 +198,7 @@ def test_weights_scale_free_under_powers_of_two(device, k):
     x[0] += 0.5                        # a light change: weights spread over (0, 1)
     valid = (rng.random((S, H, W)) > 0.2).astype(np.uint8)
     valid[(S - 1) // 2] = 1
-    sw = SampleWeights(device)
+    sw = Acceptance(device)
     w1, c1, _, f1 = sw.run(x, valid)
     w2, c2, _, f2 = sw.run(x * np.float32(2.0 ** k), valid)
     assert np.mean((w1 > 0.01) & (w1 < 0.99)) > 0.02 and np.mean(w1 < 0.5) > 0.05  # not all 0/1
@@ -225,7 +225,7 @@ def test_structured_change_rejected_noise_kept(device):
     x = _stripes(S, C, H, W, [3, 0, 0, 0, 0], 0.02, seed=41).astype(np.float32)
     valid = np.ones((S, H, W), np.uint8)
     kw, rw = _close(device, x, valid)
-    old = ref.sample_weights(x.astype(np.float64), valid, use_struct=False)[0]
+    old = ref.acceptance(x.astype(np.float64), valid, use_struct=False)[0]
     inner = (slice(ref.BOX, -ref.BOX), slice(ref.BOX, -ref.BOX))   # full boxes: mean of d ~ 0
     assert old[0][inner].min() > 0.9                   # the old rules accepted the ghost
     assert kw[0].max() < 0.1 and rw[0].max() < 0.1     # the structure test rejects it
@@ -247,7 +247,7 @@ def test_structure_null_on_noise_only(device):
     x = (1.0 + rng.normal(0.0, 0.02, (S, C, H, W))).astype(np.float32)
     valid = np.ones((S, H, W), np.uint8)
     kw, rw = _close(device, x, valid)
-    old = ref.sample_weights(x.astype(np.float64), valid, use_struct=False)[0]
+    old = ref.acceptance(x.astype(np.float64), valid, use_struct=False)[0]
     struct = np.delete(rw / old, 2, axis=0)
     B = ref.BOX
     assert struct[:, B:-B, B:-B].min() > 0.5 and (struct < 0.5).mean() < 0.002
@@ -269,7 +269,7 @@ def test_structure_flat_centre(device):
     chk = np.where((np.add.outer(np.arange(H), np.arange(W)) % 2) == 0, 0.2, -0.2)
     x[0] += chk[None].astype(np.float32)
     kw, rw = _close(device, x, valid, wbound=0.0)
-    old = ref.sample_weights(x.astype(np.float64), valid, use_struct=False)[0]
+    old = ref.acceptance(x.astype(np.float64), valid, use_struct=False)[0]
     assert old[0].min() > 0.9
     assert np.all(kw[0] == 0.0) and np.all(rw[0] == 0.0)
     assert np.all(kw[1:] == 1.0) and np.all(rw[1:] == 1.0)
@@ -288,11 +288,11 @@ def test_vector_widths_and_row_tails(device, W, vw):
     score = rng.uniform(0.0, 0.02, (S, H, W)).astype(np.float32)
     ident = rng.uniform(0.0, 1.0, (3, H, W)).astype(np.float32)
     for sc, idt in ((None, None), (score, ident)):
-        a = SampleWeights(device, vector_width=1).run(x, valid, sc, idt)
-        b = SampleWeights(device, vector_width=vw).run(x, valid, sc, idt)
+        a = Acceptance(device, vector_width=1).run(x, valid, sc, idt)
+        b = Acceptance(device, vector_width=vw).run(x, valid, sc, idt)
         np.testing.assert_allclose(b[0], a[0], rtol=0, atol=4 * EPS)
         np.testing.assert_array_equal(b[1].view(np.uint32), a[1].view(np.uint32))
         np.testing.assert_array_equal(b[2].view(np.uint32), a[2].view(np.uint32))
         np.testing.assert_allclose(b[3], a[3], rtol=16 * EPS * S, atol=16 * EPS)
     with pytest.raises(ValueError):
-        SampleWeights(device, vector_width=3)
+        Acceptance(device, vector_width=3)

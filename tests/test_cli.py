@@ -53,7 +53,7 @@ def test_settings_defaults_are_the_authors():
     s = Settings()
     assert (s.window, s.alpha, s.beta, s.blur_mode, s.radius) == (7, 0.005, 5.0, "aggressive", 2)
     # the texture term (issue 8) is on by default in normal mode, with stage 2b's kappa
-    from quieten.reference.sample_weights import KAPPA
+    from quieten.reference.acceptance import KAPPA
     assert s.texture == KAPPA and s.rules == "normal"
     ns = cli.parse(["denoise", "a.####.exr", "-o", "b.####.exr",
                     "--pass", "ViewLayer.Diffuse Direct", "--pass", "x"])

@@ -10,7 +10,7 @@ import pytest
 import determinism_cases as ds
 
 H = 37
-STAGES = ["backward_vectors", "temporal_gather", "sample_weights", "temporal_blend", "spatial_filter"]
+STAGES = ["backward_vectors", "temporal_gather", "acceptance", "temporal_blend", "spatial_filter"]
 
 
 @pytest.fixture(scope="module", params=[False, True], ids=["nearest", "bilinear"])

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from quieten.stages.backward_vectors import BackwardVectors
-from quieten.stages.sample_weights import SampleWeights
+from quieten.stages.acceptance import Acceptance
 from quieten.stages.spatial_filter import SpatialFilter
 from quieten.stages.temporal_blend import TemporalBlend
 from quieten.stages.temporal_gather import TemporalGather
@@ -195,7 +195,7 @@ def test_stage2b_acceptance_by_definition(device, vw):
     x = x.astype(np.float32)
     valid = (rng.random((S, H, W)) > 0.1).astype(np.uint8)
     valid[2] = 1
-    w, centre, nv, conf = SampleWeights(device, vector_width=vw).run(x, valid)
+    w, centre, nv, conf = Acceptance(device, vector_width=vw).run(x, valid)
     ww, wnv, wconf = acceptance_by_definition(x, valid)
     np.testing.assert_allclose(w, ww, atol=2e-5)
     np.testing.assert_allclose(nv, wnv, rtol=2e-5, atol=1e-9)

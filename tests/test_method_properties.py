@@ -33,7 +33,7 @@ from quieten.frames import FramePattern
 from quieten.pipeline import denoise
 from quieten.settings import Settings
 from quieten.stages.backward_vectors import BackwardVectors
-from quieten.stages.sample_weights import SampleWeights
+from quieten.stages.acceptance import Acceptance
 from quieten.stages.spatial_filter import SpatialFilter
 from quieten.stages.temporal_blend import TemporalBlend
 from quieten.stages.temporal_gather import TemporalGather
@@ -54,7 +54,7 @@ def _stats_array(st):
 
 def _stages(device, x, valid, *, mode="gentle"):
     """Stages 2b, 3 (weighted) and 4 on gathered samples: -> dict of outputs."""
-    w, centre, nv, conf = SampleWeights(device).run(x, valid)
+    w, centre, nv, conf = Acceptance(device).run(x, valid)
     blend, st, acc, xs = TemporalBlend(device).run_weighted(x, w, centre, nv)
     out = SpatialFilter(device, blur_mode=mode, texture=3.0).run(xs, acc, st, blend)
     return {"weights": w, "noise_var": nv, "conf": conf, "blend": blend,
@@ -268,7 +268,7 @@ def test_acceptance_noise_and_count_when_samples_are_added(device):
         valid = np.zeros((S, H, W), np.uint8)
         valid[2] = 1
         valid[[s for s in range(S) if s != 2][:k - 1]] = 1
-        w, _, nv, conf = SampleWeights(device).run(x, valid)
+        w, _, nv, conf = Acceptance(device).run(x, valid)
         assert (conf == k).all() and (w[valid == 1] == 1).all()
         if prev is not None:
             assert (nv == prev).all()

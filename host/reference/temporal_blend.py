@@ -168,7 +168,7 @@ def _gaussian_blend(v, m, n, med, h, time_sigma, sample_weight=None):
 def temporal_blend_weighted(samples, weights, centre, noise_var, *, width: str = DEFAULT_WIDTH,
                             width_scale: float = DEFAULT_SCALE, time_sigma: float | None = None,
                             min_count: int = MIN_COUNT):
-    """Stage 3 on the acceptance of quieten.reference.sample_weights (normal mode only).
+    """Stage 3 on the acceptance of quieten.reference.acceptance (normal mode only).
 
     samples (S,C,H,W) as gathered, weights (S,H,W) (slot r: 1 if the centre is usable), centre
     (C,H,W) the repaired centre, noise_var (C,H,W). The centre slot is replaced by ``centre``;

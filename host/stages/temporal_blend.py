@@ -75,7 +75,7 @@ class TemporalBlend:
         """Launch on buffers; ``shape`` = (S, C, H, W). ``stats`` holds 5 * C * H * W floats.
 
         With ``weights`` (S,H,W), ``centre`` (C,H,W) and ``noise_var`` (C,H,W) from
-        quieten.stages.sample_weights (normal mode only), the blend follows
+        quieten.stages.acceptance (normal mode only), the blend follows
         quieten.reference.temporal_blend.temporal_blend_weighted and rewrites ``valid`` to the
         accepted mask and the centre slot of ``samples`` to the repaired centre.
         """

@@ -1,8 +1,8 @@
-"""Stage 2b on the device: per-sample acceptance weights (kernels/sample_weights.cl).
+"""Stage 2b on the device: per-sample acceptance weights (kernels/acceptance.cl).
 
-Rules: quieten.reference.sample_weights (the float64 reference the kernel is tested against).
-Two launches: a pre-pass (sample_luma) writes each sample's luminance and usability into
-scratch buffers that this object keeps (5 bytes per sample and pixel), then sample_weights.
+Rules: quieten.reference.acceptance (the float64 reference the kernel is tested against).
+Two launches: a pre-pass (acceptance_luma) writes each sample's luminance and usability into
+scratch buffers that this object keeps (5 bytes per sample and pixel), then acceptance.
 Inputs are the gather's outputs (window order) plus, for the registration weight, its score
 buffer and the identifier ring with the centre's ring slot. Outputs: weights (S,H,W), the
 repaired centre (C,H,W), the spatial noise variance (C,H,W) and the confidence (H,W), all float32;
@@ -17,10 +17,10 @@ from quieten.method import BOX, KAPPA
 from quieten.stages import Needs
 
 
-class SampleWeights:
-    """``SampleWeights(device, kappa=KAPPA, box=BOX, vector_width=16)``.
+class Acceptance:
+    """``Acceptance(device, kappa=KAPPA, box=BOX, vector_width=16)``.
 
-    ``vector_width`` (1, 2, 4, 8 or 16): each work-item of kernel sample_weights handles that
+    ``vector_width`` (1, 2, 4, 8 or 16): each work-item of kernel acceptance handles that
     many x-adjacent pixels as lanes (-DVW; PoCL compiles VW > 1 to packed code). One kernel body
     serves every width, 1 building it as a scalar kernel (kernels/lanes.h);
     tests/test_acceptance.py compares the widths with the reference and with each other.
@@ -43,8 +43,8 @@ class SampleWeights:
     def _kernels(self, S: int, C: int, reg: bool):
         defines = {"NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg),
                    "VW": self.vector_width}
-        prog = self.device.program("sample_weights.cl", defines)
-        return cl.Kernel(prog, "sample_luma"), cl.Kernel(prog, "sample_weights")
+        prog = self.device.program("acceptance.cl", defines)
+        return cl.Kernel(prog, "acceptance_luma"), cl.Kernel(prog, "acceptance")
 
     def _luma(self, n: int):
         """The pre-pass's (S, H, W) luminance and usability buffers, grown as needed (kept)."""

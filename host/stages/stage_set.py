@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from quieten.stages.backward_vectors import BackwardOptions, BackwardVectors
-from quieten.stages.sample_weights import SampleWeights
+from quieten.stages.acceptance import Acceptance
 from quieten.stages.spatial_filter import SpatialFilter
 from quieten.stages.temporal_blend import TemporalBlend
 from quieten.stages.temporal_gather import GatherOptions, TemporalGather
@@ -24,7 +24,7 @@ def pass_stages(p) -> list:
     """The stage classes one pass runs, in order (stage 2 owns the gathered window also when a
     static shot copies it without a kernel)."""
     s = p.settings
-    return [TemporalGather] + ([SampleWeights] if accepts(s) else []) + [TemporalBlend] + \
+    return [TemporalGather] + ([Acceptance] if accepts(s) else []) + [TemporalBlend] + \
         ([SpatialFilter] if s.spatial else [])
 
 
@@ -70,7 +70,7 @@ class _PassWork:
         # or co-located (a static shot's light can change too); the Goddard rules keep the
         # author's rules untouched (the Goddard match).
         on = accepts(s)
-        self.accept = SampleWeights(device, vector_width=vw) if on else None
+        self.accept = Acceptance(device, vector_width=vw) if on else None
         self.score = device.empty(self.S * px * 4) if on and plan.reject and plan.gather else None
         self.weights = device.empty(self.S * px * 4) if on else None
         self.centre = device.empty(self.C * px * 4) if on else None
@@ -169,7 +169,7 @@ class StageSet:
                               S=wk.S, C=wk.C, H=h, W=w, score=wk.score,
                               ident=ring.ident if plan.reject else None, ident_slot=centre_slot,
                               CI=plan.id_channels if plan.reject else 0)
-            self.launches["sample_weights"] = self.launches.get("sample_weights", 0) + 1
+            self.launches["acceptance"] = self.launches.get("acceptance", 0) + 1
             wk.blend.enqueue(wk.samples, wk.valid, wk.blend_buf, wk.stats, shape,
                              weights=wk.weights, centre=wk.centre, noise_var=wk.noise_var)
         else:

@@ -1,6 +1,6 @@
 #include "common.h"
 /* Stage 2b: which temporal samples belong. Float64 reference and the statement of every rule:
- * host/reference/sample_weights.py (this file follows it line for line).
+ * host/reference/acceptance.py (this file follows it line for line).
  *
  * Inputs: samples (S,C,H,W) and valid (S,H,W) from the gather (window order), score (S,H,W)
  * (identifier distance of each sample) and ident (the ring, centre slot s0) for the footprint.
@@ -8,8 +8,8 @@
  * conf (H,W) the effective number of samples.
  * Defines: NS (slots), NC (channels), BOX (box radius), HAS_REG (score/ident given), VW (lanes
  * per work-item, kernels/lanes.h: 1 builds the one body below as a scalar kernel).
- * Two kernels, launched in order: sample_luma (NDRange (W, H, NS)) writes each sample's
- * luminance and usability once, so that the box loops of sample_weights (NDRange
+ * Two kernels, launched in order: acceptance_luma (NDRange (W, H, NS)) writes each sample's
+ * luminance and usability once, so that the box loops of acceptance (NDRange
  * (ceil(W / VW), H)) read one float and one byte per tap instead of the mask and every channel
  * (the same values, bit for bit: the box statistics read ~50 taps per sample, each of which was
  * re-derived every time).
@@ -47,7 +47,7 @@ inline int sw_usable(__global const float *samples, __global const uchar *valid,
 }
 
 /* Pre-pass: luma[s, y, x] = Y of the sample, luma_ok = whether it is usable (luma 0 if not). */
-__kernel void sample_luma(__global const float *samples, __global const uchar *valid,
+__kernel void acceptance_luma(__global const float *samples, __global const uchar *valid,
                           __global float *luma, __global uchar *luma_ok, const int H, const int W)
 {
     const int x = get_global_id(0), y = get_global_id(1), s = get_global_id(2);
@@ -58,7 +58,7 @@ __kernel void sample_luma(__global const float *samples, __global const uchar *v
     luma_ok[PIX(s, y, x, H, W)] = (uchar)u;
 }
 
-/* ---- sample_weights: VW x-adjacent pixels per work-item as lanes. Per lane: box taps in
+/* ---- acceptance: VW x-adjacent pixels per work-item as lanes. Per lane: box taps in
  * (dy, dx) order, each lane's box clipped to the image by a mask instead of by loop bounds,
  * branches written as select(). */
 
@@ -127,7 +127,7 @@ inline floatN sw_diff(__global const float *luma, __global const uchar *luma_ok,
     return lanes_or_zero(luma + PIX(s, yy, 0, H, W), xx, W) - lanes_or_zero(luma + PIX(r, yy, 0, H, W), xx, W);
 }
 
-__kernel void sample_weights(__global const float *samples, __global const uchar *valid,
+__kernel void acceptance(__global const float *samples, __global const uchar *valid,
                              __global const float *score, __global const float *ident,
                              __global float *weights, __global float *centre,
                              __global float *noise_var, __global float *conf,

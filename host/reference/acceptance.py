@@ -10,7 +10,7 @@ repaired, and the per-channel spatial noise variance ``noise_var`` (C, H, W) of 
 Every tolerance is a multiple KAPPA (=3, the usual 3-sigma quantile of a normal statistic) of a
 noise level measured on the data itself; nothing is in image units.
 
-Rules (kernels/sample_weights.cl follows them line for line):
+Rules (kernels/acceptance.cl follows them line for line):
 - NaN policy: a sample is usable when its mask is 1 and all its channels are finite. A centre
   pixel that is not finite is replaced, per channel, by the mean of the usable temporal samples
   (then counts as usable); with none it becomes 0 and is marked unusable (weight 0).
@@ -123,7 +123,7 @@ def noise_variance(centre, ok, R: int = BOX):
     return np.where(np.isfinite(v), v, 0.0)
 
 
-def sample_weights(samples, valid, score=None, foot=None, *, kappa: float = KAPPA,
+def acceptance(samples, valid, score=None, foot=None, *, kappa: float = KAPPA,
                    box: int = BOX, use_light=True, use_cons=True, use_struct=True,
                    use_reg=True):
     """-> (weights (S,H,W), centre (C,H,W) repaired, noise_var (C,H,W), confidence (H,W)).
