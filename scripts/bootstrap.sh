@@ -66,7 +66,7 @@ if [ "$job" = test ] && ! command -v oclgrind >/dev/null; then
 fi
 "$venv/bin/quieten" devices >&2
 
-# 4. Headless Chromium for the browser test of `quieten report` (tests/test_report.py skips
+# 5. Headless Chromium for the browser test of `quieten report` (tests/test_report.py skips
 #    without it): only as root with apt-get, for the test and env jobs (not demo), and not fatal.
 if { [ "$job" = test ] || [ "$job" = env ]; } && ! command -v chromium >/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
   say "installing Debian's chromium (browser test of quieten report)"
