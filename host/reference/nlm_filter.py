@@ -1,0 +1,219 @@
+"""Stage 4 reference (numpy float64), the default spatial filter: variance-normalised patch
+non-local means on stage 3's blend (Rousselle, Knaus, Zwicker 2012, "Adaptive rendering with
+non-local means filtering"), with feature weights from the guide layers (Rousselle, Manzi,
+Zwicker 2013, "Robust denoising using feature and color information": the smaller of the colour
+and feature weights) and a firefly guard. kernels/nlm_filter.cl computes the same in float32.
+
+Inputs: ``blend`` u0 (C, H, W) (stage 3's T), the stage 3 ``count`` and ``var`` planes (C, H, W)
+(var: the variance of one accepted sample, or stage 2b's spatial noise variance where fewer than
+MIN_COUNT = 3 were accepted: quieten.reference.temporal_blend), optional ``guides`` (NG, H, W)
+of the centre frame with ``guide_scale`` (NG,) = 1 / (sqrt(2) h_g) (quieten.guides).
+
+1. Variance of the blend: vr = var / (n - 1) where n >= 3 (var is the population variance of
+   the n accepted samples; the unbiased one over n), var / max(n, 1) below (the spatial estimate
+   of one sample, over the samples there are). vs = the mean of vr over the 3x3 box (pixels in
+   the image): a variance from 3-5 samples is itself very noisy.
+2. Firefly guard (``firefly`` = g > 0; 0 = off): per channel, m = the largest finite u0 of the 8
+   neighbours (in the image), s = sqrt of their largest vr; u = min(u0, m + g s) where a
+   neighbour exists. An isolated bright value, far above its neighbours' values and noise, is cut
+   to what they allow; a pixel that is not finite is left as it is. u is what is filtered.
+3. Per-pixel distance of x to its neighbour at offset o (q = x + o, clamped to the image), per
+   channel c, then the mean over the channels:
+       t_c = ((u_x - u_q)^2 - (vs_x + min(vs_x, vs_q))) / (k^2 (vs_x + vs_q) + EPS (u_x^2 + u_q^2))
+   (0 when the denominator is 0, i.e. all four are 0). The numerator subtracts the expected
+   squared difference of two noisy values (the min() keeps a noisy neighbour from making itself
+   look close); the denominator normalises by the noise, so d ~ 0 means "equal within the noise".
+   EPS (relative, 1e-4) is the floor where both variances are 0: noise-free values differing by
+   more than ~1 % are apart. t is homogeneous of degree 0 in (u, sqrt(vs)): the distance does not
+   depend on the image's scale. D_o(x) = mean_c t_c; +inf where it is not finite (NaN or Inf
+   in u or vs: such taps count 0).
+4. Patch distance: P_o(p) = the mean of D_o over the (2f+1)^2 box around p, box pixels clamped
+   to the image (replicated edges). dc = max(0, P_o(p)).
+5. Feature distance (guides): df = sum_g (scale_g (g_q - g_p))^2 / feature_k^2 at the tap
+   q = p + o itself (a non-finite difference adds 0: unknown guide). The tap's weight is
+   w = exp(-max(dc, df)) (the smaller of the two weights: a tap must be close in colour and in
+   features); taps off the image count 0; the centre tap has weight 1.
+6. Output: F_c(p) = sum_o w_o u_c(p + o) / sum_o w_o, the same weights for every channel. A tap
+   of weight 0 adds nothing (an Inf value there does not make NaN); a centre that is not finite
+   stays as it is.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+MIN_COUNT = 3        # as quieten.reference.temporal_blend.MIN_COUNT (var: temporal at or above)
+EPS = 1e-4           # relative floor of the distance's denominator (step 3)
+
+
+def blend_variance(count, var) -> np.ndarray:
+    """Step 1 before smoothing: the variance of the blend, (C, H, W) float64."""
+    n = np.asarray(count, np.float64)
+    v = np.asarray(var, np.float64)
+    return np.where(n >= MIN_COUNT, v / np.maximum(n - 1.0, 1.0), v / np.maximum(n, 1.0))
+
+
+def _box_mean3(a: np.ndarray) -> np.ndarray:
+    """Mean over the 3x3 box of the pixels in the image (last two axes)."""
+    H, W = a.shape[-2:]
+    pa = np.pad(a, [(0, 0)] * (a.ndim - 2) + [(1, 1), (1, 1)])
+    pn = np.pad(np.ones((H, W)), 1)
+    s = np.zeros(a.shape)
+    n = np.zeros((H, W))
+    with np.errstate(invalid="ignore", over="ignore"):
+        for dy in range(3):
+            for dx in range(3):
+                s = s + pa[..., dy:dy + H, dx:dx + W]
+                n = n + pn[dy:dy + H, dx:dx + W]
+    return s / n
+
+
+def prepare(blend, count, var, firefly: float = 0.0):
+    """Steps 1-2: (u, vs), each (C, H, W) float64."""
+    u0 = np.asarray(blend, np.float64)
+    vr = blend_variance(count, var)
+    vs = _box_mean3(vr)
+    if not firefly:
+        return u0.copy(), vs
+    C, H, W = u0.shape
+    m = np.full((C, H, W), -np.inf)
+    s2 = np.zeros((C, H, W))
+    pu = np.pad(u0, ((0, 0), (1, 1), (1, 1)), constant_values=np.nan)
+    pv = np.pad(vr, ((0, 0), (1, 1), (1, 1)), constant_values=0.0)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy == 0 and dx == 0:
+                continue
+            nu = pu[:, 1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
+            nu = np.where(np.isfinite(nu), nu, np.nan)
+            m = np.fmax(m, nu)
+            s2 = np.maximum(s2, pv[:, 1 + dy:1 + dy + H, 1 + dx:1 + dx + W])
+    with np.errstate(invalid="ignore", over="ignore"):
+        cap = m + firefly * np.sqrt(s2)
+        u = np.where((m > -np.inf) & (u0 > cap), cap, u0)
+    return u, vs
+
+
+def pixel_distance(ux, uq, vx, vq, k: float) -> np.ndarray:
+    """Step 3's t_c for arrays of the same shape (NaN where not finite)."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        num = (ux - uq) ** 2 - (vx + np.minimum(vx, vq))
+        den = k * k * (vx + vq) + EPS * (ux * ux + uq * uq)
+        t = np.where(den == 0, np.where(num == 0, 0.0, np.nan), num / den)
+    return t
+
+
+def nlm_filter(blend, count, var, *, search: int = 2, patch: int = 1, k: float = 0.45,
+               firefly: float = 0.0, guides=None, guide_scale=None,
+               feature_k: float = 1.0, return_weights: bool = False):
+    """-> filtered (C, H, W) float64 (and with return_weights the (O, H, W) tap weights, offsets
+    in (dy, dx) row-major order over [-search, search]^2)."""
+    if search < 0 or patch < 0:
+        raise ValueError("search and patch radii must be >= 0")
+    if not k > 0 or not feature_k > 0:
+        raise ValueError("k and feature_k must be > 0")
+    u, vs = prepare(blend, count, var, firefly)
+    C, H, W = u.shape
+    NG = 0
+    if guides is not None:
+        g = np.asarray(guides, np.float64)
+        if g.ndim != 3 or g.shape[1:] != (H, W):
+            raise ValueError(f"guides must be (NG, {H}, {W}), not {g.shape}")
+        gs = np.asarray(guide_scale, np.float64).reshape(-1)
+        if gs.shape != (g.shape[0],):
+            raise ValueError(f"guide_scale must hold {g.shape[0]} values")
+        NG = g.shape[0]
+    ys, xs = np.arange(H), np.arange(W)
+    Z = np.zeros((H, W))
+    V = np.zeros((C, H, W))
+    weights = []
+    for dy in range(-search, search + 1):
+        for dx in range(-search, search + 1):
+            yq, xq = np.clip(ys + dy, 0, H - 1), np.clip(xs + dx, 0, W - 1)
+            inside = ((ys + dy >= 0) & (ys + dy < H))[:, None] & \
+                     ((xs + dx >= 0) & (xs + dx < W))[None, :]
+            if dy == 0 and dx == 0:
+                w = np.ones((H, W))
+            else:
+                uq, vq = u[:, yq[:, None], xq[None, :]], vs[:, yq[:, None], xq[None, :]]
+                D = pixel_distance(u, uq, vs, vq, k).mean(axis=0)
+                D = np.where(np.isfinite(D), D, np.inf)
+                pd = np.pad(D, patch, mode="edge")
+                P = np.zeros((H, W))
+                for ty in range(2 * patch + 1):
+                    for tx in range(2 * patch + 1):
+                        P = P + pd[ty:ty + H, tx:tx + W]
+                P = P / (2 * patch + 1) ** 2
+                e = np.maximum(P, 0.0)
+                if NG:
+                    with np.errstate(invalid="ignore", over="ignore"):
+                        d = g[:, yq[:, None], xq[None, :]] - g
+                        d = np.where(np.isfinite(d), d * gs[:, None, None], 0.0)
+                        df = np.sum(d * d, axis=0) / (feature_k * feature_k)
+                    e = np.maximum(e, df)
+                w = np.where(inside, np.exp(-e), 0.0)
+            weights.append(w)
+            uq = u[:, yq[:, None], xq[None, :]]
+            Z = Z + w
+            with np.errstate(invalid="ignore", over="ignore"):
+                V = V + np.where(w[None] > 0, w[None] * uq, 0.0)
+    out = V / Z[None]
+    out = np.where(np.isfinite(u), out, u)
+    return (out, np.stack(weights)) if return_weights else out
+
+
+def nlm_filter_direct(blend, count, var, *, search: int = 2, patch: int = 1, k: float = 0.45,
+                      firefly: float = 0.0, guides=None, guide_scale=None,
+                      feature_k: float = 1.0) -> np.ndarray:
+    """The same filter written pixel by pixel from the formulas of the module doc (steps 3-6
+    per pixel and tap, the patch summed term by term): slow, for tiny images, a check on
+    :func:`nlm_filter`'s whole-image arrangement."""
+    u, vs = prepare(blend, count, var, firefly)
+    C, H, W = u.shape
+    g = None if guides is None else np.asarray(guides, np.float64)
+    gs = None if guides is None else np.asarray(guide_scale, np.float64).reshape(-1)
+
+    def cl(y, x):
+        return min(max(y, 0), H - 1), min(max(x, 0), W - 1)
+
+    def D(y, x, dy, dx):
+        qy, qx = cl(y + dy, x + dx)
+        ts = []
+        for c in range(C):
+            ts.append(pixel_distance(np.float64(u[c, y, x]), np.float64(u[c, qy, qx]),
+                                     np.float64(vs[c, y, x]), np.float64(vs[c, qy, qx]), k))
+        m = float(np.mean(ts))
+        return m if np.isfinite(m) else np.inf
+
+    out = np.array(u)
+    for y in range(H):
+        for x in range(W):
+            num = np.zeros(C)
+            den = 0.0
+            for dy in range(-search, search + 1):
+                for dx in range(-search, search + 1):
+                    qy, qx = y + dy, x + dx
+                    if not (0 <= qy < H and 0 <= qx < W):
+                        continue
+                    if dy == 0 and dx == 0:
+                        w = 1.0
+                    else:
+                        tot = 0.0
+                        for ty in range(-patch, patch + 1):
+                            for tx in range(-patch, patch + 1):
+                                py, px = cl(y + ty, x + tx)
+                                tot += D(py, px, dy, dx)
+                        e = max(tot / (2 * patch + 1) ** 2, 0.0)
+                        if g is not None:
+                            df = 0.0
+                            for i in range(g.shape[0]):
+                                d = g[i, qy, qx] - g[i, y, x]
+                                if np.isfinite(d):
+                                    df += (d * gs[i]) ** 2
+                            e = max(e, df / feature_k ** 2)
+                        w = float(np.exp(-e))
+                    den += w
+                    if w > 0:
+                        num += w * u[:, qy, qx]
+            for c in range(C):
+                out[c, y, x] = num[c] / den if np.isfinite(u[c, y, x]) else u[c, y, x]
+    return out

@@ -1,0 +1,138 @@
+"""Stage 4 on the device, the default: variance-normalised patch NLM with feature weights.
+
+Rules and numerics: quieten.reference.nlm_filter (the float64 reference this kernel is tested
+against); kernels/nlm_filter.cl (four launches: prepare, distance, box_x, accumulate). Inputs:
+stage 3's stats buffer (5, C, H, W) (count and var are read) and blend (C, H, W); output
+(C, H, W) float32. Optional guides: a ring of guide planes (S_ring, NG, H, W) float32 read at the
+centre frame's slot, with one scale per guide channel (quieten.guides.window_scales).
+
+The weights are computed once per pixel and tap from the channel mean of the distances and
+applied to every channel of the pass.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pyopencl as cl
+
+from quieten.stages.temporal_blend import stats_to_array
+
+MAX_SEARCH = 8
+MAX_PATCH = 4
+
+
+def halo(search: int, patch: int) -> int:
+    """Rows beyond a band's own rows that stage 4 reads (quieten.pipeline.band_halo): the
+    search radius, the patch radius and the 3x3 variance box / firefly neighbours."""
+    return int(search) + int(patch) + 1
+
+
+def work_bytes(C: int, px: int, search: int) -> int:
+    """Device bytes of one pass's stage 4 work buffers for ``px`` pixels: u and sd (C planes
+    each), the distance planes and their horizontal sums (2 (2 search + 1)^2 planes)."""
+    O = (2 * int(search) + 1) ** 2
+    return (2 * C + 2 * O) * 4 * px
+
+
+class NLMFilter:
+    """``NLMFilter(device, search=2, patch=1, k=0.45, firefly=0.0, feature_k=1.0,
+    vector_width=16)``: taps over the (2 search + 1)^2 window, patches (2 patch + 1)^2, k the
+    colour distance's noise multiple, feature_k the guides' (a larger one lets guides that
+    differ more count), firefly the guard's noise multiple (0 = off)."""
+
+    def __init__(self, device, search: int = 2, patch: int = 1, k: float = 0.45,
+                 firefly: float = 0.0, feature_k: float = 1.0, vector_width: int = 16):
+        if not (isinstance(search, int) and 0 <= search <= MAX_SEARCH):
+            raise ValueError(f"search radius must be an integer in 0..{MAX_SEARCH}, not {search!r}")
+        if not (isinstance(patch, int) and 0 <= patch <= MAX_PATCH):
+            raise ValueError(f"patch radius must be an integer in 0..{MAX_PATCH}, not {patch!r}")
+        if not float(k) > 0:
+            raise ValueError(f"k must be > 0, not {k}")
+        if not float(feature_k) > 0:
+            raise ValueError(f"feature_k must be > 0, not {feature_k}")
+        if not float(firefly) >= 0:
+            raise ValueError(f"firefly must be >= 0, not {firefly}")
+        if int(vector_width) not in (1, 2, 4, 8, 16):
+            raise ValueError(f"vector_width must be 1, 2, 4, 8 or 16, not {vector_width}")
+        self.device = device
+        self.search, self.patch = int(search), int(patch)
+        self.k, self.firefly, self.feature_k = float(k), float(firefly), float(feature_k)
+        self.vector_width = int(vector_width)
+        self._bufs = {}
+        self._dummy = None
+        self._scales = {}
+
+    def _kernels(self, C: int, NG: int):
+        p = self.device.program("nlm_filter.cl", {"VW": self.vector_width, "NC": int(C),
+                                                   "NG": int(NG)})
+        return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_distance", "nlm_box_x",
+                                              "nlm_accumulate")}
+
+    def _work(self, C: int, H: int, W: int):
+        key = (C, H, W)
+        if key not in self._bufs:
+            px, O = H * W, (2 * self.search + 1) ** 2
+            d = self.device
+            self._bufs = {key: tuple(d.empty(n * 4 * px) for n in (C, C, O, O))}  # one shape kept
+        return self._bufs[key]
+
+    def _scale_buffer(self, scale) -> cl.Buffer:
+        key = np.asarray(scale, np.float32).tobytes()
+        if key not in self._scales:
+            self._scales[key] = self.device.to_device(np.frombuffer(key, np.float32).copy())
+        return self._scales[key]
+
+    def enqueue(self, stats: cl.Buffer, blend: cl.Buffer, out: cl.Buffer,
+                shape: tuple[int, int, int], guides: cl.Buffer | None = None, guide_scale=None,
+                guide_slot: int = 0, wait_for=None) -> cl.Event:
+        """Launch on buffers; ``shape`` = (C, H, W). ``guides`` a (slots, NG, H, W) ring read at
+        ``guide_slot`` with ``guide_scale`` (NG,); None runs on colour alone."""
+        C, H, W = (int(v) for v in shape)
+        NG = 0 if guides is None or guide_scale is None else int(np.size(guide_scale))
+        if NG:
+            gbuf, sbuf = guides, self._scale_buffer(guide_scale)
+        else:
+            if self._dummy is None:   # unread by an NG=0 program, but OpenCL wants a buffer
+                self._dummy = self.device.to_device(np.zeros(1, np.float32))
+            gbuf = sbuf = self._dummy
+        k = self._kernels(C, NG)
+        u, sd, D, Hx = self._work(C, H, W)
+        q, vw, R, F = self.device.queue, self.vector_width, self.search, self.patch
+        O = (2 * R + 1) ** 2
+        g, l = self.device.lanes_ndrange(W, vw, H, C)
+        k["nlm_prepare"].set_args(blend, stats, u, sd, np.int32(H), np.int32(W),
+                                  np.float32(self.firefly))
+        ev = cl.enqueue_nd_range_kernel(q, k["nlm_prepare"], g, l, wait_for=wait_for)
+        if R > 0:
+            g, l = self.device.lanes_ndrange(W, vw, H, O)
+            k["nlm_distance"].set_args(u, sd, D, np.int32(H), np.int32(W), np.int32(R),
+                                       np.float32(self.k * self.k))
+            cl.enqueue_nd_range_kernel(q, k["nlm_distance"], g, l)
+            k["nlm_box_x"].set_args(D, Hx, np.int32(H), np.int32(W), np.int32(R), np.int32(F))
+            cl.enqueue_nd_range_kernel(q, k["nlm_box_x"], g, l)
+        g, l = self.device.lanes_ndrange(W, vw, H, 1)
+        k["nlm_accumulate"].set_args(u, Hx, gbuf, sbuf, out, np.int32(H), np.int32(W),
+                                     np.int32(R), np.int32(F), np.int32(guide_slot),
+                                     np.float32(1.0 / (self.feature_k * self.feature_k)))
+        return cl.enqueue_nd_range_kernel(q, k["nlm_accumulate"], g, l)
+
+    def run(self, blend: np.ndarray, stats, guides: np.ndarray | None = None,
+            guide_scale=None) -> np.ndarray:
+        """numpy in, numpy out: blend (C, H, W), stats a Stats or (5, C, H, W) array;
+        ``guides`` (NG, H, W) of the centre frame with ``guide_scale`` (NG,) -> (C, H, W)."""
+        b = np.ascontiguousarray(blend, np.float32)
+        C, H, W = b.shape
+        st = stats_to_array(stats)
+        if st.shape != (5, C, H, W):
+            raise ValueError(f"stats must be 5 planes of {(C, H, W)}, not {st.shape}")
+        d = self.device
+        bg = None
+        if guides is not None:
+            gg = np.ascontiguousarray(guides, np.float32)
+            if gg.ndim != 3 or gg.shape[1:] != (H, W) or np.size(guide_scale) != gg.shape[0]:
+                raise ValueError(f"guides must be (NG, {H}, {W}) with NG scales, not {gg.shape}")
+            bg = d.to_device(gg) if gg.size else None
+        bb, bs, bo = d.to_device(b), d.to_device(st), d.empty(4 * C * H * W)
+        if C * H * W:
+            self.enqueue(bs, bb, bo, (C, H, W), guides=bg,
+                         guide_scale=None if bg is None else guide_scale)
+        return d.read(bo, (C, H, W))

@@ -1,0 +1,189 @@
+#include "common.h"
+/* Stage 4, the default spatial filter: variance-normalised patch non-local means with feature
+ * weights and a firefly guard. The rules, step by step, and the float64 reference:
+ * host/reference/nlm_filter.py. One body per kernel for every width (kernels/lanes.h): VW = 1
+ * for GPUs, 16 on PoCL's CPU device; NDRange (ceil(W / VW), H, z).
+ *
+ * Four launches per pass, all with no float depending on absolute coordinates:
+ *   nlm_prepare     (z = channel)  u (firefly-guarded blend) and sd = sqrt(vs), the 3x3-smoothed
+ *                                  variance of the blend, (NC, H, W) each
+ *   nlm_distance    (z = offset)   D_o(x) = channel mean of the normalised squared difference of x
+ *                                  and x + o (clamped): (O, H, W), O = (2 R + 1)^2, once per pixel
+ *                                  and offset
+ *   nlm_box_x       (z = offset)   the horizontal box sums of D_o over 2 F + 1 (replicated edges)
+ *   nlm_accumulate  (z = 1)        per pixel and tap: the vertical box sum (the patch distance),
+ *                                  the feature distance, one exp, the weighted sums of every
+ *                                  channel; out (NC, H, W)
+ * So a patch distance costs two box sums of a precomputed plane, never a loop over the patch of
+ * the channels' terms.
+ *
+ * Build defines: VW (lanes), NC (channels), NG (guide channels, 0: none).
+ */
+#ifndef VW
+#define VW 16
+#endif
+#ifndef NC
+#error "NC (channels) must be defined"
+#endif
+#ifndef NG
+#define NG 0
+#endif
+#include "lanes.h"
+
+#define NLM_EPS 1e-4f      /* quieten.reference.nlm_filter.EPS */
+#define NLM_MIN_COUNT 3.0f /* quieten.reference.nlm_filter.MIN_COUNT */
+
+#if VW == 1
+#define nlm_as_intN as_int
+#define nlm_as_floatN as_float
+#else
+#define nlm_as_intN LANES_CAT(as_int, VW)
+#define nlm_as_floatN LANES_CAT(as_float, VW)
+#endif
+
+/* Step 1: the variance of the blend from stage 3's count and var. */
+inline floatN nlm_blend_var(floatN n, floatN var)
+{
+    return select(var / fmax(n, 1.0f), var / fmax(n - 1.0f, 1.0f), n >= NLM_MIN_COUNT);
+}
+
+/* Steps 1-2 for channel z: u = the firefly-guarded blend (firefly = 0: the blend), sd = the
+ * square root of the 3x3 box mean of the blend's variance. */
+__kernel void nlm_prepare(__global const float *blend, __global const float *stats,
+                          __global float *u_out, __global float *sd_out,
+                          const int H, const int W, const float firefly)
+{
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    if (x >= W || y >= H || c >= NC) return;
+    const size_t plane = (size_t)NC * H * W;
+    const intN lane = lanes_iota();
+    floatN s = (floatN)(0.0f), n = (floatN)(0.0f);
+    floatN m = (floatN)(-INFINITY), s2 = (floatN)(0.0f);
+    for (int dy = -1; dy <= 1; ++dy) {
+        const int yj = y + dy;
+        if (yj < 0 || yj >= H) continue;
+        const size_t rj = PIX(c, yj, 0, H, W);
+        for (int dx = -1; dx <= 1; ++dx) {
+            const int xj = x + dx;
+            const intN inx = ((xj + lane) >= 0) & ((xj + lane) < W);
+            const floatN vr = nlm_blend_var(lanes_clamped(stats + rj, xj, W),
+                                            lanes_clamped(stats + 2 * plane + rj, xj, W));
+            s += select((floatN)(0.0f), vr, inx);
+            n += select((floatN)(0.0f), (floatN)(1.0f), inx);
+            if (dx == 0 && dy == 0) continue;
+            const floatN uj = lanes_clamped(blend + rj, xj, W);
+            m = select(m, fmax(m, uj), inx & lanes_finite(uj));
+            s2 = select(s2, fmax(s2, vr), inx);
+        }
+    }
+    const size_t row = PIX(c, y, 0, H, W);
+    const floatN u0 = lanes_clamped(blend + row, x, W);
+    const floatN cap = m + firefly * sqrt(s2);
+    intN cut = (m > -INFINITY) & (u0 > cap);
+    if (!(firefly > 0.0f)) cut = (intN)(0);
+    const floatN u = select(u0, cap, cut);
+    lanes_store(u_out + row, x, W, u);
+    lanes_store(sd_out + row, x, W, sqrt(s / n));
+}
+
+/* Step 3 for offset z: D_o(x) = mean over the channels of t_c (+inf where not finite). Each
+ * channel's four values are first scaled by the power of two that brings their largest
+ * magnitude into [1, 2) (t is homogeneous of degree 0, so exact in value; the squares then
+ * neither overflow nor underflow whatever the image's scale). */
+__kernel void nlm_distance(__global const float *u, __global const float *sd,
+                           __global float *D, const int H, const int W, const int R,
+                           const float k2)
+{
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1), o = get_global_id(2);
+    const int K = 2 * R + 1;
+    if (x >= W || y >= H || o >= K * K) return;
+    const int dy = o / K - R, dx = o % K - R;
+    const int yq = clamp_index(y + dy, H);
+    floatN acc = (floatN)(0.0f);
+    for (int c = 0; c < NC; ++c) {
+        const size_t rp = PIX(c, y, 0, H, W), rq = PIX(c, yq, 0, H, W);
+        const floatN up = lanes_clamped(u + rp, x, W), uq = lanes_clamped(u + rq, x + dx, W);
+        const floatN sp = lanes_clamped(sd + rp, x, W), sq = lanes_clamped(sd + rq, x + dx, W);
+        const floatN mm = clamp(fmax(fmax(fabs(up), fabs(uq)), fmax(sp, sq)), FLT_MIN, 0x1p126f);
+        const floatN sc = nlm_as_floatN((intN)(254 << 23) - (nlm_as_intN(mm) & 0x7f800000));
+        const floatN a = up * sc, b = uq * sc, ap = sp * sc, aq = sq * sc;
+        const floatN vp = ap * ap, vq = aq * aq;
+        const floatN d = a - b;
+        const floatN num = d * d - (vp + fmin(vp, vq));
+        const floatN den = k2 * (vp + vq) + NLM_EPS * (a * a + b * b);
+        acc += select(num / den, (floatN)(0.0f), (den == 0.0f) & (num == 0.0f));
+    }
+    const floatN Dm = acc * (1.0f / (float)NC);
+    lanes_store(D + PIX(o, y, 0, H, W), x, W, select((floatN)(INFINITY), Dm, lanes_finite(Dm)));
+}
+
+/* Step 4, first half: sums of D_o over x - F .. x + F (clamped). */
+__kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H, const int W,
+                        const int R, const int F)
+{
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1), o = get_global_id(2);
+    const int K = 2 * R + 1;
+    if (x >= W || y >= H || o >= K * K) return;
+    const size_t row = PIX(o, y, 0, H, W);
+    floatN s = (floatN)(0.0f);
+    for (int t = -F; t <= F; ++t) s += lanes_clamped(D + row, x + t, W);
+    lanes_store(Hx + row, x, W, s);
+}
+
+/* Steps 4 (second half) to 6: per tap the patch distance, the feature distance, one exp; the
+ * weighted sums of every channel. */
+__kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
+                             __global const float *guides, __constant float *gscale,
+                             __global float *out, const int H, const int W, const int R,
+                             const int F, const int gslot, const float inv_fk2)
+{
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1);
+    if (x >= W || y >= H) return;
+    const int K = 2 * R + 1;
+    const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
+    const intN lane = lanes_iota();
+    floatN up[NC], V[NC];
+    for (int c = 0; c < NC; ++c) {
+        up[c] = lanes_clamped(u + PIX(c, y, 0, H, W), x, W);
+        V[c] = up[c];                      /* the centre tap, weight 1 */
+    }
+    floatN Z = (floatN)(1.0f);
+#if NG > 0
+    floatN gp[NG];
+    for (int g = 0; g < NG; ++g) gp[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W);
+#endif
+    for (int dy = -R; dy <= R; ++dy) {
+        const int yq = y + dy;
+        if (yq < 0 || yq >= H) continue;
+        for (int dx = -R; dx <= R; ++dx) {
+            if (dx == 0 && dy == 0) continue;
+            const int o = (dy + R) * K + (dx + R);
+            const int xq = x + dx;
+            const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);
+            floatN P = (floatN)(0.0f);
+            for (int t = -F; t <= F; ++t)
+                P += lanes_clamped(Hx + PIX(o, clamp_index(y + t, H), 0, H, W), x, W);
+            floatN e = fmax(P * inv_area, 0.0f);
+#if NG > 0
+            floatN df = (floatN)(0.0f);
+            for (int g = 0; g < NG; ++g) {
+                floatN d = lanes_clamped(guides + RING(gslot, g, yq, 0, NG, H, W), xq, W) - gp[g];
+                d = select((floatN)(0.0f), d * gscale[g], lanes_finite(d));
+                df += d * d;
+            }
+            e = fmax(e, df * inv_fk2);
+#endif
+            const floatN w = select((floatN)(0.0f), exp(-e), inx);
+            const intN pos = w > 0.0f;
+            Z += w;
+            for (int c = 0; c < NC; ++c) {
+                const floatN uq = lanes_clamped(u + PIX(c, yq, 0, H, W), xq, W);
+                V[c] += select((floatN)(0.0f), w * uq, pos);
+            }
+        }
+    }
+    for (int c = 0; c < NC; ++c) {
+        const floatN f = V[c] / Z;
+        lanes_store(out + PIX(c, y, 0, H, W), x, W, select(up[c], f, lanes_finite(up[c])));
+    }
+}
