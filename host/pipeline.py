@@ -24,6 +24,7 @@ import pyopencl as cl
 from quieten import exr, motion
 from quieten import guides as qguides
 from quieten.finish import check_finish, finish, split_guides
+from quieten.stages.shot import stage4_bytes, stage4_halo
 from quieten.nonfinite import describe as describe_nonfinite, fill_nonfinite
 from quieten.device import Device
 from quieten.errors import BadInputError, DeviceError, OutputError
@@ -370,7 +371,7 @@ def device_bytes(plan: Plan, rows: int | None = None) -> int:
     total = s * per_frame * px
     for p in plan.passes:
         sp, c = 2 * p.settings.radius + 1, len(p.channels)
-        total += (sp * c * 4 + sp + c * 4 * 7) * px
+        total += (sp * c * 4 + sp + c * 4 * 7) * px + stage4_bytes(p.settings, c, px)
         if plan.gather or plan.radius > 0:  # stage 2b: scores, weights, centre, noise, confidence
             total += (sp * 4 * 2 + c * 4 * 2 + 4 + sp * 5) * px   # + its luminance pre-pass
     if plan.derive_backward:
@@ -390,7 +391,7 @@ def band_halo(plan: Plan, max_motion_y: float) -> int:
     motion, plus a bilinear tap), stage 1's scatter reach (motion + its radius) and the
     identifier footprint's one-pixel neighbours, with two rows to spare."""
     from quieten.reference.sample_weights import BOX
-    k = max(p.settings.window for p in plan.passes) // 2
+    k = max(stage4_halo(p.settings) for p in plan.passes)
     m = int(math.ceil(max_motion_y)) if plan.trace else 0
     # stage 2b's acceptance statistics are box sums of radius BOX, plus one row of noise pairs
     accept = BOX + 1 if plan.gather or plan.radius > 0 else 0

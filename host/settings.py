@@ -19,6 +19,7 @@ ZERO_MOTION = ("auto", "trust", "invalid")
 ACCEPT_MODES = ("on", "off")
 MU_MODES = ("mean", "blend")
 RULES = ("normal", "goddard")
+SPATIAL_FILTERS = ("nlm", "goddard")   # stage 4: quieten.stages.nlm_filter, .spatial_filter
 RULES_ALIASES = {"reference": "goddard"}   # --stats reference, the old spelling
 FINISHES = ("none", "oidn")
 OIDN_QUALITIES = ("fast", "balanced", "high", "default")
@@ -203,6 +204,31 @@ class Settings:
                            choices=RULES, record=True)
     spatial: bool = knob(True, "--no-spatial", "defaults.spatial",
                          "skip stage 4 (write the temporal blend)", group="spatial", record=True)
+    spatial_filter: str = knob("nlm", "--spatial", "defaults.spatial_filter",
+                               "stage 4's filter: nlm, variance-normalised patch non-local means "
+                               "with feature weights (--search, --patch, --nlm-k, --feature-k, "
+                               "--firefly); goddard, the paper's temporally informed filter "
+                               "(--window, --alpha, --beta, --blur-mode, --texture, --mu); "
+                               "--rules goddard always runs the paper's", group="spatial",
+                               choices=SPATIAL_FILTERS, record=True)
+    search: int = knob(2, "--search", "defaults.search",
+                       "nlm: search radius, (2R+1)^2 taps", group="spatial", unit="pixels",
+                       metavar="R", low=0, high=8, record=True)
+    patch: int = knob(1, "--patch", "defaults.patch",
+                      "nlm: patch radius, (2F+1)^2 pixels compared per tap", group="spatial",
+                      unit="pixels", metavar="F", low=0, high=4, record=True)
+    nlm_k: float = knob(0.45, "--nlm-k", "defaults.nlm_k",
+                        "nlm: how many noise deviations apart two patches may be and still "
+                        "average (larger blurs more)", group="spatial", metavar="K", low=0.0,
+                        low_open=True, record=True)
+    feature_k: float = knob(1.0, "--feature-k", "defaults.feature_k",
+                            "nlm: multiple of the guides' bandwidths (larger lets pixels whose "
+                            "albedo / normal differ more average)", group="spatial",
+                            metavar="K", low=0.0, low_open=True, record=True)
+    firefly: float = knob(0.0, "--firefly", "defaults.firefly",
+                          "nlm: cut a value above its 8 neighbours' largest by more than G of "
+                          "their noise deviations to that (0 = off)", group="spatial",
+                          metavar="G", low=0.0, high=1e6, record=True)
     guides: list[str] | None = knob(None, "--guide", "defaults.guides",
                                     "guide layer for stage 4 (albedo, normal, Pref/P, depth; "
                                     "repeat for several); default: the frame's albedo and normal "

@@ -9,11 +9,31 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
+from quieten.stages import nlm_filter
 from quieten.stages.backward_vectors import BackwardOptions, BackwardVectors
 from quieten.stages.sample_weights import SampleWeights
 from quieten.stages.spatial_filter import SpatialFilter
 from quieten.stages.temporal_blend import TemporalBlend
 from quieten.stages.temporal_gather import GatherOptions, TemporalGather
+
+
+def uses_nlm(s) -> bool:
+    """Whether a pass's stage 4 is the NLM filter (quieten.stages.nlm_filter): the default in
+    the normal rules; --spatial goddard, or --rules goddard (the author's rules), run the
+    paper's filter (quieten.stages.spatial_filter)."""
+    return bool(s.spatial) and s.rules == "normal" and s.spatial_filter == "nlm"
+
+
+def stage4_halo(s) -> int:
+    """Rows beyond a band's own that a pass's stage 4 reads (quieten.pipeline.band_halo)."""
+    if uses_nlm(s):
+        return nlm_filter.halo(s.search, s.patch)
+    return s.window // 2
+
+
+def stage4_bytes(s, channels: int, px: int) -> int:
+    """Device bytes of a pass's stage 4 work buffers beyond the pass's own (device_bytes)."""
+    return nlm_filter.work_bytes(channels, px, s.search) if uses_nlm(s) else 0
 
 
 class _PassWork:
@@ -29,11 +49,16 @@ class _PassWork:
             ident_threshold=s.id_threshold)) if plan.gather else None
         stats_mode = "reference" if s.rules == "goddard" else "normal"  # the stages' word for it
         self.blend = TemporalBlend(device, stats_mode=stats_mode)
-        self.spatial = SpatialFilter(device, K=s.window, alpha=s.alpha, beta=s.beta,
-                                     blur_mode=s.blur_mode, mu=s.mu,
-                                     stats_mode=stats_mode,
-                                     texture=s.texture if s.rules == "normal" else 0.0
-                                     ) if s.spatial else None
+        if uses_nlm(s):
+            self.spatial = nlm_filter.NLMFilter(device, search=s.search, patch=s.patch,
+                                                k=s.nlm_k, firefly=s.firefly,
+                                                feature_k=s.feature_k)
+        else:
+            self.spatial = SpatialFilter(device, K=s.window, alpha=s.alpha, beta=s.beta,
+                                         blur_mode=s.blur_mode, mu=s.mu,
+                                         stats_mode=stats_mode,
+                                         texture=s.texture if s.rules == "normal" else 0.0
+                                         ) if s.spatial else None
         self.samples = device.empty(self.S * self.C * px * 4)
         self.valid = device.empty(self.S * px)
         self.blend_buf = device.empty(self.C * px * 4)
@@ -154,6 +179,13 @@ class StageSet:
             return self.device.read(wk.blend_buf, (wk.C, h, w))
         # feature-guided stage 4 when the ring holds guides (normal mode only: the reference
         # mode is the author's unguided filter); they are read at the centre frame's slot
+        if isinstance(wk.spatial, nlm_filter.NLMFilter):
+            wk.spatial.enqueue(wk.stats, wk.blend_buf, wk.out, (wk.C, h, w),
+                               guides=getattr(ring, "guides", None),
+                               guide_scale=getattr(ring, "guide_scale", None),
+                               guide_slot=int(slots[(wk.S - 1) // 2]))
+            self.launches["spatial_filter"] += 1
+            return self.device.read(wk.out, (wk.C, h, w))
         guides = getattr(ring, "guides", None) if wk.spatial.stats_mode == "normal" else None
         wk.spatial.enqueue(wk.samples, wk.valid, wk.stats, wk.blend_buf, wk.out, shape,
                            guides=guides, guide_scale=getattr(ring, "guide_scale", None),
