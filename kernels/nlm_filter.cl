@@ -79,7 +79,7 @@ __kernel void nlm_prepare(__global const float *blend, __global const float *sta
     const size_t row = PIX(c, y, 0, H, W);
     const floatN u0 = lanes_clamped(blend + row, x, W);
     const floatN cap = m + firefly * sqrt(s2);
-    intN cut = (m > -INFINITY) & (u0 > cap);
+    intN cut = (m > -INFINITY) & (u0 > cap) & lanes_finite(u0);
     if (!(firefly > 0.0f)) cut = (intN)(0);
     const floatN u = select(u0, cap, cut);
     lanes_store(u_out + row, x, W, u);

@@ -96,23 +96,21 @@ def run_point(device, cap: dict, point: dict, oidn_after: bool, shot) -> tuple[d
 
 
 def skimage_peer(shot) -> tuple[dict, dict]:
-    """denoise_nl_means on the plain 5-sample mean, its best h (by PSNR) of the grid."""
-    from skimage.restoration import denoise_nl_means, estimate_sigma
+    """denoise_nl_means (fast mode) on the plain 5-sample mean of each scored frame, at the
+    best (by PSNR against the ground truth) of a grid of h, patch size and search distance."""
+    from skimage.restoration import denoise_nl_means
     d = Path(shot.input).parent
-    best = None
     means = {t: harness.goddard_samples(d, t + 3)[t - 2:t + 3].mean(0) for t in shot.frames}
-    for h_mult in (0.6, 0.8, 1.0, 1.2):
-        for ps, pd in ((5, 6), (7, 11)):
-            imgs = {}
-            for t, m in means.items():
-                img = np.moveaxis(m, 0, -1)
-                sig = float(np.mean(estimate_sigma(img, channel_axis=-1)))
-                imgs[t] = np.moveaxis(denoise_nl_means(img, h=h_mult * sig, sigma=sig,
-                                                       patch_size=ps, patch_distance=pd,
-                                                       fast_mode=True, channel_axis=-1), -1, 0)
+    best = None
+    for h in (0.005, 0.01, 0.02, 0.04, 0.08):
+        for ps, pd in ((3, 5), (5, 6), (7, 8)):
+            imgs = {t: np.moveaxis(denoise_nl_means(np.moveaxis(m, 0, -1), h=h, patch_size=ps,
+                                                    patch_distance=pd, fast_mode=True,
+                                                    channel_axis=-1), -1, 0)
+                    for t, m in means.items()}
             sc = harness.score(shot, imgs, with_flip=False)
             if best is None or sc["psnr"] > best[0]["psnr"]:
-                best = (sc, {"h_mult": h_mult, "patch_size": ps, "patch_distance": pd})
+                best = (sc, {"h": h, "patch_size": ps, "patch_distance": pd})
     return best
 
 

@@ -89,7 +89,7 @@ def prepare(blend, count, var, firefly: float = 0.0):
             s2 = np.maximum(s2, pv[:, 1 + dy:1 + dy + H, 1 + dx:1 + dx + W])
     with np.errstate(invalid="ignore", over="ignore"):
         cap = m + firefly * np.sqrt(s2)
-        u = np.where((m > -np.inf) & (u0 > cap), cap, u0)
+        u = np.where((m > -np.inf) & np.isfinite(u0) & (u0 > cap), cap, u0)
     return u, vs
 
 

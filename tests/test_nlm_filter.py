@@ -1,0 +1,276 @@
+"""Stage 4's NLM filter (kernels/nlm_filter.cl) against its float64 reference
+(quieten.reference.nlm_filter), the reference against the per-pixel statement of its formulas,
+and the filter's properties.
+
+Bound per pixel (eps = 2^-23), for the kernel against the reference on the same float32 inputs:
+    |F_kernel - F_ref| <= spread * eps * O * 64 (1 + 2 / k^2 + df_max) + 8 eps |F| + FLT_MIN
+  * spread = max |u_q - u_p| over the search window (a weighted mean cannot move further);
+  * each per-pixel term t = num / den is formed on values scaled into [1, 2) (exact), and its
+    rounding error is <= ~8 eps (|t| + 2 / k^2): the variance part of num is at most 2 / k^2 of
+    den; the patch mean keeps that bound, and a weight exp(-P) then errs by <= w 8 eps (P + 2 /
+    k^2) <= 8 eps (1/e + 2 / k^2) absolutely (w P <= 1/e), plus the feature distance's relative
+    rounding (w df eps);
+  * O taps: the weights' errors add up in both sums.
+The firefly guard's compare (u0 > cap) can fall either side where u0 is within rounding of cap,
+which moves u by that rounding: covered by the same bound (it is a relative eps of u).
+"""
+import numpy as np
+import pytest
+
+from quieten.reference.nlm_filter import nlm_filter, nlm_filter_direct, prepare
+from quieten.stages.nlm_filter import NLMFilter, halo
+
+EPS = float(np.finfo(np.float32).eps)
+TINY = float(np.finfo(np.float32).tiny)
+
+
+def _stats(blend, count, var):
+    b = np.asarray(blend, np.float32)
+    return np.stack([np.asarray(count, np.float32), b, np.asarray(var, np.float32), b, b])
+
+
+def _random(rng, C, H, W, scale=1.0, nvar=0.05):
+    b = (rng.random((C, H, W)) * scale).astype(np.float32)
+    cnt = rng.integers(0, 6, (C, H, W)).astype(np.float32)
+    var = (rng.random((C, H, W)) * nvar * scale * scale).astype(np.float32)
+    return b, cnt, var
+
+
+def _window_spread(u, R):
+    C, H, W = u.shape
+    p = np.pad(np.where(np.isfinite(u), u, np.nan), ((0, 0), (R, R), (R, R)), constant_values=np.nan)
+    win = np.lib.stride_tricks.sliding_window_view(p, (2 * R + 1, 2 * R + 1), axis=(1, 2))
+    with np.errstate(invalid="ignore"):
+        hi = np.nanmax(win, axis=(-2, -1))
+        lo = np.nanmin(win, axis=(-2, -1))
+    return np.nan_to_num(np.maximum(np.abs(hi - u), np.abs(u - lo)), nan=0.0, posinf=0.0)
+
+
+def _check(device, b, cnt, var, guides=None, scale=None, vector_width=16, **kw):
+    st = _stats(b, cnt, var)
+    got = NLMFilter(device, vector_width=vector_width, **kw).run(b, st, guides=guides,
+                                                                guide_scale=scale)
+    kw2 = dict(kw)
+    if "k" in kw2:
+        kw2["k"] = kw2.pop("k")
+    want = nlm_filter(st[1], st[0], st[2], guides=guides, guide_scale=scale, **kw2)
+    u, _ = prepare(st[1], st[0], st[2], kw.get("firefly", 0.0))
+    R = kw.get("search", 2)
+    k = kw.get("k", 0.45)
+    fk = kw.get("feature_k", 1.0)
+    df = 0.0
+    if guides is not None:
+        g = np.where(np.isfinite(guides), guides, 0.0).astype(np.float64)
+        df = float(np.sum((np.ptp(g, axis=(1, 2)) * np.asarray(scale)) ** 2) / fk ** 2)
+    O = (2 * R + 1) ** 2
+    spread = _window_spread(u, R)
+    fin = np.isfinite(want)
+    assert np.array_equal(fin, np.isfinite(got)), "finite where the reference is"
+    assert np.array_equal(np.isnan(want), np.isnan(got))
+    w = np.where(fin, want, 0.0)
+    bound = spread * EPS * O * 64 * (1 + 2 / k ** 2 + df) + 8 * EPS * np.abs(w) + TINY
+    err = np.abs(np.where(fin, got, 0.0) - w)
+    bad = err > bound
+    assert not bad.any(), (f"{bad.sum()} over bound; worst {err[bad].max()} bound "
+                           f"{bound[bad][err[bad].argmax()]} at {np.argwhere(bad)[0]}")
+    return got, want
+
+
+@pytest.mark.parametrize("vw", [1, 16])
+@pytest.mark.parametrize("kw", [dict(), dict(firefly=2.0), dict(search=3, patch=2, k=1.0),
+                                dict(search=1, patch=0, k=0.3), dict(search=0)])
+def test_kernel_matches_reference_random(device, vw, kw):
+    rng = np.random.default_rng(7)
+    b, cnt, var = _random(rng, 3, 13, 37)
+    _check(device, b, cnt, var, vector_width=vw, **kw)
+
+
+@pytest.mark.parametrize("vw", [1, 16])
+def test_kernel_matches_reference_with_guides(device, vw):
+    rng = np.random.default_rng(3)
+    b, cnt, var = _random(rng, 3, 11, 21)
+    g = rng.random((6, 11, 21)).astype(np.float32)
+    g[2, 3, 4] = np.nan          # an unknown guide difference adds 0
+    g[5, 7, 1] = np.inf
+    s = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 1.5], np.float32)
+    _check(device, b, cnt, var, guides=g, scale=s, vector_width=vw, feature_k=1.3, firefly=3.0)
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (3, 1, 1), (3, 1, 19), (3, 17, 1), (2, 5, 33),
+                                   (1, 16, 16), (4, 3, 17)])
+def test_odd_sizes(device, shape):
+    rng = np.random.default_rng(11)
+    b, cnt, var = _random(rng, *shape)
+    for vw in (1, 16):
+        _check(device, b, cnt, var, vector_width=vw, firefly=1.0)
+
+
+@pytest.mark.parametrize("case", ["hdr", "tiny", "zeros", "zero_var", "one_sample", "nonfinite",
+                                  "inf_var", "denormal"])
+def test_adversarial(device, case):
+    rng = np.random.default_rng(5)
+    C, H, W = 3, 12, 29
+    b, cnt, var = _random(rng, C, H, W)
+    if case == "hdr":          # log-uniform 1e-3 .. 1e6, noise relative to the value
+        b = (10.0 ** rng.uniform(-3, 6, (C, H, W))).astype(np.float32)
+        var = (b.astype(np.float64) ** 2 * rng.random((C, H, W)) * 0.3).astype(np.float32)
+    elif case == "tiny":
+        b = (b * 1e-30).astype(np.float32)
+        var = (var.astype(np.float64) * 1e-60).astype(np.float32)   # 0 or denormal in float32
+    elif case == "zeros":
+        b[:] = 0
+        var[:] = 0
+        b[:, 4:7, 10:20] = rng.random((C, 3, 10))
+    elif case == "zero_var":
+        var[:] = 0
+        b[:, :, ::3] = 0.5
+    elif case == "one_sample":
+        cnt[:] = 1
+    elif case == "nonfinite":
+        b[0, 3, 4] = np.nan
+        b[1, 8, 20] = np.inf
+        b[2, 0, 0] = -np.inf
+        b[:, 11, 28] = np.nan
+    elif case == "inf_var":
+        var[1, 5, 5] = np.inf
+        var[0, 0, 28] = np.float32(3e38)
+    elif case == "denormal":
+        b = (b * 1e-39).astype(np.float32)
+        var[:] = 0
+    for vw in (1, 16):
+        got, want = _check(device, b, cnt, var, vector_width=vw, firefly=2.0)
+    if case == "nonfinite":   # a centre that is not finite is left as it is, the rest is finite
+        assert np.isnan(got[0, 3, 4]) and got[1, 8, 20] == np.inf and got[2, 0, 0] == -np.inf
+        assert np.isfinite(got).sum() == got.size - 3 - 3
+
+
+def test_reference_matches_its_per_pixel_statement():
+    rng = np.random.default_rng(2)
+    b, cnt, var = _random(rng, 2, 6, 9)
+    b[0, 2, 3] = 40.0                       # a firefly for the guard
+    b[1, 4, 4] = np.nan
+    g = rng.random((4, 6, 9))
+    g[1, 1, 1] = np.nan
+    s = np.array([1.0, 2.0, 0.7, 1.5])
+    for kw in (dict(), dict(search=1, patch=2, k=0.8, firefly=2.0, feature_k=0.7),
+               dict(search=3, patch=0)):
+        for gd in (None, g):
+            a = nlm_filter(b, cnt, var, guides=gd, guide_scale=s, **kw)
+            d = nlm_filter_direct(b, cnt, var, guides=gd, guide_scale=s, **kw)
+            np.testing.assert_allclose(a, d, rtol=1e-12, atol=1e-15, equal_nan=True)
+
+
+# ------------------------------------------------------------------------------- properties
+def test_constant_image_unchanged(device):
+    b = np.full((3, 9, 23), 0.37, np.float32)
+    rng = np.random.default_rng(0)
+    var = (rng.random(b.shape) * 0.1).astype(np.float32)
+    got = NLMFilter(device, firefly=2.0).run(b, _stats(b, np.full(b.shape, 5.0), var))
+    np.testing.assert_allclose(got, 0.37, rtol=2 * EPS)
+
+
+def test_output_within_window_range(device):
+    rng = np.random.default_rng(4)
+    b, cnt, var = _random(rng, 3, 14, 30)
+    got = NLMFilter(device, search=2).run(b, _stats(b, cnt, var))
+    p = np.pad(b, ((0, 0), (2, 2), (2, 2)), mode="edge")
+    win = np.lib.stride_tricks.sliding_window_view(p, (5, 5), axis=(1, 2))
+    assert np.all(got >= win.min(axis=(-2, -1)) * (1 - 4 * EPS))
+    assert np.all(got <= win.max(axis=(-2, -1)) * (1 + 4 * EPS))
+
+
+@pytest.mark.parametrize("lam", [2.0 ** 20, 2.0 ** -20])
+def test_scale_equivariance_exact(device, lam):
+    """u -> lam u, var -> lam^2 var (lam a power of two) scales the output by lam bit for bit:
+    the distance's terms are formed on power-of-two-scaled values."""
+    rng = np.random.default_rng(9)
+    b, cnt, var = _random(rng, 3, 10, 27)
+    g = rng.random((3, 10, 27)).astype(np.float32)
+    f = NLMFilter(device, firefly=2.0)
+    s = np.ones(3, np.float32)
+    one = f.run(b, _stats(b, cnt, var), guides=g, guide_scale=s)
+    big = f.run(b * np.float32(lam), _stats(b * np.float32(lam), cnt, var * np.float32(lam * lam)),
+                guides=g, guide_scale=s)
+    assert np.array_equal(big, one * np.float32(lam))
+
+
+def test_channel_permutation(device):
+    rng = np.random.default_rng(8)
+    b, cnt, var = _random(rng, 3, 9, 20)
+    f = NLMFilter(device)
+    a = f.run(b, _stats(b, cnt, var))
+    perm = [2, 0, 1]
+    p = f.run(b[perm], _stats(b[perm], cnt[perm], var[perm]))
+    np.testing.assert_allclose(p, a[perm], rtol=1e-5, atol=1e-7)
+
+
+def test_search_zero_is_identity_without_guard(device):
+    rng = np.random.default_rng(1)
+    b, cnt, var = _random(rng, 3, 7, 18)
+    got = NLMFilter(device, search=0).run(b, _stats(b, cnt, var))
+    assert np.array_equal(got, b)
+
+
+def test_output_depends_only_on_the_halo(device):
+    """A pixel's output depends on the rows and columns within halo(search, patch) of it (what
+    quieten.pipeline.band_halo reserves for stage 4): a crop keeps its interior bit for bit."""
+    rng = np.random.default_rng(6)
+    b, cnt, var = _random(rng, 3, 30, 40)
+    g = rng.random((3, 30, 40)).astype(np.float32)
+    s = np.ones(3, np.float32)
+    for R, F in ((2, 1), (3, 2)):
+        f = NLMFilter(device, search=R, patch=F, firefly=2.0)
+        full = f.run(b, _stats(b, cnt, var), guides=g, guide_scale=s)
+        m = halo(R, F)
+        y0, y1, x0, x1 = 5, 24, 3, 37
+        crop = f.run(b[:, y0:y1, x0:x1], _stats(b, cnt, var)[:, :, y0:y1, x0:x1],
+                     guides=g[:, y0:y1, x0:x1], guide_scale=s)
+        inner = (slice(None), slice(m, y1 - y0 - m), slice(m, x1 - x0 - m))
+        assert np.array_equal(crop[inner], full[:, y0:y1, x0:x1][inner])
+
+
+def test_identical_patches_get_full_weight():
+    """d(p, q) <= 0 for identical patches, so their weight is 1 (a period-2 stripe: the taps two
+    columns away see the same patch)."""
+    b = np.zeros((1, 7, 12))
+    b[:, :, ::2] = 1.0
+    var = np.full(b.shape, 0.01)
+    _, w = nlm_filter(b, np.full(b.shape, 5.0), var, search=2, patch=1, return_weights=True)
+    o = (2 + 0) * 5 + (2 + 2)                  # offset (dy, dx) = (0, +2)
+    assert np.all(w[o][:, :9] == 1.0)           # x + 1 + 2 still inside the image
+    assert np.all(w <= 1.0)
+
+
+def test_reduces_noise_on_flat_noisy_image(device):
+    """Pure noise of the stated variance around a constant: the output's variance is several
+    times smaller (a filter that only kept the centre would pass this at 1x)."""
+    rng = np.random.default_rng(12)
+    v = 0.01
+    b = (0.5 + rng.normal(0, np.sqrt(v / 4), (3, 48, 64))).astype(np.float32)   # mean of 5
+    st = _stats(b, np.full(b.shape, 5.0), np.full(b.shape, v, np.float32))
+    got = NLMFilter(device, search=3, k=1.0).run(b, st)
+    assert got.var() < b.var() / 4
+
+
+def test_firefly_guard_cuts_an_isolated_value(device):
+    b = np.full((3, 9, 9), 0.2, np.float32)
+    b[:, 4, 4] = 50.0
+    var = np.full(b.shape, 1e-4, np.float32)
+    var[:, 4, 4] = 100.0
+    st = _stats(b, np.full(b.shape, 5.0), var)
+    u, _ = prepare(st[1], st[0], st[2], 2.0)
+    assert np.allclose(u[:, 4, 4], 0.2 + 2.0 * np.sqrt(1e-4 / 4))
+    off = NLMFilter(device, firefly=0.0).run(b, st)
+    on = NLMFilter(device, firefly=2.0).run(b, st)
+    assert on[:, 4, 4].max() < 1.0 < off[:, 4, 4].min()
+
+
+def test_bad_parameters():
+    with pytest.raises(ValueError):
+        NLMFilter(None, search=-1)
+    with pytest.raises(ValueError):
+        NLMFilter(None, patch=9)
+    with pytest.raises(ValueError):
+        NLMFilter(None, k=0.0)
+    with pytest.raises(ValueError):
+        NLMFilter(None, firefly=float("nan"))
