@@ -211,21 +211,21 @@ class Settings:
                                "(--window, --alpha, --beta, --blur-mode, --texture, --mu); "
                                "--rules goddard always runs the paper's", group="spatial",
                                choices=SPATIAL_FILTERS, record=True)
-    search: int = knob(2, "--search", "defaults.search",
+    search: int = knob(3, "--search", "defaults.search",
                        "nlm: search radius, (2R+1)^2 taps", group="spatial", unit="pixels",
                        metavar="R", low=0, high=8, record=True)
     patch: int = knob(1, "--patch", "defaults.patch",
                       "nlm: patch radius, (2F+1)^2 pixels compared per tap", group="spatial",
                       unit="pixels", metavar="F", low=0, high=4, record=True)
-    nlm_k: float = knob(0.45, "--nlm-k", "defaults.nlm_k",
+    nlm_k: float = knob(1.0, "--nlm-k", "defaults.nlm_k",
                         "nlm: how many noise deviations apart two patches may be and still "
                         "average (larger blurs more)", group="spatial", metavar="K", low=0.0,
                         low_open=True, record=True)
-    feature_k: float = knob(1.0, "--feature-k", "defaults.feature_k",
+    feature_k: float = knob(1.2, "--feature-k", "defaults.feature_k",
                             "nlm: multiple of the guides' bandwidths (larger lets pixels whose "
                             "albedo / normal differ more average)", group="spatial",
                             metavar="K", low=0.0, low_open=True, record=True)
-    firefly: float = knob(0.0, "--firefly", "defaults.firefly",
+    firefly: float = knob(2.0, "--firefly", "defaults.firefly",
                           "nlm: cut a value above its 8 neighbours' largest by more than G of "
                           "their noise deviations to that (0 = off)", group="spatial",
                           metavar="G", low=0.0, high=1e6, record=True)

@@ -64,13 +64,14 @@ def make_frames(h, w, n, seed=0, vx=1.3, vy=0.4):
 class Bench:
     """One (size, radius, window) configuration on the pipeline's StageSet."""
 
-    def __init__(self, device, h, w, radius, window, read="nearest", spatial=True, temporal=True):
+    def __init__(self, device, h, w, radius, window, read="nearest", spatial=True, temporal=True,
+                 **extra):
         from quieten.pipeline import FrameRing, PassPlan, Plan
         from quieten.settings import Settings
         from quieten.stages.shot import StageSet
         s = Settings(input="x.####.exr", output="y.####.exr", ident="Pref", motion="motion",
                      radius=radius, window=window, read=read, spatial=spatial,
-                     temporal=temporal).validate()
+                     temporal=temporal, **extra).validate()
         self.s, self.h, self.w, self.r = s, h, w, radius
         self.plan = Plan([PassPlan("", ["R", "G", "B"], s)], radius, "Pref", "distance", 3,
                          "motion", True, False, h, w, ((0, 0), (w - 1, h - 1)))
@@ -134,10 +135,10 @@ class Recorder:
         return out
 
 
-def run_config(device, h, w, radius, window, repeat, read="nearest"):
+def run_config(device, h, w, radius, window, repeat, read="nearest", **extra):
     # programs depend on S and K, not the size: a tiny frame builds them, untimed
-    Bench(device, 32, 48, radius, window, read).frame(radius)
-    b = Bench(device, h, w, radius, window, read)
+    Bench(device, 32, 48, radius, window, read, **extra).frame(radius)
+    b = Bench(device, h, w, radius, window, read, **extra)
     walls, kern = [], {}
     for i in range(repeat):
         wall, k = b.frame(radius + i)
@@ -147,7 +148,8 @@ def run_config(device, h, w, radius, window, repeat, read="nearest"):
     return {"h": h, "w": w, "radius": radius, "window": window, "read": read,
             "wall_median": statistics.median(walls), "wall_runs": walls,
             "kernels": {n: statistics.median(v) for n, v in kern.items()},
-            "valid_fraction": b.valid_fraction()}
+            "valid_fraction": b.valid_fraction(), "settings": {k: v for k, v in extra.items()},
+            "search": b.s.search, "patch": b.s.patch}
 
 
 # ----------------------------------------------------------------------------- rates
@@ -164,6 +166,20 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
             n = P * C * (K * K - 1) * S * res["valid_fraction"]
             exps, flops = 2 * n, FLOPS_PER_SAMPLE * n
             nbytes = S * fl + S * P + 5 * fl + fl
+        elif name == "nlm_distance":     # per (pixel, offset): C terms of ~14 flops
+            O = (2 * res.get("search", 2) + 1) ** 2
+            flops = 14 * C * P * O
+            nbytes = 2 * fl + 4 * P * O           # u, sd in; the O distance planes out
+        elif name == "nlm_box_x":
+            O = (2 * res.get("search", 2) + 1) ** 2
+            nbytes = 2 * 4 * P * O
+        elif name == "nlm_accumulate":   # one exp per (pixel, tap), the C weighted sums
+            O = (2 * res.get("search", 2) + 1) ** 2
+            exps = P * (O - 1)
+            flops = P * (O - 1) * (4 + 2 * C)
+            nbytes = 4 * P * O + fl + fl          # box sums, u in; out
+        elif name == "nlm_prepare":
+            nbytes = 3 * fl + fl + 2 * fl         # blend, count, var in; u, sd out
         elif name == "temporal_gather":
             nbytes = S * fl + S * (2 * 2 * 4 * P + 2 * P) + S * CI * 4 * P + S * fl + S * P
         elif name == "sample_luma":      # stage 2b's pre-pass: samples + masks in, Y + flag out
@@ -278,6 +294,7 @@ def main(argv=None) -> int:
                     help="resolutions (MP) of the scaling table's resolution rows")
     ap.add_argument("--quick", action="store_true", help="target and stage table only")
     ap.add_argument("--sections", nargs="+", default=["target", "oidn", "vector", "scaling"],
+                    choices=["target", "oidn", "vector", "scaling", "stage4"],
                     help="which parts to run (a saved --json keeps the others)")
     ap.add_argument("--update-docs", action="store_true",
                     help="replace the stage speed section of docs/benchmarks.md")
@@ -319,6 +336,9 @@ def main(argv=None) -> int:
     if "target" in a.sections:
         run_target(device, a, rep, peak_now)
         save()
+    if "stage4" in a.sections:
+        run_stage4(device, a, rep, peak_now)
+        save()
     if "oidn" in a.sections:
         rep["oidn_1080p"] = oidn_time(1080, 1920)
         print(f"OIDN 1080p {rep['oidn_1080p']}", flush=True)
@@ -355,6 +375,31 @@ def run_target(device, a, rep, peak_now):
         print(f"  {row['kernel']:16s} {row['seconds']:.3f} s  {row['gbs']:.2f} GB/s "
               f"{row['gexps']:.3f} Gexp/s {row['gflops']:.1f} GFLOP/s  bound {row['bound']} "
               f"{100 * row['fraction'].get(row['bound'], float('nan')):.1f} % of peak", flush=True)
+
+
+STAGE4_KERNELS = ("spatial_filter", "spatial_filter_vec", "nlm_prepare", "nlm_distance",
+                  "nlm_box_x", "nlm_accumulate")
+
+
+def run_stage4(device, a, rep, peak_now):
+    """Stage 4 at 1920x1080, r=2, in one process: the paper's filter (K=7) and the NLM filter
+    at search radius 2 and 3 (the default), each on the same synthetic shot."""
+    rows = []
+    for label, extra in (("goddard K=7", dict(spatial_filter="goddard")),
+                         ("nlm search=2", dict(spatial_filter="nlm", search=2)),
+                         ("nlm search=3", dict(spatial_filter="nlm", search=3))):
+        res = run_config(device, 1080, 1920, 2, 7, a.target_repeat, **extra)
+        res["rates"] = stage_rates(res, peak_now or DOC_PEAK)
+        s4 = sum(v for k, v in res["kernels"].items() if k in STAGE4_KERNELS)
+        rows.append({"label": label, "stage4_s": s4, **res})
+        print(f"{label}: stage 4 {s4:.3f} s of {res['wall_median']:.3f} s per frame", flush=True)
+        for row in res["rates"]:
+            if row["kernel"] in STAGE4_KERNELS:
+                print(f"  {row['kernel']:16s} {row['seconds']:.3f} s  {row['gbs']:.2f} GB/s "
+                      f"{row['gexps']:.3f} Gexp/s {row['gflops']:.1f} GFLOP/s  bound "
+                      f"{row['bound']}", flush=True)
+    rep["stage4_1080p"] = rows
+    rep["loadavg"].append(os.getloadavg())
 
 
 def run_scaling(device, a, rep):

@@ -48,16 +48,12 @@ def _window_spread(u, R):
 
 def _check(device, b, cnt, var, guides=None, scale=None, vector_width=16, **kw):
     st = _stats(b, cnt, var)
-    got = NLMFilter(device, vector_width=vector_width, **kw).run(b, st, guides=guides,
-                                                                guide_scale=scale)
-    kw2 = dict(kw)
-    if "k" in kw2:
-        kw2["k"] = kw2.pop("k")
-    want = nlm_filter(st[1], st[0], st[2], guides=guides, guide_scale=scale, **kw2)
-    u, _ = prepare(st[1], st[0], st[2], kw.get("firefly", 0.0))
-    R = kw.get("search", 2)
-    k = kw.get("k", 0.45)
-    fk = kw.get("feature_k", 1.0)
+    f = NLMFilter(device, vector_width=vector_width, **kw)
+    got = f.run(b, st, guides=guides, guide_scale=scale)
+    R, k, fk = f.search, f.k, f.feature_k
+    p = dict(search=R, patch=f.patch, k=k, firefly=f.firefly, feature_k=fk)
+    want = nlm_filter(st[1], st[0], st[2], guides=guides, guide_scale=scale, **p)
+    u, _ = prepare(st[1], st[0], st[2], f.firefly)
     df = 0.0
     if guides is not None:
         g = np.where(np.isfinite(guides), guides, 0.0).astype(np.float64)
@@ -78,7 +74,8 @@ def _check(device, b, cnt, var, guides=None, scale=None, vector_width=16, **kw):
 
 @pytest.mark.parametrize("vw", [1, 16])
 @pytest.mark.parametrize("kw", [dict(), dict(firefly=2.0), dict(search=3, patch=2, k=1.0),
-                                dict(search=1, patch=0, k=0.3), dict(search=0)])
+                                dict(search=1, patch=0, k=0.3),
+                                dict(search=2, k=0.45, firefly=0.0), dict(search=0)])
 def test_kernel_matches_reference_random(device, vw, kw):
     rng = np.random.default_rng(7)
     b, cnt, var = _random(rng, 3, 13, 37)
@@ -207,7 +204,7 @@ def test_channel_permutation(device):
 def test_search_zero_is_identity_without_guard(device):
     rng = np.random.default_rng(1)
     b, cnt, var = _random(rng, 3, 7, 18)
-    got = NLMFilter(device, search=0).run(b, _stats(b, cnt, var))
+    got = NLMFilter(device, search=0, firefly=0.0).run(b, _stats(b, cnt, var))
     assert np.array_equal(got, b)
 
 

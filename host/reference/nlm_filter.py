@@ -102,9 +102,9 @@ def pixel_distance(ux, uq, vx, vq, k: float) -> np.ndarray:
     return t
 
 
-def nlm_filter(blend, count, var, *, search: int = 2, patch: int = 1, k: float = 0.45,
-               firefly: float = 0.0, guides=None, guide_scale=None,
-               feature_k: float = 1.0, return_weights: bool = False):
+def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float = 1.0,
+               firefly: float = 2.0, guides=None, guide_scale=None,
+               feature_k: float = 1.2, return_weights: bool = False):
     """-> filtered (C, H, W) float64 (and with return_weights the (O, H, W) tap weights, offsets
     in (dy, dx) row-major order over [-search, search]^2)."""
     if search < 0 or patch < 0:
@@ -161,9 +161,9 @@ def nlm_filter(blend, count, var, *, search: int = 2, patch: int = 1, k: float =
     return (out, np.stack(weights)) if return_weights else out
 
 
-def nlm_filter_direct(blend, count, var, *, search: int = 2, patch: int = 1, k: float = 0.45,
-                      firefly: float = 0.0, guides=None, guide_scale=None,
-                      feature_k: float = 1.0) -> np.ndarray:
+def nlm_filter_direct(blend, count, var, *, search: int = 3, patch: int = 1, k: float = 1.0,
+                      firefly: float = 2.0, guides=None, guide_scale=None,
+                      feature_k: float = 1.2) -> np.ndarray:
     """The same filter written pixel by pixel from the formulas of the module doc (steps 3-6
     per pixel and tap, the patch summed term by term): slow, for tiny images, a check on
     :func:`nlm_filter`'s whole-image arrangement."""

@@ -34,13 +34,14 @@ def work_bytes(C: int, px: int, search: int) -> int:
 
 
 class NLMFilter:
-    """``NLMFilter(device, search=2, patch=1, k=0.45, firefly=0.0, feature_k=1.0,
-    vector_width=16)``: taps over the (2 search + 1)^2 window, patches (2 patch + 1)^2, k the
+    """``NLMFilter(device, search=3, patch=1, k=1.0, firefly=2.0, feature_k=1.2,
+    vector_width=16)`` (the defaults of quieten.settings, chosen in docs/benchmarks.md "Stage 4:
+    NLM"): taps over the (2 search + 1)^2 window, patches (2 patch + 1)^2, k the
     colour distance's noise multiple, feature_k the guides' (a larger one lets guides that
     differ more count), firefly the guard's noise multiple (0 = off)."""
 
-    def __init__(self, device, search: int = 2, patch: int = 1, k: float = 0.45,
-                 firefly: float = 0.0, feature_k: float = 1.0, vector_width: int = 16):
+    def __init__(self, device, search: int = 3, patch: int = 1, k: float = 1.0,
+                 firefly: float = 2.0, feature_k: float = 1.2, vector_width: int = 16):
         if not (isinstance(search, int) and 0 <= search <= MAX_SEARCH):
             raise ValueError(f"search radius must be an integer in 0..{MAX_SEARCH}, not {search!r}")
         if not (isinstance(patch, int) and 0 <= patch <= MAX_PATCH):
