@@ -90,9 +90,14 @@ def run_point(device, cap: dict, point: dict, oidn_after: bool, shot) -> tuple[d
         y = f.run(b, st, guides=g if use_guides else None, guide_scale=gs if use_guides else None)
         out[t] = y.astype(np.float64)
         if oidn_after and g is not None:
-            from quieten.oidn import denoise_oidn
-            fin[t] = denoise_oidn(y, g[:3], g[3:6], hdr=True, quality="high").astype(np.float64)
+            fin[t] = _finish(y, g)
     return out, (fin if fin else None)
+
+
+def _finish(y, g):
+    """--finish oidn as the pipeline applies it (quieten.finish; guides: albedo, then normal)."""
+    from quieten.finish import finish
+    return finish("oidn", y, g[:3], g[3:6]).astype(np.float64)
 
 
 def skimage_peer(shot) -> tuple[dict, dict]:
@@ -137,9 +142,12 @@ def main(argv=None) -> int:
                 rows.append({"method": "stage3", **harness.score(shot, blend, with_flip=False)})
                 if shot.kind == "cycles":
                     from quieten import oidn
-                    if oidn.available():
+                    if oidn.available():   # --no-spatial --finish oidn
+                        rows.append({"method": "stage3+oidn", **harness.score(
+                            shot, {t: _finish(v[0], v[2]) for t, v in cap.items()},
+                            with_flip=False)})
                         rows.append({"method": "oidn", **harness.score(
-                            shot, harness_oidn(shot), with_flip=False)})
+                                shot, harness_oidn(shot), with_flip=False)})
                 if shot.kind == "goddard":
                     sc, prm = skimage_peer(shot)
                     rows.append({"method": "skimage_nlm_best", "params": prm, **sc})

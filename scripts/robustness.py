@@ -117,7 +117,7 @@ class Cell:
 
 
 STAGES = ["1 backward_vectors", "2 temporal_gather", "2b sample_weights", "3 blend",
-          "3 stats", "4 spatial_filter"]
+          "3 stats", "4 spatial_filter", "4 nlm_filter"]
 
 
 def measure(device, name, seed=1):
@@ -174,6 +174,14 @@ def measure(device, name, seed=1):
     st64 = Stats(*(np.asarray(f, np.float64) for f in stats))
     rout = ref_sf(samples, valid, st64, blend.astype(np.float64), K=K)
     cells["4 spatial_filter"].add(out, rout)
+
+    # the default stage 4 (NLM): search radius 3, or 8 (its largest) for the large case
+    from quieten.reference.nlm_filter import nlm_filter as ref_nlm
+    from quieten.stages.nlm_filter import NLMFilter
+    R = 8 if name == "large" else 3
+    nout = NLMFilter(device, search=R).run(blend, stats)
+    nref = ref_nlm(blend.astype(np.float64), st64.count, st64.var, search=R)
+    cells["4 nlm_filter"].add(nout, nref)
     return cells
 
 
