@@ -1,7 +1,7 @@
 """Named speed/accuracy presets: ``fast``, ``balanced``, ``quality``.
 
-A preset fills a few knobs of :class:`quieten.settings.Settings` (window radius, spatial window
-K, read mode, stage switches); anything the user sets explicitly wins (defaults < preset <
+A preset fills a few knobs of :class:`quieten.settings.Settings` (window radius, stage 4's
+search radius and the paper's filter's window K, read mode, stage switches); anything the user sets explicitly wins (defaults < preset <
 config file < typed flags). The values were chosen by measurement: ``scripts/quality.py
 --sweep`` on the Cycles shots (fast_object, dynamic_light, frames 3..12) measures relMSE,
 flicker and seconds per megapixel of each candidate; see docs/benchmarks.md "Presets".
@@ -20,21 +20,23 @@ from types import MappingProxyType
 from quieten.errors import BadInputError
 from quieten.settings import Settings
 
-# Chosen on scripts/quality.py --sweep with stage 4's feature guides on (auto: albedo + normal;
-# code as of commit b6bd43f): full pipeline, Cycles shots, frames 6..9, (relMSE, flicker)
-# two-group; cost ~ (2r+1) K^2 (docs/benchmarks.md, "Presets"). Nearest reads: bilinear lost on
-# fast_object at every point measured (r=2, K=3: 0.0157 vs 0.0118 relMSE before guides).
+# Chosen on measurement, Cycles shots fast_object / dynamic_light, frames 3..12, two-group
+# (relMSE, flicker), stage 4 = the NLM filter (its search radius is what costs: stage 4 at 1080p
+# on PoCL 0.28 s at search 2, 0.52 s at 3): scripts/nlm_sweep.py, docs/benchmarks.md "Stage 4:
+# NLM". ``window`` is the paper's filter's (--spatial goddard), kept from the earlier choice
+# (docs/benchmarks.md "Presets"). Nearest reads: bilinear lost on fast_object at every point
+# measured (r=2, K=3: 0.0157 vs 0.0118 relMSE before guides).
 PRESETS = MappingProxyType({
-    # the cheapest point (cost 27): fast_object 0.0040 / 0.0032, dynamic_light 0.027 / 0.030
-    "fast": MappingProxyType({"radius": 1, "window": 3, "read": "nearest",
+    # r=1, search 2: fast_object 0.00175 / 0.00139, dynamic_light 0.0123 / 0.0118
+    "fast": MappingProxyType({"radius": 1, "window": 3, "search": 2, "read": "nearest",
                               "temporal": True, "spatial": True}),
-    # (125) the best fast_object relMSE (0.0038 / 0.0025) and within 7 % of the best on
-    # dynamic_light (0.0165 / 0.019) at ~60 % of quality's time
-    "balanced": MappingProxyType({"radius": 2, "window": 5, "read": "nearest",
+    # r=2, search 2: fast_object 0.00152 / 0.00117 (its best relMSE), dynamic_light 0.0107 /
+    # 0.0100, at ~55 % of quality's stage 4 time
+    "balanced": MappingProxyType({"radius": 2, "window": 5, "search": 2, "read": "nearest",
                                   "temporal": True, "spatial": True}),
-    # (245) the lowest dynamic_light relMSE (0.0154 / 0.0185) and fast_object flicker (0.0040 /
-    # 0.0024); r=3 (343) was worse in relMSE on both shots (0.0044, 0.0157)
-    "quality": MappingProxyType({"radius": 2, "window": 7, "read": "nearest",
+    # r=2, search 3 (the defaults): fast_object 0.00155 / 0.00113, dynamic_light 0.0089 / 0.0085
+    # (search 4: dynamic_light 0.0082 but fast_object 0.00168, over OIDN's 0.00157)
+    "quality": MappingProxyType({"radius": 2, "window": 7, "search": 3, "read": "nearest",
                                  "temporal": True, "spatial": True}),
 })
 PRESET_NAMES = tuple(PRESETS)

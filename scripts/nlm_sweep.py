@@ -44,7 +44,7 @@ def parse_grid(text: str) -> list[dict]:
     return [dict(c) for c in itertools.product(*axes)] if axes else [{}]
 
 
-def capture(shot, device, workdir: Path):
+def capture(shot, device, workdir: Path, overrides: dict | None = None):
     """Run the pipeline once; per scored frame what stage 4 received, and stage 3's blend."""
     from quieten.pipeline import denoise
     import pyopencl as cl
@@ -67,7 +67,8 @@ def capture(shot, device, workdir: Path):
         got.append((b, st, g, None if g is None else np.array(guide_scale, np.float32)))
         return orig(self, stats, blend, out, shape, guides, guide_scale, guide_slot, wait_for)
 
-    s = harness.shot_settings(shot, str(workdir / "cap.####.exr"), spatial_filter="nlm")
+    s = harness.shot_settings(shot, str(workdir / "cap.####.exr"), spatial_filter="nlm",
+                              **(overrides or {}))
     nlm_filter.NLMFilter.enqueue = spy
     try:
         denoise(s, device=device)
@@ -126,16 +127,19 @@ def main(argv=None) -> int:
     ap.add_argument("--json")
     ap.add_argument("--oidn-after", action="store_true")
     ap.add_argument("--peers", action="store_true")
+    ap.add_argument("--radius", type=int, help="stages 1-3 with this temporal radius")
     a = ap.parse_args(argv)
     from quieten.device import Device
     device = Device()
     grid = parse_grid(a.grid)
-    report = {"device": harness.device_label(device), "grid": a.grid, "shots": {}}
+    report = {"device": harness.device_label(device), "grid": a.grid, "radius": a.radius,
+              "shots": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for key in a.shots:
             shot = harness.shot_by_key(key, Path(tmp))
             t0 = time.perf_counter()
-            cap = capture(shot, device, Path(tmp))
+            cap = capture(shot, device, Path(tmp),
+                          None if a.radius is None else {"radius": a.radius})
             rows = []
             if a.peers:
                 blend = {t: v[0].astype(np.float64) for t, v in cap.items()}
