@@ -4,18 +4,21 @@
  * host/reference/nlm_filter.py. One body per kernel for every width (kernels/lanes.h): VW = 1
  * for GPUs, 16 on PoCL's CPU device; NDRange (ceil(W / VW), H, z).
  *
- * Four launches per pass, all with no float depending on absolute coordinates:
- *   nlm_prepare     (z = channel)  u (firefly-guarded blend) and sd = sqrt(vs), the 3x3-smoothed
- *                                  variance of the blend, (NC, H, W) each
- *   nlm_distance    (z = offset)   D_o(x) = channel mean of the normalised squared difference of x
- *                                  and x + o (clamped): (O, H, W), O = (2 R + 1)^2, once per pixel
- *                                  and offset
- *   nlm_box_x       (z = offset)   the horizontal box sums of D_o over 2 F + 1 (replicated edges)
- *   nlm_accumulate  (z = 1)        per pixel and tap: the vertical box sum (the patch distance),
- *                                  the feature distance, one exp, the weighted sums of every
- *                                  channel; out (NC, H, W)
+ * Launches per pass, all with no float depending on absolute coordinates, the search window
+ * taken one row of offsets (dy) at a time so that the work buffers hold 2 (2 R + 1) planes, not
+ * 2 (2 R + 1)^2:
+ *   nlm_prepare     (z = channel)  u (firefly-guarded blend), sd = sqrt(vs) (the 3x3-smoothed
+ *                                  variance of the blend), and the sums Z = 1, V = u of the
+ *                                  centre tap, (NC, H, W) each (Z: one plane)
+ *   for each dy in -R .. R:
+ *     nlm_distance  (z = dx)       D_o(x) = channel mean of the normalised squared difference of
+ *                                  x and x + o (clamped), o = (dy, dx): once per pixel and offset
+ *     nlm_box_x     (z = dx)       the horizontal box sums of D_o over 2 F + 1 (replicated edges)
+ *     nlm_accumulate (z = 1)       per pixel and tap of the row: the vertical box sum (the patch
+ *                                  distance), the feature distance, one exp; Z and V updated
+ *   nlm_finish      (z = 1)        out = V / Z (a centre that is not finite: u)
  * So a patch distance costs two box sums of a precomputed plane, never a loop over the patch of
- * the channels' terms.
+ * the channels' terms; the taps are summed in (dy, dx) order, centre first.
  *
  * Build defines: VW (lanes), NC (channels), NG (guide channels, 0: none).
  */
@@ -51,6 +54,7 @@ inline floatN nlm_blend_var(floatN n, floatN var)
  * square root of the 3x3 box mean of the blend's variance. */
 __kernel void nlm_prepare(__global const float *blend, __global const float *stats,
                           __global float *u_out, __global float *sd_out,
+                          __global float *Z, __global float *V,
                           const int H, const int W, const float firefly)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), c = get_global_id(2);
@@ -84,6 +88,8 @@ __kernel void nlm_prepare(__global const float *blend, __global const float *sta
     const floatN u = select(u0, cap, cut);
     lanes_store(u_out + row, x, W, u);
     lanes_store(sd_out + row, x, W, sqrt(s / n));
+    lanes_store(V + row, x, W, u);                      /* the centre tap, weight 1 */
+    if (c == 0) lanes_store(Z + PIX(0, y, 0, H, W), x, W, (floatN)(1.0f));
 }
 
 /* Step 3 for offset z: D_o(x) = mean over the channels of t_c (+inf where not finite). Each
@@ -92,12 +98,12 @@ __kernel void nlm_prepare(__global const float *blend, __global const float *sta
  * neither overflow nor underflow whatever the image's scale). */
 __kernel void nlm_distance(__global const float *u, __global const float *sd,
                            __global float *D, const int H, const int W, const int R,
-                           const float k2)
+                           const int dy, const float k2)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), o = get_global_id(2);
     const int K = 2 * R + 1;
-    if (x >= W || y >= H || o >= K * K) return;
-    const int dy = o / K - R, dx = o % K - R;
+    if (x >= W || y >= H || o >= K) return;
+    const int dx = o - R;
     const int yq = clamp_index(y + dy, H);
     floatN acc = (floatN)(0.0f);
     for (int c = 0; c < NC; ++c) {
@@ -123,67 +129,75 @@ __kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), o = get_global_id(2);
     const int K = 2 * R + 1;
-    if (x >= W || y >= H || o >= K * K) return;
+    if (x >= W || y >= H || o >= K) return;
     const size_t row = PIX(o, y, 0, H, W);
     floatN s = (floatN)(0.0f);
     for (int t = -F; t <= F; ++t) s += lanes_clamped(D + row, x + t, W);
     lanes_store(Hx + row, x, W, s);
 }
 
-/* Steps 4 (second half) to 6: per tap the patch distance, the feature distance, one exp; the
- * weighted sums of every channel. */
+/* Steps 4 (second half) and 5 for the taps of row dy: per tap the patch distance, the feature
+ * distance, one exp; the weighted sums of every channel added to Z and V. */
 __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
                              __global const float *guides, __constant float *gscale,
-                             __global float *out, const int H, const int W, const int R,
-                             const int F, const int gslot, const float inv_fk2)
+                             __global float *Z, __global float *V, const int H, const int W,
+                             const int R, const int F, const int dy, const int gslot,
+                             const float inv_fk2)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
-    const int K = 2 * R + 1;
+    const int yq = y + dy;
+    if (yq < 0 || yq >= H) return;
     const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
     const intN lane = lanes_iota();
-    floatN up[NC], V[NC];
-    for (int c = 0; c < NC; ++c) {
-        up[c] = lanes_clamped(u + PIX(c, y, 0, H, W), x, W);
-        V[c] = up[c];                      /* the centre tap, weight 1 */
-    }
-    floatN Z = (floatN)(1.0f);
+    floatN Vc[NC];
+    for (int c = 0; c < NC; ++c) Vc[c] = lanes_clamped(V + PIX(c, y, 0, H, W), x, W);
+    floatN Zs = lanes_clamped(Z + PIX(0, y, 0, H, W), x, W);
 #if NG > 0
     floatN gp[NG];
     for (int g = 0; g < NG; ++g) gp[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W);
 #endif
-    for (int dy = -R; dy <= R; ++dy) {
-        const int yq = y + dy;
-        if (yq < 0 || yq >= H) continue;
-        for (int dx = -R; dx <= R; ++dx) {
-            if (dx == 0 && dy == 0) continue;
-            const int o = (dy + R) * K + (dx + R);
-            const int xq = x + dx;
-            const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);
-            floatN P = (floatN)(0.0f);
-            for (int t = -F; t <= F; ++t)
-                P += lanes_clamped(Hx + PIX(o, clamp_index(y + t, H), 0, H, W), x, W);
-            floatN e = fmax(P * inv_area, 0.0f);
+    for (int dx = -R; dx <= R; ++dx) {
+        if (dx == 0 && dy == 0) continue;
+        const int o = dx + R;
+        const int xq = x + dx;
+        const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);
+        floatN P = (floatN)(0.0f);
+        for (int t = -F; t <= F; ++t)
+            P += lanes_clamped(Hx + PIX(o, clamp_index(y + t, H), 0, H, W), x, W);
+        floatN e = fmax(P * inv_area, 0.0f);
 #if NG > 0
-            floatN df = (floatN)(0.0f);
-            for (int g = 0; g < NG; ++g) {
-                floatN d = lanes_clamped(guides + RING(gslot, g, yq, 0, NG, H, W), xq, W) - gp[g];
-                d = select((floatN)(0.0f), d * gscale[g], lanes_finite(d));
-                df += d * d;
-            }
-            e = fmax(e, df * inv_fk2);
+        floatN df = (floatN)(0.0f);
+        for (int g = 0; g < NG; ++g) {
+            floatN d = lanes_clamped(guides + RING(gslot, g, yq, 0, NG, H, W), xq, W) - gp[g];
+            d = select((floatN)(0.0f), d * gscale[g], lanes_finite(d));
+            df += d * d;
+        }
+        e = fmax(e, df * inv_fk2);
 #endif
-            const floatN w = select((floatN)(0.0f), exp(-e), inx);
-            const intN pos = w > 0.0f;
-            Z += w;
-            for (int c = 0; c < NC; ++c) {
-                const floatN uq = lanes_clamped(u + PIX(c, yq, 0, H, W), xq, W);
-                V[c] += select((floatN)(0.0f), w * uq, pos);
-            }
+        const floatN w = select((floatN)(0.0f), exp(-e), inx);
+        const intN pos = w > 0.0f;
+        Zs += w;
+        for (int c = 0; c < NC; ++c) {
+            const floatN uq = lanes_clamped(u + PIX(c, yq, 0, H, W), xq, W);
+            Vc[c] += select((floatN)(0.0f), w * uq, pos);
         }
     }
+    lanes_store(Z + PIX(0, y, 0, H, W), x, W, Zs);
+    for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x, W, Vc[c]);
+}
+
+/* Step 6: the weighted mean; a centre that is not finite stays as it is. */
+__kernel void nlm_finish(__global const float *u, __global const float *Z,
+                         __global const float *V, __global float *out, const int H, const int W)
+{
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1);
+    if (x >= W || y >= H) return;
+    const floatN Zs = lanes_clamped(Z + PIX(0, y, 0, H, W), x, W);
     for (int c = 0; c < NC; ++c) {
-        const floatN f = V[c] / Z;
-        lanes_store(out + PIX(c, y, 0, H, W), x, W, select(up[c], f, lanes_finite(up[c])));
+        const size_t row = PIX(c, y, 0, H, W);
+        const floatN up = lanes_clamped(u + row, x, W);
+        const floatN f = lanes_clamped(V + row, x, W) / Zs;
+        lanes_store(out + row, x, W, select(up, f, lanes_finite(up)));
     }
 }

@@ -1,7 +1,7 @@
 """Stage 4 on the device, the default: variance-normalised patch NLM with feature weights.
 
 Rules and numerics: quieten.reference.nlm_filter (the float64 reference this kernel is tested
-against); kernels/nlm_filter.cl (four launches: prepare, distance, box_x, accumulate). Inputs:
+against); kernels/nlm_filter.cl (prepare; per row of offsets distance, box_x, accumulate; finish). Inputs:
 stage 3's stats buffer (5, C, H, W) (count and var are read) and blend (C, H, W); output
 (C, H, W) float32. Optional guides: a ring of guide planes (S_ring, NG, H, W) float32 read at the
 centre frame's slot, with one scale per guide channel (quieten.guides.window_scales).
@@ -27,10 +27,11 @@ def halo(search: int, patch: int) -> int:
 
 
 def work_bytes(C: int, px: int, search: int) -> int:
-    """Device bytes of one pass's stage 4 work buffers for ``px`` pixels: u and sd (C planes
-    each), the distance planes and their horizontal sums (2 (2 search + 1)^2 planes)."""
-    O = (2 * int(search) + 1) ** 2
-    return (2 * C + 2 * O) * 4 * px
+    """Device bytes of one pass's stage 4 work buffers for ``px`` pixels: u, sd and V (C planes
+    each), Z, and one row of offsets' distance planes and their horizontal sums
+    (2 (2 search + 1) planes)."""
+    K = 2 * int(search) + 1
+    return (3 * C + 1 + 2 * K) * 4 * px
 
 
 class NLMFilter:
@@ -66,14 +67,15 @@ class NLMFilter:
         p = self.device.program("nlm_filter.cl", {"VW": self.vector_width, "NC": int(C),
                                                    "NG": int(NG)})
         return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_distance", "nlm_box_x",
-                                              "nlm_accumulate")}
+                                              "nlm_accumulate", "nlm_finish")}
 
     def _work(self, C: int, H: int, W: int):
         key = (C, H, W)
         if key not in self._bufs:
-            px, O = H * W, (2 * self.search + 1) ** 2
+            px, K = H * W, 2 * self.search + 1
             d = self.device
-            self._bufs = {key: tuple(d.empty(n * 4 * px) for n in (C, C, O, O))}  # one shape kept
+            # u, sd, Z, V, D, Hx (one shape kept: a shot's bands share it)
+            self._bufs = {key: tuple(d.empty(n * 4 * px) for n in (C, C, 1, C, K, K))}
         return self._bufs[key]
 
     def _scale_buffer(self, scale) -> cl.Buffer:
@@ -96,25 +98,28 @@ class NLMFilter:
                 self._dummy = self.device.to_device(np.zeros(1, np.float32))
             gbuf = sbuf = self._dummy
         k = self._kernels(C, NG)
-        u, sd, D, Hx = self._work(C, H, W)
+        u, sd, Z, V, D, Hx = self._work(C, H, W)
         q, vw, R, F = self.device.queue, self.vector_width, self.search, self.patch
-        O = (2 * R + 1) ** 2
+        K = 2 * R + 1
         g, l = self.device.lanes_ndrange(W, vw, H, C)
-        k["nlm_prepare"].set_args(blend, stats, u, sd, np.int32(H), np.int32(W),
+        k["nlm_prepare"].set_args(blend, stats, u, sd, Z, V, np.int32(H), np.int32(W),
                                   np.float32(self.firefly))
-        ev = cl.enqueue_nd_range_kernel(q, k["nlm_prepare"], g, l, wait_for=wait_for)
-        if R > 0:
-            g, l = self.device.lanes_ndrange(W, vw, H, O)
+        cl.enqueue_nd_range_kernel(q, k["nlm_prepare"], g, l, wait_for=wait_for)
+        gk, lk = self.device.lanes_ndrange(W, vw, H, K)
+        g1, l1 = self.device.lanes_ndrange(W, vw, H, 1)
+        for dy in range(-R, R + 1):
             k["nlm_distance"].set_args(u, sd, D, np.int32(H), np.int32(W), np.int32(R),
-                                       np.float32(self.k * self.k))
-            cl.enqueue_nd_range_kernel(q, k["nlm_distance"], g, l)
+                                       np.int32(dy), np.float32(self.k * self.k))
+            cl.enqueue_nd_range_kernel(q, k["nlm_distance"], gk, lk)
             k["nlm_box_x"].set_args(D, Hx, np.int32(H), np.int32(W), np.int32(R), np.int32(F))
-            cl.enqueue_nd_range_kernel(q, k["nlm_box_x"], g, l)
-        g, l = self.device.lanes_ndrange(W, vw, H, 1)
-        k["nlm_accumulate"].set_args(u, Hx, gbuf, sbuf, out, np.int32(H), np.int32(W),
-                                     np.int32(R), np.int32(F), np.int32(guide_slot),
-                                     np.float32(1.0 / (self.feature_k * self.feature_k)))
-        return cl.enqueue_nd_range_kernel(q, k["nlm_accumulate"], g, l)
+            cl.enqueue_nd_range_kernel(q, k["nlm_box_x"], gk, lk)
+            k["nlm_accumulate"].set_args(u, Hx, gbuf, sbuf, Z, V, np.int32(H), np.int32(W),
+                                         np.int32(R), np.int32(F), np.int32(dy),
+                                         np.int32(guide_slot),
+                                         np.float32(1.0 / (self.feature_k * self.feature_k)))
+            cl.enqueue_nd_range_kernel(q, k["nlm_accumulate"], g1, l1)
+        k["nlm_finish"].set_args(u, Z, V, out, np.int32(H), np.int32(W))
+        return cl.enqueue_nd_range_kernel(q, k["nlm_finish"], g1, l1)
 
     def run(self, blend: np.ndarray, stats, guides: np.ndarray | None = None,
             guide_scale=None) -> np.ndarray:
