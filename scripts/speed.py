@@ -15,11 +15,14 @@ wrapped, so kernels added later are counted too) and timed by OpenCL profiling e
 figure is the median over --repeat frames; the machine is shared, so the load average is
 recorded and the peak is re-measured in the same process (--peak-quick) next to the stages.
 
-Work models (minimum work; what "fraction of peak" divides):
+Work models (minimum work; what "fraction of peak" divides; --sections stage4 compares stage 4's
+two filters at 1080p, r=2, in one process):
   spatial_filter   (and spatial_filter_vec, the normal mode's vectorised kernel)
                    2 exp per (pixel, channel, tap, valid sample): the sample weight and the
                    running log-sum-exp rescale; ~25 flops per sample; DRAM bytes = its inputs
                    read once + output written
+  nlm_*            (the default stage 4) nlm_distance ~14 flops per channel, pixel and offset;
+                   nlm_accumulate 1 exp per pixel and tap; bytes as the other kernels
   other kernels    bytes = every buffer they read once + every buffer they write (DRAM bound)
 """
 from __future__ import annotations
@@ -167,19 +170,21 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
             exps, flops = 2 * n, FLOPS_PER_SAMPLE * n
             nbytes = S * fl + S * P + 5 * fl + fl
         elif name == "nlm_distance":     # per (pixel, offset): C terms of ~14 flops
-            O = (2 * res.get("search", 2) + 1) ** 2
-            flops = 14 * C * P * O
-            nbytes = 2 * fl + 4 * P * O           # u, sd in; the O distance planes out
+            K = 2 * res.get("search", 2) + 1
+            flops = 14 * C * P * K * K
+            nbytes = 2 * fl * K + 4 * P * K * K   # u, sd per row of offsets in; the planes out
         elif name == "nlm_box_x":
-            O = (2 * res.get("search", 2) + 1) ** 2
-            nbytes = 2 * 4 * P * O
+            K = 2 * res.get("search", 2) + 1
+            nbytes = 2 * 4 * P * K * K
         elif name == "nlm_accumulate":   # one exp per (pixel, tap), the C weighted sums
-            O = (2 * res.get("search", 2) + 1) ** 2
-            exps = P * (O - 1)
-            flops = P * (O - 1) * (4 + 2 * C)
-            nbytes = 4 * P * O + fl + fl          # box sums, u in; out
+            K = 2 * res.get("search", 2) + 1
+            exps = P * (K * K - 1)
+            flops = P * (K * K - 1) * (4 + 2 * C)
+            nbytes = 4 * P * K * K + K * (fl + 2 * (fl + 4 * P))   # box sums, u; Z, V updated
         elif name == "nlm_prepare":
-            nbytes = 3 * fl + fl + 2 * fl         # blend, count, var in; u, sd out
+            nbytes = 3 * fl + 4 * fl + 4 * P      # blend, count, var in; u, sd, V, Z out
+        elif name == "nlm_finish":
+            nbytes = 3 * fl + 4 * P               # u, V, Z in; out
         elif name == "temporal_gather":
             nbytes = S * fl + S * (2 * 2 * 4 * P + 2 * P) + S * CI * 4 * P + S * fl + S * P
         elif name == "sample_luma":      # stage 2b's pre-pass: samples + masks in, Y + flag out
@@ -378,7 +383,7 @@ def run_target(device, a, rep, peak_now):
 
 
 STAGE4_KERNELS = ("spatial_filter", "spatial_filter_vec", "nlm_prepare", "nlm_distance",
-                  "nlm_box_x", "nlm_accumulate")
+                  "nlm_box_x", "nlm_accumulate", "nlm_finish")
 
 
 def run_stage4(device, a, rep, peak_now):
