@@ -16,7 +16,8 @@
  *     nlm_box_x     (z = dx)       the horizontal box sums of D_o over 2 F + 1 (replicated edges)
  *     nlm_accumulate (z = 1)       per pixel and tap of the row: the vertical box sum (the patch
  *                                  distance), the feature distance, one exp; Z and V updated
- *   nlm_finish      (z = 1)        out = V / Z (a centre that is not finite: u)
+ *   nlm_finish      (z = 1)        out = V / Z (a centre that is not finite or has vs = 0 in
+ *                                  every channel: u)
  * So a patch distance costs two box sums of a precomputed plane, never a loop over the patch of
  * the channels' terms; the taps are summed in (dy, dx) order, centre first.
  *
@@ -50,8 +51,9 @@ inline floatN nlm_blend_var(floatN n, floatN var)
     return select(var / fmax(n, 1.0f), var / fmax(n - 1.0f, 1.0f), n >= NLM_MIN_COUNT);
 }
 
-/* Steps 1-2 for channel z: u = the firefly-guarded blend (firefly = 0: the blend), sd = the
- * square root of the 3x3 box mean of the blend's variance. */
+/* Steps 1-2 for channel z: u = the firefly-guarded blend (firefly = 0: the blend; cut where the
+ * value lies more than firefly neighbour deviations above the 8 neighbours' largest and its own
+ * variance exceeds theirs), sd = the square root of the 3x3 box mean of the blend's variance. */
 __kernel void nlm_prepare(__global const float *blend, __global const float *stats,
                           __global float *u_out, __global float *sd_out,
                           __global float *Z, __global float *V,
@@ -62,7 +64,7 @@ __kernel void nlm_prepare(__global const float *blend, __global const float *sta
     const size_t plane = (size_t)NC * H * W;
     const intN lane = lanes_iota();
     floatN s = (floatN)(0.0f), n = (floatN)(0.0f);
-    floatN m = (floatN)(-INFINITY), s2 = (floatN)(0.0f);
+    floatN m = (floatN)(-INFINITY), s2 = (floatN)(0.0f), vr_p = (floatN)(0.0f);
     for (int dy = -1; dy <= 1; ++dy) {
         const int yj = y + dy;
         if (yj < 0 || yj >= H) continue;
@@ -74,7 +76,7 @@ __kernel void nlm_prepare(__global const float *blend, __global const float *sta
                                             lanes_clamped(stats + 2 * plane + rj, xj, W));
             s += select((floatN)(0.0f), vr, inx);
             n += select((floatN)(0.0f), (floatN)(1.0f), inx);
-            if (dx == 0 && dy == 0) continue;
+            if (dx == 0 && dy == 0) { vr_p = vr; continue; }
             const floatN uj = lanes_clamped(blend + rj, xj, W);
             m = select(m, fmax(m, uj), inx & lanes_finite(uj));
             s2 = select(s2, fmax(s2, vr), inx);
@@ -83,7 +85,7 @@ __kernel void nlm_prepare(__global const float *blend, __global const float *sta
     const size_t row = PIX(c, y, 0, H, W);
     const floatN u0 = lanes_clamped(blend + row, x, W);
     const floatN cap = m + firefly * sqrt(s2);
-    intN cut = (m > -INFINITY) & (u0 > cap) & lanes_finite(u0);
+    intN cut = (m > -INFINITY) & (u0 > cap) & (vr_p > s2) & lanes_finite(u0);
     if (!(firefly > 0.0f)) cut = (intN)(0);
     const floatN u = select(u0, cap, cut);
     lanes_store(u_out + row, x, W, u);
@@ -187,17 +189,22 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
     for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x, W, Vc[c]);
 }
 
-/* Step 6: the weighted mean; a centre that is not finite stays as it is. */
-__kernel void nlm_finish(__global const float *u, __global const float *Z,
-                         __global const float *V, __global float *out, const int H, const int W)
+/* Step 6: the weighted mean; a centre that is not finite, or without noise (vs 0 in every
+ * channel), stays as it is. */
+__kernel void nlm_finish(__global const float *u, __global const float *sd,
+                         __global const float *Z, __global const float *V, __global float *out,
+                         const int H, const int W)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
     const floatN Zs = lanes_clamped(Z + PIX(0, y, 0, H, W), x, W);
+    intN noisy = (intN)(0);
+    for (int c = 0; c < NC; ++c)
+        noisy |= lanes_clamped(sd + PIX(c, y, 0, H, W), x, W) != 0.0f;
     for (int c = 0; c < NC; ++c) {
         const size_t row = PIX(c, y, 0, H, W);
         const floatN up = lanes_clamped(u + row, x, W);
         const floatN f = lanes_clamped(V + row, x, W) / Zs;
-        lanes_store(out + row, x, W, select(up, f, lanes_finite(up)));
+        lanes_store(out + row, x, W, select(up, f, lanes_finite(up) & noisy));
     }
 }

@@ -14,9 +14,11 @@ of the centre frame with ``guide_scale`` (NG,) = 1 / (sqrt(2) h_g) (quieten.guid
    of one sample, over the samples there are). vs = the mean of vr over the 3x3 box (pixels in
    the image): a variance from 3-5 samples is itself very noisy.
 2. Firefly guard (``firefly`` = g > 0; 0 = off): per channel, m = the largest finite u0 of the 8
-   neighbours (in the image), s = sqrt of their largest vr; u = min(u0, m + g s) where a
-   neighbour exists. An isolated bright value, far above its neighbours' values and noise, is cut
-   to what they allow; a pixel that is not finite is left as it is. u is what is filtered.
+   neighbours (in the image), s^2 = their largest vr; u = m + g s where u0 > m + g s and the
+   pixel's own vr > s^2 (a neighbour existing). An isolated bright value whose own noise is
+   larger than any neighbour's (one bright sample among the accepted ones) is cut to what the
+   neighbours allow; a consistent highlight (its samples agree: small vr) and noise-free frames
+   are left alone, and so is a value that is not finite. u is what is filtered.
 3. Per-pixel distance of x to its neighbour at offset o (q = x + o, clamped to the image), per
    channel c, then the mean over the channels:
        t_c = ((u_x - u_q)^2 - (vs_x + min(vs_x, vs_q))) / (k^2 (vs_x + vs_q) + EPS (u_x^2 + u_q^2))
@@ -35,7 +37,8 @@ of the centre frame with ``guide_scale`` (NG,) = 1 / (sqrt(2) h_g) (quieten.guid
    features); taps off the image count 0; the centre tap has weight 1.
 6. Output: F_c(p) = sum_o w_o u_c(p + o) / sum_o w_o, the same weights for every channel. A tap
    of weight 0 adds nothing (an Inf value there does not make NaN); a centre that is not finite
-   stays as it is.
+   stays as it is, and so does a pixel without noise (vs = 0 in every channel: nothing to
+   remove; noise-free frames come out unchanged, as in the paper's filter).
 """
 from __future__ import annotations
 
@@ -89,7 +92,7 @@ def prepare(blend, count, var, firefly: float = 0.0):
             s2 = np.maximum(s2, pv[:, 1 + dy:1 + dy + H, 1 + dx:1 + dx + W])
     with np.errstate(invalid="ignore", over="ignore"):
         cap = m + firefly * np.sqrt(s2)
-        u = np.where((m > -np.inf) & np.isfinite(u0) & (u0 > cap), cap, u0)
+        u = np.where((m > -np.inf) & np.isfinite(u0) & (u0 > cap) & (vr > s2), cap, u0)
     return u, vs
 
 
@@ -157,7 +160,8 @@ def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float =
             with np.errstate(invalid="ignore", over="ignore"):
                 V = V + np.where(w[None] > 0, w[None] * uq, 0.0)
     out = V / Z[None]
-    out = np.where(np.isfinite(u), out, u)
+    noisy = np.any(np.sqrt(vs) != 0, axis=0)[None]   # as the kernel tests its sd plane
+    out = np.where(np.isfinite(u) & noisy, out, u)
     return (out, np.stack(weights)) if return_weights else out
 
 
@@ -185,6 +189,7 @@ def nlm_filter_direct(blend, count, var, *, search: int = 3, patch: int = 1, k: 
         return m if np.isfinite(m) else np.inf
 
     out = np.array(u)
+    noisy = np.any(np.sqrt(vs) != 0, axis=0)
     for y in range(H):
         for x in range(W):
             num = np.zeros(C)
@@ -215,5 +220,6 @@ def nlm_filter_direct(blend, count, var, *, search: int = 3, patch: int = 1, k: 
                     if w > 0:
                         num += w * u[:, qy, qx]
             for c in range(C):
-                out[c, y, x] = num[c] / den if np.isfinite(u[c, y, x]) else u[c, y, x]
+                out[c, y, x] = num[c] / den if np.isfinite(u[c, y, x]) and noisy[y, x] \
+                    else u[c, y, x]
     return out

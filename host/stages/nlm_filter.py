@@ -118,7 +118,7 @@ class NLMFilter:
                                          np.int32(guide_slot),
                                          np.float32(1.0 / (self.feature_k * self.feature_k)))
             cl.enqueue_nd_range_kernel(q, k["nlm_accumulate"], g1, l1)
-        k["nlm_finish"].set_args(u, Z, V, out, np.int32(H), np.int32(W))
+        k["nlm_finish"].set_args(u, sd, Z, V, out, np.int32(H), np.int32(W))
         return cl.enqueue_nd_range_kernel(q, k["nlm_finish"], g1, l1)
 
     def run(self, blend: np.ndarray, stats, guides: np.ndarray | None = None,
