@@ -58,11 +58,11 @@ def test_nan_and_inf_pixels_do_not_spread(runs):
     out, _ = runs
     for f in range(1, 6):
         assert np.isfinite(out["dirty"][f]).all(), f"frame {f}: non-finite output"
-    # away from the bad pixels (more than the spatial window and one frame's motion), the
-    # output of the dirty shot is the clean shot's, bit for bit
+    # away from the bad pixels (more than stage 4's reach, search 3 + patch 1 + 1, stage 2b's
+    # box and one frame's motion), the output of the dirty shot is the clean shot's, bit for bit
     far = np.ones((20, 32), bool)
     for (_, y, x) in BAD:
-        far[max(y - 7, 0):y + 8, max(x - 8, 0):x + 9] = False
+        far[max(y - 9, 0):y + 10, max(x - 10, 0):x + 11] = False
     for f in (2, 3, 4):
         np.testing.assert_array_equal(out["dirty"][f][:, far], out["clean"][f][:, far])
     # near them, neighbours stay close to the clean shot's; the bad pixel itself (repaired from

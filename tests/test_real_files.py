@@ -340,10 +340,11 @@ def test_each_frame_keeps_its_data_window_and_untouched_channels(windowed):
 
 
 def test_cropped_frames_denoise_as_the_uncropped_shot_inside(windowed):
-    ix0 = max(w[0][0] for w in WINDOWS.values()) + 8
-    iy0 = max(w[0][1] for w in WINDOWS.values()) + 8
-    ix1 = min(w[1][0] for w in WINDOWS.values()) - 8
-    iy1 = min(w[1][1] for w in WINDOWS.values()) - 8
+    # beyond the reach of every stage from a crop edge (stage 4's NLM: search 3 + patch 1 + 1)
+    ix0 = max(w[0][0] for w in WINDOWS.values()) + 10
+    iy0 = max(w[0][1] for w in WINDOWS.values()) + 10
+    ix1 = min(w[1][0] for w in WINDOWS.values()) - 10
+    iy1 = min(w[1][1] for w in WINDOWS.values()) - 10
     assert ix1 > ix0 and iy1 > iy0
     for f, ((x0, y0), (x1, y1)) in WINDOWS.items():
         full = exr.read_exr(windowed / "ofull" / f"s.{f:04d}.exr").get_pass("")[:3]
