@@ -108,8 +108,8 @@ def skimage_peer(shot) -> tuple[dict, dict]:
     d = Path(shot.input).parent
     means = {t: harness.goddard_samples(d, t + 3)[t - 2:t + 3].mean(0) for t in shot.frames}
     best = None
-    for h in (0.005, 0.01, 0.02, 0.04, 0.08):
-        for ps, pd in ((3, 5), (5, 6), (7, 8)):
+    for h in (0.005, 0.01, 0.02, 0.04, 0.06, 0.08):
+        for ps, pd in ((3, 5), (5, 6), (7, 8), (7, 11)):
             imgs = {t: np.moveaxis(denoise_nl_means(np.moveaxis(m, 0, -1), h=h, patch_size=ps,
                                                     patch_distance=pd, fast_mode=True,
                                                     channel_axis=-1), -1, 0)
