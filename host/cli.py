@@ -59,7 +59,7 @@ examples:
 
 
 GROUPS = {"io": "input and output", "temporal": "temporal stages",
-          "spatial": "spatial stage (temporally informed non-local means)", "device": "device"}
+          "spatial": "spatial stage (stage 4: patch non-local means, or the paper's filter)", "device": "device"}
 
 
 def _help(f, k: Knob) -> str:

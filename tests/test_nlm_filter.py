@@ -271,3 +271,42 @@ def test_bad_parameters():
         NLMFilter(None, k=0.0)
     with pytest.raises(ValueError):
         NLMFilter(None, firefly=float("nan"))
+
+
+# ------------------------------------------------------------------------------- wiring
+@pytest.fixture(scope="module")
+def tiny_shot(tmp_path_factory):
+    from quieten import synthetic
+    d = tmp_path_factory.mktemp("nlm_wiring")
+    shot = synthetic.make_shot(24, 16, 5, camera="pan", spp=8, seed=2)
+    return shot, shot.write(d, "t.####.exr", layout="simple", reference=False, truth=False)["noisy"]
+
+
+def _run(tiny_shot, tmp_path, device, name, **kw):
+    from quieten import exr
+    from quieten.frames import FramePattern
+    from quieten.pipeline import denoise
+    from quieten.settings import Settings
+    out = tmp_path / name / "o.####.exr"
+    res = denoise(Settings(input=str(tiny_shot[1]), output=str(out), ident="Pref",
+                           motion="motion", frames="3", **kw), device=device)
+    path = FramePattern(str(out)).path(3)
+    rec = exr.recorded_attribute(path)["settings"]
+    return exr.read_exr(path).get_pass("")[:3], res, rec
+
+
+def test_default_stage4_is_nlm_and_goddard_is_a_mode(tiny_shot, tmp_path, device):
+    nlm, res, rec = _run(tiny_shot, tmp_path, device, "nlm")
+    assert res.launches["spatial_filter"] == 1
+    god, _, rec_g = _run(tiny_shot, tmp_path, device, "god", spatial_filter="goddard")
+    off, _, _ = _run(tiny_shot, tmp_path, device, "off", spatial=False)
+    assert not np.array_equal(nlm, god) and not np.array_equal(nlm, off)
+    # the header's settings record names the filter and its knobs
+    assert rec["spatial_filter"] == "nlm" and rec["search"] == 3 and rec["nlm_k"] == 1.0
+    assert rec_g["spatial_filter"] == "goddard"
+
+
+def test_goddard_rules_always_run_the_papers_filter(tiny_shot, tmp_path, device):
+    a, _, _ = _run(tiny_shot, tmp_path, device, "ga", rules="goddard")
+    b, _, _ = _run(tiny_shot, tmp_path, device, "gb", rules="goddard", spatial_filter="goddard")
+    assert np.array_equal(a, b)
