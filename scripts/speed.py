@@ -15,11 +15,14 @@ wrapped, so kernels added later are counted too) and timed by OpenCL profiling e
 figure is the median over --repeat frames; the machine is shared, so the load average is
 recorded and the peak is re-measured in the same process (--peak-quick) next to the stages.
 
-Work models (minimum work; what "fraction of peak" divides):
+Work models (minimum work; what "fraction of peak" divides; --sections stage4 compares stage 4's
+two filters at 1080p, r=2, in one process):
   spatial_filter   (both rule sets: the normal-mode lane kernel and the Goddard scalar one)
                    2 exp per (pixel, channel, tap, valid sample): the sample weight and the
                    running log-sum-exp rescale; ~25 flops per sample; DRAM bytes = its inputs
                    read once + output written
+  nlm_*            (the default stage 4) nlm_distance ~14 flops per channel, pixel and offset;
+                   nlm_accumulate 1 exp per pixel and tap; bytes as the other kernels
   other kernels    bytes = every buffer they read once + every buffer they write (DRAM bound)
 """
 from __future__ import annotations
@@ -65,13 +68,14 @@ class Bench:
     """One (size, radius, window) configuration on the pipeline's own window
     (quieten.window.Window: the ring and the stages on it)."""
 
-    def __init__(self, device, h, w, radius, window, read="nearest", spatial=True, temporal=True):
+    def __init__(self, device, h, w, radius, window, read="nearest", spatial=True, temporal=True,
+                 **extra):
         from quieten.pipeline import PassPlan, Plan
         from quieten.settings import Settings
         from quieten.window import Window
         s = Settings(input="x.####.exr", output="y.####.exr", ident="Pref", motion="motion",
                      radius=radius, window=window, read=read, spatial=spatial,
-                     temporal=temporal).validate()
+                     temporal=temporal, **extra).validate()
         self.s, self.h, self.w, self.r = s, h, w, radius
         self.plan = Plan([PassPlan("", ["R", "G", "B"], s)], radius, "Pref", "distance", 3,
                          "motion", True, False, h, w, ((0, 0), (w - 1, h - 1)))
@@ -129,10 +133,10 @@ class Recorder:
         return out
 
 
-def run_config(device, h, w, radius, window, repeat, read="nearest"):
+def run_config(device, h, w, radius, window, repeat, read="nearest", **extra):
     # programs depend on S and K, not the size: a tiny frame builds them, untimed
-    Bench(device, 32, 48, radius, window, read).frame(radius)
-    b = Bench(device, h, w, radius, window, read)
+    Bench(device, 32, 48, radius, window, read, **extra).frame(radius)
+    b = Bench(device, h, w, radius, window, read, **extra)
     walls, kern = [], {}
     for i in range(repeat):
         wall, k = b.frame(radius + i)
@@ -142,7 +146,8 @@ def run_config(device, h, w, radius, window, repeat, read="nearest"):
     return {"h": h, "w": w, "radius": radius, "window": window, "read": read,
             "wall_median": statistics.median(walls), "wall_runs": walls,
             "kernels": {n: statistics.median(v) for n, v in kern.items()},
-            "valid_fraction": b.valid_fraction()}
+            "valid_fraction": b.valid_fraction(), "settings": {k: v for k, v in extra.items()},
+            "search": b.s.search, "patch": b.s.patch}
 
 
 # ----------------------------------------------------------------------------- rates
@@ -159,6 +164,22 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
             n = P * C * (K * K - 1) * S * res["valid_fraction"]
             exps, flops = 2 * n, FLOPS_PER_SAMPLE * n
             nbytes = S * fl + S * P + 5 * fl + fl
+        elif name == "nlm_distance":     # per (pixel, offset): C terms of ~14 flops
+            K = 2 * res.get("search", 2) + 1
+            flops = 14 * C * P * K * K
+            nbytes = 2 * fl * K + 4 * P * K * K   # u, sd per row of offsets in; the planes out
+        elif name == "nlm_box_x":
+            K = 2 * res.get("search", 2) + 1
+            nbytes = 2 * 4 * P * K * K
+        elif name == "nlm_accumulate":   # one exp per (pixel, tap), the C weighted sums
+            K = 2 * res.get("search", 2) + 1
+            exps = P * (K * K - 1)
+            flops = P * (K * K - 1) * (4 + 2 * C)
+            nbytes = 4 * P * K * K + K * (fl + 2 * (fl + 4 * P))   # box sums, u; Z, V updated
+        elif name == "nlm_prepare":
+            nbytes = 3 * fl + 4 * fl + 4 * P      # blend, count, var in; u, sd, V, Z out
+        elif name == "nlm_finish":
+            nbytes = 3 * fl + 4 * P               # u, V, Z in; out
         elif name == "temporal_gather":
             nbytes = S * fl + S * (2 * 2 * 4 * P + 2 * P) + S * CI * 4 * P + S * fl + S * P
         elif name == "acceptance_luma":      # stage 2b's pre-pass: samples + masks in, Y + flag out
@@ -273,6 +294,7 @@ def main(argv=None) -> int:
                     help="resolutions (MP) of the scaling table's resolution rows")
     ap.add_argument("--quick", action="store_true", help="target and stage table only")
     ap.add_argument("--sections", nargs="+", default=["target", "oidn", "vector", "scaling"],
+                    choices=["target", "oidn", "vector", "scaling", "stage4"],
                     help="which parts to run (a saved --json keeps the others)")
     ap.add_argument("--update-docs", action="store_true",
                     help="replace the stage speed section of docs/benchmarks.md")
@@ -314,6 +336,9 @@ def main(argv=None) -> int:
     if "target" in a.sections:
         run_target(device, a, rep, peak_now)
         save()
+    if "stage4" in a.sections:
+        run_stage4(device, a, rep, peak_now)
+        save()
     if "oidn" in a.sections:
         rep["oidn_1080p"] = oidn_time(1080, 1920)
         print(f"OIDN 1080p {rep['oidn_1080p']}", flush=True)
@@ -350,6 +375,31 @@ def run_target(device, a, rep, peak_now):
         print(f"  {row['kernel']:16s} {row['seconds']:.3f} s  {row['gbs']:.2f} GB/s "
               f"{row['gexps']:.3f} Gexp/s {row['gflops']:.1f} GFLOP/s  bound {row['bound']} "
               f"{100 * row['fraction'].get(row['bound'], float('nan')):.1f} % of peak", flush=True)
+
+
+STAGE4_KERNELS = ("spatial_filter", "spatial_filter_vec", "nlm_prepare", "nlm_distance",
+                  "nlm_box_x", "nlm_accumulate", "nlm_finish")
+
+
+def run_stage4(device, a, rep, peak_now):
+    """Stage 4 at 1920x1080, r=2, in one process: the paper's filter (K=7) and the NLM filter
+    at search radius 2 and 3 (the default), each on the same synthetic shot."""
+    rows = []
+    for label, extra in (("goddard K=7", dict(spatial_filter="goddard")),
+                         ("nlm search=2", dict(spatial_filter="nlm", search=2)),
+                         ("nlm search=3", dict(spatial_filter="nlm", search=3))):
+        res = run_config(device, 1080, 1920, 2, 7, a.target_repeat, **extra)
+        res["rates"] = stage_rates(res, peak_now or DOC_PEAK)
+        s4 = sum(v for k, v in res["kernels"].items() if k in STAGE4_KERNELS)
+        rows.append({"label": label, "stage4_s": s4, **res})
+        print(f"{label}: stage 4 {s4:.3f} s of {res['wall_median']:.3f} s per frame", flush=True)
+        for row in res["rates"]:
+            if row["kernel"] in STAGE4_KERNELS:
+                print(f"  {row['kernel']:16s} {row['seconds']:.3f} s  {row['gbs']:.2f} GB/s "
+                      f"{row['gexps']:.3f} Gexp/s {row['gflops']:.1f} GFLOP/s  bound "
+                      f"{row['bound']}", flush=True)
+    rep["stage4_1080p"] = rows
+    rep["loadavg"].append(os.getloadavg())
 
 
 def run_scaling(device, a, rep):

@@ -92,6 +92,10 @@ def test_band_halo_is_the_stages_reach(shot):
     still, moving = band_halo(plan, 0.0), band_halo(plan, 6.0)
     # every traced step (r of them) and stage 1's scatter cross the motion once more
     assert moving - still == 6 * (plan.radius + int(plan.derive_backward))
-    wide = dataclasses.replace(plan, passes=[dataclasses.replace(
-        plan.passes[0], settings=dataclasses.replace(plan.passes[0].settings, window=11))])
-    assert band_halo(wide, 0.0) - still == 11 // 2 - 7 // 2
+    def with_settings(**kw):
+        return dataclasses.replace(plan, passes=[dataclasses.replace(
+            plan.passes[0], settings=dataclasses.replace(plan.passes[0].settings, **kw))])
+    # stage 4's reach: the NLM's search radius by default, the paper's window K // 2
+    assert band_halo(with_settings(search=5), 0.0) - still == 5 - plan.passes[0].settings.search
+    paper = band_halo(with_settings(spatial_filter="goddard"), 0.0)
+    assert band_halo(with_settings(spatial_filter="goddard", window=11), 0.0) - paper == 11 // 2 - 7 // 2

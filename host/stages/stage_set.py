@@ -8,11 +8,19 @@ from __future__ import annotations
 
 import numpy as np
 
+from quieten.stages import nlm_filter
 from quieten.stages.backward_vectors import BackwardOptions, BackwardVectors
 from quieten.stages.acceptance import Acceptance
 from quieten.stages.spatial_filter import SpatialFilter
 from quieten.stages.temporal_blend import TemporalBlend
 from quieten.stages.temporal_gather import GatherOptions, TemporalGather
+
+
+def uses_nlm(s) -> bool:
+    """Whether a pass's stage 4 is the NLM filter (quieten.stages.nlm_filter): the default in
+    the normal rules; --spatial goddard, or --rules goddard (the author's rules), run the
+    paper's filter (quieten.stages.spatial_filter)."""
+    return bool(s.spatial) and s.rules == "normal" and s.spatial_filter == "nlm"
 
 
 def accepts(s) -> bool:
@@ -24,8 +32,8 @@ def pass_stages(p) -> list:
     """The stage classes one pass runs, in order (stage 2 owns the gathered window also when a
     static shot copies it without a kernel)."""
     s = p.settings
-    return [TemporalGather] + ([Acceptance] if accepts(s) else []) + [TemporalBlend] + \
-        ([SpatialFilter] if s.spatial else [])
+    stage4 = [nlm_filter.NLMFilter] if uses_nlm(s) else [SpatialFilter] if s.spatial else []
+    return [TemporalGather] + ([Acceptance] if accepts(s) else []) + [TemporalBlend] + stage4
 
 
 def bytes_per_pixel(plan) -> int:
@@ -56,11 +64,16 @@ class _PassWork:
         rules = s.rules
         vw = device.shape.vector_width  # lanes per work-item: the device's shape (quieten.device)
         self.blend = TemporalBlend(device, rules=rules, vector_width=vw)
-        self.spatial = SpatialFilter(device, K=s.window, alpha=s.alpha, beta=s.beta,
-                                     blur_mode=s.blur_mode, mu=s.mu,
-                                     rules=rules,
-                                     texture=s.texture if s.rules == "normal" else 0.0,
-                                     vector_width=vw) if s.spatial else None
+        if uses_nlm(s):
+            self.spatial = nlm_filter.NLMFilter(device, search=s.search, patch=s.patch,
+                                                k=s.nlm_k, firefly=s.firefly,
+                                                feature_k=s.feature_k, vector_width=vw)
+        else:
+            self.spatial = SpatialFilter(device, K=s.window, alpha=s.alpha, beta=s.beta,
+                                         blur_mode=s.blur_mode, mu=s.mu,
+                                         rules=rules,
+                                         texture=s.texture if s.rules == "normal" else 0.0,
+                                         vector_width=vw) if s.spatial else None
         self.samples = device.empty(self.S * self.C * px * 4)
         self.valid = device.empty(self.S * px)
         self.blend_buf = device.empty(self.C * px * 4)
@@ -179,6 +192,13 @@ class StageSet:
             return self.device.read(wk.blend_buf, (wk.C, h, w))
         # feature-guided stage 4 when the ring holds guides (normal mode only: the reference
         # mode is the author's unguided filter); they are read at the centre frame's slot
+        if isinstance(wk.spatial, nlm_filter.NLMFilter):
+            wk.spatial.enqueue(wk.stats, wk.blend_buf, wk.out, (wk.C, h, w),
+                               guides=getattr(ring, "guides", None),
+                               guide_scale=getattr(ring, "guide_scale", None),
+                               guide_slot=int(slots[(wk.S - 1) // 2]))
+            self.launches["spatial_filter"] += 1
+            return self.device.read(wk.out, (wk.C, h, w))
         guides = getattr(ring, "guides", None) if wk.spatial.rules == "normal" else None
         wk.spatial.enqueue(wk.samples, wk.valid, wk.stats, wk.blend_buf, wk.out, shape,
                            guides=guides, guide_scale=getattr(ring, "guide_scale", None),
