@@ -240,8 +240,9 @@ class Settings:
                                   record=True, show_default=False)
     finish: str = knob("none", "--finish", "defaults.finish",
                        "oidn: Intel Open Image Denoise with albedo and normal on the result of "
-                       "stages 1-3 (after stage 4 unless --no-spatial); needs pip install "
-                       "quieten[oidn]", group="spatial", choices=FINISHES, record=True)
+                       "stages 1-3 (after stage 4 unless --no-spatial: with OIDN, --no-spatial "
+                       "gives the lower error, docs/benchmarks.md 'Stage 4: NLM'); needs pip "
+                       "install quieten[oidn]", group="spatial", choices=FINISHES, record=True)
     finish_quality: str = knob("high", "--finish-quality", "defaults.finish_quality",
                                "OIDN quality", group="spatial", choices=OIDN_QUALITIES,
                                record=True)
