@@ -92,9 +92,10 @@ def figure(report: dict):
             ax.set_ylabel(label, fontsize=7)
             ax.set_title(shot, fontsize=8)
             ax.grid(True, which="both", lw=0.3, alpha=0.5)
-    fig.suptitle(f"error vs cost: red = quieten (defaults, presets), blue = peers, grey = sweep "
-                 f"(frames {report.get('sweep_frames', '-')}); {report.get('device', '')}",
-                 fontsize=7)
+    sweep_note = (f", grey = sweep (frames {report['sweep_frames']})"
+                  if report.get("sweep") else "")
+    fig.suptitle(f"error vs cost: red = quieten (defaults, presets), blue = peers{sweep_note}; "
+                 f"{report.get('device', '')}", fontsize=7)
     # the final layout first, then frozen: labels are placed in display space
     fig.canvas.draw()
     fig.set_layout_engine("none")

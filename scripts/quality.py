@@ -196,7 +196,7 @@ def render_time_saved(results_fast: dict, results_4: dict, results_64: dict, sce
 # ----------------------------------------------------------------------------- tables
 LABEL = {"noisy": "noisy input", "mean": "plain temporal mean (window, along motion)",
          "stage3": "quieten stage 3 alone (spatial off)",
-         "stage4": "quieten stage 4 alone (aligned window, no blend)",
+         "stage4": "the paper's stage 4 alone (aligned window, no blend)",
          "quieten": "**quieten full pipeline (defaults)**", "oidn": "OIDN 2.5 high, per frame",
          "quieten+oidn": "quieten + OIDN finish (--finish oidn)",
          "cpp": "author's C++ (n=5, stored)"}
