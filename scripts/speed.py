@@ -211,12 +211,12 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
 # ----------------------------------------------------------------------------- vectorisation
 def vector_report(device, local_sizes=((None, "driver"), ((16, 1, 1), "16x1x1"),
                                        ((4, 4, 1), "4x4x1"), ((64, 1, 1), "64x1x1"))) -> list:
-    """Stage 4 at 320x180, r=2, K=7 under different work-group sizes, and whether PoCL's
+    """The paper's stage 4 at 320x180, r=2, K=7 under different work-group sizes, and whether PoCL's
     compiled code uses packed (ymm/zmm *ps) or scalar (*ss) float instructions."""
     import pyopencl as cl
-    b = Bench(device, 180, 320, 2, 7)
+    b = Bench(device, 180, 320, 2, 7, spatial_filter="goddard")   # the paper's filter's launch
     b.frame(2)                                    # builds and fills the buffers
-    wk = b.stages.work[""]
+    wk = b.win.stages.work[""]
     sf = wk.spatial
     shape = (wk.S, wk.C, b.h, b.w)
     rows = []
