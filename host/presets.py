@@ -20,24 +20,17 @@ from types import MappingProxyType
 from quieten.errors import BadInputError
 from quieten.settings import Settings
 
-# Chosen on measurement, Cycles shots fast_object / dynamic_light, frames 3..12, two-group
-# (relMSE, flicker), stage 4 = the NLM filter (its search radius is what costs: stage 4 at 1080p
-# on PoCL 0.28 s at search 2, 0.52 s at 3): scripts/nlm_sweep.py, docs/benchmarks.md "Stage 4:
-# NLM". ``window`` is the paper's filter's (--spatial goddard), kept from the earlier choice
-# (docs/benchmarks.md "Presets"). Nearest reads: bilinear lost on fast_object at every point
-# measured (r=2, K=3: 0.0157 vs 0.0118 relMSE before guides).
+# Chosen by measurement on the Cycles shots (scripts/nlm_sweep.py; the figures and the trade:
+# docs/benchmarks.md "Presets" and "Stage 4: NLM"): the cost axis is the temporal radius and
+# stage 4's search radius; ``window`` is the paper's filter's (--spatial goddard). Nearest reads
+# throughout: bilinear lost at every point measured (docs/studies.md).
 PRESETS = MappingProxyType({
-    # r=1, search 2: fast_object 0.00175 / 0.00139, dynamic_light 0.0123 / 0.0118
     "fast": MappingProxyType({"radius": 1, "window": 3, "search": 2, "read": "nearest",
                               "temporal": True, "spatial": True}),
-    # r=2, search 2: fast_object 0.00152 / 0.00117 (its best relMSE), dynamic_light 0.0107 /
-    # 0.0100, at ~55 % of quality's stage 4 time
     "balanced": MappingProxyType({"radius": 2, "window": 5, "search": 2, "read": "nearest",
                                   "temporal": True, "spatial": True}),
-    # r=2, search 3 (the defaults): fast_object 0.00155 / 0.00113, dynamic_light 0.0089 / 0.0085
-    # (search 4: dynamic_light 0.0082 but fast_object 0.00168, over OIDN's 0.00157)
     "quality": MappingProxyType({"radius": 2, "window": 7, "search": 3, "read": "nearest",
-                                 "temporal": True, "spatial": True}),
+                                 "temporal": True, "spatial": True}),   # = the defaults
 })
 PRESET_NAMES = tuple(PRESETS)
 _FIELDS = {f.name for f in dataclasses.fields(Settings)}
