@@ -19,3 +19,29 @@ class Needs:
 def motion_rows(plan, motion_y: float) -> int:
     """Rows one motion step may cross (0 when the shot is not traced)."""
     return int(math.ceil(motion_y)) if plan.trace else 0
+
+
+class GuideArguments:
+    """Stage 4's guide arguments (both filters): the guide ring and its bandwidths, or a
+    placeholder buffer when there are none (an NG=0 program never reads it, but OpenCL wants a
+    buffer). The bandwidths change per frame (quieten.guides.window_scales): the last set is kept
+    on the device and uploaded again only when it changes."""
+
+    def __init__(self, device):
+        self.device = device
+        self._dummy = None
+        self._key, self._scale = None, None
+
+    def __call__(self, guides, guide_scale):
+        """(NG, guide buffer, scale buffer) for one launch."""
+        import numpy as np
+        NG = 0 if guides is None or guide_scale is None else int(np.size(guide_scale))
+        if NG:
+            key = np.asarray(guide_scale, np.float32).tobytes()
+            if key != self._key:
+                self._scale = self.device.to_device(np.frombuffer(key, np.float32).copy())
+                self._key = key
+            return NG, guides, self._scale
+        if self._dummy is None:
+            self._dummy = self.device.to_device(np.zeros(1, np.float32))
+        return 0, self._dummy, self._dummy

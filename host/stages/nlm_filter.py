@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
-from quieten.stages import Needs
+from quieten.stages import GuideArguments, Needs
 from quieten.stages.temporal_blend import stats_to_array
 
 MAX_SEARCH = 8
@@ -61,8 +61,7 @@ class NLMFilter:
         self.k, self.firefly, self.feature_k = float(k), float(firefly), float(feature_k)
         self.vector_width = int(vector_width)
         self._bufs = {}
-        self._dummy = None
-        self._scales = {}
+        self._guide_args = GuideArguments(device)
 
     def _kernels(self, C: int, NG: int):
         p = self.device.program("nlm_filter.cl", {"VW": self.vector_width, "NC": int(C),
@@ -79,12 +78,6 @@ class NLMFilter:
             self._bufs = {key: tuple(d.empty(n * 4 * px) for n in (C, C, 1, C, K, K))}
         return self._bufs[key]
 
-    def _scale_buffer(self, scale) -> cl.Buffer:
-        key = np.asarray(scale, np.float32).tobytes()
-        if key not in self._scales:
-            self._scales[key] = self.device.to_device(np.frombuffer(key, np.float32).copy())
-        return self._scales[key]
-
     @staticmethod
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         """Its output and work buffers (C float32 + work_bytes per pixel); it reads
@@ -99,13 +92,7 @@ class NLMFilter:
         """Launch on buffers; ``shape`` = (C, H, W). ``guides`` a (slots, NG, H, W) ring read at
         ``guide_slot`` with ``guide_scale`` (NG,); None runs on colour alone."""
         C, H, W = (int(v) for v in shape)
-        NG = 0 if guides is None or guide_scale is None else int(np.size(guide_scale))
-        if NG:
-            gbuf, sbuf = guides, self._scale_buffer(guide_scale)
-        else:
-            if self._dummy is None:   # unread by an NG=0 program, but OpenCL wants a buffer
-                self._dummy = self.device.to_device(np.zeros(1, np.float32))
-            gbuf = sbuf = self._dummy
+        NG, gbuf, sbuf = self._guide_args(guides, guide_scale)
         k = self._kernels(C, NG)
         u, sd, Z, V, D, Hx = self._work(C, H, W)
         q, vw, R, F = self.device.queue, self.vector_width, self.search, self.patch

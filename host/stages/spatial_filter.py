@@ -13,7 +13,7 @@ import pyopencl as cl
 
 from quieten.method import distance_weights
 from quieten.stages.temporal_blend import stats_to_array
-from quieten.stages import Needs
+from quieten.stages import GuideArguments, Needs
 
 
 class SpatialFilter:
@@ -69,8 +69,7 @@ class SpatialFilter:
         self.K, self.alpha, self.beta = int(K), float(alpha), float(beta)
         self.blur_mode, self.mu, self.rules, self.edge = blur_mode, mu, rules, edge
         self._G = None
-        self._dummy = None
-        self._scales = {}
+        self._guide_args = GuideArguments(device)
 
     def _kernel(self, S: int, NG: int = 0):
         defines = {"NS": int(S), "GODDARD": int(self.rules == "goddard"),
@@ -89,12 +88,6 @@ class SpatialFilter:
             self._G = self.device.to_device(distance_weights(self.K).astype(np.float32).ravel())
         return self._G
 
-    def _scale_buffer(self, scale) -> cl.Buffer:
-        key = np.asarray(scale, np.float32).tobytes()
-        if key not in self._scales:   # one upload per distinct set of bandwidths (per shot)
-            self._scales[key] = self.device.to_device(np.frombuffer(key, np.float32).copy())
-        return self._scales[key]
-
     @staticmethod
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         """Its output (C float32); its window reaches K // 2 rows."""
@@ -112,15 +105,9 @@ class SpatialFilter:
             if self.mu == "blend":
                 raise ValueError("mu='blend' needs the stage 3 blend buffer")
             blend = stats  # unread by a MU_BLEND=0 program
-        NG = 0 if guides is None or guide_scale is None else int(np.size(guide_scale))
+        NG, gbuf, sbuf = self._guide_args(guides, guide_scale)
         if NG and self.rules == "goddard":
             raise ValueError("the Goddard rules take no guides (the author's C++ had none)")
-        if NG:
-            gbuf, sbuf = guides, self._scale_buffer(guide_scale)
-        else:
-            if self._dummy is None:   # unread by an NG=0 program, but OpenCL wants a buffer
-                self._dummy = self.device.to_device(np.zeros(1, np.float32))
-            gbuf = sbuf = self._dummy
         k = self._kernel(S, NG)
         k.set_args(samples, valid, stats, blend, self._g_buffer(), out, np.int32(C), np.int32(H),
                    np.int32(W), np.int32((self.K - 1) // 2), np.float32(self.alpha),
