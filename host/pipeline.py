@@ -31,6 +31,7 @@ from quieten.frames import FramePattern, frames_text, parse_frames
 from quieten.progress import Progress
 from quieten.settings import Settings, parse_bytes
 from quieten.stages.finishing import finish_frame
+from quieten.stages.stage_set import stage4
 from quieten.window import Window, denoise_in_bands
 
 log = logging.getLogger("quieten")
@@ -90,7 +91,9 @@ class Plan:
             s = p.settings
             lines.append(f"pass {p.name or '(default layer)'}: {', '.join(p.channels)}; radius "
                          f"{s.radius}, window {s.window}, alpha {s.alpha}, beta {s.beta}, "
-                         f"{s.blur_mode}, spatial {'on' if s.spatial else 'off'}")
+                         f"{s.blur_mode}, stage 4 {stage4(s) or 'off'}"
+                         + (" (--spatial auto: off before --finish oidn)"
+                            if s.spatial and stage4(s) is None else ""))
         if self.motion is None:
             lines.append("no motion layer: the shot is taken as static, no tracing")
         else:
@@ -175,7 +178,7 @@ def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
     names = qguides.find_guides(first.layers()) if settings.guides is None else list(settings.guides)
     feats = qguides.features(first, names) if names else []
     scale = None  # per written frame, from its window (qguides.window_scales)
-    guide_ring = bool(feats) and any(p.settings.spatial and p.settings.rules == "normal"
+    guide_ring = bool(feats) and any(p.settings.rules == "normal" and stage4(p.settings)
                                      for p in passes)
     if settings.finish == "oidn" and not any(f.kind == "albedo" for f in feats):
         log.warning("--finish oidn without an albedo guide: OIDN sees colour alone")

@@ -19,7 +19,7 @@ ZERO_MOTION = ("auto", "trust", "invalid")
 ACCEPT_MODES = ("on", "off")
 MU_MODES = ("mean", "blend")
 RULES = ("normal", "goddard")
-SPATIAL_FILTERS = ("nlm", "goddard")   # stage 4: quieten.stages.nlm_filter, .spatial_filter
+SPATIAL_FILTERS = ("auto", "nlm", "goddard")   # stage 4: quieten.stages.stage_set.stage4
 RULES_ALIASES = {"reference": "goddard"}   # --stats reference, the old spelling
 FINISHES = ("none", "oidn")
 OIDN_QUALITIES = ("fast", "balanced", "high", "default")
@@ -204,11 +204,13 @@ class Settings:
                            choices=RULES, record=True)
     spatial: bool = knob(True, "--no-spatial", "defaults.spatial",
                          "skip stage 4 (write the temporal blend)", group="spatial", record=True)
-    spatial_filter: str = knob("nlm", "--spatial", "defaults.spatial_filter",
+    spatial_filter: str = knob("auto", "--spatial", "defaults.spatial_filter",
                                "stage 4's filter: nlm, variance-normalised patch non-local means "
                                "with feature weights (--search, --patch, --nlm-k, --feature-k, "
-                               "--firefly); goddard, the paper's temporally informed filter "
-                               "(--window, --alpha, --beta, --blur-mode, --texture, --mu); "
+                               "--firefly); goddard, the paper's temporally "
+                               "informed filter (--window, --alpha, --beta, --blur-mode, "
+                               "--texture, --mu); auto: nlm, or none before --finish oidn (OIDN "
+                               "on the temporal blend has the lower error, docs/benchmarks.md); "
                                "--rules goddard always runs the paper's", group="spatial",
                                choices=SPATIAL_FILTERS, record=True)
     search: int = knob(3, "--search", "defaults.search",
@@ -240,9 +242,8 @@ class Settings:
                                   record=True, show_default=False)
     finish: str = knob("none", "--finish", "defaults.finish",
                        "oidn: Intel Open Image Denoise with albedo and normal on the result of "
-                       "stages 1-3 (after stage 4 unless --no-spatial: with OIDN, --no-spatial "
-                       "gives the lower error, docs/benchmarks.md 'Stage 4: NLM'); needs pip "
-                       "install quieten[oidn]", group="spatial", choices=FINISHES, record=True)
+                       "stages 1-3 (stage 4 then runs only when --spatial names a filter: "
+                       "docs/benchmarks.md 'Stage 4: NLM'); needs pip install quieten[oidn]", group="spatial", choices=FINISHES, record=True)
     finish_quality: str = knob("high", "--finish-quality", "defaults.finish_quality",
                                "OIDN quality", group="spatial", choices=OIDN_QUALITIES,
                                record=True)

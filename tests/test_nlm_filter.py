@@ -302,8 +302,22 @@ def test_default_stage4_is_nlm_and_goddard_is_a_mode(tiny_shot, tmp_path, device
     off, _, _ = _run(tiny_shot, tmp_path, device, "off", spatial=False)
     assert not np.array_equal(nlm, god) and not np.array_equal(nlm, off)
     # the header's settings record names the filter and its knobs
-    assert rec["spatial_filter"] == "nlm" and rec["search"] == 3 and rec["nlm_k"] == 1.0
+    assert rec["spatial_filter"] == "auto" and rec["search"] == 3 and rec["nlm_k"] == 1.0
     assert rec_g["spatial_filter"] == "goddard"
+    named, _, _ = _run(tiny_shot, tmp_path, device, "named", spatial_filter="nlm")
+    assert np.array_equal(named, nlm)   # auto without a finisher = nlm
+
+
+def test_auto_stage4_is_off_before_the_oidn_finisher(tiny_shot, tmp_path, device):
+    from quieten import oidn
+    if not oidn.available():
+        pytest.skip("pyoidn is not installed (pip install quieten[oidn])")
+    auto, res, _ = _run(tiny_shot, tmp_path, device, "auto", finish="oidn")
+    assert res.launches["spatial_filter"] == 0
+    off, _, _ = _run(tiny_shot, tmp_path, device, "off", finish="oidn", spatial=False)
+    assert np.array_equal(auto, off)
+    both, res_b, _ = _run(tiny_shot, tmp_path, device, "both", finish="oidn", spatial_filter="nlm")
+    assert res_b.launches["spatial_filter"] == 1 and not np.array_equal(both, auto)
 
 
 def test_goddard_rules_always_run_the_papers_filter(tiny_shot, tmp_path, device):

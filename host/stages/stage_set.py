@@ -16,11 +16,23 @@ from quieten.stages.temporal_blend import TemporalBlend
 from quieten.stages.temporal_gather import GatherOptions, TemporalGather
 
 
+def stage4(s) -> str | None:
+    """The filter a pass's stage 4 runs: 'nlm' (quieten.stages.nlm_filter), 'goddard' (the
+    paper's, quieten.stages.spatial_filter: --spatial goddard, and always under --rules
+    goddard) or None (--no-spatial; --spatial auto before the OIDN finisher, which does better
+    on the temporal blend than on stage 4's output: docs/benchmarks.md 'Stage 4: NLM')."""
+    if not s.spatial:
+        return None
+    if s.rules != "normal":
+        return "goddard"
+    if s.spatial_filter == "auto":
+        return None if s.finish == "oidn" else "nlm"
+    return s.spatial_filter
+
+
 def uses_nlm(s) -> bool:
-    """Whether a pass's stage 4 is the NLM filter (quieten.stages.nlm_filter): the default in
-    the normal rules; --spatial goddard, or --rules goddard (the author's rules), run the
-    paper's filter (quieten.stages.spatial_filter)."""
-    return bool(s.spatial) and s.rules == "normal" and s.spatial_filter == "nlm"
+    """Whether a pass's stage 4 is the NLM filter."""
+    return stage4(s) == "nlm"
 
 
 def accepts(s) -> bool:
@@ -32,8 +44,8 @@ def pass_stages(p) -> list:
     """The stage classes one pass runs, in order (stage 2 owns the gathered window also when a
     static shot copies it without a kernel)."""
     s = p.settings
-    stage4 = [nlm_filter.NLMFilter] if uses_nlm(s) else [SpatialFilter] if s.spatial else []
-    return [TemporalGather] + ([Acceptance] if accepts(s) else []) + [TemporalBlend] + stage4
+    last = {"nlm": [nlm_filter.NLMFilter], "goddard": [SpatialFilter], None: []}[stage4(s)]
+    return [TemporalGather] + ([Acceptance] if accepts(s) else []) + [TemporalBlend] + last
 
 
 def bytes_per_pixel(plan) -> int:
@@ -73,7 +85,7 @@ class _PassWork:
                                          blur_mode=s.blur_mode, mu=s.mu,
                                          rules=rules,
                                          texture=s.texture if s.rules == "normal" else 0.0,
-                                         vector_width=vw) if s.spatial else None
+                                         vector_width=vw) if stage4(s) else None
         self.samples = device.empty(self.S * self.C * px * 4)
         self.valid = device.empty(self.S * px)
         self.blend_buf = device.empty(self.C * px * 4)
