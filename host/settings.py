@@ -207,7 +207,7 @@ class Settings:
     spatial_filter: str = knob("auto", "--spatial", "defaults.spatial_filter",
                                "stage 4's filter: nlm, variance-normalised patch non-local means "
                                "with feature weights (--search, --patch, --nlm-k, --feature-k, "
-                               "--firefly); goddard, the paper's temporally "
+                               "--feature-floor, --firefly); goddard, the paper's temporally "
                                "informed filter (--window, --alpha, --beta, --blur-mode, "
                                "--texture, --mu); auto: nlm, or none before --finish oidn (OIDN "
                                "on the temporal blend has the lower error, docs/benchmarks.md); "
@@ -223,10 +223,16 @@ class Settings:
                         "nlm: how many noise deviations apart two patches may be and still "
                         "average (larger blurs more)", group="spatial", metavar="K", low=0.0,
                         low_open=True, record=True)
-    feature_k: float = knob(1.2, "--feature-k", "defaults.feature_k",
-                            "nlm: multiple of the guides' bandwidths (larger lets pixels whose "
-                            "albedo / normal differ more average)", group="spatial",
-                            metavar="K", low=0.0, low_open=True, record=True)
+    feature_k: float = knob(0.85, "--feature-k", "defaults.feature_k",
+                            "nlm: how far apart in albedo / normal two pixels may be and still "
+                            "average, in bandwidths (larger averages across more)",
+                            group="spatial", metavar="K", low=0.0, low_open=True, record=True)
+    feature_floor: float = knob(0.5, "--feature-floor", "defaults.feature_floor",
+                                "nlm: a guide's bandwidth on flat regions, as a multiple of its "
+                                "spread over the window; where the guide changes faster (edges, "
+                                "noisy guides) its own gradient sets the bandwidth",
+                                group="spatial", metavar="A", low=0.0, low_open=True, high=1e6,
+                                record=True)
     firefly: float = knob(2.0, "--firefly", "defaults.firefly",
                           "nlm: cut a value above its 8 neighbours' largest by more than G of "
                           "their noise deviations to that (0 = off)", group="spatial",

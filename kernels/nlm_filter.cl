@@ -10,6 +10,8 @@
  *   nlm_prepare     (z = channel)  u (firefly-guarded blend), sd = sqrt(vs) (the 3x3-smoothed
  *                                  variance of the blend), and the sums Z = 1, V = u of the
  *                                  centre tap, (NC, H, W) each (Z: one plane)
+ *   nlm_guides      (z = guide)    with guides: each guide channel's inverse bandwidth b at
+ *                                  the pixel (its floor or squared gradient), (NG, H, W)
  *   for each dy in -R .. R:
  *     nlm_distance  (z = dx)       D_o(x) = channel mean of the normalised squared difference of
  *                                  x and x + o (clamped), o = (dy, dx): once per pixel and offset
@@ -94,6 +96,24 @@ __kernel void nlm_prepare(__global const float *blend, __global const float *sta
     if (c == 0) lanes_store(Z + PIX(0, y, 0, H, W), x, W, (floatN)(1.0f));
 }
 
+/* Step 5's per-pixel part for guide channel z: b = min(w / max(floor, G), FLT_MAX), G the
+ * squared central-difference gradient of the centre frame's guide (clamped indices; fmax: a
+ * NaN gradient leaves the floor, an infinite one gives b = 0). gpar: NG floors, then NG
+ * weights 1 / (feature_k^2 n_f) (quieten.stages.nlm_filter). */
+__kernel void nlm_guides(__global const float *guides, __constant float *gpar,
+                         __global float *B, const int H, const int W, const int gslot)
+{
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1), g = get_global_id(2);
+    if (x >= W || y >= H || g >= NG) return;
+    __global const float *plane = guides + RING(gslot, g, 0, 0, NG, H, W);
+    const floatN gx = 0.5f * (lanes_clamped(plane + (size_t)y * W, x + 1, W)
+                              - lanes_clamped(plane + (size_t)y * W, x - 1, W));
+    const floatN gy = 0.5f * (lanes_clamped(plane + (size_t)clamp_index(y + 1, H) * W, x, W)
+                              - lanes_clamped(plane + (size_t)clamp_index(y - 1, H) * W, x, W));
+    const floatN m = fmax((floatN)(gpar[g]), gx * gx + gy * gy);
+    lanes_store(B + PIX(g, y, 0, H, W), x, W, fmin(gpar[NG + g] / m, FLT_MAX));
+}
+
 /* Step 3 for offset z: D_o(x) = mean over the channels of t_c (+inf where not finite). Each
  * channel's four values are first scaled by the power of two that brings their largest
  * magnitude into [1, 2) (t is homogeneous of degree 0, so exact in value; the squares then
@@ -141,10 +161,9 @@ __kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H
 /* Steps 4 (second half) and 5 for the taps of row dy: per tap the patch distance, the feature
  * distance, one exp; the weighted sums of every channel added to Z and V. */
 __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
-                             __global const float *guides, __constant float *gscale,
+                             __global const float *guides, __global const float *B,
                              __global float *Z, __global float *V, const int H, const int W,
-                             const int R, const int F, const int dy, const int gslot,
-                             const float inv_fk2)
+                             const int R, const int F, const int dy, const int gslot)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
@@ -156,8 +175,11 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
     for (int c = 0; c < NC; ++c) Vc[c] = lanes_clamped(V + PIX(c, y, 0, H, W), x, W);
     floatN Zs = lanes_clamped(Z + PIX(0, y, 0, H, W), x, W);
 #if NG > 0
-    floatN gp[NG];
-    for (int g = 0; g < NG; ++g) gp[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W);
+    floatN gp[NG], bp[NG];
+    for (int g = 0; g < NG; ++g) {
+        gp[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W);
+        bp[g] = lanes_clamped(B + PIX(g, y, 0, H, W), x, W);
+    }
 #endif
     for (int dx = -R; dx <= R; ++dx) {
         if (dx == 0 && dy == 0) continue;
@@ -172,10 +194,9 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
         floatN df = (floatN)(0.0f);
         for (int g = 0; g < NG; ++g) {
             floatN d = lanes_clamped(guides + RING(gslot, g, yq, 0, NG, H, W), xq, W) - gp[g];
-            d = select((floatN)(0.0f), d * gscale[g], lanes_finite(d));
-            df += d * d;
+            df += select((floatN)(0.0f), d * d * bp[g], lanes_finite(d) & (bp[g] > 0.0f));
         }
-        e = fmax(e, df * inv_fk2);
+        e = fmax(e, df);
 #endif
         const floatN w = select((floatN)(0.0f), exp(-e), inx);
         const intN pos = w > 0.0f;

@@ -28,7 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import harness  # noqa: E402
 
-KNOBS = ("search", "patch", "nlm_k", "feature_k", "firefly", "guides")
+KNOBS = ("search", "patch", "nlm_k", "feature_k", "feature_floor", "firefly", "guides")
 
 
 def parse_grid(text: str) -> list[dict]:
@@ -53,7 +53,7 @@ def capture(shot, device, workdir: Path, overrides: dict | None = None):
     orig = nlm_filter.NLMFilter.enqueue
 
     def spy(self, stats, blend, out, shape, guides=None, guide_scale=None, guide_slot=0,
-            wait_for=None):
+            guide_features=None, wait_for=None):
         C, H, W = shape
         d = self.device
         st = d.read(stats, (5, C, H, W))
@@ -63,8 +63,10 @@ def capture(shot, device, workdir: Path, overrides: dict | None = None):
             NG = int(np.size(guide_scale))
             g = np.empty((NG, H, W), np.float32)
             cl.enqueue_copy(d.queue, g, guides, src_offset=guide_slot * NG * H * W * 4)
-        got.append((b, st, g, None if g is None else np.array(guide_scale, np.float32)))
-        return orig(self, stats, blend, out, shape, guides, guide_scale, guide_slot, wait_for)
+        got.append((b, st, g, None if g is None else np.array(guide_scale, np.float32),
+                    guide_features))
+        return orig(self, stats, blend, out, shape, guides, guide_scale, guide_slot,
+                    guide_features, wait_for)
 
     s = harness.shot_settings(shot, str(workdir / "cap.####.exr"), spatial_filter="nlm",
                               **(overrides or {}))
@@ -86,8 +88,9 @@ def run_point(device, cap: dict, point: dict, oidn_after: bool, shot) -> tuple[d
         p["k"] = p.pop("nlm_k")
     f = NLMFilter(device, **p)
     out, fin = {}, {}
-    for t, (b, st, g, gs) in cap.items():
-        y = f.run(b, st, guides=g if use_guides else None, guide_scale=gs if use_guides else None)
+    for t, (b, st, g, gs, gf) in cap.items():
+        y = f.run(b, st, guides=g if use_guides else None, guide_scale=gs if use_guides else None,
+                  guide_features=gf if use_guides else None)
         out[t] = y.astype(np.float64)
         if oidn_after and g is not None:
             fin[t] = _finish(y, g)

@@ -17,7 +17,8 @@ which moves u by that rounding: covered by the same bound (it is a relative eps 
 import numpy as np
 import pytest
 
-from quieten.reference.nlm_filter import nlm_filter, nlm_filter_direct, prepare
+from quieten.reference.nlm_filter import (guide_gradient2, inverse_bandwidth, nlm_filter,
+                                          nlm_filter_direct, prepare)
 from quieten.stages.nlm_filter import NLMFilter, halo
 
 EPS = float(np.finfo(np.float32).eps)
@@ -46,18 +47,21 @@ def _window_spread(u, R):
     return np.nan_to_num(np.maximum(np.abs(hi - u), np.abs(u - lo)), nan=0.0, posinf=0.0)
 
 
-def _check(device, b, cnt, var, guides=None, scale=None, vector_width=16, **kw):
+def _check(device, b, cnt, var, guides=None, scale=None, vector_width=16, features=None, **kw):
     st = _stats(b, cnt, var)
     f = NLMFilter(device, vector_width=vector_width, **kw)
-    got = f.run(b, st, guides=guides, guide_scale=scale)
+    got = f.run(b, st, guides=guides, guide_scale=scale, guide_features=features)
     R, k, fk = f.search, f.k, f.feature_k
-    p = dict(search=R, patch=f.patch, k=k, firefly=f.firefly, feature_k=fk)
-    want = nlm_filter(st[1], st[0], st[2], guides=guides, guide_scale=scale, **p)
+    p = dict(search=R, patch=f.patch, k=k, firefly=f.firefly, feature_k=fk,
+             feature_floor=f.feature_floor)
+    want = nlm_filter(st[1], st[0], st[2], guides=guides, guide_scale=scale,
+                      guide_features=features, **p)
     u, _ = prepare(st[1], st[0], st[2], f.firefly)
     df = 0.0
-    if guides is not None:
+    if guides is not None:   # the largest feature distance any tap can have
         g = np.where(np.isfinite(guides), guides, 0.0).astype(np.float64)
-        df = float(np.sum((np.ptp(g, axis=(1, 2)) * np.asarray(scale)) ** 2) / fk ** 2)
+        bw = inverse_bandwidth(guides, scale, features, fk, f.feature_floor)
+        df = float(np.sum(np.ptp(g, axis=(1, 2)) ** 2 * bw.max(axis=(1, 2))))
     O = (2 * R + 1) ** 2
     spread = _window_spread(u, R)
     fin = np.isfinite(want)
@@ -91,6 +95,92 @@ def test_kernel_matches_reference_with_guides(device, vw):
     g[5, 7, 1] = np.inf
     s = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 1.5], np.float32)
     _check(device, b, cnt, var, guides=g, scale=s, vector_width=vw, feature_k=1.3, firefly=3.0)
+    for features, floor in (((3, 3), 0.5), ((1, 2, 3), 0.05), ((6,), 20.0)):
+        _check(device, b, cnt, var, guides=g, scale=s, vector_width=vw, features=features,
+               feature_floor=floor)
+
+
+@pytest.mark.parametrize("vw", [1, 16])
+@pytest.mark.parametrize("case", ["off", "huge", "tiny", "flat", "inf_gradient", "nan_gradient"])
+def test_kernel_matches_reference_extreme_guides(device, vw, case):
+    rng = np.random.default_rng(13)
+    b, cnt, var = _random(rng, 3, 9, 19)
+    g = rng.random((4, 9, 19)).astype(np.float32)
+    s = np.array([1.0, 2.0, 0.5, 3.0], np.float32)
+    if case == "off":              # a feature with scale 0 (constant over the window) is off
+        s[1:] = 0
+    elif case == "huge":           # squares overflow float32; b underflows or the floor dominates
+        g = (g * 3e30).astype(np.float32)
+    elif case == "tiny":           # b capped at FLT_MAX
+        g = (g * 1e-30).astype(np.float32)
+        s[:] = 1e25
+    elif case == "flat":           # no gradient: the floor alone
+        g[:] = 0.25
+        g[:, 4, 9] = 0.75
+    elif case == "inf_gradient":   # an infinite neighbour turns the channel off around it
+        g[0, 4, 9] = np.inf
+    elif case == "nan_gradient":   # a NaN gradient leaves the floor
+        g[2, 4, 9] = np.nan
+    _check(device, b, cnt, var, guides=g, scale=s, vector_width=vw, features=(1, 3))
+
+
+def test_inverse_bandwidth_from_the_formula():
+    """Step 5's b, written out for single pixels: w / max(floor, gradient^2), floor = A / scale^2,
+    w = 1 / (feature_k^2 n_f)."""
+    g = np.zeros((2, 3, 4))
+    g[0] = [[0, 1, 2, 3], [0, 1, 2, 3], [0, 1, 2, 3]]   # gradient 1 per pixel along x
+    g[1, 1, 1] = 8.0
+    b = inverse_bandwidth(g, [2.0, 0.5], (1, 1), 0.8, 0.5)
+    # channel 0: interior G = 1 (x), floor 0.5 / 4 = 0.125; at x = 0: (1 - 0) / 2 -> G = 0.25
+    np.testing.assert_allclose(b[0, 1, 1], 1 / (0.64 * 1.0))
+    np.testing.assert_allclose(b[0, 1, 0], 1 / (0.64 * 0.25))
+    # channel 1: floor 0.5 / 0.25 = 2; at (1, 2) G = (0 - 8)^2 / 4 = 16; far away the floor
+    np.testing.assert_allclose(b[1, 1, 2], 1 / (0.64 * 16.0))
+    np.testing.assert_allclose(b[1, 0, 3], 1 / (0.64 * 2.0))
+    np.testing.assert_allclose(guide_gradient2(g)[1, 1, 1], 0.0)   # a spike's own gradient is 0
+    # a feature of 3 channels counts each at a third; scale 0 is off
+    b3 = inverse_bandwidth(np.zeros((3, 2, 2)), [1.0, 1.0, 0.0], (3,), 1.0, 1.0)
+    np.testing.assert_allclose(b3[:2], 1 / 3)
+    assert (b3[2] == 0).all()
+
+
+def test_guide_scale_invariance_exact(device):
+    """Scaling a guide by 2^k and its bandwidth by 2^-k changes nothing, bit for bit (floor,
+    gradient and differences all scale by 4^k)."""
+    rng = np.random.default_rng(21)
+    b, cnt, var = _random(rng, 3, 10, 20)
+    g = rng.random((3, 10, 20)).astype(np.float32)
+    s = np.array([3.0, 3.0, 3.0], np.float32)
+    f = NLMFilter(device)
+    st = _stats(b, cnt, var)
+    a = f.run(b, st, guides=g, guide_scale=s, guide_features=(3,))
+    for lam in (2.0 ** 10, 2.0 ** -10):
+        c = f.run(b, st, guides=(g * lam).astype(np.float32), guide_scale=(s / lam).astype(np.float32),
+                  guide_features=(3,))
+        assert np.array_equal(a, c)
+
+
+def test_a_noisy_guide_does_not_forbid_averaging(device, monkeypatch):
+    """A flat noisy image with a guide that is pure noise, its bandwidth tighter than its
+    noise: with the gradient term the guide's own noise widens its bandwidth, so the filter
+    removes clearly more noise than the same floor without the gradient term would."""
+    from quieten.reference import nlm_filter as ref
+    rng = np.random.default_rng(8)
+    C, H, W = 3, 40, 48
+    clean = np.full((C, H, W), 0.5, np.float32)
+    noisy = (clean + rng.normal(0, 0.05, clean.shape)).astype(np.float32)
+    var = np.full(clean.shape, 0.05 ** 2 * 5, np.float32)
+    st = _stats(noisy, np.full(clean.shape, 5.0), var)
+    g = rng.normal(0.5, 0.1, (3, H, W)).astype(np.float32)     # noise, no structure
+    s = np.full(3, 1 / (np.sqrt(2) * 0.05), np.float32)
+    with_gradient = NLMFilter(device, feature_floor=0.5).run(noisy, st, guides=g, guide_scale=s,
+                                                             guide_features=(3,))
+    monkeypatch.setattr(ref, "guide_gradient2", lambda a: np.zeros(np.shape(a)))
+    floor_only = nlm_filter(noisy, st[0], st[2], guides=g, guide_scale=s, guide_features=(3,),
+                            feature_floor=0.5)
+    err_grad = float(np.mean((with_gradient - clean) ** 2))
+    err_floor = float(np.mean((floor_only - clean) ** 2))
+    assert err_grad < 0.7 * err_floor, (err_grad, err_floor)
 
 
 @pytest.mark.parametrize("shape", [(1, 1, 1), (3, 1, 1), (3, 1, 19), (3, 17, 1), (2, 5, 33),
@@ -149,8 +239,11 @@ def test_reference_matches_its_per_pixel_statement():
     g = rng.random((4, 6, 9))
     g[1, 1, 1] = np.nan
     s = np.array([1.0, 2.0, 0.7, 1.5])
+    s[3] = 0.0                              # a feature that is off
+    g[3, 4, 5] = np.inf                     # an infinite gradient around it
     for kw in (dict(), dict(search=1, patch=2, k=0.8, firefly=2.0, feature_k=0.7),
-               dict(search=3, patch=0)):
+               dict(search=3, patch=0, feature_floor=0.05, guide_features=(1, 3)),
+               dict(search=2, feature_floor=3.0, guide_features=(2, 2))):
         for gd in (None, g):
             a = nlm_filter(b, cnt, var, guides=gd, guide_scale=s, **kw)
             d = nlm_filter_direct(b, cnt, var, guides=gd, guide_scale=s, **kw)

@@ -31,10 +31,20 @@ of the centre frame with ``guide_scale`` (NG,) = 1 / (sqrt(2) h_g) (quieten.guid
    in u or vs: such taps count 0).
 4. Patch distance: P_o(p) = the mean of D_o over the (2f+1)^2 box around p, box pixels clamped
    to the image (replicated edges). dc = max(0, P_o(p)).
-5. Feature distance (guides): df = sum_g (scale_g (g_q - g_p))^2 / feature_k^2 at the tap
-   q = p + o itself (a non-finite difference adds 0: unknown guide). The tap's weight is
-   w = exp(-max(dc, df)) (the smaller of the two weights: a tap must be close in colour and in
-   features); taps off the image count 0; the centre tap has weight 1.
+5. Feature distance (guides; Rousselle, Manzi, Zwicker 2013): per guide channel g, a floor
+   tau_g = feature_floor / scale_g^2 (= feature_floor x 2 h_g^2, the window's bandwidth; a
+   feature with scale 0 is off: tau infinite) and the squared gradient of the centre frame's
+   guide G_g(p) = ((g(x+1) - g(x-1)) / 2)^2 + ((g(y+1) - g(y-1)) / 2)^2 (indices clamped to the
+   image); the channel's inverse bandwidth b_g(p) = min(1 / (feature_k^2 n_f max(tau_g, G_g(p))),
+   FLT_MAX) (n_f the channel count of its feature, ``guide_features``; a NaN gradient counts as
+   0, an infinite one turns the channel off). df = sum_g (g_q - g_p)^2 b_g(p) at the tap
+   q = p + o itself (a non-finite difference, or a channel with b = 0, adds 0: unknown guide): the sum over the features
+   of their channels' mean. The gradient term is why: where a guide changes fast (an edge, or a
+   guide that is itself noisy, as normals and albedo seen through rough glossy bounces are) its
+   differences count less, so a noisy guide cannot forbid the averaging its own noise calls for.
+   The tap's weight is w = exp(-max(dc, df)) (the smaller of the colour and feature weights: a
+   tap must be close in colour and in features); taps off the image count 0; the centre tap has
+   weight 1.
 6. Output: F_c(p) = sum_o w_o u_c(p + o) / sum_o w_o, the same weights for every channel. A tap
    of weight 0 adds nothing (an Inf value there does not make NaN); a centre that is not finite
    stays as it is, and so does a pixel without noise (vs = 0 in every channel: nothing to
@@ -46,6 +56,7 @@ import numpy as np
 
 MIN_COUNT = 3        # as quieten.reference.temporal_blend.MIN_COUNT (var: temporal at or above)
 EPS = 1e-4           # relative floor of the distance's denominator (step 3)
+FLT_MAX = float(np.finfo(np.float32).max)   # the largest inverse bandwidth (step 5)
 
 
 def blend_variance(count, var) -> np.ndarray:
@@ -105,15 +116,45 @@ def pixel_distance(ux, uq, vx, vq, k: float) -> np.ndarray:
     return t
 
 
+def guide_gradient2(g) -> np.ndarray:
+    """Step 5's G: the squared central-difference gradient of each plane of (NG, H, W), indices
+    clamped to the image."""
+    g = np.asarray(g, np.float64)
+    H, W = g.shape[-2:]
+    xm, xp = np.clip(np.arange(W) - 1, 0, W - 1), np.clip(np.arange(W) + 1, 0, W - 1)
+    ym, yp = np.clip(np.arange(H) - 1, 0, H - 1), np.clip(np.arange(H) + 1, 0, H - 1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        gx = 0.5 * (g[..., xp] - g[..., xm])
+        gy = 0.5 * (g[..., yp, :] - g[..., ym, :])
+        return gx * gx + gy * gy
+
+
+def inverse_bandwidth(g, guide_scale, guide_features, feature_k: float,
+                      feature_floor: float) -> np.ndarray:
+    """Step 5's b_g(p), (NG, H, W) float64."""
+    g = np.asarray(g, np.float64)
+    NG = g.shape[0]
+    sizes = [NG] if guide_features is None else [int(n) for n in guide_features]
+    if sum(sizes) != NG or min(sizes, default=1) < 1:
+        raise ValueError(f"guide_features {guide_features} must be channel counts adding up to {NG}")
+    n_f = np.repeat(np.asarray(sizes, np.float64), sizes)[:, None, None]
+    sc = np.asarray(guide_scale, np.float64).reshape(-1)[:, None, None]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        tau = np.where(sc != 0, feature_floor / (sc * sc), np.inf)
+        m = np.fmax(tau, guide_gradient2(g))
+        return np.minimum(1.0 / (feature_k * feature_k * n_f * m), FLT_MAX)
+
+
 def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float = 1.0,
-               firefly: float = 2.0, guides=None, guide_scale=None,
-               feature_k: float = 1.2, return_weights: bool = False):
+               firefly: float = 2.0, guides=None, guide_scale=None, guide_features=None,
+               feature_k: float = 0.85, feature_floor: float = 0.5,
+               return_weights: bool = False):
     """-> filtered (C, H, W) float64 (and with return_weights the (O, H, W) tap weights, offsets
     in (dy, dx) row-major order over [-search, search]^2)."""
     if search < 0 or patch < 0:
         raise ValueError("search and patch radii must be >= 0")
-    if not k > 0 or not feature_k > 0:
-        raise ValueError("k and feature_k must be > 0")
+    if not k > 0 or not feature_k > 0 or not feature_floor > 0:
+        raise ValueError("k, feature_k and feature_floor must be > 0")
     u, vs = prepare(blend, count, var, firefly)
     C, H, W = u.shape
     NG = 0
@@ -125,6 +166,7 @@ def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float =
         if gs.shape != (g.shape[0],):
             raise ValueError(f"guide_scale must hold {g.shape[0]} values")
         NG = g.shape[0]
+        b = inverse_bandwidth(g, gs, guide_features, feature_k, feature_floor)
     ys, xs = np.arange(H), np.arange(W)
     Z = np.zeros((H, W))
     V = np.zeros((C, H, W))
@@ -150,8 +192,7 @@ def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float =
                 if NG:
                     with np.errstate(invalid="ignore", over="ignore"):
                         d = g[:, yq[:, None], xq[None, :]] - g
-                        d = np.where(np.isfinite(d), d * gs[:, None, None], 0.0)
-                        df = np.sum(d * d, axis=0) / (feature_k * feature_k)
+                        df = np.sum(np.where(np.isfinite(d) & (b > 0), d * d * b, 0.0), axis=0)
                     e = np.maximum(e, df)
                 w = np.where(inside, np.exp(-e), 0.0)
             weights.append(w)
@@ -167,7 +208,8 @@ def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float =
 
 def nlm_filter_direct(blend, count, var, *, search: int = 3, patch: int = 1, k: float = 1.0,
                       firefly: float = 2.0, guides=None, guide_scale=None,
-                      feature_k: float = 1.2) -> np.ndarray:
+                      guide_features=None, feature_k: float = 0.85,
+                      feature_floor: float = 0.5) -> np.ndarray:
     """The same filter written pixel by pixel from the formulas of the module doc (steps 3-6
     per pixel and tap, the patch summed term by term): slow, for tiny images, a check on
     :func:`nlm_filter`'s whole-image arrangement."""
@@ -178,6 +220,19 @@ def nlm_filter_direct(blend, count, var, *, search: int = 3, patch: int = 1, k: 
 
     def cl(y, x):
         return min(max(y, 0), H - 1), min(max(x, 0), W - 1)
+
+    sizes = None if g is None else ([g.shape[0]] if guide_features is None else list(guide_features))
+    n_of = None if g is None else [n for n in sizes for _ in range(n)]
+
+    def bandwidth(i, y, x):
+        """b_i at (y, x): step 5 for one channel and pixel."""
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            gx = 0.5 * (g[i, y, min(x + 1, W - 1)] - g[i, y, max(x - 1, 0)])
+            gy = 0.5 * (g[i, min(y + 1, H - 1), x] - g[i, max(y - 1, 0), x])
+            G = gx * gx + gy * gy
+            tau = feature_floor / (gs[i] * gs[i]) if gs[i] != 0 else np.inf
+            m = tau if np.isnan(G) else max(tau, G)
+            return min(1.0 / (feature_k * feature_k * n_of[i] * m), FLT_MAX)
 
     def D(y, x, dy, dx):
         qy, qx = cl(y + dy, x + dx)
@@ -212,9 +267,10 @@ def nlm_filter_direct(blend, count, var, *, search: int = 3, patch: int = 1, k: 
                             df = 0.0
                             for i in range(g.shape[0]):
                                 d = g[i, qy, qx] - g[i, y, x]
-                                if np.isfinite(d):
-                                    df += (d * gs[i]) ** 2
-                            e = max(e, df / feature_k ** 2)
+                                bi = bandwidth(i, y, x)
+                                if np.isfinite(d) and bi > 0:
+                                    df += d * d * bi
+                            e = max(e, df)
                         w = float(np.exp(-e))
                     den += w
                     if w > 0:

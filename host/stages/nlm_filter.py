@@ -27,23 +27,41 @@ def halo(search: int, patch: int) -> int:
     return int(search) + int(patch) + 1
 
 
-def work_bytes(C: int, px: int, search: int) -> int:
+def work_bytes(C: int, px: int, search: int, NG: int = 0) -> int:
     """Device bytes of one pass's stage 4 work buffers for ``px`` pixels: u, sd and V (C planes
-    each), Z, and one row of offsets' distance planes and their horizontal sums
-    (2 (2 search + 1) planes)."""
+    each), Z, one row of offsets' distance planes and their horizontal sums
+    (2 (2 search + 1) planes), and the guides' inverse bandwidths (NG planes)."""
     K = 2 * int(search) + 1
-    return (3 * C + 1 + 2 * K) * 4 * px
+    return (3 * C + 1 + 2 * K + NG) * 4 * px
+
+
+def guide_parameters(guide_scale, guide_features, feature_k: float,
+                     feature_floor: float) -> np.ndarray:
+    """The kernel's per-channel guide constants (2 NG,) float32: the floors
+    feature_floor / scale^2 (inf for a feature that is off), then the weights
+    1 / (feature_k^2 n_f) (quieten.reference.nlm_filter step 5)."""
+    sc = np.asarray(guide_scale, np.float64).reshape(-1)
+    NG = sc.size
+    sizes = [NG] if guide_features is None else [int(n) for n in guide_features]
+    if sum(sizes) != NG or min(sizes, default=1) < 1:
+        raise ValueError(f"guide_features {guide_features} must be channel counts adding up to {NG}")
+    with np.errstate(divide="ignore", over="ignore"):
+        floor = np.where(sc != 0, feature_floor / (sc * sc), np.inf)
+    weight = 1.0 / (feature_k * feature_k * np.repeat(np.asarray(sizes, np.float64), sizes))
+    return np.concatenate([floor, weight]).astype(np.float32)
 
 
 class NLMFilter:
-    """``NLMFilter(device, search=3, patch=1, k=1.0, firefly=2.0, feature_k=1.2,
-    vector_width=16)`` (the defaults of quieten.settings, chosen in docs/benchmarks.md "Stage 4:
-    NLM"): taps over the (2 search + 1)^2 window, patches (2 patch + 1)^2, k the
-    colour distance's noise multiple, feature_k the guides' (a larger one lets guides that
-    differ more count), firefly the guard's noise multiple (0 = off)."""
+    """``NLMFilter(device, search=3, patch=1, k=1.0, firefly=2.0, feature_k=0.85,
+    feature_floor=0.5, vector_width=16)`` (the defaults of quieten.settings, chosen in
+    docs/benchmarks.md "Stage 4: NLM"): taps over the (2 search + 1)^2 window, patches
+    (2 patch + 1)^2, k the colour distance's noise multiple, feature_k the guides' (a larger one
+    lets guides that differ more count), feature_floor the guides' flat-region bandwidth as a
+    multiple of the window's, firefly the guard's noise multiple (0 = off)."""
 
     def __init__(self, device, search: int = 3, patch: int = 1, k: float = 1.0,
-                 firefly: float = 2.0, feature_k: float = 1.2, vector_width: int = 16):
+                 firefly: float = 2.0, feature_k: float = 0.85, feature_floor: float = 0.5,
+                 vector_width: int = 16):
         if not (isinstance(search, int) and 0 <= search <= MAX_SEARCH):
             raise ValueError(f"search radius must be an integer in 0..{MAX_SEARCH}, not {search!r}")
         if not (isinstance(patch, int) and 0 <= patch <= MAX_PATCH):
@@ -52,6 +70,8 @@ class NLMFilter:
             raise ValueError(f"k must be > 0, not {k}")
         if not float(feature_k) > 0:
             raise ValueError(f"feature_k must be > 0, not {feature_k}")
+        if not (float(feature_floor) > 0 and np.isfinite(feature_floor)):
+            raise ValueError(f"feature_floor must be > 0 and finite, not {feature_floor}")
         if not float(firefly) >= 0:
             raise ValueError(f"firefly must be >= 0, not {firefly}")
         if int(vector_width) not in (1, 2, 4, 8, 16):
@@ -59,6 +79,7 @@ class NLMFilter:
         self.device = device
         self.search, self.patch = int(search), int(patch)
         self.k, self.firefly, self.feature_k = float(k), float(firefly), float(feature_k)
+        self.feature_floor = float(feature_floor)
         self.vector_width = int(vector_width)
         self._bufs = {}
         self._guide_args = GuideArguments(device)
@@ -66,16 +87,17 @@ class NLMFilter:
     def _kernels(self, C: int, NG: int):
         p = self.device.program("nlm_filter.cl", {"VW": self.vector_width, "NC": int(C),
                                                    "NG": int(NG)})
-        return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_distance", "nlm_box_x",
-                                              "nlm_accumulate", "nlm_finish")}
+        return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_guides", "nlm_distance",
+                                              "nlm_box_x", "nlm_accumulate", "nlm_finish")}
 
-    def _work(self, C: int, H: int, W: int):
-        key = (C, H, W)
+    def _work(self, C: int, NG: int, H: int, W: int):
+        key = (C, NG, H, W)
         if key not in self._bufs:
             px, K = H * W, 2 * self.search + 1
             d = self.device
-            # u, sd, Z, V, D, Hx (one shape kept: a shot's bands share it)
-            self._bufs = {key: tuple(d.empty(n * 4 * px) for n in (C, C, 1, C, K, K))}
+            # u, sd, Z, V, D, Hx, B (one shape kept: a shot's bands share it)
+            self._bufs = {key: tuple(d.empty(n * 4 * px) for n in (C, C, 1, C, K, K,
+                                                                   max(NG, 1)))}
         return self._bufs[key]
 
     @staticmethod
@@ -83,24 +105,34 @@ class NLMFilter:
         """Its output and work buffers (C float32 + work_bytes per pixel); it reads
         search + patch + 1 rows beyond a band's own."""
         s = p.settings
-        return Needs(len(p.channels) * 4 + work_bytes(len(p.channels), 1, s.search),
+        NG = plan.guide_channels if plan.guide_ring else 0
+        return Needs(len(p.channels) * 4 + work_bytes(len(p.channels), 1, s.search, NG),
                      halo(s.search, s.patch))
 
     def enqueue(self, stats: cl.Buffer, blend: cl.Buffer, out: cl.Buffer,
                 shape: tuple[int, int, int], guides: cl.Buffer | None = None, guide_scale=None,
-                guide_slot: int = 0, wait_for=None) -> cl.Event:
+                guide_slot: int = 0, guide_features=None, wait_for=None) -> cl.Event:
         """Launch on buffers; ``shape`` = (C, H, W). ``guides`` a (slots, NG, H, W) ring read at
-        ``guide_slot`` with ``guide_scale`` (NG,); None runs on colour alone."""
+        ``guide_slot`` with ``guide_scale`` (NG,) and ``guide_features`` (each feature's
+        channel count, in order; None: one feature of NG channels); None runs on colour alone."""
         C, H, W = (int(v) for v in shape)
-        NG, gbuf, sbuf = self._guide_args(guides, guide_scale)
+        params = None if guides is None or guide_scale is None else guide_parameters(
+            guide_scale, guide_features, self.feature_k, self.feature_floor)
+        NG, gbuf, pbuf = self._guide_args(guides, params)
+        NG //= 2
         k = self._kernels(C, NG)
-        u, sd, Z, V, D, Hx = self._work(C, H, W)
+        u, sd, Z, V, D, Hx, B = self._work(C, NG, H, W)
         q, vw, R, F = self.device.queue, self.vector_width, self.search, self.patch
         K = 2 * R + 1
         g, l = self.device.lanes_ndrange(W, vw, H, C)
         k["nlm_prepare"].set_args(blend, stats, u, sd, Z, V, np.int32(H), np.int32(W),
                                   np.float32(self.firefly))
         cl.enqueue_nd_range_kernel(q, k["nlm_prepare"], g, l, wait_for=wait_for)
+        if NG:
+            gg, lg = self.device.lanes_ndrange(W, vw, H, NG)
+            k["nlm_guides"].set_args(gbuf, pbuf, B, np.int32(H), np.int32(W),
+                                     np.int32(guide_slot))
+            cl.enqueue_nd_range_kernel(q, k["nlm_guides"], gg, lg)
         gk, lk = self.device.lanes_ndrange(W, vw, H, K)
         g1, l1 = self.device.lanes_ndrange(W, vw, H, 1)
         for dy in range(-R, R + 1):
@@ -109,18 +141,18 @@ class NLMFilter:
             cl.enqueue_nd_range_kernel(q, k["nlm_distance"], gk, lk)
             k["nlm_box_x"].set_args(D, Hx, np.int32(H), np.int32(W), np.int32(R), np.int32(F))
             cl.enqueue_nd_range_kernel(q, k["nlm_box_x"], gk, lk)
-            k["nlm_accumulate"].set_args(u, Hx, gbuf, sbuf, Z, V, np.int32(H), np.int32(W),
+            k["nlm_accumulate"].set_args(u, Hx, gbuf, B, Z, V, np.int32(H), np.int32(W),
                                          np.int32(R), np.int32(F), np.int32(dy),
-                                         np.int32(guide_slot),
-                                         np.float32(1.0 / (self.feature_k * self.feature_k)))
+                                         np.int32(guide_slot))
             cl.enqueue_nd_range_kernel(q, k["nlm_accumulate"], g1, l1)
         k["nlm_finish"].set_args(u, sd, Z, V, out, np.int32(H), np.int32(W))
         return cl.enqueue_nd_range_kernel(q, k["nlm_finish"], g1, l1)
 
     def run(self, blend: np.ndarray, stats, guides: np.ndarray | None = None,
-            guide_scale=None) -> np.ndarray:
+            guide_scale=None, guide_features=None) -> np.ndarray:
         """numpy in, numpy out: blend (C, H, W), stats a Stats or (5, C, H, W) array;
-        ``guides`` (NG, H, W) of the centre frame with ``guide_scale`` (NG,) -> (C, H, W)."""
+        ``guides`` (NG, H, W) of the centre frame with ``guide_scale`` (NG,) and
+        ``guide_features`` -> (C, H, W)."""
         b = np.ascontiguousarray(blend, np.float32)
         C, H, W = b.shape
         st = stats_to_array(stats)
@@ -136,5 +168,6 @@ class NLMFilter:
         bb, bs, bo = d.to_device(b), d.to_device(st), d.empty(4 * C * H * W)
         if C * H * W:
             self.enqueue(bs, bb, bo, (C, H, W), guides=bg,
-                         guide_scale=None if bg is None else guide_scale)
+                         guide_scale=None if bg is None else guide_scale,
+                         guide_features=guide_features)
         return d.read(bo, (C, H, W))

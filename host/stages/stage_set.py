@@ -79,7 +79,8 @@ class _PassWork:
         if uses_nlm(s):
             self.spatial = nlm_filter.NLMFilter(device, search=s.search, patch=s.patch,
                                                 k=s.nlm_k, firefly=s.firefly,
-                                                feature_k=s.feature_k, vector_width=vw)
+                                                feature_k=s.feature_k,
+                                                feature_floor=s.feature_floor, vector_width=vw)
         else:
             self.spatial = SpatialFilter(device, K=s.window, alpha=s.alpha, beta=s.beta,
                                          blur_mode=s.blur_mode, mu=s.mu,
@@ -208,7 +209,8 @@ class StageSet:
             wk.spatial.enqueue(wk.stats, wk.blend_buf, wk.out, (wk.C, h, w),
                                guides=getattr(ring, "guides", None),
                                guide_scale=getattr(ring, "guide_scale", None),
-                               guide_slot=int(slots[(wk.S - 1) // 2]))
+                               guide_slot=int(slots[(wk.S - 1) // 2]),
+                               guide_features=[f.channels for f in plan.guides])
             self.launches["spatial_filter"] += 1
             return self.device.read(wk.out, (wk.C, h, w))
         guides = getattr(ring, "guides", None) if wk.spatial.rules == "normal" else None
