@@ -38,6 +38,7 @@
 
 #define NLM_EPS 1e-4f      /* quieten.reference.nlm_filter.EPS */
 #define NLM_MIN_COUNT 3.0f /* quieten.reference.nlm_filter.MIN_COUNT */
+#define NLM_E_CUT 40.0f    /* quieten.reference.nlm_filter.E_CUT: no denormal weights (slow on CPUs) */
 
 #if VW == 1
 #define nlm_as_intN as_int
@@ -53,11 +54,20 @@ inline floatN nlm_blend_var(floatN n, floatN var)
     return select(var / fmax(n, 1.0f), var / fmax(n - 1.0f, 1.0f), n >= NLM_MIN_COUNT);
 }
 
+/* The power of two that brings m into [1, 2) (m clamped to [FLT_MIN, 2^126]; NaN: FLT_MIN's):
+ * prepare stores it per pixel and channel for max(|u|, sd), and a pair's scale is the smaller
+ * of its two pixels' (the scale of the larger magnitude), so nlm_distance pays one fmin. */
+inline floatN nlm_scale(floatN m)
+{
+    const floatN mm = clamp(m, FLT_MIN, 0x1p126f);
+    return nlm_as_floatN((intN)(254 << 23) - (nlm_as_intN(mm) & 0x7f800000));
+}
+
 /* Steps 1-2 for channel z: u = the firefly-guarded blend (firefly = 0: the blend; cut where the
  * value lies more than firefly neighbour deviations above the 8 neighbours' largest and its own
  * variance exceeds theirs), sd = the square root of the 3x3 box mean of the blend's variance. */
 __kernel void nlm_prepare(__global const float *blend, __global const float *stats,
-                          __global float *u_out, __global float *sd_out,
+                          __global float *u_out, __global float *sd_out, __global float *sc_out,
                           __global float *Z, __global float *V,
                           const int H, const int W, const float firefly)
 {
@@ -90,8 +100,10 @@ __kernel void nlm_prepare(__global const float *blend, __global const float *sta
     intN cut = (m > -INFINITY) & (u0 > cap) & (vr_p > s2) & lanes_finite(u0);
     if (!(firefly > 0.0f)) cut = (intN)(0);
     const floatN u = select(u0, cap, cut);
+    const floatN sd = sqrt(s / n);
     lanes_store(u_out + row, x, W, u);
-    lanes_store(sd_out + row, x, W, sqrt(s / n));
+    lanes_store(sd_out + row, x, W, sd);
+    lanes_store(sc_out + row, x, W, nlm_scale(fmax(fabs(u), sd)));
     lanes_store(V + row, x, W, u);                      /* the centre tap, weight 1 */
     if (c == 0) lanes_store(Z + PIX(0, y, 0, H, W), x, W, (floatN)(1.0f));
 }
@@ -114,48 +126,60 @@ __kernel void nlm_guides(__global const float *guides, __constant float *gpar,
     lanes_store(B + PIX(g, y, 0, H, W), x, W, fmin(gpar[NG + g] / m, FLT_MAX));
 }
 
-/* Step 3 for offset z: D_o(x) = mean over the channels of t_c (+inf where not finite). Each
- * channel's four values are first scaled by the power of two that brings their largest
- * magnitude into [1, 2) (t is homogeneous of degree 0, so exact in value; the squares then
- * neither overflow nor underflow whatever the image's scale). */
+/* Step 3 for the offsets (dy, -R..R) of one row: D_o(x) = mean over the channels of t_c (+inf
+ * where not finite). Each channel's four values are first scaled by the power of two that
+ * brings their largest magnitude into [1, 2) (t is homogeneous of degree 0, so exact in value;
+ * the squares then neither overflow nor underflow whatever the image's scale). One work-item
+ * takes every offset of the row for its pixels: their own values are read once, and the rows
+ * it reads stay in cache across the offsets (an offset per work-item streamed the planes from
+ * memory once per offset). */
 __kernel void nlm_distance(__global const float *u, __global const float *sd,
-                           __global float *D, const int H, const int W, const int R,
-                           const int dy, const float k2)
+                           __global const float *scale, __global float *D, const int H,
+                           const int W, const int R, const int dy, const float k2)
 {
-    const int x = VW * (int)get_global_id(0), y = get_global_id(1), o = get_global_id(2);
-    const int K = 2 * R + 1;
-    if (x >= W || y >= H || o >= K) return;
-    const int dx = o - R;
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1);
+    if (x >= W || y >= H) return;
     const int yq = clamp_index(y + dy, H);
-    floatN acc = (floatN)(0.0f);
+    floatN up[NC], sp[NC], cp[NC];
     for (int c = 0; c < NC; ++c) {
-        const size_t rp = PIX(c, y, 0, H, W), rq = PIX(c, yq, 0, H, W);
-        const floatN up = lanes_clamped(u + rp, x, W), uq = lanes_clamped(u + rq, x + dx, W);
-        const floatN sp = lanes_clamped(sd + rp, x, W), sq = lanes_clamped(sd + rq, x + dx, W);
-        const floatN mm = clamp(fmax(fmax(fabs(up), fabs(uq)), fmax(sp, sq)), FLT_MIN, 0x1p126f);
-        const floatN sc = nlm_as_floatN((intN)(254 << 23) - (nlm_as_intN(mm) & 0x7f800000));
-        const floatN a = up * sc, b = uq * sc, ap = sp * sc, aq = sq * sc;
-        const floatN vp = ap * ap, vq = aq * aq;
-        const floatN d = a - b;
-        const floatN num = d * d - (vp + fmin(vp, vq));
-        const floatN den = k2 * (vp + vq) + NLM_EPS * (a * a + b * b);
-        acc += select(num / den, (floatN)(0.0f), (den == 0.0f) & (num == 0.0f));
+        const size_t rp = PIX(c, y, 0, H, W);
+        up[c] = lanes_clamped(u + rp, x, W);
+        sp[c] = lanes_clamped(sd + rp, x, W);
+        cp[c] = lanes_clamped(scale + rp, x, W);
     }
-    const floatN Dm = acc * (1.0f / (float)NC);
-    lanes_store(D + PIX(o, y, 0, H, W), x, W, select((floatN)(INFINITY), Dm, lanes_finite(Dm)));
+    for (int dx = -R; dx <= R; ++dx) {
+        floatN acc = (floatN)(0.0f);
+        for (int c = 0; c < NC; ++c) {
+            const size_t rq = PIX(c, yq, 0, H, W);
+            const floatN uq = lanes_clamped(u + rq, x + dx, W);
+            const floatN sq = lanes_clamped(sd + rq, x + dx, W);
+            const floatN sc = fmin(cp[c], lanes_clamped(scale + rq, x + dx, W));
+            const floatN a = up[c] * sc, b = uq * sc, ap = sp[c] * sc, aq = sq * sc;
+            const floatN vp = ap * ap, vq = aq * aq;
+            const floatN d = a - b;
+            const floatN num = d * d - (vp + fmin(vp, vq));
+            const floatN den = k2 * (vp + vq) + NLM_EPS * (a * a + b * b);
+            acc += select(num / den, (floatN)(0.0f), (den == 0.0f) & (num == 0.0f));
+        }
+        const floatN Dm = acc * (1.0f / (float)NC);
+        lanes_store(D + PIX(dx + R, y, 0, H, W), x, W,
+                    select((floatN)(INFINITY), Dm, lanes_finite(Dm)));
+    }
 }
 
-/* Step 4, first half: sums of D_o over x - F .. x + F (clamped). */
+/* Step 4, first half: sums of D_o over x - F .. x + F (clamped), every offset of the row in
+ * one work-item (as nlm_distance, so that the row's planes stay in cache). */
 __kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H, const int W,
                         const int R, const int F)
 {
-    const int x = VW * (int)get_global_id(0), y = get_global_id(1), o = get_global_id(2);
-    const int K = 2 * R + 1;
-    if (x >= W || y >= H || o >= K) return;
-    const size_t row = PIX(o, y, 0, H, W);
-    floatN s = (floatN)(0.0f);
-    for (int t = -F; t <= F; ++t) s += lanes_clamped(D + row, x + t, W);
-    lanes_store(Hx + row, x, W, s);
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1);
+    if (x >= W || y >= H) return;
+    for (int o = 0; o < 2 * R + 1; ++o) {
+        const size_t row = PIX(o, y, 0, H, W);
+        floatN s = (floatN)(0.0f);
+        for (int t = -F; t <= F; ++t) s += lanes_clamped(D + row, x + t, W);
+        lanes_store(Hx + row, x, W, s);
+    }
 }
 
 /* Steps 4 (second half) and 5 for the taps of row dy: per tap the patch distance, the feature
@@ -175,10 +199,16 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
     for (int c = 0; c < NC; ++c) Vc[c] = lanes_clamped(V + PIX(c, y, 0, H, W), x, W);
     floatN Zs = lanes_clamped(Z + PIX(0, y, 0, H, W), x, W);
 #if NG > 0
-    floatN gp[NG], bp[NG];
+    /* The feature distance as sum_g (g_q s_g - g_p s_g)^2 with s = sqrt(b): two FMAs per guide
+     * channel. Where that is not finite in some lane (a non-finite guide, an overflow), the
+     * work-item takes the rule as stated: (g_q - g_p)^2 b, non-finite differences and b = 0
+     * adding 0. */
+    floatN gp[NG], bp[NG], sb[NG], gs[NG];
     for (int g = 0; g < NG; ++g) {
         gp[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W);
         bp[g] = lanes_clamped(B + PIX(g, y, 0, H, W), x, W);
+        sb[g] = sqrt(bp[g]);
+        gs[g] = gp[g] * sb[g];
     }
 #endif
     for (int dx = -R; dx <= R; ++dx) {
@@ -193,12 +223,21 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
 #if NG > 0
         floatN df = (floatN)(0.0f);
         for (int g = 0; g < NG; ++g) {
-            floatN d = lanes_clamped(guides + RING(gslot, g, yq, 0, NG, H, W), xq, W) - gp[g];
-            df += select((floatN)(0.0f), d * d * bp[g], lanes_finite(d) & (bp[g] > 0.0f));
+            const floatN t = fma(lanes_clamped(guides + RING(gslot, g, yq, 0, NG, H, W), xq, W),
+                                 sb[g], -gs[g]);
+            df = fma(t, t, df);
+        }
+        if (lanes_any(!(df <= FLT_MAX))) {
+            df = (floatN)(0.0f);
+            for (int g = 0; g < NG; ++g) {
+                const floatN d = lanes_clamped(guides + RING(gslot, g, yq, 0, NG, H, W), xq, W)
+                                 - gp[g];
+                df += select((floatN)(0.0f), d * d * bp[g], lanes_finite(d) & (bp[g] > 0.0f));
+            }
         }
         e = fmax(e, df);
 #endif
-        const floatN w = select((floatN)(0.0f), exp(-e), inx);
+        const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)), inx & (e < NLM_E_CUT));
         const intN pos = w > 0.0f;
         Zs += w;
         for (int c = 0; c < NC; ++c) {

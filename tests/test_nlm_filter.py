@@ -61,7 +61,10 @@ def _check(device, b, cnt, var, guides=None, scale=None, vector_width=16, featur
     if guides is not None:   # the largest feature distance any tap can have
         g = np.where(np.isfinite(guides), guides, 0.0).astype(np.float64)
         bw = inverse_bandwidth(guides, scale, features, fk, f.feature_floor)
-        df = float(np.sum(np.ptp(g, axis=(1, 2)) ** 2 * bw.max(axis=(1, 2))))
+        # the kernel forms each term as g_q s - g_p s (s = sqrt(b)): its rounding is relative
+        # to |g| s, not to the difference
+        big = np.ptp(g, axis=(1, 2)) + 2 * np.abs(g).max(axis=(1, 2))
+        df = float(np.sum(big ** 2 * bw.max(axis=(1, 2))))
     O = (2 * R + 1) ** 2
     spread = _window_spread(u, R)
     fin = np.isfinite(want)

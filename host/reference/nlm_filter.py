@@ -43,8 +43,10 @@ of the centre frame with ``guide_scale`` (NG,) = 1 / (sqrt(2) h_g) (quieten.guid
    guide that is itself noisy, as normals and albedo seen through rough glossy bounces are) its
    differences count less, so a noisy guide cannot forbid the averaging its own noise calls for.
    The tap's weight is w = exp(-max(dc, df)) (the smaller of the colour and feature weights: a
-   tap must be close in colour and in features); taps off the image count 0; the centre tap has
-   weight 1.
+   tap must be close in colour and in features), 0 where max(dc, df) >= E_CUT = 40 (exp(-40)
+   ~ 4e-18 next to the centre's weight 1 changes nothing, and float32 weights and products far
+   below it are denormal numbers, which CPUs compute up to 100x slower); taps off the image
+   count 0; the centre tap has weight 1.
 6. Output: F_c(p) = sum_o w_o u_c(p + o) / sum_o w_o, the same weights for every channel. A tap
    of weight 0 adds nothing (an Inf value there does not make NaN); a centre that is not finite
    stays as it is, and so does a pixel without noise (vs = 0 in every channel: nothing to
@@ -57,6 +59,7 @@ import numpy as np
 MIN_COUNT = 3        # as quieten.reference.temporal_blend.MIN_COUNT (var: temporal at or above)
 EPS = 1e-4           # relative floor of the distance's denominator (step 3)
 FLT_MAX = float(np.finfo(np.float32).max)   # the largest inverse bandwidth (step 5)
+E_CUT = 40.0         # a tap whose distance reaches this counts 0 (step 5)
 
 
 def blend_variance(count, var) -> np.ndarray:
@@ -194,7 +197,7 @@ def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float =
                         d = g[:, yq[:, None], xq[None, :]] - g
                         df = np.sum(np.where(np.isfinite(d) & (b > 0), d * d * b, 0.0), axis=0)
                     e = np.maximum(e, df)
-                w = np.where(inside, np.exp(-e), 0.0)
+                w = np.where(inside & (e < E_CUT), np.exp(-np.minimum(e, E_CUT)), 0.0)
             weights.append(w)
             uq = u[:, yq[:, None], xq[None, :]]
             Z = Z + w
@@ -271,7 +274,7 @@ def nlm_filter_direct(blend, count, var, *, search: int = 3, patch: int = 1, k: 
                                 if np.isfinite(d) and bi > 0:
                                     df += d * d * bi
                             e = max(e, df)
-                        w = float(np.exp(-e))
+                        w = float(np.exp(-e)) if e < E_CUT else 0.0
                     den += w
                     if w > 0:
                         num += w * u[:, qy, qx]

@@ -28,11 +28,11 @@ def halo(search: int, patch: int) -> int:
 
 
 def work_bytes(C: int, px: int, search: int, NG: int = 0) -> int:
-    """Device bytes of one pass's stage 4 work buffers for ``px`` pixels: u, sd and V (C planes
-    each), Z, one row of offsets' distance planes and their horizontal sums
+    """Device bytes of one pass's stage 4 work buffers for ``px`` pixels: u, sd, their scales
+    and V (C planes each), Z, one row of offsets' distance planes and their horizontal sums
     (2 (2 search + 1) planes), and the guides' inverse bandwidths (NG planes)."""
     K = 2 * int(search) + 1
-    return (3 * C + 1 + 2 * K + NG) * 4 * px
+    return (4 * C + 1 + 2 * K + NG) * 4 * px
 
 
 def guide_parameters(guide_scale, guide_features, feature_k: float,
@@ -95,8 +95,8 @@ class NLMFilter:
         if key not in self._bufs:
             px, K = H * W, 2 * self.search + 1
             d = self.device
-            # u, sd, Z, V, D, Hx, B (one shape kept: a shot's bands share it)
-            self._bufs = {key: tuple(d.empty(n * 4 * px) for n in (C, C, 1, C, K, K,
+            # u, sd, sc, Z, V, D, Hx, B (one shape kept: a shot's bands share it)
+            self._bufs = {key: tuple(d.empty(n * 4 * px) for n in (C, C, C, 1, C, K, K,
                                                                    max(NG, 1)))}
         return self._bufs[key]
 
@@ -121,11 +121,11 @@ class NLMFilter:
         NG, gbuf, pbuf = self._guide_args(guides, params)
         NG //= 2
         k = self._kernels(C, NG)
-        u, sd, Z, V, D, Hx, B = self._work(C, NG, H, W)
+        u, sd, sc, Z, V, D, Hx, B = self._work(C, NG, H, W)
         q, vw, R, F = self.device.queue, self.vector_width, self.search, self.patch
         K = 2 * R + 1
         g, l = self.device.lanes_ndrange(W, vw, H, C)
-        k["nlm_prepare"].set_args(blend, stats, u, sd, Z, V, np.int32(H), np.int32(W),
+        k["nlm_prepare"].set_args(blend, stats, u, sd, sc, Z, V, np.int32(H), np.int32(W),
                                   np.float32(self.firefly))
         cl.enqueue_nd_range_kernel(q, k["nlm_prepare"], g, l, wait_for=wait_for)
         if NG:
@@ -133,14 +133,13 @@ class NLMFilter:
             k["nlm_guides"].set_args(gbuf, pbuf, B, np.int32(H), np.int32(W),
                                      np.int32(guide_slot))
             cl.enqueue_nd_range_kernel(q, k["nlm_guides"], gg, lg)
-        gk, lk = self.device.lanes_ndrange(W, vw, H, K)
         g1, l1 = self.device.lanes_ndrange(W, vw, H, 1)
         for dy in range(-R, R + 1):
-            k["nlm_distance"].set_args(u, sd, D, np.int32(H), np.int32(W), np.int32(R),
+            k["nlm_distance"].set_args(u, sd, sc, D, np.int32(H), np.int32(W), np.int32(R),
                                        np.int32(dy), np.float32(self.k * self.k))
-            cl.enqueue_nd_range_kernel(q, k["nlm_distance"], gk, lk)
+            cl.enqueue_nd_range_kernel(q, k["nlm_distance"], g1, l1)
             k["nlm_box_x"].set_args(D, Hx, np.int32(H), np.int32(W), np.int32(R), np.int32(F))
-            cl.enqueue_nd_range_kernel(q, k["nlm_box_x"], gk, lk)
+            cl.enqueue_nd_range_kernel(q, k["nlm_box_x"], g1, l1)
             k["nlm_accumulate"].set_args(u, Hx, gbuf, B, Z, V, np.int32(H), np.int32(W),
                                          np.int32(R), np.int32(F), np.int32(dy),
                                          np.int32(guide_slot))
