@@ -27,9 +27,9 @@ from quieten.settings import Settings
 PRESETS = MappingProxyType({
     "fast": MappingProxyType({"radius": 1, "window": 3, "search": 2, "read": "nearest",
                               "temporal": True, "spatial": True}),
-    "balanced": MappingProxyType({"radius": 2, "window": 5, "search": 2, "read": "nearest",
+    "balanced": MappingProxyType({"radius": 2, "window": 5, "search": 3, "read": "nearest",
                                   "temporal": True, "spatial": True}),
-    "quality": MappingProxyType({"radius": 2, "window": 7, "search": 3, "read": "nearest",
+    "quality": MappingProxyType({"radius": 2, "window": 7, "search": 4, "read": "nearest",
                                  "temporal": True, "spatial": True}),   # = the defaults
 })
 PRESET_NAMES = tuple(PRESETS)

@@ -213,10 +213,10 @@ class Settings:
                                "on the temporal blend has the lower error, docs/benchmarks.md); "
                                "--rules goddard always runs the paper's", group="spatial",
                                choices=SPATIAL_FILTERS, record=True)
-    search: int = knob(3, "--search", "defaults.search",
+    search: int = knob(4, "--search", "defaults.search",
                        "nlm: search radius, (2R+1)^2 taps", group="spatial", unit="pixels",
                        metavar="R", low=0, high=8, record=True)
-    patch: int = knob(1, "--patch", "defaults.patch",
+    patch: int = knob(2, "--patch", "defaults.patch",
                       "nlm: patch radius, (2F+1)^2 pixels compared per tap", group="spatial",
                       unit="pixels", metavar="F", low=0, high=4, record=True)
     nlm_k: float = knob(1.0, "--nlm-k", "defaults.nlm_k",
@@ -227,7 +227,7 @@ class Settings:
                             "nlm: how far apart in albedo / normal two pixels may be and still "
                             "average, in bandwidths (larger averages across more)",
                             group="spatial", metavar="K", low=0.0, low_open=True, record=True)
-    feature_floor: float = knob(0.5, "--feature-floor", "defaults.feature_floor",
+    feature_floor: float = knob(0.25, "--feature-floor", "defaults.feature_floor",
                                 "nlm: a guide's bandwidth on flat regions, as a multiple of its "
                                 "spread over the window; where the guide changes faster (edges, "
                                 "noisy guides) its own gradient sets the bandwidth",

@@ -17,7 +17,7 @@ BAD = {(3, 6, 9): np.nan, (3, 11, 20): np.inf}  # (frame, y, x): value, channel 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory, device):
     tmp = tmp_path_factory.mktemp("nan_policy")
-    shot = synthetic.make_shot(32, 20, 5, camera="pan", spp=8, seed=4)
+    shot = synthetic.make_shot(56, 36, 5, camera="pan", spp=8, seed=4)
     paths = shot.write(tmp / "clean", "w.####.exr", reference=False, truth=False)
     shot.write(tmp / "dirty", "w.####.exr", reference=False, truth=False)
     pat = FramePattern(tmp / "dirty" / "w.####.exr")
@@ -58,11 +58,17 @@ def test_nan_and_inf_pixels_do_not_spread(runs):
     out, _ = runs
     for f in range(1, 6):
         assert np.isfinite(out["dirty"][f]).all(), f"frame {f}: non-finite output"
-    # away from the bad pixels (more than stage 4's reach, search 3 + patch 1 + 1, stage 2b's
-    # box and one frame's motion), the output of the dirty shot is the clean shot's, bit for bit
-    far = np.ones((20, 32), bool)
+    # away from the bad pixels (more than stage 4's reach at the defaults, search + patch + 1,
+    # stage 2b's box and one frame's motion), the dirty shot's output is the clean shot's, bit
+    # for bit
+    from quieten.method import BOX
+    from quieten.settings import Settings
+    from quieten.stages.nlm_filter import halo
+    reach = halo(Settings().search, Settings().patch) + BOX + 2
+    far = np.ones(out["dirty"][2].shape[1:], bool)
     for (_, y, x) in BAD:
-        far[max(y - 9, 0):y + 10, max(x - 10, 0):x + 11] = False
+        far[max(y - reach, 0):y + reach + 1, max(x - reach - 1, 0):x + reach + 2] = False
+    assert far.sum() > 50
     for f in (2, 3, 4):
         np.testing.assert_array_equal(out["dirty"][f][:, far], out["clean"][f][:, far])
     # near them, neighbours stay close to the clean shot's; the bad pixel itself (repaired from

@@ -3,7 +3,7 @@
 and the filter's properties.
 
 Bound per pixel (eps = 2^-23), for the kernel against the reference on the same float32 inputs:
-    |F_kernel - F_ref| <= spread * eps * O * 64 (1 + 2 / k^2 + df_max) + 8 eps |F| + FLT_MIN
+    |F_kernel - F_ref| <= spread * eps * O * 64 (1 + 2 / k^2 + df_max) + (O/2 + 8) eps |F| + FLT_MIN
   * spread = max |u_q - u_p| over the search window (a weighted mean cannot move further);
   * each per-pixel term t = num / den is formed on values scaled into [1, 2) (exact), and its
     rounding error is <= ~8 eps (|t| + 2 / k^2): the variance part of num is at most 2 / k^2 of
@@ -71,7 +71,8 @@ def _check(device, b, cnt, var, guides=None, scale=None, vector_width=16, featur
     assert np.array_equal(fin, np.isfinite(got)), "finite where the reference is"
     assert np.array_equal(np.isnan(want), np.isnan(got))
     w = np.where(fin, want, 0.0)
-    bound = spread * EPS * O * 64 * (1 + 2 / k ** 2 + df) + 8 * EPS * np.abs(w) + TINY
+    # + the sums' own rounding: O products and additions, then the division (worst case)
+    bound = spread * EPS * O * 64 * (1 + 2 / k ** 2 + df) + (O / 2 + 8) * EPS * np.abs(w) + TINY
     err = np.abs(np.where(fin, got, 0.0) - w)
     bad = err > bound
     assert not bad.any(), (f"{bad.sum()} over bound; worst {err[bad].max()} bound "
@@ -258,8 +259,11 @@ def test_constant_image_unchanged(device):
     b = np.full((3, 9, 23), 0.37, np.float32)
     rng = np.random.default_rng(0)
     var = (rng.random(b.shape) * 0.1).astype(np.float32)
-    got = NLMFilter(device, firefly=2.0).run(b, _stats(b, np.full(b.shape, 5.0), var))
-    np.testing.assert_allclose(got, 0.37, rtol=2 * EPS)
+    f = NLMFilter(device, firefly=2.0)
+    got = f.run(b, _stats(b, np.full(b.shape, 5.0), var))
+    # sum w u / sum w of a constant: each of the O products and sums rounds (worst case)
+    O = (2 * f.search + 1) ** 2
+    np.testing.assert_allclose(got, 0.37, rtol=(O / 2 + 1) * EPS)
 
 
 def test_output_within_window_range(device):
@@ -398,7 +402,7 @@ def test_default_stage4_is_nlm_and_goddard_is_a_mode(tiny_shot, tmp_path, device
     off, _, _ = _run(tiny_shot, tmp_path, device, "off", spatial=False)
     assert not np.array_equal(nlm, god) and not np.array_equal(nlm, off)
     # the header's settings record names the filter and its knobs
-    assert rec["spatial_filter"] == "auto" and rec["search"] == 3 and rec["nlm_k"] == 1.0
+    assert rec["spatial_filter"] == "auto" and rec["search"] == 4 and rec["nlm_k"] == 1.0
     assert rec_g["spatial_filter"] == "goddard"
     named, _, _ = _run(tiny_shot, tmp_path, device, "named", spatial_filter="nlm")
     assert np.array_equal(named, nlm)   # auto without a finisher = nlm

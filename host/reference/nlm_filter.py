@@ -148,9 +148,9 @@ def inverse_bandwidth(g, guide_scale, guide_features, feature_k: float,
         return np.minimum(1.0 / (feature_k * feature_k * n_f * m), FLT_MAX)
 
 
-def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float = 1.0,
+def nlm_filter(blend, count, var, *, search: int = 4, patch: int = 2, k: float = 1.0,
                firefly: float = 2.0, guides=None, guide_scale=None, guide_features=None,
-               feature_k: float = 0.85, feature_floor: float = 0.5,
+               feature_k: float = 0.85, feature_floor: float = 0.25,
                return_weights: bool = False):
     """-> filtered (C, H, W) float64 (and with return_weights the (O, H, W) tap weights, offsets
     in (dy, dx) row-major order over [-search, search]^2)."""
@@ -209,10 +209,10 @@ def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float =
     return (out, np.stack(weights)) if return_weights else out
 
 
-def nlm_filter_direct(blend, count, var, *, search: int = 3, patch: int = 1, k: float = 1.0,
+def nlm_filter_direct(blend, count, var, *, search: int = 4, patch: int = 2, k: float = 1.0,
                       firefly: float = 2.0, guides=None, guide_scale=None,
                       guide_features=None, feature_k: float = 0.85,
-                      feature_floor: float = 0.5) -> np.ndarray:
+                      feature_floor: float = 0.25) -> np.ndarray:
     """The same filter written pixel by pixel from the formulas of the module doc (steps 3-6
     per pixel and tap, the patch summed term by term): slow, for tiny images, a check on
     :func:`nlm_filter`'s whole-image arrangement."""

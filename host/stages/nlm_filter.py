@@ -52,15 +52,15 @@ def guide_parameters(guide_scale, guide_features, feature_k: float,
 
 
 class NLMFilter:
-    """``NLMFilter(device, search=3, patch=1, k=1.0, firefly=2.0, feature_k=0.85,
-    feature_floor=0.5, vector_width=16)`` (the defaults of quieten.settings, chosen in
+    """``NLMFilter(device, search=4, patch=2, k=1.0, firefly=2.0, feature_k=0.85,
+    feature_floor=0.25, vector_width=16)`` (the defaults of quieten.settings, chosen in
     docs/benchmarks.md "Stage 4: NLM"): taps over the (2 search + 1)^2 window, patches
     (2 patch + 1)^2, k the colour distance's noise multiple, feature_k the guides' (a larger one
     lets guides that differ more count), feature_floor the guides' flat-region bandwidth as a
     multiple of the window's, firefly the guard's noise multiple (0 = off)."""
 
-    def __init__(self, device, search: int = 3, patch: int = 1, k: float = 1.0,
-                 firefly: float = 2.0, feature_k: float = 0.85, feature_floor: float = 0.5,
+    def __init__(self, device, search: int = 4, patch: int = 2, k: float = 1.0,
+                 firefly: float = 2.0, feature_k: float = 0.85, feature_floor: float = 0.25,
                  vector_width: int = 16):
         if not (isinstance(search, int) and 0 <= search <= MAX_SEARCH):
             raise ValueError(f"search radius must be an integer in 0..{MAX_SEARCH}, not {search!r}")
