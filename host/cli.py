@@ -76,7 +76,7 @@ def _add_knob(group, f, k: Knob) -> None:
     kw = dict(dest=f.name, help=_help(f, k))
     if isinstance(f.default, bool):
         kw["action"] = "store_false" if f.default else "store_true"
-    elif f.name in ("passes", "guides"):
+    elif f.name in ("passes", "guides", "light_aovs"):
         kw.update(action="append", metavar=k.metavar)
     else:
         kind = int if k.kind == "int" else {int: int, float: float}.get(type(f.default), str)

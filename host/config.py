@@ -48,7 +48,7 @@ def _toml_kind(f, k) -> str:
         return _INT
     if isinstance(f.default, float):
         return _FLOAT
-    return _STR_LIST if f.name == "guides" else _STR
+    return _STR_LIST if f.name in ("guides", "light_aovs") else _STR
 
 
 def _schema() -> dict[str | None, dict[str, tuple[str, str]]]:

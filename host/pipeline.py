@@ -40,8 +40,19 @@ log = logging.getLogger("quieten")
 @dataclass
 class PassPlan:
     name: str                 # layer as the user named it
-    channels: list[str]       # the channels denoised (colour without alpha)
+    channels: list[str]       # the channels denoised (colour without alpha), then its AOVs'
     settings: Settings
+    aovs: list = field(default_factory=list)   # quieten.aovs.LightAov co-denoised with it
+
+    @property
+    def weighting(self) -> int:
+        """The pass's own channels (the first ones): they alone give the weights."""
+        return len(self.channels) - sum(len(a.channels) for a in self.aovs)
+
+    @property
+    def aov_map(self) -> tuple:
+        """Per AOV channel (after the pass's own), the pass channel whose weights it takes."""
+        return tuple(m for a in self.aovs for m in a.map)
 
 
 @dataclass
@@ -91,6 +102,9 @@ class Plan:
             lines.append(f"pass {p.name or '(default layer)'}: {', '.join(p.channels)}; radius "
                          f"{s.radius}, window {s.window}, alpha {s.alpha}, beta {s.beta}, "
                          f"{s.blur_mode}, spatial {'on' if s.spatial else 'off'}")
+            if p.aovs:
+                lines.append(f"light AOVs co-denoised with {p.name!r} (its weights, applied to "
+                             f"each: they still add up): {', '.join(a.name for a in p.aovs)}")
         if self.motion is None:
             lines.append("no motion layer: the shot is taken as static, no tracing")
         else:
@@ -148,6 +162,8 @@ def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
         passes.append(PassPlan(name, _denoised_channels(first, name), ps))
     if not passes:
         raise BadInputError("every requested pass is marked skip: nothing to denoise")
+    from quieten import aovs as qaovs
+    qaovs.resolve(settings, first, passes)   # --light-aov: appended to the first pass
     radius = max(p.settings.radius for p in passes) if settings.temporal else 0
     if not settings.temporal:
         for p in passes:
@@ -177,6 +193,10 @@ def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
     scale = None  # per written frame, from its window (qguides.window_scales)
     guide_ring = bool(feats) and any(p.settings.spatial and p.settings.rules == "normal"
                                      for p in passes)
+    if settings.finish != "none" and any(p.aovs for p in passes):
+        log.warning("--finish %s: the light AOVs bypass it (it is not linear): they keep stage "
+                    "4's result and still add up among themselves, but no longer exactly to the "
+                    "finished beauty", settings.finish)
     if settings.finish == "oidn" and not any(f.kind == "albedo" for f in feats):
         log.warning("--finish oidn without an albedo guide: OIDN sees colour alone")
     if settings.demodulate is not None:
@@ -284,6 +304,9 @@ def shot_canvas(plan: Plan, pattern: FramePattern, frames: list[int], first) -> 
             except BadInputError:
                 continue  # an absent pass is reported when the frame is read
             x0, y0, x1, y1 = min(x0, a), min(y0, b), max(x1, c), max(y1, d)
+            if p.aovs:  # every frame has them, as the first: before any frame is written
+                from quieten.aovs import check_frame
+                check_frame(head, p, first.path)
     return (x0, y0), (x1, y1)
 
 
@@ -305,9 +328,12 @@ def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int
                                 f"outside the shot's window {canvas} (of the frames read "
                                 "when the run started)")
         raw = image.get_pass(p.name)
+        own = raw[:p.weighting]
+        if p.aovs:  # light AOVs: their channels after the pass's own (same data window)
+            own = np.concatenate([own] + [_aov_values(image, a, window) for a in p.aovs])
         # per channel: a non-finite value is filled from its channel's finite neighbours, in its
         # own frame and data window, so that the pixel's finite channels stay a sample
-        filled, reports[p.name] = fill_nonfinite(raw[:len(p.channels)])
+        filled, reports[p.name] = fill_nonfinite(own)
         full[p.name] = place(raw, window, canvas)
         passes[p.name] = np.ascontiguousarray(place(filled, window, canvas))
     ident, id_integer = None, False
@@ -349,12 +375,23 @@ def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int
         albedo = _placed_pass(image, plan.demodulate, canvas)
         factors = {}
         for p in plan.passes:
-            factors[p.name] = qguides.demodulation_factor(albedo, len(p.channels))
+            factors[p.name] = qguides.demodulation_factor(albedo, p.weighting)
+            if p.aovs:  # an AOV channel: the albedo of its pass channel (the same division)
+                factors[p.name] = factors[p.name][list(range(p.weighting)) + list(p.aov_map)]
             passes[p.name] = qguides.demodulate(passes[p.name], factors[p.name])
     nonfinite = {name: r for name, r in reports.items() if r.total}  # inside the data window
     return FrameInputs(frame, image, passes, full, ident, fwd, fv, bwd, bv, nonfinite,
                        bad_vectors, guides=g, factors=factors, guide_spreads=spreads,
                        id_integer=id_integer)
+
+
+def _aov_values(image, aov, window) -> np.ndarray:
+    """A light AOV's denoised channels (C, h, w) float32, checked against its pass's window."""
+    part = image.locate(aov.name)[0]
+    if part.data_window != window:
+        raise BadInputError(f"{image.path}: light AOV {aov.name!r} has data window "
+                            f"{part.data_window}, its pass {window}")
+    return image.get_channels(aov.channels, part.index)
 
 
 # ------------------------------------------------------------------------ memory and bands

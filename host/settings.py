@@ -93,6 +93,12 @@ class Settings:
                              "need quotes", group="io", metavar="NAME",
                              record=True, show_default=False)
     pass_overrides: dict[str, PassSettings] = field(default_factory=dict)  # [passes.NAME] tables
+    light_aovs: list[str] = knob([], "--light-aov", "defaults.light_aovs",
+                                 "light AOV co-denoised with the (first) pass, repeatable: layer "
+                                 "name as --pass takes it, or a glob such as 'ViewLayer.* "
+                                 "Direct'; the pass's weights are applied to it, so AOVs that add "
+                                 "up to the beauty still do (docs/light_aovs.md)", group="io",
+                                 metavar="NAME", record=True, show_default=False)
     skip_existing: bool = knob(False, "--skip-existing", "output.skip_existing",
                                "skip frames whose complete output already exists", group="io")
     overwrite_input: bool = knob(False, "--overwrite-input", "output.overwrite_input",

@@ -282,7 +282,7 @@ class Shot:
         return self.clean.shape[2:]
 
     def write(self, directory, pattern="shot.####.exr", layout="simple", *, id_type="float",
-              half=False, reference=True, truth=True, guides=False):
+              half=False, reference=True, truth=True, guides=False, light_aovs=False):
         """Write the noisy sequence like a renderer would, plus ``reference/`` (clean) and
         ``truth/`` (exact motion and validity, the layout of ../shared/data/cycles/*/truth).
 
@@ -294,7 +294,13 @@ class Shot:
         ``guides=True`` also every other layer a Cycles render of the shared shots carries
         that the scene defines: ``ViewLayer.Denoising Albedo`` (RGB), ``ViewLayer.Denoising
         Normal`` (XYZ), ``ViewLayer.Normal`` (XYZ) and ``ViewLayer.Position`` (XYZ), one part
-        each (half when ``half``, as in ../shared/data/cycles).
+        each (half when ``half``, as in ../shared/data/cycles). With ``light_aovs=True``
+        (layout 'cycles') also the four light passes of the shared Cycles shots, RGB, one part
+        each: ``ViewLayer.Diffuse Direct``, ``Diffuse Indirect``, ``Glossy Direct``, ``Glossy
+        Indirect`` (LIGHT_AOVS), each a share of the noisy image plus noise of its own that
+        cancels in the sum (:func:`light_aov_values`), and ``ViewLayer.Combined`` is then their
+        float32 sum in that order (equal to the noisy image to rounding): the AOVs add up to
+        the beauty as a renderer's do (exactly, to float32 rounding, when not ``half``).
         Returns a dict of frame pattern paths: ``noisy``, and ``reference`` / ``truth`` if written.
         """
         if layout not in ("simple", "cycles"):
@@ -313,6 +319,13 @@ class Shot:
         for i in range(self.frames):
             n = self.first_frame + i
             rgb = self.noisy[i].astype(colour)
+            aovs = None
+            if light_aovs and layout == "cycles":
+                aovs = [a.astype(colour) for a in light_aov_values(self.noisy[i], self.seed, i)]
+                tot = np.zeros_like(aovs[0], np.float32)
+                for a in aovs:
+                    tot = tot + a.astype(np.float32)
+                rgb = tot.astype(colour)
             pref = self.pref[i].astype(colour)
             if layout == "simple":
                 ch = {"R": rgb[0], "G": rgb[1], "B": rgb[2], "A": one,
@@ -340,6 +353,10 @@ class Shot:
                         a = arr[i].astype(colour)
                         parts.append((L + layer, {f"{L}{layer}.{c}": a[k]
                                                   for k, c in enumerate(comps)}))
+                if aovs is not None:
+                    for layer, a in zip(LIGHT_AOVS, aovs):
+                        parts.append((L + layer, {f"{L}{layer}.{c}": a[k]
+                                                  for k, c in enumerate("RGB")}))
                 _write_exr(_frame_path(out["noisy"], n), parts, self._attrs(n, blender=True))
             if reference:
                 c = self.clean[i]
@@ -369,6 +386,22 @@ class Shot:
             a |= {"BlenderMultiChannel": "Blender V2.55.1 and newer", "Software": "quieten.synthetic",
                   "Frame": f"{n:02d}", "cycles.ViewLayer.samples": str(self.spp)}
         return a
+
+
+LIGHT_AOVS = ("Diffuse Direct", "Diffuse Indirect", "Glossy Direct", "Glossy Indirect")
+_AOV_SHARES = (0.45, 0.25, 0.2, 0.1)
+
+
+def light_aov_values(noisy: np.ndarray, seed: int, frame: int) -> list[np.ndarray]:
+    """Four (3, H, W) float32 light passes of one frame whose sum is ``noisy`` (to rounding):
+    share_k * noisy + e_k, where e_k = 0.3 |noisy| (z_k - mean_j z_j), z standard normal
+    (deterministic in seed and frame): each pass is noisier than the beauty, with noise that
+    cancels in the sum, so that a denoiser using an AOV's own statistics would not add up."""
+    x = np.asarray(noisy, np.float64)
+    rng = np.random.default_rng([int(seed), int(frame), 16])
+    z = rng.standard_normal((len(_AOV_SHARES),) + x.shape)
+    e = 0.3 * np.abs(x)[None] * (z - z.mean(axis=0, keepdims=True))
+    return [(f * x + e[k]).astype(np.float32) for k, f in enumerate(_AOV_SHARES)]
 
 
 def _frame_path(pattern: Path, n: int) -> Path:

@@ -7,7 +7,10 @@
  * Outputs: weights (S,H,W), centre (C,H,W) the repaired centre, noise_var (C,H,W),
  * conf (H,W) the effective number of samples.
  * Defines: NS (slots), NC (channels), BOX (box radius), HAS_REG (score/ident given), VW (lanes
- * per work-item, kernels/lanes.h: 1 builds the one body below as a scalar kernel).
+ * per work-item, kernels/lanes.h: 1 builds the one body below as a scalar kernel), NCW (the
+ * weighting channels, default NC: with light AOVs, --light-aov, the first NCW channels are the
+ * main pass's and only they decide usability, luminance and the noise variance; the centre of
+ * every channel is repaired; noise_var is written for the first NCW channels only).
  * Two kernels, launched in order: acceptance_luma (NDRange (W, H, NS)) writes each sample's
  * luminance and usability once, so that the box loops of acceptance (NDRange
  * (ceil(W / VW), H)) read one float and one byte per tap instead of the mask and every channel
@@ -29,20 +32,23 @@
 #ifndef VW
 #define VW 16
 #endif
+#ifndef NCW
+#define NCW NC
+#endif
 #include "lanes.h"
 
-/* Usable: mask 1 and every channel finite; *y = the channel mean. */
+/* Usable: mask 1 and every weighting channel finite; *y = their mean. */
 inline int sw_usable(__global const float *samples, __global const uchar *valid, int s, int y,
                      int x, int H, int W, float *yv)
 {
     if (!valid[PIX(s, y, x, H, W)]) return 0;
     float acc = 0.0f;
-    for (int c = 0; c < NC; ++c) {
+    for (int c = 0; c < NCW; ++c) {
         float a = samples[RING(s, c, y, x, NC, H, W)];
         if (!finite_f(a)) return 0;
         acc += a;
     }
-    *yv = acc / (float)NC;
+    *yv = acc / (float)NCW;
     return 1;
 }
 
@@ -161,9 +167,9 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
     for (int c = 0; c < NC; ++c) {
         const floatN rep = select((floatN)(0.0f), fill[c] / nf, nrep > 0);
         cen[c] = select(rep, lanes_or_zero(SW_CROW(r, c, y), x, W), ok_r);
-        yc += cen[c];
+        if (c < NCW) yc += cen[c];
     }
-    yc /= (float)NC;
+    yc /= (float)NCW;
     const intN centre_ok = ok_r | (nrep > 0);
 
     /* robust centre: the median network on lanes */
@@ -270,13 +276,13 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
     /* spatial noise variance of the centre frame, per channel: half the smaller of the mean
      * squared horizontal and vertical neighbour differences over the box (pairs counted at
      * their left / upper pixel, both usable as gathered; / 1 is exact) */
-    floatN nvar_c[NC];
-    for (int c = 0; c < NC; ++c)
+    floatN nvar_c[NCW];
+    for (int c = 0; c < NCW; ++c)
         nvar_c[c] = sw_pairs(SW_CROW(r, c, 0), SW_UROW(r, 0), y, x, H, W, (floatN)(1.0f), 0);
 
     for (int c = 0; c < NC; ++c) {
         lanes_store(centre + PIX(c, y, 0, H, W), x, W, cen[c]);
-        lanes_store(noise_var + PIX(c, y, 0, H, W), x, W, nvar_c[c]);
+        if (c < NCW) lanes_store(noise_var + PIX(c, y, 0, H, W), x, W, nvar_c[c]);
     }
     lanes_store(conf + PIX(0, y, 0, H, W), x, W, cf);
 #undef SW_ROW

@@ -21,7 +21,13 @@
  * So a patch distance costs two box sums of a precomputed plane, never a loop over the patch of
  * the channels' terms; the taps are summed in (dy, dx) order, centre first.
  *
- * Build defines: VW (lanes), NC (channels), NG (guide channels, 0: none).
+ * Build defines: VW (lanes), NC (channels), NG (guide channels, 0: none), NA and AMAP (light
+ * AOVs, --light-aov: the last NA of the NC channels are AOV channels; AMAP the comma list of
+ * the weighting channel, one of the first NCW = NC - NA, that each follows). With AOVs the
+ * distances and the "no noise" test read the weighting channels only, the weights are applied
+ * to every channel, and nlm_prepare (z = the weighting channels) cuts an AOV channel by the
+ * same factor cap / u0 as its weighting channel where that is cut and positive (left uncut
+ * elsewhere): so the filter stays linear in each AOV. NA = 0 builds today's kernels.
  */
 #ifndef VW
 #define VW 16
@@ -32,6 +38,10 @@
 #ifndef NG
 #define NG 0
 #endif
+#ifndef NA
+#define NA 0
+#endif
+#define NCW (NC - NA)
 #include "lanes.h"
 
 #define NLM_EPS 1e-4f      /* quieten.reference.nlm_filter.EPS */
@@ -60,7 +70,7 @@ __kernel void nlm_prepare(__global const float *blend, __global const float *sta
                           const int H, const int W, const float firefly)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), c = get_global_id(2);
-    if (x >= W || y >= H || c >= NC) return;
+    if (x >= W || y >= H || c >= NCW) return;
     const size_t plane = (size_t)NC * H * W;
     const intN lane = lanes_iota();
     floatN s = (floatN)(0.0f), n = (floatN)(0.0f);
@@ -92,6 +102,21 @@ __kernel void nlm_prepare(__global const float *blend, __global const float *sta
     lanes_store(sd_out + row, x, W, sqrt(s / n));
     lanes_store(V + row, x, W, u);                      /* the centre tap, weight 1 */
     if (c == 0) lanes_store(Z + PIX(0, y, 0, H, W), x, W, (floatN)(1.0f));
+#if NA > 0
+    /* light AOVs mapped to c: the same cut as a factor, so that it stays linear */
+    const int amap[NA] = {AMAP};
+    const intN scale = cut & (u0 > 0.0f);
+    const floatN f = select((floatN)(1.0f), cap / u0, scale);
+    for (int j = 0; j < NA; ++j) {
+        if (amap[j] != c) continue;
+        const size_t ra = PIX(NCW + j, y, 0, H, W);
+        const floatN a0 = lanes_clamped(blend + ra, x, W);
+        const floatN ua = select(a0, a0 * f, scale);
+        lanes_store(u_out + ra, x, W, ua);
+        lanes_store(sd_out + ra, x, W, (floatN)(0.0f));   /* not read: the noise is c's */
+        lanes_store(V + ra, x, W, ua);
+    }
+#endif
 }
 
 /* Step 3 for offset z: D_o(x) = mean over the channels of t_c (+inf where not finite). Each
@@ -108,7 +133,7 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
     const int dx = o - R;
     const int yq = clamp_index(y + dy, H);
     floatN acc = (floatN)(0.0f);
-    for (int c = 0; c < NC; ++c) {
+    for (int c = 0; c < NCW; ++c) {
         const size_t rp = PIX(c, y, 0, H, W), rq = PIX(c, yq, 0, H, W);
         const floatN up = lanes_clamped(u + rp, x, W), uq = lanes_clamped(u + rq, x + dx, W);
         const floatN sp = lanes_clamped(sd + rp, x, W), sq = lanes_clamped(sd + rq, x + dx, W);
@@ -121,7 +146,7 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
         const floatN den = k2 * (vp + vq) + NLM_EPS * (a * a + b * b);
         acc += select(num / den, (floatN)(0.0f), (den == 0.0f) & (num == 0.0f));
     }
-    const floatN Dm = acc * (1.0f / (float)NC);
+    const floatN Dm = acc * (1.0f / (float)NCW);
     lanes_store(D + PIX(o, y, 0, H, W), x, W, select((floatN)(INFINITY), Dm, lanes_finite(Dm)));
 }
 
@@ -199,7 +224,7 @@ __kernel void nlm_finish(__global const float *u, __global const float *sd,
     if (x >= W || y >= H) return;
     const floatN Zs = lanes_clamped(Z + PIX(0, y, 0, H, W), x, W);
     intN noisy = (intN)(0);
-    for (int c = 0; c < NC; ++c)
+    for (int c = 0; c < NCW; ++c)
         noisy |= lanes_clamped(sd + PIX(c, y, 0, H, W), x, W) != 0.0f;
     for (int c = 0; c < NC; ++c) {
         const size_t row = PIX(c, y, 0, H, W);

@@ -11,6 +11,17 @@
  *   VW         normal mode: lanes per work-item (kernels/lanes.h; 1 builds the body as a scalar
  *              kernel), NDRange (ceil(W / VW), H, C)
  *   WIDTH_RULE 0: 1.4826 MAD, 1: std, 2: MAD falling back to std where the MAD is 0
+ *   NA, AMAP   normal mode, light AOVs (--light-aov): the last NA of the C channels are AOV
+ *              channels co-denoised with the first C - NA (the weighting channels); AMAP is
+ *              the comma list of the weighting channel each AOV channel follows. The NDRange's
+ *              z then covers the weighting channels only: the work-item of channel c computes
+ *              c's per-sample weights as without AOVs (bit for bit) and applies the same
+ *              weights to every AOV channel mapped to c as sum(w a) / sum(w) over the samples
+ *              c counts whose AOV value is finite (the plain mean of those where the weights
+ *              underflow, 0 where none): linear in the AOV (reference:
+ *              temporal_blend(..., aov_map=...)). An AOV channel's stats planes hold that
+ *              count, the plain mean, var 0 (not read: stage 4 takes its noise from the
+ *              weighting channels), min and max
  *   WEIGHTED   1 (normal mode): the acceptance of kernels/acceptance.cl (weights, repaired
  *              centre, noise variance; reference: temporal_blend_weighted): counted = weight >=
  *              ACCEPT, the blend weights times the acceptance weight, var = noise_var below
@@ -36,6 +47,9 @@
 #endif
 #define ACCEPT 0.5f
 #define MIN_COUNT 3
+#ifndef NA
+#define NA 0
+#endif
 
 #define MAD_TO_SIGMA 1.482602218505602f
 
@@ -172,8 +186,11 @@ inline floatN tb_median(const floatN *a, intN n)
 __kernel void temporal_blend(TB_ARGS)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), c = get_global_id(2);
-    if (x >= W || y >= H || c >= C) return;
+    if (x >= W || y >= H || c >= C - NA) return;
     const floatN zero = (floatN)(0.0f);
+#if NA > 0
+    floatN wk[NS];   /* each slot's weight (0 where not counted), for the AOV channels */
+#endif
 
     floatN v[NS];
     intN use[NS];
@@ -260,6 +277,9 @@ __kernel void temporal_blend(TB_ARGS)
                           h > 0.0f);                       /* h -> 0: the limit */
         if (time_sigma > 0.0f) { float q = (float)(s - r) / time_sigma; w *= exp(-0.5f * q * q); }
         w *= aw[s];
+#if NA > 0
+        wk[s] = select(zero, w, use[s]);
+#endif
         wsum += select(zero, w, use[s]);
         wdev += select(zero, w * (v[s] - med), use[s]);   /* offsets from the median */
     }
@@ -276,5 +296,41 @@ __kernel void temporal_blend(TB_ARGS)
     lanes_store(stats + RING(2, c, y, 0, C, H, W), x, W, var);
     lanes_store(stats + RING(3, c, y, 0, C, H, W), x, W, vmin);
     lanes_store(stats + RING(4, c, y, 0, C, H, W), x, W, vmax);
+#if NA > 0
+    /* light AOVs: channel c's weights, normalised, applied to each AOV channel mapped to c */
+    const int amap[NA] = {AMAP};
+    for (int j = 0; j < NA; ++j) {
+        if (amap[j] != c) continue;
+        const int ca = C - NA + j;
+        floatN sw = zero, swa = zero, sa = zero, na = zero;
+        floatN amin = (floatN)(INFINITY), amax2 = (floatN)(-INFINITY);
+        for (int s = 0; s < NS; ++s) {
+#if WEIGHTED
+            const floatN a = s == (NS - 1) / 2
+                ? lanes_clamped(centre + PIX(ca, y, 0, H, W), x, W)
+                : lanes_clamped(samples + RING(s, ca, y, 0, C, H, W), x, W);
+            if (s == (NS - 1) / 2) lanes_store(samples + RING(s, ca, y, 0, C, H, W), x, W, a);
+#else
+            const floatN a = lanes_clamped(samples + RING(s, ca, y, 0, C, H, W), x, W);
+#endif
+            const intN ok = use[s] & lanes_finite(a);
+            sw += select(zero, wk[s], ok);
+            swa += select(zero, wk[s] * a, ok);
+            sa += select(zero, a, ok);
+            na += select(zero, (floatN)(1.0f), ok);
+            amin = select(amin, fmin(amin, a), ok);
+            amax2 = select(amax2, fmax(amax2, a), ok);
+        }
+        const intN some = na > 0.0f;
+        const floatN am = select(zero, sa / na, some);
+        const floatN ta = select(select(zero, am, some), swa / sw, sw > 0.0f);
+        lanes_store(blend + PIX(ca, y, 0, H, W), x, W, ta);
+        lanes_store(stats + RING(0, ca, y, 0, C, H, W), x, W, na);
+        lanes_store(stats + RING(1, ca, y, 0, C, H, W), x, W, am);
+        lanes_store(stats + RING(2, ca, y, 0, C, H, W), x, W, zero);
+        lanes_store(stats + RING(3, ca, y, 0, C, H, W), x, W, select(zero, amin, some));
+        lanes_store(stats + RING(4, ca, y, 0, C, H, W), x, W, select(zero, amax2, some));
+    }
+#endif
 }
 #endif

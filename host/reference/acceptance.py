@@ -125,17 +125,24 @@ def noise_variance(centre, ok, R: int = BOX):
 
 def acceptance(samples, valid, score=None, foot=None, *, kappa: float = KAPPA,
                    box: int = BOX, use_light=True, use_cons=True, use_struct=True,
-                   use_reg=True):
+                   use_reg=True, cw: int | None = None):
     """-> (weights (S,H,W), centre (C,H,W) repaired, noise_var (C,H,W), confidence (H,W)).
 
     The box statistics and the noise variance use the samples as gathered (usable ones only); the
     repaired centre serves only its own pixel's tests and output.
+
+    ``cw`` (light AOVs, --light-aov): only the first cw channels (the main pass's) decide which
+    samples are usable and give the luminance and the noise variance (then (cw,H,W)); every
+    channel's centre is repaired from the same usable samples, which is linear in an AOV.
     """
-    v = np.asarray(samples, np.float64)
+    v_all = np.asarray(samples, np.float64)
+    cw = v_all.shape[1] if cw is None else int(cw)
+    v = v_all[:, :cw]
     ok = usable(v, valid)
     S, C, H, W = v.shape
     r = (S - 1) // 2
-    centre, centre_ok = repair_centre(v, ok)
+    centre_all, centre_ok = repair_centre(v_all, ok)
+    centre = centre_all[:cw]
     with np.errstate(invalid="ignore", over="ignore"):
         Y = np.where(ok[:, None], v, 0.0).mean(1)
         Yc = centre.mean(0)
@@ -186,7 +193,7 @@ def acceptance(samples, valid, score=None, foot=None, *, kappa: float = KAPPA,
         w[s] = np.where(ok[s] & np.isfinite(ws), ws, 0.0)
     conf = confidence(w)
     nv = noise_variance(np.where(ok[r][None], v[r], 0.0), ok[r], box)
-    return w, centre, nv, conf
+    return w, centre_all, nv, conf
 
 
 def confidence(w):

@@ -39,6 +39,13 @@ of the centre frame with ``guide_scale`` (NG,) = 1 / (sqrt(2) h_g) (quieten.guid
    of weight 0 adds nothing (an Inf value there does not make NaN); a centre that is not finite
    stays as it is, and so does a pixel without noise (vs = 0 in every channel: nothing to
    remove; noise-free frames come out unchanged, as in the paper's filter).
+
+Light AOVs (``aov_map``, --light-aov): the last len(aov_map) channels are AOV channels, AOV
+channel j following weighting channel aov_map[j] (one of the first CW). Steps 1, 3 and 6's
+"no noise" test use the weighting channels only (the distance is their mean); step 2 cuts AOV
+channel j by the factor cap / u0 of its weighting channel where that channel is cut and u0 > 0
+(uncut elsewhere), never by a guard of its own; step 6 applies the same weights to it. For
+fixed main-pass inputs the output is therefore linear in each AOV.
 """
 from __future__ import annotations
 
@@ -70,8 +77,21 @@ def _box_mean3(a: np.ndarray) -> np.ndarray:
     return s / n
 
 
-def prepare(blend, count, var, firefly: float = 0.0):
-    """Steps 1-2: (u, vs), each (C, H, W) float64."""
+def prepare(blend, count, var, firefly: float = 0.0, aov_map=()):
+    """Steps 1-2: (u, vs), each (C, H, W) float64 (with ``aov_map``: u of every channel, vs of
+    the weighting channels)."""
+    if len(aov_map):
+        b = np.asarray(blend, np.float64)
+        cw = b.shape[0] - len(aov_map)
+        n, v = np.asarray(count)[:cw], np.asarray(var)[:cw]
+        u, vs = prepare(b[:cw], n, v, firefly)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            f = np.where((u != b[:cw]) & (b[:cw] > 0), u / b[:cw], 1.0)  # the cut as a factor
+        idx = np.asarray(aov_map, int)
+        a = b[cw:]
+        with np.errstate(invalid="ignore", over="ignore"):
+            ua = np.where(f[idx] != 1.0, a * f[idx], a)
+        return np.concatenate([u, ua]), vs
     u0 = np.asarray(blend, np.float64)
     vr = blend_variance(count, var)
     vs = _box_mean3(vr)
@@ -107,14 +127,17 @@ def pixel_distance(ux, uq, vx, vq, k: float) -> np.ndarray:
 
 def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float = 1.0,
                firefly: float = 2.0, guides=None, guide_scale=None,
-               feature_k: float = 1.2, return_weights: bool = False):
+               feature_k: float = 1.2, return_weights: bool = False, aov_map=()):
     """-> filtered (C, H, W) float64 (and with return_weights the (O, H, W) tap weights, offsets
-    in (dy, dx) row-major order over [-search, search]^2)."""
+    in (dy, dx) row-major order over [-search, search]^2). ``aov_map``: light AOVs (module
+    doc)."""
     if search < 0 or patch < 0:
         raise ValueError("search and patch radii must be >= 0")
     if not k > 0 or not feature_k > 0:
         raise ValueError("k and feature_k must be > 0")
-    u, vs = prepare(blend, count, var, firefly)
+    u_all, vs = prepare(blend, count, var, firefly, aov_map)
+    cw = u_all.shape[0] - len(aov_map)
+    u = u_all[:cw]
     C, H, W = u.shape
     NG = 0
     if guides is not None:
@@ -127,7 +150,7 @@ def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float =
         NG = g.shape[0]
     ys, xs = np.arange(H), np.arange(W)
     Z = np.zeros((H, W))
-    V = np.zeros((C, H, W))
+    V = np.zeros(u_all.shape)
     weights = []
     for dy in range(-search, search + 1):
         for dx in range(-search, search + 1):
@@ -155,13 +178,13 @@ def nlm_filter(blend, count, var, *, search: int = 3, patch: int = 1, k: float =
                     e = np.maximum(e, df)
                 w = np.where(inside, np.exp(-e), 0.0)
             weights.append(w)
-            uq = u[:, yq[:, None], xq[None, :]]
+            uq = u_all[:, yq[:, None], xq[None, :]]
             Z = Z + w
             with np.errstate(invalid="ignore", over="ignore"):
                 V = V + np.where(w[None] > 0, w[None] * uq, 0.0)
     out = V / Z[None]
     noisy = np.any(np.sqrt(vs) != 0, axis=0)[None]   # as the kernel tests its sd plane
-    out = np.where(np.isfinite(u) & noisy, out, u)
+    out = np.where(np.isfinite(u_all) & noisy, out, u_all)
     return (out, np.stack(weights)) if return_weights else out
 
 

@@ -129,9 +129,12 @@ def blend_width(v: np.ndarray, m: np.ndarray, med: np.ndarray, width: str, scale
 
 def temporal_blend(samples: np.ndarray, valid: np.ndarray, *, rules: str = "normal",
                    width: str = DEFAULT_WIDTH, width_scale: float = DEFAULT_SCALE,
-                   time_sigma: float | None = None) -> tuple[np.ndarray, Stats]:
-    """-> (blend (C, H, W) float64, Stats)."""
-    v = np.asarray(samples, np.float64)
+                   time_sigma: float | None = None, aov_map=()) -> tuple[np.ndarray, Stats]:
+    """-> (blend (C, H, W) float64, Stats). ``aov_map``: light AOVs (:func:`apply_to_aovs`),
+    the last len(aov_map) channels."""
+    v_all = np.asarray(samples, np.float64)
+    cw = v_all.shape[1] - len(aov_map)
+    v = v_all[:, :cw]
     stats = sample_stats(v, valid, rules)
     m = counted_mask(v, valid, rules)
     med = _nanmedian(np.where(m, v, np.nan))
@@ -139,13 +142,44 @@ def temporal_blend(samples: np.ndarray, valid: np.ndarray, *, rules: str = "norm
     mean = np.where(n > 0, np.where(m, v, 0.0).sum(axis=0) / np.maximum(n, 1), 0.0)
     std = np.sqrt(np.where(n > 0, np.where(m, (v - mean) ** 2, 0.0).sum(axis=0) / np.maximum(n, 1), 0.0))
     h = blend_width(v, m, med, width, width_scale, std)
-    return _gaussian_blend(v, m, n, med, h, time_sigma), stats
+    t, w = _gaussian_blend(v, m, n, med, h, time_sigma, return_weights=True)
+    if not len(aov_map):
+        return t, stats
+    ta, sa = apply_to_aovs(v_all[:, cw:], w, m, aov_map)
+    return np.concatenate([t, ta]), Stats(*(np.concatenate([a, b]) for a, b in zip(stats, sa)))
 
 
-def _gaussian_blend(v, m, n, med, h, time_sigma, sample_weight=None):
+def apply_to_aovs(a, w, m, aov_map):
+    """Light AOVs (--light-aov): stage 3 of each AOV channel j with the weights of its
+    weighting channel aov_map[j], never statistics of its own (those are not linear).
+
+    a (S, NA, H, W) the AOV channels' samples; w (S, CW, H, W) each weighting channel's
+    per-sample weights (0 where not counted), m (S, CW, H, W) which samples it counts.
+    T_j = sum_s w a / sum_s w over the counted samples whose AOV value is finite; where those
+    weights are all 0 (underflow) the plain mean of those samples, 0 where there is none. For a
+    fixed set of weights this is linear in a: if AOV C = A + B, T_C = T_A + T_B up to rounding.
+    Stats of an AOV channel: count and plain mean of those samples, var 0 (not used: stage 4
+    takes its noise from the weighting channels), min and max (0 where none).
+    -> (blend (NA, H, W), Stats of (NA, H, W))."""
+    a = np.asarray(a, np.float64)
+    idx = np.asarray(aov_map, int)
+    wj, mj = w[:, idx], m[:, idx] & np.isfinite(a)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        sw = np.where(mj, wj, 0.0).sum(0)
+        swa = np.where(mj, wj * a, 0.0).sum(0)
+        na = mj.sum(0).astype(np.float64)
+        mean = np.where(na > 0, np.where(mj, a, 0.0).sum(0) / np.maximum(na, 1), 0.0)
+        t = np.where(sw > 0, swa / sw, mean)
+        amin = np.where(na > 0, np.where(mj, a, np.inf).min(0), 0.0)
+        amax = np.where(na > 0, np.where(mj, a, -np.inf).max(0), 0.0)
+    return t, Stats(na, mean, np.zeros_like(t), amin, amax)
+
+
+def _gaussian_blend(v, m, n, med, h, time_sigma, sample_weight=None, return_weights=False):
     """The blend of the counted samples m (n of them per pixel): Gaussian weights of width h
     around the median (the h -> 0 limit: 1 at the median), times the time falloff and the
-    samples' own weights (S, H, W) if given; 0 where nothing is counted."""
+    samples' own weights (S, H, W) if given; 0 where nothing is counted. With
+    ``return_weights`` also the weights (S, C, H, W), 0 where not counted."""
     S = v.shape[0]
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         z = (v - med) / h
@@ -160,14 +194,15 @@ def _gaussian_blend(v, m, n, med, h, time_sigma, sample_weight=None):
     with np.errstate(invalid="ignore", divide="ignore"):
         t = np.where(m, w * (v - med), 0.0).sum(axis=0) / wsum + med   # offsets from med: no cancellation
     # The time factor can underflow every weight only for absurd time_sigma; fall back to the median.
-    return np.where((n > 0) & (wsum > 0), t, np.where(n > 0, med, 0.0))
+    t = np.where((n > 0) & (wsum > 0), t, np.where(n > 0, med, 0.0))
+    return (t, w) if return_weights else t
 
 
 
 
 def temporal_blend_weighted(samples, weights, centre, noise_var, *, width: str = DEFAULT_WIDTH,
                             width_scale: float = DEFAULT_SCALE, time_sigma: float | None = None,
-                            min_count: int = MIN_COUNT):
+                            min_count: int = MIN_COUNT, aov_map=()):
     """Stage 3 on the acceptance of quieten.reference.acceptance (normal mode only).
 
     samples (S,C,H,W) as gathered, weights (S,H,W) (slot r: 1 if the centre is usable), centre
@@ -179,11 +214,15 @@ def temporal_blend_weighted(samples, weights, centre, noise_var, *, width: str =
     Blend: the median-weighted Gaussian of temporal_blend over the accepted samples, each weight
     also multiplied by the sample's acceptance weight.
     -> (blend (C,H,W), Stats, accept (S,H,W) uint8, samples (S,C,H,W) with the centre repaired).
+    ``aov_map``: the last len(aov_map) channels are light AOVs (:func:`apply_to_aovs`, with
+    these weights); ``noise_var`` then needs only the weighting channels.
     """
-    v = np.array(samples, np.float64)
-    S = v.shape[0]
+    v_all = np.array(samples, np.float64)
+    S = v_all.shape[0]
     r = (S - 1) // 2
-    v[r] = centre
+    v_all[r] = centre
+    cw = v_all.shape[1] - len(aov_map)
+    v = v_all[:, :cw]
     w = np.asarray(weights, np.float64)
     accept = (w >= ACCEPT).astype(np.uint8)
     m = counted_mask(v, accept, "normal")
@@ -191,7 +230,13 @@ def temporal_blend_weighted(samples, weights, centre, noise_var, *, width: str =
     med = _nanmedian(np.where(m, v, np.nan))
     std = np.sqrt(st.var)
     h = blend_width(v, m, med, width, width_scale, std)
-    t = _gaussian_blend(v, m, st.count, med, h, time_sigma, sample_weight=w)
-    var = np.where(st.count < min_count, np.asarray(noise_var, np.float64), st.var)
+    t, wt = _gaussian_blend(v, m, st.count, med, h, time_sigma, sample_weight=w,
+                            return_weights=True)
+    var = np.where(st.count < min_count, np.asarray(noise_var, np.float64)[:cw], st.var)
     var = np.where(st.count > 0, var, 0.0)
-    return t, Stats(st.count, st.mean, var, st.min, st.max), accept, v
+    stats = Stats(st.count, st.mean, var, st.min, st.max)
+    if len(aov_map):
+        ta, sa = apply_to_aovs(v_all[:, cw:], wt, m, aov_map)
+        t = np.concatenate([t, ta])
+        stats = Stats(*(np.concatenate([a, b]) for a, b in zip(stats, sa)))
+    return t, stats, accept, v_all

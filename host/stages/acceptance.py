@@ -40,9 +40,11 @@ class Acceptance:
         self._dummy = device.empty(4)
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
 
-    def _kernels(self, S: int, C: int, reg: bool):
+    def _kernels(self, S: int, C: int, reg: bool, cw: int | None = None):
         defines = {"NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg),
                    "VW": self.vector_width}
+        if cw is not None and int(cw) != int(C):  # light AOVs: the first cw channels weigh
+            defines["NCW"] = int(cw)
         prog = self.device.program("acceptance.cl", defines)
         return cl.Kernel(prog, "acceptance_luma"), cl.Kernel(prog, "acceptance")
 
@@ -62,12 +64,17 @@ class Acceptance:
         return Needs(S * 4 * 2 + C * 4 * 2 + 4 + S * 5, BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
-                score=None, ident=None, ident_slot: int = 0, CI: int = 0, wait_for=None):
+                score=None, ident=None, ident_slot: int = 0, CI: int = 0, wait_for=None,
+                cw: int | None = None):
         """Launch on buffers. ``score`` and ``ident`` (ring, centre at ``ident_slot``) together
-        switch the registration weight on; either missing leaves it out."""
+        switch the registration weight on; either missing leaves it out. ``cw`` (light AOVs):
+        the first cw of the C channels decide (kernels/acceptance.cl NCW); noise_var is then
+        written for those only."""
         reg = score is not None and ident is not None and CI > 0
+        if cw is not None and not 1 <= int(cw) <= int(C):
+            raise ValueError(f"cw must be in 1..{C}, not {cw}")
         d = self._dummy
-        kl, k = self._kernels(S, C, reg)
+        kl, k = self._kernels(S, C, reg, cw)
         luma, luma_ok = self._luma(S * H * W)
         kl.set_args(samples, valid, luma, luma_ok, np.int32(H), np.int32(W))
         glob, local = self.device.lanes_ndrange(W, 1, H, S)  # the device's shape (quieten.device)
@@ -78,7 +85,7 @@ class Acceptance:
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H)
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=[ev])
 
-    def run(self, samples, valid, score=None, ident=None):
+    def run(self, samples, valid, score=None, ident=None, cw: int | None = None):
         """numpy in/out (tests); ident (CI,H,W) is the centre frame's identifier.
         -> (weights (S,H,W), centre (C,H,W), noise_var (C,H,W), conf (H,W))."""
         dev = self.device
@@ -90,6 +97,7 @@ class Acceptance:
         up = lambda a, t: None if a is None else dev.to_device(np.ascontiguousarray(a, t))
         self.enqueue(dev.to_device(x), dev.to_device(np.ascontiguousarray(valid, np.uint8)),
                      bw, bc, bn, bf, S=S, C=C, H=H, W=W, score=up(score, np.float32),
-                     ident=up(ident, np.float32), ident_slot=0, CI=CI)
-        return (dev.read(bw, (S, H, W)), dev.read(bc, (C, H, W)), dev.read(bn, (C, H, W)),
+                     ident=up(ident, np.float32), ident_slot=0, CI=CI, cw=cw)
+        nw = C if cw is None else int(cw)
+        return (dev.read(bw, (S, H, W)), dev.read(bc, (C, H, W)), dev.read(bn, (nw, H, W)),
                 dev.read(bf, (H, W)))

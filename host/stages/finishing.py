@@ -39,7 +39,14 @@ class OidnFinish(HostStep):
     @staticmethod
     def apply(plan, settings, fi, p, d, confidence):
         albedo, normal = split_guides(fi.guides, plan.guides)
-        return finish(settings.finish, d, albedo, normal, settings.finish_quality)
+        cw = getattr(p, "weighting", d.shape[0])
+        if cw == d.shape[0]:
+            return finish(settings.finish, d, albedo, normal, settings.finish_quality)
+        # light AOVs bypass OIDN, which is not linear (one network per image): they keep stage
+        # 4's result and stay composable among themselves; the beauty is finished (logged once
+        # by make_plan: it then no longer equals their sum exactly)
+        own = finish(settings.finish, d[:cw], albedo, normal, settings.finish_quality)
+        return np.concatenate([np.asarray(own, np.float32), d[cw:]])
 
 
 class Store(HostStep):
@@ -53,7 +60,16 @@ class Store(HostStep):
     def apply(plan, settings, fi, p, d, confidence):
         from quieten.pipeline import crop
         part = fi.image.locate(p.name)[0]
-        fi.image.set_channels(p.channels, crop(d, plan.data_window, part.data_window), part.index)
+        cw = getattr(p, "weighting", len(p.channels))
+        fi.image.set_channels(p.channels[:cw], crop(d[:cw], plan.data_window, part.data_window),
+                              part.index)
+        at = cw
+        for a in getattr(p, "aovs", ()):  # each light AOV into its own layer and part
+            apart = fi.image.locate(a.name)[0]
+            n = len(a.channels)
+            fi.image.set_channels(a.channels, crop(d[at:at + n], plan.data_window,
+                                                   apart.data_window), apart.index)
+            at += n
         return d
 
 

@@ -7,7 +7,8 @@ stage 3's stats buffer (5, C, H, W) (count and var are read) and blend (C, H, W)
 centre frame's slot, with one scale per guide channel (quieten.guides.window_scales).
 
 The weights are computed once per pixel and tap from the channel mean of the distances and
-applied to every channel of the pass.
+applied to every channel of the pass (with light AOVs, ``aov_map``: from the weighting
+channels' distances, applied to the AOV channels too).
 """
 from __future__ import annotations
 
@@ -63,9 +64,12 @@ class NLMFilter:
         self._bufs = {}
         self._guide_args = GuideArguments(device)
 
-    def _kernels(self, C: int, NG: int):
-        p = self.device.program("nlm_filter.cl", {"VW": self.vector_width, "NC": int(C),
-                                                   "NG": int(NG)})
+    def _kernels(self, C: int, NG: int, aov_map=()):
+        defines = {"VW": self.vector_width, "NC": int(C), "NG": int(NG)}
+        if aov_map:  # light AOVs (kernels/nlm_filter.cl NA, AMAP); none: today's build
+            defines["NA"] = len(aov_map)
+            defines["AMAP"] = ",".join(str(int(m)) for m in aov_map)
+        p = self.device.program("nlm_filter.cl", defines)
         return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_distance", "nlm_box_x",
                                               "nlm_accumulate", "nlm_finish")}
 
@@ -88,16 +92,20 @@ class NLMFilter:
 
     def enqueue(self, stats: cl.Buffer, blend: cl.Buffer, out: cl.Buffer,
                 shape: tuple[int, int, int], guides: cl.Buffer | None = None, guide_scale=None,
-                guide_slot: int = 0, wait_for=None) -> cl.Event:
+                guide_slot: int = 0, wait_for=None, aov_map=()) -> cl.Event:
         """Launch on buffers; ``shape`` = (C, H, W). ``guides`` a (slots, NG, H, W) ring read at
-        ``guide_slot`` with ``guide_scale`` (NG,); None runs on colour alone."""
+        ``guide_slot`` with ``guide_scale`` (NG,); None runs on colour alone. ``aov_map``: the
+        last len(aov_map) channels are light AOVs, each following the weighting channel it
+        names (quieten.reference.nlm_filter, aov_map)."""
+        from quieten.stages.temporal_blend import check_aov_map
         C, H, W = (int(v) for v in shape)
+        aov_map = check_aov_map(aov_map, C)
         NG, gbuf, sbuf = self._guide_args(guides, guide_scale)
-        k = self._kernels(C, NG)
+        k = self._kernels(C, NG, aov_map)
         u, sd, Z, V, D, Hx = self._work(C, H, W)
         q, vw, R, F = self.device.queue, self.vector_width, self.search, self.patch
         K = 2 * R + 1
-        g, l = self.device.lanes_ndrange(W, vw, H, C)
+        g, l = self.device.lanes_ndrange(W, vw, H, C - len(aov_map))
         k["nlm_prepare"].set_args(blend, stats, u, sd, Z, V, np.int32(H), np.int32(W),
                                   np.float32(self.firefly))
         cl.enqueue_nd_range_kernel(q, k["nlm_prepare"], g, l, wait_for=wait_for)
@@ -118,7 +126,7 @@ class NLMFilter:
         return cl.enqueue_nd_range_kernel(q, k["nlm_finish"], g1, l1)
 
     def run(self, blend: np.ndarray, stats, guides: np.ndarray | None = None,
-            guide_scale=None) -> np.ndarray:
+            guide_scale=None, aov_map=()) -> np.ndarray:
         """numpy in, numpy out: blend (C, H, W), stats a Stats or (5, C, H, W) array;
         ``guides`` (NG, H, W) of the centre frame with ``guide_scale`` (NG,) -> (C, H, W)."""
         b = np.ascontiguousarray(blend, np.float32)
@@ -136,5 +144,5 @@ class NLMFilter:
         bb, bs, bo = d.to_device(b), d.to_device(st), d.empty(4 * C * H * W)
         if C * H * W:
             self.enqueue(bs, bb, bo, (C, H, W), guides=bg,
-                         guide_scale=None if bg is None else guide_scale)
+                         guide_scale=None if bg is None else guide_scale, aov_map=aov_map)
         return d.read(bo, (C, H, W))

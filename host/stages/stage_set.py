@@ -56,7 +56,9 @@ class _PassWork:
     def __init__(self, device, plan, p):
         s = p.settings
         self.S = 2 * s.radius + 1
-        self.C = len(p.channels)
+        self.C = len(p.channels)   # the pass's own channels, then its light AOVs' (if any)
+        self.cw = getattr(p, "weighting", self.C)   # the channels that give the weights
+        self.aov_map = tuple(getattr(p, "aov_map", ()))
         px = plan.height * plan.width
         self.gather = TemporalGather(device, GatherOptions(
             bilinear=s.read == "bilinear", ident_mode=plan.id_mode or "distance",
@@ -181,12 +183,15 @@ class StageSet:
             wk.accept.enqueue(wk.samples, wk.valid, wk.weights, wk.centre, wk.noise_var, wk.conf,
                               S=wk.S, C=wk.C, H=h, W=w, score=wk.score,
                               ident=ring.ident if plan.reject else None, ident_slot=centre_slot,
-                              CI=plan.id_channels if plan.reject else 0)
+                              CI=plan.id_channels if plan.reject else 0,
+                              cw=wk.cw if wk.aov_map else None)
             self.launches["acceptance"] = self.launches.get("acceptance", 0) + 1
             wk.blend.enqueue(wk.samples, wk.valid, wk.blend_buf, wk.stats, shape,
-                             weights=wk.weights, centre=wk.centre, noise_var=wk.noise_var)
+                             weights=wk.weights, centre=wk.centre, noise_var=wk.noise_var,
+                             aov_map=wk.aov_map)
         else:
-            wk.blend.enqueue(wk.samples, wk.valid, wk.blend_buf, wk.stats, shape)
+            wk.blend.enqueue(wk.samples, wk.valid, wk.blend_buf, wk.stats, shape,
+                             aov_map=wk.aov_map)
         self.launches["temporal_blend"] += 1
         if wk.spatial is None:
             return self.device.read(wk.blend_buf, (wk.C, h, w))
@@ -196,9 +201,11 @@ class StageSet:
             wk.spatial.enqueue(wk.stats, wk.blend_buf, wk.out, (wk.C, h, w),
                                guides=getattr(ring, "guides", None),
                                guide_scale=getattr(ring, "guide_scale", None),
-                               guide_slot=int(slots[(wk.S - 1) // 2]))
+                               guide_slot=int(slots[(wk.S - 1) // 2]), aov_map=wk.aov_map)
             self.launches["spatial_filter"] += 1
             return self.device.read(wk.out, (wk.C, h, w))
+        if wk.aov_map:  # quieten.aovs.resolve refuses this before any frame
+            raise ValueError("light AOVs need stage 4's NLM filter")
         guides = getattr(ring, "guides", None) if wk.spatial.rules == "normal" else None
         wk.spatial.enqueue(wk.samples, wk.valid, wk.stats, wk.blend_buf, wk.out, shape,
                            guides=guides, guide_scale=getattr(ring, "guide_scale", None),

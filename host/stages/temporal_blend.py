@@ -16,6 +16,16 @@ from quieten.stages import Needs
 _WIDTH_CODE = {"mad": 0, "std": 1, "mad_std": 2}
 
 
+def check_aov_map(aov_map, C: int) -> tuple[int, ...]:
+    """The light AOVs' channel map as a tuple: each entry the index of a weighting channel
+    (the first C - len(aov_map) channels); ValueError otherwise."""
+    m = tuple(int(v) for v in (aov_map or ()))
+    cw = C - len(m)
+    if m and (cw < 1 or any(not 0 <= v < cw for v in m)):
+        raise ValueError(f"aov_map {m} does not map into the {cw} weighting channel(s) of {C}")
+    return m
+
+
 def stats_from_array(a: np.ndarray) -> Stats:
     """(5, C, H, W) -> Stats of views."""
     return Stats(*(a[i] for i in range(len(STAT_FIELDS))))
@@ -57,11 +67,14 @@ class TemporalBlend:
         self.time_sigma = float(time_sigma) if time_sigma else 0.0  # <= 0: no time falloff
         self._dummy = device.empty(4)
 
-    def _kernel(self, S: int, weighted: bool = False):
+    def _kernel(self, S: int, weighted: bool = False, aov_map=()):
         defines = {"NS": int(S), "GODDARD": int(self.rules == "goddard"),
                    "WIDTH_RULE": _WIDTH_CODE[self.width], "WEIGHTED": int(weighted)}
         if self.rules == "normal":
             defines["VW"] = self.vector_width
+        if aov_map:  # light AOVs (kernels/temporal_blend.cl: NA, AMAP); none: today's build
+            defines["NA"] = len(aov_map)
+            defines["AMAP"] = ",".join(str(int(m)) for m in aov_map)
         return cl.Kernel(self.device.program("temporal_blend.cl", defines), "temporal_blend")
 
     @staticmethod
@@ -71,19 +84,26 @@ class TemporalBlend:
 
     def enqueue(self, samples: cl.Buffer, valid: cl.Buffer, blend: cl.Buffer, stats: cl.Buffer,
                 shape: tuple[int, int, int, int], wait_for=None, *, weights=None, centre=None,
-                noise_var=None) -> cl.Event:
+                noise_var=None, aov_map=()) -> cl.Event:
         """Launch on buffers; ``shape`` = (S, C, H, W). ``stats`` holds 5 * C * H * W floats.
 
         With ``weights`` (S,H,W), ``centre`` (C,H,W) and ``noise_var`` (C,H,W) from
         quieten.stages.acceptance (normal mode only), the blend follows
         quieten.reference.temporal_blend.temporal_blend_weighted and rewrites ``valid`` to the
         accepted mask and the centre slot of ``samples`` to the repaired centre.
+
+        ``aov_map`` (light AOVs, normal mode only): for each of the last ``len(aov_map)`` of the
+        C channels, the weighting channel (one of the first C - len(aov_map)) whose weights it
+        takes (quieten.reference.temporal_blend.apply_to_aovs).
         """
         S, C, H, W = (int(v) for v in shape)
         weighted = weights is not None
         if weighted and self.rules == "goddard":
             raise ValueError("weighted blending is the normal mode's; the Goddard rules have no weights")
-        k = self._kernel(S, weighted)
+        aov_map = check_aov_map(aov_map, C)
+        if aov_map and self.rules == "goddard":
+            raise ValueError("light AOVs are the normal mode's; the Goddard rules have none")
+        k = self._kernel(S, weighted, aov_map)
         d = self._dummy
         k.set_args(samples, valid, blend, stats, np.int32(C), np.int32(H), np.int32(W),
                    np.float32(self.width_scale), np.float32(self.time_sigma),
@@ -92,10 +112,10 @@ class TemporalBlend:
         if self.rules == "goddard":
             return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
                                               wait_for=wait_for)
-        glob, local = self.device.lanes_ndrange(W, self.vector_width, H, C)
+        glob, local = self.device.lanes_ndrange(W, self.vector_width, H, C - len(aov_map))
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
 
-    def run_weighted(self, samples, weights, centre, noise_var):
+    def run_weighted(self, samples, weights, centre, noise_var, aov_map=()):
         """numpy in/out for tests: -> (blend, Stats, accept (S,H,W) uint8, samples (S,C,H,W))."""
         x = np.ascontiguousarray(samples, np.float32)
         S, C, H, W = x.shape
@@ -107,11 +127,12 @@ class TemporalBlend:
         bc = d.to_device(np.ascontiguousarray(centre, np.float32))
         bn = d.to_device(np.ascontiguousarray(noise_var, np.float32))
         if C * H * W:
-            self.enqueue(bx, bm, bb, bs, x.shape, weights=bw, centre=bc, noise_var=bn)
+            self.enqueue(bx, bm, bb, bs, x.shape, weights=bw, centre=bc, noise_var=bn,
+                         aov_map=aov_map)
         return (d.read(bb, (C, H, W)), stats_from_array(d.read(bs, (5, C, H, W))),
                 d.read(bm, (S, H, W), np.uint8), d.read(bx, (S, C, H, W)))
 
-    def run(self, samples: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, Stats]:
+    def run(self, samples: np.ndarray, valid: np.ndarray, aov_map=()) -> tuple[np.ndarray, Stats]:
         """numpy in, numpy out: -> (blend (C, H, W) float32, Stats of (C, H, W) float32)."""
         x = np.ascontiguousarray(samples, np.float32)
         m = np.ascontiguousarray(valid, np.uint8)
@@ -122,7 +143,7 @@ class TemporalBlend:
         bx, bm = d.to_device(x), d.to_device(m)
         bb, bs = d.empty(4 * C * H * W), d.empty(4 * 5 * C * H * W)
         if C * H * W:
-            self.enqueue(bx, bm, bb, bs, x.shape)
+            self.enqueue(bx, bm, bb, bs, x.shape, aov_map=aov_map)
         blend = d.read(bb, (C, H, W))
         stats = d.read(bs, (5, C, H, W))
         return blend, stats_from_array(stats)
