@@ -118,7 +118,9 @@ def resolve(settings, image, passes) -> None:
                                 f"says {why!r}: depth, normals, ids, vectors, positions and "
                                 "albedo do not add up to the beauty); name light passes only")
         chs = _layer_channels(image, name)
-        theirs = _components(chs)
+        every = [c for c in image.layers().get(name, chs) if c not in chs
+                 and chan.split_channel(c)[1] not in ("A", "a")]
+        theirs = _components(chs + every)
         if sorted(theirs) != sorted(comps) or len(set(theirs)) != len(theirs):
             raise BadInputError(
                 f"{image.path}: light AOV {name!r} has channels {','.join(theirs)}, the main pass "

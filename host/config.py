@@ -463,6 +463,19 @@ def _toml_str(value: str) -> str:
     return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
+def _light_aov_proposal(found) -> list[str]:
+    """The light passes recognised (Cycles, Arnold, Karma naming) as a commented light_aovs
+    list: co-denoised with the beauty they keep adding up to it (docs/light_aovs.md)."""
+    from quieten.aovs import proposals
+    names = proposals(found)
+    if not names:
+        return []
+    return _comment("Light passes recognised: co-denoise them with the beauty (its weights, so "
+                    "that they still add up to it) by uncommenting light_aovs and removing "
+                    "their [passes] tables below; as they are, each is denoised on its own.") + [
+        "# light_aovs = [" + ", ".join(_toml_str(n) for n in names) + "]"]
+
+
 def init_config(first: str | os.PathLike) -> str:
     """A starting config (TOML text) for the shot whose first frame is ``first`` (a file, or a
     frame pattern: its first existing frame is read). Only headers are read."""
@@ -515,7 +528,7 @@ def init_config(first: str | os.PathLike) -> str:
     lines += [
         "[defaults]",
         "# Left commented so that a preset and quieten's defaults apply; uncomment to fix one.",
-    ] + _commented_defaults() + [""]
+    ] + _commented_defaults() + _light_aov_proposal(found) + [""]
 
     lines.append("# Passes to denoise, in order; per pass: radius, window, alpha, beta, or skip = true.")
     for name, chs, kind in found.denoise:

@@ -99,7 +99,8 @@ class Plan:
         lines = [f"frame size {self.width}x{self.height}, window {2 * self.radius + 1} frames"]
         for p in self.passes:
             s = p.settings
-            lines.append(f"pass {p.name or '(default layer)'}: {', '.join(p.channels)}; radius "
+            lines.append(f"pass {p.name or '(default layer)'}: "
+                         f"{', '.join(p.channels[:p.weighting])}; radius "
                          f"{s.radius}, window {s.window}, alpha {s.alpha}, beta {s.beta}, "
                          f"{s.blur_mode}, spatial {'on' if s.spatial else 'off'}")
             if p.aovs:

@@ -207,3 +207,312 @@ def test_nlm_firefly_cut_is_a_factor(device, vw):
     s = got[1].astype(np.float64) + got[2]
     assert np.all(np.abs(got[3] - s) <= LIN * s)
     assert np.all(np.abs(got[0] - s) <= LIN * s)     # main = A + B, as its input was
+
+
+# ------------------------------------------------------------------------------ the pipeline
+import dataclasses  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+import OpenEXR  # noqa: E402
+
+from quieten import exr, synthetic  # noqa: E402
+from quieten.frames import FramePattern  # noqa: E402
+from quieten.pipeline import denoise, device_bytes, load_frame, make_plan  # noqa: E402
+from quieten.presets import apply_preset  # noqa: E402
+from quieten.settings import Settings  # noqa: E402
+
+L = "ViewLayer."
+FOUR = [L + n for n in synthetic.LIGHT_AOVS]
+SUM = L + "Diffuse"           # constructed: Diffuse Direct + Diffuse Indirect, float32
+FRAMES = 5
+
+
+def _add_sum_layer(pattern, frames, name=SUM, parts=(L + "Diffuse Direct", L + "Diffuse Indirect")):
+    """Append a part ``name`` (RGB) = the float32 sum of the ``parts`` layers to each frame."""
+    for f in frames:
+        path = FramePattern(pattern).path(f)
+        src = OpenEXR.File(str(path), separate_channels=True)
+        layers = {p.name(): p for p in src.parts}
+        tot = {c: sum(layers[n].channels[f"{n}.{c}"].pixels.astype(np.float32) for n in parts)
+               for c in "RGB"}
+        new = [OpenEXR.Part(p.header, {k: c.pixels for k, c in p.channels.items()}, p.name())
+               for p in src.parts]
+        hdr = dict(src.parts[0].header)
+        new.append(OpenEXR.Part(hdr, {f"{name}.{c}": np.ascontiguousarray(tot[c], np.float32)
+                                      for c in "RGB"}, name))
+        OpenEXR.File(new).write(str(path))
+
+
+@pytest.fixture(scope="module")
+def aov_shot(tmp_path_factory):
+    """32x64, 5 frames, pan, every Cycles layer the scene defines plus the four light passes
+    (summing to Combined) and a constructed sum of the two diffuse ones."""
+    d = tmp_path_factory.mktemp("aov")
+    s = synthetic.make_shot(32, 64, FRAMES, camera="pan", spp=8, seed=16)
+    p = s.write(d, "a.####.exr", layout="cycles", guides=True, light_aovs=True,
+                reference=False, truth=False)["noisy"]
+    _add_sum_layer(p, range(1, FRAMES + 1))
+    return p
+
+
+def _base(shot, out, **kw):
+    base = dict(input=str(shot), output=str(out), passes=[L + "Combined"], motion=L + "Vector",
+                motion_convention="cycles", ident=L + "Pref",
+                light_aovs=FOUR + [SUM])
+    return Settings(**{**base, **kw})
+
+
+def _read(pattern, f, layer):
+    return exr.read_exr(FramePattern(pattern).path(f)).get_pass(layer).astype(np.float64)
+
+
+def _check_linear(out, frames=range(1, FRAMES + 1)):
+    for f in frames:
+        a, b, c = (_read(out, f, n) for n in (L + "Diffuse Direct", L + "Diffuse Indirect", SUM))
+        assert np.all(np.abs(c - (a + b)) <= LIN * (np.abs(a) + np.abs(b)) + TINY), \
+            (f, float(np.max(np.abs(c - (a + b)))))
+        parts = [_read(out, f, n) for n in FOUR]
+        beauty = _read(out, f, L + "Combined")[:3]
+        tot = sum(parts)
+        scale = sum(np.abs(p) for p in parts)
+        assert np.all(np.abs(beauty - tot) <= LIN * scale + TINY), \
+            (f, float(np.max(np.abs(beauty - tot))))
+
+
+def _options():
+    return {
+        "defaults": {},
+        "accept off": {"accept": "off"},
+        "bilinear": {"read": "bilinear"},
+        "id exact": {"ident": L + "Object Index", "id_mode": "exact"},
+        "id distance": {"id_mode": "distance"},
+        "no guides": {"guides": []},
+        "no spatial": {"spatial": False},
+        "demodulate": {"demodulate": L + "Denoising Albedo"},
+        "radius 0": {"radius": 0},
+        **{f"preset {n}": {"preset": n} for n in ("fast", "balanced", "quality")},
+    }
+
+
+@pytest.mark.parametrize("option", list(_options()))
+def test_denoised_aovs_add_up(option, aov_shot, tmp_path, device):
+    kw = _options()[option]
+    preset = kw.pop("preset", None) if "preset" in kw else None
+    s = apply_preset(_base(aov_shot, tmp_path / "o.####.exr", **kw), preset)
+    assert denoise(s, device=device).complete
+    _check_linear(tmp_path / "o.####.exr")
+
+
+def test_main_pass_and_other_layers_are_unchanged_by_aovs(aov_shot, tmp_path, device):
+    """The beauty's bits do not depend on the AOVs (its weights are its own), and every layer
+    not denoised keeps its bits."""
+    with_, without = tmp_path / "w.####.exr", tmp_path / "n.####.exr"
+    denoise(_base(aov_shot, with_), device=device)
+    denoise(_base(aov_shot, without, light_aovs=[]), device=device)
+    for f in range(1, FRAMES + 1):
+        a = OpenEXR.File(str(FramePattern(with_).path(f)), separate_channels=True)
+        b = OpenEXR.File(str(FramePattern(without).path(f)), separate_channels=True)
+        i = OpenEXR.File(str(FramePattern(aov_shot).path(f)), separate_channels=True)
+        for pa, pb, pi in zip(a.parts, b.parts, i.parts):
+            for n, ch in pa.channels.items():
+                if n.startswith(L + "Combined"):
+                    assert np.array_equal(ch.pixels, pb.channels[n].pixels), n
+                elif any(n.startswith(x + ".") for x in FOUR + [SUM]):
+                    assert np.array_equal(pb.channels[n].pixels, pi.channels[n].pixels), n
+                    assert not np.array_equal(ch.pixels, pi.channels[n].pixels), n
+                else:
+                    assert np.array_equal(ch.pixels, pi.channels[n].pixels), n
+
+
+def test_bands_and_chunks_write_the_whole_runs_bytes(aov_shot, tmp_path, device, caplog):
+    """The farm contract with light AOVs: bands under --max-memory (which counts every
+    co-denoised layer) and chunks write the whole run's bytes."""
+    whole, banded, chunks = (tmp_path / f"{n}.####.exr" for n in ("w", "b", "c"))
+    s = _base(aov_shot, whole)
+    pattern = FramePattern(s.input)
+    first = exr.read_exr(pattern.path(1))
+    plan, plan0 = make_plan(s, first, pattern.path(1)), make_plan(
+        dataclasses.replace(s, light_aovs=[]), first, pattern.path(1))
+    ring_slots = 2 * plan.radius + 1
+    extra = device_bytes(plan) - device_bytes(plan0)
+    # the ring holds each AOV channel in every slot, the stages' buffers at least once more
+    assert extra >= 5 * 3 * 4 * plan.height * plan.width * (ring_slots + 1)
+    denoise(s, device=device)
+    cap = f"{device_bytes(plan) * 0.75 / 2 ** 20:.3f}M"
+    with caplog.at_level("INFO", logger="quieten"):
+        denoise(dataclasses.replace(s, output=str(banded), max_memory=cap), device=device)
+    assert "processed in bands" in caplog.text
+    for c in ("1-2", "3-5"):
+        denoise(dataclasses.replace(s, output=str(chunks), frames=c), device=device)
+    for f in range(1, FRAMES + 1):
+        w = FramePattern(whole).path(f).read_bytes()
+        assert FramePattern(banded).path(f).read_bytes() == w, f
+        assert FramePattern(chunks).path(f).read_bytes() == w, f
+    _check_linear(banded)
+
+
+def test_memory_plan_bounds_what_a_window_with_aovs_allocates(aov_shot, device):
+    from quieten.window import Window
+    s = _base(aov_shot, "unused.####.exr")
+    pattern = FramePattern(s.input)
+    plan = make_plan(s, exr.read_exr(pattern.path(1)), pattern.path(1))
+    sizes, empty = [], device.empty
+
+    def counted(nbytes):
+        sizes.append(max(int(nbytes), 4))
+        return empty(nbytes)
+    device.empty = counted
+    try:
+        win = Window(device, plan)
+        frames = {g: load_frame(plan, s, pattern, g) for g in range(1, 5)}
+        for g in frames:
+            win.insert(frames[g], 1, frames.get(g - 1))
+        win.choose(list(frames.values()))
+        win.denoise(2)
+    finally:
+        del device.empty
+    allocated = sum(n for n in sizes if n >= plan.height * plan.width)
+    planned = device_bytes(plan)
+    assert allocated <= planned <= 1.05 * allocated + 64 * plan.height * plan.width
+
+
+def test_toml_and_config_init(aov_shot, tmp_path):
+    from quieten.config import apply_config, init_config, load_config
+    text = init_config(str(aov_shot))
+    assert "light_aovs" in text
+    for n in FOUR:
+        assert f'"{n}"' in text
+    line = next(ln for ln in text.splitlines() if ln.startswith("# light_aovs = ["))
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(f'[input]\npattern = "{aov_shot}"\n[defaults]\n' + line[2:] + "\n")
+    s = apply_config(load_config(cfg), cfg)
+    assert s.light_aovs[:4] == FOUR and s.light_aovs[4:] == [SUM]   # in file order
+
+
+# ------------------------------------------------------------------------------ bad input
+def _cli(args, tmp_path):
+    out = tmp_path / "bad" / "o.####.exr"
+    r = subprocess.run([sys.executable, "-m", "quieten.cli", "denoise", *map(str, args), "-o",
+                        str(out)], capture_output=True, text=True, timeout=300)
+    written = sorted((tmp_path / "bad").glob("*")) if (tmp_path / "bad").is_dir() else []
+    return r, written
+
+
+@pytest.mark.parametrize("layer,why", [
+    (L + "Normal", "normal"), (L + "Vector", "vector"), (L + "Pref", "pref"),
+    (L + "Denoising Albedo", "albedo"), (L + "Object Index", "index"),
+    (L + "Position", "position")])
+def test_non_additive_layer_is_refused(layer, why, aov_shot, tmp_path):
+    r, written = _cli([aov_shot, "--light-aov", layer], tmp_path)
+    assert r.returncode == 2 and not written
+    err = [ln for ln in r.stderr.splitlines() if "error" in ln]
+    assert len(err) == 1 and "not a light pass" in err[0] and why in err[0], r.stderr
+
+
+def test_depth_is_refused(tmp_path):
+    from quieten.aovs import non_additive
+    for n in ("ViewLayer.Depth", "Z", "depth", "ViewLayer.Mist", "crypto_object00", "N", "P",
+              "ViewLayer.AO", "ViewLayer.UV", "ViewLayer.Diffuse Color"):
+        assert non_additive(n) is not None, n
+    for n in (L + "Diffuse Direct", L + "Glossy Indirect", "diffuse_direct", "specular_indirect",
+              "sss_direct", "transmission_indirect", "combineddiffuse", "directdiffuse",
+              "C_key_light", "volume_direct", L + "Transmission Direct"):
+        assert non_additive(n) is None, n
+
+
+def _rewrite(pattern, frames, edit):
+    for f in frames:
+        path = FramePattern(pattern).path(f)
+        src = OpenEXR.File(str(path), separate_channels=True)
+        parts = []
+        for p in src.parts:
+            got = edit(p.name(), {k: c.pixels for k, c in p.channels.items()}, dict(p.header))
+            if got is not None:
+                parts.append(OpenEXR.Part(got[1], got[0], p.name()))
+        OpenEXR.File(parts).write(str(path))
+
+
+@pytest.fixture()
+def bad_shot(tmp_path):
+    s = synthetic.make_shot(24, 16, 3, camera="pan", spp=8, seed=2)
+    return s.write(tmp_path / "in", "b.####.exr", layout="cycles", light_aovs=True,
+                   reference=False, truth=False)["noisy"]
+
+
+DD = L + "Diffuse Direct"
+
+
+def test_aov_missing_in_a_frame_is_refused_before_anything_is_written(bad_shot, tmp_path):
+    _rewrite(bad_shot, [3], lambda n, ch, h: None if n == DD else (ch, h))
+    r, written = _cli([bad_shot, "--light-aov", DD], tmp_path)
+    assert r.returncode == 2 and not written, r.stderr
+    assert "b.0003.exr" in r.stderr and "missing" in r.stderr
+
+
+def test_aov_of_another_size_is_refused(bad_shot, tmp_path):
+    def smaller(n, ch, h):
+        if n != DD:
+            return ch, h
+        (x0, y0), (x1, y1) = h["dataWindow"]
+        h["dataWindow"] = (np.array([x0, y0]), np.array([x1 - 2, y1]))
+        return {k: np.ascontiguousarray(v[:, :-2]) for k, v in ch.items()}, h
+    _rewrite(bad_shot, [1, 2, 3], smaller)
+    r, written = _cli([bad_shot, "--light-aov", DD], tmp_path)
+    assert r.returncode == 2 and not written, r.stderr
+    assert "data window" in r.stderr
+
+
+def test_aov_in_some_frames_of_another_size_is_refused(bad_shot, tmp_path):
+    def smaller(n, ch, h):
+        if n != DD:
+            return ch, h
+        (x0, y0), (x1, y1) = h["dataWindow"]
+        h["dataWindow"] = (np.array([x0, y0]), np.array([x1, y1 - 1]))
+        return {k: np.ascontiguousarray(v[:-1]) for k, v in ch.items()}, h
+    _rewrite(bad_shot, [2], smaller)
+    r, written = _cli([bad_shot, "--light-aov", DD], tmp_path)
+    assert r.returncode == 2 and not written, r.stderr
+    assert "b.0002.exr" in r.stderr and "data window" in r.stderr
+
+
+@pytest.mark.parametrize("keep", ["RG", "RGBW"])
+def test_aov_of_another_channel_count_is_refused(keep, bad_shot, tmp_path):
+    def chans(n, ch, h):
+        if n != DD:
+            return ch, h
+        out = {k: v for k, v in ch.items() if k[-1] in keep}
+        if "W" in keep:
+            out[DD + ".W"] = ch[DD + ".R"]
+        return out, h
+    _rewrite(bad_shot, [1, 2, 3], chans)
+    r, written = _cli([bad_shot, "--light-aov", DD], tmp_path)
+    assert r.returncode == 2 and not written, r.stderr
+    assert "channels" in r.stderr
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--light-aov", L + "* Nothing"], "matches no layer"),
+    (["--light-aov", L + "No Such"], "No Such"),
+    (["--light-aov", DD, "--rules", "goddard"], "goddard"),
+    (["--light-aov", DD, "--spatial", "goddard"], "goddard"),
+    (["--light-aov", DD, "--pass", L + "Combined", "--pass", DD], "also a --pass"),
+    (["--light-aov", DD, "--light-aov", DD], "twice"),
+])
+def test_other_refusals(args, words, bad_shot, tmp_path):
+    r, written = _cli([bad_shot, *args], tmp_path)
+    assert r.returncode == 2 and not written, r.stderr
+    assert words in r.stderr, r.stderr
+
+
+def test_independent_passes_do_not_add_up(aov_shot, tmp_path, device):
+    """The bound above is not met by chance: denoising the same layers as passes of their own
+    (--pass, each with its own statistics, today's behaviour, unchanged) breaks it by orders of
+    magnitude."""
+    out = tmp_path / "p.####.exr"
+    s = _base(aov_shot, out, light_aovs=[],
+              passes=[L + "Diffuse Direct", L + "Diffuse Indirect", SUM], frames="3")
+    assert denoise(s, device=device).complete
+    a, b, c = (_read(out, 3, n) for n in (L + "Diffuse Direct", L + "Diffuse Indirect", SUM))
+    rel = np.abs(c - (a + b)) / (np.abs(a) + np.abs(b) + TINY)
+    assert rel.max() > 1000 * LIN, rel.max()
