@@ -516,3 +516,53 @@ def test_independent_passes_do_not_add_up(aov_shot, tmp_path, device):
     a, b, c = (_read(out, 3, n) for n in (L + "Diffuse Direct", L + "Diffuse Indirect", SUM))
     rel = np.abs(c - (a + b)) / (np.abs(a) + np.abs(b) + TINY)
     assert rel.max() > 1000 * LIN, rel.max()
+
+
+# ------------------------------------------------------------------------------ real renders
+def _crop(src_pattern, dst_pattern, frames, x0, y0, w, h):
+    """Frames of a Blender multi-part shot cropped to (x0, y0, w, h), header attributes kept,
+    half channels widened to float (exact): each output channel keeps its input's pixel type,
+    and half would round the denoised AOVs by 2^-11, far above the operator's float32
+    rounding that this test bounds."""
+    src, dst = FramePattern(src_pattern), FramePattern(dst_pattern)
+    dst.directory.mkdir(parents=True, exist_ok=True)
+    for f in frames:
+        fin = OpenEXR.File(str(src.path(f)), separate_channels=True)
+        parts = []
+        for p in fin.parts:
+            hdr = {k: v for k, v in p.header.items() if k not in ("channels", "chunkCount")}
+            (dx0, dy0), _ = p.header["dataWindow"]
+            box = (np.array([x0, y0], np.int32), np.array([x0 + w - 1, y0 + h - 1], np.int32))
+            hdr["dataWindow"] = hdr["displayWindow"] = box
+            parts.append(OpenEXR.Part(hdr, {
+                n: np.ascontiguousarray(c.pixels[y0 - dy0:y0 - dy0 + h, x0 - dx0:x0 - dx0 + w],
+                                        np.float32 if c.pixels.dtype == np.float16 else None)
+                for n, c in p.channels.items()}, p.name()))
+        OpenEXR.File(parts).write(str(dst.path(f)))
+
+
+@pytest.mark.parametrize("name", ["fast_object", "dynamic_light"])
+def test_cycles_crop_constructed_sum_of_the_four_light_passes(name, shared_data, tmp_path,
+                                                             device):
+    """On real renders (their Combined is the light passes times the colour passes, which were
+    dropped, so the beauty cannot be rebuilt: the linearity is tested on a constructed layer,
+    the float32 sum of the four light passes, co-denoised with them)."""
+    src = shared_data / "cycles" / name / "noisy_016spp" / f"{name}.####.exr"
+    if not FramePattern(src).existing_frames():
+        pytest.skip(f"{src} not found")
+    shot = tmp_path / "crop" / "c.####.exr"
+    frames = range(3, 8)
+    _crop(src, shot, frames, 140, 70, 48, 40)
+    total = L + "Light Sum"
+    _add_sum_layer(shot, frames, total, FOUR)
+    out = tmp_path / "o.####.exr"
+    s = Settings(input=str(shot), output=str(out), passes=[L + "Combined"], motion=L + "Vector",
+                 motion_convention="cycles", ident=L + "Pref", shot_range="3-7",
+                 light_aovs=[L + "* Direct", L + "* Indirect", total])
+    assert denoise(s, device=device).complete
+    for f in frames:
+        parts = [_read(out, f, n) for n in FOUR]
+        got = _read(out, f, total)
+        tot, scale = sum(parts), sum(np.abs(p) for p in parts)
+        assert np.all(np.abs(got - tot) <= LIN * scale + TINY), float(np.max(np.abs(got - tot)))
+        assert not np.array_equal(parts[0], _read(shot, f, FOUR[0]))   # really denoised
