@@ -69,7 +69,8 @@ class Bench:
     (quieten.window.Window: the ring and the stages on it)."""
 
     def __init__(self, device, h, w, radius, window, read="nearest", spatial=True, temporal=True,
-                 **extra):
+                 aovs=0, **extra):
+        from quieten.aovs import LightAov
         from quieten.pipeline import PassPlan, Plan
         from quieten.settings import Settings
         from quieten.window import Window
@@ -77,7 +78,12 @@ class Bench:
                      radius=radius, window=window, read=read, spatial=spatial,
                      temporal=temporal, **extra).validate()
         self.s, self.h, self.w, self.r = s, h, w, radius
-        self.plan = Plan([PassPlan("", ["R", "G", "B"], s)], radius, "Pref", "distance", 3,
+        # --light-aov: `aovs` RGB light AOVs co-denoised with the pass (section "aovs")
+        light = [LightAov(f"aov{i}", [f"aov{i}.{c}" for c in "RGB"], [0, 1, 2])
+                 for i in range(aovs)]
+        p = PassPlan("", ["R", "G", "B"] + [c for a in light for c in a.channels], s, light)
+        self.aovs = aovs
+        self.plan = Plan([p], radius, "Pref", "distance", 3,
                          "motion", True, False, h, w, ((0, 0), (w - 1, h - 1)))
         self.device = device
         self.win = Window(device, self.plan)
@@ -86,6 +92,14 @@ class Bench:
     def _insert(self, t):
         from quieten.pipeline import FrameInputs
         vals, fwd, fv, pref = self.frames[t]
+        if self.aovs:  # light AOVs: shares of the frame with noise of their own (made here)
+            rng = np.random.default_rng(t)
+            parts = [vals]
+            for i in range(self.aovs):
+                share = np.float32(0.5 / (i + 1))
+                parts.append((vals * share * rng.lognormal(0.0, 0.3, (1,) + vals.shape[1:])
+                              .astype(np.float32)).astype(np.float32))
+            vals = np.ascontiguousarray(np.concatenate(parts))
         self.win.insert(FrameInputs(t, None, {"": vals}, {}, pref, fwd, fv, None, None))
 
     def frame(self, t):
@@ -294,12 +308,14 @@ def main(argv=None) -> int:
                     help="resolutions (MP) of the scaling table's resolution rows")
     ap.add_argument("--quick", action="store_true", help="target and stage table only")
     ap.add_argument("--sections", nargs="+", default=["target", "oidn", "vector", "scaling"],
-                    choices=["target", "oidn", "vector", "scaling", "stage4"],
+                    choices=["target", "oidn", "vector", "scaling", "stage4", "aovs"],
                     help="which parts to run (a saved --json keeps the others)")
     ap.add_argument("--update-docs", action="store_true",
                     help="replace the stage speed section of docs/benchmarks.md")
     ap.add_argument("--markdown-only", action="store_true", help="tables of an existing --json")
     ap.add_argument("--no-peak", action="store_true", help="use the documented peak only")
+    ap.add_argument("--aov-runs", type=int, default=5,
+                    help="section aovs: runs of each configuration (interleaved)")
     ap.add_argument("--scaling-base", type=float, default=0.0625,
                     help="MP of the radius and window rows of the scaling table")
     a = ap.parse_args(argv)
@@ -339,6 +355,13 @@ def main(argv=None) -> int:
     if "stage4" in a.sections:
         run_stage4(device, a, rep, peak_now)
         save()
+    if "aovs" in a.sections:
+        run_aovs(device, a, rep)
+        save()
+        if a.update_docs:
+            update_docs(aovs_markdown(rep, " ".join(["python", "scripts/speed.py"] + (
+                argv if argv is not None else sys.argv[1:]))), "light-aovs-speed",
+                "Light AOVs: cost")
     if "oidn" in a.sections:
         rep["oidn_1080p"] = oidn_time(1080, 1920)
         print(f"OIDN 1080p {rep['oidn_1080p']}", flush=True)
@@ -400,6 +423,69 @@ def run_stage4(device, a, rep, peak_now):
                       f"{row['bound']}", flush=True)
     rep["stage4_1080p"] = rows
     rep["loadavg"].append(os.getloadavg())
+
+
+def run_aovs(device, a, rep):
+    """1920x1080 RGB, r=2, the defaults: the beauty alone and with 4 RGB light AOVs
+    (--light-aov), in one process, the two interleaved run by run (--aov-runs each); each run is
+    the median over --repeat written frames. Marginal cost per AOV = (t4 - t0) / 4 / t0."""
+    runs = {0: [], 4: []}
+    kern = {0: {}, 4: {}}
+    benches = {}
+    for n in (0, 4):  # programs built untimed on a tiny frame
+        Bench(device, 32, 48, 2, 7, aovs=n).frame(2)
+    for n in (0, 4):
+        benches[n] = Bench(device, 1080, 1920, 2, 7, aovs=n)
+        benches[n].frame(2)  # first frame at this size: buffers allocated, untimed
+    step = {0: 3, 4: 3}
+    for i in range(a.aov_runs):
+        for n in (0, 4):
+            walls = []
+            for _ in range(a.repeat):
+                wall, k = benches[n].frame(step[n])
+                step[n] += 1
+                if step[n] + 2 >= len(benches[n].frames):  # the frames end: start again
+                    benches[n].win.reset()
+                    step[n] = 2
+                walls.append(wall)
+                for name, v in k.items():
+                    kern[n].setdefault(name, []).append(v)
+            runs[n].append(statistics.median(walls))
+            print(f"aovs={n} run {i}: {runs[n][-1]:.3f} s", flush=True)
+    t0, t4 = statistics.median(runs[0]), statistics.median(runs[4])
+    ratios = [b / a_ - 1 for a_, b in zip(runs[0], runs[4])]
+    rep["aovs_1080p"] = {
+        "runs_beauty": runs[0], "runs_4aovs": runs[4], "beauty_s": t0, "aovs4_s": t4,
+        "marginal_per_aov": (t4 - t0) / 4 / t0,
+        "marginal_per_aov_pairs_median": statistics.median(ratios) / 4,
+        "kernels_beauty": {k: statistics.median(v) for k, v in kern[0].items()},
+        "kernels_4aovs": {k: statistics.median(v) for k, v in kern[4].items()},
+        "loadavg": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
+    print(json.dumps({k: v for k, v in rep["aovs_1080p"].items() if not k.startswith("kernels")},
+                     default=float), flush=True)
+
+
+def aovs_markdown(rep: dict, command: str) -> str:
+    r = rep["aovs_1080p"]
+    k0, k4 = r["kernels_beauty"], r["kernels_4aovs"]
+    rows = ["| kernel | beauty alone (s) | beauty + 4 AOVs (s) | per AOV, % of the beauty's frame |",
+            "|---|---|---|---|"]
+    for name in sorted(set(k0) | set(k4), key=lambda n: -k4.get(n, 0.0)):
+        a_, b = k0.get(name, 0.0), k4.get(name, 0.0)
+        rows.append(f"| {name} | {a_:.3f} | {b:.3f} | {100 * (b - a_) / 4 / r['beauty_s']:.1f} |")
+    return "\n".join([
+        f"1920x1080, r = 2, the defaults (NLM stage 4), the synthetic pan of scripts/speed.py; "
+        f"4 RGB light AOVs co-denoised (`--light-aov`). {len(r['runs_beauty'])} runs of each, "
+        f"interleaved in one process, each the median of its frames. Device: {rep['device']}; "
+        f"load average {tuple(round(v, 2) for v in r['loadavg'])}; {r['date']}; `{command}`.",
+        "",
+        f"Beauty alone **{r['beauty_s']:.3f} s** per frame (runs "
+        f"{', '.join(f'{v:.3f}' for v in r['runs_beauty'])}), with 4 light AOVs "
+        f"**{r['aovs4_s']:.3f} s** (runs {', '.join(f'{v:.3f}' for v in r['runs_4aovs'])}): "
+        f"marginal cost **{100 * r['marginal_per_aov']:.1f} % of the beauty's time per AOV** "
+        f"(medians; the median of the run-by-run ratios gives "
+        f"{100 * r['marginal_per_aov_pairs_median']:.1f} %). Target: <= 15 %.",
+        "", "Kernel time per frame (OpenCL profiling, medians):", "", *rows])
 
 
 def run_scaling(device, a, rep):
