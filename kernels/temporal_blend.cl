@@ -19,9 +19,9 @@
  *              weights to every AOV channel mapped to c as sum(w a) / sum(w) over the samples
  *              c counts whose AOV value is finite (the plain mean of those where the weights
  *              underflow, 0 where none): linear in the AOV (reference:
- *              temporal_blend(..., aov_map=...)). An AOV channel's stats planes hold that
- *              count, the plain mean, var 0 (not read: stage 4 takes its noise from the
- *              weighting channels), min and max
+ *              temporal_blend(..., aov_map=...)). An AOV channel's stats planes are not
+ *              written: nothing reads them (stage 4 takes its noise from the weighting
+ *              channels), and the stores would be most of an AOV's cost here
  *   WEIGHTED   1 (normal mode): the acceptance of kernels/acceptance.cl (weights, repaired
  *              centre, noise variance; reference: temporal_blend_weighted): counted = weight >=
  *              ACCEPT, the blend weights times the acceptance weight, var = noise_var below
@@ -303,7 +303,6 @@ __kernel void temporal_blend(TB_ARGS)
         if (amap[j] != c) continue;
         const int ca = C - NA + j;
         floatN sw = zero, swa = zero, sa = zero, na = zero;
-        floatN amin = (floatN)(INFINITY), amax2 = (floatN)(-INFINITY);
         for (int s = 0; s < NS; ++s) {
 #if WEIGHTED
             const floatN a = s == (NS - 1) / 2
@@ -318,18 +317,9 @@ __kernel void temporal_blend(TB_ARGS)
             swa += select(zero, wk[s] * a, ok);
             sa += select(zero, a, ok);
             na += select(zero, (floatN)(1.0f), ok);
-            amin = select(amin, fmin(amin, a), ok);
-            amax2 = select(amax2, fmax(amax2, a), ok);
         }
-        const intN some = na > 0.0f;
-        const floatN am = select(zero, sa / na, some);
-        const floatN ta = select(select(zero, am, some), swa / sw, sw > 0.0f);
-        lanes_store(blend + PIX(ca, y, 0, H, W), x, W, ta);
-        lanes_store(stats + RING(0, ca, y, 0, C, H, W), x, W, na);
-        lanes_store(stats + RING(1, ca, y, 0, C, H, W), x, W, am);
-        lanes_store(stats + RING(2, ca, y, 0, C, H, W), x, W, zero);
-        lanes_store(stats + RING(3, ca, y, 0, C, H, W), x, W, select(zero, amin, some));
-        lanes_store(stats + RING(4, ca, y, 0, C, H, W), x, W, select(zero, amax2, some));
+        const floatN am = select(zero, sa / na, na > 0.0f);
+        lanes_store(blend + PIX(ca, y, 0, H, W), x, W, select(am, swa / sw, sw > 0.0f));
     }
 #endif
 }

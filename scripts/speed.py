@@ -5,6 +5,8 @@ and the bound it hits; the 200x-the-author's-C++ target; OIDN per frame; a scali
     python scripts/speed.py --json build/speed.json            # everything (~15 min, 2 shared cores)
     python scripts/speed.py --mp 0.25 1 4                       # the resolutions (much longer)
     python scripts/speed.py --quick                             # target row + stage table only
+    python scripts/speed.py --sections aovs --no-peak --update-docs   # 1080p beauty alone vs
+                                                                # + 4 light AOVs (--light-aov)
 
 How: the pipeline's own plan and window (quieten.pipeline, quieten.window)
 on an in-memory synthetic shot (smooth texture x log-normal noise, a uniform 1.3, 0.4 px/frame
@@ -88,18 +90,17 @@ class Bench:
         self.device = device
         self.win = Window(device, self.plan)
         self.frames = make_frames(h, w, 2 * radius + 1 + 8)
+        if aovs:  # light AOVs: shares of each frame with noise of their own, made untimed
+            rng = np.random.default_rng(16)
+            for t, (vals, *rest) in enumerate(self.frames):
+                parts = [vals] + [(vals * np.float32(0.5 / (i + 1)) * rng.lognormal(
+                    0.0, 0.3, (1, h, w)).astype(np.float32)).astype(np.float32)
+                    for i in range(aovs)]
+                self.frames[t] = (np.ascontiguousarray(np.concatenate(parts)), *rest)
 
     def _insert(self, t):
         from quieten.pipeline import FrameInputs
         vals, fwd, fv, pref = self.frames[t]
-        if self.aovs:  # light AOVs: shares of the frame with noise of their own (made here)
-            rng = np.random.default_rng(t)
-            parts = [vals]
-            for i in range(self.aovs):
-                share = np.float32(0.5 / (i + 1))
-                parts.append((vals * share * rng.lognormal(0.0, 0.3, (1,) + vals.shape[1:])
-                              .astype(np.float32)).astype(np.float32))
-            vals = np.ascontiguousarray(np.concatenate(parts))
         self.win.insert(FrameInputs(t, None, {"": vals}, {}, pref, fwd, fv, None, None))
 
     def frame(self, t):

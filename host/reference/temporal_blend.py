@@ -158,9 +158,9 @@ def apply_to_aovs(a, w, m, aov_map):
     T_j = sum_s w a / sum_s w over the counted samples whose AOV value is finite; where those
     weights are all 0 (underflow) the plain mean of those samples, 0 where there is none. For a
     fixed set of weights this is linear in a: if AOV C = A + B, T_C = T_A + T_B up to rounding.
-    Stats of an AOV channel: count and plain mean of those samples, var 0 (not used: stage 4
-    takes its noise from the weighting channels), min and max (0 where none).
-    -> (blend (NA, H, W), Stats of (NA, H, W))."""
+    Stats of an AOV channel are not defined (NaN here; the kernel does not write them):
+    nothing reads them, stage 4 takes its noise from the weighting channels.
+    -> (blend (NA, H, W), Stats of (NA, H, W), all NaN)."""
     a = np.asarray(a, np.float64)
     idx = np.asarray(aov_map, int)
     wj, mj = w[:, idx], m[:, idx] & np.isfinite(a)
@@ -170,9 +170,8 @@ def apply_to_aovs(a, w, m, aov_map):
         na = mj.sum(0).astype(np.float64)
         mean = np.where(na > 0, np.where(mj, a, 0.0).sum(0) / np.maximum(na, 1), 0.0)
         t = np.where(sw > 0, swa / sw, mean)
-        amin = np.where(na > 0, np.where(mj, a, np.inf).min(0), 0.0)
-        amax = np.where(na > 0, np.where(mj, a, -np.inf).max(0), 0.0)
-    return t, Stats(na, mean, np.zeros_like(t), amin, amax)
+    undefined = np.full_like(t, np.nan)
+    return t, Stats(*([undefined] * len(STAT_FIELDS)))
 
 
 def _gaussian_blend(v, m, n, med, h, time_sigma, sample_weight=None, return_weights=False):
