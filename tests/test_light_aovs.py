@@ -566,3 +566,31 @@ def test_cycles_crop_constructed_sum_of_the_four_light_passes(name, shared_data,
         tot, scale = sum(parts), sum(np.abs(p) for p in parts)
         assert np.all(np.abs(got - tot) <= LIN * scale + TINY), float(np.max(np.abs(got - tot)))
         assert not np.array_equal(parts[0], _read(shot, f, FOUR[0]))   # really denoised
+
+
+@pytest.mark.parametrize("renderer,attrs,layers,light", [
+    ("Arnold", {"arnold/version": "7.2"},
+     {"": "RGBA", "diffuse_direct": "RGB", "diffuse_indirect": "RGB", "specular_direct": "RGB",
+      "specular_indirect": "RGB", "sss_direct": "RGB", "transmission_indirect": "RGB",
+      "diffuse_albedo": "RGB", "N": "XYZ", "P": "XYZ", "Z": "Z", "emission": "RGB"},
+     ["diffuse_direct", "diffuse_indirect", "specular_direct", "specular_indirect",
+      "sss_direct", "transmission_indirect"]),
+    ("Karma", {"karma:version": "20.5"},
+     {"C": "RGBA", "directdiffuse": "RGB", "indirectdiffuse": "RGB",
+      "combinedglossyreflection": "RGB", "albedo": "RGB", "N": "XYZ", "P": "XYZ"},
+     ["directdiffuse", "indirectdiffuse", "combinedglossyreflection"]),
+])
+def test_config_init_proposes_arnold_and_karma_light_passes(renderer, attrs, layers, light,
+                                                            tmp_path):
+    from quieten.config import init_config
+    H, W = 4, 6
+    ch = {}
+    for layer, comps in layers.items():
+        for c in comps:
+            ch[f"{layer}.{c}" if layer else c] = np.full((H, W), 0.5, np.float32)
+    path = tmp_path / "r.0001.exr"
+    synthetic._write_exr(path, [("", ch)], attrs)
+    text = init_config(str(path))
+    assert renderer in text
+    line = next(ln for ln in text.splitlines() if ln.startswith("# light_aovs = ["))
+    assert line == "# light_aovs = [" + ", ".join(f'"{n}"' for n in light) + "]"
