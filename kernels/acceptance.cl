@@ -158,10 +158,21 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
     for (int s = 0; s < NS; ++s) {
         if (s == r) continue;
         const intN u = lanes_mask_or_zero(SW_UROW(s, y), x, W);
-        for (int c = 0; c < NC; ++c)
+        for (int c = 0; c < NCW; ++c)
             fill[c] += select((floatN)(0.0f), lanes_or_zero(SW_CROW(s, c, y), x, W), u);
         nrep += lanes_one(u);
     }
+#if NCW < NC
+    /* light AOV channels: the same mean of the same samples, summed only where a lane needs
+     * it (their centre is repaired where the weighting channels' is) */
+    if (lanes_any(ok_r == 0))
+        for (int s = 0; s < NS; ++s) {
+            if (s == r) continue;
+            const intN u = lanes_mask_or_zero(SW_UROW(s, y), x, W);
+            for (int c = NCW; c < NC; ++c)
+                fill[c] += select((floatN)(0.0f), lanes_or_zero(SW_CROW(s, c, y), x, W), u);
+        }
+#endif
     const floatN nf = convert_floatN(nrep);
     floatN yc = (floatN)(0.0f);
     for (int c = 0; c < NC; ++c) {

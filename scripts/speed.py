@@ -375,6 +375,8 @@ def main(argv=None) -> int:
         run_scaling(device, a, rep)
     rep["loadavg"].append(os.getloadavg())
     save()
+    if set(a.sections) == {"aovs"}:  # its own block (written above): the stage table stays
+        return 0
     md = markdown(rep)
     print(md)
     if a.update_docs:
