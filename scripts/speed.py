@@ -487,8 +487,22 @@ def aovs_markdown(rep: dict, command: str) -> str:
         f"**{r['aovs4_s']:.3f} s** (runs {', '.join(f'{v:.3f}' for v in r['runs_4aovs'])}): "
         f"marginal cost **{100 * r['marginal_per_aov']:.1f} % of the beauty's time per AOV** "
         f"(medians; the median of the run-by-run ratios gives "
-        f"{100 * r['marginal_per_aov_pairs_median']:.1f} %). Target: <= 15 %.",
+        f"{100 * r['marginal_per_aov_pairs_median']:.1f} %). Target: <= 15 %. The least "
+        f"loaded runs (the fastest of each): {min(r['runs_beauty']):.3f} s and "
+        f"{min(r['runs_4aovs']):.3f} s, "
+        f"{100 * (min(r['runs_4aovs']) / min(r['runs_beauty']) - 1) / 4:.1f} % per AOV. "
+        f"Kernel time alone (sums of the medians below): {sum(k0.values()):.3f} s and "
+        f"{sum(k4.values()):.3f} s, "
+        f"{100 * (sum(k4.values()) / sum(k0.values()) - 1) / 4:.1f} % per AOV, of which "
+        f"temporal_gather (one gathered window of every channel) "
+        f"{100 * (k4.get('temporal_gather', 0) - k0.get('temporal_gather', 0)) / 4 / sum(k0.values()):.1f} %.",
         "", "Kernel time per frame (OpenCL profiling, medians):", "", *rows])
+
+
+def aovs_docs(json_path, command):
+    """The block of an existing --json (scripts/speed.py --sections aovs): rewrite the docs."""
+    rep = json.loads(Path(json_path).read_text())
+    update_docs(aovs_markdown(rep, command), "light-aovs-speed", "Light AOVs: cost")
 
 
 def run_scaling(device, a, rep):
