@@ -596,3 +596,18 @@ def test_config_init_proposes_arnold_and_karma_light_passes(renderer, attrs, lay
     line = next(ln for ln in text.splitlines() if ln.startswith("# light_aovs = ["))
     import tomllib
     assert sorted(tomllib.loads(line[2:])["light_aovs"]) == sorted(light)   # file order
+
+
+def test_oidn_finisher_bypasses_the_aovs(aov_shot, tmp_path, device, caplog):
+    """--finish oidn is not linear: the AOVs keep stage 4's result (bit for bit as without the
+    finisher, so still composable among themselves), the beauty is finished, and the log says
+    so."""
+    pytest.importorskip("pyoidn")
+    fin, plain = tmp_path / "f.####.exr", tmp_path / "p.####.exr"
+    with caplog.at_level("WARNING", logger="quieten"):
+        denoise(_base(aov_shot, fin, finish="oidn", frames="3"), device=device)
+    assert "bypass" in caplog.text
+    denoise(_base(aov_shot, plain, frames="3"), device=device)
+    for n in FOUR + [SUM]:
+        assert np.array_equal(_read(fin, 3, n), _read(plain, 3, n)), n
+    assert not np.array_equal(_read(fin, 3, L + "Combined"), _read(plain, 3, L + "Combined"))
