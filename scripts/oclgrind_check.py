@@ -57,7 +57,7 @@ CASES = {
     # smallest the halo allows, so that an 8x32 frame is processed in two overlapping bands
     "cycles-bands": ("cycles", dict(width=8, height=32, frames=3),
                      CYC + ["--id", "ViewLayer.Pref", "--radius", "1", "--window", "3",
-                            "--frames", "2"], "min"),
+                            "--search", "2", "--patch", "1", "--frames", "2"], "min"),
     # the first case in the CPU-like shape (16 lanes per work-item): Oclgrind runs the vector
     # builds too, and tests/test_oclgrind.py compares the two shapes' pixels (every frame
     # written in both: the guide bandwidths come from the first frame written)
