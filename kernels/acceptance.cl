@@ -8,11 +8,14 @@
  * conf (H,W) the effective number of samples.
  * Defines: NS (slots), NC (channels), BOX (box radius), HAS_REG (score/ident given), VW (lanes
  * per work-item, kernels/lanes.h: 1 builds the one body below as a scalar kernel).
- * Two kernels, launched in order: acceptance_luma (NDRange (W, H, NS)) writes each sample's
- * luminance and usability once, so that the box loops of acceptance (NDRange
- * (ceil(W / VW), H)) read one float and one byte per tap instead of the mask and every channel
- * (the same values, bit for bit: the box statistics read ~50 taps per sample, each of which was
- * re-derived every time).
+ * Three kernels, launched in order: acceptance_luma (NDRange (W, H, NS)) writes each sample's
+ * luminance and usability once; acceptance_prep (NDRange (ceil(W / VW), H)) writes per pixel
+ * the terms the box loops sum (the prep planes, below); acceptance (NDRange (ceil(W / VW), H))
+ * sums them over each pixel's box. A tap of a box loop reads one or two floats computed once
+ * per pixel instead of the masks and values of both pixels of a difference (~50 taps per
+ * sample and per noise estimate re-derived them every time), and the noise estimates of the
+ * luminance and of every channel share one loop: the same operations in the same order on the
+ * same values, so the same bits.
  */
 #ifndef NS
 #error "NS must be defined"
@@ -73,58 +76,92 @@ inline intN sw_exp2_above(floatN a)
     return select((intN)(0), ilogb(select((floatN)(1.0f), a, ok)) + 1, ok);
 }
 
-/* Neighbour pairs over each lane's box (pairs counted at their left / upper pixel,
- * both pixels usable by the masks m; v, m point at row 0 of their planes). want_max: the largest
- * |difference|; else half the smaller of the mean squared horizontal and vertical differences,
- * each divided by sn first (0 where the box has no pair or the result is not finite). */
-inline floatN sw_pairs(__global const float *v, __global const uchar *m, int y, int x, int H,
-                       int W, floatN sn, int want_max)
+/* x / 2^e for every float x as ((x * *a) * *b), a and b powers of two: the same bits as the
+ * division (an IEEE division by a power of two and a multiplication by its reciprocal round the
+ * same real number once), at the cost of two multiplications instead of a division per tap.
+ * The reciprocal 2^-e is a float for e >= -127 (a = 1); for e < -127 (e >= -148 here: the
+ * exponent of a float's power of two just above it) x is first scaled up by a = 2^(-e - 127),
+ * which is exact (|x| < 2^(e + 1) stays below FLT_MIN), then by b = 2^127, rounding once. */
+inline void sw_inv_pow2(intN e, floatN *a, floatN *b)
 {
-    floatN dmax = (floatN)(0.0f);
-    floatN sh = (floatN)(0.0f), nh = (floatN)(0.0f), sv = (floatN)(0.0f), nv = (floatN)(0.0f);
-    for (int dy = -BOX; dy <= BOX; ++dy) {
-        const int yy = y + dy;
-        if (yy < 0 || yy >= H) continue;
-        __global const float *row = v + (size_t)yy * W;
-        __global const uchar *mrow = m + (size_t)yy * W;
-        for (int dx = -BOX; dx <= BOX; ++dx) {
-            const int xx = x + dx;
-            const intN u0 = lanes_mask_or_zero(mrow, xx, W);
-            const floatN v0 = lanes_or_zero(row, xx, W);
-            const intN uh = u0 & lanes_mask_or_zero(mrow, xx + 1, W);
-            const floatN dh = lanes_or_zero(row, xx + 1, W) - v0;
-            intN uv = (intN)(0);
-            floatN dv = (floatN)(0.0f);
-            if (yy + 1 < H) {
-                uv = u0 & lanes_mask_or_zero(mrow + W, xx, W);
-                dv = lanes_or_zero(row + W, xx, W) - v0;
-            }
-            if (want_max) {
-                dmax = select(dmax, fmax(dmax, fabs(dh)), uh);
-                dmax = select(dmax, fmax(dmax, fabs(dv)), uv);
-            } else {
-                const floatN eh = dh / sn, ev = dv / sn;
-                sh += select((floatN)(0.0f), eh * eh, uh);
-                nh += select((floatN)(0.0f), (floatN)(1.0f), uh);
-                sv += select((floatN)(0.0f), ev * ev, uv);
-                nv += select((floatN)(0.0f), (floatN)(1.0f), uv);
-            }
-        }
-    }
-    if (want_max) return dmax;
+    const intN k = -e;
+    *a = ldexp((floatN)(1.0f), max(k - 127, (intN)(0)));
+    *b = ldexp((floatN)(1.0f), min(k, (intN)(127)));
+}
+
+/* Half the smaller of the mean squared horizontal and vertical neighbour differences, from their
+ * sums and counts (0 where the box has no pair or the result is not finite). */
+inline floatN sw_half_min(floatN sh, floatN nh, floatN sv, floatN nv)
+{
     const floatN eh = select((floatN)(INFINITY), sh / nh, nh > 0.0f);
     const floatN ev = select((floatN)(INFINITY), sv / nv, nv > 0.0f);
     const floatN r = 0.5f * fmin(eh, ev);
     return select((floatN)(0.0f), r, lanes_finite(r));
 }
 
-/* d = Y_s - Y_r at tap xx of row yy and whether both are usable (*m). */
-inline floatN sw_diff(__global const float *luma, __global const uchar *luma_ok, int s, int r,
-                      int yy, int xx, int H, int W, intN *m)
+/* ---- the prep planes, (NPREP, H, W) float32, in this order:
+ * for each slot s != r, j = s - (s > r):
+ *   P_DZ(j)  d = Y_s - Y_r where both are usable, else 0
+ *   P_MF(j)  1 where both are usable, else 0
+ * for the centre's neighbour pairs (counted at their left / upper pixel, both pixels usable):
+ *   P_UH, P_UV   1 where the horizontal / vertical pair is usable, else 0
+ *   P_MAX        the larger of its usable |Y differences| (0 if neither)
+ *   P_DH, P_DV   the Y difference of the usable pair, else 0
+ *   P_HZ(c), P_VZ(c)  the squared difference of channel c of the usable pair, else 0 */
+#define P_DZ(j) (j)
+#define P_MF(j) (NS - 1 + (j))
+#define P_UH (2 * (NS - 1))
+#define P_UV (P_UH + 1)
+#define P_MAX (P_UH + 2)
+#define P_DH (P_UH + 3)
+#define P_DV (P_UH + 4)
+#define P_HZ(c) (P_UH + 5 + (c))
+#define P_VZ(c) (P_UH + 5 + NC + (c))
+#define NPREP (P_UH + 5 + 2 * NC)
+
+__kernel void acceptance_prep(__global const float *samples, __global const float *luma,
+                              __global const uchar *luma_ok, __global float *prep, const int H,
+                              const int W)
 {
-    *m = lanes_mask_or_zero(luma_ok + PIX(r, yy, 0, H, W), xx, W) &
-         lanes_mask_or_zero(luma_ok + PIX(s, yy, 0, H, W), xx, W);
-    return lanes_or_zero(luma + PIX(s, yy, 0, H, W), xx, W) - lanes_or_zero(luma + PIX(r, yy, 0, H, W), xx, W);
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1);
+    if (x >= W || y >= H) return;
+    const int r = (NS - 1) / 2;
+#define SW_PLANE(p, yy) (prep + PIX(p, yy, 0, H, W))
+    const intN ur = lanes_mask_or_zero(luma_ok + PIX(r, y, 0, H, W), x, W);
+    const floatN yr = lanes_or_zero(luma + PIX(r, y, 0, H, W), x, W);
+    for (int s = 0; s < NS; ++s) {
+        if (s == r) continue;
+        const int j = s - (s > r);
+        const intN m2 = ur & lanes_mask_or_zero(luma_ok + PIX(s, y, 0, H, W), x, W);
+        const floatN d = lanes_or_zero(luma + PIX(s, y, 0, H, W), x, W) - yr;
+        lanes_store(SW_PLANE(P_DZ(j), y), x, W, select((floatN)(0.0f), d, m2));
+        lanes_store(SW_PLANE(P_MF(j), y), x, W, select((floatN)(0.0f), (floatN)(1.0f), m2));
+    }
+    const intN uh = ur & lanes_mask_or_zero(luma_ok + PIX(r, y, 0, H, W), x + 1, W);
+    const floatN dh = lanes_or_zero(luma + PIX(r, y, 0, H, W), x + 1, W) - yr;
+    intN uv = (intN)(0);
+    floatN dv = (floatN)(0.0f);
+    if (y + 1 < H) {
+        uv = ur & lanes_mask_or_zero(luma_ok + PIX(r, y + 1, 0, H, W), x, W);
+        dv = lanes_or_zero(luma + PIX(r, y + 1, 0, H, W), x, W) - yr;
+    }
+    lanes_store(SW_PLANE(P_UH, y), x, W, select((floatN)(0.0f), (floatN)(1.0f), uh));
+    lanes_store(SW_PLANE(P_UV, y), x, W, select((floatN)(0.0f), (floatN)(1.0f), uv));
+    lanes_store(SW_PLANE(P_MAX, y), x, W, fmax(select((floatN)(0.0f), fabs(dh), uh),
+                                               select((floatN)(0.0f), fabs(dv), uv)));
+    lanes_store(SW_PLANE(P_DH, y), x, W, select((floatN)(0.0f), dh, uh));
+    lanes_store(SW_PLANE(P_DV, y), x, W, select((floatN)(0.0f), dv, uv));
+    /* the noise loop's per-pixel terms: channel c's squared neighbour differences */
+    for (int c = 0; c < NC; ++c) {
+        __global const float *row = samples + RING(r, c, y, 0, NC, H, W);
+        const floatN v0 = lanes_or_zero(row, x, W);
+        const floatN eh = lanes_or_zero(row, x + 1, W) - v0;
+        floatN ev = (floatN)(0.0f);
+        if (y + 1 < H) ev = lanes_or_zero(row + W, x, W) - v0;
+        lanes_store(SW_PLANE(P_HZ(c), y), x, W, select((floatN)(0.0f), eh * eh, uh));
+        lanes_store(SW_PLANE(P_VZ(c), y), x, W, select((floatN)(0.0f), ev * ev, uv));
+    }
+#undef SW_PLANE
 }
 
 __kernel void acceptance(__global const float *samples, __global const uchar *valid,
@@ -132,6 +169,7 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
                              __global float *weights, __global float *centre,
                              __global float *noise_var, __global float *conf,
                              __global const float *luma, __global const uchar *luma_ok,
+                             __global const float *prep,
                              const int H, const int W, const int CI, const int s0,
                              const float kappa)
 {
@@ -142,6 +180,7 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
 #define SW_ROW(s, yy) (luma + PIX(s, yy, 0, H, W))
 #define SW_UROW(s, yy) (luma_ok + PIX(s, yy, 0, H, W))
 #define SW_CROW(s, c, yy) (samples + RING(s, c, yy, 0, NC, H, W))
+#define SW_TAP(p, yy, xx) lanes_or_zero(prep + PIX(p, yy, 0, H, W), xx, W)
 
     /* centre and its repair */
     const intN ok_r = lanes_mask_or_zero(SW_UROW(r, y), x, W);
@@ -191,12 +230,46 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
     const floatN foot = lanes_from_array(footv);
 #endif
 
-    /* noise level of the centre's luminance, for the structure test: the scale 2^nexp (nexp from
-     * the box's largest |Y neighbour difference|), then the sums of the scaled squares */
-    const intN nexp = sw_exp2_above(sw_pairs(SW_ROW(r, 0), SW_UROW(r, 0), y, x, H, W,
-                                             (floatN)(1.0f), 1));
-    const floatN sn = ldexp((floatN)(1.0f), nexp);
-    const floatN nvy = sw_pairs(SW_ROW(r, 0), SW_UROW(r, 0), y, x, H, W, sn, 0);
+    /* The box sums of the centre's neighbour pairs (taps in (dy, dx) order): the pair counts,
+     * the largest |Y difference| and, per channel, the squared differences (the spatial noise
+     * variance of the centre frame below); then the Y differences' squares divided by sn, the
+     * power of two just above that largest difference (the noise level of the centre's
+     * luminance, for the structure test). */
+    floatN nh = (floatN)(0.0f), nv = (floatN)(0.0f), ymax = (floatN)(0.0f);
+    floatN shc[NC], svc[NC];
+#pragma unroll
+    for (int c = 0; c < NC; ++c) shc[c] = svc[c] = (floatN)(0.0f);
+    for (int dy = -BOX; dy <= BOX; ++dy) {
+        const int yy = y + dy;
+        if (yy < 0 || yy >= H) continue;
+        for (int dx = -BOX; dx <= BOX; ++dx) {
+            const int xx = x + dx;
+            nh += SW_TAP(P_UH, yy, xx);
+            nv += SW_TAP(P_UV, yy, xx);
+            ymax = fmax(ymax, SW_TAP(P_MAX, yy, xx));
+#pragma unroll
+            for (int c = 0; c < NC; ++c) {
+                shc[c] += SW_TAP(P_HZ(c), yy, xx);
+                svc[c] += SW_TAP(P_VZ(c), yy, xx);
+            }
+        }
+    }
+    const intN nexp = sw_exp2_above(ymax);
+    floatN na, nb;
+    sw_inv_pow2(nexp, &na, &nb);
+    floatN shy = (floatN)(0.0f), svy = (floatN)(0.0f);
+    for (int dy = -BOX; dy <= BOX; ++dy) {
+        const int yy = y + dy;
+        if (yy < 0 || yy >= H) continue;
+        for (int dx = -BOX; dx <= BOX; ++dx) {
+            const int xx = x + dx;
+            const floatN eh = (SW_TAP(P_DH, yy, xx) * na) * nb;
+            const floatN ev = (SW_TAP(P_DV, yy, xx) * na) * nb;
+            shy += eh * eh;
+            svy += ev * ev;
+        }
+    }
+    const floatN nvy = sw_half_min(shy, nh, svy, nv);
 
     floatN s1w = (floatN)(0.0f), s2w = (floatN)(0.0f);
     for (int s = 0; s < NS; ++s) {
@@ -204,20 +277,21 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
         if (s == r) {
             w = select((floatN)(0.0f), (floatN)(1.0f), centre_ok);
         } else {
+            const int j = s - (s > r);
             const intN us = lanes_mask_or_zero(SW_UROW(s, y), x, W);
             const floatN ys = lanes_or_zero(SW_ROW(s, y), x, W);
-            /* pass 1: count and mean of d = Y_s - Y_r over each lane's box */
+            /* pass 1: count and mean of d = Y_s - Y_r over each lane's box (d = 0 where not
+             * both usable: adds nothing, and |d| <= the running maximum) */
             floatN n = (floatN)(0.0f), sd = (floatN)(0.0f), dmax = (floatN)(0.0f);
             for (int dy = -BOX; dy <= BOX; ++dy) {
                 const int yy = y + dy;
                 if (yy < 0 || yy >= H) continue;
                 for (int dx = -BOX; dx <= BOX; ++dx) {
                     const int xx = x + dx;
-                    intN m2;
-                    const floatN d = sw_diff(luma, luma_ok, s, r, yy, xx, H, W, &m2);
-                    n += select((floatN)(0.0f), (floatN)(1.0f), m2);
-                    sd += select((floatN)(0.0f), d, m2);
-                    dmax = select(dmax, fmax(dmax, fabs(d)), m2);
+                    const floatN d = SW_TAP(P_DZ(j), yy, xx);
+                    n += SW_TAP(P_MF(j), yy, xx);
+                    sd += d;
+                    dmax = fmax(dmax, fabs(d));
                 }
             }
             /* Scaled squares: d = a - b, its box mean m and e are divided by sc, the power of
@@ -228,6 +302,8 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
              * squares stayed in range the weights have the same bits as without it. */
             const intN sexp = sw_exp2_above(dmax);   /* dmax = f 2^sexp, 0.5 <= f < 1 */
             const floatN sc = ldexp((floatN)(1.0f), sexp);
+            floatN sa, sb;
+            sw_inv_pow2(sexp, &sa, &sb);
             const floatN mu = sd / n;
             const floatN m = mu / sc;
             /* pass 2: deviations from each lane's box mean */
@@ -237,10 +313,8 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
                 if (yy < 0 || yy >= H) continue;
                 for (int dx = -BOX; dx <= BOX; ++dx) {
                     const int xx = x + dx;
-                    intN m2;
-                    const floatN d = sw_diff(luma, luma_ok, s, r, yy, xx, H, W, &m2);
-                    const floatN e = (d - mu) / sc;
-                    dev2 += select((floatN)(0.0f), e * e, m2);
+                    const floatN e = ((SW_TAP(P_DZ(j), yy, xx) - mu) * sa) * sb;
+                    dev2 += select((floatN)(0.0f), e * e, SW_TAP(P_MF(j), yy, xx) != 0.0f);
                 }
             }
             const floatN var = dev2 / (n - 1.0f);
@@ -269,10 +343,10 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
 
     /* spatial noise variance of the centre frame, per channel: half the smaller of the mean
      * squared horizontal and vertical neighbour differences over the box (pairs counted at
-     * their left / upper pixel, both usable as gathered; / 1 is exact) */
+     * their left / upper pixel, both usable as gathered), from the box sums above */
     floatN nvar_c[NC];
     for (int c = 0; c < NC; ++c)
-        nvar_c[c] = sw_pairs(SW_CROW(r, c, 0), SW_UROW(r, 0), y, x, H, W, (floatN)(1.0f), 0);
+        nvar_c[c] = sw_half_min(shc[c], nh, svc[c], nv);
 
     for (int c = 0; c < NC; ++c) {
         lanes_store(centre + PIX(c, y, 0, H, W), x, W, cen[c]);
@@ -282,4 +356,5 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
 #undef SW_ROW
 #undef SW_UROW
 #undef SW_CROW
+#undef SW_TAP
 }

@@ -184,11 +184,15 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
             nbytes = S * fl + S * (2 * 2 * 4 * P + 2 * P) + S * CI * 4 * P + S * fl + S * P
         elif name == "acceptance_luma":      # stage 2b's pre-pass: samples + masks in, Y + flag out
             nbytes = S * fl + S * P + S * 4 * P + S * P
+        elif name == "acceptance_prep":      # Y + flag and the centre's samples in, the box terms out
+            nbytes = S * 4 * P + S * P + fl + 4 * P * (2 * (S - 1) + 5 + 2 * C)
         elif name in ("acceptance", "acceptance_vec"):
-            # stage 2b: samples and masks in, weights + centre + noise variance + confidence out;
-            # per (pixel, sample) 2 box passes of (2 BOX + 1)^2 taps; exps: one per sample
+            # stage 2b: samples, Y + flags and the box terms in (acceptance_prep), weights +
+            # centre + noise variance + confidence out; per (pixel, sample) 2 box passes of
+            # (2 BOX + 1)^2 taps; exps: one per sample
             exps = S * P
-            nbytes = S * fl + S * P + S * 4 * P + 2 * fl + 4 * P
+            nbytes = (S * fl + S * 4 * P + S * P + 4 * P * (2 * (S - 1) + 5 + 2 * C)
+                      + S * 4 * P + 2 * fl + 4 * P)
         elif name in ("temporal_blend", "temporal_blend_vec"):
             exps = S * P * C
             nbytes = S * fl + S * P + fl + 5 * fl

@@ -1,8 +1,11 @@
 """Stage 2b on the device: per-sample acceptance weights (kernels/acceptance.cl).
 
 Rules: quieten.reference.acceptance (the float64 reference the kernel is tested against).
-Two launches: a pre-pass (acceptance_luma) writes each sample's luminance and usability into
-scratch buffers that this object keeps (5 bytes per sample and pixel), then acceptance.
+Three launches: a pre-pass (acceptance_luma) writes each sample's luminance and usability into
+scratch buffers that this object keeps (5 bytes per sample and pixel), a second one
+(acceptance_prep) the per-pixel terms of the box sums (``prep_planes(S, C)`` float32 planes:
+each non-centre sample's luminance difference to the centre and its mask, the centre's neighbour
+differences, their masks and per channel their squares), then acceptance sums them over the box.
 Inputs are the gather's outputs (window order) plus, for the registration weight, its score
 buffer and the identifier ring with the centre's ring slot. Outputs: weights (S,H,W), the
 repaired centre (C,H,W), the spatial noise variance (C,H,W) and the confidence (H,W), all float32;
@@ -39,12 +42,19 @@ class Acceptance:
         self.kappa, self.box = float(kappa), int(box)
         self._dummy = device.empty(4)
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
+        self._prep_floats, self._prep = 0, None
 
     def _kernels(self, S: int, C: int, reg: bool):
         defines = {"NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg),
                    "VW": self.vector_width}
         prog = self.device.program("acceptance.cl", defines)
-        return cl.Kernel(prog, "acceptance_luma"), cl.Kernel(prog, "acceptance")
+        return (cl.Kernel(prog, "acceptance_luma"), cl.Kernel(prog, "acceptance_prep"),
+                cl.Kernel(prog, "acceptance"))
+
+    @staticmethod
+    def prep_planes(S: int, C: int) -> int:
+        """Float32 planes of acceptance_prep's output (NPREP in kernels/acceptance.cl)."""
+        return 2 * (S - 1) + 5 + 2 * C
 
     def _luma(self, n: int):
         """The pre-pass's (S, H, W) luminance and usability buffers, grown as needed (kept)."""
@@ -54,12 +64,21 @@ class Acceptance:
             self._luma_px = n
         return self._luma_buf, self._luma_ok
 
+    def _prep_buffer(self, n: int):
+        """acceptance_prep's planes, n floats, grown as needed (kept)."""
+        if self._prep_floats < n:
+            self._prep = self.device.empty(4 * n)
+            self._prep_floats = n
+        return self._prep
+
     @staticmethod
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         """Scores and weights (S float32 each), centre and noise variance (C each), confidence,
-        the luminance pre-pass (S float32 + S bytes); its box statistics reach BOX + 1 rows."""
+        the luminance pre-pass (S float32 + S bytes) and the box terms (prep_planes float32);
+        its box statistics reach BOX + 1 rows."""
         S, C = 2 * p.settings.radius + 1, len(p.channels)
-        return Needs(S * 4 * 2 + C * 4 * 2 + 4 + S * 5, BOX + 1)
+        return Needs(S * 4 * 2 + C * 4 * 2 + 4 + S * 5 + 4 * Acceptance.prep_planes(S, C),
+                     BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
                 score=None, ident=None, ident_slot: int = 0, CI: int = 0, wait_for=None):
@@ -67,16 +86,20 @@ class Acceptance:
         switch the registration weight on; either missing leaves it out."""
         reg = score is not None and ident is not None and CI > 0
         d = self._dummy
-        kl, k = self._kernels(S, C, reg)
+        kl, kp, k = self._kernels(S, C, reg)
         luma, luma_ok = self._luma(S * H * W)
+        prep = self._prep_buffer(self.prep_planes(S, C) * H * W)
+        q = self.device.queue
         kl.set_args(samples, valid, luma, luma_ok, np.int32(H), np.int32(W))
         glob, local = self.device.lanes_ndrange(W, 1, H, S)  # the device's shape (quieten.device)
-        ev = cl.enqueue_nd_range_kernel(self.device.queue, kl, glob, local, wait_for=wait_for)
-        k.set_args(samples, valid, score if reg else d, ident if reg else d, weights, centre,
-                   noise_var, conf, luma, luma_ok, np.int32(H), np.int32(W),
-                   np.int32(max(CI, 1)), np.int32(ident_slot), np.float32(self.kappa))
+        ev = cl.enqueue_nd_range_kernel(q, kl, glob, local, wait_for=wait_for)
+        kp.set_args(samples, luma, luma_ok, prep, np.int32(H), np.int32(W))
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H)
-        return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=[ev])
+        ev = cl.enqueue_nd_range_kernel(q, kp, glob, local, wait_for=[ev])
+        k.set_args(samples, valid, score if reg else d, ident if reg else d, weights, centre,
+                   noise_var, conf, luma, luma_ok, prep, np.int32(H), np.int32(W),
+                   np.int32(max(CI, 1)), np.int32(ident_slot), np.float32(self.kappa))
+        return cl.enqueue_nd_range_kernel(q, k, glob, local, wait_for=[ev])
 
     def run(self, samples, valid, score=None, ident=None):
         """numpy in/out (tests); ident (CI,H,W) is the centre frame's identifier.
