@@ -301,11 +301,10 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
              * cancels; a power of two makes every rescaling exact, so wherever the unscaled
              * squares stayed in range the weights have the same bits as without it. */
             const intN sexp = sw_exp2_above(dmax);   /* dmax = f 2^sexp, 0.5 <= f < 1 */
-            const floatN sc = ldexp((floatN)(1.0f), sexp);
-            floatN sa, sb;
+            floatN sa, sb;                           /* x / 2^sexp = (x * sa) * sb */
             sw_inv_pow2(sexp, &sa, &sb);
             const floatN mu = sd / n;
-            const floatN m = mu / sc;
+            const floatN m = (mu * sa) * sb;
             /* pass 2: deviations from each lane's box mean */
             floatN dev2 = (floatN)(0.0f);
             for (int dy = -BOX; dy <= BOX; ++dy) {
@@ -318,7 +317,7 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
                 }
             }
             const floatN var = dev2 / (n - 1.0f);
-            const floatN e = (ys - ym) / sc;
+            const floatN e = ((ys - ym) * sa) * sb;
             const intN vpos = var > 0.0f;
             const floatN z2 = select(select((floatN)(INFINITY), (floatN)(0.0f), m == 0.0f),
                                      n * m * m / var, vpos);

@@ -206,6 +206,26 @@ def test_weights_scale_free_under_powers_of_two(device, k):
     np.testing.assert_array_equal(f2, f1)
 
 
+def test_largest_differences_keep_their_weights(device):
+    """|d| in [2^127, FLT_MAX]: the scale 2^sexp is 2^128, which is not a float; the kernel
+    divides by it as two exact multiplications (via 2^-128, which is one), so the weights follow
+    the reference. Spikes of 1.4 2^127 in slot 0 (one per 8 x 8 block: at most one per box):
+    each box holding one has a huge variance, so the reference rejects slot 0 there; dividing by
+    ldexp(1, 128) = inf made that box's variance and mean 0, which accepted it (weight 1)."""
+    rng = np.random.default_rng(33)
+    S, C, H, W = 5, 1, 16, 24
+    x = rng.normal(1.0, 0.1, (S, C, H, W)).astype(np.float32)
+    x[0, 0, 4::8, 4::8] = np.float32(1.4 * 2.0 ** 127)
+    valid = np.ones((S, H, W), np.uint8)
+    kw, rw = _close(device, x, valid)
+    near = np.zeros((H, W), bool)                             # boxes that hold a spike
+    for y in range(4, H, 8):
+        for xx in range(4, W, 8):
+            near[max(y - 3, 0):y + 4, max(xx - 3, 0):xx + 4] = True
+    assert rw[0][near].max() < 1e-3 and kw[0][near].max() < 1e-3
+    assert np.median(kw[0][~near]) > 0.8 and np.all(kw[2] == 1.0)   # the rest: noise only
+
+
 def _stripes(S, C, H, W, shifts, sigma, seed):
     """Vertical stripes of period 7 (= the box width, so a box mean of any shift of them is 0
     away from the image edges), slot s shifted by shifts[s] pixels, plus independent noise."""

@@ -61,13 +61,17 @@ from quieten.method import BOX, KAPPA  # noqa: F401 (re-exported for the tests)
 
 
 def _boxsum(a: np.ndarray, R: int) -> np.ndarray:
-    """Sum over the (2R+1)^2 box around each pixel of the last two axes, zero outside."""
+    """Sum over the (2R+1)^2 box around each pixel of the last two axes, zero outside: the
+    (2R+1)^2 shifted copies added directly (a summed-area table's differences cancel
+    catastrophically next to a huge value elsewhere in its rows and columns: a 1e38 sample put
+    errors of ~1e22 into boxes that do not hold it)."""
     H, W = a.shape[-2:]
-    p = np.zeros(a.shape[:-2] + (H + 2 * R + 1, W + 2 * R + 1))
-    p[..., 1:H + 2 * R + 1, 1:W + 2 * R + 1] = np.pad(a, [(0, 0)] * (a.ndim - 2) + [(R, R), (R, R)])
-    c = p.cumsum(-1).cumsum(-2)
-    K = 2 * R + 1
-    return c[..., K:, K:] - c[..., :-K, K:] - c[..., K:, :-K] + c[..., :-K, :-K]
+    p = np.pad(a, [(0, 0)] * (a.ndim - 2) + [(R, R), (R, R)])
+    out = np.zeros(p.shape[:-2] + (H, W), np.result_type(a.dtype, np.float64))
+    for dy in range(2 * R + 1):
+        for dx in range(2 * R + 1):
+            out = out + p[..., dy:dy + H, dx:dx + W]
+    return out
 
 
 def smooth_step(q2):
