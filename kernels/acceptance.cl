@@ -283,13 +283,21 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
             /* pass 1: count and mean of d = Y_s - Y_r over each lane's box (d = 0 where not
              * both usable: adds nothing, and |d| <= the running maximum) */
             floatN n = (floatN)(0.0f), sd = (floatN)(0.0f), dmax = (floatN)(0.0f);
+            floatN dd[(2 * BOX + 1) * (2 * BOX + 1)], mm[(2 * BOX + 1) * (2 * BOX + 1)];
             for (int dy = -BOX; dy <= BOX; ++dy) {
                 const int yy = y + dy;
-                if (yy < 0 || yy >= H) continue;
+                const int t0 = (dy + BOX) * (2 * BOX + 1);
+                if (yy < 0 || yy >= H) {
+                    for (int t = 0; t < 2 * BOX + 1; ++t) dd[t0 + t] = mm[t0 + t] = (floatN)(0.0f);
+                    continue;
+                }
                 for (int dx = -BOX; dx <= BOX; ++dx) {
                     const int xx = x + dx;
                     const floatN d = SW_TAP(P_DZ(j), yy, xx);
-                    n += SW_TAP(P_MF(j), yy, xx);
+                    const floatN mf = SW_TAP(P_MF(j), yy, xx);
+                    dd[t0 + dx + BOX] = d;
+                    mm[t0 + dx + BOX] = mf;
+                    n += mf;
                     sd += d;
                     dmax = fmax(dmax, fabs(d));
                 }
@@ -307,14 +315,9 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
             const floatN m = (mu * sa) * sb;
             /* pass 2: deviations from each lane's box mean */
             floatN dev2 = (floatN)(0.0f);
-            for (int dy = -BOX; dy <= BOX; ++dy) {
-                const int yy = y + dy;
-                if (yy < 0 || yy >= H) continue;
-                for (int dx = -BOX; dx <= BOX; ++dx) {
-                    const int xx = x + dx;
-                    const floatN e = ((SW_TAP(P_DZ(j), yy, xx) - mu) * sa) * sb;
-                    dev2 += select((floatN)(0.0f), e * e, SW_TAP(P_MF(j), yy, xx) != 0.0f);
-                }
+            for (int t = 0; t < (2 * BOX + 1) * (2 * BOX + 1); ++t) {
+                const floatN e = ((dd[t] - mu) * sa) * sb;
+                dev2 += select((floatN)(0.0f), e * e, mm[t] != 0.0f);
             }
             const floatN var = dev2 / (n - 1.0f);
             const floatN e = ((ys - ym) * sa) * sb;
