@@ -9,7 +9,11 @@
  *
  * Inputs are rings of NR frames (planar, RING layout); slots[k + r] is the ring slot of time
  * offset k or -1. Outputs are in window order: samples (S,C,H,W), valid (S,H,W), score (S,H,W).
- * Defines: BILINEAR (0/1), IDENT_MODE (IDENT_NONE/DISTANCE/EXACT).
+ * Defines: BILINEAR (0/1), IDENT_MODE (IDENT_NONE/DISTANCE/EXACT), VW (lanes per work-item,
+ * kernels/lanes.h: a work-item takes VW x-adjacent pixels, NDRange (ceil(W / VW), H); 1 builds
+ * the same body as a scalar kernel). Each lane follows its own chain: its reads are per-lane
+ * gathers, its branches masks (a lane whose chain has stopped reads a pixel of its own row and
+ * adds nothing). Channel-agnostic: C is an argument, every channel is gathered the same way.
  */
 #ifndef BILINEAR
 #define BILINEAR 0
@@ -18,6 +22,10 @@
 #define IDENT_MODE IDENT_NONE
 #endif
 #define TG_TAPS (BILINEAR ? 4 : 1)
+#ifndef VW
+#define VW 16
+#endif
+#include "lanes.h"
 
 /* Translation invariance: the traced position is never formed in absolute float coordinates.
  * A chain carries its offset (ox, oy) from the start pixel (x, y) (exact ints), starting at 0 and
@@ -25,29 +33,65 @@
  * (another row origin) or cropped gives the whole frame's bits ((float)y + vy rounds differently
  * at y = 14 than at y = 7). Taps are x + floor(ox) with weight ox - floor(ox); the inside test
  * -0.5 <= x + ox < W - 0.5 is done on the offset against exact integer bounds. */
-inline int tg_inside(int x, int y, float ox, float oy, int H, int W)
+inline intN tg_inside(intN x, int y, floatN ox, floatN oy, int H, int W)
 {
     /* written so that NaN is outside */
-    return ox >= -0.5f - (float)x && ox < (float)(W - x) - 0.5f &&
-           oy >= -0.5f - (float)y && oy < (float)(H - y) - 0.5f;
+    return (ox >= -0.5f - convert_floatN(x)) & (ox < convert_floatN(W - x) - 0.5f) &
+           (oy >= -0.5f - (float)y) & (oy < (float)(H - y) - 0.5f);
 }
 
-/* Reads at pixel (x, y) + offset (ox, oy), which must be inside the image: pixel indices and
- * weights; w = 0 = unused. */
-inline void tg_taps(int x, int y, float ox, float oy, int H, int W, int *tx, int *ty, float *tw)
+#ifndef convert_intN
+#define convert_intN convert_int   /* VW = 1: lanes.h names only the float conversion */
+#endif
+
+/* p[i] on every lane (i in range on every lane: lanes whose chain has stopped read a pixel of
+ * their own row). Where the lanes' pixels are adjacent (i = i0, i0 + 1, ...: the common case of
+ * smooth motion) one vector load reads the same values. */
+#if VW == 1
+inline float tg_gather(__global const float *p, int i) { return p[i]; }
+inline int tg_gather_mask(__global const uchar *p, int i) { return p[i] != 0; }
+#else
+inline floatN tg_gather(__global const float *p, intN i)
+{
+    const int i0 = i.s0;
+    if (all(i == i0 + lanes_iota())) return vloadN(0, p + i0);
+    int ii[VW];
+    float v[VW];
+    vstoreN(i, 0, ii);
+    for (int l = 0; l < VW; ++l) v[l] = p[ii[l]];
+    return vloadN(0, v);
+}
+inline intN tg_gather_mask(__global const uchar *p, intN i)
+{
+    const int i0 = i.s0;
+    if (all(i == i0 + lanes_iota())) return convert_intN(vloadN(0, p + i0)) != 0;
+    int ii[VW], v[VW];
+    vstoreN(i, 0, ii);
+    for (int l = 0; l < VW; ++l) v[l] = p[ii[l]] ? -1 : 0;
+    return vloadN(0, v);
+}
+#endif
+
+/* Reads at pixel (x, y) + offset (ox, oy), which must be inside the image (lanes that are not
+ * pass offset 0): per tap the pixel's index in its plane, ty * W + tx, and its weight;
+ * w = 0 = unused. */
+inline void tg_taps(intN x, int y, floatN ox, floatN oy, int H, int W, intN *ti, floatN *tw)
 {
 #if BILINEAR
-    float fx = floor(ox), fy = floor(oy);
-    float ax = ox - fx, ay = oy - fy;
-    int ix = x + (int)fx, iy = y + (int)fy;
-    tx[0] = clamp_index(ix, W);     ty[0] = clamp_index(iy, H);     tw[0] = (1.0f - ax) * (1.0f - ay);
-    tx[1] = clamp_index(ix, W);     ty[1] = clamp_index(iy + 1, H); tw[1] = (1.0f - ax) * ay;
-    tx[2] = clamp_index(ix + 1, W); ty[2] = clamp_index(iy, H);     tw[2] = ax * (1.0f - ay);
-    tx[3] = clamp_index(ix + 1, W); ty[3] = clamp_index(iy + 1, H); tw[3] = ax * ay;
+    const floatN fx = floor(ox), fy = floor(oy);
+    const floatN ax = ox - fx, ay = oy - fy;
+    const intN ix = x + convert_intN(fx), iy = y + convert_intN(fy);
+    const intN x0 = clamp(ix, 0, W - 1), x1 = clamp(ix + 1, 0, W - 1);
+    const intN y0 = clamp(iy, 0, H - 1), y1 = clamp(iy + 1, 0, H - 1);
+    ti[0] = y0 * W + x0; tw[0] = (1.0f - ax) * (1.0f - ay);
+    ti[1] = y1 * W + x0; tw[1] = (1.0f - ax) * ay;
+    ti[2] = y0 * W + x1; tw[2] = ax * (1.0f - ay);
+    ti[3] = y1 * W + x1; tw[3] = ax * ay;
 #else
-    tx[0] = clamp_index(x + (int)floor(ox + 0.5f), W);
-    ty[0] = clamp_index(y + (int)floor(oy + 0.5f), H);
-    tw[0] = 1.0f;
+    const intN tx = clamp(x + convert_intN(floor(ox + 0.5f)), 0, W - 1);
+    const intN ty = clamp(y + convert_intN(floor(oy + 0.5f)), 0, H - 1);
+    ti[0] = ty * W + tx;
+    tw[0] = (floatN)(1.0f);
 #endif
 }
 
@@ -61,97 +105,124 @@ __kernel void temporal_gather(
     const int has_fwd, const int has_fwd_valid, const int has_bwd, const int has_bwd_valid,
     const int write_score, const float thr_abs, const float thr_rel)
 {
-    int x = get_global_id(0), y = get_global_id(1);
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
-    size_t plane = (size_t)H * (size_t)W;
-    size_t p = (size_t)y * W + x;
-    int s0 = slots[R];
+    const size_t plane = (size_t)H * (size_t)W;
+    const intN xl = x + lanes_iota();          /* each lane's pixel */
+    const intN inb = xl < W;                   /* lanes on the row */
+    const int s0 = slots[R];
 
     for (int c = 0; c < C; ++c)
-        samples[RING(R, c, y, x, C, H, W)] = values[RING(s0, c, y, x, C, H, W)];
-    valid[RING(R, 0, y, x, 1, H, W)] = 1;
-    if (write_score) score[RING(R, 0, y, x, 1, H, W)] = 0.0f;
+        lanes_store(samples + RING(R, c, y, 0, C, H, W), x, W,
+                    lanes_or_zero(values + RING(s0, c, y, 0, C, H, W), x, W));
+    lanes_store_mask(valid + PIX(R, y, 0, H, W), x, W, (intN)(LANES_TRUE));
+    if (write_score) lanes_store(score + PIX(R, y, 0, H, W), x, W, (floatN)(0.0f));
 
 #if IDENT_MODE != IDENT_NONE
-    __global const float *src = ident + RING(s0, 0, y, x, CI, H, W);
-    float thr = 0.0f, slack = 0.0f;
+    const int nci = IDENT_MODE == IDENT_DISTANCE ? (CI < 3 ? CI : 3) : 1;
+    floatN src[3];                             /* the centre's identifier */
+    for (int c = 0; c < 3; ++c)
+        src[c] = c < nci ? lanes_clamped(ident + RING(s0, c, y, 0, CI, H, W), x, W)
+                         : (floatN)(0.0f);
+    floatN thr = (floatN)(0.0f), slack = (floatN)(0.0f);
 #if IDENT_MODE == IDENT_DISTANCE
-    float foot = ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x, y, H, W, CI);
+    float footv[VW];
+    for (int l = 0; l < VW; ++l)
+        footv[l] = x + l < W ? ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x + l, y, H, W, CI)
+                             : 0.0f;
+    const floatN foot = lanes_from_array(footv);
     thr = thr_abs + thr_rel * foot;
     slack = thr + 2.0f * foot;
 #endif
 #endif
 
     for (int dir = 0; dir < 2; ++dir) {
-        int step = dir == 0 ? 1 : -1;
+        const int step = dir == 0 ? 1 : -1;
         __global const float *vec = dir == 0 ? fwd : bwd;
         __global const uchar *vmask = dir == 0 ? fwd_valid : bwd_valid;
-        int has_mask = dir == 0 ? has_fwd_valid : has_bwd_valid;
-        int alive = dir == 0 ? has_fwd : has_bwd;
-        float ox = 0.0f, oy = 0.0f;  /* offset from (x, y): see tg_inside */
+        const int has_mask = dir == 0 ? has_fwd_valid : has_bwd_valid;
+        intN alive = (dir == 0 ? has_fwd : has_bwd) ? inb : (intN)(0);
+        floatN ox = (floatN)(0.0f), oy = (floatN)(0.0f);  /* offset from (x, y): see tg_inside */
         for (int k = 1; k <= R; ++k) {
-            int jt = R + step * k;
-            float d = 0.0f;
-            int tx[4], ty[4];
-            float tw[4];
-            if (alive) {
-                int sf = slots[R + step * (k - 1)], st = slots[jt];
-                alive = sf >= 0 && st >= 0;
-                if (alive) {
-                    float vx = 0.0f, vy = 0.0f;
-                    tg_taps(x, y, ox, oy, H, W, tx, ty, tw);
-                    for (int i = 0; i < TG_TAPS; ++i) {
-                        if (!(tw[i] > 0.0f)) continue;
-                        if (has_mask && !vmask[RING(sf, 0, ty[i], tx[i], 1, H, W)]) alive = 0;
-                        vx += tw[i] * vec[RING(sf, 0, ty[i], tx[i], 2, H, W)];
-                        vy += tw[i] * vec[RING(sf, 1, ty[i], tx[i], 2, H, W)];
-                    }
-                    alive = alive && finite_f(vx) && finite_f(vy);
-                    ox += vx;
-                    oy += vy;
-                    alive = alive && tg_inside(x, y, ox, oy, H, W);
+            const int jt = R + step * k;
+            floatN d = (floatN)(0.0f);
+            intN ti[TG_TAPS];
+            floatN tw[TG_TAPS];
+            for (int i = 0; i < TG_TAPS; ++i) { ti[i] = (intN)(0); tw[i] = (floatN)(0.0f); }
+            const int sf = slots[R + step * (k - 1)], st = slots[jt];
+            if (!(sf >= 0 && st >= 0)) alive = (intN)(0);
+            if (lanes_any(alive)) {
+                /* the vector at the chain's position, weights > 0 only (a lane adds +0 for the
+                 * others: the sums start at +0 and never become -0, so the bits are those of
+                 * skipping them) */
+                floatN vx = (floatN)(0.0f), vy = (floatN)(0.0f);
+                tg_taps(xl, y, select((floatN)(0.0f), ox, alive), select((floatN)(0.0f), oy, alive),
+                        H, W, ti, tw);
+                __global const float *vb = vec + RING(sf, 0, 0, 0, 2, H, W);
+                for (int i = 0; i < TG_TAPS; ++i) {
+                    const intN use = tw[i] > 0.0f;
+                    if (has_mask)
+                        alive = alive & ((use == 0) | tg_gather_mask(vmask + PIX(sf, 0, 0, H, W), ti[i]));
+                    vx += select((floatN)(0.0f), tw[i] * tg_gather(vb, ti[i]), use);
+                    vy += select((floatN)(0.0f), tw[i] * tg_gather(vb + plane, ti[i]), use);
                 }
-                if (alive) {
-                    tg_taps(x, y, ox, oy, H, W, tx, ty, tw);
+                alive = alive & lanes_finite(vx) & lanes_finite(vy);
+                ox += vx;
+                oy += vy;
+                alive = alive & tg_inside(xl, y, ox, oy, H, W);
+            }
+            if (lanes_any(alive)) {
+                tg_taps(xl, y, select((floatN)(0.0f), ox, alive), select((floatN)(0.0f), oy, alive),
+                        H, W, ti, tw);
 #if IDENT_MODE == IDENT_EXACT
-                    for (int i = 0; i < TG_TAPS; ++i) {
-                        if (!(tw[i] > 0.0f)) continue;
-                        float dt = ident_distance(ident + RING(st, 0, ty[i], tx[i], CI, H, W), src, plane, CI, IDENT_EXACT);
-                        if (!(dt <= 0.0f)) alive = 0;
-                    }
+                for (int i = 0; i < TG_TAPS; ++i) {
+                    const floatN va = tg_gather(ident + RING(st, 0, 0, 0, CI, H, W), ti[i]);
+                    alive = alive & (((tw[i] > 0.0f) == 0) | (lanes_finite(va) & (va == src[0])));
+                }
 #elif IDENT_MODE == IDENT_DISTANCE
-                    float acc[3] = {0.0f, 0.0f, 0.0f};
-                    int nc = CI < 3 ? CI : 3;
-                    for (int i = 0; i < TG_TAPS; ++i) {
-                        if (!(tw[i] > 0.0f)) continue;
-                        __global const float *tap = ident + RING(st, 0, ty[i], tx[i], CI, H, W);
-                        for (int c = 0; c < nc; ++c) acc[c] += tw[i] * tap[c * plane];
+                floatN acc[3] = {(floatN)(0.0f), (floatN)(0.0f), (floatN)(0.0f)};
+                for (int i = 0; i < TG_TAPS; ++i) {
+                    const intN use = tw[i] > 0.0f;
+                    __global const float *tap = ident + RING(st, 0, 0, 0, CI, H, W);
 #if BILINEAR
-                        float dt = ident_distance(tap, src, plane, CI, IDENT_DISTANCE);
-                        if (!(dt <= slack)) alive = 0;
+                    floatN s = (floatN)(0.0f);
+#endif
+                    for (int c = 0; c < nci; ++c) {
+                        const floatN t = tg_gather(tap + c * plane, ti[i]);
+                        acc[c] += select((floatN)(0.0f), tw[i] * t, use);
+#if BILINEAR
+                        const floatN e = t - src[c];
+                        s += e * e;
 #endif
                     }
-                    float s2 = 0.0f;
-                    for (int c = 0; c < nc; ++c) {
-                        float e = acc[c] - src[c * plane];
-                        s2 += e * e;
-                    }
-                    d = finite_f(s2) ? sqrt(s2) : NAN;
-                    if (!(d <= thr)) alive = 0;
+#if BILINEAR
+                    const floatN dt = select((floatN)(NAN), sqrt(s), lanes_finite(s));
+                    alive = alive & ((use == 0) | (dt <= slack));
 #endif
                 }
+                floatN s2 = (floatN)(0.0f);
+                for (int c = 0; c < nci; ++c) {
+                    const floatN e = acc[c] - src[c];
+                    s2 += e * e;
+                }
+                d = select((floatN)(NAN), sqrt(s2), lanes_finite(s2));
+                alive = alive & (d <= thr);
+#endif
             }
+            const int live = lanes_any(alive);
             for (int c = 0; c < C; ++c) {
-                float v = 0.0f;
-                if (alive) {
-                    int st = slots[jt];
+                floatN v = (floatN)(0.0f);
+                if (live) {
+                    __global const float *vc = values + RING(st, c, 0, 0, C, H, W);
                     for (int i = 0; i < TG_TAPS; ++i)
-                        if (tw[i] > 0.0f) v += tw[i] * values[RING(st, c, ty[i], tx[i], C, H, W)];
+                        v += select((floatN)(0.0f), tw[i] * tg_gather(vc, ti[i]),
+                                    alive & (tw[i] > 0.0f));
                 }
-                samples[RING(jt, c, y, x, C, H, W)] = v;
+                lanes_store(samples + RING(jt, c, y, 0, C, H, W), x, W, v);
             }
-            valid[RING(jt, 0, y, x, 1, H, W)] = (uchar)(alive ? 1 : 0);
-            if (write_score) score[RING(jt, 0, y, x, 1, H, W)] = alive ? d : 0.0f;
+            lanes_store_mask(valid + PIX(jt, y, 0, H, W), x, W, alive);
+            if (write_score)
+                lanes_store(score + PIX(jt, y, 0, H, W), x, W, select((floatN)(0.0f), d, alive));
         }
     }
 }

@@ -266,3 +266,39 @@ def test_float_vectors_same_chain_as_reference(device, bilinear):
     fw[:, :, 3] = rng.normal(0, 1.3, fw[:, :, 3].shape).astype(np.float32)
     # no identifier: a float32 vs float64 identifier distance near the threshold is not the point
     _compare(device, (values, np.ones(17, bool), fw, None, bw, None, None), bilinear=bilinear)
+
+
+@pytest.mark.parametrize("W", [1, 5, 16, 17, 33])
+@pytest.mark.parametrize("vw", [2, 8, 16])
+def test_vector_widths_and_row_tails(device, W, vw):
+    """Every vector width against the scalar build (VW=1) bit for bit, on widths that leave a
+    partial last work-item: constant motion (the lanes' reads are adjacent: one vector load) and
+    per-pixel motion with NaN/Inf vectors and invalid vector masks (per-lane reads), both read
+    modes, both identifier modes; the scalar build against the reference (equal masks)."""
+    rng = np.random.default_rng(11 * W + vw)
+    S, C, H = 5, 3, 7
+    values = rng.random((S, C, H, W)).astype(np.float32)
+    values[rng.random(values.shape) < 0.02] = np.nan
+    const = np.broadcast_to(np.array([1.25, -0.5], np.float32)[None, :, None, None],
+                            (S, 2, H, W)).copy()
+    wavy = _dyadic(rng, 1.2, (S, 2, H, W))
+    wavy[rng.random(wavy.shape) < 0.03] = np.nan
+    wavy[rng.random(wavy.shape) < 0.01] = np.inf
+    fv = (rng.random((S, H, W)) < 0.9).astype(np.uint8)
+    idd = np.zeros((S, 3, H, W), np.float32)
+    idd[:, 0] = 10.0 * rng.integers(0, 3, (S, H, W))
+    ide = rng.integers(0, 2, (S, 1, H, W)).astype(np.float32)
+    present = np.ones(S, bool)
+    for vec, mask in ((const, None), (wavy, fv)):
+        for bil in (False, True):
+            for idn, mode in ((idd, "distance"), (ide, "exact"), (None, "distance")):
+                opts = dict(bilinear=bil, ident_mode=mode, ident_threshold=0.5)
+                args = (values, present, vec, mask, -vec, mask, idn)
+                a = TemporalGather(device, opts, vector_width=1).run(*args, return_score=True)
+                b = TemporalGather(device, opts, vector_width=vw).run(*args, return_score=True)
+                for x, y in zip(a, b):
+                    np.testing.assert_array_equal(x.view(np.uint8), y.view(np.uint8))
+                ref = reference(*args, **TemporalGather(device, opts).reference_kwargs())
+                np.testing.assert_array_equal(a[1], ref[1])
+    with pytest.raises(ValueError):
+        TemporalGather(device, vector_width=3)

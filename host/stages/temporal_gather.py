@@ -46,9 +46,21 @@ class GatherOptions:
 
 
 class TemporalGather:
-    def __init__(self, device: Device, options=None):
+    """``TemporalGather(device, options=None, vector_width=None)``.
+
+    ``vector_width`` (1, 2, 4, 8 or 16; None: the device's shape, quieten.device): each
+    work-item follows the chains of that many x-adjacent pixels as lanes (-DVW, kernels/lanes.h;
+    1 builds the same body as a scalar kernel). Every width gives the same bits
+    (tests/test_temporal_gather.py).
+    """
+
+    def __init__(self, device: Device, options=None, vector_width: int | None = None):
         self.device = device
         self.options = GatherOptions.coerce(options)
+        vw = device.shape.vector_width if vector_width is None else int(vector_width)
+        if vw not in (1, 2, 4, 8, 16):
+            raise ValueError(f"vector_width must be 1, 2, 4, 8 or 16, not {vector_width}")
+        self.vector_width = vw
         if self.options.ident_mode not in ("distance", "exact"):
             raise ValueError(f"ident_mode must be 'distance' or 'exact', not {self.options.ident_mode!r}")
         self._dummy = device.empty(4)
@@ -56,7 +68,8 @@ class TemporalGather:
     def _kernel(self, has_ident: bool):
         mode = self.options.ident_mode if has_ident else "none"
         prog = self.device.program("temporal_gather.cl", {
-            "BILINEAR": int(bool(self.options.bilinear)), "IDENT_MODE": _MODE_DEFINE[mode]})
+            "BILINEAR": int(bool(self.options.bilinear)), "IDENT_MODE": _MODE_DEFINE[mode],
+            "VW": self.vector_width})
         return cl.Kernel(prog, "temporal_gather")
 
     @staticmethod
@@ -89,7 +102,7 @@ class TemporalGather:
                    np.int32(backward is not None), np.int32(backward_valid is not None),
                    np.int32(score is not None), np.float32(self.options.ident_threshold),
                    np.float32(self.options.ident_relative))
-        glob, local = self.device.lanes_ndrange(W, 1, H)  # the device's shape (quieten.device)
+        glob, local = self.device.lanes_ndrange(W, self.vector_width, H)  # quieten.device
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
 
     def run(self, values, present, forward, forward_valid, backward, backward_valid, ident,
