@@ -223,11 +223,7 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
     }
     const floatN ym = select((floatN)(0.0f), 0.5f * (mlo + mhi), nu > 0);
 #if HAS_REG
-    float footv[VW];
-    for (int l = 0; l < VW; ++l)
-        footv[l] = x + l < W ? ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x + l, y, H, W, CI)
-                             : 0.0f;
-    const floatN foot = lanes_from_array(footv);
+    const floatN foot = lanes_ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x, y, H, W, CI);
 #endif
 
     /* The box sums of the centre's neighbour pairs (taps in (dy, dx) order): the pair counts,

@@ -132,4 +132,42 @@ inline intN lanes_iota(void)
 inline intN lanes_finite(floatN v) { return (v == v) & (fabs(v) <= FLT_MAX); }
 #endif
 
+/* ident_footprint (common.h) of the lanes' pixels: the same operations per lane (so the same
+ * bits), the neighbours read as lanes. Lanes past the row's end get a value they never use. */
+inline floatN lanes_ident_distance(const floatN *a, const floatN *b, int n)
+{
+    floatN s = (floatN)(0.0f);
+    for (int c = 0; c < n; ++c) {
+        const floatN d = a[c] - b[c];
+        s += d * d;
+    }
+    return select((floatN)(NAN), sqrt(s), lanes_finite(s));
+}
+
+inline floatN lanes_ident_footprint(__global const float *img, int x, int y, int H, int W, int ci)
+{
+    const size_t stride = (size_t)H * (size_t)W;
+    const int n = ci < 3 ? ci : 3;
+    floatN c0[3], nb[3];
+    __global const float *row = img + (size_t)y * W;
+    for (int c = 0; c < n; ++c) c0[c] = lanes_clamped(row + c * stride, x, W);
+    const intN xl = x + lanes_iota();
+    floatN fx = (floatN)(INFINITY), fy = (floatN)(INFINITY);
+    for (int c = 0; c < n; ++c) nb[c] = lanes_clamped(row + c * stride, x - 1, W);
+    fx = select(fx, fmin(fx, lanes_ident_distance(c0, nb, n)), xl > 0);
+    for (int c = 0; c < n; ++c) nb[c] = lanes_clamped(row + c * stride, x + 1, W);
+    fx = select(fx, fmin(fx, lanes_ident_distance(c0, nb, n)), xl < W - 1);
+    if (y > 0) {
+        for (int c = 0; c < n; ++c) nb[c] = lanes_clamped(row - W + c * stride, x, W);
+        fy = fmin(fy, lanes_ident_distance(c0, nb, n));
+    }
+    if (y < H - 1) {
+        for (int c = 0; c < n; ++c) nb[c] = lanes_clamped(row + W + c * stride, x, W);
+        fy = fmin(fy, lanes_ident_distance(c0, nb, n));
+    }
+    fx = select(fx, (floatN)(0.0f), fx == INFINITY);
+    fy = select(fy, (floatN)(0.0f), fy == INFINITY);
+    return fmax(fx, fy);
+}
+
 #endif

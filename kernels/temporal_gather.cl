@@ -126,11 +126,7 @@ __kernel void temporal_gather(
                          : (floatN)(0.0f);
     floatN thr = (floatN)(0.0f), slack = (floatN)(0.0f);
 #if IDENT_MODE == IDENT_DISTANCE
-    float footv[VW];
-    for (int l = 0; l < VW; ++l)
-        footv[l] = x + l < W ? ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x + l, y, H, W, CI)
-                             : 0.0f;
-    const floatN foot = lanes_from_array(footv);
+    const floatN foot = lanes_ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x, y, H, W, CI);
     thr = thr_abs + thr_rel * foot;
     slack = thr + 2.0f * foot;
 #endif
