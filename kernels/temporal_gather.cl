@@ -72,6 +72,10 @@ inline intN tg_gather_mask(__global const uchar *p, intN i)
 }
 #endif
 
+/* clamp_index (common.h) on lanes. Bounds as vectors: Oclgrind 21.10's clamp(intN, int, int)
+ * returned 0 on lanes other than the first (seen as reads outside the buffers). */
+inline intN tg_clamp(intN v, int n) { return min(max(v, (intN)(0)), (intN)(n - 1)); }
+
 /* Reads at pixel (x, y) + offset (ox, oy), which must be inside the image (lanes that are not
  * pass offset 0): per tap the pixel's index in its plane, ty * W + tx, and its weight;
  * w = 0 = unused. */
@@ -81,15 +85,15 @@ inline void tg_taps(intN x, int y, floatN ox, floatN oy, int H, int W, intN *ti,
     const floatN fx = floor(ox), fy = floor(oy);
     const floatN ax = ox - fx, ay = oy - fy;
     const intN ix = x + convert_intN(fx), iy = y + convert_intN(fy);
-    const intN x0 = clamp(ix, 0, W - 1), x1 = clamp(ix + 1, 0, W - 1);
-    const intN y0 = clamp(iy, 0, H - 1), y1 = clamp(iy + 1, 0, H - 1);
+    const intN x0 = tg_clamp(ix, W), x1 = tg_clamp(ix + 1, W);
+    const intN y0 = tg_clamp(iy, H), y1 = tg_clamp(iy + 1, H);
     ti[0] = y0 * W + x0; tw[0] = (1.0f - ax) * (1.0f - ay);
     ti[1] = y1 * W + x0; tw[1] = (1.0f - ax) * ay;
     ti[2] = y0 * W + x1; tw[2] = ax * (1.0f - ay);
     ti[3] = y1 * W + x1; tw[3] = ax * ay;
 #else
-    const intN tx = clamp(x + convert_intN(floor(ox + 0.5f)), 0, W - 1);
-    const intN ty = clamp(y + convert_intN(floor(oy + 0.5f)), 0, H - 1);
+    const intN tx = tg_clamp(x + convert_intN(floor(ox + 0.5f)), W);
+    const intN ty = tg_clamp(y + convert_intN(floor(oy + 0.5f)), H);
     ti[0] = ty * W + tx;
     tw[0] = (floatN)(1.0f);
 #endif
