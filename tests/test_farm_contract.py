@@ -172,9 +172,9 @@ def test_defaults_every_mode_writes_the_whole_runs_bytes(mode, cyc_shot, whole, 
         res = denoise(dataclasses.replace(s, skip_existing=True), device=device)
         assert res.skipped == [1, 2, 3] and res.written == [4, 5, 6, 7]
     elif mode == "banded":
-        # 1.25 MiB holds 49 rows of this shot (stage 4's NLM work buffers included), its halo
-        # needs 41: two bands with halos over 64 rows
-        res = denoise(dataclasses.replace(s, max_memory="1.25M"), device=device)
+        # 1.5 MiB holds 49 rows of this shot (stage 4's NLM work buffers included), its halo
+        # needs 45: two bands with halos over 64 rows
+        res = denoise(dataclasses.replace(s, max_memory="1.5M"), device=device)
         assert res.plan is not None and res.complete
     elif mode == "farm":
         cluster, certs = request.getfixturevalue("tls_cluster"), request.getfixturevalue("certs")
@@ -190,7 +190,7 @@ def test_defaults_every_mode_writes_the_whole_runs_bytes(mode, cyc_shot, whole, 
 
 def test_banded_run_really_runs_in_bands(cyc_shot, tmp_path, device, caplog):
     with caplog.at_level("INFO", logger="quieten"):
-        denoise(_settings(cyc_shot, tmp_path / "o.####.exr", max_memory="1.25M", frames="4"),
+        denoise(_settings(cyc_shot, tmp_path / "o.####.exr", max_memory="1.5M", frames="4"),
                 device=device)
     assert "frames processed in bands of" in caplog.text
 

@@ -10,9 +10,9 @@ Bounds asserted, and why:
 * non-finite neighbours: a pixel's finite channels come out within 10 % (+0.05) of the clean
   shot's output (the same denoiser run without the bad values: noise, not bias), the filled
   channel within its clean neighbourhood's range;
-* data windows: beyond 8 px inside the intersection of the frames' windows the output equals the
-  uncropped shot's bit for bit (8 >= spatial half-window 3 + one frame's motion of the pan, ~1.5 px,
-  + the acceptance box 3, measured reach 6 px); at the crop edges the mean stays within 10 % of the
+* data windows: beyond the stages' reach inside the intersection of the frames' windows (stage
+  4's halo at the defaults + the acceptance box + one frame's motion of the pan) the output
+  equals the uncropped shot's bit for bit; at the crop edges the mean stays within 10 % of the
   uncropped output's (pixels outside a frame are missing samples: zeros would pull it down).
 """
 import json
@@ -339,11 +339,15 @@ def test_each_frame_keeps_its_data_window_and_untouched_channels(windowed):
 
 
 def test_cropped_frames_denoise_as_the_uncropped_shot_inside(windowed):
-    # beyond the reach of every stage from a crop edge (stage 4's NLM: search 3 + patch 1 + 1)
-    ix0 = max(w[0][0] for w in WINDOWS.values()) + 10
-    iy0 = max(w[0][1] for w in WINDOWS.values()) + 10
-    ix1 = min(w[1][0] for w in WINDOWS.values()) - 10
-    iy1 = min(w[1][1] for w in WINDOWS.values()) - 10
+    # beyond the reach of every stage from a crop edge (stage 4's NLM: search + patch + 1 at the
+    # defaults; stage 2b's box; a frame's motion)
+    from quieten.method import BOX
+    from quieten.stages.nlm_filter import halo
+    m = halo(Settings().search, Settings().patch) + BOX + 2
+    ix0 = max(w[0][0] for w in WINDOWS.values()) + m
+    iy0 = max(w[0][1] for w in WINDOWS.values()) + m
+    ix1 = min(w[1][0] for w in WINDOWS.values()) - m
+    iy1 = min(w[1][1] for w in WINDOWS.values()) - m
     assert ix1 > ix0 and iy1 > iy0
     for f, ((x0, y0), (x1, y1)) in WINDOWS.items():
         full = exr.read_exr(windowed / "ofull" / f"s.{f:04d}.exr").get_pass("")[:3]
