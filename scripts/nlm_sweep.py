@@ -53,7 +53,7 @@ def capture(shot, device, workdir: Path, overrides: dict | None = None):
     orig = nlm_filter.NLMFilter.enqueue
 
     def spy(self, stats, blend, out, shape, guides=None, guide_scale=None, guide_slot=0,
-            guide_features=None, wait_for=None):
+            guide_features=None, wait_for=None, aov_map=()):
         C, H, W = shape
         d = self.device
         st = d.read(stats, (5, C, H, W))
@@ -66,7 +66,7 @@ def capture(shot, device, workdir: Path, overrides: dict | None = None):
         got.append((b, st, g, None if g is None else np.array(guide_scale, np.float32),
                     guide_features))
         return orig(self, stats, blend, out, shape, guides, guide_scale, guide_slot,
-                    guide_features, wait_for)
+                    guide_features, wait_for, aov_map)
 
     s = harness.shot_settings(shot, str(workdir / "cap.####.exr"), spatial_filter="nlm",
                               **(overrides or {}))
