@@ -5,6 +5,11 @@ and the bound it hits; the 200x-the-author's-C++ target; OIDN per frame; a scali
     python scripts/speed.py --json build/speed.json            # everything (~15 min, 2 shared cores)
     python scripts/speed.py --mp 0.25 1 4                       # the issue's resolutions (much longer)
     python scripts/speed.py --quick                             # target row + stage table only
+    python scripts/speed.py --sections scaling --axes resolution radius search \
+        --mp 0.0576 2.0736 8.2944 --scaling-base 2.0736 --repeat 3   # 320x180, 1080p, 4K; r; search
+      (scaling rows: per stage kernel seconds and the process's peak resident memory, which on
+      PoCL's CPU device holds the device buffers too; the first frame after the buffers are
+      allocated pays their first-touch page faults, hence medians of 3)
 
 How: the pipeline's own plan and window (quieten.pipeline, quieten.window)
 on an in-memory synthetic shot (smooth texture x log-normal noise, a uniform 1.3, 0.4 px/frame
@@ -304,6 +309,9 @@ def main(argv=None) -> int:
                     help="replace the stage speed section of docs/benchmarks.md")
     ap.add_argument("--markdown-only", action="store_true", help="tables of an existing --json")
     ap.add_argument("--no-peak", action="store_true", help="use the documented peak only")
+    ap.add_argument("--axes", nargs="+", default=["resolution", "radius", "search", "window"],
+                    choices=["resolution", "radius", "search", "window"],
+                    help="the scaling table's axes (--sections scaling)")
     ap.add_argument("--scaling-base", type=float, default=0.0625,
                     help="MP of the radius and window rows of the scaling table")
     a = ap.parse_args(argv)
@@ -406,23 +414,52 @@ def run_stage4(device, a, rep, peak_now):
     rep["loadavg"].append(os.getloadavg())
 
 
+def _host_peak_mib() -> float:
+    """This process's peak resident memory so far (MiB; on PoCL's CPU device the device
+    buffers are host memory, so it holds them too)."""
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def run_scaling(device, a, rep):
     if not a.quick:
         rows = []
         base_h = int(round((a.scaling_base * 1e6 * 9 / 16) ** 0.5))
         base = (base_h, int(round(base_h * 16 / 9)))
-        for mp in a.mp:
-            hh = int(round((mp * 1e6 * 9 / 16) ** 0.5))
-            rows.append(("resolution", run_config(device, hh, int(round(hh * 16 / 9)), 2, 7,
-                                                  a.repeat if mp < 1 else 1)))
-            print(f"scaling {mp} MP done {rows[-1][1]['wall_median']:.2f}", flush=True)
-        for r in (1, 2, 3, 4):
-            rows.append(("radius", run_config(device, *base, r, 7, a.repeat)))
-            print(f"scaling r={r} done {rows[-1][1]['wall_median']:.2f}", flush=True)
-        for K in (3, 5, 7, 9, 11):
-            rows.append(("window", run_config(device, *base, 2, K, a.repeat)))
-            print(f"scaling K={K} done {rows[-1][1]['wall_median']:.2f}", flush=True)
+        axes = a.axes
+        if "resolution" in axes:
+            for mp in sorted(a.mp):     # ascending: the running host peak is the row's own
+                hh = int(round((mp * 1e6 * 9 / 16) ** 0.5))
+                rows.append(("resolution", run_config(device, hh, int(round(hh * 16 / 9)), 2, 7,
+                                                      a.repeat)))
+                rows[-1][1]["host_peak_mib"] = _host_peak_mib()
+                print(f"scaling {mp} MP done {rows[-1][1]['wall_median']:.2f}", flush=True)
+        if "radius" in axes:
+            for r in (1, 2, 3, 4):
+                rows.append(("radius", run_config(device, *base, r, 7, a.repeat)))
+                print(f"scaling r={r} done {rows[-1][1]['wall_median']:.2f}", flush=True)
+        if "search" in axes:            # stage 4's (NLM) search radius: (2R+1)^2 taps
+            for sr in (1, 2, 3, 4):
+                rows.append(("search", run_config(device, *base, 2, 7, a.repeat, search=sr)))
+                print(f"scaling search={sr} done {rows[-1][1]['wall_median']:.2f}", flush=True)
+        if "window" in axes:            # the paper's filter's window (--spatial goddard)
+            for K in (3, 5, 7, 9, 11):
+                rows.append(("window", run_config(device, *base, 2, K, a.repeat,
+                                                  spatial_filter="goddard")))
+                print(f"scaling K={K} done {rows[-1][1]['wall_median']:.2f}", flush=True)
         rep["scaling"] = [{"axis": ax, **r} for ax, r in rows]
+        rep["loadavg_scaling_run"] = [os.getloadavg()]
+
+
+STAGE_KERNELS = {"stage 1": ("bv_",), "stage 2": ("temporal_gather",),
+                 "stage 2b": ("acceptance",), "stage 3": ("temporal_blend",),
+                 "stage 4": ("nlm_", "spatial_filter")}
+
+
+def stage_seconds(kernels: dict) -> dict:
+    """Kernel seconds summed per stage (by kernel name prefix)."""
+    return {st: sum(v for n, v in kernels.items() if n.startswith(pre))
+            for st, pre in STAGE_KERNELS.items()}
 
 
 def markdown(rep: dict) -> str:
@@ -484,15 +521,19 @@ def _rest(rep: dict) -> str:
     if rep.get("scaling"):
         if rep.get("loadavg_scaling_run"):
             out += ["", "Scaling rows from a separate run (1-minute load average " + ", ".join(
-                f"{v[0]:.1f}" for v in rep["loadavg_scaling_run"]) + "); 1 MP: one frame."]
-        out += ["", "| axis | size | r | K | s/frame all stages | stage 4 s | stage 4 s per (MP x (2r+1) x (K^2-1)) |",
-                "|---|---|---|---|---|---|---|"]
+                f"{v[0]:.1f}" for v in rep["loadavg_scaling_run"]) + "); medians of --repeat frames after the window is filled."]
+        out += ["", "| axis | size | r | search | K | s/frame all stages | s per MP | stage 1 | "
+                "stage 2 | stage 2b | stage 3 | stage 4 | host peak MiB |",
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rep["scaling"]:
             mp = r["h"] * r["w"] / 1e6
-            s4 = r["kernels"].get("spatial_filter_vec", r["kernels"].get("spatial_filter", float("nan")))
-            norm = s4 / (mp * (2 * r["radius"] + 1) * (r["window"] ** 2 - 1))
-            out.append(f"| {r['axis']} | {r['w']}x{r['h']} ({mp:.2f} MP) | {r['radius']} | {r['window']} | "
-                       f"{r['wall_median']:.3f} | {s4:.3f} | {1e3 * norm:.3f} ms |")
+            st = stage_seconds(r["kernels"])
+            peak = r.get("host_peak_mib")
+            out.append(f"| {r['axis']} | {r['w']}x{r['h']} ({mp:.2f} MP) | {r['radius']} | "
+                       f"{r.get('search', '')} | {r['window']} | {r['wall_median']:.3f} | "
+                       f"{r['wall_median'] / mp:.3f} | " +
+                       " | ".join(f"{st[k]:.3f}" for k in STAGE_KERNELS) +
+                       f" | {'' if peak is None else f'{peak:.0f}'} |")
     return "\n".join(out)
 
 
