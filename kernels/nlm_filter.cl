@@ -207,6 +207,57 @@ __kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H
     }
 }
 
+#if VW == 1
+#define NLM_LOAD_INSIDE(p, xx) ((p)[xx])
+#else
+#define NLM_LOAD_INSIDE(p, xx) vloadN(0, (p) + (xx))
+#endif
+#define NLM_LOAD_CLAMPED(p, xx) lanes_clamped((p), (xx), W)
+
+#if NG > 0
+#define NLM_FEATURE_DISTANCE(LOAD)                                                             \
+        floatN df = (floatN)(0.0f);                                                            \
+        for (int g = 0; g < NG; ++g) {                                                         \
+            const floatN t = fma(LOAD(guides + RING(gslot, g, yq, 0, NG, H, W), xq), sb[g],     \
+                                 -gs[g]);                                                      \
+            df = fma(t, t, df);                                                                \
+        }                                                                                      \
+        if (lanes_any(!(df <= FLT_MAX))) {                                                     \
+            df = (floatN)(0.0f);                                                               \
+            for (int g = 0; g < NG; ++g) {                                                     \
+                const floatN bg = lanes_clamped(B + PIX(g, y, 0, H, W), x, W);                 \
+                const floatN d = LOAD(guides + RING(gslot, g, yq, 0, NG, H, W), xq)             \
+                                 - lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W); \
+                df += select((floatN)(0.0f), d * d * bg, lanes_finite(d) & (bg > 0.0f));       \
+            }                                                                                  \
+        }                                                                                      \
+        e = fmax(e, df);
+#else
+#define NLM_FEATURE_DISTANCE(LOAD)
+#endif
+
+/* The taps of row dy for one work-item, reading x-shifted rows with LOAD. */
+#define NLM_TAPS(LOAD)                                                                         \
+    for (int dx = -R; dx <= R; ++dx) {                                                         \
+        if (dx == 0 && dy == 0) continue;                                                      \
+        const int o = dx + R;                                                                  \
+        const int xq = x + dx;                                                                 \
+        const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);                               \
+        floatN P = (floatN)(0.0f);                                                             \
+        for (int t = -F; t <= F; ++t)                                                          \
+            P += LOAD(Hx + PIX(o, clamp_index(y + t, H), 0, H, W), x);                         \
+        floatN e = fmax(P * inv_area, 0.0f);                                                   \
+        NLM_FEATURE_DISTANCE(LOAD)                                                             \
+        const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)),                      \
+                                inx & (e < NLM_E_CUT));                                        \
+        const intN pos = w > 0.0f;                                                             \
+        Zs += w;                                                                               \
+        for (int c = 0; c < NC; ++c) {                                                         \
+            const floatN uq = LOAD(u + PIX(c, yq, 0, H, W), xq);                               \
+            Vc[c] += select((floatN)(0.0f), w * uq, pos);                                      \
+        }                                                                                      \
+    }
+
 /* Steps 4 (second half) and 5 for the taps of row dy: per tap the patch distance, the feature
  * distance, one exp; the weighted sums of every channel added to Z and V. */
 __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
@@ -227,48 +278,19 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
     /* The feature distance as sum_g (g_q s_g - g_p s_g)^2 with s = sqrt(b): two FMAs per guide
      * channel. Where that is not finite in some lane (a non-finite guide, an overflow), the
      * work-item takes the rule as stated: (g_q - g_p)^2 b, non-finite differences and b = 0
-     * adding 0. */
-    floatN gp[NG], bp[NG], sb[NG], gs[NG];
+     * adding 0 (g_p and b read again there: fewer live registers in the common case). */
+    floatN sb[NG], gs[NG];
     for (int g = 0; g < NG; ++g) {
-        gp[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W);
-        bp[g] = lanes_clamped(B + PIX(g, y, 0, H, W), x, W);
-        sb[g] = sqrt(bp[g]);
-        gs[g] = gp[g] * sb[g];
+        sb[g] = sqrt(lanes_clamped(B + PIX(g, y, 0, H, W), x, W));
+        gs[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W) * sb[g];
     }
 #endif
-    for (int dx = -R; dx <= R; ++dx) {
-        if (dx == 0 && dy == 0) continue;
-        const int o = dx + R;
-        const int xq = x + dx;
-        const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);
-        floatN P = (floatN)(0.0f);
-        for (int t = -F; t <= F; ++t)
-            P += lanes_clamped(Hx + PIX(o, clamp_index(y + t, H), 0, H, W), x, W);
-        floatN e = fmax(P * inv_area, 0.0f);
-#if NG > 0
-        floatN df = (floatN)(0.0f);
-        for (int g = 0; g < NG; ++g) {
-            const floatN t = fma(lanes_clamped(guides + RING(gslot, g, yq, 0, NG, H, W), xq, W),
-                                 sb[g], -gs[g]);
-            df = fma(t, t, df);
-        }
-        if (lanes_any(!(df <= FLT_MAX))) {
-            df = (floatN)(0.0f);
-            for (int g = 0; g < NG; ++g) {
-                const floatN d = lanes_clamped(guides + RING(gslot, g, yq, 0, NG, H, W), xq, W)
-                                 - gp[g];
-                df += select((floatN)(0.0f), d * d * bp[g], lanes_finite(d) & (bp[g] > 0.0f));
-            }
-        }
-        e = fmax(e, df);
-#endif
-        const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)), inx & (e < NLM_E_CUT));
-        const intN pos = w > 0.0f;
-        Zs += w;
-        for (int c = 0; c < NC; ++c) {
-            const floatN uq = lanes_clamped(u + PIX(c, yq, 0, H, W), xq, W);
-            Vc[c] += select((floatN)(0.0f), w * uq, pos);
-        }
+    /* A work-item whose taps all lie inside the row reads them with plain vector loads; the
+     * others (the first and last of a row) clamp per lane: the same values. */
+    if (x - R >= 0 && x + VW - 1 + R < W) {
+        NLM_TAPS(NLM_LOAD_INSIDE)
+    } else {
+        NLM_TAPS(NLM_LOAD_CLAMPED)
     }
     lanes_store(Z + PIX(0, y, 0, H, W), x, W, Zs);
     for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x, W, Vc[c]);

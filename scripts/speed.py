@@ -67,7 +67,14 @@ def make_frames(h, w, n, seed=0, vx=1.3, vy=0.4):
         fwd = np.stack([np.full((h, w), -vx, np.float32), np.full((h, w), -vy, np.float32)])
         fv = ((xx - vx >= 0) & (yy - vy >= 0)).astype(np.uint8)
         pref = np.stack([u / 100, v / 100, np.zeros_like(u)]).astype(np.float32)
-        frames.append((np.ascontiguousarray(noisy), fwd, fv, pref))
+        # stage 4's guides as a renderer gives them: albedo (the texture, a little noise) and
+        # normal (a gently curved surface, noisier), 6 planes
+        albedo = clean * rng.lognormal(0.0, 0.05, clean.shape).astype(np.float32)
+        nx, ny = 0.2 * np.sin(u * 0.013), 0.2 * np.cos(v * 0.017)
+        normal = np.stack([nx, ny, np.sqrt(1 - nx * nx - ny * ny)]).astype(np.float32)
+        normal += rng.normal(0, 0.05, normal.shape).astype(np.float32)
+        guides = np.ascontiguousarray(np.concatenate([albedo, normal]))
+        frames.append((np.ascontiguousarray(noisy), fwd, fv, pref, guides))
     return frames
 
 
@@ -76,7 +83,7 @@ class Bench:
     (quieten.window.Window: the ring and the stages on it)."""
 
     def __init__(self, device, h, w, radius, window, read="nearest", spatial=True, temporal=True,
-                 aovs=0, **extra):
+                 aovs=0, guides=True, **extra):
         from quieten.aovs import LightAov
         from quieten.pipeline import PassPlan, Plan
         from quieten.settings import Settings
@@ -90,23 +97,35 @@ class Bench:
                  for i in range(aovs)]
         p = PassPlan("", ["R", "G", "B"] + [c for a in light for c in a.channels], s, light)
         self.aovs = aovs
+        from quieten import guides as qguides
+        from quieten.stages.stage_set import stage4
+        feats = [qguides.Feature("albedo", "albedo", 3), qguides.Feature("normal", "normal", 3)] \
+            if guides else []
         self.plan = Plan([p], radius, "Pref", "distance", 3,
-                         "motion", True, False, h, w, ((0, 0), (w - 1, h - 1)))
+                         "motion", True, False, h, w, ((0, 0), (w - 1, h - 1)), feats, None,
+                         bool(feats) and s.rules == "normal" and stage4(s) is not None)
         self.device = device
         self.win = Window(device, self.plan)
+        self.inputs = {}
         self.frames = make_frames(h, w, 2 * radius + 1 + 8)
         if aovs:  # light AOVs: shares of each frame with noise of their own, made untimed
             rng = np.random.default_rng(16)
-            for t, (vals, *rest) in enumerate(self.frames):
+            for t, (vals, *rest) in enumerate(self.frames):  # noqa: B007
                 parts = [vals] + [(vals * np.float32(0.5 / (i + 1)) * rng.lognormal(
                     0.0, 0.3, (1, h, w)).astype(np.float32)).astype(np.float32)
                     for i in range(aovs)]
                 self.frames[t] = (np.ascontiguousarray(np.concatenate(parts)), *rest)
 
     def _insert(self, t):
+        from quieten import guides as qguides
         from quieten.pipeline import FrameInputs
-        vals, fwd, fv, pref = self.frames[t]
-        self.win.insert(FrameInputs(t, None, {"": vals}, {}, pref, fwd, fv, None, None))
+        vals, fwd, fv, pref, guides = self.frames[t]
+        g = guides if self.plan.guide_ring else None
+        spreads = qguides.feature_spreads(g, self.plan.guides) if g is not None else None
+        fi = FrameInputs(t, None, {"": vals}, {}, pref, fwd, fv, None, None, guides=g,
+                         guide_spreads=spreads)
+        self.win.insert(fi)
+        self.inputs[t] = fi
 
     def frame(self, t):
         """Frame t written: frame t+r enters, stages 2-4 run; returns wall seconds, kernels."""
@@ -119,6 +138,7 @@ class Bench:
         with Recorder() as rec:
             t0 = time.perf_counter()
             self._insert(t + r)
+            self.win.choose([self.inputs[g] for g in range(t - r, t + r + 1) if g in self.inputs])
             self.win.denoise(t)
             self.device.queue.finish()
             wall = time.perf_counter() - t0
@@ -294,10 +314,8 @@ def oidn_time(h, w, repeat=3):
     from quieten import oidn
     if not oidn.available():
         return None
-    vals = make_frames(h, w, 1)[0][0]
-    alb = np.full_like(vals, 0.5)
-    nrm = np.zeros_like(vals)
-    nrm[2] = 1.0
+    first = make_frames(h, w, 1)[0]
+    vals, alb, nrm = first[0], first[4][:3], first[4][3:]   # the frames' own guides
     times = []
     for i in range(repeat + 1):
         t0 = time.perf_counter()
@@ -415,17 +433,18 @@ def run_target(device, a, rep, peak_now):
               f"{100 * row['fraction'].get(row['bound'], float('nan')):.1f} % of peak", flush=True)
 
 
-STAGE4_KERNELS = ("spatial_filter", "spatial_filter_vec", "nlm_prepare", "nlm_distance",
-                  "nlm_box_x", "nlm_accumulate", "nlm_finish")
+STAGE4_KERNELS = ("spatial_filter", "spatial_filter_vec", "nlm_prepare", "nlm_guides",
+                  "nlm_distance", "nlm_box_x", "nlm_accumulate", "nlm_finish")
 
 
 def run_stage4(device, a, rep, peak_now):
-    """Stage 4 at 1920x1080, r=2, in one process: the paper's filter (K=7) and the NLM filter
-    at search radius 2 and 3 (the default), each on the same synthetic shot."""
+    """Stage 4 at 1920x1080, r=2, with guides, in one process: the paper's filter (K=7) and the
+    NLM filter at search radius 2, 3 and 4 (the default; patch 2), on the same synthetic shot."""
     rows = []
     for label, extra in (("goddard K=7", dict(spatial_filter="goddard")),
                          ("nlm search=2", dict(spatial_filter="nlm", search=2)),
-                         ("nlm search=3", dict(spatial_filter="nlm", search=3))):
+                         ("nlm search=3", dict(spatial_filter="nlm", search=3)),
+                         ("nlm search=4 (default)", dict(spatial_filter="nlm", search=4))):
         res = run_config(device, 1080, 1920, 2, 7, a.target_repeat, **extra)
         res["rates"] = stage_rates(res, peak_now or DOC_PEAK)
         s4 = sum(v for k, v in res["kernels"].items() if k in STAGE4_KERNELS)
