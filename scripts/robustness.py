@@ -175,12 +175,21 @@ def measure(device, name, seed=1):
     rout = ref_sf(samples, valid, st64, blend.astype(np.float64), K=K)
     cells["4 spatial_filter"].add(out, rout)
 
-    # the default stage 4 (NLM): search radius 3, or 8 (its largest) for the large case
+    # the default stage 4 (NLM) at its defaults (search 4), or search 8 (its largest) for the
+    # large case, guided by two features made of the case's own blend (the same extremes in the
+    # guides: their gradients, floors and differences)
+    from quieten import guides as qguides
     from quieten.reference.nlm_filter import nlm_filter as ref_nlm
     from quieten.stages.nlm_filter import NLMFilter
-    R = 8 if name == "large" else 3
-    nout = NLMFilter(device, search=R).run(blend, stats)
-    nref = ref_nlm(blend.astype(np.float64), st64.count, st64.var, search=R)
+    R = 8 if name == "large" else 4
+    C = blend.shape[0]
+    g = np.ascontiguousarray(np.concatenate([blend, blend[::-1] * np.float32(0.5)]))
+    feats = [qguides.Feature("a", "albedo", C), qguides.Feature("n", "normal", C)]
+    gs = qguides.guide_scales(g, feats)
+    nout = NLMFilter(device, search=R).run(blend, stats, guides=g, guide_scale=gs,
+                                           guide_features=(C, C))
+    nref = ref_nlm(blend.astype(np.float64), st64.count, st64.var, search=R, guides=g,
+                   guide_scale=gs, guide_features=(C, C))
     cells["4 nlm_filter"].add(nout, nref)
     return cells
 
