@@ -176,8 +176,10 @@ class Settings:
                      choices=READ_MODES, record=True)
     preset: str | None = knob(None, "--preset", "preset",
                               "speed/accuracy preset chosen by measurement (docs/benchmarks.md, "
-                              "Presets): radius, window, read mode; --config and typed flags "
-                              "override it", record=True, show_default=False)
+                              "Presets): fast, balanced, quality set the temporal radius and "
+                              "stage 4's search; oidn: radius 1 and OIDN's fast model on the "
+                              "temporal blend (needs pip install quieten[oidn]); --config and "
+                              "typed flags override it", record=True, show_default=False)
     temporal: bool = knob(True, None, "defaults.temporal",
                           "stages 1-3 (with radius 0 they are skipped)", record=True)
     window: int = knob(7, "--window", "defaults.window", "spatial window K x K, odd",

@@ -315,7 +315,32 @@ def pocl_isa(kernel: str) -> list:
 
 
 # ----------------------------------------------------------------------------- OIDN
-def oidn_time(h, w, repeat=3):
+def run_presets(device, a, rep):
+    """Each preset at 1920x1080, with guides, in one process with OIDN high per frame: the
+    device stages through the preset's knobs (Bench) plus, for a preset with the OIDN finisher,
+    OIDN at its quality on the frame (the pipeline runs it on the host after the stages)."""
+    from quieten.presets import PRESET_NAMES, preset_values
+    rows = {}
+    for name in PRESET_NAMES:
+        v = preset_values(name)
+        knobs = {k: v[k] for k in ("search", "read", "spatial", "finish") if k in v}
+        res = run_config(device, 1080, 1920, v["radius"], v["window"], a.target_repeat, **knobs)
+        fin = oidn_time(1080, 1920, quality=v.get("finish_quality", "high")) \
+            if v.get("finish") == "oidn" else None
+        rows[name] = {"stages_s": res["wall_median"],
+                      "finish_s": None if fin is None else fin["median"],
+                      "total_s": res["wall_median"] + (0.0 if fin is None else fin["median"])}
+        print(f"preset {name}: {rows[name]}", flush=True)
+    peer = oidn_time(1080, 1920, quality="high")
+    rep["presets_1080p"] = {"presets": rows, "oidn_high_s": None if peer is None else peer["median"],
+                            "loadavg": os.getloadavg()}
+    if peer is not None:
+        for name, r in rows.items():
+            print(f"  {name}: {r['total_s']:.3f} s = {r['total_s'] / peer['median']:.2f}x OIDN "
+                  f"high's time ({peer['median']:.3f} s)", flush=True)
+
+
+def oidn_time(h, w, repeat=3, quality="high"):
     from quieten import oidn
     if not oidn.available():
         return None
@@ -324,7 +349,7 @@ def oidn_time(h, w, repeat=3):
     times = []
     for i in range(repeat + 1):
         t0 = time.perf_counter()
-        oidn.denoise_oidn(vals, alb, nrm, hdr=True, quality="high")
+        oidn.denoise_oidn(vals, alb, nrm, hdr=True, quality=quality)
         if i:
             times.append(time.perf_counter() - t0)
     return {"median": statistics.median(times), "runs": times}
@@ -341,7 +366,7 @@ def main(argv=None) -> int:
                     help="resolutions (MP) of the scaling table's resolution rows")
     ap.add_argument("--quick", action="store_true", help="target and stage table only")
     ap.add_argument("--sections", nargs="+", default=["target", "oidn", "vector", "scaling"],
-                    choices=["target", "oidn", "vector", "scaling", "stage4", "aovs"],
+                    choices=["target", "oidn", "vector", "scaling", "stage4", "aovs", "presets"],
                     help="which parts to run (a saved --json keeps the others)")
     ap.add_argument("--update-docs", action="store_true",
                     help="replace the stage speed section of docs/benchmarks.md")
@@ -398,6 +423,9 @@ def main(argv=None) -> int:
             update_docs(aovs_markdown(rep, " ".join(["python", "scripts/speed.py"] + (
                 argv if argv is not None else sys.argv[1:]))), "light-aovs-speed",
                 "Light AOVs: cost")
+    if "presets" in a.sections:
+        run_presets(device, a, rep)
+        save()
     if "oidn" in a.sections:
         rep["oidn_1080p"] = oidn_time(1080, 1920)
         print(f"OIDN 1080p {rep['oidn_1080p']}", flush=True)

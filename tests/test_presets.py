@@ -8,8 +8,8 @@ from quieten.presets import PRESET_NAMES, PRESETS, apply_preset, preset_values
 from quieten.settings import Settings
 
 
-def test_names_are_the_three_presets_and_match_the_config_schema():
-    assert PRESET_NAMES == ("fast", "balanced", "quality")
+def test_names_are_the_presets_and_match_the_config_schema():
+    assert PRESET_NAMES == ("fast", "balanced", "quality", "oidn")
     from quieten import config
     assert tuple(config.PRESET_NAMES) == PRESET_NAMES   # a config file's preset key accepts these
 
@@ -24,9 +24,34 @@ def test_each_preset_applies_and_validates(name):
 
 
 def test_presets_order_cost():
-    # fast does no more work than balanced, balanced no more than quality: (2r+1) K^2
-    cost = {n: (2 * PRESETS[n]["radius"] + 1) * PRESETS[n]["window"] ** 2 for n in PRESET_NAMES}
+    # fast does no more work than balanced, balanced no more than quality: (2r+1) (2 search+1)^2
+    cost = {n: (2 * PRESETS[n]["radius"] + 1) * (2 * PRESETS[n]["search"] + 1) ** 2
+            for n in PRESET_NAMES}
     assert cost["fast"] <= cost["balanced"] <= cost["quality"]
+
+
+def test_the_oidn_preset_says_it_needs_pyoidn(tmp_path, monkeypatch):
+    """The preset that uses the OIDN finisher runs no stage 4 before it, and without pyoidn
+    fails before any frame with the install hint (exit 2)."""
+    import builtins
+    from quieten import synthetic
+    from quieten.pipeline import denoise
+    from quieten.stages.stage_set import stage4
+    s = apply_preset(Settings(input="in.####.exr", output="out.####.exr"), "oidn")
+    assert s.finish == "oidn" and stage4(s) is None
+    shot = synthetic.make_shot(16, 12, 3, camera="pan", spp=8, seed=1)
+    src = shot.write(tmp_path, "s.####.exr", reference=False, truth=False)["noisy"]
+    real = builtins.__import__
+
+    def no_pyoidn(name, *a, **kw):
+        if name == "pyoidn":
+            raise ImportError("no pyoidn here")
+        return real(name, *a, **kw)
+    monkeypatch.setattr(builtins, "__import__", no_pyoidn)
+    out = tmp_path / "o" / "o.####.exr"
+    with pytest.raises(BadInputError, match=r"pip install quieten\[oidn\]"):
+        denoise(apply_preset(Settings(input=str(src), output=str(out)), "oidn"))
+    assert not out.parent.exists() or not any(out.parent.iterdir())
 
 
 def test_explicit_fields_win_over_the_preset():
