@@ -50,7 +50,21 @@ inline intN tg_inside(intN x, int y, floatN ox, floatN oy, int H, int W)
 #if VW == 1
 inline float tg_gather(__global const float *p, int i) { return p[i]; }
 inline int tg_gather_mask(__global const uchar *p, int i) { return p[i] != 0; }
+inline int tg_adjacent(int i) { return 1; }
+inline float tg_gather_at(__global const float *p, int i, int adjacent) { return p[i]; }
 #else
+/* Whether the lanes' pixels are adjacent (decided once per tap, for every channel). */
+inline int tg_adjacent(intN i) { return all(i == i.s0 + lanes_iota()); }
+/* tg_gather with the adjacency already known. */
+inline floatN tg_gather_at(__global const float *p, intN i, int adjacent)
+{
+    if (adjacent) return vloadN(0, p + i.s0);
+    int ii[VW];
+    float v[VW];
+    vstoreN(i, 0, ii);
+    for (int l = 0; l < VW; ++l) v[l] = p[ii[l]];
+    return vloadN(0, v);
+}
 inline floatN tg_gather(__global const float *p, intN i)
 {
     const int i0 = i.s0;
@@ -210,13 +224,21 @@ __kernel void temporal_gather(
 #endif
             }
             const int live = lanes_any(alive);
+            /* the taps' adjacency and masks are the same for every channel (light AOVs make
+             * C large): decided once */
+            int adj[TG_TAPS];
+            intN use[TG_TAPS];
+            for (int i = 0; i < TG_TAPS; ++i) {
+                adj[i] = tg_adjacent(ti[i]);
+                use[i] = alive & (tw[i] > 0.0f);
+            }
             for (int c = 0; c < C; ++c) {
                 floatN v = (floatN)(0.0f);
                 if (live) {
                     __global const float *vc = values + RING(st, c, 0, 0, C, H, W);
                     for (int i = 0; i < TG_TAPS; ++i)
-                        v += select((floatN)(0.0f), tw[i] * tg_gather(vc, ti[i]),
-                                    alive & (tw[i] > 0.0f));
+                        v += select((floatN)(0.0f), tw[i] * tg_gather_at(vc, ti[i], adj[i]),
+                                    use[i]);
                 }
                 lanes_store(samples + RING(jt, c, y, 0, C, H, W), x, W, v);
             }
