@@ -252,29 +252,18 @@ __kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H
                                 inx & (e < NLM_E_CUT));                                        \
         const intN pos = w > 0.0f;                                                             \
         Zs += w;                                                                               \
-        NLM_KEEP_WEIGHT(o, w)                                                                  \
-        for (int c = 0; c < NCW; ++c) {                                                        \
+        for (int c = 0; c < NC; ++c) {                                                         \
             const floatN uq = LOAD(u + PIX(c, yq, 0, H, W), xq);                               \
             Vc[c] += select((floatN)(0.0f), w * uq, pos);                                      \
         }                                                                                      \
     }
 
-/* With light AOVs the row's tap weights are kept (one plane per offset) and nlm_aovs applies
- * them to the AOV channels: the same products added in the same order, so the same bits as
- * one loop over every channel, without its register pressure. */
-#if NA > 0
-#define NLM_KEEP_WEIGHT(o, w) lanes_store(Wt + PIX(o, y, 0, H, W), x, W, w);
-#else
-#define NLM_KEEP_WEIGHT(o, w)
-#endif
-
 /* Steps 4 (second half) and 5 for the taps of row dy: per tap the patch distance, the feature
  * distance, one exp; the weighted sums of every channel added to Z and V. */
 __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
                              __global const float *guides, __global const float *B,
-                             __global float *Z, __global float *V, __global float *Wt,
-                             const int H, const int W, const int R, const int F, const int dy,
-                             const int gslot)
+                             __global float *Z, __global float *V, const int H, const int W,
+                             const int R, const int F, const int dy, const int gslot)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
@@ -282,8 +271,8 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
     if (yq < 0 || yq >= H) return;
     const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
     const intN lane = lanes_iota();
-    floatN Vc[NCW];
-    for (int c = 0; c < NCW; ++c) Vc[c] = lanes_clamped(V + PIX(c, y, 0, H, W), x, W);
+    floatN Vc[NC];
+    for (int c = 0; c < NC; ++c) Vc[c] = lanes_clamped(V + PIX(c, y, 0, H, W), x, W);
     floatN Zs = lanes_clamped(Z + PIX(0, y, 0, H, W), x, W);
 #if NG > 0
     /* The feature distance as sum_g (g_q s_g - g_p s_g)^2 with s = sqrt(b): two FMAs per guide
@@ -304,33 +293,8 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
         NLM_TAPS(NLM_LOAD_CLAMPED)
     }
     lanes_store(Z + PIX(0, y, 0, H, W), x, W, Zs);
-    for (int c = 0; c < NCW; ++c) lanes_store(V + PIX(c, y, 0, H, W), x, W, Vc[c]);
+    for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x, W, Vc[c]);
 }
-
-#if NA > 0
-/* Light AOVs: the weighted sums of the AOV channels for the taps of row dy, with the weights
- * nlm_accumulate kept (taps off the image have weight 0 there). */
-__kernel void nlm_aovs(__global const float *u, __global const float *Wt, __global float *V,
-                       const int H, const int W, const int R, const int dy)
-{
-    const int x = VW * (int)get_global_id(0), y = get_global_id(1);
-    if (x >= W || y >= H) return;
-    const int yq = y + dy;
-    if (yq < 0 || yq >= H) return;
-    floatN Va[NA];
-    for (int j = 0; j < NA; ++j) Va[j] = lanes_clamped(V + PIX(NCW + j, y, 0, H, W), x, W);
-    for (int dx = -R; dx <= R; ++dx) {
-        if (dx == 0 && dy == 0) continue;
-        const floatN w = lanes_clamped(Wt + PIX(dx + R, y, 0, H, W), x, W);
-        const intN pos = w > 0.0f;
-        for (int j = 0; j < NA; ++j) {
-            const floatN uq = lanes_clamped(u + PIX(NCW + j, yq, 0, H, W), x + dx, W);
-            Va[j] += select((floatN)(0.0f), w * uq, pos);
-        }
-    }
-    for (int j = 0; j < NA; ++j) lanes_store(V + PIX(NCW + j, y, 0, H, W), x, W, Va[j]);
-}
-#endif
 
 /* Step 6: the weighted mean; a centre that is not finite, or without noise (vs 0 in every
  * channel), stays as it is. */

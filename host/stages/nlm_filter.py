@@ -28,13 +28,12 @@ def halo(search: int, patch: int) -> int:
     return int(search) + int(patch) + 1
 
 
-def work_bytes(C: int, px: int, search: int, NG: int = 0, NA: int = 0) -> int:
+def work_bytes(C: int, px: int, search: int, NG: int = 0) -> int:
     """Device bytes of one pass's stage 4 work buffers for ``px`` pixels: u, sd, their scales
     and V (C planes each), Z, one row of offsets' distance planes and their horizontal sums
-    (2 (2 search + 1) planes), the guides' inverse bandwidths (NG planes) and, with NA light AOV
-    channels, the row's tap weights (2 search + 1 planes)."""
+    (2 (2 search + 1) planes), and the guides' inverse bandwidths (NG planes)."""
     K = 2 * int(search) + 1
-    return (4 * C + 1 + 2 * K + NG + (K if NA else 0)) * 4 * px
+    return (4 * C + 1 + 2 * K + NG) * 4 * px
 
 
 def guide_parameters(guide_scale, guide_features, feature_k: float,
@@ -92,20 +91,17 @@ class NLMFilter:
             defines["NA"] = len(aov_map)
             defines["AMAP"] = ",".join(str(int(m)) for m in aov_map)
         p = self.device.program("nlm_filter.cl", defines)
-        names = ("nlm_prepare", "nlm_guides", "nlm_distance", "nlm_box_x", "nlm_accumulate",
-                 "nlm_finish") + (("nlm_aovs",) if aov_map else ())
-        return {n: cl.Kernel(p, n) for n in names}
+        return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_guides", "nlm_distance",
+                                              "nlm_box_x", "nlm_accumulate", "nlm_finish")}
 
-    def _work(self, C: int, NG: int, H: int, W: int, NA: int = 0):
-        key = (C, NG, H, W, NA)
+    def _work(self, C: int, NG: int, H: int, W: int):
+        key = (C, NG, H, W)
         if key not in self._bufs:
             px, K = H * W, 2 * self.search + 1
             d = self.device
-            # u, sd, sc, Z, V, D, Hx, B, Wt (one shape kept: a shot's bands share it; Wt, the
-            # row's tap weights, is read by nlm_aovs: only with light AOVs is it a plane set)
-            planes = (C, C, C, 1, C, K, K, max(NG, 1))
-            wt = d.empty(K * 4 * px) if NA else d.empty(4)   # a placeholder without AOVs
-            self._bufs = {key: tuple(d.empty(n * 4 * px) for n in planes) + (wt,)}
+            # u, sd, sc, Z, V, D, Hx, B (one shape kept: a shot's bands share it)
+            self._bufs = {key: tuple(d.empty(n * 4 * px) for n in (C, C, C, 1, C, K, K,
+                                                                   max(NG, 1)))}
         return self._bufs[key]
 
     @staticmethod
@@ -114,8 +110,7 @@ class NLMFilter:
         search + patch + 1 rows beyond a band's own."""
         s = p.settings
         NG = plan.guide_channels if plan.guide_ring else 0
-        NA = len(getattr(p, "aov_map", ()) or ())
-        return Needs(len(p.channels) * 4 + work_bytes(len(p.channels), 1, s.search, NG, NA),
+        return Needs(len(p.channels) * 4 + work_bytes(len(p.channels), 1, s.search, NG),
                      halo(s.search, s.patch))
 
     def enqueue(self, stats: cl.Buffer, blend: cl.Buffer, out: cl.Buffer,
@@ -135,7 +130,7 @@ class NLMFilter:
         NG, gbuf, pbuf = self._guide_args(guides, params)
         NG //= 2
         k = self._kernels(C, NG, aov_map)
-        u, sd, sc, Z, V, D, Hx, B, Wt = self._work(C, NG, H, W, len(aov_map))
+        u, sd, sc, Z, V, D, Hx, B = self._work(C, NG, H, W)
         q, vw, R, F = self.device.queue, self.vector_width, self.search, self.patch
         g, l = self.device.lanes_ndrange(W, vw, H, C - len(aov_map))
         k["nlm_prepare"].set_args(blend, stats, u, sd, sc, Z, V, np.int32(H), np.int32(W),
@@ -153,14 +148,10 @@ class NLMFilter:
             cl.enqueue_nd_range_kernel(q, k["nlm_distance"], g1, l1)
             k["nlm_box_x"].set_args(D, Hx, np.int32(H), np.int32(W), np.int32(R), np.int32(F))
             cl.enqueue_nd_range_kernel(q, k["nlm_box_x"], g1, l1)
-            k["nlm_accumulate"].set_args(u, Hx, gbuf, B, Z, V, Wt, np.int32(H), np.int32(W),
+            k["nlm_accumulate"].set_args(u, Hx, gbuf, B, Z, V, np.int32(H), np.int32(W),
                                          np.int32(R), np.int32(F), np.int32(dy),
                                          np.int32(guide_slot))
             cl.enqueue_nd_range_kernel(q, k["nlm_accumulate"], g1, l1)
-            if aov_map:
-                k["nlm_aovs"].set_args(u, Wt, V, np.int32(H), np.int32(W), np.int32(R),
-                                       np.int32(dy))
-                cl.enqueue_nd_range_kernel(q, k["nlm_aovs"], g1, l1)
         k["nlm_finish"].set_args(u, sd, Z, V, out, np.int32(H), np.int32(W))
         return cl.enqueue_nd_range_kernel(q, k["nlm_finish"], g1, l1)
 
