@@ -48,10 +48,10 @@ inline intN tg_inside(intN x, int y, floatN ox, floatN oy, int H, int W)
  * their own row). Where the lanes' pixels are adjacent (i = i0, i0 + 1, ...: the common case of
  * smooth motion) one vector load reads the same values. */
 #if VW == 1
-inline float tg_gather(__global const float *p, int i) { return p[i]; }
-inline int tg_gather_mask(__global const uchar *p, int i) { return p[i] != 0; }
 inline int tg_adjacent(int i) { return 1; }
 inline float tg_gather_at(__global const float *p, int i, int adjacent) { return p[i]; }
+inline float tg_gather(__global const float *p, int i) { return p[i]; }
+inline int tg_gather_mask(__global const uchar *p, int i) { return p[i] != 0; }
 #else
 /* Whether the lanes' pixels are adjacent (decided once per tap, for every channel). */
 inline int tg_adjacent(intN i) { return all(i == i.s0 + lanes_iota()); }
@@ -67,18 +67,12 @@ inline floatN tg_gather_at(__global const float *p, intN i, int adjacent)
 }
 inline floatN tg_gather(__global const float *p, intN i)
 {
-    const int i0 = i.s0;
-    if (all(i == i0 + lanes_iota())) return vloadN(0, p + i0);
-    int ii[VW];
-    float v[VW];
-    vstoreN(i, 0, ii);
-    for (int l = 0; l < VW; ++l) v[l] = p[ii[l]];
-    return vloadN(0, v);
+    return tg_gather_at(p, i, tg_adjacent(i));
 }
 inline intN tg_gather_mask(__global const uchar *p, intN i)
 {
     const int i0 = i.s0;
-    if (all(i == i0 + lanes_iota())) return convert_intN(vloadN(0, p + i0)) != 0;
+    if (tg_adjacent(i)) return convert_intN(vloadN(0, p + i0)) != 0;
     int ii[VW], v[VW];
     vstoreN(i, 0, ii);
     for (int l = 0; l < VW; ++l) v[l] = p[ii[l]] ? -1 : 0;
