@@ -588,6 +588,8 @@ def run_scaling(device, a, rep):
                 rows.append(("resolution", run_config(device, hh, int(round(hh * 16 / 9)), 2, 7,
                                                       a.repeat)))
                 rows[-1][1]["host_peak_mib"] = _host_peak_mib()
+                # each kernel's rate against the documented peak, as the target row has it
+                rows[-1][1]["rates"] = stage_rates(rows[-1][1], DOC_PEAK)
                 print(f"scaling {mp} MP done {rows[-1][1]['wall_median']:.2f}", flush=True)
         if "radius" in axes:
             for r in (1, 2, 3, 4):
@@ -689,6 +691,24 @@ def _rest(rep: dict) -> str:
                        f"{r['wall_median'] / mp:.3f} | " +
                        " | ".join(f"{st[k]:.3f}" for k in STAGE_KERNELS) +
                        f" | {'' if peak is None else f'{peak:.0f}'} |")
+        res_rows = [r for r in rep["scaling"] if r["axis"] == "resolution" and r.get("rates")]
+        if res_rows:
+            names = [x["kernel"] for x in res_rows[-1]["rates"] if x["bound"] in x["fraction"]]
+            out += ["", "Per kernel at each resolution: seconds and % of the documented peak of "
+                    "the bound it is nearest to (the work models of the target table):", "",
+                    "| kernel | bound | " + " | ".join(f"{r['w']}x{r['h']}" for r in res_rows) + " |",
+                    "|---|---|" + "---|" * len(res_rows)]
+            for n in names:
+                cells = []
+                bound = ""
+                for r in res_rows:
+                    x = next((x for x in r["rates"] if x["kernel"] == n), None)
+                    if x is None or x["bound"] not in x["fraction"]:
+                        cells.append("")
+                        continue
+                    bound = x["bound"]
+                    cells.append(f"{x['seconds']:.3f} s, {100 * x['fraction'][x['bound']]:.1f} %")
+                out.append(f"| {n} | {bound} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
 
