@@ -477,7 +477,12 @@ def run_stage4(device, a, rep, peak_now):
     for label, extra in (("goddard K=7", dict(spatial_filter="goddard")),
                          ("nlm search=2", dict(spatial_filter="nlm", search=2)),
                          ("nlm search=3", dict(spatial_filter="nlm", search=3)),
-                         ("nlm search=4 (default)", dict(spatial_filter="nlm", search=4))):
+                         ("nlm search=4 (default)", dict(spatial_filter="nlm", search=4)),
+                         # colour only, as the paper's filter and the 1.69 s baseline
+                         # were measured (the bench had no guides then)
+                         ("goddard K=7, no guides", dict(spatial_filter="goddard", guides=False)),
+                         ("nlm search=4 (default), no guides",
+                          dict(spatial_filter="nlm", search=4, guides=False))):
         res = run_config(device, 1080, 1920, 2, 7, a.target_repeat, **extra)
         res["rates"] = stage_rates(res, peak_now or DOC_PEAK)
         s4 = sum(v for k, v in res["kernels"].items() if k in STAGE4_KERNELS)
