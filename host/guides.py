@@ -150,6 +150,26 @@ def guide_scales(stack: np.ndarray, feats: list[Feature], k: dict | None = None)
     return window_scales([feature_spreads(stack, feats)], feats, k)
 
 
+def check_stack(guides, guide_scale, H: int, W: int, dtype=np.float64):
+    """A stage-4 guide stack as the filters and their references take it: (NG, H, W) planes
+    and one scale per plane (ValueError otherwise) -> (planes, scales) as ``dtype``."""
+    g = np.ascontiguousarray(guides, dtype)
+    gs = np.asarray(guide_scale, dtype).reshape(-1)
+    if g.ndim != 3 or g.shape[1:] != (H, W) or gs.shape != (g.shape[0],):
+        raise ValueError(f"guides must be (NG, {H}, {W}) with NG scales, not {g.shape} with "
+                         f"{gs.size} scales")
+    return g, gs
+
+
+def feature_sizes(guide_features, NG: int) -> list[int]:
+    """Each guide feature's channel count, in stack order (None: one feature of all NG
+    channels); ValueError unless they are positive and add up to NG."""
+    sizes = [NG] if guide_features is None else [int(n) for n in guide_features]
+    if sum(sizes) != NG or min(sizes, default=1) < 1:
+        raise ValueError(f"guide_features {guide_features} must be channel counts adding up to {NG}")
+    return sizes
+
+
 # ------------------------------------------------------------------------- demodulation
 def demodulation_factor(albedo: np.ndarray, channels: int = 3, eps: float = 0.02) -> np.ndarray:
     """(channels, H, W) float32 divisor: the albedo where it is finite and >= eps, else 1.

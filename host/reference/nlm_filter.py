@@ -155,11 +155,9 @@ def guide_gradient2(g) -> np.ndarray:
 def inverse_bandwidth(g, guide_scale, guide_features, feature_k: float,
                       feature_floor: float) -> np.ndarray:
     """Step 5's b_g(p), (NG, H, W) float64."""
+    from quieten.guides import feature_sizes
     g = np.asarray(g, np.float64)
-    NG = g.shape[0]
-    sizes = [NG] if guide_features is None else [int(n) for n in guide_features]
-    if sum(sizes) != NG or min(sizes, default=1) < 1:
-        raise ValueError(f"guide_features {guide_features} must be channel counts adding up to {NG}")
+    sizes = feature_sizes(guide_features, g.shape[0])
     n_f = np.repeat(np.asarray(sizes, np.float64), sizes)[:, None, None]
     sc = np.asarray(guide_scale, np.float64).reshape(-1)[:, None, None]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -185,12 +183,8 @@ def nlm_filter(blend, count, var, *, search: int = 4, patch: int = 2, k: float =
     C, H, W = u.shape
     NG = 0
     if guides is not None:
-        g = np.asarray(guides, np.float64)
-        if g.ndim != 3 or g.shape[1:] != (H, W):
-            raise ValueError(f"guides must be (NG, {H}, {W}), not {g.shape}")
-        gs = np.asarray(guide_scale, np.float64).reshape(-1)
-        if gs.shape != (g.shape[0],):
-            raise ValueError(f"guide_scale must hold {g.shape[0]} values")
+        from quieten.guides import check_stack
+        g, gs = check_stack(guides, guide_scale, H, W)
         NG = g.shape[0]
         b = inverse_bandwidth(g, gs, guide_features, feature_k, feature_floor)
     ys, xs = np.arange(H), np.arange(W)

@@ -106,12 +106,8 @@ def spatial_filter(samples: np.ndarray, valid: np.ndarray, stats: Stats,
     if guides is not None:
         if ref:
             raise ValueError("the Goddard rules take no guides (the C++ had none)")
-        g = np.asarray(guides, np.float64)
-        if g.ndim != 3 or g.shape[1:] != (H, W):
-            raise ValueError(f"guides must be (NG, {H}, {W}), not {g.shape}")
-        gs = np.asarray(guide_scale, np.float64).reshape(-1)
-        if gs.shape != (g.shape[0],):
-            raise ValueError(f"guide_scale must hold {g.shape[0]} values, not {gs.shape}")
+        from quieten.guides import check_stack
+        g, gs = check_stack(guides, guide_scale, H, W)
     texture = float(texture)
     if not texture >= 0.0:
         raise ValueError(f"texture (kappa) must be >= 0, not {texture}")

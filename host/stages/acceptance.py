@@ -81,7 +81,7 @@ class Acceptance:
         its box statistics reach BOX + 1 rows."""
         S, C = 2 * p.settings.radius + 1, len(p.channels)
         return Needs(S * 4 * 2 + C * 4 * 2 + 4 + S * 5
-                     + 4 * Acceptance.prep_planes(S, getattr(p, "weighting", C)),
+                     + 4 * Acceptance.prep_planes(S, p.weighting),
                      BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,

@@ -39,7 +39,7 @@ class OidnFinish(HostStep):
     @staticmethod
     def apply(plan, settings, fi, p, d, confidence):
         albedo, normal = split_guides(fi.guides, plan.guides)
-        cw = getattr(p, "weighting", d.shape[0])
+        cw = p.weighting
         if cw == d.shape[0]:
             return finish(settings.finish, d, albedo, normal, settings.finish_quality)
         # light AOVs bypass OIDN, which is not linear (one network per image): they keep stage
@@ -60,11 +60,11 @@ class Store(HostStep):
     def apply(plan, settings, fi, p, d, confidence):
         from quieten.pipeline import crop
         part = fi.image.locate(p.name)[0]
-        cw = getattr(p, "weighting", len(p.channels))
+        cw = p.weighting
         fi.image.set_channels(p.channels[:cw], crop(d[:cw], plan.data_window, part.data_window),
                               part.index)
         at = cw
-        for a in getattr(p, "aovs", ()):  # each light AOV into its own layer and part
+        for a in p.aovs:  # each light AOV into its own layer and part
             apart = fi.image.locate(a.name)[0]
             n = len(a.channels)
             fi.image.set_channels(a.channels, crop(d[at:at + n], plan.data_window,

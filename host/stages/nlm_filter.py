@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
+from quieten.guides import check_stack, feature_sizes
 from quieten.stages import GuideArguments, Needs
 from quieten.stages.temporal_blend import stats_to_array
 
@@ -42,10 +43,7 @@ def guide_parameters(guide_scale, guide_features, feature_k: float,
     feature_floor / scale^2 (inf for a feature that is off), then the weights
     1 / (feature_k^2 n_f) (quieten.reference.nlm_filter step 5)."""
     sc = np.asarray(guide_scale, np.float64).reshape(-1)
-    NG = sc.size
-    sizes = [NG] if guide_features is None else [int(n) for n in guide_features]
-    if sum(sizes) != NG or min(sizes, default=1) < 1:
-        raise ValueError(f"guide_features {guide_features} must be channel counts adding up to {NG}")
+    sizes = feature_sizes(guide_features, sc.size)
     with np.errstate(divide="ignore", over="ignore"):
         floor = np.where(sc != 0, feature_floor / (sc * sc), np.inf)
     weight = 1.0 / (feature_k * feature_k * np.repeat(np.asarray(sizes, np.float64), sizes))
@@ -168,9 +166,7 @@ class NLMFilter:
         d = self.device
         bg = None
         if guides is not None:
-            gg = np.ascontiguousarray(guides, np.float32)
-            if gg.ndim != 3 or gg.shape[1:] != (H, W) or np.size(guide_scale) != gg.shape[0]:
-                raise ValueError(f"guides must be (NG, {H}, {W}) with NG scales, not {gg.shape}")
+            gg, _ = check_stack(guides, guide_scale, H, W, np.float32)
             bg = d.to_device(gg) if gg.size else None
         bb, bs, bo = d.to_device(b), d.to_device(st), d.empty(4 * C * H * W)
         if C * H * W:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
+from quieten.guides import check_stack
 from quieten.method import distance_weights
 from quieten.stages.temporal_blend import stats_to_array
 from quieten.stages import GuideArguments, Needs
@@ -135,9 +136,7 @@ class SpatialFilter:
         bb = None if blend is None else d.to_device(np.ascontiguousarray(blend, np.float32))
         bg = None
         if guides is not None:
-            g = np.ascontiguousarray(guides, np.float32)
-            if g.ndim != 3 or g.shape[1:] != (H, W) or np.size(guide_scale) != g.shape[0]:
-                raise ValueError(f"guides must be (NG, {H}, {W}) with NG scales, not {g.shape}")
+            g, _ = check_stack(guides, guide_scale, H, W, np.float32)
             bg = d.to_device(g) if g.size else None
         bx, bm, bs, bo = d.to_device(x), d.to_device(m), d.to_device(st), d.empty(4 * C * H * W)
         if C * H * W:

@@ -69,8 +69,8 @@ class _PassWork:
         s = p.settings
         self.S = 2 * s.radius + 1
         self.C = len(p.channels)   # the pass's own channels, then its light AOVs' (if any)
-        self.cw = getattr(p, "weighting", self.C)   # the channels that give the weights
-        self.aov_map = tuple(getattr(p, "aov_map", ()))
+        self.cw = p.weighting   # the channels that give the weights
+        self.aov_map = p.aov_map
         px = plan.height * plan.width
         self.gather = TemporalGather(device, GatherOptions(
             bilinear=s.read == "bilinear", ident_mode=plan.id_mode or "distance",
