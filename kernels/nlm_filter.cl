@@ -23,9 +23,10 @@
  * So a patch distance costs two box sums of a precomputed plane, never a loop over the patch of
  * the channels' terms; the taps are summed in (dy, dx) order, centre first.
  *
- * Build defines: VW (lanes), NC (channels), NG (guide channels, 0: none), NA and AMAP (light
- * AOVs, --light-aov: the last NA of the NC channels are AOV channels; AMAP the comma list of
- * the weighting channel, one of the first NCW = NC - NA, that each follows). With AOVs the
+ * Build defines: VW (lanes), SEARCH and PATCH (the radii), NC (channels), NG (guide channels,
+ * 0: none), NA and AMAP (light AOVs, --light-aov: the last NA of the NC channels are AOV
+ * channels; AMAP the comma list of the weighting channel, one of the first NCW = NC - NA, that
+ * each follows). With AOVs the
  * distances and the "no noise" test read the weighting channels only, the weights are applied
  * to every channel, and nlm_prepare (z = the weighting channels) cuts an AOV channel by the
  * same factor cap / u0 as its weighting channel where that is cut and positive (left uncut
@@ -44,7 +45,13 @@
 #define NA 0
 #endif
 #define NCW (NC - NA)
+#if !defined(SEARCH) || !defined(PATCH)
+#error "SEARCH and PATCH (the radii) must be defined"
+#endif
 #include "lanes.h"
+/* The radii are built in, so that the tap and patch loops unroll; R and F in the formulas. */
+#define R SEARCH
+#define F PATCH
 
 #define NLM_EPS 1e-4f      /* quieten.reference.nlm_filter.EPS */
 #define NLM_MIN_COUNT 3.0f /* quieten.reference.nlm_filter.MIN_COUNT */
@@ -57,6 +64,14 @@
 #define nlm_as_intN LANES_CAT(as_int, VW)
 #define nlm_as_floatN LANES_CAT(as_float, VW)
 #endif
+
+/* Loads of VW pixels at xx: where every lane lies inside the row, and clamped per lane. */
+#if VW == 1
+#define NLM_LOAD_INSIDE(p, xx) ((p)[xx])
+#else
+#define NLM_LOAD_INSIDE(p, xx) vloadN(0, (p) + (xx))
+#endif
+#define NLM_LOAD_CLAMPED(p, xx) lanes_clamped((p), (xx), W)
 
 /* Step 1: the variance of the blend from stage 3's count and var. */
 inline floatN nlm_blend_var(floatN n, floatN var)
@@ -160,7 +175,7 @@ __kernel void nlm_guides(__global const float *guides, __constant float *gpar,
  * memory once per offset). */
 __kernel void nlm_distance(__global const float *u, __global const float *sd,
                            __global const float *scale, __global float *D, const int H,
-                           const int W, const int R, const int dy, const float k2)
+                           const int W, const int dy, const float k2)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
@@ -174,7 +189,7 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
     }
     for (int dx = -R; dx <= R; ++dx) {
         floatN acc = (floatN)(0.0f);
-        for (int c = 0; c < NCW; ++c) {
+        _Pragma("unroll") for (int c = 0; c < NCW; ++c) {
             const size_t rq = PIX(c, yq, 0, H, W);
             const floatN uq = lanes_clamped(u + rq, x + dx, W);
             const floatN sq = lanes_clamped(sd + rq, x + dx, W);
@@ -194,65 +209,68 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
 
 /* Step 4, first half: sums of D_o over x - F .. x + F (clamped), every offset of the row in
  * one work-item (as nlm_distance, so that the row's planes stay in cache). */
-__kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H, const int W,
-                        const int R, const int F)
+__kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H, const int W)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
+    const int inside = x - F >= 0 && x + VW - 1 + F < W;
     for (int o = 0; o < 2 * R + 1; ++o) {
         const size_t row = PIX(o, y, 0, H, W);
         floatN s = (floatN)(0.0f);
-        for (int t = -F; t <= F; ++t) s += lanes_clamped(D + row, x + t, W);
+        if (inside) {
+            _Pragma("unroll") for (int t = -F; t <= F; ++t) s += NLM_LOAD_INSIDE(D + row, x + t);
+        } else {
+            for (int t = -F; t <= F; ++t) s += lanes_clamped(D + row, x + t, W);
+        }
         lanes_store(Hx + row, x, W, s);
     }
 }
 
-#if VW == 1
-#define NLM_LOAD_INSIDE(p, xx) ((p)[xx])
-#else
-#define NLM_LOAD_INSIDE(p, xx) vloadN(0, (p) + (xx))
-#endif
-#define NLM_LOAD_CLAMPED(p, xx) lanes_clamped((p), (xx), W)
 
 #if NG > 0
-#define NLM_FEATURE_DISTANCE(LOAD)                                                             \
+/* The feature distance as sum_g (g_q s_g - g_p s_g)^2 with s = sqrt(b): two FMAs per guide
+ * channel; a lane where that is not finite marks the row's taps for the exact rule. */
+#define NLM_FEATURE_FAST(LOAD)                                                                 \
         floatN df = (floatN)(0.0f);                                                            \
-        for (int g = 0; g < NG; ++g) {                                                         \
+        _Pragma("unroll") for (int g = 0; g < NG; ++g) {                                       \
             const floatN t = fma(LOAD(guides + RING(gslot, g, yq, 0, NG, H, W), xq), sb[g],     \
                                  -gs[g]);                                                      \
             df = fma(t, t, df);                                                                \
         }                                                                                      \
-        if (lanes_any(!(df <= FLT_MAX))) {                                                     \
-            df = (floatN)(0.0f);                                                               \
-            for (int g = 0; g < NG; ++g) {                                                     \
-                const floatN bg = lanes_clamped(B + PIX(g, y, 0, H, W), x, W);                 \
-                const floatN d = LOAD(guides + RING(gslot, g, yq, 0, NG, H, W), xq)             \
-                                 - lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W); \
-                df += select((floatN)(0.0f), d * d * bg, lanes_finite(d) & (bg > 0.0f));       \
-            }                                                                                  \
+        bad |= !(df <= FLT_MAX);                                                               \
+        e = fmax(e, df);
+/* The rule as stated: (g_q - g_p)^2 b, non-finite differences and b = 0 adding 0. */
+#define NLM_FEATURE_EXACT(LOAD)                                                                \
+        floatN df = (floatN)(0.0f);                                                            \
+        for (int g = 0; g < NG; ++g) {                                                         \
+            const floatN bg = lanes_clamped(B + PIX(g, y, 0, H, W), x, W);                     \
+            const floatN d = LOAD(guides + RING(gslot, g, yq, 0, NG, H, W), xq)                 \
+                             - lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W);   \
+            df += select((floatN)(0.0f), d * d * bg, lanes_finite(d) & (bg > 0.0f));           \
         }                                                                                      \
         e = fmax(e, df);
 #else
-#define NLM_FEATURE_DISTANCE(LOAD)
+#define NLM_FEATURE_FAST(LOAD)
+#define NLM_FEATURE_EXACT(LOAD)
 #endif
 
-/* The taps of row dy for one work-item, reading x-shifted rows with LOAD. */
-#define NLM_TAPS(LOAD)                                                                         \
+/* The taps of row dy for one work-item, reading x-shifted rows with LOAD, the feature distance
+ * by FEATURE; the patch distance's 2 F + 1 rows are rows[] of plane o. */
+#define NLM_TAPS(LOAD, FEATURE)                                                                \
     for (int dx = -R; dx <= R; ++dx) {                                                         \
         if (dx == 0 && dy == 0) continue;                                                      \
-        const int o = dx + R;                                                                  \
         const int xq = x + dx;                                                                 \
         const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);                               \
+        __global const float *Ho = Hx + PIX(dx + R, 0, 0, H, W);                               \
         floatN P = (floatN)(0.0f);                                                             \
-        for (int t = -F; t <= F; ++t)                                                          \
-            P += LOAD(Hx + PIX(o, clamp_index(y + t, H), 0, H, W), x);                         \
+        _Pragma("unroll") for (int t = 0; t < 2 * F + 1; ++t) P += LOAD(Ho + rows[t], x);      \
         floatN e = fmax(P * inv_area, 0.0f);                                                   \
-        NLM_FEATURE_DISTANCE(LOAD)                                                             \
+        FEATURE(LOAD)                                                                          \
         const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)),                      \
                                 inx & (e < NLM_E_CUT));                                        \
         const intN pos = w > 0.0f;                                                             \
         Zs += w;                                                                               \
-        for (int c = 0; c < NC; ++c) {                                                         \
+        _Pragma("unroll") for (int c = 0; c < NC; ++c) {                                       \
             const floatN uq = LOAD(u + PIX(c, yq, 0, H, W), xq);                               \
             Vc[c] += select((floatN)(0.0f), w * uq, pos);                                      \
         }                                                                                      \
@@ -263,7 +281,7 @@ __kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H
 __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
                              __global const float *guides, __global const float *B,
                              __global float *Z, __global float *V, const int H, const int W,
-                             const int R, const int F, const int dy, const int gslot)
+                             const int dy, const int gslot)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
@@ -271,14 +289,14 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
     if (yq < 0 || yq >= H) return;
     const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
     const intN lane = lanes_iota();
-    floatN Vc[NC];
-    for (int c = 0; c < NC; ++c) Vc[c] = lanes_clamped(V + PIX(c, y, 0, H, W), x, W);
-    floatN Zs = lanes_clamped(Z + PIX(0, y, 0, H, W), x, W);
+    size_t rows[2 * F + 1];
+    for (int t = 0; t < 2 * F + 1; ++t) rows[t] = (size_t)clamp_index(y + t - F, H) * W;
+    floatN Vc[NC], V0[NC];
+    for (int c = 0; c < NC; ++c) V0[c] = Vc[c] = lanes_clamped(V + PIX(c, y, 0, H, W), x, W);
+    const floatN Z0 = lanes_clamped(Z + PIX(0, y, 0, H, W), x, W);
+    floatN Zs = Z0;
+    intN bad = (intN)(0);
 #if NG > 0
-    /* The feature distance as sum_g (g_q s_g - g_p s_g)^2 with s = sqrt(b): two FMAs per guide
-     * channel. Where that is not finite in some lane (a non-finite guide, an overflow), the
-     * work-item takes the rule as stated: (g_q - g_p)^2 b, non-finite differences and b = 0
-     * adding 0 (g_p and b read again there: fewer live registers in the common case). */
     floatN sb[NG], gs[NG];
     for (int g = 0; g < NG; ++g) {
         sb[g] = sqrt(lanes_clamped(B + PIX(g, y, 0, H, W), x, W));
@@ -287,10 +305,22 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
 #endif
     /* A work-item whose taps all lie inside the row reads them with plain vector loads; the
      * others (the first and last of a row) clamp per lane: the same values. */
-    if (x - R >= 0 && x + VW - 1 + R < W) {
-        NLM_TAPS(NLM_LOAD_INSIDE)
+    const int inside = x - R >= 0 && x + VW - 1 + R < W;
+    if (inside) {
+        NLM_TAPS(NLM_LOAD_INSIDE, NLM_FEATURE_FAST)
     } else {
-        NLM_TAPS(NLM_LOAD_CLAMPED)
+        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_FEATURE_FAST)
+    }
+    /* Rare (a non-finite guide, an overflow): the row again by the exact rule, from the start
+     * (one test per row, not per tap; g_p and b read again there). */
+    if (lanes_any(bad)) {
+        Zs = Z0;
+        for (int c = 0; c < NC; ++c) Vc[c] = V0[c];
+        if (inside) {
+            NLM_TAPS(NLM_LOAD_INSIDE, NLM_FEATURE_EXACT)
+        } else {
+            NLM_TAPS(NLM_LOAD_CLAMPED, NLM_FEATURE_EXACT)
+        }
     }
     lanes_store(Z + PIX(0, y, 0, H, W), x, W, Zs);
     for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x, W, Vc[c]);

@@ -84,7 +84,8 @@ class NLMFilter:
         self._guide_args = GuideArguments(device)
 
     def _kernels(self, C: int, NG: int, aov_map=()):
-        defines = {"VW": self.vector_width, "NC": int(C), "NG": int(NG)}
+        defines = {"VW": self.vector_width, "NC": int(C), "NG": int(NG),
+                   "SEARCH": self.search, "PATCH": self.patch}
         if aov_map:  # light AOVs (kernels/nlm_filter.cl NA, AMAP); none: today's build
             defines["NA"] = len(aov_map)
             defines["AMAP"] = ",".join(str(int(m)) for m in aov_map)
@@ -129,7 +130,7 @@ class NLMFilter:
         NG //= 2
         k = self._kernels(C, NG, aov_map)
         u, sd, sc, Z, V, D, Hx, B = self._work(C, NG, H, W)
-        q, vw, R, F = self.device.queue, self.vector_width, self.search, self.patch
+        q, vw, R = self.device.queue, self.vector_width, self.search
         g, l = self.device.lanes_ndrange(W, vw, H, C - len(aov_map))
         k["nlm_prepare"].set_args(blend, stats, u, sd, sc, Z, V, np.int32(H), np.int32(W),
                                   np.float32(self.firefly))
@@ -141,14 +142,13 @@ class NLMFilter:
             cl.enqueue_nd_range_kernel(q, k["nlm_guides"], gg, lg)
         g1, l1 = self.device.lanes_ndrange(W, vw, H, 1)
         for dy in range(-R, R + 1):
-            k["nlm_distance"].set_args(u, sd, sc, D, np.int32(H), np.int32(W), np.int32(R),
-                                       np.int32(dy), np.float32(self.k * self.k))
+            k["nlm_distance"].set_args(u, sd, sc, D, np.int32(H), np.int32(W), np.int32(dy),
+                                       np.float32(self.k * self.k))
             cl.enqueue_nd_range_kernel(q, k["nlm_distance"], g1, l1)
-            k["nlm_box_x"].set_args(D, Hx, np.int32(H), np.int32(W), np.int32(R), np.int32(F))
+            k["nlm_box_x"].set_args(D, Hx, np.int32(H), np.int32(W))
             cl.enqueue_nd_range_kernel(q, k["nlm_box_x"], g1, l1)
             k["nlm_accumulate"].set_args(u, Hx, gbuf, B, Z, V, np.int32(H), np.int32(W),
-                                         np.int32(R), np.int32(F), np.int32(dy),
-                                         np.int32(guide_slot))
+                                         np.int32(dy), np.int32(guide_slot))
             cl.enqueue_nd_range_kernel(q, k["nlm_accumulate"], g1, l1)
         k["nlm_finish"].set_args(u, sd, Z, V, out, np.int32(H), np.int32(W))
         return cl.enqueue_nd_range_kernel(q, k["nlm_finish"], g1, l1)
