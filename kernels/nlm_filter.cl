@@ -52,6 +52,9 @@
 /* The radii are built in, so that the tap and patch loops unroll; R and F in the formulas. */
 #define R SEARCH
 #define F PATCH
+/* The search window: the taps within the disc of radius R + 1/2 (quieten.reference.nlm_filter
+ * window_offsets), 69 of the square's 81 at R = 4. */
+#define NLM_IN_WINDOW(dy, dx) ((dx) * (dx) + (dy) * (dy) <= R * R + R)
 
 #define NLM_EPS 1e-4f      /* quieten.reference.nlm_filter.EPS */
 #define NLM_MIN_COUNT 3.0f /* quieten.reference.nlm_filter.MIN_COUNT */
@@ -166,7 +169,7 @@ __kernel void nlm_guides(__global const float *guides, __constant float *gpar,
     lanes_store(B + PIX(g, y, 0, H, W), x, W, fmin(gpar[NG + g] / m, FLT_MAX));
 }
 
-/* Step 3 for the offsets (dy, -R..R) of one row: D_o(x) = mean over the channels of t_c (+inf
+/* Step 3 for the window's offsets (dy, dx) of one row: D_o(x) = mean over the channels of t_c (+inf
  * where not finite). Each channel's four values are first scaled by the power of two that
  * brings their largest magnitude into [1, 2) (t is homogeneous of degree 0, so exact in value;
  * the squares then neither overflow nor underflow whatever the image's scale). One work-item
@@ -188,6 +191,7 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
         cp[c] = lanes_clamped(scale + rp, x, W);
     }
     for (int dx = -R; dx <= R; ++dx) {
+        if (!NLM_IN_WINDOW(dy, dx)) continue;
         floatN acc = (floatN)(0.0f);
         _Pragma("unroll") for (int c = 0; c < NCW; ++c) {
             const size_t rq = PIX(c, yq, 0, H, W);
@@ -207,14 +211,16 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
     }
 }
 
-/* Step 4, first half: sums of D_o over x - F .. x + F (clamped), every offset of the row in
+/* Step 4, first half: sums of D_o over x - F .. x + F (clamped), every window offset of row dy in
  * one work-item (as nlm_distance, so that the row's planes stay in cache). */
-__kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H, const int W)
+__kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H, const int W,
+                        const int dy)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
     const int inside = x - F >= 0 && x + VW - 1 + F < W;
     for (int o = 0; o < 2 * R + 1; ++o) {
+        if (!NLM_IN_WINDOW(dy, o - R)) continue;
         const size_t row = PIX(o, y, 0, H, W);
         floatN s = (floatN)(0.0f);
         if (inside) {
@@ -259,6 +265,7 @@ __kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H
 #define NLM_TAPS(LOAD, FEATURE)                                                                \
     for (int dx = -R; dx <= R; ++dx) {                                                         \
         if (dx == 0 && dy == 0) continue;                                                      \
+        if (!NLM_IN_WINDOW(dy, dx)) continue;                                                  \
         const int xq = x + dx;                                                                 \
         const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);                               \
         __global const float *Ho = Hx + PIX(dx + R, 0, 0, H, W);                               \

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from quieten.reference.nlm_filter import (guide_gradient2, inverse_bandwidth, nlm_filter,
-                                          nlm_filter_direct, prepare)
+                                          nlm_filter_direct, prepare, window_offsets)
 from quieten.stages.nlm_filter import NLMFilter, halo
 
 EPS = float(np.finfo(np.float32).eps)
@@ -326,6 +326,39 @@ def test_output_depends_only_on_the_halo(device):
         assert np.array_equal(crop[inner], full[:, y0:y1, x0:x1][inner])
 
 
+@pytest.mark.parametrize("r", range(0, 9))
+def test_window_is_the_disc_of_radius_r_plus_half(r):
+    """The taps: offsets within Euclidean distance r + 1/2 of the centre (by hypot, not by the
+    integer rule the code uses), symmetric under sign changes and transposition; the square's
+    corners are left out from r = 2 on (69 of 81 taps at the default 4)."""
+    offs = window_offsets(r)
+    want = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)
+            if np.hypot(dy, dx) <= r + 0.5]
+    assert offs == want and (0, 0) in offs
+    assert set(offs) == {(-dy, dx) for dy, dx in offs} == {(dx, dy) for dy, dx in offs}
+    assert len(offs) == {0: 1, 1: 9, 2: 21, 3: 37, 4: 69}.get(r, len(offs))
+    if r >= 2:
+        assert (r, r) not in offs and (0, r) in offs
+
+
+def test_kernel_leaves_out_the_corner_taps(device):
+    """A tap outside the disc never counts in the kernel either: an image whose only pixels
+    with the centre's patch lie at the square's corner offsets (+-2, +-2), the rest far off in
+    colour, filters to the centre alone at search 2 (the square window would average them)."""
+    b = np.zeros((1, 9, 9), np.float32)
+    b[0, 4, 4] = 1.0
+    for dy, dx in ((-2, -2), (-2, 2), (2, -2), (2, 2)):
+        b[0, 4 + dy, 4 + dx] = 1.02               # within the noise of the centre
+    var = np.full(b.shape, 0.04, np.float32)      # the zeros: ~49 noise units away
+    st = _stats(b, np.full(b.shape, 5.0, np.float32), var)
+    got = NLMFilter(device, search=2, patch=0, firefly=0).run(b, st)
+    ref = nlm_filter(b, np.full(b.shape, 5.0), var, search=2, patch=0, firefly=0)
+    assert got[0, 4, 4] == pytest.approx(ref[0, 4, 4], abs=1e-6)
+    assert got[0, 4, 4] == pytest.approx(1.0, abs=1e-6)
+    square = NLMFilter(device, search=3, patch=0, firefly=0).run(b, st)   # (2, 2) in the disc of 3
+    assert square[0, 4, 4] > 1.01
+
+
 def test_identical_patches_get_full_weight():
     """d(p, q) <= 0 for identical patches, so their weight is 1 (a period-2 stripe: the taps two
     columns away see the same patch)."""
@@ -333,7 +366,7 @@ def test_identical_patches_get_full_weight():
     b[:, :, ::2] = 1.0
     var = np.full(b.shape, 0.01)
     _, w = nlm_filter(b, np.full(b.shape, 5.0), var, search=2, patch=1, return_weights=True)
-    o = (2 + 0) * 5 + (2 + 2)                  # offset (dy, dx) = (0, +2)
+    o = window_offsets(2).index((0, 2))
     assert np.all(w[o][:, :9] == 1.0)           # x + 1 + 2 still inside the image
     assert np.all(w <= 1.0)
 

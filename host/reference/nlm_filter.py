@@ -19,8 +19,11 @@ of the centre frame with ``guide_scale`` (NG,) = 1 / (sqrt(2) h_g) (quieten.guid
    larger than any neighbour's (one bright sample among the accepted ones) is cut to what the
    neighbours allow; a consistent highlight (its samples agree: small vr) and noise-free frames
    are left alone, and so is a value that is not finite. u is what is filtered.
-3. Per-pixel distance of x to its neighbour at offset o (q = x + o, clamped to the image), per
-   channel c, then the mean over the channels:
+3. The taps: the offsets o = (dy, dx) of the search window, the disc dx^2 + dy^2 <= R^2 + R
+   (radius R + 1/2, R = ``search``; :func:`window_offsets`): 69 taps at R = 4 where the square
+   has 81, the corners' 12 being the farthest (docs/benchmarks.md: the same error, 15 % less
+   time). Per-pixel distance of x to its neighbour at offset o (q = x + o, clamped to the
+   image), per channel c, then the mean over the channels:
        t_c = ((u_x - u_q)^2 - (vs_x + min(vs_x, vs_q))) / (k^2 (vs_x + vs_q) + EPS (u_x^2 + u_q^2))
    (0 when the denominator is 0, i.e. all four are 0). The numerator subtracts the expected
    squared difference of two noisy values (the min() keeps a noisy neighbour from making itself
@@ -166,12 +169,20 @@ def inverse_bandwidth(g, guide_scale, guide_features, feature_k: float,
         return np.minimum(1.0 / (feature_k * feature_k * n_f * m), FLT_MAX)
 
 
+def window_offsets(search: int) -> list[tuple[int, int]]:
+    """The search window's taps (dy, dx), row-major: the disc dx^2 + dy^2 <= search^2 + search
+    (step 3), the centre among them."""
+    r = int(search)
+    return [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)
+            if dx * dx + dy * dy <= r * r + r]
+
+
 def nlm_filter(blend, count, var, *, search: int = 4, patch: int = 2, k: float = 1.0,
                firefly: float = 2.0, guides=None, guide_scale=None, guide_features=None,
                feature_k: float = 0.85, feature_floor: float = 0.25,
                return_weights: bool = False, aov_map=()):
-    """-> filtered (C, H, W) float64 (and with return_weights the (O, H, W) tap weights, offsets
-    in (dy, dx) row-major order over [-search, search]^2). ``aov_map``: light AOVs (module
+    """-> filtered (C, H, W) float64 (and with return_weights the (O, H, W) tap weights, in the
+    order of :func:`window_offsets`). ``aov_map``: light AOVs (module
     doc)."""
     if search < 0 or patch < 0:
         raise ValueError("search and patch radii must be >= 0")
@@ -191,35 +202,34 @@ def nlm_filter(blend, count, var, *, search: int = 4, patch: int = 2, k: float =
     Z = np.zeros((H, W))
     V = np.zeros(u_all.shape)
     weights = []
-    for dy in range(-search, search + 1):
-        for dx in range(-search, search + 1):
-            yq, xq = np.clip(ys + dy, 0, H - 1), np.clip(xs + dx, 0, W - 1)
-            inside = ((ys + dy >= 0) & (ys + dy < H))[:, None] & \
-                     ((xs + dx >= 0) & (xs + dx < W))[None, :]
-            if dy == 0 and dx == 0:
-                w = np.ones((H, W))
-            else:
-                uq, vq = u[:, yq[:, None], xq[None, :]], vs[:, yq[:, None], xq[None, :]]
-                D = pixel_distance(u, uq, vs, vq, k).mean(axis=0)
-                D = np.where(np.isfinite(D), D, np.inf)
-                pd = np.pad(D, patch, mode="edge")
-                P = np.zeros((H, W))
-                for ty in range(2 * patch + 1):
-                    for tx in range(2 * patch + 1):
-                        P = P + pd[ty:ty + H, tx:tx + W]
-                P = P / (2 * patch + 1) ** 2
-                e = np.maximum(P, 0.0)
-                if NG:
-                    with np.errstate(invalid="ignore", over="ignore"):
-                        d = g[:, yq[:, None], xq[None, :]] - g
-                        df = np.sum(np.where(np.isfinite(d) & (b > 0), d * d * b, 0.0), axis=0)
-                    e = np.maximum(e, df)
-                w = np.where(inside & (e < E_CUT), np.exp(-np.minimum(e, E_CUT)), 0.0)
-            weights.append(w)
-            uq = u_all[:, yq[:, None], xq[None, :]]
-            Z = Z + w
-            with np.errstate(invalid="ignore", over="ignore"):
-                V = V + np.where(w[None] > 0, w[None] * uq, 0.0)
+    for dy, dx in window_offsets(search):
+        yq, xq = np.clip(ys + dy, 0, H - 1), np.clip(xs + dx, 0, W - 1)
+        inside = ((ys + dy >= 0) & (ys + dy < H))[:, None] & \
+                 ((xs + dx >= 0) & (xs + dx < W))[None, :]
+        if dy == 0 and dx == 0:
+            w = np.ones((H, W))
+        else:
+            uq, vq = u[:, yq[:, None], xq[None, :]], vs[:, yq[:, None], xq[None, :]]
+            D = pixel_distance(u, uq, vs, vq, k).mean(axis=0)
+            D = np.where(np.isfinite(D), D, np.inf)
+            pd = np.pad(D, patch, mode="edge")
+            P = np.zeros((H, W))
+            for ty in range(2 * patch + 1):
+                for tx in range(2 * patch + 1):
+                    P = P + pd[ty:ty + H, tx:tx + W]
+            P = P / (2 * patch + 1) ** 2
+            e = np.maximum(P, 0.0)
+            if NG:
+                with np.errstate(invalid="ignore", over="ignore"):
+                    d = g[:, yq[:, None], xq[None, :]] - g
+                    df = np.sum(np.where(np.isfinite(d) & (b > 0), d * d * b, 0.0), axis=0)
+                e = np.maximum(e, df)
+            w = np.where(inside & (e < E_CUT), np.exp(-np.minimum(e, E_CUT)), 0.0)
+        weights.append(w)
+        uq = u_all[:, yq[:, None], xq[None, :]]
+        Z = Z + w
+        with np.errstate(invalid="ignore", over="ignore"):
+            V = V + np.where(w[None] > 0, w[None] * uq, 0.0)
     out = V / Z[None]
     noisy = np.any(np.sqrt(vs) != 0, axis=0)[None]   # as the kernel tests its sd plane
     out = np.where(np.isfinite(u_all) & noisy, out, u_all)
@@ -271,6 +281,8 @@ def nlm_filter_direct(blend, count, var, *, search: int = 4, patch: int = 2, k: 
             den = 0.0
             for dy in range(-search, search + 1):
                 for dx in range(-search, search + 1):
+                    if dx * dx + dy * dy > search * search + search:
+                        continue   # outside the disc (step 3)
                     qy, qx = y + dy, x + dx
                     if not (0 <= qy < H and 0 <= qx < W):
                         continue

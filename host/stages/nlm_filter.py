@@ -145,7 +145,7 @@ class NLMFilter:
             k["nlm_distance"].set_args(u, sd, sc, D, np.int32(H), np.int32(W), np.int32(dy),
                                        np.float32(self.k * self.k))
             cl.enqueue_nd_range_kernel(q, k["nlm_distance"], g1, l1)
-            k["nlm_box_x"].set_args(D, Hx, np.int32(H), np.int32(W))
+            k["nlm_box_x"].set_args(D, Hx, np.int32(H), np.int32(W), np.int32(dy))
             cl.enqueue_nd_range_kernel(q, k["nlm_box_x"], g1, l1)
             k["nlm_accumulate"].set_args(u, Hx, gbuf, B, Z, V, np.int32(H), np.int32(W),
                                          np.int32(dy), np.int32(guide_slot))
