@@ -222,8 +222,8 @@ class Settings:
                                "--rules goddard always runs the paper's", group="spatial",
                                choices=SPATIAL_FILTERS, record=True)
     search: int = knob(4, "--search", "defaults.search",
-                       "nlm: search radius, (2R+1)^2 taps", group="spatial", unit="pixels",
-                       metavar="R", low=0, high=8, record=True)
+                       "nlm: search radius: the taps within R + 1/2 pixels (a disc; 69 at 4)",
+                       group="spatial", unit="pixels", metavar="R", low=0, high=8, record=True)
     patch: int = knob(2, "--patch", "defaults.patch",
                       "nlm: patch radius, (2F+1)^2 pixels compared per tap", group="spatial",
                       unit="pixels", metavar="F", low=0, high=4, record=True)

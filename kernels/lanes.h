@@ -126,24 +126,14 @@ inline intN lanes_iota(void)
 }
 
 #define LANES_TRUE (-1)
-/* any lane true: an OR tree over halves and a sign test (PoCL's any() tests the lanes one by
- * one with a branch each) */
+/* any lane true: the lanes OR-ed without a branch, then a sign test (PoCL's any() tested the
+ * lanes one by one with a branch each) */
 inline int lanes_any(intN m)
 {
-#if VW == 16
-    const int8 a = m.lo | m.hi;
-    const int4 b = a.lo | a.hi;
-#elif VW == 8
-    const int4 b = m.lo | m.hi;
-#elif VW == 4
-    const int4 b = m;
-#endif
-#if VW == 2
-    const int2 c = m;
-#else
-    const int2 c = b.lo | b.hi;
-#endif
-    return (c.x | c.y) < 0;
+    int v[VW], r = 0;
+    vstoreN(m, 0, v);
+    for (int l = 0; l < VW; ++l) r |= v[l];
+    return r < 0;
 }
 #define lanes_one(m) (-(m))
 /* finite_f on lanes (written without isfinite() for the reason given there). */

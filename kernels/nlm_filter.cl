@@ -5,23 +5,24 @@
  * for GPUs, 16 on PoCL's CPU device; NDRange (ceil(W / VW), H, z).
  *
  * Launches per pass, all with no float depending on absolute coordinates, the search window
- * taken one row of offsets (dy) at a time so that the work buffers hold 2 (2 R + 1) planes, not
- * 2 (2 R + 1)^2:
+ * (the disc of radius R + 1/2) taken one row of offsets (dy) at a time so that the work buffers
+ * hold 2 (2 R + 1) planes, not 2 (2 R + 1)^2:
  *   nlm_prepare     (z = channel)  u (firefly-guarded blend), sd = sqrt(vs) (the 3x3-smoothed
  *                                  variance of the blend), and the sums Z = 1, V = u of the
  *                                  centre tap, (NC, H, W) each (Z: one plane)
  *   nlm_guides      (z = guide)    with guides: each guide channel's inverse bandwidth b at
  *                                  the pixel (its floor or squared gradient), (NG, H, W)
  *   for each dy in -R .. R:
- *     nlm_distance  (z = dx)       D_o(x) = channel mean of the normalised squared difference of
+ *     nlm_distance  (z = 1)        D_o(x) = channel mean of the normalised squared difference of
  *                                  x and x + o (clamped), o = (dy, dx): once per pixel and offset
- *     nlm_box_x     (z = dx)       the horizontal box sums of D_o over 2 F + 1 (replicated edges)
- *     nlm_accumulate (z = 1)       per pixel and tap of the row: the vertical box sum (the patch
- *                                  distance), the feature distance, one exp; Z and V updated
+ *     nlm_box_y     (z = 1)        Dv_o: D_o summed over the patch's 2 F + 1 rows (clamped)
+ *     nlm_accumulate (z = 1)       per pixel and tap of the row: Dv summed over the patch's
+ *                                  2 F + 1 columns (the patch distance), the feature distance,
+ *                                  one exp; Z and V updated
  *   nlm_finish      (z = 1)        out = V / Z (a centre that is not finite or has vs = 0 in
  *                                  every channel: u)
- * So a patch distance costs two box sums of a precomputed plane, never a loop over the patch of
- * the channels' terms; the taps are summed in (dy, dx) order, centre first.
+ * So a patch distance costs two box sums, never a loop over the patch of the channels' terms;
+ * the taps are summed in (dy, dx) order, centre first.
  *
  * Build defines: VW (lanes), SEARCH and PATCH (the radii), NC (channels), NG (guide channels,
  * 0: none), NA and AMAP (light AOVs, --light-aov: the last NA of the NC channels are AOV
@@ -191,7 +192,7 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
         cp[c] = lanes_clamped(scale + rp, x, W);
     }
     for (int dx = -R; dx <= R; ++dx) {
-        if (!NLM_IN_WINDOW(dy, dx)) continue;
+        if (!NLM_IN_WINDOW(dy, dx) || (dx == 0 && dy == 0)) continue;   /* the centre: weight 1 */
         floatN acc = (floatN)(0.0f);
         _Pragma("unroll") for (int c = 0; c < NCW; ++c) {
             const size_t rq = PIX(c, yq, 0, H, W);
@@ -211,24 +212,22 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
     }
 }
 
-/* Step 4, first half: sums of D_o over x - F .. x + F (clamped), every window offset of row dy in
- * one work-item (as nlm_distance, so that the row's planes stay in cache). */
-__kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H, const int W,
+/* Step 4, first half: sums of D_o over rows y - F .. y + F (clamped), every window offset of
+ * row dy in one work-item (as nlm_distance, so that the rows it reads stay in cache); the
+ * horizontal half is nlm_accumulate's, along a row. */
+__kernel void nlm_box_y(__global const float *D, __global float *Dv, const int H, const int W,
                         const int dy)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
-    const int inside = x - F >= 0 && x + VW - 1 + F < W;
+    size_t rows[2 * F + 1];
+    for (int t = 0; t < 2 * F + 1; ++t) rows[t] = (size_t)clamp_index(y + t - F, H) * W;
     for (int o = 0; o < 2 * R + 1; ++o) {
-        if (!NLM_IN_WINDOW(dy, o - R)) continue;
-        const size_t row = PIX(o, y, 0, H, W);
-        floatN s = (floatN)(0.0f);
-        if (inside) {
-            _Pragma("unroll") for (int t = -F; t <= F; ++t) s += NLM_LOAD_INSIDE(D + row, x + t);
-        } else {
-            for (int t = -F; t <= F; ++t) s += lanes_clamped(D + row, x + t, W);
-        }
-        lanes_store(Hx + row, x, W, s);
+        if (!NLM_IN_WINDOW(dy, o - R) || (o == R && dy == 0)) continue;
+        __global const float *Do = D + PIX(o, 0, 0, H, W);
+        floatN s = lanes_clamped(Do + rows[0], x, W);
+        _Pragma("unroll") for (int t = 1; t < 2 * F + 1; ++t) s += lanes_clamped(Do + rows[t], x, W);
+        lanes_store(Dv + PIX(o, y, 0, H, W), x, W, s);
     }
 }
 
@@ -261,16 +260,16 @@ __kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H
 #endif
 
 /* The taps of row dy for one work-item, reading x-shifted rows with LOAD, the feature distance
- * by FEATURE; the patch distance's 2 F + 1 rows are rows[] of plane o. */
+ * by FEATURE; the patch distance the sum of 2 F + 1 vertical sums along the row. */
 #define NLM_TAPS(LOAD, FEATURE)                                                                \
     for (int dx = -R; dx <= R; ++dx) {                                                         \
         if (dx == 0 && dy == 0) continue;                                                      \
         if (!NLM_IN_WINDOW(dy, dx)) continue;                                                  \
         const int xq = x + dx;                                                                 \
         const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);                               \
-        __global const float *Ho = Hx + PIX(dx + R, 0, 0, H, W);                               \
-        floatN P = (floatN)(0.0f);                                                             \
-        _Pragma("unroll") for (int t = 0; t < 2 * F + 1; ++t) P += LOAD(Ho + rows[t], x);      \
+        __global const float *Vo = Dv + PIX(dx + R, y, 0, H, W);                               \
+        floatN P = LOAD(Vo, x - F);                                                            \
+        _Pragma("unroll") for (int t = 1 - F; t <= F; ++t) P += LOAD(Vo, x + t);               \
         floatN e = fmax(P * inv_area, 0.0f);                                                   \
         FEATURE(LOAD)                                                                          \
         const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)),                      \
@@ -285,7 +284,7 @@ __kernel void nlm_box_x(__global const float *D, __global float *Hx, const int H
 
 /* Steps 4 (second half) and 5 for the taps of row dy: per tap the patch distance, the feature
  * distance, one exp; the weighted sums of every channel added to Z and V. */
-__kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
+__kernel void nlm_accumulate(__global const float *u, __global const float *Dv,
                              __global const float *guides, __global const float *B,
                              __global float *Z, __global float *V, const int H, const int W,
                              const int dy, const int gslot)
@@ -296,8 +295,6 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
     if (yq < 0 || yq >= H) return;
     const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
     const intN lane = lanes_iota();
-    size_t rows[2 * F + 1];
-    for (int t = 0; t < 2 * F + 1; ++t) rows[t] = (size_t)clamp_index(y + t - F, H) * W;
     floatN Vc[NC], V0[NC];
     for (int c = 0; c < NC; ++c) V0[c] = Vc[c] = lanes_clamped(V + PIX(c, y, 0, H, W), x, W);
     const floatN Z0 = lanes_clamped(Z + PIX(0, y, 0, H, W), x, W);
@@ -312,7 +309,8 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Hx,
 #endif
     /* A work-item whose taps all lie inside the row reads them with plain vector loads; the
      * others (the first and last of a row) clamp per lane: the same values. */
-    const int inside = x - R >= 0 && x + VW - 1 + R < W;
+    const int reach = max(R, F);
+    const int inside = x - reach >= 0 && x + VW - 1 + reach < W;
     if (inside) {
         NLM_TAPS(NLM_LOAD_INSIDE, NLM_FEATURE_FAST)
     } else {

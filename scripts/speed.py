@@ -196,6 +196,12 @@ def run_config(device, h, w, radius, window, repeat, read="nearest", **extra):
 
 
 # ----------------------------------------------------------------------------- rates
+def nlm_taps(res: dict) -> int:
+    """Stage 4's taps per pixel other than the centre (its search window)."""
+    from quieten.reference.nlm_filter import window_offsets
+    return len(window_offsets(res.get("search", 2))) - 1
+
+
 def stage_rates(res: dict, peak: dict) -> list[dict]:
     """Each kernel's achieved rate against peak, and which resource it is nearest to."""
     h, w, r, K = res["h"], res["w"], res["radius"], res["window"]
@@ -210,17 +216,14 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
             exps, flops = 2 * n, FLOPS_PER_SAMPLE * n
             nbytes = S * fl + S * P + 5 * fl + fl
         elif name == "nlm_distance":     # per (pixel, offset): C terms of ~14 flops
-            K = 2 * res.get("search", 2) + 1
-            flops = 14 * C * P * K * K
-            nbytes = 2 * fl * K + 4 * P * K * K   # u, sd per row of offsets in; the planes out
-        elif name == "nlm_box_x":
-            K = 2 * res.get("search", 2) + 1
-            nbytes = 2 * 4 * P * K * K
+            T = nlm_taps(res)
+            flops = 14 * C * P * T
+            nbytes = 6 * fl * T + 4 * P * T       # u, sd, scale at both ends in; the sums out
         elif name == "nlm_accumulate":   # one exp per (pixel, tap), the C weighted sums
-            K = 2 * res.get("search", 2) + 1
-            exps = P * (K * K - 1)
-            flops = P * (K * K - 1) * (4 + 2 * C)
-            nbytes = 4 * P * K * K + K * (fl + 2 * (fl + 4 * P))   # box sums, u; Z, V updated
+            T, dys = nlm_taps(res), 2 * res.get("search", 2) + 1
+            exps = P * T
+            flops = P * T * (4 + 2 * C)
+            nbytes = 4 * P * T + dys * (fl + 2 * (fl + 4 * P))   # patch sums, u; Z, V updated
         elif name == "nlm_prepare":
             nbytes = 3 * fl + 4 * fl + 4 * P      # blend, count, var in; u, sd, V, Z out
         elif name == "nlm_finish":
@@ -467,7 +470,7 @@ def run_target(device, a, rep, peak_now):
 
 
 STAGE4_KERNELS = ("spatial_filter", "spatial_filter_vec", "nlm_prepare", "nlm_guides",
-                  "nlm_distance", "nlm_box_x", "nlm_accumulate", "nlm_finish")
+                  "nlm_distance", "nlm_box_y", "nlm_accumulate", "nlm_finish")
 
 
 def run_stage4(device, a, rep, peak_now):

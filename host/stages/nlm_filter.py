@@ -1,7 +1,7 @@
 """Stage 4 on the device, the default: variance-normalised patch NLM with feature weights.
 
 Rules and numerics: quieten.reference.nlm_filter (the float64 reference this kernel is tested
-against); kernels/nlm_filter.cl (prepare; per row of offsets distance, box_x, accumulate; finish). Inputs:
+against); kernels/nlm_filter.cl (prepare; per row of offsets distance, box_y, accumulate; finish). Inputs:
 stage 3's stats buffer (5, C, H, W) (count and var are read) and blend (C, H, W); output
 (C, H, W) float32. Optional guides: a ring of guide planes (S_ring, NG, H, W) float32 read at the
 centre frame's slot, with one scale per guide channel (quieten.guides.window_scales).
@@ -31,7 +31,7 @@ def halo(search: int, patch: int) -> int:
 
 def work_bytes(C: int, px: int, search: int, NG: int = 0) -> int:
     """Device bytes of one pass's stage 4 work buffers for ``px`` pixels: u, sd, their scales
-    and V (C planes each), Z, one row of offsets' distance planes and their horizontal sums
+    and V (C planes each), Z, one row of offsets' distance planes and their vertical patch sums
     (2 (2 search + 1) planes), and the guides' inverse bandwidths (NG planes)."""
     K = 2 * int(search) + 1
     return (4 * C + 1 + 2 * K + NG) * 4 * px
@@ -53,7 +53,7 @@ def guide_parameters(guide_scale, guide_features, feature_k: float,
 class NLMFilter:
     """``NLMFilter(device, search=4, patch=2, k=1.0, firefly=2.0, feature_k=0.85,
     feature_floor=0.25, vector_width=16)`` (the defaults of quieten.settings, chosen in
-    docs/benchmarks.md "Stage 4: NLM"): taps over the (2 search + 1)^2 window, patches
+    docs/benchmarks.md "Stage 4: NLM"): taps within search + 1/2 pixels (a disc), patches
     (2 patch + 1)^2, k the colour distance's noise multiple, feature_k the guides' (a larger one
     lets guides that differ more count), feature_floor the guides' flat-region bandwidth as a
     multiple of the window's, firefly the guard's noise multiple (0 = off)."""
@@ -91,14 +91,14 @@ class NLMFilter:
             defines["AMAP"] = ",".join(str(int(m)) for m in aov_map)
         p = self.device.program("nlm_filter.cl", defines)
         return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_guides", "nlm_distance",
-                                              "nlm_box_x", "nlm_accumulate", "nlm_finish")}
+                                              "nlm_box_y", "nlm_accumulate", "nlm_finish")}
 
     def _work(self, C: int, NG: int, H: int, W: int):
         key = (C, NG, H, W)
         if key not in self._bufs:
             px, K = H * W, 2 * self.search + 1
             d = self.device
-            # u, sd, sc, Z, V, D, Hx, B (one shape kept: a shot's bands share it)
+            # u, sd, sc, Z, V, D, Dv, B (one shape kept: a shot's bands share it)
             self._bufs = {key: tuple(d.empty(n * 4 * px) for n in (C, C, C, 1, C, K, K,
                                                                    max(NG, 1)))}
         return self._bufs[key]
@@ -129,7 +129,7 @@ class NLMFilter:
         NG, gbuf, pbuf = self._guide_args(guides, params)
         NG //= 2
         k = self._kernels(C, NG, aov_map)
-        u, sd, sc, Z, V, D, Hx, B = self._work(C, NG, H, W)
+        u, sd, sc, Z, V, D, Dv, B = self._work(C, NG, H, W)
         q, vw, R = self.device.queue, self.vector_width, self.search
         g, l = self.device.lanes_ndrange(W, vw, H, C - len(aov_map))
         k["nlm_prepare"].set_args(blend, stats, u, sd, sc, Z, V, np.int32(H), np.int32(W),
@@ -145,9 +145,9 @@ class NLMFilter:
             k["nlm_distance"].set_args(u, sd, sc, D, np.int32(H), np.int32(W), np.int32(dy),
                                        np.float32(self.k * self.k))
             cl.enqueue_nd_range_kernel(q, k["nlm_distance"], g1, l1)
-            k["nlm_box_x"].set_args(D, Hx, np.int32(H), np.int32(W), np.int32(dy))
-            cl.enqueue_nd_range_kernel(q, k["nlm_box_x"], g1, l1)
-            k["nlm_accumulate"].set_args(u, Hx, gbuf, B, Z, V, np.int32(H), np.int32(W),
+            k["nlm_box_y"].set_args(D, Dv, np.int32(H), np.int32(W), np.int32(dy))
+            cl.enqueue_nd_range_kernel(q, k["nlm_box_y"], g1, l1)
+            k["nlm_accumulate"].set_args(u, Dv, gbuf, B, Z, V, np.int32(H), np.int32(W),
                                          np.int32(dy), np.int32(guide_slot))
             cl.enqueue_nd_range_kernel(q, k["nlm_accumulate"], g1, l1)
         k["nlm_finish"].set_args(u, sd, Z, V, out, np.int32(H), np.int32(W))
