@@ -181,7 +181,8 @@ def main(argv=None) -> int:
 def harness_oidn(shot):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import quality
-    return quality.run_oidn(shot)[0]
+    with tempfile.TemporaryDirectory() as d:
+        return quality.run_oidn(shot, Path(d))[0]
 
 
 if __name__ == "__main__":

@@ -24,7 +24,8 @@ pan (quieten.synthetic, exact clean reference and motion). Methods, each on the 
 --sweep adds a grid of (radius, window, read) on the Cycles shots (what the presets are chosen
 from). Seconds per frame are wall time on this machine: denoise() per frame including EXR
 read/write and program loading (from the binary cache); stage-level methods
-time their device calls; OIDN its call.
+time their device calls; OIDN per frame as a job would run it (the frame's EXR read, OIDN, the
+frame written with the beauty replaced: run_oidn).
 """
 from __future__ import annotations
 
@@ -94,20 +95,32 @@ def run_stage4_alone(shot: Shot, device):
     return out, statistics.median(secs)
 
 
-def run_oidn(shot: Shot):
+def run_oidn(shot: Shot, workdir: Path):
+    """OIDN per frame as a farm job runs it, timed like denoise(): the frame's EXR read, its
+    layers denoised, the frame written with the beauty replaced and every other channel kept
+    (quieten.exr, as the pipeline reads and writes)."""
+    from quieten import exr
     from quieten.frames import FramePattern
     from quieten.oidn import denoise_oidn
     pat = FramePattern(shot.input)
+    workdir.mkdir(parents=True, exist_ok=True)
     out, secs = {}, []
     for t in shot.frames:
-        c = read_rgb(pat.path(t), shot.layer)
+        t0 = time.perf_counter()
+        img = exr.read_exr(pat.path(t))
+        layer = shot.layer if shot.layer is not None else ""
+        c = img.get_pass(layer)
         a = n = None
         if shot.albedo:
-            a = np.clip(read_rgb(pat.path(t), shot.albedo), 0, 1)
-            n = np.clip(read_rgb(pat.path(t), shot.normal), -1, 1)
-        t0 = time.perf_counter()
-        out[t] = denoise_oidn(c, a, n, hdr=True, quality="high").astype(np.float64)
+            a = np.clip(img.get_pass(shot.albedo)[:3], 0, 1)
+            n = np.clip(img.get_pass(shot.normal)[:3], -1, 1)
+        y = denoise_oidn(c[:3], a, n, hdr=True, quality="high")
+        full = np.array(c, np.float32)
+        full[:3] = y
+        img.set_pass(layer, full)
+        exr.write_exr_atomic(img, workdir / f"oidn.{t:04d}.exr")
         secs.append(time.perf_counter() - t0)
+        out[t] = y.astype(np.float64)
     return out, statistics.median(secs[1:] or secs)
 
 
@@ -301,7 +314,7 @@ def main(argv=None) -> int:
                     add(f"preset:{p}", *run_pipeline(shot, device, work / shot.name, p,
                                                      lambda s, p=p: apply_preset(s, p, explicit=set(shot.base))))
             if not a.no_oidn and oidn.available():   # Goddard has no guides: colour only
-                add("oidn", *run_oidn(shot), dev="CPU (OIDN, 2 cores)")
+                add("oidn", *run_oidn(shot, work / shot.name / "oidn"), dev="CPU (OIDN, 2 cores)")
             if shot.cpp:
                 res["cpp"] = {"images": shot.cpp, "seconds": 12.3, "device": "C++ 1 thread (README)",
                               "metrics": score(shot, shot.cpp, not a.no_flip)}
