@@ -1,12 +1,13 @@
 #!/usr/bin/env python3
 """The speed-accuracy frontier: error (relMSE, flicker) against seconds per megapixel on the
-Cycles shots, every peer and every quieten point (full pipeline, presets, sweep), from the JSON
-that scripts/quality.py wrote.
+shots in ../shared (the Cornell sequences and the Cycles shots), every peer and every quieten
+point (full pipeline, presets, sweep), from the JSON that scripts/quality.py wrote.
 
     python scripts/frontier.py build/quality.json --png docs/img/frontier.png
 
 Prints which peers quieten dominates (some quieten point has lower-or-equal error AND
-lower-or-equal seconds per megapixel, one of them strictly) and which it does not.
+lower-or-equal seconds per megapixel, one of them strictly) and which it does not, per metric
+and on both metrics at once (one point lower on relMSE, on flicker and on time).
 The noisy input costs 0 denoiser seconds: it is plotted at the left edge and can only be
 beaten, never dominated, on time.
 """
@@ -19,7 +20,7 @@ from pathlib import Path
 
 from harness import ROOT, update_docs  # scripts/ is on sys.path when run as a script
 
-SHOTS = ("fast_object", "dynamic_light")
+SHOTS = ("goddard_seq0", "goddard_seq1", "goddard_seq2", "fast_object", "dynamic_light")
 METRICS = (("relmse", "relMSE (two-group)"), ("flicker", "flicker (two-group, true motion)"))
 
 
@@ -32,7 +33,8 @@ def points(report: dict, shot: str) -> dict:
     h, w = sh["size"]
     mp = h * w / 1e6
     pts = {m: {"spmp": r["seconds"] / mp, "relmse": r["metrics"]["relmse"],
-               "flicker": r["metrics"]["flicker"]} for m, r in sh["methods"].items()}
+               "flicker": r["metrics"]["flicker"]} for m, r in sh["methods"].items()
+           if r["metrics"].get("flicker") is not None}   # the C++'s stored frames: no flicker
     for tag, r in report.get("sweep", {}).get(shot, {}).items():
         pts[f"sweep:{tag}"] = {"spmp": r["seconds"] / mp, "relmse": r["relmse"],
                                "flicker": r["flicker"]}
@@ -122,12 +124,29 @@ def plot(report: dict, png: Path) -> None:
     plt.close(fig)
 
 
+def dominance_both(pts: dict) -> dict:
+    """peer -> the quieten points (not sweep points) strictly lower on relMSE, on flicker and on
+    seconds per megapixel at once."""
+    out = {}
+    for p, v in pts.items():
+        if is_quieten(p):
+            continue
+        out[p] = [q for q, u in pts.items() if is_quieten(q) and not q.startswith("sweep:")
+                  and u["relmse"] < v["relmse"] and u["flicker"] < v["flicker"]
+                  and u["spmp"] < v["spmp"]]
+    return out
+
+
 def summary(report: dict) -> str:
     lines = []
     for shot in SHOTS:
         if shot not in report["shots"]:
             continue
         pts = points(report, shot)
+        both = dominance_both(pts)
+        if "oidn" in both:
+            who = ", ".join(both["oidn"]) or "no quieten point"
+            lines.append(f"- **{shot}, relMSE, flicker and time at once, against OIDN**: {who}.")
         for metric, label in METRICS:
             dom = dominance(pts, metric)
             yes = [f"{p} (by {q})" for p, q in dom.items() if q]

@@ -260,8 +260,9 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep-frames", default="6-9",
                     help="frames of the sweep (a subset of 3..12 keeps it affordable)")
     ap.add_argument("--preset-shots", nargs="+",
-                    default=["fast_object", "dynamic_light", "synthetic_pan"],
-                    help="shots that also run each preset (Goddard: 512x512, costly)")
+                    default=["goddard_seq0", "goddard_seq1", "goddard_seq2", "fast_object",
+                             "dynamic_light", "synthetic_pan"],
+                    help="shots (by name) that also run each preset (default: all)")
     ap.add_argument("--markdown-only", action="store_true",
                     help="print (and with --update-docs write) the tables of an existing --json")
     a = ap.parse_args(argv)
