@@ -216,14 +216,16 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
             exps, flops = 2 * n, FLOPS_PER_SAMPLE * n
             nbytes = S * fl + S * P + 5 * fl + fl
         elif name == "nlm_distance":     # per (pixel, offset): C terms of ~14 flops
-            T = nlm_taps(res)
+            T, dys = nlm_taps(res), 2 * res.get("search", 2) + 1
             flops = 14 * C * P * T
-            nbytes = 6 * fl * T + 4 * P * T       # u, sd, scale at both ends in; the sums out
+            nbytes = 6 * fl * dys + 4 * P * T     # u, sd, scale of both rows per row of offsets
+        elif name == "nlm_box_y":        # per (pixel, offset): 2F+1 rows of D in, one sum out
+            nbytes = 2 * 4 * P * nlm_taps(res)
         elif name == "nlm_accumulate":   # one exp per (pixel, tap), the C weighted sums
             T, dys = nlm_taps(res), 2 * res.get("search", 2) + 1
             exps = P * T
             flops = P * T * (4 + 2 * C)
-            nbytes = 4 * P * T + dys * (fl + 2 * (fl + 4 * P))   # patch sums, u; Z, V updated
+            nbytes = 4 * P * T + dys * (fl + 2 * (fl + 4 * P))   # vertical sums, u; Z, V updated
         elif name == "nlm_prepare":
             nbytes = 3 * fl + 4 * fl + 4 * P      # blend, count, var in; u, sd, V, Z out
         elif name == "nlm_finish":
