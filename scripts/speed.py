@@ -182,9 +182,10 @@ def run_config(device, h, w, radius, window, repeat, read="nearest", **extra):
     # programs depend on S and K, not the size: a tiny frame builds them, untimed
     Bench(device, 32, 48, radius, window, read, **extra).frame(radius)
     b = Bench(device, h, w, radius, window, read, **extra)
+    b.frame(radius)    # untimed: the first frame at this size pays its buffers' first touch
     walls, kern = [], {}
     for i in range(repeat):
-        wall, k = b.frame(radius + i)
+        wall, k = b.frame(radius + 1 + i)
         walls.append(wall)
         for n, v in k.items():
             kern.setdefault(n, []).append(v)

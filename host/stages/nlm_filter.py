@@ -83,13 +83,16 @@ class NLMFilter:
         self._bufs = {}
         self._guide_args = GuideArguments(device)
 
-    def _kernels(self, C: int, NG: int, aov_map=()):
+    def _defines(self, C: int, NG: int, aov_map=()) -> dict:
         defines = {"VW": self.vector_width, "NC": int(C), "NG": int(NG),
                    "SEARCH": self.search, "PATCH": self.patch}
         if aov_map:  # light AOVs (kernels/nlm_filter.cl NA, AMAP); none: today's build
             defines["NA"] = len(aov_map)
             defines["AMAP"] = ",".join(str(int(m)) for m in aov_map)
-        p = self.device.program("nlm_filter.cl", defines)
+        return defines
+
+    def _kernels(self, C: int, NG: int, aov_map=()):
+        p = self.device.program("nlm_filter.cl", self._defines(C, NG, aov_map))
         return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_guides", "nlm_distance",
                                               "nlm_box_y", "nlm_accumulate", "nlm_finish")}
 

@@ -1,0 +1,133 @@
+#!/usr/bin/env python3
+"""Stage 4 (the NLM filter) built from two kernel sources, timed interleaved in one process on
+scripts/speed.py's bench frame: the ratio of two variants that the shared machine's drift
+(often 25 % between minutes) would hide across runs.
+
+    git show HEAD~1:kernels/nlm_filter.cl > /tmp/old.cl
+    python scripts/stage4_ab.py /tmp/old.cl kernels/nlm_filter.cl --rounds 7
+    python scripts/stage4_ab.py kernels/nlm_filter.cl kernels/nlm_filter.cl --patch-b 1
+
+The bench (1920x1080 by default, r = 2, albedo and normal guides) runs stages 1-3 once; what they
+hand stage 4 is captured, and each variant reruns stage 4 on it (quieten.stages.nlm_filter with
+the variant's source in place of kernels/nlm_filter.cl; both must take the host's arguments).
+Prints the largest output difference between the two and each variant's median and minimum
+wall seconds (enqueue to finish) over --rounds, alternating A and B.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import speed  # noqa: E402
+
+
+def capture(device, h: int, w: int) -> dict:
+    """What stage 4 receives for one bench frame: blend, stats, guides and their constants."""
+    import pyopencl as cl
+
+    from quieten.stages import nlm_filter as nf
+    got = {}
+    orig = nf.NLMFilter.enqueue
+
+    def spy(self, stats, blend, out, shape, guides=None, guide_scale=None, guide_slot=0,
+            guide_features=None, wait_for=None, aov_map=()):
+        C, H, W = shape
+        got.update(st=device.read(stats, (5, C, H, W)), b=device.read(blend, (C, H, W)),
+                   scale=np.array(guide_scale, np.float32), feats=guide_features)
+        NG = got["scale"].size
+        g = np.empty((NG, H, W), np.float32)
+        cl.enqueue_copy(device.queue, g, guides, src_offset=guide_slot * NG * H * W * 4)
+        got["g"] = g
+        return orig(self, stats, blend, out, shape, guides, guide_scale, guide_slot,
+                    guide_features, wait_for, aov_map)
+
+    nf.NLMFilter.enqueue = spy
+    try:
+        speed.Bench(device, h, w, 2, 7, "nearest").frame(2)
+    finally:
+        nf.NLMFilter.enqueue = orig
+    return got
+
+
+def variant(device, source: str, tag: int, **knobs):
+    """An NLMFilter whose programs are built from ``source`` (includes resolved as for the
+    shipped file; ``tag`` keeps the two builds apart in the program cache)."""
+    import quieten.device as qd
+    from quieten.stages import nlm_filter as nf
+
+    class Variant(nf.NLMFilter):
+        def _kernels(self, C, NG, aov_map=()):
+            orig = qd.load_source
+
+            def load(name):
+                if name != "nlm_filter.cl":
+                    return orig(name)
+                return qd._INCLUDE.sub(lambda m: orig(m.group(1)), source)
+
+            qd.load_source = load
+            try:
+                return super()._kernels(C, NG, aov_map)
+            finally:
+                qd.load_source = orig
+
+        def _defines(self, C, NG, aov_map):
+            d = super()._defines(C, NG, aov_map)
+            d["STAGE4_AB_VARIANT"] = tag
+            return d
+
+    return Variant(device, **knobs)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("a", type=Path, help="kernel source of variant A")
+    ap.add_argument("b", type=Path, help="kernel source of variant B")
+    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--width", type=int, default=1920)
+    ap.add_argument("--height", type=int, default=1080)
+    ap.add_argument("--patch-b", type=int, help="variant B's patch radius (default: A's)")
+    ap.add_argument("--search-b", type=int, help="variant B's search radius (default: A's)")
+    a = ap.parse_args(argv)
+    from quieten.device import Device
+    device = Device(profiling=True)
+    cap = capture(device, a.height, a.width)
+    C, H, W = cap["b"].shape
+    bufs = (device.to_device(cap["st"]), device.to_device(cap["b"]), device.empty(4 * C * H * W))
+    guides = device.to_device(cap["g"])
+    kb = {k: v for k, v in (("patch", a.patch_b), ("search", a.search_b)) if v is not None}
+    filters = [variant(device, a.a.read_text(), 0), variant(device, a.b.read_text(), 1, **kb)]
+
+    def run(f):
+        ev = f.enqueue(*bufs, (C, H, W), guides=guides, guide_scale=cap["scale"],
+                       guide_features=cap["feats"])
+        ev.wait()
+        device.queue.finish()
+
+    outs = []
+    for f in filters:            # builds, first touch; the outputs to compare
+        run(f)
+        outs.append(device.read(bufs[2], (C, H, W)))
+    diff = float(np.nanmax(np.abs(outs[0] - outs[1]))) if outs[0].size else 0.0
+    print(f"{W}x{H}: largest |A - B| {diff:.3g} (largest |A| {float(np.nanmax(np.abs(outs[0]))):.3g})")
+    times = [[], []]
+    for _ in range(a.rounds):
+        for i, f in enumerate(filters):
+            t0 = time.perf_counter()
+            run(f)
+            times[i].append(time.perf_counter() - t0)
+    for name, ts in zip((a.a, a.b), times):
+        print(f"{name}: median {statistics.median(ts):.3f} s, min {min(ts):.3f} s, "
+              f"runs {' '.join(f'{t:.3f}' for t in ts)}")
+    print(f"B / A (medians): {statistics.median(times[1]) / statistics.median(times[0]):.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
