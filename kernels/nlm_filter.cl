@@ -24,7 +24,7 @@
  * So a patch distance costs two box sums, never a loop over the patch of the channels' terms;
  * the taps are summed in (dy, dx) order, centre first.
  *
- * Build defines: VW (lanes), SEARCH and PATCH (the radii), NC (channels), NG (guide channels,
+ * Build defines: VW (lanes), PATCH (the patch radius), NC (channels), NG (guide channels,
  * 0: none), NA and AMAP (light AOVs, --light-aov: the last NA of the NC channels are AOV
  * channels; AMAP the comma list of the weighting channel, one of the first NCW = NC - NA, that
  * each follows). With AOVs the
@@ -46,12 +46,12 @@
 #define NA 0
 #endif
 #define NCW (NC - NA)
-#if !defined(SEARCH) || !defined(PATCH)
-#error "SEARCH and PATCH (the radii) must be defined"
+#ifndef PATCH
+#error "PATCH (the patch radius) must be defined"
 #endif
 #include "lanes.h"
-/* The radii are built in, so that the tap and patch loops unroll; R and F in the formulas. */
-#define R SEARCH
+/* The patch radius is built in, so that the patch and channel loops unroll (F in the formulas);
+ * the search radius R is an argument (one program serves every search radius). */
 #define F PATCH
 /* The search window: the taps within the disc of radius R + 1/2 (quieten.reference.nlm_filter
  * window_offsets), 69 of the square's 81 at R = 4. */
@@ -179,7 +179,7 @@ __kernel void nlm_guides(__global const float *guides, __constant float *gpar,
  * memory once per offset). */
 __kernel void nlm_distance(__global const float *u, __global const float *sd,
                            __global const float *scale, __global float *D, const int H,
-                           const int W, const int dy, const float k2)
+                           const int W, const int R, const int dy, const float k2)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
@@ -216,7 +216,7 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
  * row dy in one work-item (as nlm_distance, so that the rows it reads stay in cache); the
  * horizontal half is nlm_accumulate's, along a row. */
 __kernel void nlm_box_y(__global const float *D, __global float *Dv, const int H, const int W,
-                        const int dy)
+                        const int R, const int dy)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
@@ -287,7 +287,7 @@ __kernel void nlm_box_y(__global const float *D, __global float *Dv, const int H
 __kernel void nlm_accumulate(__global const float *u, __global const float *Dv,
                              __global const float *guides, __global const float *B,
                              __global float *Z, __global float *V, const int H, const int W,
-                             const int dy, const int gslot)
+                             const int R, const int dy, const int gslot)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;

@@ -84,8 +84,9 @@ class NLMFilter:
         self._guide_args = GuideArguments(device)
 
     def _defines(self, C: int, NG: int, aov_map=()) -> dict:
-        defines = {"VW": self.vector_width, "NC": int(C), "NG": int(NG),
-                   "SEARCH": self.search, "PATCH": self.patch}
+        # the patch radius built in (its loops unroll); the search radius an argument, so one
+        # program serves every search radius (each build costs seconds on PoCL)
+        defines = {"VW": self.vector_width, "NC": int(C), "NG": int(NG), "PATCH": self.patch}
         if aov_map:  # light AOVs (kernels/nlm_filter.cl NA, AMAP); none: today's build
             defines["NA"] = len(aov_map)
             defines["AMAP"] = ",".join(str(int(m)) for m in aov_map)
@@ -145,13 +146,13 @@ class NLMFilter:
             cl.enqueue_nd_range_kernel(q, k["nlm_guides"], gg, lg)
         g1, l1 = self.device.lanes_ndrange(W, vw, H, 1)
         for dy in range(-R, R + 1):
-            k["nlm_distance"].set_args(u, sd, sc, D, np.int32(H), np.int32(W), np.int32(dy),
-                                       np.float32(self.k * self.k))
+            k["nlm_distance"].set_args(u, sd, sc, D, np.int32(H), np.int32(W), np.int32(R),
+                                       np.int32(dy), np.float32(self.k * self.k))
             cl.enqueue_nd_range_kernel(q, k["nlm_distance"], g1, l1)
-            k["nlm_box_y"].set_args(D, Dv, np.int32(H), np.int32(W), np.int32(dy))
+            k["nlm_box_y"].set_args(D, Dv, np.int32(H), np.int32(W), np.int32(R), np.int32(dy))
             cl.enqueue_nd_range_kernel(q, k["nlm_box_y"], g1, l1)
             k["nlm_accumulate"].set_args(u, Dv, gbuf, B, Z, V, np.int32(H), np.int32(W),
-                                         np.int32(dy), np.int32(guide_slot))
+                                         np.int32(R), np.int32(dy), np.int32(guide_slot))
             cl.enqueue_nd_range_kernel(q, k["nlm_accumulate"], g1, l1)
         k["nlm_finish"].set_args(u, sd, Z, V, out, np.int32(H), np.int32(W))
         return cl.enqueue_nd_range_kernel(q, k["nlm_finish"], g1, l1)
