@@ -317,15 +317,12 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Dv,
         NLM_TAPS(NLM_LOAD_CLAMPED, NLM_FEATURE_FAST)
     }
     /* Rare (a non-finite guide, an overflow): the row again by the exact rule, from the start
-     * (one test per row, not per tap; g_p and b read again there). */
+     * (one test per row, not per tap; g_p and b read again there; clamped loads everywhere,
+     * the same values as the plain ones inside the row). */
     if (lanes_any(bad)) {
         Zs = Z0;
         for (int c = 0; c < NC; ++c) Vc[c] = V0[c];
-        if (inside) {
-            NLM_TAPS(NLM_LOAD_INSIDE, NLM_FEATURE_EXACT)
-        } else {
-            NLM_TAPS(NLM_LOAD_CLAMPED, NLM_FEATURE_EXACT)
-        }
+        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_FEATURE_EXACT)   /* rare: one copy of the code */
     }
     lanes_store(Z + PIX(0, y, 0, H, W), x, W, Zs);
     for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x, W, Vc[c]);
