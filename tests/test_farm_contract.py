@@ -33,6 +33,8 @@ from quieten.pipeline import MISSING_HANDLES_ATTRIBUTE, denoise
 from quieten.presets import PRESET_NAMES, apply_preset
 from quieten.settings import Settings
 
+from cycles_crops import crop_shot
+
 L = "ViewLayer."
 FRAMES = 7
 CHUNKS = ["1-3", "4-5", "6-7"]      # radius 2: every chunk reads handles on both sides
@@ -243,25 +245,6 @@ def test_every_option_chunks_write_the_whole_runs_bytes(option, cyc_shot, tmp_pa
 
 
 # ----------------------------------------------------------------- the Cycles shots (crops)
-def _crop_shot(src_pattern, dst_pattern, frames, x0, y0, w, h):
-    """Copy frames of a Blender multi-part shot cropped to (x0, y0, w, h): every part and
-    channel, Blender's header attributes kept."""
-    src, dst = FramePattern(src_pattern), FramePattern(dst_pattern)
-    dst.directory.mkdir(parents=True, exist_ok=True)
-    for f in frames:
-        fin = OpenEXR.File(str(src.path(f)), separate_channels=True)
-        parts = []
-        for p in fin.parts:
-            hdr = {k: v for k, v in p.header.items() if k not in ("channels", "chunkCount")}
-            (dx0, dy0), _ = p.header["dataWindow"]
-            box = (np.array([x0, y0], np.int32), np.array([x0 + w - 1, y0 + h - 1], np.int32))
-            hdr["dataWindow"] = hdr["displayWindow"] = box
-            chans = {n: np.ascontiguousarray(c.pixels[y0 - dy0:y0 - dy0 + h, x0 - dx0:x0 - dx0 + w])
-                     for n, c in p.channels.items()}
-            parts.append(OpenEXR.Part(hdr, chans, p.name()))
-        OpenEXR.File(parts).write(str(dst.path(f)))
-
-
 @pytest.mark.parametrize("name", ["fast_object", "dynamic_light"])
 def test_cycles_crops_chunks_and_resume_write_the_whole_runs_bytes(name, shared_data, tmp_path,
                                                                    device):
@@ -269,7 +252,7 @@ def test_cycles_crops_chunks_and_resume_write_the_whole_runs_bytes(name, shared_
     if not FramePattern(src).existing_frames():
         pytest.skip(f"{src} not found")
     shot = tmp_path / "crop" / "c.####.exr"
-    _crop_shot(src, shot, range(3, 10), 140, 70, 48, 40)
+    crop_shot(src, shot, range(3, 10), 140, 70, 48, 40)
     kw = dict(shot_range="3-9")
     s = _settings(shot, tmp_path / "whole" / "o.####.exr", **kw)
     denoise(s, device=device)

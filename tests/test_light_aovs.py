@@ -218,9 +218,11 @@ import OpenEXR  # noqa: E402
 
 from quieten import exr, synthetic  # noqa: E402
 from quieten.frames import FramePattern  # noqa: E402
-from quieten.pipeline import denoise, device_bytes, load_frame, make_plan  # noqa: E402
+from quieten.pipeline import denoise, device_bytes, make_plan  # noqa: E402
 from quieten.presets import apply_preset  # noqa: E402
 from quieten.settings import Settings  # noqa: E402
+
+from cycles_crops import crop_shot  # noqa: E402
 
 L = "ViewLayer."
 FOUR = [L + n for n in synthetic.LIGHT_AOVS]
@@ -353,27 +355,11 @@ def test_bands_and_chunks_write_the_whole_runs_bytes(aov_shot, tmp_path, device,
 
 
 def test_memory_plan_bounds_what_a_window_with_aovs_allocates(aov_shot, device):
-    from quieten.window import Window
+    from memory_plan import allocated_and_planned
     s = _base(aov_shot, "unused.####.exr")
     pattern = FramePattern(s.input)
     plan = make_plan(s, exr.read_exr(pattern.path(1)), pattern.path(1))
-    sizes, empty = [], device.empty
-
-    def counted(nbytes):
-        sizes.append(max(int(nbytes), 4))
-        return empty(nbytes)
-    device.empty = counted
-    try:
-        win = Window(device, plan)
-        frames = {g: load_frame(plan, s, pattern, g) for g in range(1, 5)}
-        for g in frames:
-            win.insert(frames[g], 1, frames.get(g - 1))
-        win.choose(list(frames.values()))
-        win.denoise(2)
-    finally:
-        del device.empty
-    allocated = sum(n for n in sizes if n >= plan.height * plan.width)
-    planned = device_bytes(plan)
+    allocated, planned = allocated_and_planned(device, plan, s, pattern, range(1, 5))
     assert allocated <= planned <= 1.05 * allocated + 64 * plan.height * plan.width
 
 
@@ -519,28 +505,6 @@ def test_independent_passes_do_not_add_up(aov_shot, tmp_path, device):
 
 
 # ------------------------------------------------------------------------------ real renders
-def _crop(src_pattern, dst_pattern, frames, x0, y0, w, h):
-    """Frames of a Blender multi-part shot cropped to (x0, y0, w, h), header attributes kept,
-    half channels widened to float (exact): each output channel keeps its input's pixel type,
-    and half would round the denoised AOVs by 2^-11, far above the operator's float32
-    rounding that this test bounds."""
-    src, dst = FramePattern(src_pattern), FramePattern(dst_pattern)
-    dst.directory.mkdir(parents=True, exist_ok=True)
-    for f in frames:
-        fin = OpenEXR.File(str(src.path(f)), separate_channels=True)
-        parts = []
-        for p in fin.parts:
-            hdr = {k: v for k, v in p.header.items() if k not in ("channels", "chunkCount")}
-            (dx0, dy0), _ = p.header["dataWindow"]
-            box = (np.array([x0, y0], np.int32), np.array([x0 + w - 1, y0 + h - 1], np.int32))
-            hdr["dataWindow"] = hdr["displayWindow"] = box
-            parts.append(OpenEXR.Part(hdr, {
-                n: np.ascontiguousarray(c.pixels[y0 - dy0:y0 - dy0 + h, x0 - dx0:x0 - dx0 + w],
-                                        np.float32 if c.pixels.dtype == np.float16 else None)
-                for n, c in p.channels.items()}, p.name()))
-        OpenEXR.File(parts).write(str(dst.path(f)))
-
-
 @pytest.mark.parametrize("name", ["fast_object", "dynamic_light"])
 def test_cycles_crop_constructed_sum_of_the_four_light_passes(name, shared_data, tmp_path,
                                                              device):
@@ -552,7 +516,9 @@ def test_cycles_crop_constructed_sum_of_the_four_light_passes(name, shared_data,
         pytest.skip(f"{src} not found")
     shot = tmp_path / "crop" / "c.####.exr"
     frames = range(3, 8)
-    _crop(src, shot, frames, 140, 70, 48, 40)
+    # half channels widened to float (exact): half would round the denoised AOVs by 2^-11, far
+    # above the operator's float32 rounding that this test bounds
+    crop_shot(src, shot, frames, 140, 70, 48, 40, widen_half=True)
     total = L + "Light Sum"
     _add_sum_layer(shot, frames, total, FOUR)
     out = tmp_path / "o.####.exr"

@@ -14,9 +14,11 @@ import pytest
 
 from quieten import exr, synthetic
 from quieten.frames import FramePattern
-from quieten.pipeline import band_halo, denoise, device_bytes, load_frame, make_plan
+from quieten.pipeline import band_halo, denoise, load_frame, make_plan
 from quieten.settings import Settings
 from quieten.window import Window
+
+from memory_plan import allocated_and_planned
 
 
 @pytest.fixture(scope="module")
@@ -61,26 +63,8 @@ def test_memory_plan_bounds_what_a_window_allocates(shot, device, kw):
     s = _settings(shot, "unused.####.exr", **kw)
     pattern = FramePattern(s.input)
     plan = make_plan(s, exr.read_exr(pattern.path(1)), pattern.path(1))
-    sizes = []
-    empty = device.empty
-
-    def counted(nbytes):
-        sizes.append(max(int(nbytes), 4))
-        return empty(nbytes)
-    device.empty = counted
-    try:
-        win = Window(device, plan)
-        frames = {g: load_frame(plan, s, pattern, g)
-                  for g in range(max(1, 2 - plan.radius), 3 + plan.radius)}
-        for g in frames:
-            win.insert(frames[g], 1, frames.get(g - 1))
-        win.choose(list(frames.values()))
-        win.denoise(2)
-    finally:
-        del device.empty
-    # per-pixel buffers only: the few small constant ones (slot tables, dummies) are not planned
-    allocated = sum(n for n in sizes if n >= plan.height * plan.width)
-    planned = device_bytes(plan)
+    allocated, planned = allocated_and_planned(device, plan, s, pattern,
+                                               range(max(1, 2 - plan.radius), 3 + plan.radius))
     assert allocated <= planned, (allocated, planned)
     assert planned <= 1.05 * allocated + 64 * plan.height * plan.width, (allocated, planned)
 
