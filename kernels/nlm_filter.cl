@@ -27,11 +27,11 @@
  * Build defines: VW (lanes), PATCH (the patch radius), NC (channels), NG (guide channels,
  * 0: none), NA and AMAP (light AOVs, --light-aov: the last NA of the NC channels are AOV
  * channels; AMAP the comma list of the weighting channel, one of the first NCW = NC - NA, that
- * each follows). With AOVs the
- * distances and the "no noise" test read the weighting channels only, the weights are applied
- * to every channel, and nlm_prepare (z = the weighting channels) cuts an AOV channel by the
- * same factor cap / u0 as its weighting channel where that is cut and positive (left uncut
- * elsewhere): so the filter stays linear in each AOV. NA = 0 builds today's kernels.
+ * each follows). With AOVs the distances and the "no noise" test read the weighting channels
+ * only, the weights are applied to every channel, and nlm_prepare (z = the weighting
+ * channels) cuts an AOV channel by the same factor cap / u0 as its weighting channel where that
+ * is cut and positive (left uncut elsewhere): so the filter stays linear in each AOV. NA = 0
+ * builds today's kernels.
  */
 #ifndef VW
 #define VW 16
@@ -226,7 +226,8 @@ __kernel void nlm_box_y(__global const float *D, __global float *Dv, const int H
         if (!NLM_IN_WINDOW(dy, o - R) || (o == R && dy == 0)) continue;
         __global const float *Do = D + PIX(o, 0, 0, H, W);
         floatN s = lanes_clamped(Do + rows[0], x, W);
-        _Pragma("unroll") for (int t = 1; t < 2 * F + 1; ++t) s += lanes_clamped(Do + rows[t], x, W);
+        _Pragma("unroll") for (int t = 1; t < 2 * F + 1; ++t)
+            s += lanes_clamped(Do + rows[t], x, W);
         lanes_store(Dv + PIX(o, y, 0, H, W), x, W, s);
     }
 }
