@@ -330,6 +330,15 @@ class Device:
             local += (ly,) + (1,) * (len(rest) - 1)
         return glob, local
 
+    def lanes_rows(self, width: int, vw: int, y0: int, y1: int):
+        """(global, local, offset) of a lane kernel over rows y0 .. y1 - 1 only (one z): on CPU
+        devices exactly those rows; GPU-type devices pad the rows to whole groups, so there
+        only the whole frame's rows (y0 = 0, the kernels returning past the image) qualify."""
+        if self.shape.group is not None and y0 != 0:
+            raise ValueError("a launch over a band of rows needs a CPU device")
+        glob, local = self.lanes_ndrange(width, vw, y1 - y0, 1)
+        return glob, local, (0, y0, 0)
+
     def program(self, name: str, defines: dict[str, object] | None = None) -> "cl.Program":
         """Build (once per device and options) the kernel file ``name`` from ``kernels/``.
 

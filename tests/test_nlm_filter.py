@@ -395,6 +395,41 @@ def test_firefly_guard_cuts_an_isolated_value(device):
     assert on[:, 4, 4].max() < 1.0 < off[:, 4, 4].min()
 
 
+@pytest.mark.parametrize("vw", [1, 16])
+def test_bands_of_rows_give_the_same_bits(device, vw):
+    # the offset loop in bands (CPU devices): every band height, down to bands thinner than
+    # the patch's reach and a last band shorter than the rest, gives the whole frame's bits,
+    # with guides (one non-finite: the exact rule's rerun) and light AOVs
+    rng = np.random.default_rng(17)
+    H, W = 23, 29
+    b, cnt, var = _random(rng, 5, H, W)
+    cnt[3:] = cnt[:2]
+    st = _stats(b, cnt, var)
+    g = rng.random((6, H, W)).astype(np.float32)
+    g[4, 11, 7] = np.nan
+    scale = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 1.5], np.float32)
+    runs = {}
+    for rows in (None, H, 1, 2, 3, 5, 8, 22):
+        f = NLMFilter(device, search=3, patch=2, vector_width=vw, band_rows=rows)
+        runs[rows] = (f.run(b, st, guides=g, guide_scale=scale, guide_features=(3, 3),
+                            aov_map=(0, 1)),
+                      f.run(b[:3], st[:, :3]))
+    for rows, (with_guides, colour) in runs.items():
+        assert np.array_equal(with_guides.view(np.uint32), runs[H][0].view(np.uint32)), rows
+        assert np.array_equal(colour.view(np.uint32), runs[H][1].view(np.uint32)), rows
+    assert NLMFilter(device, band_rows=5)._bands(H) == [(0, 5), (5, 10), (10, 15), (15, 20),
+                                                         (20, 23)]
+
+
+def test_bands_of_rows_need_a_cpu_device():
+    # a GPU-type device pads its grids to whole groups of rows: one band, the frame
+    class GPU:
+        shape = type("Shape", (), {"group": (32, 8)})()
+    assert NLMFilter(GPU())._bands(40) == [(0, 40)]
+    with pytest.raises(ValueError, match="CPU device"):
+        NLMFilter(GPU(), band_rows=8)._bands(40)
+
+
 def test_bad_parameters():
     with pytest.raises(ValueError):
         NLMFilter(None, search=-1)
@@ -404,6 +439,9 @@ def test_bad_parameters():
         NLMFilter(None, k=0.0)
     with pytest.raises(ValueError):
         NLMFilter(None, firefly=float("nan"))
+    for rows in (0, -3, 2.5, "64"):
+        with pytest.raises(ValueError, match="band_rows"):
+            NLMFilter(None, band_rows=rows)
 
 
 # ------------------------------------------------------------------------------- wiring

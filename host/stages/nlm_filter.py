@@ -21,6 +21,12 @@ from quieten.stages.temporal_blend import stats_to_array
 
 MAX_SEARCH = 8
 MAX_PATCH = 4
+# Rows per band of the offset loop on CPU devices (NLMFilter.enqueue): a band's work planes
+# (2 (2 search + 1) of them, plus Z, V and the rows of u and the guides it reads) fit the
+# cores' L2 caches (docs/benchmarks.md "Stage 4 in bands of rows").
+CPU_BAND_ROWS = 128
+# The position of the offset row's argument dy in each per-band kernel's arguments.
+DY_ARG = {"nlm_distance": 7, "nlm_box_y": 5, "nlm_accumulate": 9}
 
 
 def halo(search: int, patch: int) -> int:
@@ -60,7 +66,7 @@ class NLMFilter:
 
     def __init__(self, device, search: int = 4, patch: int = 2, k: float = 1.0,
                  firefly: float = 2.0, feature_k: float = 0.85, feature_floor: float = 0.25,
-                 vector_width: int = 16):
+                 vector_width: int = 16, band_rows: int | None = None):
         if not (isinstance(search, int) and 0 <= search <= MAX_SEARCH):
             raise ValueError(f"search radius must be an integer in 0..{MAX_SEARCH}, not {search!r}")
         if not (isinstance(patch, int) and 0 <= patch <= MAX_PATCH):
@@ -80,6 +86,9 @@ class NLMFilter:
         self.k, self.firefly, self.feature_k = float(k), float(firefly), float(feature_k)
         self.feature_floor = float(feature_floor)
         self.vector_width = int(vector_width)
+        if band_rows is not None and not (isinstance(band_rows, int) and band_rows >= 1):
+            raise ValueError(f"band_rows must be an integer >= 1 or None, not {band_rows!r}")
+        self.band_rows = band_rows
         self._bufs = {}
         self._guide_args = GuideArguments(device)
 
@@ -96,6 +105,18 @@ class NLMFilter:
         p = self.device.program("nlm_filter.cl", self._defines(C, NG, aov_map))
         return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_guides", "nlm_distance",
                                               "nlm_box_y", "nlm_accumulate", "nlm_finish")}
+
+    def _bands(self, H: int):
+        """The (first, end) rows of the offset loop's bands: ``band_rows`` rows each (None:
+        CPU_BAND_ROWS on CPU devices); GPU-type devices, whose grids are padded to whole groups
+        of rows, take the frame as one band."""
+        rows = self.band_rows
+        if rows is None:
+            rows = CPU_BAND_ROWS if self.device.shape.group is None else H
+        if self.device.shape.group is not None and rows < H:
+            raise ValueError("bands of rows need a CPU device (exact row counts per launch)")
+        rows = max(1, int(rows))
+        return [(y0, min(H, y0 + rows)) for y0 in range(0, H, rows)]
 
     def _work(self, C: int, NG: int, H: int, W: int):
         key = (C, NG, H, W)
@@ -144,16 +165,26 @@ class NLMFilter:
             k["nlm_guides"].set_args(gbuf, pbuf, B, np.int32(H), np.int32(W),
                                      np.int32(guide_slot))
             cl.enqueue_nd_range_kernel(q, k["nlm_guides"], gg, lg)
+        k["nlm_distance"].set_args(u, sd, sc, D, np.int32(H), np.int32(W), np.int32(R),
+                                   np.int32(0), np.float32(self.k * self.k))
+        k["nlm_box_y"].set_args(D, Dv, np.int32(H), np.int32(W), np.int32(R), np.int32(0))
+        k["nlm_accumulate"].set_args(u, Dv, gbuf, B, Z, V, np.int32(H), np.int32(W),
+                                     np.int32(R), np.int32(0), np.int32(guide_slot))
+        # Bands of rows, every offset row dy within a band before the next band: a band's
+        # distances, sums and Z, V stay in the cores' caches between the three passes (the
+        # whole frame's planes did not). Each band's distances cover its rows +- the patch.
+        F = self.patch
+        for y0, y1 in self._bands(H):
+            d0, d1 = max(0, y0 - F), min(H, y1 + F)
+            gd, ld, od = self.device.lanes_rows(W, vw, d0, d1)
+            gb, lb, ob = self.device.lanes_rows(W, vw, y0, y1)
+            for dy in range(-R, R + 1):
+                for name, (gs, ls, os_) in (("nlm_distance", (gd, ld, od)),
+                                             ("nlm_box_y", (gb, lb, ob)),
+                                             ("nlm_accumulate", (gb, lb, ob))):
+                    k[name].set_arg(DY_ARG[name], np.int32(dy))
+                    cl.enqueue_nd_range_kernel(q, k[name], gs, ls, global_work_offset=os_)
         g1, l1 = self.device.lanes_ndrange(W, vw, H, 1)
-        for dy in range(-R, R + 1):
-            k["nlm_distance"].set_args(u, sd, sc, D, np.int32(H), np.int32(W), np.int32(R),
-                                       np.int32(dy), np.float32(self.k * self.k))
-            cl.enqueue_nd_range_kernel(q, k["nlm_distance"], g1, l1)
-            k["nlm_box_y"].set_args(D, Dv, np.int32(H), np.int32(W), np.int32(R), np.int32(dy))
-            cl.enqueue_nd_range_kernel(q, k["nlm_box_y"], g1, l1)
-            k["nlm_accumulate"].set_args(u, Dv, gbuf, B, Z, V, np.int32(H), np.int32(W),
-                                         np.int32(R), np.int32(dy), np.int32(guide_slot))
-            cl.enqueue_nd_range_kernel(q, k["nlm_accumulate"], g1, l1)
         k["nlm_finish"].set_args(u, sd, Z, V, out, np.int32(H), np.int32(W))
         return cl.enqueue_nd_range_kernel(q, k["nlm_finish"], g1, l1)
 
