@@ -78,6 +78,61 @@
 #define NLM_LOAD_INSIDE(p, xx) vloadN(0, (p) + (xx))
 #endif
 #define NLM_LOAD_CLAMPED(p, xx) lanes_clamped((p), (xx), W)
+#define NLM_ROW_SUM_INSIDE(p, xx) nlm_row_sum_inside((p), (xx))
+#define NLM_ROW_SUM_CLAMPED(p, xx) nlm_row_sum_clamped((p), (xx), W)
+
+/* The patch's row sum, sum of p[x + t] for t = -F .. F in that order, per lane: clamped, and
+ * where the span lies inside the row. Inside (VW > 1) from two loads and a shuffle per t: LLVM
+ * had turned the 2 F + 1 overlapping vector loads into loads of 2 floats and reassembled them
+ * (seen in PoCL's compiled code: ~70 instructions a tap). The same additions: the same bits. */
+inline floatN nlm_row_sum_clamped(__global const float *p, int x, int W)
+{
+    floatN s = lanes_clamped(p, x - F, W);
+    _Pragma("unroll") for (int t = 1 - F; t <= F; ++t) s += lanes_clamped(p, x + t, W);
+    return s;
+}
+#if VW == 1
+inline float nlm_row_sum_inside(__global const float *p, int x)
+{
+    float s = p[x - F];
+    _Pragma("unroll") for (int t = 1 - F; t <= F; ++t) s += p[x + t];
+    return s;
+}
+#elif VW == 16 && defined(__clang__)
+/* lane l of shift t (1 .. 2 F): x + l - F + t, a's lane l + t, else b's lane l + t - 2 F */
+#define NLM_I(l, t) ((l) + (t) < 16 ? (l) + (t) : 16 + (l) + (t) - 2 * F)
+#define NLM_SHIFT(t) __builtin_shufflevector(a, b, NLM_I(0, t), NLM_I(1, t), NLM_I(2, t),       \
+    NLM_I(3, t), NLM_I(4, t), NLM_I(5, t), NLM_I(6, t), NLM_I(7, t), NLM_I(8, t), NLM_I(9, t),  \
+    NLM_I(10, t), NLM_I(11, t), NLM_I(12, t), NLM_I(13, t), NLM_I(14, t), NLM_I(15, t))
+inline floatN nlm_row_sum_inside(__global const float *p, int x)
+{
+    const floatN a = vloadN(0, p + x - F), b = vloadN(0, p + x + F);   /* 2 F <= 16 */
+    floatN s = a;
+#if F >= 1
+    s += NLM_SHIFT(1); s += NLM_SHIFT(2);
+#endif
+#if F >= 2
+    s += NLM_SHIFT(3); s += NLM_SHIFT(4);
+#endif
+#if F >= 3
+    s += NLM_SHIFT(5); s += NLM_SHIFT(6);
+#endif
+#if F >= 4
+    s += NLM_SHIFT(7); s += NLM_SHIFT(8);
+#endif
+#if F >= 5
+#error "PATCH above 4: add its shifts"
+#endif
+    return s;
+}
+#else
+inline floatN nlm_row_sum_inside(__global const float *p, int x)
+{
+    floatN s = vloadN(0, p + x - F);
+    _Pragma("unroll") for (int t = 1 - F; t <= F; ++t) s += vloadN(0, p + x + t);
+    return s;
+}
+#endif
 
 /* Step 1: the variance of the blend from stage 3's count and var. */
 inline floatN nlm_blend_var(floatN n, floatN var)
@@ -172,6 +227,28 @@ __kernel void nlm_guides(__global const float *guides, __constant float *gpar,
     lanes_store(B + PIX(g, y, 0, H, W), x, W, fmin(gpar[NG + g] / m, FLT_MAX));
 }
 
+/* The distances of one work-item's pixels to the offsets (dy, dx) of the row, read by LOAD. */
+#define NLM_DISTANCE_ROW(LOAD)                                                                 \
+    for (int dx = -R; dx <= R; ++dx) {                                                         \
+        if (!NLM_IN_WINDOW(dy, dx) || (dx == 0 && dy == 0)) continue;  /* the centre: weight 1 */\
+        floatN acc = (floatN)(0.0f);                                                           \
+        _Pragma("unroll") for (int c = 0; c < NCW; ++c) {                                      \
+            const size_t rq = PIX(c, yq, 0, H, W);                                             \
+            const floatN uq = LOAD(u + rq, x + dx);                                            \
+            const floatN sq = LOAD(sd + rq, x + dx);                                           \
+            const floatN sc = fmin(cp[c], LOAD(scale + rq, x + dx));                           \
+            const floatN a = up[c] * sc, b = uq * sc, ap = sp[c] * sc, aq = sq * sc;           \
+            const floatN vp = ap * ap, vq = aq * aq;                                           \
+            const floatN d = a - b;                                                            \
+            const floatN num = d * d - (vp + fmin(vp, vq));                                    \
+            const floatN den = k2 * (vp + vq) + NLM_EPS * (a * a + b * b);                     \
+            acc += select(num / den, (floatN)(0.0f), (den == 0.0f) & (num == 0.0f));           \
+        }                                                                                      \
+        const floatN Dm = acc * (1.0f / (float)NCW);                                           \
+        lanes_store(D + PIX(dx + R, y, 0, H, W), x, W,                                         \
+                    select((floatN)(INFINITY), Dm, lanes_finite(Dm)));                         \
+    }
+
 /* Step 3 for the window's offsets (dy, dx) of one row: D_o(x) = mean over the channels of t_c (+inf
  * where not finite). Each channel's four values are first scaled by the power of two that
  * brings their largest magnitude into [1, 2) (t is homogeneous of degree 0, so exact in value;
@@ -193,24 +270,13 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
         sp[c] = lanes_clamped(sd + rp, x, W);
         cp[c] = lanes_clamped(scale + rp, x, W);
     }
-    for (int dx = -R; dx <= R; ++dx) {
-        if (!NLM_IN_WINDOW(dy, dx) || (dx == 0 && dy == 0)) continue;   /* the centre: weight 1 */
-        floatN acc = (floatN)(0.0f);
-        _Pragma("unroll") for (int c = 0; c < NCW; ++c) {
-            const size_t rq = PIX(c, yq, 0, H, W);
-            const floatN uq = lanes_clamped(u + rq, x + dx, W);
-            const floatN sq = lanes_clamped(sd + rq, x + dx, W);
-            const floatN sc = fmin(cp[c], lanes_clamped(scale + rq, x + dx, W));
-            const floatN a = up[c] * sc, b = uq * sc, ap = sp[c] * sc, aq = sq * sc;
-            const floatN vp = ap * ap, vq = aq * aq;
-            const floatN d = a - b;
-            const floatN num = d * d - (vp + fmin(vp, vq));
-            const floatN den = k2 * (vp + vq) + NLM_EPS * (a * a + b * b);
-            acc += select(num / den, (floatN)(0.0f), (den == 0.0f) & (num == 0.0f));
-        }
-        const floatN Dm = acc * (1.0f / (float)NCW);
-        lanes_store(D + PIX(dx + R, y, 0, H, W), x, W,
-                    select((floatN)(INFINITY), Dm, lanes_finite(Dm)));
+    /* A work-item whose taps all lie inside the row reads them with plain vector loads, the
+     * first and last of a row clamp per lane (the same values; one branch per item, where a
+     * test in every load had left LLVM assembling the loads from 2-float pieces) */
+    if (x - R >= 0 && x + VW - 1 + R < W) {
+        NLM_DISTANCE_ROW(NLM_LOAD_INSIDE)
+    } else {
+        NLM_DISTANCE_ROW(NLM_LOAD_CLAMPED)
     }
 }
 
@@ -264,15 +330,14 @@ __kernel void nlm_box_y(__global const float *D, __global float *Dv, const int H
 
 /* The taps of row dy for one work-item, reading x-shifted rows with LOAD, the feature distance
  * by FEATURE; the patch distance the sum of 2 F + 1 vertical sums along the row. */
-#define NLM_TAPS(LOAD, FEATURE)                                                                \
+#define NLM_TAPS(LOAD, ROWSUM, FEATURE)                                                        \
     for (int dx = -R; dx <= R; ++dx) {                                                         \
         if (dx == 0 && dy == 0) continue;                                                      \
         if (!NLM_IN_WINDOW(dy, dx)) continue;                                                  \
         const int xq = x + dx;                                                                 \
         const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);                               \
         __global const float *Vo = Dv + PIX(dx + R, y, 0, H, W);                               \
-        floatN P = LOAD(Vo, x - F);                                                            \
-        _Pragma("unroll") for (int t = 1 - F; t <= F; ++t) P += LOAD(Vo, x + t);               \
+        floatN P = ROWSUM(Vo, x);                                                              \
         floatN e = fmax(P * inv_area, 0.0f);                                                   \
         FEATURE(LOAD)                                                                          \
         const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)),                      \
@@ -315,9 +380,9 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Dv,
     const int reach = max(R, F);
     const int inside = x - reach >= 0 && x + VW - 1 + reach < W;
     if (inside) {
-        NLM_TAPS(NLM_LOAD_INSIDE, NLM_FEATURE_FAST)
+        NLM_TAPS(NLM_LOAD_INSIDE, NLM_ROW_SUM_INSIDE, NLM_FEATURE_FAST)
     } else {
-        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_FEATURE_FAST)
+        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_ROW_SUM_CLAMPED, NLM_FEATURE_FAST)
     }
     /* Rare (a non-finite guide, an overflow): the row again by the exact rule, from the start
      * (one test per row, not per tap; g_p and b read again there; clamped loads everywhere,
@@ -325,7 +390,7 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Dv,
     if (lanes_any(bad)) {
         Zs = Z0;
         for (int c = 0; c < NC; ++c) Vc[c] = V0[c];
-        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_FEATURE_EXACT)   /* rare: one copy of the code */
+        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_ROW_SUM_CLAMPED, NLM_FEATURE_EXACT)   /* rare: one copy of the code */
     }
     lanes_store(Z + PIX(0, y, 0, H, W), x, W, Zs);
     for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x, W, Vc[c]);

@@ -90,7 +90,8 @@ def test_kernel_matches_reference_random(device, vw, kw):
     _check(device, b, cnt, var, vector_width=vw, **kw)
 
 
-@pytest.mark.parametrize("vw", [1, 16])
+# 4 lanes: the row sums' plain-load form (16 lanes shuffle two loads)
+@pytest.mark.parametrize("vw", [1, 4, 16])
 def test_kernel_matches_reference_with_guides(device, vw):
     rng = np.random.default_rng(3)
     b, cnt, var = _random(rng, 3, 11, 21)
