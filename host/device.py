@@ -335,7 +335,7 @@ class Device:
         devices exactly those rows; GPU-type devices pad the rows to whole groups, so there
         only the whole frame's rows (y0 = 0, the kernels returning past the image) qualify."""
         if self.shape.group is not None and y0 != 0:
-            raise ValueError("a launch over a band of rows needs a CPU device")
+            raise ValueError("a launch over a strip of rows needs a CPU device")
         glob, local = self.lanes_ndrange(width, vw, y1 - y0, 1)
         return glob, local, (0, y0, 0)
 

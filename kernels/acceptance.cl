@@ -170,23 +170,26 @@ __kernel void acceptance_prep(__global const float *samples, __global const floa
 #undef SW_PLANE
 }
 
-__kernel void acceptance(__global const float *samples, __global const uchar *valid,
-                             __global const float *score, __global const float *ident,
-                             __global float *weights, __global float *centre,
-                             __global float *noise_var, __global float *conf,
-                             __global const float *luma, __global const uchar *luma_ok,
-                             __global const float *prep,
-                             const int H, const int W, const int CI, const int s0,
-                             const float kappa)
+/* The kernel's body for the work-item at (x, y); inside: every lane's box lies on the row
+ * (plain loads), a constant at each of the kernel's two calls, so that each copy's box loops are
+ * compiled for their case (one test per work-item, not one per load). */
+__attribute__((always_inline))
+inline void acceptance_item(__global const float *samples, __global const uchar *valid,
+                            __global const float *score, __global const float *ident,
+                            __global float *weights, __global float *centre,
+                            __global float *noise_var, __global float *conf,
+                            __global const float *luma, __global const uchar *luma_ok,
+                            __global const float *prep, const int H, const int W, const int CI,
+                            const int s0, const float kappa, const int x, const int y,
+                            const int inside)
 {
-    const int x = VW * (int)get_global_id(0), y = get_global_id(1);
-    if (x >= W || y >= H) return;
     const int r = (NS - 1) / 2;
     const float k2 = kappa * kappa;
 #define SW_ROW(s, yy) (luma + PIX(s, yy, 0, H, W))
 #define SW_UROW(s, yy) (luma_ok + PIX(s, yy, 0, H, W))
 #define SW_CROW(s, c, yy) (samples + RING(s, c, yy, 0, NC, H, W))
-#define SW_TAP(p, yy, xx) lanes_or_zero(prep + PIX(p, yy, 0, H, W), xx, W)
+#define SW_TAP(p, yy, xx) (inside ? lanes_load(prep + PIX(p, yy, 0, H, W), xx)                \
+                                  : lanes_or_zero(prep + PIX(p, yy, 0, H, W), xx, W))
 
     /* centre and its repair */
     const intN ok_r = lanes_mask_or_zero(SW_UROW(r, y), x, W);
@@ -372,4 +375,25 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
 #undef SW_UROW
 #undef SW_CROW
 #undef SW_TAP
+}
+
+__kernel void acceptance(__global const float *samples, __global const uchar *valid,
+                         __global const float *score, __global const float *ident,
+                         __global float *weights, __global float *centre,
+                         __global float *noise_var, __global float *conf,
+                         __global const float *luma, __global const uchar *luma_ok,
+                         __global const float *prep,
+                         const int H, const int W, const int CI, const int s0,
+                         const float kappa)
+{
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1);
+    if (x >= W || y >= H) return;
+    /* plain loads where the lanes' boxes stay on the row (all but a row's first and last
+     * work-items), else 0 off the row */
+    if (x - BOX >= 0 && x + VW - 1 + BOX < W)
+        acceptance_item(samples, valid, score, ident, weights, centre, noise_var, conf, luma,
+                        luma_ok, prep, H, W, CI, s0, kappa, x, y, 1);
+    else
+        acceptance_item(samples, valid, score, ident, weights, centre, noise_var, conf, luma,
+                        luma_ok, prep, H, W, CI, s0, kappa, x, y, 0);
 }

@@ -41,6 +41,8 @@ inline void lanes_store_mask(__global uchar *p, int x, int W, int m)
     if (x < W) p[x] = (uchar)(m != 0);
 }
 inline float lanes_from_array(const float *a) { return a[0]; }
+/* Pixels x .. x + VW - 1 of row p where all of them lie on the row: a plain load. */
+#define lanes_load(p, x) ((p)[x])
 /* lane l holds l */
 inline int lanes_iota(void) { return 0; }
 #define LANES_TRUE 1
@@ -113,6 +115,11 @@ inline void lanes_store_mask(__global uchar *p, int x, int W, intN m)
     vstoreN(b, 0, t);
     for (int l = 0; l < VW && x + l < W; ++l) p[x + l] = t[l];
 }
+
+/* Pixels x .. x + VW - 1 of row p where all of them lie on the row: a plain load (a kernel
+ * that tests once per work-item whether its reads stay on the row and then loads with this:
+ * a test in every load, as in lanes_clamped, had LLVM assemble loads from 2-float pieces). */
+#define lanes_load(p, x) vloadN(0, (p) + (x))
 
 /* VW floats of a private array as lanes. */
 inline floatN lanes_from_array(const float *a) { return vloadN(0, a); }

@@ -12,8 +12,8 @@
  *                                  centre tap, (NC, H, W) each (Z: one plane)
  *   nlm_guides      (z = guide)    with guides: each guide channel's inverse bandwidth b at
  *                                  the pixel (its floor or squared gradient), (NG, H, W)
- *   for each band of rows (CPU devices: quieten.stages.nlm_filter.CPU_BAND_ROWS; GPUs: the
- *   frame), launched over its rows with a global offset (its distances over its rows +- F):
+ *   for each strip of rows (CPU devices: quieten.stages.CPU_STRIP_ROWS; GPUs: the frame),
+ *   launched over its rows with a global offset (its distances over its rows +- F):
  *   for each dy in -R .. R:
  *     nlm_distance  (z = 1)        D_o(x) = channel mean of the normalised squared difference of
  *                                  x and x + o (clamped), o = (dy, dx): once per pixel and offset

@@ -179,18 +179,18 @@ class Recorder:
 
 
 def run_config(device, h, w, radius, window, repeat, read="nearest", **extra):
-    """The median frame of ``repeat`` at h x w; ``band_rows`` in ``extra``: stage 4's CPU
-    band height for this run (None: the frame as one band), else the module's."""
-    import quieten.stages.nlm_filter as nlm
-    if "band_rows" not in extra:
+    """The median frame of ``repeat`` at h x w; ``strip_rows`` in ``extra``: stage 4's CPU
+    strip height for this run (None: the frame as one strip), else the module's."""
+    import quieten.stages as stages
+    if "strip_rows" not in extra:
         return _run_config(device, h, w, radius, window, repeat, read, **extra)
-    rows = extra.pop("band_rows")
-    kept, nlm.CPU_BAND_ROWS = nlm.CPU_BAND_ROWS, rows or 1 << 30
+    rows = extra.pop("strip_rows")
+    kept, stages.CPU_STRIP_ROWS = stages.CPU_STRIP_ROWS, rows or 1 << 30
     try:
         res = _run_config(device, h, w, radius, window, repeat, read, **extra)
     finally:
-        nlm.CPU_BAND_ROWS = kept
-    res["band_rows"] = rows
+        stages.CPU_STRIP_ROWS = kept
+    res["strip_rows"] = rows
     return res
 
 
@@ -500,9 +500,9 @@ def run_stage4(device, a, rep, peak_now):
                          ("nlm search=2", dict(spatial_filter="nlm", search=2)),
                          ("nlm search=3", dict(spatial_filter="nlm", search=3)),
                          ("nlm search=4 (default)", dict(spatial_filter="nlm", search=4)),
-                         # the same filter with the frame as one band (what GPUs launch)
-                         ("nlm search=4 (default), one band",
-                          dict(spatial_filter="nlm", search=4, band_rows=None)),
+                         # the same filter with the frame as one strip (what GPUs launch)
+                         ("nlm search=4 (default), one strip",
+                          dict(spatial_filter="nlm", search=4, strip_rows=None)),
                          # colour only, as the paper's filter and the issue's 1.69 s baseline
                          # were measured (the bench had no guides then)
                          ("goddard K=7, no guides", dict(spatial_filter="goddard", guides=False)),

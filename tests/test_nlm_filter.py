@@ -19,6 +19,7 @@ import pytest
 
 from quieten.reference.nlm_filter import (guide_gradient2, inverse_bandwidth, nlm_filter,
                                           nlm_filter_direct, prepare, window_offsets)
+from quieten.stages import row_strips
 from quieten.stages.nlm_filter import NLMFilter, halo
 
 EPS = float(np.finfo(np.float32).eps)
@@ -397,9 +398,10 @@ def test_firefly_guard_cuts_an_isolated_value(device):
 
 
 @pytest.mark.parametrize("vw", [1, 16])
-def test_bands_of_rows_give_the_same_bits(device, vw):
-    # the offset loop in bands (CPU devices): every band height, down to bands thinner than
-    # the patch's reach and a last band shorter than the rest, gives the whole frame's bits,
+def test_launch_strips_give_the_same_bits(device, vw):
+    # the offset loop in strips of rows (CPU devices): every strip height, down to strips
+    # thinner than the patch's reach and a last one shorter than the rest, gives the whole
+    # frame's bits,
     # with guides (one non-finite: the exact rule's rerun) and light AOVs
     rng = np.random.default_rng(17)
     H, W = 23, 29
@@ -411,24 +413,24 @@ def test_bands_of_rows_give_the_same_bits(device, vw):
     scale = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 1.5], np.float32)
     runs = {}
     for rows in (None, H, 1, 2, 3, 5, 8, 22):
-        f = NLMFilter(device, search=3, patch=2, vector_width=vw, band_rows=rows)
+        f = NLMFilter(device, search=3, patch=2, vector_width=vw, strip_rows=rows)
         runs[rows] = (f.run(b, st, guides=g, guide_scale=scale, guide_features=(3, 3),
                             aov_map=(0, 1)),
                       f.run(b[:3], st[:, :3]))
     for rows, (with_guides, colour) in runs.items():
         assert np.array_equal(with_guides.view(np.uint32), runs[H][0].view(np.uint32)), rows
         assert np.array_equal(colour.view(np.uint32), runs[H][1].view(np.uint32)), rows
-    assert NLMFilter(device, band_rows=5)._bands(H) == [(0, 5), (5, 10), (10, 15), (15, 20),
-                                                         (20, 23)]
+    assert row_strips(device, H, 5) == [(0, 5), (5, 10), (10, 15), (15, 20), (20, 23)]
+    assert row_strips(device, 300) == [(0, 128), (128, 256), (256, 300)]
 
 
-def test_bands_of_rows_need_a_cpu_device():
-    # a GPU-type device pads its grids to whole groups of rows: one band, the frame
+def test_launch_strips_need_a_cpu_device():
+    # a GPU-type device pads its grids to whole groups of rows: one strip, the frame
     class GPU:
         shape = type("Shape", (), {"group": (32, 8)})()
-    assert NLMFilter(GPU())._bands(40) == [(0, 40)]
+    assert row_strips(GPU(), 40) == [(0, 40)]
     with pytest.raises(ValueError, match="CPU device"):
-        NLMFilter(GPU(), band_rows=8)._bands(40)
+        row_strips(GPU(), 40, 8)
 
 
 def test_bad_parameters():
@@ -440,9 +442,9 @@ def test_bad_parameters():
         NLMFilter(None, k=0.0)
     with pytest.raises(ValueError):
         NLMFilter(None, firefly=float("nan"))
-    for rows in (0, -3, 2.5, "64"):
-        with pytest.raises(ValueError, match="band_rows"):
-            NLMFilter(None, band_rows=rows)
+    for rows in (0, -3, 2.5, "64", True):
+        with pytest.raises(ValueError, match="strip_rows"):
+            NLMFilter(None, strip_rows=rows)
 
 
 # ------------------------------------------------------------------------------- wiring

@@ -16,6 +16,34 @@ class Needs:
     halo_rows: int = 0
 
 
+# Rows per launch strip on CPU devices of a stage whose passes hand each other whole planes
+# (stage 4's distances and sums): a strip's planes are still in the cores' caches when the next
+# pass reads them (docs/benchmarks.md "Launch strips"; stage 2b's box terms measured no faster). Strips are not the
+# pipeline's bands (quieten.window.denoise_in_bands, for memory): they need no halo of their own.
+CPU_STRIP_ROWS = 128
+
+
+def check_strip_rows(rows):
+    """A stage's ``strip_rows`` argument: an integer >= 1, or None for the device's choice."""
+    if rows is not None and not (isinstance(rows, int) and not isinstance(rows, bool)
+                                 and rows >= 1):
+        raise ValueError(f"strip_rows must be an integer >= 1 or None, not {rows!r}")
+    return rows
+
+
+def row_strips(device, H: int, rows: int | None = None) -> list[tuple[int, int]]:
+    """The (first, end) rows of a stage's launch strips: ``rows`` rows each (None:
+    CPU_STRIP_ROWS on CPU devices); GPU-type devices, whose grids are padded to whole groups of
+    rows (quieten.device.Device.lanes_rows), take the frame as one strip."""
+    gpu = device.shape.group is not None
+    if rows is None:
+        rows = H if gpu else CPU_STRIP_ROWS
+    if gpu and rows < H:
+        raise ValueError("launch strips need a CPU device (exact row counts per launch)")
+    rows = max(1, int(rows))
+    return [(y0, min(H, y0 + rows)) for y0 in range(0, H, rows)]
+
+
 def motion_rows(plan, motion_y: float) -> int:
     """Rows one motion step may cross (0 when the shot is not traced)."""
     return int(math.ceil(motion_y)) if plan.trace else 0

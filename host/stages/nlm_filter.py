@@ -16,15 +16,11 @@ import numpy as np
 import pyopencl as cl
 
 from quieten.guides import check_stack, feature_sizes
-from quieten.stages import GuideArguments, Needs
+from quieten.stages import GuideArguments, Needs, check_strip_rows, row_strips
 from quieten.stages.temporal_blend import stats_to_array
 
 MAX_SEARCH = 8
 MAX_PATCH = 4
-# Rows per band of the offset loop on CPU devices (NLMFilter.enqueue): a band's work planes
-# (2 (2 search + 1) of them, plus Z, V and the rows of u and the guides it reads) fit the
-# cores' L2 caches (docs/benchmarks.md "Stage 4 in bands of rows").
-CPU_BAND_ROWS = 128
 # The position of the offset row's argument dy in each per-band kernel's arguments.
 DY_ARG = {"nlm_distance": 7, "nlm_box_y": 5, "nlm_accumulate": 9}
 
@@ -58,7 +54,7 @@ def guide_parameters(guide_scale, guide_features, feature_k: float,
 
 class NLMFilter:
     """``NLMFilter(device, search=4, patch=2, k=1.0, firefly=2.0, feature_k=0.85,
-    feature_floor=0.25, vector_width=16)`` (the defaults of quieten.settings, chosen in
+    feature_floor=0.25, vector_width=16, strip_rows=None)`` (the defaults of quieten.settings, chosen in
     docs/benchmarks.md "Stage 4: NLM"): taps within search + 1/2 pixels (a disc), patches
     (2 patch + 1)^2, k the colour distance's noise multiple, feature_k the guides' (a larger one
     lets guides that differ more count), feature_floor the guides' flat-region bandwidth as a
@@ -66,7 +62,7 @@ class NLMFilter:
 
     def __init__(self, device, search: int = 4, patch: int = 2, k: float = 1.0,
                  firefly: float = 2.0, feature_k: float = 0.85, feature_floor: float = 0.25,
-                 vector_width: int = 16, band_rows: int | None = None):
+                 vector_width: int = 16, strip_rows: int | None = None):
         if not (isinstance(search, int) and 0 <= search <= MAX_SEARCH):
             raise ValueError(f"search radius must be an integer in 0..{MAX_SEARCH}, not {search!r}")
         if not (isinstance(patch, int) and 0 <= patch <= MAX_PATCH):
@@ -86,9 +82,7 @@ class NLMFilter:
         self.k, self.firefly, self.feature_k = float(k), float(firefly), float(feature_k)
         self.feature_floor = float(feature_floor)
         self.vector_width = int(vector_width)
-        if band_rows is not None and not (isinstance(band_rows, int) and band_rows >= 1):
-            raise ValueError(f"band_rows must be an integer >= 1 or None, not {band_rows!r}")
-        self.band_rows = band_rows
+        self.strip_rows = check_strip_rows(strip_rows)
         self._bufs = {}
         self._guide_args = GuideArguments(device)
 
@@ -105,18 +99,6 @@ class NLMFilter:
         p = self.device.program("nlm_filter.cl", self._defines(C, NG, aov_map))
         return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_guides", "nlm_distance",
                                               "nlm_box_y", "nlm_accumulate", "nlm_finish")}
-
-    def _bands(self, H: int):
-        """The (first, end) rows of the offset loop's bands: ``band_rows`` rows each (None:
-        CPU_BAND_ROWS on CPU devices); GPU-type devices, whose grids are padded to whole groups
-        of rows, take the frame as one band."""
-        rows = self.band_rows
-        if rows is None:
-            rows = CPU_BAND_ROWS if self.device.shape.group is None else H
-        if self.device.shape.group is not None and rows < H:
-            raise ValueError("bands of rows need a CPU device (exact row counts per launch)")
-        rows = max(1, int(rows))
-        return [(y0, min(H, y0 + rows)) for y0 in range(0, H, rows)]
 
     def _work(self, C: int, NG: int, H: int, W: int):
         key = (C, NG, H, W)
@@ -170,11 +152,11 @@ class NLMFilter:
         k["nlm_box_y"].set_args(D, Dv, np.int32(H), np.int32(W), np.int32(R), np.int32(0))
         k["nlm_accumulate"].set_args(u, Dv, gbuf, B, Z, V, np.int32(H), np.int32(W),
                                      np.int32(R), np.int32(0), np.int32(guide_slot))
-        # Bands of rows, every offset row dy within a band before the next band: a band's
-        # distances, sums and Z, V stay in the cores' caches between the three passes (the
-        # whole frame's planes did not). Each band's distances cover its rows +- the patch.
+        # Strips of rows (quieten.stages.row_strips), every offset row dy of a strip before the
+        # next strip: its distances, sums and Z, V stay in the cores' caches between the three
+        # passes (the whole frame's planes did not). A strip's distances cover its rows +- F.
         F = self.patch
-        for y0, y1 in self._bands(H):
+        for y0, y1 in row_strips(self.device, H, self.strip_rows):
             d0, d1 = max(0, y0 - F), min(H, y1 + F)
             gd, ld, od = self.device.lanes_rows(W, vw, d0, d1)
             gb, lb, ob = self.device.lanes_rows(W, vw, y0, y1)
