@@ -35,6 +35,7 @@ two filters at 1080p, r=2, in one process):
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -53,6 +54,7 @@ FLOPS_PER_SAMPLE = 25
 
 
 # ----------------------------------------------------------------------------- the shot
+@functools.lru_cache(maxsize=1)  # configurations timed side by side share one shot (read only)
 def make_frames(h, w, n, seed=0, vx=1.3, vy=0.4):
     """n frames of a panning textured surface: (values, forward, forward_valid, pref) each."""
     rng = np.random.default_rng(seed)
@@ -107,7 +109,7 @@ class Bench:
         self.device = device
         self.win = Window(device, self.plan)
         self.inputs, self.spreads = {}, {}
-        self.frames = make_frames(h, w, 2 * radius + 1 + 8)
+        self.frames = list(make_frames(h, w, 2 * radius + 1 + 8))
         if aovs:  # light AOVs: shares of each frame with noise of their own, made untimed
             rng = np.random.default_rng(16)
             for t, (vals, *rest) in enumerate(self.frames):  # noqa: B007
@@ -179,22 +181,6 @@ class Recorder:
 
 
 def run_config(device, h, w, radius, window, repeat, read="nearest", **extra):
-    """The median frame of ``repeat`` at h x w; ``strip_rows`` in ``extra``: stage 4's CPU
-    strip height for this run (None: the frame as one strip), else the module's."""
-    import quieten.stages as stages
-    if "strip_rows" not in extra:
-        return _run_config(device, h, w, radius, window, repeat, read, **extra)
-    rows = extra.pop("strip_rows")
-    kept, stages.CPU_STRIP_ROWS = stages.CPU_STRIP_ROWS, rows or 1 << 30
-    try:
-        res = _run_config(device, h, w, radius, window, repeat, read, **extra)
-    finally:
-        stages.CPU_STRIP_ROWS = kept
-    res["strip_rows"] = rows
-    return res
-
-
-def _run_config(device, h, w, radius, window, repeat, read="nearest", **extra):
     # programs depend on S and K, not the size: a tiny frame builds them, untimed
     Bench(device, 32, 48, radius, window, read, **extra).frame(radius)
     b = Bench(device, h, w, radius, window, read, **extra)
@@ -494,25 +480,31 @@ STAGE4_KERNELS = ("spatial_filter", "spatial_filter_vec", "nlm_prepare", "nlm_gu
 
 def run_stage4(device, a, rep, peak_now):
     """Stage 4 at 1920x1080, r=2, with guides, in one process: the paper's filter (K=7) and the
-    NLM filter at search radius 2, 3 and 4 (the default; patch 2), on the same synthetic shot."""
+    NLM filter at search radius 2, 3 and 4 (the default; patch 2), on the same synthetic shot.
+    The configurations take turns frame by frame (round robin, --target-repeat rounds), so that
+    the shared machine's slow minutes fall on all of them alike; medians per configuration."""
+    configs = (("goddard K=7", dict(spatial_filter="goddard")),
+               ("nlm search=2", dict(spatial_filter="nlm", search=2)),
+               ("nlm search=3", dict(spatial_filter="nlm", search=3)),
+               ("nlm search=4 (default)", dict(spatial_filter="nlm", search=4)),
+               # the same filter with the frame as one strip (what GPUs launch)
+               ("nlm search=4 (default), one strip",
+                dict(spatial_filter="nlm", search=4, strip_rows=None)),
+               # colour only, as the paper's filter and the issue's 1.69 s baseline were
+               # measured (the bench had no guides then)
+               ("goddard K=7, no guides", dict(spatial_filter="goddard", guides=False)),
+               ("nlm search=4 (default), no guides",
+                dict(spatial_filter="nlm", search=4, guides=False)))
+    runs = run_round_robin(device, 1080, 1920, 2, 7, a.target_repeat, configs)
     rows = []
-    for label, extra in (("goddard K=7", dict(spatial_filter="goddard")),
-                         ("nlm search=2", dict(spatial_filter="nlm", search=2)),
-                         ("nlm search=3", dict(spatial_filter="nlm", search=3)),
-                         ("nlm search=4 (default)", dict(spatial_filter="nlm", search=4)),
-                         # the same filter with the frame as one strip (what GPUs launch)
-                         ("nlm search=4 (default), one strip",
-                          dict(spatial_filter="nlm", search=4, strip_rows=None)),
-                         # colour only, as the paper's filter and the issue's 1.69 s baseline
-                         # were measured (the bench had no guides then)
-                         ("goddard K=7, no guides", dict(spatial_filter="goddard", guides=False)),
-                         ("nlm search=4 (default), no guides",
-                          dict(spatial_filter="nlm", search=4, guides=False))):
-        res = run_config(device, 1080, 1920, 2, 7, a.target_repeat, **extra)
+    for (label, _), res in zip(configs, runs):
         res["rates"] = stage_rates(res, peak_now or DOC_PEAK)
         s4 = sum(v for k, v in res["kernels"].items() if k in STAGE4_KERNELS)
+        res["stage4_runs"] = [sum(v for k, v in kr.items() if k in STAGE4_KERNELS)
+                              for kr in res.pop("kernel_runs")]
         rows.append({"label": label, "stage4_s": s4, **res})
-        print(f"{label}: stage 4 {s4:.3f} s of {res['wall_median']:.3f} s per frame", flush=True)
+        print(f"{label}: stage 4 {s4:.3f} s of {res['wall_median']:.3f} s per frame (runs "
+              f"{' '.join(f'{v:.3f}' for v in res['stage4_runs'])})", flush=True)
         for row in res["rates"]:
             if row["kernel"] in STAGE4_KERNELS:
                 print(f"  {row['kernel']:16s} {row['seconds']:.3f} s  {row['gbs']:.2f} GB/s "
@@ -520,6 +512,55 @@ def run_stage4(device, a, rep, peak_now):
                       f"{row['bound']}", flush=True)
     rep["stage4_1080p"] = rows
     rep["loadavg"].append(os.getloadavg())
+
+
+def run_round_robin(device, h, w, radius, window, rounds, configs):
+    """run_config's results for each (label, extra) of ``configs``, their frames timed in turns:
+    round i times frame i of every configuration before round i + 1 (``strip_rows`` in extra:
+    stage 4's CPU strip height for that configuration, None the frame as one strip)."""
+    import quieten.stages as stages
+    benches, strips = [], []
+    for _, extra in configs:
+        extra = dict(extra)
+        strips.append(extra.pop("strip_rows", stages.CPU_STRIP_ROWS))
+        Bench(device, 32, 48, radius, window, "nearest", **extra).frame(radius)  # builds
+        b = Bench(device, h, w, radius, window, "nearest", **extra)
+        with _strips(strips[-1]):
+            b.frame(radius)   # untimed: the first frame at this size pays its first touch
+        benches.append((b, extra))
+    walls, kern = [[] for _ in configs], [[] for _ in configs]
+    for i in range(rounds):
+        for j, (b, _) in enumerate(benches):
+            with _strips(strips[j]):
+                wall, k = b.frame(radius + 1 + i)
+            walls[j].append(wall)
+            kern[j].append(k)
+    out = []
+    for j, (b, extra) in enumerate(benches):
+        names = {n for k in kern[j] for n in k}
+        out.append({"h": h, "w": w, "radius": radius, "window": window, "read": "nearest",
+                    "wall_median": statistics.median(walls[j]), "wall_runs": walls[j],
+                    "kernels": {n: statistics.median([k.get(n, 0.0) for k in kern[j]])
+                                for n in names},
+                    "kernel_runs": kern[j], "valid_fraction": b.valid_fraction(),
+                    "settings": dict(extra), "search": b.s.search, "patch": b.s.patch,
+                    "strip_rows": strips[j]})
+    return out
+
+
+class _strips:
+    """Stage 4's CPU strip height for a block (None: the frame as one strip)."""
+
+    def __init__(self, rows):
+        self.rows = rows
+
+    def __enter__(self):
+        import quieten.stages as stages
+        self.kept, stages.CPU_STRIP_ROWS = stages.CPU_STRIP_ROWS, self.rows or 1 << 30
+
+    def __exit__(self, *exc):
+        import quieten.stages as stages
+        stages.CPU_STRIP_ROWS = self.kept
 
 
 def run_aovs(device, a, rep):
