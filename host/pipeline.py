@@ -607,6 +607,7 @@ class ShotDenoiser:
 
     def run(self, progress: Progress | None = None) -> RunResult:
         t_start = time.perf_counter()
+        exr.use_cpus()   # EXR chunks decoded and encoded on every CPU the job may use
         job = self._job()
         result = self.result = RunResult(requested=job.requested, skipped=job.skipped)
         if not job.todo:

@@ -104,6 +104,7 @@ def run_oidn(shot: Shot, workdir: Path):
     from quieten.oidn import denoise_oidn
     pat = FramePattern(shot.input)
     workdir.mkdir(parents=True, exist_ok=True)
+    exr.use_cpus()   # the EXR threads denoise() uses, so that both pay the same I/O
     out, secs = {}, []
     for t in shot.frames:
         t0 = time.perf_counter()

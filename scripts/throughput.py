@@ -2,9 +2,12 @@
 """Shot throughput: frames per second and peak host memory, with and without I/O overlap.
 
 Each run is a fresh process (so its peak RSS, VmHWM, is its own) that opens the device, warms
-the kernel programs on one frame, then times ``denoise`` of the whole shot with
-``Settings.io_overlap`` on or off. Modes alternate run by run so that load drift on a shared
-machine falls on both alike; the table gives medians of --repeat runs.
+the kernel programs on one frame, then times ``denoise`` of the whole shot in one of two modes:
+``--compare overlap`` (the default) ``Settings.io_overlap`` on or off; ``--compare exr-threads``
+OpenEXR's chunk threads as the pipeline sets them (``quieten.exr.use_cpus``: the job's CPUs)
+or 0 (the bindings' default: every chunk in the calling thread), I/O overlap on. Modes alternate
+run by run so that load drift on a shared machine falls on both alike; the table gives medians
+of --repeat runs.
 
     python scripts/throughput.py --width 640 --height 360 --frames 12 --radius 2 --repeat 3
     python scripts/throughput.py --input render/shot.####.exr --pass ViewLayer.Combined \\
@@ -31,6 +34,10 @@ def _child(spec: dict) -> dict:
     from quieten.settings import Settings
     import logging
     logging.getLogger("quieten").setLevel(logging.WARNING)
+    if spec.get("exr_threads") is not None:   # the baseline of --compare exr-threads
+        from quieten import exr
+        keep = exr.use_cpus
+        exr.use_cpus = lambda n=None: keep(spec["exr_threads"])
     device = Device(spec["device"])
     base = dict(input=spec["input"], passes=spec["passes"] or [""], ident=spec["ident"],
                 motion=spec["motion"], motion_convention=spec["motion_convention"],
@@ -76,6 +83,8 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=int, default=7)
     ap.add_argument("--device")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--compare", choices=["overlap", "exr-threads"], default="overlap",
+                    help="the two modes timed (module docstring)")
     ap.add_argument("--json", metavar="FILE", help="also write the runs and medians here")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -105,41 +114,45 @@ def main(argv=None) -> int:
                     motion_convention=a.motion_convention, radius=a.radius, window=a.window,
                     device=a.device, first=frames[0], frames=f"{frames[0]}-{frames[-1]}",
                     scratch=tmp)
-        runs = {True: [], False: []}
+        if a.compare == "overlap":
+            modes = {"io overlap on": dict(io_overlap=True), "io overlap off": dict(io_overlap=False)}
+        else:
+            modes = {"exr threads: CPUs": dict(io_overlap=True),
+                     "exr threads: 0": dict(io_overlap=True, exr_threads=0)}
+        names = list(modes)
+        runs = {m: [] for m in names}
         for i in range(a.repeat):
-            for overlap in (True, False) if i % 2 == 0 else (False, True):
-                out = os.path.join(tmp, f"out-{int(overlap)}-{i}", "o.####.exr")
-                r = _run_child(dict(spec, io_overlap=overlap, output=out))
-                runs[overlap].append(r)
-                print(f"  run {i + 1}/{a.repeat} overlap {'on ' if overlap else 'off'}: "
-                      f"{r['fps']:.3f} fps, {r['seconds']:.2f} s, peak "
-                      f"{r['peak_bytes'] / 2**20:.0f} MiB", file=sys.stderr)
+            for k, m in enumerate(names if i % 2 == 0 else names[::-1]):
+                out = os.path.join(tmp, f"out-{names.index(m)}-{i}", "o.####.exr")
+                r = _run_child(dict(spec, **modes[m], output=out))
+                runs[m].append(r)
+                print(f"  run {i + 1}/{a.repeat} {m}: {r['fps']:.3f} fps, {r['seconds']:.2f} s, "
+                      f"peak {r['peak_bytes'] / 2**20:.0f} MiB", file=sys.stderr)
 
     med = {}
-    for overlap, rs in runs.items():
-        med[overlap] = {k: statistics.median(r[k] for r in rs)
-                        for k in ("fps", "seconds", "peak_bytes", "cpu_seconds")}
-    device = runs[True][0]["device"]
+    for m, rs in runs.items():
+        med[m] = {k: statistics.median(r[k] for r in rs)
+                  for k in ("fps", "seconds", "peak_bytes", "cpu_seconds")}
+    device = runs[names[0]][0]["device"]
     print(f"shot: {label}, {len(frames)} frames, passes {a.passes or ['(default)']}, id {ident}, "
           f"motion {mot}, r={a.radius}, K={a.window}; device {device}; "
           f"medians of {a.repeat} runs")
-    print(f"{'mode':<16}{'fps':>8}{'s/shot':>9}{'peak RSS MiB':>14}{'CPU s':>8}   fps of each run")
-    for overlap in (True, False):
-        m = med[overlap]
-        each = ", ".join(f"{r['fps']:.3f}" for r in runs[overlap])
-        print(f"{'io overlap ' + ('on' if overlap else 'off'):<16}{m['fps']:>8.3f}"
-              f"{m['seconds']:>9.2f}{m['peak_bytes'] / 2**20:>14.0f}{m['cpu_seconds']:>8.1f}"
-              f"   {each}")
-    gain = med[False]["seconds"] / med[True]["seconds"] - 1
-    print(f"overlap: shot time {med[True]['seconds']:.2f} s with vs {med[False]['seconds']:.2f} s "
-          f"without ({'faster' if gain > 0 else 'slower'} by {abs(gain) * 100:.1f} %)")
+    print(f"{'mode':<20}{'fps':>8}{'s/shot':>9}{'peak RSS MiB':>14}{'CPU s':>8}   fps of each run")
+    for m in names:
+        e = med[m]
+        each = ", ".join(f"{r['fps']:.3f}" for r in runs[m])
+        print(f"{m:<20}{e['fps']:>8.3f}{e['seconds']:>9.2f}{e['peak_bytes'] / 2**20:>14.0f}"
+              f"{e['cpu_seconds']:>8.1f}   {each}")
+    gain = med[names[1]]["seconds"] / med[names[0]]["seconds"] - 1
+    print(f"{a.compare}: shot time {med[names[0]]['seconds']:.2f} s ({names[0]}) vs "
+          f"{med[names[1]]['seconds']:.2f} s ({names[1]}): {names[0]} "
+          f"{'faster' if gain > 0 else 'slower'} by {abs(gain) * 100:.1f} %")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump({"shot": label, "frames": len(frames), "radius": a.radius,
                        "window": a.window, "device": device, "repeat": a.repeat,
-                       "runs": {"overlap": runs[True], "no_overlap": runs[False]},
-                       "median": {"overlap": med[True], "no_overlap": med[False]},
-                       "overlap_speedup": gain}, fh, indent=2)
+                       "compare": a.compare, "modes": names, "runs": runs, "median": med,
+                       "speedup": gain}, fh, indent=2)
     return 0
 
 
