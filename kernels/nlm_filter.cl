@@ -72,17 +72,13 @@
 #endif
 
 /* Loads of VW pixels at xx: where every lane lies inside the row, and clamped per lane. */
-#if VW == 1
-#define NLM_LOAD_INSIDE(p, xx) ((p)[xx])
-#else
-#define NLM_LOAD_INSIDE(p, xx) vloadN(0, (p) + (xx))
-#endif
+#define NLM_LOAD_INSIDE(p, xx) lanes_load((p), (xx))
 #define NLM_LOAD_CLAMPED(p, xx) lanes_clamped((p), (xx), W)
 #define NLM_ROW_SUM_INSIDE(p, xx) nlm_row_sum_inside((p), (xx))
 #define NLM_ROW_SUM_CLAMPED(p, xx) nlm_row_sum_clamped((p), (xx), W)
 
 /* The patch's row sum, sum of p[x + t] for t = -F .. F in that order, per lane: clamped, and
- * where the span lies inside the row. Inside (VW > 1) from two loads and a shuffle per t: LLVM
+ * where the span lies inside the row. Inside (VW = 16) from two loads and a shuffle per t: LLVM
  * had turned the 2 F + 1 overlapping vector loads into loads of 2 floats and reassembled them
  * (seen in PoCL's compiled code: ~70 instructions a tap). The same additions: the same bits. */
 inline floatN nlm_row_sum_clamped(__global const float *p, int x, int W)
@@ -91,14 +87,7 @@ inline floatN nlm_row_sum_clamped(__global const float *p, int x, int W)
     _Pragma("unroll") for (int t = 1 - F; t <= F; ++t) s += lanes_clamped(p, x + t, W);
     return s;
 }
-#if VW == 1
-inline float nlm_row_sum_inside(__global const float *p, int x)
-{
-    float s = p[x - F];
-    _Pragma("unroll") for (int t = 1 - F; t <= F; ++t) s += p[x + t];
-    return s;
-}
-#elif VW == 16 && defined(__clang__)
+#if VW == 16 && defined(__clang__)
 /* lane l of shift t (1 .. 2 F): x + l - F + t, a's lane l + t, else b's lane l + t - 2 F */
 #define NLM_I(l, t) ((l) + (t) < 16 ? (l) + (t) : 16 + (l) + (t) - 2 * F)
 #define NLM_SHIFT(t) __builtin_shufflevector(a, b, NLM_I(0, t), NLM_I(1, t), NLM_I(2, t),       \
@@ -106,7 +95,7 @@ inline float nlm_row_sum_inside(__global const float *p, int x)
     NLM_I(10, t), NLM_I(11, t), NLM_I(12, t), NLM_I(13, t), NLM_I(14, t), NLM_I(15, t))
 inline floatN nlm_row_sum_inside(__global const float *p, int x)
 {
-    const floatN a = vloadN(0, p + x - F), b = vloadN(0, p + x + F);   /* 2 F <= 16 */
+    const floatN a = lanes_load(p, x - F), b = lanes_load(p, x + F);   /* 2 F <= 16 */
     floatN s = a;
 #if F >= 1
     s += NLM_SHIFT(1); s += NLM_SHIFT(2);
@@ -125,11 +114,11 @@ inline floatN nlm_row_sum_inside(__global const float *p, int x)
 #endif
     return s;
 }
-#else
+#else   /* other widths, and VW = 1 (GPUs): plain loads */
 inline floatN nlm_row_sum_inside(__global const float *p, int x)
 {
-    floatN s = vloadN(0, p + x - F);
-    _Pragma("unroll") for (int t = 1 - F; t <= F; ++t) s += vloadN(0, p + x + t);
+    floatN s = lanes_load(p, x - F);
+    _Pragma("unroll") for (int t = 1 - F; t <= F; ++t) s += lanes_load(p, x + t);
     return s;
 }
 #endif

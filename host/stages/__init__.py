@@ -18,8 +18,9 @@ class Needs:
 
 # Rows per launch strip on CPU devices of a stage whose passes hand each other whole planes
 # (stage 4's distances and sums): a strip's planes are still in the cores' caches when the next
-# pass reads them (docs/benchmarks.md "Launch strips"; stage 2b's box terms measured no faster). Strips are not the
-# pipeline's bands (quieten.window.denoise_in_bands, for memory): they need no halo of their own.
+# pass reads them (docs/benchmarks.md "Launch strips"; stage 2b's box terms measured no faster).
+# Strips are not the pipeline's bands (quieten.window.denoise_in_bands, for memory): they need
+# no halo of their own.
 CPU_STRIP_ROWS = 128
 
 

@@ -21,7 +21,7 @@ from quieten.stages.temporal_blend import stats_to_array
 
 MAX_SEARCH = 8
 MAX_PATCH = 4
-# The position of the offset row's argument dy in each per-band kernel's arguments.
+# The position of the offset row's argument dy in each per-strip kernel's arguments.
 DY_ARG = {"nlm_distance": 7, "nlm_box_y": 5, "nlm_accumulate": 9}
 
 
@@ -54,11 +54,12 @@ def guide_parameters(guide_scale, guide_features, feature_k: float,
 
 class NLMFilter:
     """``NLMFilter(device, search=4, patch=2, k=1.0, firefly=2.0, feature_k=0.85,
-    feature_floor=0.25, vector_width=16, strip_rows=None)`` (the defaults of quieten.settings, chosen in
-    docs/benchmarks.md "Stage 4: NLM"): taps within search + 1/2 pixels (a disc), patches
-    (2 patch + 1)^2, k the colour distance's noise multiple, feature_k the guides' (a larger one
-    lets guides that differ more count), feature_floor the guides' flat-region bandwidth as a
-    multiple of the window's, firefly the guard's noise multiple (0 = off)."""
+    feature_floor=0.25, vector_width=16, strip_rows=None)`` (the defaults of quieten.settings,
+    chosen in docs/benchmarks.md "Stage 4: NLM"; strip_rows: quieten.stages.row_strips): taps
+    within search + 1/2 pixels (a disc), patches (2 patch + 1)^2, k the colour distance's noise
+    multiple, feature_k the guides' (a larger one lets guides that differ more count),
+    feature_floor the guides' flat-region bandwidth as a multiple of the window's, firefly the
+    guard's noise multiple (0 = off)."""
 
     def __init__(self, device, search: int = 4, patch: int = 2, k: float = 1.0,
                  firefly: float = 2.0, feature_k: float = 0.85, feature_floor: float = 0.25,
