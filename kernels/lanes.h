@@ -8,9 +8,9 @@
  *
  * Masks are intN, true lanes nonzero: -1 (all bits) for vectors, as OpenCL's vector comparisons
  * give, and 1 for VW = 1, as its scalar comparisons give. So that one body serves both, masks
- * are combined only with & and |, negated with (m == 0), tested with lanes_any(m) and counted
- * with lanes_one(m) (1 where true); LANES_TRUE is the true mask; select(a, b, m) picks b where m
- * is true for either. */
+ * are combined only with & and |, negated with (m == 0), tested with lanes_any(m) and
+ * lanes_all(m) and counted with lanes_one(m) (1 where true); LANES_TRUE is the true mask;
+ * select(a, b, m) picks b where m is true for either. */
 #ifndef QUIETEN_LANES_H
 #define QUIETEN_LANES_H
 #ifndef VW
@@ -47,6 +47,7 @@ inline float lanes_from_array(const float *a) { return a[0]; }
 inline int lanes_iota(void) { return 0; }
 #define LANES_TRUE 1
 #define lanes_any(m) ((m) != 0)
+#define lanes_all(m) ((m) != 0)
 #define lanes_one(m) (m)
 #define lanes_finite(v) finite_f(v)
 
@@ -140,6 +141,15 @@ inline int lanes_any(intN m)
     int v[VW], r = 0;
     vstoreN(m, 0, v);
     for (int l = 0; l < VW; ++l) r |= v[l];
+    return r < 0;
+}
+/* every lane true: the lanes AND-ed without a branch (as lanes_any; PoCL's all() tested them
+ * pair by pair with a branch each) */
+inline int lanes_all(intN m)
+{
+    int v[VW], r = -1;
+    vstoreN(m, 0, v);
+    for (int l = 0; l < VW; ++l) r &= v[l];
     return r < 0;
 }
 #define lanes_one(m) (-(m))

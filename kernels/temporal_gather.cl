@@ -54,7 +54,7 @@ inline float tg_gather(__global const float *p, int i) { return p[i]; }
 inline int tg_gather_mask(__global const uchar *p, int i) { return p[i] != 0; }
 #else
 /* Whether the lanes' pixels are adjacent (decided once per tap, for every channel). */
-inline int tg_adjacent(intN i) { return all(i == i.s0 + lanes_iota()); }
+inline int tg_adjacent(intN i) { return lanes_all(i == i.s0 + lanes_iota()); }
 /* tg_gather with the adjacency already known. */
 inline floatN tg_gather_at(__global const float *p, intN i, int adjacent)
 {
