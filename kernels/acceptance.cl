@@ -188,20 +188,21 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
 #define SW_ROW(s, yy) (luma + PIX(s, yy, 0, H, W))
 #define SW_UROW(s, yy) (luma_ok + PIX(s, yy, 0, H, W))
 #define SW_CROW(s, c, yy) (samples + RING(s, c, yy, 0, NC, H, W))
-#define SW_TAP(p, yy, xx) (inside ? lanes_load(prep + PIX(p, yy, 0, H, W), xx)                \
-                                  : lanes_or_zero(prep + PIX(p, yy, 0, H, W), xx, W))
+#define SW_LOAD(p, xx) (inside ? lanes_load(p, xx) : lanes_or_zero(p, xx, W))
+#define SW_MASK(p, xx) (inside ? lanes_mask_load(p, xx) : lanes_mask_or_zero(p, xx, W))
+#define SW_TAP(p, yy, xx) SW_LOAD(prep + PIX(p, yy, 0, H, W), xx)
 
     /* centre and its repair */
-    const intN ok_r = lanes_mask_or_zero(SW_UROW(r, y), x, W);
+    const intN ok_r = SW_MASK(SW_UROW(r, y), x);
     floatN cen[NC];
     floatN fill[NC];
     intN nrep = (intN)(0);
     for (int c = 0; c < NC; ++c) fill[c] = (floatN)(0.0f);
     for (int s = 0; s < NS; ++s) {
         if (s == r) continue;
-        const intN u = lanes_mask_or_zero(SW_UROW(s, y), x, W);
+        const intN u = SW_MASK(SW_UROW(s, y), x);
         for (int c = 0; c < NCW; ++c)
-            fill[c] += select((floatN)(0.0f), lanes_or_zero(SW_CROW(s, c, y), x, W), u);
+            fill[c] += select((floatN)(0.0f), SW_LOAD(SW_CROW(s, c, y), x), u);
         nrep += lanes_one(u);
     }
 #if NCW < NC
@@ -210,16 +211,16 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
     if (lanes_any(ok_r == 0))
         for (int s = 0; s < NS; ++s) {
             if (s == r) continue;
-            const intN u = lanes_mask_or_zero(SW_UROW(s, y), x, W);
+            const intN u = SW_MASK(SW_UROW(s, y), x);
             for (int c = NCW; c < NC; ++c)
-                fill[c] += select((floatN)(0.0f), lanes_or_zero(SW_CROW(s, c, y), x, W), u);
+                fill[c] += select((floatN)(0.0f), SW_LOAD(SW_CROW(s, c, y), x), u);
         }
 #endif
     const floatN nf = convert_floatN(nrep);
     floatN yc = (floatN)(0.0f);
     for (int c = 0; c < NC; ++c) {
         const floatN rep = select((floatN)(0.0f), fill[c] / nf, nrep > 0);
-        cen[c] = select(rep, lanes_or_zero(SW_CROW(r, c, y), x, W), ok_r);
+        cen[c] = select(rep, SW_LOAD(SW_CROW(r, c, y), x), ok_r);
         if (c < NCW) yc += cen[c];
     }
     yc /= (float)NCW;
@@ -229,8 +230,8 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
     floatN srt[NS];
     intN nu = (intN)(0);
     for (int s = 0; s < NS; ++s) {
-        const intN u = s == r ? centre_ok : lanes_mask_or_zero(SW_UROW(s, y), x, W);
-        const floatN t = s == r ? yc : lanes_or_zero(SW_ROW(s, y), x, W);
+        const intN u = s == r ? centre_ok : SW_MASK(SW_UROW(s, y), x);
+        const floatN t = s == r ? yc : SW_LOAD(SW_ROW(s, y), x);
         srt[s] = select((floatN)(INFINITY), t, u);
         nu += lanes_one(u);
     }
@@ -294,8 +295,8 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
             w = select((floatN)(0.0f), (floatN)(1.0f), centre_ok);
         } else {
             const int j = s - (s > r);
-            const intN us = lanes_mask_or_zero(SW_UROW(s, y), x, W);
-            const floatN ys = lanes_or_zero(SW_ROW(s, y), x, W);
+            const intN us = SW_MASK(SW_UROW(s, y), x);
+            const floatN ys = SW_LOAD(SW_ROW(s, y), x);
             /* pass 1: count and mean of d = Y_s - Y_r over each lane's box (d = 0 where not
              * both usable: adds nothing, and |d| <= the running maximum) */
             floatN n = (floatN)(0.0f), sd = (floatN)(0.0f), dmax = (floatN)(0.0f);
@@ -348,7 +349,7 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
                                     ldexp(var / (2.0f * nvy), 2 * (sexp - nexp)), nvy > 0.0f);
             w = sw_step(z2 / k2) * sw_step(cq) * sw_step(q / kappa);
 #if HAS_REG
-            const floatN u = lanes_or_zero(score + PIX(s, y, 0, H, W), x, W) / foot;
+            const floatN u = SW_LOAD(score + PIX(s, y, 0, H, W), x) / foot;
             w = select(w, w * exp(-0.5f * u * u), foot > 0.0f);
 #endif
             w = select((floatN)(0.0f), w, lanes_finite(w) & us & (n >= 2.0f));
@@ -375,6 +376,8 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
 #undef SW_UROW
 #undef SW_CROW
 #undef SW_TAP
+#undef SW_LOAD
+#undef SW_MASK
 }
 
 __kernel void acceptance(__global const float *samples, __global const uchar *valid,

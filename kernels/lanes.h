@@ -43,6 +43,7 @@ inline void lanes_store_mask(__global uchar *p, int x, int W, int m)
 inline float lanes_from_array(const float *a) { return a[0]; }
 /* Pixels x .. x + VW - 1 of row p where all of them lie on the row: a plain load. */
 #define lanes_load(p, x) ((p)[x])
+#define lanes_mask_load(p, x) ((p)[x] != 0)
 /* lane l holds l */
 inline int lanes_iota(void) { return 0; }
 #define LANES_TRUE 1
@@ -121,6 +122,7 @@ inline void lanes_store_mask(__global uchar *p, int x, int W, intN m)
  * that tests once per work-item whether its reads stay on the row and then loads with this:
  * a test in every load, as in lanes_clamped, had LLVM assemble loads from 2-float pieces). */
 #define lanes_load(p, x) vloadN(0, (p) + (x))
+#define lanes_mask_load(p, x) (convert_intN(vloadN(0, (p) + (x))) != 0)
 
 /* VW floats of a private array as lanes. */
 inline floatN lanes_from_array(const float *a) { return vloadN(0, a); }
