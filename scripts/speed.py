@@ -482,7 +482,8 @@ def run_stage4(device, a, rep, peak_now):
     """Stage 4 at 1920x1080, r=2, with guides, in one process: the paper's filter (K=7) and the
     NLM filter at search radius 2, 3 and 4 (the default; patch 2), on the same synthetic shot.
     The configurations take turns frame by frame (round robin, --target-repeat rounds), so that
-    the shared machine's slow minutes fall on all of them alike; medians per configuration."""
+    the shared machine's slow minutes fall on all of them alike; medians per configuration. The
+    seven benches are held at once: ~13 GiB of host memory at 1080p (one shot, shared)."""
     configs = (("goddard K=7", dict(spatial_filter="goddard")),
                ("nlm search=2", dict(spatial_filter="nlm", search=2)),
                ("nlm search=3", dict(spatial_filter="nlm", search=3)),
