@@ -54,7 +54,7 @@ FLOPS_PER_SAMPLE = 25
 
 
 # ----------------------------------------------------------------------------- the shot
-@functools.lru_cache(maxsize=1)  # configurations timed side by side share one shot (read only)
+@functools.lru_cache(maxsize=2)  # configurations timed side by side share their shots (read only)
 def make_frames(h, w, n, seed=0, vx=1.3, vy=0.4):
     """n frames of a panning textured surface: (values, forward, forward_valid, pref) each."""
     rng = np.random.default_rng(seed)
@@ -483,7 +483,8 @@ def run_stage4(device, a, rep, peak_now):
     NLM filter at search radius 2, 3 and 4 (the default; patch 2), on the same synthetic shot.
     The configurations take turns frame by frame (round robin, --target-repeat rounds), so that
     the shared machine's slow minutes fall on all of them alike; medians per configuration. The
-    seven benches are held at once: ~13 GiB of host memory at 1080p (one shot, shared)."""
+    seven benches are held at once, sharing one shot: 12.2 GiB peak resident at 1080p
+    (`/usr/bin/time -v`)."""
     configs = (("goddard K=7", dict(spatial_filter="goddard")),
                ("nlm search=2", dict(spatial_filter="nlm", search=2)),
                ("nlm search=3", dict(spatial_filter="nlm", search=3)),
