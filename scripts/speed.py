@@ -180,22 +180,36 @@ class Recorder:
         return out
 
 
-def run_config(device, h, w, radius, window, repeat, read="nearest", **extra):
-    # programs depend on S and K, not the size: a tiny frame builds them, untimed
+def ready_bench(device, h, w, radius, window, read="nearest", **extra) -> "Bench":
+    """A bench at h x w with its first frame run untimed: the programs (which depend on S and K,
+    not the size) built on a tiny frame first, the first frame at this size paying its buffers'
+    first touch."""
     Bench(device, 32, 48, radius, window, read, **extra).frame(radius)
     b = Bench(device, h, w, radius, window, read, **extra)
-    b.frame(radius)    # untimed: the first frame at this size pays its buffers' first touch
-    walls, kern = [], {}
+    b.frame(radius)
+    return b
+
+
+def summary(b: "Bench", window: int, read: str, walls: list, kernel_runs: list,
+            extra: dict) -> dict:
+    """One configuration's result: its walls and each kernel's median over the frames timed."""
+    names = {n for k in kernel_runs for n in k}
+    return {"h": b.h, "w": b.w, "radius": b.r, "window": window, "read": read,
+            "wall_median": statistics.median(walls), "wall_runs": walls,
+            "kernels": {n: statistics.median([k.get(n, 0.0) for k in kernel_runs])
+                        for n in names},
+            "valid_fraction": b.valid_fraction(), "settings": dict(extra),
+            "search": b.s.search, "patch": b.s.patch}
+
+
+def run_config(device, h, w, radius, window, repeat, read="nearest", **extra):
+    b = ready_bench(device, h, w, radius, window, read, **extra)
+    walls, kern = [], []
     for i in range(repeat):
         wall, k = b.frame(radius + 1 + i)
         walls.append(wall)
-        for n, v in k.items():
-            kern.setdefault(n, []).append(v)
-    return {"h": h, "w": w, "radius": radius, "window": window, "read": read,
-            "wall_median": statistics.median(walls), "wall_runs": walls,
-            "kernels": {n: statistics.median(v) for n, v in kern.items()},
-            "valid_fraction": b.valid_fraction(), "settings": {k: v for k, v in extra.items()},
-            "search": b.s.search, "patch": b.s.patch}
+        kern.append(k)
+    return summary(b, window, read, walls, kern, extra)
 
 
 # ----------------------------------------------------------------------------- rates
@@ -525,11 +539,9 @@ def run_round_robin(device, h, w, radius, window, rounds, configs):
     for _, extra in configs:
         extra = dict(extra)
         strips.append(extra.pop("strip_rows", stages.CPU_STRIP_ROWS))
-        Bench(device, 32, 48, radius, window, "nearest", **extra).frame(radius)  # builds
-        b = Bench(device, h, w, radius, window, "nearest", **extra)
         with _strips(strips[-1]):
-            b.frame(radius)   # untimed: the first frame at this size pays its first touch
-        benches.append((b, extra))
+            benches.append((ready_bench(device, h, w, radius, window, "nearest", **extra),
+                            extra))
     walls, kern = [[] for _ in configs], [[] for _ in configs]
     for i in range(rounds):
         for j, (b, _) in enumerate(benches):
@@ -537,17 +549,8 @@ def run_round_robin(device, h, w, radius, window, rounds, configs):
                 wall, k = b.frame(radius + 1 + i)
             walls[j].append(wall)
             kern[j].append(k)
-    out = []
-    for j, (b, extra) in enumerate(benches):
-        names = {n for k in kern[j] for n in k}
-        out.append({"h": h, "w": w, "radius": radius, "window": window, "read": "nearest",
-                    "wall_median": statistics.median(walls[j]), "wall_runs": walls[j],
-                    "kernels": {n: statistics.median([k.get(n, 0.0) for k in kern[j]])
-                                for n in names},
-                    "kernel_runs": kern[j], "valid_fraction": b.valid_fraction(),
-                    "settings": dict(extra), "search": b.s.search, "patch": b.s.patch,
-                    "strip_rows": strips[j]})
-    return out
+    return [dict(summary(b, window, "nearest", walls[j], kern[j], extra), kernel_runs=kern[j],
+                 strip_rows=strips[j]) for j, (b, extra) in enumerate(benches)]
 
 
 class _strips:

@@ -122,7 +122,7 @@ def main(argv=None) -> int:
         names = list(modes)
         runs = {m: [] for m in names}
         for i in range(a.repeat):
-            for k, m in enumerate(names if i % 2 == 0 else names[::-1]):
+            for m in names if i % 2 == 0 else names[::-1]:
                 out = os.path.join(tmp, f"out-{names.index(m)}-{i}", "o.####.exr")
                 r = _run_child(dict(spec, **modes[m], output=out))
                 runs[m].append(r)
