@@ -167,9 +167,11 @@ def choose_shape(info: DeviceInfo, vector_width: int | None = None, source: str 
     """The device's shape from what it reports; ``vector_width`` (with its ``source``, such as
     "--vector-width") overrides the lanes only.
 
-    * CPU devices: lanes = the native float vector width, clamped to 4..16 (PoCL's AVX-512
-      device reports 16; 16 lanes measured fastest there, docs/benchmarks.md); the lanes are the
-      SIMD, so work-groups stay small (VEC_GROUP items, Device.lanes_ndrange).
+    * CPU devices: 16 lanes where the native float vector width is 8 or more, else the native
+      width (at least 4). 16 measured fastest on PoCL's AVX-512 device (native 16) and on its
+      AVX2 one (native 8: two registers a lane vector, 0.88-0.90x the whole frame's time of 8
+      lanes, docs/benchmarks.md); the lanes are the SIMD, so work-groups stay small (VEC_GROUP
+      items, Device.lanes_ndrange).
     * GPU-type (and accelerator) devices: 1 lane, the scalar build of each kernel (SIMT
       hardware vectorises across work-items: NVIDIA and AMD report native width 1), with
       work-groups of GPU_GROUP_ITEMS (at most the device's work-group limit) as GPU_GROUP_X
@@ -179,7 +181,7 @@ def choose_shape(info: DeviceInfo, vector_width: int | None = None, source: str 
     """
     if info.type == "CPU":
         native = max(int(info.native_float_width), int(info.preferred_float_width), 1)
-        vw = max(w for w in VECTOR_WIDTHS if w <= max(4, min(16, native)))
+        vw = 16 if native >= 8 else max(w for w in VECTOR_WIDTHS if w <= max(4, native))
         group = None
         why = f"CPU, native float width {info.native_float_width}"
     else:

@@ -87,15 +87,20 @@ inline floatN nlm_row_sum_clamped(__global const float *p, int x, int W)
     _Pragma("unroll") for (int t = 1 - F; t <= F; ++t) s += lanes_clamped(p, x + t, W);
     return s;
 }
-#if VW == 16 && defined(__clang__)
+#if (VW == 16 || (VW == 8 && F <= 4)) && defined(__clang__)
 /* lane l of shift t (1 .. 2 F): x + l - F + t, a's lane l + t, else b's lane l + t - 2 F */
-#define NLM_I(l, t) ((l) + (t) < 16 ? (l) + (t) : 16 + (l) + (t) - 2 * F)
+#define NLM_I(l, t) ((l) + (t) < VW ? (l) + (t) : VW + (l) + (t) - 2 * F)
+#if VW == 16
 #define NLM_SHIFT(t) __builtin_shufflevector(a, b, NLM_I(0, t), NLM_I(1, t), NLM_I(2, t),       \
     NLM_I(3, t), NLM_I(4, t), NLM_I(5, t), NLM_I(6, t), NLM_I(7, t), NLM_I(8, t), NLM_I(9, t),  \
     NLM_I(10, t), NLM_I(11, t), NLM_I(12, t), NLM_I(13, t), NLM_I(14, t), NLM_I(15, t))
+#else
+#define NLM_SHIFT(t) __builtin_shufflevector(a, b, NLM_I(0, t), NLM_I(1, t), NLM_I(2, t),       \
+    NLM_I(3, t), NLM_I(4, t), NLM_I(5, t), NLM_I(6, t), NLM_I(7, t))
+#endif
 inline floatN nlm_row_sum_inside(__global const float *p, int x)
 {
-    const floatN a = lanes_load(p, x - F), b = lanes_load(p, x + F);   /* 2 F <= 16 */
+    const floatN a = lanes_load(p, x - F), b = lanes_load(p, x + F);   /* 2 F <= VW */
     floatN s = a;
 #if F >= 1
     s += NLM_SHIFT(1); s += NLM_SHIFT(2);

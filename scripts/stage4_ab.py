@@ -6,6 +6,7 @@ scripts/speed.py's bench frame: the ratio of two variants that the shared machin
     git show HEAD~1:kernels/nlm_filter.cl > /tmp/old.cl
     python scripts/stage4_ab.py /tmp/old.cl kernels/nlm_filter.cl --rounds 7
     python scripts/stage4_ab.py kernels/nlm_filter.cl kernels/nlm_filter.cl --patch-b 1
+    python scripts/stage4_ab.py kernels/nlm_filter.cl kernels/nlm_filter.cl --vw-a 8 --vw-b 16
 
 The bench (1920x1080 by default, r = 2, albedo and normal guides) runs stages 1-3 once; what they
 hand stage 4 is captured, and each variant reruns stage 4 on it (quieten.stages.nlm_filter with
@@ -94,6 +95,8 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=1080)
     ap.add_argument("--patch-b", type=int, help="variant B's patch radius (default: A's)")
     ap.add_argument("--search-b", type=int, help="variant B's search radius (default: A's)")
+    ap.add_argument("--vw-a", type=int, help="variant A's lanes per work-item (default: the device's)")
+    ap.add_argument("--vw-b", type=int, help="variant B's lanes per work-item (default: A's)")
     a = ap.parse_args(argv)
     from quieten.device import Device
     device = Device(profiling=True)
@@ -101,8 +104,10 @@ def main(argv=None) -> int:
     C, H, W = cap["b"].shape
     bufs = (device.to_device(cap["st"]), device.to_device(cap["b"]), device.empty(4 * C * H * W))
     guides = device.to_device(cap["g"])
+    vw_a = a.vw_a or device.shape.vector_width
     kb = {k: v for k, v in (("patch", a.patch_b), ("search", a.search_b)) if v is not None}
-    filters = [variant(device, a.a.read_text(), 0), variant(device, a.b.read_text(), 1, **kb)]
+    filters = [variant(device, a.a.read_text(), 0, vector_width=vw_a),
+               variant(device, a.b.read_text(), 1, vector_width=a.vw_b or vw_a, **kb)]
 
     def run(f):
         ev = f.enqueue(*bufs, (C, H, W), guides=guides, guide_scale=cap["scale"],

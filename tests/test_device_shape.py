@@ -40,7 +40,7 @@ class _Dev:
 
 def test_cpu_lanes_follow_the_native_width():
     assert choose_shape(_info(native=16)).vector_width == 16   # AVX-512 (PoCL here)
-    assert choose_shape(_info(native=8)).vector_width == 8     # AVX2
+    assert choose_shape(_info(native=8)).vector_width == 16    # AVX2: two registers a vector
     assert choose_shape(_info(native=4)).vector_width == 4     # SSE
     assert choose_shape(_info(native=1, preferred=1)).vector_width == 4  # at least 4
     assert choose_shape(_info(native=32)).vector_width == 16   # at most 16

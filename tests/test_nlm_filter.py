@@ -91,17 +91,18 @@ def test_kernel_matches_reference_random(device, vw, kw):
     _check(device, b, cnt, var, vector_width=vw, **kw)
 
 
-@pytest.mark.parametrize("patch", [1, 3, 4])
-def test_every_patch_radius_matches_the_reference(device, patch):
-    # the 16-lane row sum's shuffle indices depend on the patch radius: each one against the
-    # reference, on a frame wide enough for work-items whose taps all lie inside the row
+@pytest.mark.parametrize("vw", [8, 16])
+@pytest.mark.parametrize("patch", [1, 2, 3, 4])
+def test_every_patch_radius_matches_the_reference(device, patch, vw):
+    # the 8- and 16-lane row sums' shuffle indices depend on the patch radius: each one against
+    # the reference, on a frame wide enough for work-items whose taps all lie inside the row
     rng = np.random.default_rng(20 + patch)
     b, cnt, var = _random(rng, 3, 11, 53)
-    _check(device, b, cnt, var, vector_width=16, search=2, patch=patch)
+    _check(device, b, cnt, var, vector_width=vw, search=2, patch=patch)
 
 
-# 4 lanes: the row sums' plain-load form (16 lanes shuffle two loads)
-@pytest.mark.parametrize("vw", [1, 4, 16])
+# 4 lanes: the row sums' plain-load form (8 and 16 lanes shuffle two loads)
+@pytest.mark.parametrize("vw", [1, 4, 8, 16])
 def test_kernel_matches_reference_with_guides(device, vw):
     rng = np.random.default_rng(3)
     b, cnt, var = _random(rng, 3, 11, 21)
