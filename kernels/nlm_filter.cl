@@ -221,6 +221,27 @@ __kernel void nlm_guides(__global const float *guides, __constant float *gpar,
     lanes_store(B + PIX(g, y, 0, H, W), x, W, fmin(gpar[NG + g] / m, FLT_MAX));
 }
 
+/* Step 3's term t_c of one channel for the pixels p (centre values up, sp and scale cp) and
+ * their offset pixels q (uq, sq, scq); nlm_distance and nlm_tile both call it (the same bits). */
+inline floatN nlm_term(floatN upc, floatN spc, floatN cpc, floatN uq, floatN sq, floatN scq,
+                       float k2)
+{
+    const floatN sc = fmin(cpc, scq);
+    const floatN a = upc * sc, b = uq * sc, ap = spc * sc, aq = sq * sc;
+    const floatN vp = ap * ap, vq = aq * aq;
+    const floatN d = a - b;
+    const floatN num = d * d - (vp + fmin(vp, vq));
+    const floatN den = k2 * (vp + vq) + NLM_EPS * (a * a + b * b);
+    return select(num / den, (floatN)(0.0f), (den == 0.0f) & (num == 0.0f));
+}
+
+/* The channel mean of the terms, +inf where not finite (what the D plane holds). */
+inline floatN nlm_mean(floatN acc)
+{
+    const floatN Dm = acc * (1.0f / (float)NCW);
+    return select((floatN)(INFINITY), Dm, lanes_finite(Dm));
+}
+
 /* The distances of one work-item's pixels to the offsets (dy, dx) of the row, read by LOAD. */
 #define NLM_DISTANCE_ROW(LOAD)                                                                 \
     for (int dx = -R; dx <= R; ++dx) {                                                         \
@@ -228,19 +249,10 @@ __kernel void nlm_guides(__global const float *guides, __constant float *gpar,
         floatN acc = (floatN)(0.0f);                                                           \
         _Pragma("unroll") for (int c = 0; c < NCW; ++c) {                                      \
             const size_t rq = PIX(c, yq, 0, H, W);                                             \
-            const floatN uq = LOAD(u + rq, x + dx);                                            \
-            const floatN sq = LOAD(sd + rq, x + dx);                                           \
-            const floatN sc = fmin(cp[c], LOAD(scale + rq, x + dx));                           \
-            const floatN a = up[c] * sc, b = uq * sc, ap = sp[c] * sc, aq = sq * sc;           \
-            const floatN vp = ap * ap, vq = aq * aq;                                           \
-            const floatN d = a - b;                                                            \
-            const floatN num = d * d - (vp + fmin(vp, vq));                                    \
-            const floatN den = k2 * (vp + vq) + NLM_EPS * (a * a + b * b);                     \
-            acc += select(num / den, (floatN)(0.0f), (den == 0.0f) & (num == 0.0f));           \
+            acc += nlm_term(up[c], sp[c], cp[c], LOAD(u + rq, x + dx), LOAD(sd + rq, x + dx),  \
+                            LOAD(scale + rq, x + dx), k2);                                     \
         }                                                                                      \
-        const floatN Dm = acc * (1.0f / (float)NCW);                                           \
-        lanes_store(D + PIX(dx + R, y, 0, H, W), x, W,                                         \
-                    select((floatN)(INFINITY), Dm, lanes_finite(Dm)));                         \
+        lanes_store(D + PIX(dx + R, y, 0, H, W), x, W, nlm_mean(acc));                         \
     }
 
 /* Step 3 for the window's offsets (dy, dx) of one row: D_o(x) = mean over the channels of t_c (+inf
@@ -307,13 +319,14 @@ __kernel void nlm_box_y(__global const float *D, __global float *Dv, const int H
         }                                                                                      \
         bad |= !(df <= FLT_MAX);                                                               \
         e = fmax(e, df);
-/* The rule as stated: (g_q - g_p)^2 b, non-finite differences and b = 0 adding 0. */
+/* The rule as stated: (g_q - g_p)^2 b, non-finite differences and b = 0 adding 0 (xp: the
+ * work-item's first pixel). */
 #define NLM_FEATURE_EXACT(LOAD)                                                                \
         floatN df = (floatN)(0.0f);                                                            \
         for (int g = 0; g < NG; ++g) {                                                         \
-            const floatN bg = lanes_clamped(B + PIX(g, y, 0, H, W), x, W);                     \
+            const floatN bg = lanes_clamped(B + PIX(g, y, 0, H, W), xp, W);                    \
             const floatN d = LOAD(guides + RING(gslot, g, yq, 0, NG, H, W), xq)                 \
-                             - lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W);   \
+                             - lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), xp, W);  \
             df += select((floatN)(0.0f), d * d * bg, lanes_finite(d) & (bg > 0.0f));           \
         }                                                                                      \
         e = fmax(e, df);
@@ -353,7 +366,7 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Dv,
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
-    const int yq = y + dy;
+    const int yq = y + dy, xp = x;
     if (yq < 0 || yq >= H) return;
     const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
     const intN lane = lanes_iota();
@@ -389,6 +402,237 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Dv,
     lanes_store(Z + PIX(0, y, 0, H, W), x, W, Zs);
     for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x, W, Vc[c]);
 }
+
+/* ---- CPU devices: every tap of the window in one pass (nlm_tile), in place of the per-strip
+ * nlm_distance, nlm_box_y and nlm_accumulate. A work-item takes NLM_M vectors of VW pixels
+ * (x .. x + NLM_M VW - 1) of NLM_TH rows; for each row of offsets dy it walks its rows and keeps
+ * the distances of the last 2 F + 1 rows, for every offset of the row, in a private ring: the
+ * vertical patch sums and the row sums come from the ring in the order the passes take them from
+ * the D and Dv planes, so the same bits, and no plane is written but Z and V. A ring row holds
+ * NLM_NV vectors, the pixels x - F .. x + NLM_M VW + F - 1 of the row sums (the vectors past the
+ * first NLM_M are the neighbour's distances again: the price of not sharing them). Build
+ * defines NLM_M, NLM_TH and MAX_SEARCH (the ring's size: quieten.stages.nlm_filter). */
+#ifdef NLM_TH
+#ifndef NLM_M
+#error "NLM_M (vectors per work-item) must be defined with NLM_TH"
+#endif
+#ifndef MAX_SEARCH
+#error "MAX_SEARCH must be defined with NLM_TH"
+#endif
+#define NLM_NV (NLM_M + (2 * F + VW - 1) / VW)
+#define NLM_RING(o, t, j) ring[((o) * (2 * F + 1) + (t)) * NLM_NV + (j)]
+
+/* Lanes l of pixel clamp(clamp(xs + l) + dx) of row p: the offset pixel of a clamped pixel
+ * (the D plane's values past a row's ends are its end pixels'). */
+inline floatN nlm_offset_clamped(__global const float *p, int xs, int dx, int W)
+{
+#if VW == 1
+    return p[clamp_index(clamp_index(xs, W) + dx, W)];
+#else
+    float v[VW];
+    for (int l = 0; l < VW; ++l) v[l] = p[clamp_index(clamp_index(xs + l, W) + dx, W)];
+    return vloadN(0, v);
+#endif
+}
+
+/* The patch's row sum for vector k from the vertical sums dv of the ring row (pixel x - F + l
+ * of the row at lane l of dv[0], the vectors contiguous): per lane l the sum over t = 0 .. 2 F
+ * of pixel k VW + l + t in that order, as nlm_row_sum_* add them. */
+#if (VW == 16 || VW == 8) && defined(__clang__) && NLM_NV == NLM_M + 1
+#define NLM_PAIR(t) __builtin_shufflevector(a, b, NLM_P8(t) NLM_P16(t))
+#define NLM_P8(t) (t), 1 + (t), 2 + (t), 3 + (t), 4 + (t), 5 + (t), 6 + (t), 7 + (t)
+#if VW == 16
+#define NLM_P16(t) , 8 + (t), 9 + (t), 10 + (t), 11 + (t), 12 + (t), 13 + (t), 14 + (t), 15 + (t)
+#else
+#define NLM_P16(t)
+#endif
+inline floatN nlm_tile_row_sum(const floatN *dv, int k)
+{
+    const floatN a = dv[k], b = dv[k + 1];
+    floatN s = a;
+    _Pragma("unroll") for (int t = 1; t <= 2 * F; ++t) {
+        switch (t) {   /* constant indices per shift (the loop unrolls; F <= 4) */
+        case 1: s += NLM_PAIR(1); break;
+        case 2: s += NLM_PAIR(2); break;
+        case 3: s += NLM_PAIR(3); break;
+        case 4: s += NLM_PAIR(4); break;
+        case 5: s += NLM_PAIR(5); break;
+        case 6: s += NLM_PAIR(6); break;
+        case 7: s += NLM_PAIR(7); break;
+        case 8: s += NLM_PAIR(8); break;
+        }
+    }
+    return s;
+}
+#else   /* other widths: through a private array */
+inline floatN nlm_tile_row_sum(const floatN *dv, int k)
+{
+#if VW == 1
+    floatN s = dv[k];
+    for (int t = 1; t <= 2 * F; ++t) s += dv[k + t];
+#else
+    float f[NLM_NV * VW];
+    for (int j = 0; j < NLM_NV; ++j) vstoreN(dv[j], 0, f + j * VW);
+    floatN s = vloadN(0, f + k * VW);
+    for (int t = 1; t <= 2 * F; ++t) s += vloadN(0, f + k * VW + t);
+#endif
+    return s;
+}
+#endif
+
+/* One tap (dy, dx) for vector k at row y: the patch distance from the ring, the feature
+ * distance by FEATURE (NLM_FEATURE_FAST / _EXACT read g_p, b as x, y below), one exp. */
+#define NLM_TILE_TAP(LOAD, FEATURE)                                                            \
+    {                                                                                          \
+        const int x0 = x + k * VW, xq = x0 + dx, xp = x0;                                      \
+        const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);                               \
+        floatN e = fmax(nlm_tile_row_sum(dv, k) * inv_area, 0.0f);                             \
+        FEATURE(LOAD)                                                                          \
+        const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)),                      \
+                                inx & (e < NLM_E_CUT));                                        \
+        const intN pos = w > 0.0f;                                                             \
+        Zs[k] += w;                                                                            \
+        _Pragma("unroll") for (int c = 0; c < NC; ++c) {                                       \
+            const floatN uq = LOAD(u + PIX(c, yq, 0, H, W), xq);                               \
+            Vc[k][c] += select((floatN)(0.0f), w * uq, pos);                                   \
+        }                                                                                      \
+    }
+
+/* The vertical patch sums of offset o for the output row whose rows y - F .. y + F lie at
+ * ring rows r0, r0 + 1, .. (mod 2 F + 1), added in that order (nlm_box_y's). */
+#define NLM_TILE_DV(o)                                                                         \
+    floatN dv[NLM_NV];                                                                         \
+    for (int j = 0; j < NLM_NV; ++j) {                                                         \
+        floatN s = NLM_RING(o, r0, j);                                                         \
+        _Pragma("unroll") for (int t = 1; t < 2 * F + 1; ++t) {                                \
+            const int rt = r0 + t;                                                             \
+            s += NLM_RING(o, rt >= 2 * F + 1 ? rt - (2 * F + 1) : rt, j);                      \
+        }                                                                                      \
+        dv[j] = s;                                                                             \
+    }
+
+__kernel void nlm_tile(__global const float *u, __global const float *sd,
+                       __global const float *scale, __global const float *guides,
+                       __global const float *B, __global float *Z, __global float *V,
+                       const int H, const int W, const int R, const float k2, const int gslot)
+{
+    const int x = NLM_M * VW * (int)get_global_id(0), ty0 = NLM_TH * (int)get_global_id(1);
+    if (x >= W || ty0 >= H) return;
+    const int ty1 = min(H, ty0 + NLM_TH);
+    const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
+    const intN lane = lanes_iota();
+    floatN ring[(2 * MAX_SEARCH + 1) * (2 * F + 1) * NLM_NV];
+    floatN up[NCW], sp[NCW], cp[NCW];
+    for (int dy = -R; dy <= R; ++dy) {
+        for (int v = ty0 - F; v < ty1 + F; ++v) {
+            /* the distances of row clamp(v) (as the D plane holds them) into ring row r */
+            const int y = clamp_index(v, H), yq = clamp_index(y + dy, H);
+            const int r = (v - (ty0 - F)) % (2 * F + 1);
+            for (int j = 0; j < NLM_NV; ++j) {
+                const int xs = x - F + j * VW;
+                if (xs - R >= 0 && xs + VW - 1 + R < W) {
+                    for (int c = 0; c < NCW; ++c) {
+                        const size_t rp = PIX(c, y, 0, H, W);
+                        up[c] = lanes_load(u + rp, xs);
+                        sp[c] = lanes_load(sd + rp, xs);
+                        cp[c] = lanes_load(scale + rp, xs);
+                    }
+                    for (int dx = -R; dx <= R; ++dx) {
+                        if (!NLM_IN_WINDOW(dy, dx) || (dx == 0 && dy == 0)) continue;
+                        floatN acc = (floatN)(0.0f);
+                        _Pragma("unroll") for (int c = 0; c < NCW; ++c) {
+                            const size_t rq = PIX(c, yq, 0, H, W);
+                            acc += nlm_term(up[c], sp[c], cp[c], lanes_load(u + rq, xs + dx),
+                                            lanes_load(sd + rq, xs + dx),
+                                            lanes_load(scale + rq, xs + dx), k2);
+                        }
+                        NLM_RING(dx + R, r, j) = nlm_mean(acc);
+                    }
+                } else {   /* a row's first and last vectors: per-lane clamped pixels */
+                    for (int c = 0; c < NCW; ++c) {
+                        const size_t rp = PIX(c, y, 0, H, W);
+                        up[c] = lanes_clamped(u + rp, xs, W);
+                        sp[c] = lanes_clamped(sd + rp, xs, W);
+                        cp[c] = lanes_clamped(scale + rp, xs, W);
+                    }
+                    for (int dx = -R; dx <= R; ++dx) {
+                        if (!NLM_IN_WINDOW(dy, dx) || (dx == 0 && dy == 0)) continue;
+                        floatN acc = (floatN)(0.0f);
+                        _Pragma("unroll") for (int c = 0; c < NCW; ++c) {
+                            const size_t rq = PIX(c, yq, 0, H, W);
+                            acc += nlm_term(up[c], sp[c], cp[c],
+                                            nlm_offset_clamped(u + rq, xs, dx, W),
+                                            nlm_offset_clamped(sd + rq, xs, dx, W),
+                                            nlm_offset_clamped(scale + rq, xs, dx, W), k2);
+                        }
+                        NLM_RING(dx + R, r, j) = nlm_mean(acc);
+                    }
+                }
+            }
+            /* output row y - F once its rows up to y + F are in the ring */
+            const int yo = v - F;
+            if (yo < ty0) continue;
+            {
+                const int y = yo, yq = y + dy;
+                if (yq < 0 || yq >= H) continue;
+                const int r0 = (yo - ty0) % (2 * F + 1);   /* ring row of yo - F */
+                floatN Zs[NLM_M], Z0[NLM_M], Vc[NLM_M][NC], V0[NLM_M][NC];
+                intN badv[NLM_M];
+#if NG > 0
+                floatN sbk[NLM_M][NG], gsk[NLM_M][NG];
+#endif
+                for (int k = 0; k < NLM_M; ++k) {
+                    const int x0 = min(x + k * VW, W - 1);   /* a vector past the row: unused */
+                    Z0[k] = Zs[k] = lanes_clamped(Z + PIX(0, y, 0, H, W), x0, W);
+                    for (int c = 0; c < NC; ++c)
+                        V0[k][c] = Vc[k][c] = lanes_clamped(V + PIX(c, y, 0, H, W), x0, W);
+                    badv[k] = (intN)(0);
+#if NG > 0
+                    for (int g = 0; g < NG; ++g) {
+                        sbk[k][g] = sqrt(lanes_clamped(B + PIX(g, y, 0, H, W), x0, W));
+                        gsk[k][g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x0, W)
+                                    * sbk[k][g];
+                    }
+#endif
+                }
+                for (int dx = -R; dx <= R; ++dx) {
+                    if (dx == 0 && dy == 0) continue;
+                    if (!NLM_IN_WINDOW(dy, dx)) continue;
+                    NLM_TILE_DV(dx + R)
+                    for (int k = 0; k < NLM_M; ++k) {
+                        const int x0 = x + k * VW;
+#if NG > 0
+                        const floatN *sb = sbk[k], *gs = gsk[k];
+#endif
+                        intN bad = badv[k];
+                        if (x0 - R >= 0 && x0 + VW - 1 + R < W)
+                            NLM_TILE_TAP(NLM_LOAD_INSIDE, NLM_FEATURE_FAST)
+                        else
+                            NLM_TILE_TAP(NLM_LOAD_CLAMPED, NLM_FEATURE_FAST)
+                        badv[k] = bad;
+                    }
+                }
+                for (int k = 0; k < NLM_M; ++k) {
+                    const int x0 = x + k * VW;
+                    if (x0 >= W) break;
+                    if (lanes_any(badv[k])) {   /* rare: this vector's row of taps by the exact rule */
+                        Zs[k] = Z0[k];
+                        for (int c = 0; c < NC; ++c) Vc[k][c] = V0[k][c];
+                        for (int dx = -R; dx <= R; ++dx) {
+                            if (dx == 0 && dy == 0) continue;
+                            if (!NLM_IN_WINDOW(dy, dx)) continue;
+                            NLM_TILE_DV(dx + R)
+                            NLM_TILE_TAP(NLM_LOAD_CLAMPED, NLM_FEATURE_EXACT)
+                        }
+                    }
+                    lanes_store(Z + PIX(0, y, 0, H, W), x0, W, Zs[k]);
+                    for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x0, W, Vc[k][c]);
+                }
+            }
+        }
+    }
+}
+#endif
 
 /* Step 6: the weighted mean; a centre that is not finite, or without noise (vs 0 in every
  * channel), stays as it is. */

@@ -74,7 +74,8 @@ CASES = {
 KERNEL_CASE = "kernels"   # sanity.cl, peak.cl exp probe, the vector builds at each width
 PEAK_CASE = "peak"        # peak.cl's throughput kernels: --check-api --data-races only
 BUILDS_CASE = "builds"    # stage 1 with distance ids, stage 2 exact + bilinear
-EXTRA_CASES = (KERNEL_CASE, PEAK_CASE, BUILDS_CASE)
+TILES_CASE = "stage4-tiles"   # stage 4's tile pass (the CPU devices' default) at each width
+EXTRA_CASES = (KERNEL_CASE, PEAK_CASE, BUILDS_CASE, TILES_CASE)
 
 
 # --------------------------------------------------------------------------- the driver side
@@ -95,6 +96,8 @@ def _driver(argv: list[str]) -> int:
         return _peak(dev)
     if argv and argv[0] == BUILDS_CASE:
         return _builds(dev)
+    if argv and argv[0] == TILES_CASE:
+        return _tiles(dev)
     if band is not None:
         from quieten import pipeline
 
@@ -129,6 +132,32 @@ def _kernels(dev) -> int:
         blend, stats = TemporalBlend(dev, vector_width=vw).run(x, valid)
         SpatialFilter(dev, K=3, vector_width=vw).run(x, valid, stats, blend)
         print(f"vector width {vw}: ok ({len(w)} outputs)")
+    return 0
+
+
+def _tiles(dev) -> int:
+    """Stage 4's tile pass (CPU devices' default; Oclgrind is GPU-type, so asked for), in a
+    process of its own: after the kernels case's stages 2b-4 in one process, Oclgrind reported
+    reads of stage 4's freshly written work buffers as unwritten, in the passes and the tiles
+    alike (the buffer bookkeeping of the builds case's note)."""
+    import numpy as np
+    rng = np.random.default_rng(3)
+    C = 3
+    # a frame wide enough for vectors whose taps lie on the row, guides with a NaN (the exact
+    # rule's rerun). Widths 1, 2, 4, 8: at 16 lanes Oclgrind 21.10 reports the result of a two-vector
+    # __builtin_shufflevector with indices past 15 as uninitialised (the row sums of nlm_tile and
+    # of nlm_accumulate alike; a 5-line kernel on constant inputs shows it too: docs/gpu.md)
+    from quieten.stages.nlm_filter import NLMFilter
+    H, W = 6, 45
+    b = rng.lognormal(0, 1, (C, H, W)).astype(np.float32)
+    st = np.stack([np.full((C, H, W), 4.0, np.float32), b, 0.1 * b, b, 0.1 * b])
+    g = rng.random((2, H, W)).astype(np.float32)
+    g[1, 2, 20] = np.nan
+    kept = []   # each width's buffers held: freed ones re-used read as unwritten again
+    for vw in (1, 2, 4, 8):
+        kept.append(NLMFilter(dev, search=2, patch=1, vector_width=vw, tiles=True))
+        kept[-1].run(b, st, guides=g, guide_scale=np.ones(2, np.float32))
+        print(f"stage 4 tiles, vector width {vw}: ok")
     return 0
 
 

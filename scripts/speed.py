@@ -29,7 +29,8 @@ two filters at 1080p, r=2, in one process):
                    running log-sum-exp rescale; ~25 flops per sample; DRAM bytes = its inputs
                    read once + output written
   nlm_*            (the default stage 4) nlm_distance ~14 flops per channel, pixel and offset;
-                   nlm_accumulate 1 exp per pixel and tap; bytes as the other kernels
+                   nlm_accumulate 1 exp per pixel and tap; nlm_tile (CPU devices) both in one
+                   pass, without the distance planes; bytes as the other kernels
   other kernels    bytes = every buffer they read once + every buffer they write (DRAM bound)
 """
 from __future__ import annotations
@@ -243,6 +244,11 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
             exps = P * T
             flops = P * T * (4 + 2 * C)
             nbytes = 4 * P * T + dys * (fl + 2 * (fl + 4 * P))   # vertical sums, u; Z, V updated
+        elif name == "nlm_tile":          # CPU devices: nlm_distance's and nlm_accumulate's work
+            T, dys = nlm_taps(res), 2 * res.get("search", 2) + 1   # in one pass, no D or Dv planes
+            exps = P * T
+            flops = 14 * C * P * T + P * T * (4 + 2 * C)
+            nbytes = dys * (6 * fl + fl + 2 * (fl + 4 * P))
         elif name == "nlm_prepare":
             nbytes = 3 * fl + 4 * fl + 4 * P      # blend, count, var in; u, sd, V, Z out
         elif name == "nlm_finish":
@@ -489,7 +495,7 @@ def run_target(device, a, rep, peak_now):
 
 
 STAGE4_KERNELS = ("spatial_filter", "spatial_filter_vec", "nlm_prepare", "nlm_guides",
-                  "nlm_distance", "nlm_box_y", "nlm_accumulate", "nlm_finish")
+                  "nlm_distance", "nlm_box_y", "nlm_accumulate", "nlm_tile", "nlm_finish")
 
 
 def run_stage4(device, a, rep, peak_now):
@@ -497,14 +503,17 @@ def run_stage4(device, a, rep, peak_now):
     NLM filter at search radius 2, 3 and 4 (the default; patch 2), on the same synthetic shot.
     The configurations take turns frame by frame (round robin, --target-repeat rounds), so that
     the shared machine's slow minutes fall on all of them alike; medians per configuration. The
-    seven benches are held at once, sharing one shot: 12.2 GiB peak resident at 1080p
+    eight benches are held at once, sharing one shot: ~14 GiB peak resident at 1080p
     (`/usr/bin/time -v`)."""
     configs = (("goddard K=7", dict(spatial_filter="goddard")),
                ("nlm search=2", dict(spatial_filter="nlm", search=2)),
                ("nlm search=3", dict(spatial_filter="nlm", search=3)),
                ("nlm search=4 (default)", dict(spatial_filter="nlm", search=4)),
-               # the same filter with the frame as one strip (what GPUs launch)
-               ("nlm search=4 (default), one strip",
+               # the same filter as three passes over 128-row strips (before tiles), and over
+               # the frame as one strip (what GPUs launch)
+               ("nlm search=4 (default), passes in strips",
+                dict(spatial_filter="nlm", search=4, strip_rows=128)),
+               ("nlm search=4 (default), passes, one strip",
                 dict(spatial_filter="nlm", search=4, strip_rows=None)),
                # colour only, as the paper's filter and the issue's 1.69 s baseline were
                # measured (the bench had no guides then)
@@ -533,12 +542,12 @@ def run_stage4(device, a, rep, peak_now):
 def run_round_robin(device, h, w, radius, window, rounds, configs):
     """run_config's results for each (label, extra) of ``configs``, their frames timed in turns:
     round i times frame i of every configuration before round i + 1 (``strip_rows`` in extra:
-    stage 4's CPU strip height for that configuration, None the frame as one strip)."""
-    import quieten.stages as stages
+    stage 4 as three passes over CPU strips of that height, None the frame as one strip; absent:
+    the device's default, tiles on CPU devices)."""
     benches, strips = [], []
     for _, extra in configs:
         extra = dict(extra)
-        strips.append(extra.pop("strip_rows", stages.CPU_STRIP_ROWS))
+        strips.append(extra.pop("strip_rows", "tiles"))
         with _strips(strips[-1]):
             benches.append((ready_bench(device, h, w, radius, window, "nearest", **extra),
                             extra))
@@ -554,18 +563,23 @@ def run_round_robin(device, h, w, radius, window, rounds, configs):
 
 
 class _strips:
-    """Stage 4's CPU strip height for a block (None: the frame as one strip)."""
+    """Stage 4 on CPU devices for a block: "tiles" (the default), or the three passes over
+    strips of ``rows`` rows (None: the frame as one strip)."""
 
     def __init__(self, rows):
         self.rows = rows
 
     def __enter__(self):
         import quieten.stages as stages
-        self.kept, stages.CPU_STRIP_ROWS = stages.CPU_STRIP_ROWS, self.rows or 1 << 30
+        from quieten.stages import nlm_filter
+        self.kept = stages.CPU_STRIP_ROWS, nlm_filter.CPU_TILES
+        if self.rows != "tiles":
+            stages.CPU_STRIP_ROWS, nlm_filter.CPU_TILES = self.rows or 1 << 30, False
 
     def __exit__(self, *exc):
         import quieten.stages as stages
-        stages.CPU_STRIP_ROWS = self.kept
+        from quieten.stages import nlm_filter
+        stages.CPU_STRIP_ROWS, nlm_filter.CPU_TILES = self.kept
 
 
 def run_aovs(device, a, rep):

@@ -434,6 +434,46 @@ def test_launch_strips_give_the_same_bits(device, vw):
     assert row_strips(device, 300) == [(0, 128), (128, 256), (256, 300)]
 
 
+@pytest.mark.parametrize("vw", [1, 4, 8, 16])
+@pytest.mark.parametrize("H, W", [(37, 300), (9, 151), (1, 1), (2, 17)])
+def test_tiles_give_the_passes_bits(device, vw, H, W):
+    # nlm_tile (one pass over the window per tile, CPU devices) against the three passes: the
+    # same bits, at every width, patch and search radius (the largest ring: patch 4, search 8),
+    # on frames wide enough for vectors whose taps all lie on the row and on 1 x 1; with guides
+    # (one not finite: the exact rule's rerun), light AOVs, and without noise in a region
+    rng = np.random.default_rng(H * W + vw)
+    b, cnt, var = _random(rng, 5, H, W)
+    cnt[3:] = cnt[:2]
+    var[:, : H // 2, : W // 3] = 0.0
+    st = _stats(b, cnt, var)
+    g = rng.random((6, H, W)).astype(np.float32)
+    g[4, H // 2, W // 2] = np.nan
+    scale = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 1.5], np.float32)
+    for patch, search in ((2, 4), (0, 2), (1, 1), (3, 3), (4, 8), (2, 0)):
+        runs = []
+        for tiles in (False, True):
+            f = NLMFilter(device, search=search, patch=patch, vector_width=vw, tiles=tiles)
+            assert f.tiles is tiles
+            runs.append((f.run(b, st, guides=g, guide_scale=scale, guide_features=(3, 3),
+                               aov_map=(0, 1)), f.run(b[:3], st[:, :3])))
+        for passes, tiled in zip(*runs):
+            assert np.array_equal(passes.view(np.uint32), tiled.view(np.uint32)), (patch, search)
+
+
+def test_tiles_by_device():
+    # CPU devices tile unless strips are asked for; GPU-type devices run the passes
+    class Dev:
+        def __init__(self, group):
+            self.shape = type("Shape", (), {"group": group})()
+    assert NLMFilter(Dev(None)).tiles and not NLMFilter(Dev((32, 8))).tiles
+    assert not NLMFilter(Dev(None), strip_rows=16).tiles
+    assert NLMFilter(Dev((32, 8)), tiles=True).tiles
+    with pytest.raises(ValueError, match="strip_rows"):
+        NLMFilter(Dev(None), strip_rows=16, tiles=True)
+    with pytest.raises(ValueError, match="tiles"):
+        NLMFilter(Dev(None), tiles=1)
+
+
 def test_launch_strips_need_a_cpu_device():
     # a GPU-type device pads its grids to whole groups of rows: one strip, the frame
     class GPU:

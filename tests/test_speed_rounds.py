@@ -1,6 +1,6 @@
 """scripts/speed.py's round robin (the stage 4 section's timing) on a tiny bench frame: every
-configuration gets one frame per round, its strip height applies to its own frames only, and
-the same settings at two strip heights give the same pixels (a smoke test: speed itself is
+configuration gets one frame per round, its stage 4 mode (tiles, or passes over strips of a
+height) applies to its own frames only, and the same settings in every mode give the same pixels (a smoke test: speed itself is
 never asserted in a test)."""
 import sys
 from pathlib import Path
@@ -13,6 +13,7 @@ import speed  # noqa: E402
 import pytest  # noqa: E402
 
 import quieten.stages as stages  # noqa: E402
+from quieten.stages import nlm_filter  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +27,7 @@ def test_round_robin_times_every_configuration_each_round(device):
     orig = speed.Bench.frame
 
     def frame(self, t):
-        seen.append((self.s.search, stages.CPU_STRIP_ROWS, t))
+        seen.append((self.s.search, nlm_filter.CPU_TILES and "tiles" or stages.CPU_STRIP_ROWS, t))
         return orig(self, t)
     speed.Bench.frame = frame
     try:
@@ -36,20 +37,21 @@ def test_round_robin_times_every_configuration_each_round(device):
         runs = speed.run_round_robin(device, 24, 40, 2, 7, 2, configs)
     finally:
         speed.Bench.frame = orig
-    assert stages.CPU_STRIP_ROWS == default
+    assert stages.CPU_STRIP_ROWS == default and nlm_filter.CPU_TILES
     timed = [s for s in seen if s[2] > 2]
-    # round 1 for a, b, c, then round 2: each with its own strip height
-    assert timed == [(2, default, 3), (2, 3, 3), (1, 1 << 30, 3),
-                     (2, default, 4), (2, 3, 4), (1, 1 << 30, 4)]
-    assert [r["strip_rows"] for r in runs] == [default, 3, None]
+    # round 1 for a, b, c, then round 2: each in its own mode
+    assert timed == [(2, "tiles", 3), (2, 3, 3), (1, 1 << 30, 3),
+                     (2, "tiles", 4), (2, 3, 4), (1, 1 << 30, 4)]
+    assert [r["strip_rows"] for r in runs] == ["tiles", 3, None]
     for r in runs:
         assert len(r["wall_runs"]) == 2 and len(r["kernel_runs"]) == 2
-        assert r["kernels"]["nlm_accumulate"] > 0
+    assert runs[0]["kernels"]["nlm_tile"] > 0 and "nlm_accumulate" not in runs[0]["kernels"]
+    assert runs[1]["kernels"]["nlm_accumulate"] > 0 and "nlm_tile" not in runs[1]["kernels"]
 
 
-def test_strip_height_leaves_the_pixels_alone(device):
+def test_stage4_mode_leaves_the_pixels_alone(device):
     outs = []
-    for rows in (stages.CPU_STRIP_ROWS, 2):
+    for rows in ("tiles", stages.CPU_STRIP_ROWS, 2, None):
         b = speed.Bench(device, 24, 40, 2, 7, "nearest", spatial_filter="nlm")
         got = []
         denoise = b.win.denoise
@@ -58,4 +60,5 @@ def test_strip_height_leaves_the_pixels_alone(device):
             b.frame(2)
             b.frame(3)
         outs.append(np.stack(got))
-    assert np.array_equal(outs[0].view(np.uint32), outs[1].view(np.uint32))
+    for o in outs[1:]:
+        assert np.array_equal(outs[0].view(np.uint32), o.view(np.uint32))

@@ -23,6 +23,12 @@ MAX_SEARCH = 8
 MAX_PATCH = 4
 # The position of the offset row's argument dy in each per-strip kernel's arguments.
 DY_ARG = {"nlm_distance": 7, "nlm_box_y": 5, "nlm_accumulate": 9}
+# CPU devices run nlm_tile (one pass over the window per tile) unless strips are asked for;
+# its work-item: TILE_VECTORS vectors of lanes by TILE_ROWS rows (docs/benchmarks.md, "Stage 4
+# in tiles": 8 x 32 fastest of 1-16 x 16-64).
+CPU_TILES = True
+TILE_VECTORS = 8
+TILE_ROWS = 32
 
 
 def halo(search: int, patch: int) -> int:
@@ -63,7 +69,8 @@ class NLMFilter:
 
     def __init__(self, device, search: int = 4, patch: int = 2, k: float = 1.0,
                  firefly: float = 2.0, feature_k: float = 0.85, feature_floor: float = 0.25,
-                 vector_width: int = 16, strip_rows: int | None = None):
+                 vector_width: int = 16, strip_rows: int | None = None,
+                 tiles: bool | None = None):
         if not (isinstance(search, int) and 0 <= search <= MAX_SEARCH):
             raise ValueError(f"search radius must be an integer in 0..{MAX_SEARCH}, not {search!r}")
         if not (isinstance(patch, int) and 0 <= patch <= MAX_PATCH):
@@ -84,13 +91,29 @@ class NLMFilter:
         self.feature_floor = float(feature_floor)
         self.vector_width = int(vector_width)
         self.strip_rows = check_strip_rows(strip_rows)
+        if tiles is not None and not isinstance(tiles, bool):
+            raise ValueError(f"tiles must be True, False or None, not {tiles!r}")
+        if tiles and strip_rows is not None:
+            raise ValueError("strip_rows applies to the passes (tiles=False), not to tiles")
+        self._tiles = tiles
+        self.tile_vectors, self.tile_rows = TILE_VECTORS, TILE_ROWS
         self._bufs = {}
         self._guide_args = GuideArguments(device)
+
+    @property
+    def tiles(self) -> bool:
+        """One pass over the window per tile (nlm_tile): CPU devices unless told; GPU-type
+        devices run the three passes (a private ring per pixel would not stay in registers)."""
+        if self._tiles is None:
+            return CPU_TILES and self.device.shape.group is None and self.strip_rows is None
+        return self._tiles
 
     def _defines(self, C: int, NG: int, aov_map=()) -> dict:
         # the patch radius built in (its loops unroll); the search radius an argument, so one
         # program serves every search radius (each build costs seconds on PoCL)
         defines = {"VW": self.vector_width, "NC": int(C), "NG": int(NG), "PATCH": self.patch}
+        if self.tiles:  # the tile pass's shape and its ring's size (kernels/nlm_filter.cl)
+            defines.update(NLM_M=self.tile_vectors, NLM_TH=self.tile_rows, MAX_SEARCH=MAX_SEARCH)
         if aov_map:  # light AOVs (kernels/nlm_filter.cl NA, AMAP); none: today's build
             defines["NA"] = len(aov_map)
             defines["AMAP"] = ",".join(str(int(m)) for m in aov_map)
@@ -98,17 +121,19 @@ class NLMFilter:
 
     def _kernels(self, C: int, NG: int, aov_map=()):
         p = self.device.program("nlm_filter.cl", self._defines(C, NG, aov_map))
-        return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_guides", "nlm_distance",
-                                              "nlm_box_y", "nlm_accumulate", "nlm_finish")}
+        names = ("nlm_tile",) if self.tiles else ("nlm_distance", "nlm_box_y", "nlm_accumulate")
+        return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_guides", "nlm_finish") + names}
 
     def _work(self, C: int, NG: int, H: int, W: int):
-        key = (C, NG, H, W)
+        key = (C, NG, H, W, self.tiles)
         if key not in self._bufs:
             px, K = H * W, 2 * self.search + 1
             d = self.device
-            # u, sd, sc, Z, V, D, Dv, B (one shape kept: a shot's bands share it)
-            self._bufs = {key: tuple(d.empty(n * 4 * px) for n in (C, C, C, 1, C, K, K,
-                                                                   max(NG, 1)))}
+            # u, sd, sc, Z, V, D, Dv, B (one shape kept: a shot's bands share it); tiles keep
+            # their distances in the work-items (no D, Dv)
+            K = 0 if self.tiles else K
+            self._bufs = {key: tuple(d.empty(max(n, 1) * 4 * px) for n in (C, C, C, 1, C, K, K,
+                                                                           NG))}
         return self._bufs[key]
 
     @staticmethod
@@ -148,6 +173,20 @@ class NLMFilter:
             k["nlm_guides"].set_args(gbuf, pbuf, B, np.int32(H), np.int32(W),
                                      np.int32(guide_slot))
             cl.enqueue_nd_range_kernel(q, k["nlm_guides"], gg, lg)
+        if self.tiles:
+            gt, lt = self.device.lanes_ndrange(W, self.tile_vectors * vw, -(-H // self.tile_rows), 1)
+            k["nlm_tile"].set_args(u, sd, sc, gbuf, B, Z, V, np.int32(H), np.int32(W),
+                                   np.int32(R), np.float32(self.k * self.k), np.int32(guide_slot))
+            cl.enqueue_nd_range_kernel(q, k["nlm_tile"], gt, lt)
+        else:
+            self._passes(k, u, sd, sc, D, Dv, gbuf, B, Z, V, H, W, guide_slot)
+        g1, l1 = self.device.lanes_ndrange(W, vw, H, 1)
+        k["nlm_finish"].set_args(u, sd, Z, V, out, np.int32(H), np.int32(W))
+        return cl.enqueue_nd_range_kernel(q, k["nlm_finish"], g1, l1)
+
+    def _passes(self, k, u, sd, sc, D, Dv, gbuf, B, Z, V, H, W, guide_slot):
+        """The offsets' three passes, strip by strip of rows, each row of offsets at a time."""
+        q, vw, R = self.device.queue, self.vector_width, self.search
         k["nlm_distance"].set_args(u, sd, sc, D, np.int32(H), np.int32(W), np.int32(R),
                                    np.int32(0), np.float32(self.k * self.k))
         k["nlm_box_y"].set_args(D, Dv, np.int32(H), np.int32(W), np.int32(R), np.int32(0))
@@ -167,9 +206,6 @@ class NLMFilter:
                                              ("nlm_accumulate", (gb, lb, ob))):
                     k[name].set_arg(DY_ARG[name], np.int32(dy))
                     cl.enqueue_nd_range_kernel(q, k[name], gs, ls, global_work_offset=os_)
-        g1, l1 = self.device.lanes_ndrange(W, vw, H, 1)
-        k["nlm_finish"].set_args(u, sd, Z, V, out, np.int32(H), np.int32(W))
-        return cl.enqueue_nd_range_kernel(q, k["nlm_finish"], g1, l1)
 
     def run(self, blend: np.ndarray, stats, guides: np.ndarray | None = None,
             guide_scale=None, guide_features=None, aov_map=()) -> np.ndarray:
