@@ -519,16 +519,23 @@ __kernel void nlm_tile(__global const float *u, __global const float *sd,
     const int x = NLM_M * VW * (int)get_global_id(0), ty0 = NLM_TH * (int)get_global_id(1);
     if (x >= W || ty0 >= H) return;
     const int ty1 = min(H, ty0 + NLM_TH);
+    /* the vectors with pixels on the row, and the ring vectors their row sums read */
+    const int nk = min(NLM_M, (W - x + VW - 1) / VW), nj = nk + (NLM_NV - NLM_M);
     const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
     const intN lane = lanes_iota();
     floatN ring[(2 * MAX_SEARCH + 1) * (2 * F + 1) * NLM_NV];
     floatN up[NCW], sp[NCW], cp[NCW];
+    /* a row's last work-item: its vectors past the row are neither computed nor used (0) */
+    for (int o = 0; o < 2 * R + 1; ++o)
+        for (int t = 0; t < 2 * F + 1; ++t)
+            for (int j = nj; j < NLM_NV; ++j) NLM_RING(o, t, j) = (floatN)(0.0f);
     for (int dy = -R; dy <= R; ++dy) {
         for (int v = ty0 - F; v < ty1 + F; ++v) {
             /* the distances of row clamp(v) (as the D plane holds them) into ring row r */
             const int y = clamp_index(v, H), yq = clamp_index(y + dy, H);
             const int r = (v - (ty0 - F)) % (2 * F + 1);
             for (int j = 0; j < NLM_NV; ++j) {
+                if (j >= nj) break;
                 const int xs = x - F + j * VW;
                 if (xs - R >= 0 && xs + VW - 1 + R < W) {
                     for (int c = 0; c < NCW; ++c) {
@@ -600,6 +607,7 @@ __kernel void nlm_tile(__global const float *u, __global const float *sd,
                     if (!NLM_IN_WINDOW(dy, dx)) continue;
                     NLM_TILE_DV(dx + R)
                     for (int k = 0; k < NLM_M; ++k) {
+                        if (k >= nk) break;
                         const int x0 = x + k * VW;
 #if NG > 0
                         const floatN *sb = sbk[k], *gs = gsk[k];
@@ -612,9 +620,8 @@ __kernel void nlm_tile(__global const float *u, __global const float *sd,
                         badv[k] = bad;
                     }
                 }
-                for (int k = 0; k < NLM_M; ++k) {
+                for (int k = 0; k < nk; ++k) {
                     const int x0 = x + k * VW;
-                    if (x0 >= W) break;
                     if (lanes_any(badv[k])) {   /* rare: this vector's row of taps by the exact rule */
                         Zs[k] = Z0[k];
                         for (int c = 0; c < NC; ++c) Vc[k][c] = V0[k][c];
