@@ -23,6 +23,8 @@
  *                                  one exp; Z and V updated
  *   nlm_finish      (z = 1)        out = V / Z (a centre that is not finite or has vs = 0 in
  *                                  every channel: u)
+ * On CPU devices nlm_tile (below) replaces the strips' three passes with one launch over the
+ * whole window and the same bits.
  * So a patch distance costs two box sums, never a loop over the patch of the channels' terms;
  * the taps are summed in (dy, dx) order, centre first.
  *
