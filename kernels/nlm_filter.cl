@@ -225,14 +225,19 @@ __kernel void nlm_guides(__global const float *guides, __constant float *gpar,
 
 /* Step 3's term t_c of one channel for the pixels p (centre values up, sp and scale cp) and
  * their offset pixels q (uq, sq, scq); nlm_distance and nlm_tile both call it (the same bits). */
+/* min(a, b) as x86's minps takes it (b unless a < b): one instruction where fmin's NaN rule
+ * costs three. In nlm_term the same D as fmin: scales are never NaN (nlm_scale), a NaN vp
+ * gives vq as fmin does, and a NaN vq makes the term NaN (D = +inf) either way. */
+inline floatN nlm_min(floatN a, floatN b) { return select(b, a, a < b); }
+
 inline floatN nlm_term(floatN upc, floatN spc, floatN cpc, floatN uq, floatN sq, floatN scq,
                        float k2)
 {
-    const floatN sc = fmin(cpc, scq);
+    const floatN sc = nlm_min(cpc, scq);
     const floatN a = upc * sc, b = uq * sc, ap = spc * sc, aq = sq * sc;
     const floatN vp = ap * ap, vq = aq * aq;
     const floatN d = a - b;
-    const floatN num = d * d - (vp + fmin(vp, vq));
+    const floatN num = d * d - (vp + nlm_min(vp, vq));
     const floatN den = k2 * (vp + vq) + NLM_EPS * (a * a + b * b);
     return select(num / den, (floatN)(0.0f), (den == 0.0f) & (num == 0.0f));
 }
