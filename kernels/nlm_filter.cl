@@ -229,6 +229,9 @@ __kernel void nlm_guides(__global const float *guides, __constant float *gpar,
  * costs three. In nlm_term the same D as fmin: scales are never NaN (nlm_scale), a NaN vp
  * gives vq as fmin does, and a NaN vq makes the term NaN (D = +inf) either way. */
 inline floatN nlm_min(floatN a, floatN b) { return select(b, a, a < b); }
+/* max(a, b) as maxps takes it (b unless a > b): fmax where neither is NaN; the taps' patch
+ * distances never are, and a NaN feature distance marks its row for the exact rule anyway. */
+inline floatN nlm_max(floatN a, floatN b) { return select(b, a, a > b); }
 
 inline floatN nlm_term(floatN upc, floatN spc, floatN cpc, floatN uq, floatN sq, floatN scq,
                        float k2)
@@ -325,7 +328,7 @@ __kernel void nlm_box_y(__global const float *D, __global float *Dv, const int H
             df = fma(t, t, df);                                                                \
         }                                                                                      \
         bad |= !(df <= FLT_MAX);                                                               \
-        e = fmax(e, df);
+        e = nlm_max(e, df);
 /* The rule as stated: (g_q - g_p)^2 b, non-finite differences and b = 0 adding 0 (xp: the
  * work-item's first pixel). */
 #define NLM_FEATURE_EXACT(LOAD)                                                                \
@@ -336,23 +339,24 @@ __kernel void nlm_box_y(__global const float *D, __global float *Dv, const int H
                              - lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), xp, W);  \
             df += select((floatN)(0.0f), d * d * bg, lanes_finite(d) & (bg > 0.0f));           \
         }                                                                                      \
-        e = fmax(e, df);
+        e = nlm_max(e, df);
 #else
 #define NLM_FEATURE_FAST(LOAD)
 #define NLM_FEATURE_EXACT(LOAD)
 #endif
 
 /* The taps of row dy for one work-item, reading x-shifted rows with LOAD, the feature distance
- * by FEATURE; the patch distance the sum of 2 F + 1 vertical sums along the row. */
-#define NLM_TAPS(LOAD, ROWSUM, FEATURE)                                                        \
+ * by FEATURE; the patch distance the sum of 2 F + 1 vertical sums along the row; INSIDE (a
+ * constant): every lane's taps lie on the row, so no lane mask. */
+#define NLM_TAPS(LOAD, ROWSUM, FEATURE, INSIDE)                                                \
     for (int dx = -R; dx <= R; ++dx) {                                                         \
         if (dx == 0 && dy == 0) continue;                                                      \
         if (!NLM_IN_WINDOW(dy, dx)) continue;                                                  \
         const int xq = x + dx;                                                                 \
-        const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);                               \
+        const intN inx = (INSIDE) ? (intN)(LANES_TRUE) : ((xq + lane) >= 0) & ((xq + lane) < W);\
         __global const float *Vo = Dv + PIX(dx + R, y, 0, H, W);                               \
         floatN P = ROWSUM(Vo, x);                                                              \
-        floatN e = fmax(P * inv_area, 0.0f);                                                   \
+        floatN e = nlm_max(P * inv_area, (floatN)(0.0f));                                      \
         FEATURE(LOAD)                                                                          \
         const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)),                      \
                                 inx & (e < NLM_E_CUT));                                        \
@@ -394,9 +398,9 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Dv,
     const int reach = max(R, F);
     const int inside = x - reach >= 0 && x + VW - 1 + reach < W;
     if (inside) {
-        NLM_TAPS(NLM_LOAD_INSIDE, NLM_ROW_SUM_INSIDE, NLM_FEATURE_FAST)
+        NLM_TAPS(NLM_LOAD_INSIDE, NLM_ROW_SUM_INSIDE, NLM_FEATURE_FAST, 1)
     } else {
-        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_ROW_SUM_CLAMPED, NLM_FEATURE_FAST)
+        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_ROW_SUM_CLAMPED, NLM_FEATURE_FAST, 0)
     }
     /* Rare (a non-finite guide, an overflow): the row again by the exact rule, from the start
      * (one test per row, not per tap; g_p and b read again there; clamped loads everywhere,
@@ -404,7 +408,7 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Dv,
     if (lanes_any(bad)) {
         Zs = Z0;
         for (int c = 0; c < NC; ++c) Vc[c] = V0[c];
-        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_ROW_SUM_CLAMPED, NLM_FEATURE_EXACT)   /* rare: one copy of the code */
+        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_ROW_SUM_CLAMPED, NLM_FEATURE_EXACT, 0)   /* rare: one copy */
     }
     lanes_store(Z + PIX(0, y, 0, H, W), x, W, Zs);
     for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x, W, Vc[c]);
@@ -487,13 +491,14 @@ inline floatN nlm_tile_row_sum(const floatN *dv, int k)
 }
 #endif
 
-/* One tap (dy, dx) for vector k at row y: the patch distance from the ring, the feature
- * distance by FEATURE (NLM_FEATURE_FAST / _EXACT read g_p, b as x, y below), one exp. */
-#define NLM_TILE_TAP(LOAD, FEATURE)                                                            \
+/* One tap (dy, dx) for vector k at row y (INSIDE as in NLM_TAPS): the patch distance from the
+ * ring, the feature distance by FEATURE (NLM_FEATURE_FAST / _EXACT read g_p, b as x, y below),
+ * one exp. */
+#define NLM_TILE_TAP(LOAD, FEATURE, INSIDE)                                                    \
     {                                                                                          \
         const int x0 = x + k * VW, xq = x0 + dx, xp = x0;                                      \
-        const intN inx = ((xq + lane) >= 0) & ((xq + lane) < W);                               \
-        floatN e = fmax(nlm_tile_row_sum(dv, k) * inv_area, 0.0f);                             \
+        const intN inx = (INSIDE) ? (intN)(LANES_TRUE) : ((xq + lane) >= 0) & ((xq + lane) < W);\
+        floatN e = nlm_max(nlm_tile_row_sum(dv, k) * inv_area, (floatN)(0.0f));                \
         FEATURE(LOAD)                                                                          \
         const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)),                      \
                                 inx & (e < NLM_E_CUT));                                        \
@@ -621,9 +626,9 @@ __kernel void nlm_tile(__global const float *u, __global const float *sd,
 #endif
                         intN bad = badv[k];
                         if (x0 - R >= 0 && x0 + VW - 1 + R < W)
-                            NLM_TILE_TAP(NLM_LOAD_INSIDE, NLM_FEATURE_FAST)
+                            NLM_TILE_TAP(NLM_LOAD_INSIDE, NLM_FEATURE_FAST, 1)
                         else
-                            NLM_TILE_TAP(NLM_LOAD_CLAMPED, NLM_FEATURE_FAST)
+                            NLM_TILE_TAP(NLM_LOAD_CLAMPED, NLM_FEATURE_FAST, 0)
                         badv[k] = bad;
                     }
                 }
@@ -636,7 +641,7 @@ __kernel void nlm_tile(__global const float *u, __global const float *sd,
                             if (dx == 0 && dy == 0) continue;
                             if (!NLM_IN_WINDOW(dy, dx)) continue;
                             NLM_TILE_DV(dx + R)
-                            NLM_TILE_TAP(NLM_LOAD_CLAMPED, NLM_FEATURE_EXACT)
+                            NLM_TILE_TAP(NLM_LOAD_CLAMPED, NLM_FEATURE_EXACT, 0)
                         }
                     }
                     lanes_store(Z + PIX(0, y, 0, H, W), x0, W, Zs[k]);
