@@ -439,12 +439,23 @@ def test_launch_strips_give_the_same_bits(device, vw):
 def test_tiles_give_the_passes_bits(device, vw, H, W):
     # nlm_tile (one pass over the window per tile, CPU devices) against the three passes: the
     # same bits, at every width, patch and search radius (the largest ring: patch 4, search 8),
-    # on frames wide enough for vectors whose taps all lie on the row and on 1 x 1; with guides
-    # (one not finite: the exact rule's rerun), light AOVs, and without noise in a region
+    # on frames wide enough for vectors whose taps all lie on the row, with a last work-item
+    # partly past the row, and on 1 x 1; with guides (one not finite: the exact rule's rerun),
+    # light AOVs, without noise in a region, and at the extremes below
     rng = np.random.default_rng(H * W + vw)
     b, cnt, var = _random(rng, 5, H, W)
     cnt[3:] = cnt[:2]
     var[:, : H // 2, : W // 3] = 0.0
+    # the extremes: HDR values to 1e6 and 1e-30 (the distances' power-of-two scaling), a NaN
+    # and an infinite pixel and variance, a zero patch
+    b[:, H // 2:, W // 2:] *= 1e6
+    b[:, : H // 2, W // 2:] *= 1e-30
+    var[:, H // 2:, W // 2:] *= 1e12
+    b[0, H // 3, W // 4] = np.nan
+    b[1, H // 2, W - 1] = np.inf
+    var[2, H - 1, W // 5] = np.nan
+    var[0, 0, W - 1] = np.inf
+    b[2, : min(H, 3), : min(W, 3)] = 0.0
     st = _stats(b, cnt, var)
     g = rng.random((6, H, W)).astype(np.float32)
     g[4, H // 2, W // 2] = np.nan
