@@ -60,8 +60,10 @@ def guide_parameters(guide_scale, guide_features, feature_k: float,
 
 class NLMFilter:
     """``NLMFilter(device, search=4, patch=2, k=1.0, firefly=2.0, feature_k=0.85,
-    feature_floor=0.25, vector_width=16, strip_rows=None)`` (the defaults of quieten.settings,
-    chosen in docs/benchmarks.md "Stage 4: NLM"; strip_rows: quieten.stages.row_strips): taps
+    feature_floor=0.25, vector_width=16, strip_rows=None, tiles=None)`` (the defaults of
+    quieten.settings, chosen in docs/benchmarks.md "Stage 4: NLM"; tiles: one launch of
+    nlm_tile, None for CPU devices' default, else the three passes, over strip_rows strips,
+    quieten.stages.row_strips; both give the same bits): taps
     within search + 1/2 pixels (a disc), patches (2 patch + 1)^2, k the colour distance's noise
     multiple, feature_k the guides' (a larger one lets guides that differ more count),
     feature_floor the guides' flat-region bandwidth as a multiple of the window's, firefly the
