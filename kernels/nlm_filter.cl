@@ -461,18 +461,18 @@ inline floatN nlm_tile_row_sum(const floatN *dv, int k)
 {
     const floatN a = dv[k], b = dv[k + 1];
     floatN s = a;
-    _Pragma("unroll") for (int t = 1; t <= 2 * F; ++t) {
-        switch (t) {   /* constant indices per shift (the loop unrolls; F <= 4) */
-        case 1: s += NLM_PAIR(1); break;
-        case 2: s += NLM_PAIR(2); break;
-        case 3: s += NLM_PAIR(3); break;
-        case 4: s += NLM_PAIR(4); break;
-        case 5: s += NLM_PAIR(5); break;
-        case 6: s += NLM_PAIR(6); break;
-        case 7: s += NLM_PAIR(7); break;
-        case 8: s += NLM_PAIR(8); break;
-        }
-    }
+#if F >= 1   /* constant indices per shift, listed as in nlm_row_sum_inside */
+    s += NLM_PAIR(1); s += NLM_PAIR(2);
+#endif
+#if F >= 2
+    s += NLM_PAIR(3); s += NLM_PAIR(4);
+#endif
+#if F >= 3
+    s += NLM_PAIR(5); s += NLM_PAIR(6);
+#endif
+#if F >= 4
+    s += NLM_PAIR(7); s += NLM_PAIR(8);
+#endif
     return s;
 }
 #else   /* other widths: through a private array */

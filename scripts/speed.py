@@ -548,13 +548,13 @@ def run_round_robin(device, h, w, radius, window, rounds, configs):
     for _, extra in configs:
         extra = dict(extra)
         strips.append(extra.pop("strip_rows", "tiles"))
-        with _strips(strips[-1]):
+        with _stage4_mode(strips[-1]):
             benches.append((ready_bench(device, h, w, radius, window, "nearest", **extra),
                             extra))
     walls, kern = [[] for _ in configs], [[] for _ in configs]
     for i in range(rounds):
         for j, (b, _) in enumerate(benches):
-            with _strips(strips[j]):
+            with _stage4_mode(strips[j]):
                 wall, k = b.frame(radius + 1 + i)
             walls[j].append(wall)
             kern[j].append(k)
@@ -562,7 +562,7 @@ def run_round_robin(device, h, w, radius, window, rounds, configs):
                  strip_rows=strips[j]) for j, (b, extra) in enumerate(benches)]
 
 
-class _strips:
+class _stage4_mode:
     """Stage 4 on CPU devices for a block: "tiles" (the default), or the three passes over
     strips of ``rows`` rows (None: the frame as one strip)."""
 

@@ -1,7 +1,7 @@
 """scripts/speed.py's round robin (the stage 4 section's timing) on a tiny bench frame: every
 configuration gets one frame per round, its stage 4 mode (tiles, or passes over strips of a
-height) applies to its own frames only, and the same settings in every mode give the same pixels (a smoke test: speed itself is
-never asserted in a test)."""
+height) applies to its own frames only, and the same settings in every mode give the same
+pixels (a smoke test: speed itself is never asserted in a test)."""
 import sys
 from pathlib import Path
 
@@ -56,7 +56,7 @@ def test_stage4_mode_leaves_the_pixels_alone(device):
         got = []
         denoise = b.win.denoise
         b.win.denoise = lambda t, *a: got.append(denoise(t, *a)[0][""]) or ({}, {})
-        with speed._strips(rows):
+        with speed._stage4_mode(rows):
             b.frame(2)
             b.frame(3)
         outs.append(np.stack(got))

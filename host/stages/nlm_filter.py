@@ -132,10 +132,10 @@ class NLMFilter:
             px, K = H * W, 2 * self.search + 1
             d = self.device
             # u, sd, sc, Z, V, D, Dv, B (one shape kept: a shot's bands share it); tiles keep
-            # their distances in the work-items (no D, Dv)
-            K = 0 if self.tiles else K
-            self._bufs = {key: tuple(d.empty(max(n, 1) * 4 * px) for n in (C, C, C, 1, C, K, K,
-                                                                           NG))}
+            # their distances in the work-items, so D and Dv are placeholders of one float
+            planes = (C, C, C, 1, C, K, K, max(NG, 1))
+            self._bufs = {key: tuple(d.empty(4 if self.tiles and i in (5, 6) else n * 4 * px)
+                                     for i, n in enumerate(planes))}
         return self._bufs[key]
 
     @staticmethod
