@@ -155,7 +155,13 @@ __kernel void bv_gather(__global const float *fwd, __global const float *ident_p
     float thr = 0.0f;
 #if IDENT_MODE == IDENT_DISTANCE
     thr = thr_abs + (thr_rel != 0.0f ? thr_rel * ident_footprint(ident_cur, x, y, H, W, CI) : 0.0f);
+    float thr_lo, thr_hi;
+    square_bounds(thr, &thr_lo, &thr_hi);
 #endif
+    /* square roots only for points near R: the divider, shared by sqrt and division, bounds
+     * this kernel (common.h root_le) */
+    float r_lo, r_hi;
+    square_bounds(R, &r_lo, &r_hi);
     float sw = 0.0f, swx = 0.0f, swy = 0.0f;
     for (int dy = -M; dy <= M; ++dy) {
         int by = y + M + dy;  /* always inside the grid: the margin is M */
@@ -172,9 +178,14 @@ __kernel void bv_gather(__global const float *fwd, __global const float *ident_p
                 int qy = q / W, qx = q - qy * W;
                 float ex = (float)(qx - x) + fx;  /* exact int offset first: see bv_point */
                 float ey = (float)(qy - y) + fy;
-                float d = sqrt(ex * ex + ey * ey);
+                float d2 = ex * ex + ey * ey;
+                if (!(d2 <= r_hi)) continue;   /* sqrt(d2) > R */
+                float d = sqrt(d2);
                 if (!(d < R)) continue;
-#if IDENT_MODE != IDENT_NONE
+#if IDENT_MODE == IDENT_DISTANCE
+                float di2 = ident_distance2(ident_prev + q, ident_cur + (size_t)y * W + x, n, CI);
+                if (!root_le(di2, thr, thr_lo, thr_hi)) continue;
+#elif IDENT_MODE == IDENT_EXACT
                 float di = ident_distance(ident_prev + q, ident_cur + (size_t)y * W + x, n, CI, IDENT_MODE);
                 if (!(di <= thr)) continue;
 #endif

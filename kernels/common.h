@@ -59,21 +59,54 @@ inline float ident_distance(__global const float *a, __global const float *b, si
     return (finite_f(s) ? sqrt(s) : NAN);
 }
 
+/* Squared identifier distance of a to b (IDENT_DISTANCE's channels), NaN where not finite:
+ * ident_distance is its square root, and a correctly rounded square root is monotonic, so tests
+ * and minima can be taken on the squares and one root taken last (the same bits). */
+inline float ident_distance2(__global const float *a, __global const float *b, size_t stride,
+                             int ci)
+{
+    int n = ci < 3 ? ci : 3;
+    float s = 0.0f;
+    for (int c = 0; c < n; ++c) {
+        float d = a[c * stride] - b[c * stride];
+        s += d * d;
+    }
+    return finite_f(s) ? s : NAN;
+}
+
 /* Pixel footprint of a Pref-like identifier at (x, y): per axis the smaller one-sided difference
  * (so an object edge on one side does not inflate it), then the larger of the two axes.
- * Neighbours outside the image or with a NaN distance are skipped; none left gives 0. */
+ * Neighbours outside the image or with a NaN distance are skipped; none left gives 0. Minima and
+ * maximum on the squared distances, one square root (see ident_distance2). */
 inline float ident_footprint(__global const float *img, int x, int y, int H, int W, int ci)
 {
     size_t stride = (size_t)H * (size_t)W;
     __global const float *c0 = img + PIX(0, y, x, H, W);
     float fx = INFINITY, fy = INFINITY;
-    if (x > 0)     fx = fmin(fx, ident_distance(c0, c0 - 1, stride, ci, IDENT_DISTANCE));
-    if (x < W - 1) fx = fmin(fx, ident_distance(c0, c0 + 1, stride, ci, IDENT_DISTANCE));
-    if (y > 0)     fy = fmin(fy, ident_distance(c0, c0 - W, stride, ci, IDENT_DISTANCE));
-    if (y < H - 1) fy = fmin(fy, ident_distance(c0, c0 + W, stride, ci, IDENT_DISTANCE));
+    if (x > 0)     fx = fmin(fx, ident_distance2(c0, c0 - 1, stride, ci));
+    if (x < W - 1) fx = fmin(fx, ident_distance2(c0, c0 + 1, stride, ci));
+    if (y > 0)     fy = fmin(fy, ident_distance2(c0, c0 - W, stride, ci));
+    if (y < H - 1) fy = fmin(fy, ident_distance2(c0, c0 + W, stride, ci));
     fx = (fx == INFINITY) ? 0.0f : fx;
     fy = (fy == INFINITY) ? 0.0f : fy;
-    return fmax(fx, fy);
+    return sqrt(fmax(fx, fy));
+}
+
+/* Whether sqrt(s) (correctly rounded) <= t, deciding on s against t^2 (lo = t^2 (1 - 2^-20),
+ * hi = t^2 (1 + 2^-20), square_bounds) and taking the root only between them: below lo the
+ * root is at least 2^-21 t under t (beyond any rounding), above hi as far over. NaN s: false. */
+inline void square_bounds(float t, float *lo, float *hi)
+{
+    const float t2 = t * t;
+    const int ok = t > 0.0f && t2 >= FLT_MIN && t2 <= FLT_MAX;   /* a normal square */
+    *lo = ok ? t2 * (1.0f - 0x1p-20f) : -1.0f;
+    *hi = ok ? t2 * (1.0f + 0x1p-20f) : INFINITY;
+}
+inline int root_le(float s, float t, float lo, float hi)
+{
+    if (s < lo) return 1;
+    if (!(s <= hi)) return 0;
+    return sqrt(s) <= t;
 }
 /* ---- end of stages 1-2 section ---- */
 

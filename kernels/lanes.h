@@ -160,15 +160,16 @@ inline intN lanes_finite(floatN v) { return (v == v) & (fabs(v) <= FLT_MAX); }
 #endif
 
 /* ident_footprint (common.h) of the lanes' pixels: the same operations per lane (so the same
- * bits), the neighbours read as lanes. Lanes past the row's end get a value they never use. */
-inline floatN lanes_ident_distance(const floatN *a, const floatN *b, int n)
+ * bits: minima and maximum of the squared distances, one square root), the neighbours read as
+ * lanes. Lanes past the row's end get a value they never use. */
+inline floatN lanes_ident_distance2(const floatN *a, const floatN *b, int n)
 {
     floatN s = (floatN)(0.0f);
     for (int c = 0; c < n; ++c) {
         const floatN d = a[c] - b[c];
         s += d * d;
     }
-    return select((floatN)(NAN), sqrt(s), lanes_finite(s));
+    return select((floatN)(NAN), s, lanes_finite(s));
 }
 
 inline floatN lanes_ident_footprint(__global const float *img, int x, int y, int H, int W, int ci)
@@ -181,20 +182,20 @@ inline floatN lanes_ident_footprint(__global const float *img, int x, int y, int
     const intN xl = x + lanes_iota();
     floatN fx = (floatN)(INFINITY), fy = (floatN)(INFINITY);
     for (int c = 0; c < n; ++c) nb[c] = lanes_clamped(row + c * stride, x - 1, W);
-    fx = select(fx, fmin(fx, lanes_ident_distance(c0, nb, n)), xl > 0);
+    fx = select(fx, fmin(fx, lanes_ident_distance2(c0, nb, n)), xl > 0);
     for (int c = 0; c < n; ++c) nb[c] = lanes_clamped(row + c * stride, x + 1, W);
-    fx = select(fx, fmin(fx, lanes_ident_distance(c0, nb, n)), xl < W - 1);
+    fx = select(fx, fmin(fx, lanes_ident_distance2(c0, nb, n)), xl < W - 1);
     if (y > 0) {
         for (int c = 0; c < n; ++c) nb[c] = lanes_clamped(row - W + c * stride, x, W);
-        fy = fmin(fy, lanes_ident_distance(c0, nb, n));
+        fy = fmin(fy, lanes_ident_distance2(c0, nb, n));
     }
     if (y < H - 1) {
         for (int c = 0; c < n; ++c) nb[c] = lanes_clamped(row + W + c * stride, x, W);
-        fy = fmin(fy, lanes_ident_distance(c0, nb, n));
+        fy = fmin(fy, lanes_ident_distance2(c0, nb, n));
     }
     fx = select(fx, (floatN)(0.0f), fx == INFINITY);
     fy = select(fy, (floatN)(0.0f), fy == INFINITY);
-    return fmax(fx, fy);
+    return sqrt(fmax(fx, fy));
 }
 
 #endif

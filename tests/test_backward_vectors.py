@@ -140,3 +140,39 @@ def test_convergence_to_one_pixel_and_determinism(device):
         np.testing.assert_array_equal(b.view(np.uint32), runs[0][0].view(np.uint32))
         np.testing.assert_array_equal(v, runs[0][1])
     _check(device, F, radius=2.0)
+
+
+@pytest.mark.parametrize("thr", [0.01, 1.0, 3e-19, 1e-25, 2e19, 0.0])
+def test_identifier_threshold_ties(device, thr):
+    """The identifier test decides sqrt(s) <= thr on s against thr^2 and takes the root only
+    near it (common.h root_le): at distances a few float32 ulps either side of the threshold,
+    for thresholds whose square is normal, denormal (3e-19, 1e-25), overflows (2e19) or 0, the
+    mask is float32's sqrt(s) <= thr, pixel by pixel. Zero motion: each pixel gathers its own
+    point only (its neighbours' lie at d = 1 = R, not < R)."""
+    k = np.arange(-40, 41)
+    base = np.float32(thr) if thr > 0 else np.float32(1e-30)
+    a = (base * (1.0 + k * 2.0 ** -24)).astype(np.float32)
+    a = np.concatenate([a, np.float32([0.0, np.inf, np.nan, 1e-45, 3e38])]).astype(np.float32)
+    W = a.size
+    F = np.zeros((2, 1, W), np.float32)
+    ip = np.zeros((3, 1, W), np.float32)
+    ip[0, 0] = a
+    ic = np.zeros((3, 1, W), np.float32)
+    st = BackwardVectors(device, {"radius": 1.0, "ident_mode": "distance",
+                                  "ident_threshold": thr, "ident_relative": 0.0})
+    _, v = st.run(F, ip, ic)
+    with np.errstate(over="ignore", invalid="ignore"):
+        s = (a * a).astype(np.float32)
+        want = np.isfinite(s) & (np.sqrt(s) <= np.float32(thr))
+    np.testing.assert_array_equal(v[0].astype(bool), want)
+    assert want.any() and not want.all()
+
+
+@pytest.mark.parametrize("delta", [-3, -1, 0, 1, 3])
+def test_radius_ties(device, delta):
+    """Points at d = R +- a few ulps (F = 1 + delta 2^-23: pixel x + 2 sees its neighbour's point
+    at 1 - delta 2^-23, pixel x at 1 + delta 2^-23): the square-root pretest (d^2 against R^2)
+    keeps the float64 reference's decisions, ties included."""
+    F = np.zeros((2, 3, 12), np.float32)
+    F[0] = np.float32(1.0 + delta * 2.0 ** -23)
+    _check(device, F, radius=1.0)
