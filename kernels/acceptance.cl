@@ -1,6 +1,6 @@
 #include "common.h"
 /* Stage 2b: which temporal samples belong. Float64 reference and the statement of every rule:
- * host/reference/acceptance.py (this file follows it line for line).
+ * host/reference/acceptance.py (this file follows its rules; the box sums are taken row by row).
  *
  * Inputs: samples (S,C,H,W) and valid (S,H,W) from the gather (window order), score (S,H,W)
  * (identifier distance of each sample) and ident (the ring, centre slot s0) for the footprint.
@@ -11,14 +11,17 @@
  * weighting channels, default NC: with light AOVs, --light-aov, the first NCW channels are the
  * main pass's and only they decide usability, luminance and the noise variance; the centre of
  * every channel is repaired; noise_var is written for the first NCW channels only).
- * Three kernels, launched in order: acceptance_luma (NDRange (W, H, NS)) writes each sample's
+ * Four kernels, launched in order: acceptance_luma (NDRange (W, H, NS)) writes each sample's
  * luminance and usability once; acceptance_prep (NDRange (ceil(W / VW), H)) writes per pixel
- * the terms the box loops sum (the prep planes, below); acceptance (NDRange (ceil(W / VW), H))
- * sums them over each pixel's box. A tap of a box loop reads one or two floats computed once
- * per pixel instead of the masks and values of both pixels of a difference (~50 taps per
- * sample and per noise estimate re-derived them every time), and the noise estimates of the
- * luminance and of every channel share one loop: the same operations in the same order on the
- * same values, so the same bits.
+ * the terms the box loops sum (the prep planes, below); acceptance_rows (the same NDRange) their
+ * sums and maxima along each pixel's box row (the row planes, below); acceptance (NDRange
+ * (ceil(W / VW), H)) adds the 2 BOX + 1 row sums of each pixel's box. A tap of a box loop reads
+ * one or two floats computed once per pixel instead of the masks and values of both pixels of a
+ * difference, and every box sum is separable: a row's sum serves the 2 BOX + 1 boxes above and
+ * below it (49 taps a sum became 7 + 7). Sums of squares carry their row's power of two, put
+ * over the box's by exact powers of two (the row planes, below), and a sample's squared
+ * deviations from its box mean are its sum of squares less n mean^2. The statistics are the
+ * reference's, rounded in another order: tests/test_acceptance.py bounds the difference.
  */
 #ifndef NS
 #error "NS must be defined"
@@ -170,6 +173,104 @@ __kernel void acceptance_prep(__global const float *samples, __global const floa
 #undef SW_PLANE
 }
 
+/* ---- the row planes, (NROW, H, W) float32: per pixel, over its box row x - BOX .. x + BOX (taps
+ * in dx order, taps off the image 0):
+ *   R_N(j), R_S(j)   the sums of P_MF(j) and of P_DZ(j)
+ *   R_E(j)           the row's exponent: the power of two just above its largest |P_DZ(j)|
+ *                    (sw_exp2_above) as a float, -inf where that is 0, +inf where not finite
+ *   R_Q(j)           the sum of the squares of P_DZ(j) / 2^R_E(j) (each in [0, 1))
+ *   R_UH, R_UV       the sums of P_UH and of P_UV
+ *   R_EY             the exponent of the row's largest P_MAX (as R_E)
+ *   R_QH, R_QV       the sums of the squares of P_DH and of P_DV over 2^R_EY
+ *   R_HZ(c), R_VZ(c) the sums of P_HZ(c) and of P_VZ(c)
+ * A box's sum of squares over its largest scale 2^e is then the sum over its rows of R_Q times
+ * 2^(2 (R_E - e)), powers of two (exact), so the box loops take 2 BOX + 1 row taps. */
+#define R_N(j) (j)
+#define R_S(j) (NS - 1 + (j))
+#define R_E(j) (2 * (NS - 1) + (j))
+#define R_Q(j) (3 * (NS - 1) + (j))
+#define R_UH (4 * (NS - 1))
+#define R_UV (R_UH + 1)
+#define R_EY (R_UH + 2)
+#define R_QH (R_UH + 3)
+#define R_QV (R_UH + 4)
+#define R_HZ(c) (R_UH + 5 + (c))
+#define R_VZ(c) (R_UH + 5 + NCW + (c))
+#define NROW (R_UH + 5 + 2 * NCW)
+
+/* The exponent of a row or box maximum m >= 0 as a float: -inf for 0, +inf if not finite. */
+inline floatN sw_exponent(floatN m)
+{
+    const floatN e = convert_floatN(sw_exp2_above(m));
+    return select(select((floatN)(INFINITY), e, lanes_finite(m)), (floatN)(-INFINITY), m == 0.0f);
+}
+
+/* 2^k for k = 2 (e - emax) <= 0 (floats, emax finite): 0 where k < -126 (a row 2^63 below the
+ * box's largest contributes below float resolution) or e = -inf (a row of zeros). */
+inline floatN sw_pow2_between(floatN e, floatN emax)
+{
+    const floatN k = 2.0f * (e - emax);
+    const intN ok = k >= -126.0f;
+    const intN ki = convert_intN(select((floatN)(0.0f), k, ok));
+    return select((floatN)(0.0f), as_floatN((ki + 127) << 23), ok);
+}
+
+#define SW_ROW_SUM(LOAD, p, out)                                                               \
+    {                                                                                          \
+        floatN acc = (floatN)(0.0f);                                                           \
+        for (int dx = -BOX; dx <= BOX; ++dx) acc += LOAD(prep + PIX(p, y, 0, H, W), x + dx);   \
+        lanes_store(rows + PIX(out, y, 0, H, W), x, W, acc);                                   \
+    }
+/* the exponent of plane pm's row maximum (of F(value)) into eout, and the sums of the squares of
+ * the planes pa (and pb) over 2^exponent into qa (and qb) */
+#define SW_ROW_SQUARES(LOAD, pm, F, eout, pa, qa, pb, qb, TWO)                                 \
+    {                                                                                          \
+        floatN m = (floatN)(0.0f);                                                             \
+        for (int dx = -BOX; dx <= BOX; ++dx)                                                   \
+            m = fmax(m, F(LOAD(prep + PIX(pm, y, 0, H, W), x + dx)));                          \
+        floatN sa, sb, qsa = (floatN)(0.0f), qsb = (floatN)(0.0f);                             \
+        sw_inv_pow2(sw_exp2_above(m), &sa, &sb);                                               \
+        for (int dx = -BOX; dx <= BOX; ++dx) {                                                 \
+            const floatN ea = (LOAD(prep + PIX(pa, y, 0, H, W), x + dx) * sa) * sb;            \
+            qsa += ea * ea;                                                                    \
+            if (TWO) {                                                                         \
+                const floatN eb = (LOAD(prep + PIX(pb, y, 0, H, W), x + dx) * sa) * sb;        \
+                qsb += eb * eb;                                                                \
+            }                                                                                  \
+        }                                                                                      \
+        lanes_store(rows + PIX(eout, y, 0, H, W), x, W, sw_exponent(m));                       \
+        lanes_store(rows + PIX(qa, y, 0, H, W), x, W, qsa);                                    \
+        if (TWO) lanes_store(rows + PIX(qb, y, 0, H, W), x, W, qsb);                           \
+    }
+#define SW_SAME(v) (v)
+#define SW_ROWS(LOAD)                                                                          \
+    for (int j = 0; j < NS - 1; ++j) {                                                         \
+        SW_ROW_SUM(LOAD, P_MF(j), R_N(j))                                                      \
+        SW_ROW_SUM(LOAD, P_DZ(j), R_S(j))                                                      \
+        SW_ROW_SQUARES(LOAD, P_DZ(j), fabs, R_E(j), P_DZ(j), R_Q(j), P_DZ(j), R_Q(j), 0)       \
+    }                                                                                          \
+    SW_ROW_SUM(LOAD, P_UH, R_UH)                                                               \
+    SW_ROW_SUM(LOAD, P_UV, R_UV)                                                               \
+    SW_ROW_SQUARES(LOAD, P_MAX, SW_SAME, R_EY, P_DH, R_QH, P_DV, R_QV, 1)                      \
+    for (int c = 0; c < NCW; ++c) {                                                            \
+        SW_ROW_SUM(LOAD, P_HZ(c), R_HZ(c))                                                     \
+        SW_ROW_SUM(LOAD, P_VZ(c), R_VZ(c))                                                     \
+    }
+#define SW_LOAD_INSIDE(p, xx) lanes_load(p, xx)
+#define SW_LOAD_OR_ZERO(p, xx) lanes_or_zero(p, xx, W)
+
+__kernel void acceptance_rows(__global const float *prep, __global float *rows, const int H,
+                              const int W)
+{
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1);
+    if (x >= W || y >= H) return;
+    if (x - BOX >= 0 && x + VW - 1 + BOX < W) {   /* plain loads: the box row lies on the row */
+        SW_ROWS(SW_LOAD_INSIDE)
+    } else {
+        SW_ROWS(SW_LOAD_OR_ZERO)
+    }
+}
+
 /* The kernel's body for the work-item at (x, y); inside: every lane's box lies on the row
  * (plain loads), a constant at each of the kernel's two calls, so that each copy's box loops are
  * compiled for their case (one test per work-item, not one per load). */
@@ -179,9 +280,9 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
                             __global float *weights, __global float *centre,
                             __global float *noise_var, __global float *conf,
                             __global const float *luma, __global const uchar *luma_ok,
-                            __global const float *prep, const int H, const int W, const int CI,
-                            const int s0, const float kappa, const int x, const int y,
-                            const int inside)
+                            __global const float *prep, __global const float *rows,
+                            const int H, const int W, const int CI, const int s0,
+                            const float kappa, const int x, const int y, const int inside)
 {
     const int r = (NS - 1) / 2;
     const float k2 = kappa * kappa;
@@ -191,6 +292,7 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
 #define SW_LOAD(p, xx) (inside ? lanes_load(p, xx) : lanes_or_zero(p, xx, W))
 #define SW_MASK(p, xx) (inside ? lanes_mask_load(p, xx) : lanes_mask_or_zero(p, xx, W))
 #define SW_TAP(p, yy, xx) SW_LOAD(prep + PIX(p, yy, 0, H, W), xx)
+#define SW_RTAP(p, yy) SW_LOAD(rows + PIX(p, yy, 0, H, W), x)
 
     /* centre and its repair */
     const intN ok_r = SW_MASK(SW_UROW(r, y), x);
@@ -247,44 +349,62 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
     const floatN foot = lanes_ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x, y, H, W, CI);
 #endif
 
-    /* The box sums of the centre's neighbour pairs (taps in (dy, dx) order): the pair counts,
-     * the largest |Y difference| and, per channel, the squared differences (the spatial noise
-     * variance of the centre frame below); then the Y differences' squares divided by sn, the
-     * power of two just above that largest difference (the noise level of the centre's
-     * luminance, for the structure test). */
-    floatN nh = (floatN)(0.0f), nv = (floatN)(0.0f), ymax = (floatN)(0.0f);
+    /* The box sums of the centre's neighbour pairs (row sums in dy order): the pair counts and,
+     * per channel, the squared differences (the spatial noise variance of the centre frame
+     * below); then the Y differences' squares divided by 2^nexp, the power of two just above
+     * their largest |difference| (the noise level of the centre's luminance, for the structure
+     * test), from the rows' sums of squares over their own powers of two. */
+    floatN nh = (floatN)(0.0f), nv = (floatN)(0.0f), eymax = (floatN)(-INFINITY);
     floatN shc[NCW], svc[NCW];
 #pragma unroll
     for (int c = 0; c < NCW; ++c) shc[c] = svc[c] = (floatN)(0.0f);
     for (int dy = -BOX; dy <= BOX; ++dy) {
         const int yy = y + dy;
         if (yy < 0 || yy >= H) continue;
-        for (int dx = -BOX; dx <= BOX; ++dx) {
-            const int xx = x + dx;
-            nh += SW_TAP(P_UH, yy, xx);
-            nv += SW_TAP(P_UV, yy, xx);
-            ymax = fmax(ymax, SW_TAP(P_MAX, yy, xx));
+        nh += SW_RTAP(R_UH, yy);
+        nv += SW_RTAP(R_UV, yy);
+        eymax = fmax(eymax, SW_RTAP(R_EY, yy));
 #pragma unroll
-            for (int c = 0; c < NCW; ++c) {
-                shc[c] += SW_TAP(P_HZ(c), yy, xx);
-                svc[c] += SW_TAP(P_VZ(c), yy, xx);
-            }
+        for (int c = 0; c < NCW; ++c) {
+            shc[c] += SW_RTAP(R_HZ(c), yy);
+            svc[c] += SW_RTAP(R_VZ(c), yy);
         }
     }
-    const intN nexp = sw_exp2_above(ymax);
-    floatN na, nb;
-    sw_inv_pow2(nexp, &na, &nb);
+    const intN ey_finite = eymax < INFINITY;
+    const intN nexp = convert_intN(select((floatN)(0.0f), eymax, ey_finite & (eymax > -INFINITY)));
     floatN shy = (floatN)(0.0f), svy = (floatN)(0.0f);
     for (int dy = -BOX; dy <= BOX; ++dy) {
         const int yy = y + dy;
         if (yy < 0 || yy >= H) continue;
-        for (int dx = -BOX; dx <= BOX; ++dx) {
-            const int xx = x + dx;
-            const floatN eh = (SW_TAP(P_DH, yy, xx) * na) * nb;
-            const floatN ev = (SW_TAP(P_DV, yy, xx) * na) * nb;
-            shy += eh * eh;
-            svy += ev * ev;
+        const floatN f = sw_pow2_between(SW_RTAP(R_EY, yy), eymax);
+        shy += SW_RTAP(R_QH, yy) * f;
+        svy += SW_RTAP(R_QV, yy) * f;
+    }
+    if (lanes_any(ey_finite == 0)) {
+        /* rare: a difference that is not finite; the squares tap by tap, as the rule states
+         * (scale 1: the power of two of a non-finite maximum) */
+        shy = svy = (floatN)(0.0f);
+        for (int dy = -BOX; dy <= BOX; ++dy) {
+            const int yy = y + dy;
+            if (yy < 0 || yy >= H) continue;
+            for (int dx = -BOX; dx <= BOX; ++dx) {
+                const int xx = x + dx;
+                const floatN eh = SW_TAP(P_DH, yy, xx), ev = SW_TAP(P_DV, yy, xx);
+                shy += eh * eh;
+                svy += ev * ev;
+            }
         }
+        /* lanes with finite differences keep the scaled sums */
+        floatN s2h = (floatN)(0.0f), s2v = (floatN)(0.0f);
+        for (int dy = -BOX; dy <= BOX; ++dy) {
+            const int yy = y + dy;
+            if (yy < 0 || yy >= H) continue;
+            const floatN f = sw_pow2_between(SW_RTAP(R_EY, yy), eymax);
+            s2h += SW_RTAP(R_QH, yy) * f;
+            s2v += SW_RTAP(R_QV, yy) * f;
+        }
+        shy = select(shy, s2h, ey_finite);
+        svy = select(svy, s2v, ey_finite);
     }
     const floatN nvy = sw_half_min(shy, nh, svy, nv);
 
@@ -297,45 +417,39 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
             const int j = s - (s > r);
             const intN us = SW_MASK(SW_UROW(s, y), x);
             const floatN ys = SW_LOAD(SW_ROW(s, y), x);
-            /* pass 1: count and mean of d = Y_s - Y_r over each lane's box (d = 0 where not
-             * both usable: adds nothing, and |d| <= the running maximum) */
-            floatN n = (floatN)(0.0f), sd = (floatN)(0.0f), dmax = (floatN)(0.0f);
-            floatN dd[(2 * BOX + 1) * (2 * BOX + 1)], mm[(2 * BOX + 1) * (2 * BOX + 1)];
+            /* count, mean and scaled squares of d = Y_s - Y_r over each lane's box, from the row
+             * sums (d = 0 where not both usable: adds nothing) */
+            floatN n = (floatN)(0.0f), sd = (floatN)(0.0f), emax = (floatN)(-INFINITY);
             for (int dy = -BOX; dy <= BOX; ++dy) {
                 const int yy = y + dy;
-                const int t0 = (dy + BOX) * (2 * BOX + 1);
-                if (yy < 0 || yy >= H) {
-                    for (int t = 0; t < 2 * BOX + 1; ++t) dd[t0 + t] = mm[t0 + t] = (floatN)(0.0f);
-                    continue;
-                }
-                for (int dx = -BOX; dx <= BOX; ++dx) {
-                    const int xx = x + dx;
-                    const floatN d = SW_TAP(P_DZ(j), yy, xx);
-                    const floatN mf = SW_TAP(P_MF(j), yy, xx);
-                    dd[t0 + dx + BOX] = d;
-                    mm[t0 + dx + BOX] = mf;
-                    n += mf;
-                    sd += d;
-                    dmax = fmax(dmax, fabs(d));
-                }
+                if (yy < 0 || yy >= H) continue;
+                n += SW_RTAP(R_N(j), yy);
+                sd += SW_RTAP(R_S(j), yy);
+                emax = fmax(emax, SW_RTAP(R_E(j), yy));
             }
-            /* Scaled squares: d = a - b, its box mean m and e are divided by sc, the power of
-             * two just above the box's largest |d|, before squaring, so that denormal-sized
+            /* Scaled squares: d, its box mean m and e are divided by 2^sexp, the power of two
+             * just above the box's largest |d|, before squaring, so that denormal-sized
              * differences do not underflow to var = 0 (z2 = INFINITY: every sample rejected)
              * and huge ones do not overflow. z2 and cq are ratios of squares, so the scale
-             * cancels; a power of two makes every rescaling exact, so wherever the unscaled
-             * squares stayed in range the weights have the same bits as without it. */
-            const intN sexp = sw_exp2_above(dmax);   /* dmax = f 2^sexp, 0.5 <= f < 1 */
+             * cancels, and powers of two rescale exactly. The box's largest |d| is not finite
+             * (emax = +inf) only where a luminance overflowed: its weight is 0. */
+            const intN e_finite = emax < INFINITY;
+            const intN sexp = convert_intN(select((floatN)(0.0f), emax,
+                                                  e_finite & (emax > -INFINITY)));
             floatN sa, sb;                           /* x / 2^sexp = (x * sa) * sb */
             sw_inv_pow2(sexp, &sa, &sb);
             const floatN mu = sd / n;
             const floatN m = (mu * sa) * sb;
-            /* pass 2: deviations from each lane's box mean */
-            floatN dev2 = (floatN)(0.0f);
-            for (int t = 0; t < (2 * BOX + 1) * (2 * BOX + 1); ++t) {
-                const floatN e = ((dd[t] - mu) * sa) * sb;
-                dev2 += select((floatN)(0.0f), e * e, mm[t] != 0.0f);
+            floatN q2 = (floatN)(0.0f);
+            for (int dy = -BOX; dy <= BOX; ++dy) {
+                const int yy = y + dy;
+                if (yy < 0 || yy >= H) continue;
+                q2 += SW_RTAP(R_Q(j), yy) * sw_pow2_between(SW_RTAP(R_E(j), yy), emax);
             }
+            /* the squared deviations from the box mean: sum of d^2 less n m^2 (its cancellation
+             * costs relative eps (n + n m^2 / var), small where a weight is not ~0) */
+            const floatN dq = q2 - n * m * m;
+            const floatN dev2 = select(dq, (floatN)(0.0f), dq < 0.0f);   /* NaN stays NaN */
             const floatN var = dev2 / (n - 1.0f);
             const floatN e = ((ys - ym) * sa) * sb;
             const intN vpos = var > 0.0f;
@@ -352,7 +466,7 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
             const floatN u = SW_LOAD(score + PIX(s, y, 0, H, W), x) / foot;
             w = select(w, w * exp(-0.5f * u * u), foot > 0.0f);
 #endif
-            w = select((floatN)(0.0f), w, lanes_finite(w) & us & (n >= 2.0f));
+            w = select((floatN)(0.0f), w, lanes_finite(w) & us & (n >= 2.0f) & e_finite);
         }
         lanes_store(weights + PIX(s, y, 0, H, W), x, W, w);
         s1w += w;
@@ -376,6 +490,7 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
 #undef SW_UROW
 #undef SW_CROW
 #undef SW_TAP
+#undef SW_RTAP
 #undef SW_LOAD
 #undef SW_MASK
 }
@@ -385,7 +500,7 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
                          __global float *weights, __global float *centre,
                          __global float *noise_var, __global float *conf,
                          __global const float *luma, __global const uchar *luma_ok,
-                         __global const float *prep,
+                         __global const float *prep, __global const float *rows,
                          const int H, const int W, const int CI, const int s0,
                          const float kappa)
 {
@@ -395,8 +510,8 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
      * work-items), else 0 off the row */
     if (x - BOX >= 0 && x + VW - 1 + BOX < W)
         acceptance_item(samples, valid, score, ident, weights, centre, noise_var, conf, luma,
-                        luma_ok, prep, H, W, CI, s0, kappa, x, y, 1);
+                        luma_ok, prep, rows, H, W, CI, s0, kappa, x, y, 1);
     else
         acceptance_item(samples, valid, score, ident, weights, centre, noise_var, conf, luma,
-                        luma_ok, prep, H, W, CI, s0, kappa, x, y, 0);
+                        luma_ok, prep, rows, H, W, CI, s0, kappa, x, y, 0);
 }

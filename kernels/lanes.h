@@ -21,6 +21,9 @@
 #define floatN float
 #define intN int
 #define convert_floatN convert_float
+#define convert_intN convert_int
+#define as_floatN as_float
+#define as_intN as_int
 
 inline float lanes_clamped(__global const float *p, int x, int W) { return p[clamp_index(x, W)]; }
 inline float lanes_or_zero(__global const float *p, int x, int W)
@@ -63,6 +66,8 @@ inline int lanes_iota(void) { return 0; }
 #define convert_intN LANES_CAT(convert_int, VW)
 #define convert_floatN LANES_CAT(convert_float, VW)
 #define convert_ucharN LANES_CAT(convert_uchar, VW)
+#define as_floatN LANES_CAT(as_float, VW)
+#define as_intN LANES_CAT(as_int, VW)
 
 /* Pixels x .. x + VW - 1 of row p; lanes off the row read the nearest pixel of the row. */
 inline floatN lanes_clamped(__global const float *p, int x, int W)

@@ -65,14 +65,6 @@
 #define NLM_MIN_COUNT 3.0f /* quieten.reference.nlm_filter.MIN_COUNT */
 #define NLM_E_CUT 40.0f    /* quieten.reference.nlm_filter.E_CUT: no denormal weights (slow on CPUs) */
 
-#if VW == 1
-#define nlm_as_intN as_int
-#define nlm_as_floatN as_float
-#else
-#define nlm_as_intN LANES_CAT(as_int, VW)
-#define nlm_as_floatN LANES_CAT(as_float, VW)
-#endif
-
 /* Loads of VW pixels at xx: where every lane lies inside the row, and clamped per lane. */
 #define NLM_LOAD_INSIDE(p, xx) lanes_load((p), (xx))
 #define NLM_LOAD_CLAMPED(p, xx) lanes_clamped((p), (xx), W)
@@ -142,7 +134,7 @@ inline floatN nlm_blend_var(floatN n, floatN var)
 inline floatN nlm_scale(floatN m)
 {
     const floatN mm = clamp(m, FLT_MIN, 0x1p126f);
-    return nlm_as_floatN((intN)(254 << 23) - (nlm_as_intN(mm) & 0x7f800000));
+    return as_floatN((intN)(254 << 23) - (as_intN(mm) & 0x7f800000));
 }
 
 /* Steps 1-2 for channel z: u = the firefly-guarded blend (firefly = 0: the blend; cut where the

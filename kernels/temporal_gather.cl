@@ -40,10 +40,6 @@ inline intN tg_inside(intN x, int y, floatN ox, floatN oy, int H, int W)
            (oy >= -0.5f - (float)y) & (oy < (float)(H - y) - 0.5f);
 }
 
-#ifndef convert_intN
-#define convert_intN convert_int   /* VW = 1: lanes.h names only the float conversion */
-#endif
-
 /* p[i] on every lane (i in range on every lane: lanes whose chain has stopped read a pixel of
  * their own row). Where the lanes' pixels are adjacent (i = i0, i0 + 1, ...: the common case of
  * smooth motion) one vector load reads the same values. */

@@ -127,10 +127,15 @@ def _kernels(dev) -> int:
     x[0, 0, 1, 2] = np.nan
     valid = (rng.random((S, H, W)) > 0.2).astype(np.uint8)
     valid[(S - 1) // 2] = 1
+    kept = []   # each width's stages (and scratch buffers) held, as in _tiles: with stage 2b's
+    # row planes, a freed scratch buffer re-used by the next width read as unwritten
     for vw in (1, 4, 16):
-        w = Acceptance(dev, vector_width=vw).run(x, valid)
-        blend, stats = TemporalBlend(dev, vector_width=vw).run(x, valid)
-        SpatialFilter(dev, K=3, vector_width=vw).run(x, valid, stats, blend)
+        kept.append((Acceptance(dev, vector_width=vw), TemporalBlend(dev, vector_width=vw),
+                     SpatialFilter(dev, K=3, vector_width=vw)))
+        acc, tb, sf = kept[-1]
+        w = acc.run(x, valid)
+        blend, stats = tb.run(x, valid)
+        sf.run(x, valid, stats, blend)
         print(f"vector width {vw}: ok ({len(w)} outputs)")
     return 0
 

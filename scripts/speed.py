@@ -222,6 +222,7 @@ def nlm_taps(res: dict) -> int:
 
 def stage_rates(res: dict, peak: dict) -> list[dict]:
     """Each kernel's achieved rate against peak, and which resource it is nearest to."""
+    from quieten.stages.acceptance import Acceptance   # stage 2b's plane counts
     h, w, r, K = res["h"], res["w"], res["radius"], res["window"]
     P, C, S, CI = h * w, 3, 2 * r + 1, 3
     fl = 4 * P * C                      # one float plane of the pass
@@ -258,13 +259,15 @@ def stage_rates(res: dict, peak: dict) -> list[dict]:
         elif name == "acceptance_luma":      # stage 2b's pre-pass: samples + masks in, Y + flag out
             nbytes = S * fl + S * P + S * 4 * P + S * P
         elif name == "acceptance_prep":      # Y + flag and the centre's samples in, the box terms out
-            nbytes = S * 4 * P + S * P + fl + 4 * P * (2 * (S - 1) + 5 + 2 * C)
+            nbytes = S * 4 * P + S * P + fl + 4 * P * Acceptance.prep_planes(S, C)
+        elif name == "acceptance_rows":      # the box terms in, their row sums out
+            nbytes = 4 * P * (Acceptance.prep_planes(S, C) + Acceptance.row_planes(S, C))
         elif name in ("acceptance", "acceptance_vec"):
-            # stage 2b: samples, Y + flags and the box terms in (acceptance_prep), weights +
-            # centre + noise variance + confidence out; per (pixel, sample) 2 box passes of
-            # (2 BOX + 1)^2 taps; exps: one per sample
+            # stage 2b: samples, Y + flags and the row sums in (acceptance_rows), weights +
+            # centre + noise variance + confidence out; per (pixel, statistic) 2 BOX + 1 row
+            # taps; exps: one per sample
             exps = S * P
-            nbytes = (S * fl + S * 4 * P + S * P + 4 * P * (2 * (S - 1) + 5 + 2 * C)
+            nbytes = (S * fl + S * 4 * P + S * P + 4 * P * Acceptance.row_planes(S, C)
                       + S * 4 * P + 2 * fl + 4 * P)
         elif name in ("temporal_blend", "temporal_blend_vec"):
             exps = S * P * C

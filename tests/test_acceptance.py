@@ -1,8 +1,10 @@
 """Stage 2b (kernels/acceptance.cl) and stage 3's weighted mode vs their float64 references.
 
 Bounds (eps = float32 epsilon 2^-23):
-  * weights: |d| <= 2e-4 on O(1) data. The box statistics are sums of <= 49 float32 terms
-    (relative error <= 49 eps ~ 6e-6 of each sum); z^2 and the consistency ratio carry that
+  * weights: |d| <= 2e-4 on O(1) data. The box statistics are sums of <= 49 float32 terms,
+    taken as 7 row sums of 7 (relative error <= 49 eps ~ 6e-6 of each sum), a box's squared
+    deviations as its sum of squares less n mean^2 (relative error ~ eps (n + n m^2 / var): a
+    few 1e-6 where a weight is not ~0, which needs n m^2 / var below ~3 kappa^2); z^2 and the consistency ratio carry that
     relative error, and exp(-q^4/2) has |d/dq^2| <= 1.1, so a weight moves by <= ~1e-5 q^2,
     and weights are ~0 once q^2 exceeds ~3. The structure ratio q = v / (2 nvY) carries the
     error of two such sums, and exp(-(q/3)^2/2) has |d/dq| <= 0.21: <= ~3e-6 q, ~0 past q ~ 10.
@@ -127,6 +129,33 @@ def test_adversarial_finite_and_bounded(device):
     agree = np.abs(kw - rw) <= 2e-4               # HDR cancellation may move a few steep weights
     assert agree.mean() > 0.95, agree.mean()
     assert np.all(np.abs(kc - rc) <= S * EPS * np.abs(rc) + TINY)
+
+
+def test_luminance_overflow_stays_local(device):
+    """Channels near FLT_MAX whose mean overflows float32 (luminance +inf, usable: every channel
+    is finite): in the centre frame (the noise estimate's rare tap-by-tap path, row exponent
+    +inf) and in slot 0 (its box's largest |d| not finite: weight 0). Outputs stay finite and
+    in range, and weights whose boxes (radius 3; the noise pairs reach one pixel further) miss
+    those pixels are the bits of the same frames without them."""
+    rng = np.random.default_rng(12)
+    S, C, H, W = 5, 3, 16, 21
+    x = rng.normal(1.0, 0.2, (S, C, H, W)).astype(np.float32)
+    valid = np.ones((S, H, W), np.uint8)
+    sw = Acceptance(device)
+    w0, c0, n0, f0 = sw.run(x, valid)
+    big = x.copy()
+    big[2, :, 4, 5] = 3e38            # the centre frame
+    big[0, :, 11, 15] = 3e38          # slot 0
+    w1, c1, n1, f1 = sw.run(big, valid)
+    for a in (w1, c1, n1, f1):
+        assert np.all(np.isfinite(a))
+    assert np.all((w1 >= 0) & (w1 <= 1))
+    assert np.all(w1[0, 8:15, 12:19] == 0)          # slot 0's boxes holding the overflow
+    far = np.ones((H, W), bool)
+    far[4 - 4:4 + 5, max(5 - 4, 0):5 + 5] = False
+    far[11 - 4:11 + 5, 15 - 4:15 + 5] = False
+    np.testing.assert_array_equal(w1[:, far].view(np.uint32), w0[:, far].view(np.uint32))
+    np.testing.assert_array_equal(f1[far].view(np.uint32), f0[far].view(np.uint32))
 
 
 def test_registration_weight(device):

@@ -1,11 +1,13 @@
 """Stage 2b on the device: per-sample acceptance weights (kernels/acceptance.cl).
 
 Rules: quieten.reference.acceptance (the float64 reference the kernel is tested against).
-Three launches: a pre-pass (acceptance_luma) writes each sample's luminance and usability into
+Four launches: a pre-pass (acceptance_luma) writes each sample's luminance and usability into
 scratch buffers that this object keeps (5 bytes per sample and pixel), a second one
 (acceptance_prep) the per-pixel terms of the box sums (``prep_planes(S, C)`` float32 planes:
 each non-centre sample's luminance difference to the centre and its mask, the centre's neighbour
-differences, their masks and per channel their squares), then acceptance sums them over the box.
+differences, their masks and per channel their squares), a third (acceptance_rows) their sums
+along each pixel's box row (``row_planes(S, C)`` planes), then acceptance adds the row sums over
+the box (and takes the taps the per-box mean and scale need).
 Inputs are the gather's outputs (window order) plus, for the registration weight, its score
 buffer and the identifier ring with the centre's ring slot. Outputs: weights (S,H,W), the
 repaired centre (C,H,W), the spatial noise variance (C,H,W) and the confidence (H,W), all float32;
@@ -42,7 +44,7 @@ class Acceptance:
         self.kappa, self.box = float(kappa), int(box)
         self._dummy = device.empty(4)
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
-        self._prep_floats, self._prep = 0, None
+        self._prep_floats, self._prep, self._rows = (0, 0), None, None
 
     def _kernels(self, S: int, C: int, reg: bool, cw: int | None = None):
         defines = {"NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg),
@@ -51,13 +53,18 @@ class Acceptance:
             defines["NCW"] = int(cw)
         prog = self.device.program("acceptance.cl", defines)
         return (cl.Kernel(prog, "acceptance_luma"), cl.Kernel(prog, "acceptance_prep"),
-                cl.Kernel(prog, "acceptance"))
+                cl.Kernel(prog, "acceptance_rows"), cl.Kernel(prog, "acceptance"))
 
     @staticmethod
     def prep_planes(S: int, C: int) -> int:
         """Float32 planes of acceptance_prep's output (NPREP in kernels/acceptance.cl), C the
         weighting channels (NCW)."""
         return 2 * (S - 1) + 5 + 2 * C
+
+    @staticmethod
+    def row_planes(S: int, C: int) -> int:
+        """Float32 planes of acceptance_rows' output (NROW in kernels/acceptance.cl)."""
+        return 4 * (S - 1) + 5 + 2 * C
 
     def _luma(self, n: int):
         """The pre-pass's (S, H, W) luminance and usability buffers, grown as needed (kept)."""
@@ -67,21 +74,24 @@ class Acceptance:
             self._luma_px = n
         return self._luma_buf, self._luma_ok
 
-    def _prep_buffer(self, n: int):
-        """acceptance_prep's planes, n floats, grown as needed (kept)."""
-        if self._prep_floats < n:
+    def _prep_buffers(self, n: int, m: int):
+        """acceptance_prep's planes (n floats) and acceptance_rows' (m), grown as needed (kept)."""
+        if self._prep_floats[0] < n or self._prep_floats[1] < m:
             self._prep = self.device.empty(4 * n)
-            self._prep_floats = n
-        return self._prep
+            self._rows = self.device.empty(4 * m)
+            self._prep_floats = (n, m)
+        return self._prep, self._rows
 
     @staticmethod
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         """Scores and weights (S float32 each), centre and noise variance (C each), confidence,
-        the luminance pre-pass (S float32 + S bytes) and the box terms (prep_planes float32);
+        the luminance pre-pass (S float32 + S bytes), the box terms (prep_planes float32) and
+        their row sums (row_planes float32);
         its box statistics reach BOX + 1 rows."""
         S, C = 2 * p.settings.radius + 1, len(p.channels)
         return Needs(S * 4 * 2 + C * 4 * 2 + 4 + S * 5
-                     + 4 * Acceptance.prep_planes(S, p.weighting),
+                     + 4 * Acceptance.prep_planes(S, p.weighting)
+                     + 4 * Acceptance.row_planes(S, p.weighting),
                      BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
@@ -95,9 +105,11 @@ class Acceptance:
         if cw is not None and not 1 <= int(cw) <= int(C):
             raise ValueError(f"cw must be in 1..{C}, not {cw}")
         d = self._dummy
-        kl, kp, k = self._kernels(S, C, reg, cw)
+        kl, kp, kr, k = self._kernels(S, C, reg, cw)
         luma, luma_ok = self._luma(S * H * W)
-        prep = self._prep_buffer(self.prep_planes(S, C if cw is None else int(cw)) * H * W)
+        nw = C if cw is None else int(cw)
+        prep, rows = self._prep_buffers(self.prep_planes(S, nw) * H * W,
+                                        self.row_planes(S, nw) * H * W)
         q = self.device.queue
         kl.set_args(samples, valid, luma, luma_ok, np.int32(H), np.int32(W))
         glob, local = self.device.lanes_ndrange(W, 1, H, S)  # the device's shape (quieten.device)
@@ -105,8 +117,10 @@ class Acceptance:
         kp.set_args(samples, luma, luma_ok, prep, np.int32(H), np.int32(W))
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H)
         ev = cl.enqueue_nd_range_kernel(q, kp, glob, local, wait_for=[ev])
+        kr.set_args(prep, rows, np.int32(H), np.int32(W))
+        ev = cl.enqueue_nd_range_kernel(q, kr, glob, local, wait_for=[ev])
         k.set_args(samples, valid, score if reg else d, ident if reg else d, weights, centre,
-                   noise_var, conf, luma, luma_ok, prep, np.int32(H), np.int32(W),
+                   noise_var, conf, luma, luma_ok, prep, rows, np.int32(H), np.int32(W),
                    np.int32(max(CI, 1)), np.int32(ident_slot), np.float32(self.kappa))
         return cl.enqueue_nd_range_kernel(q, k, glob, local, wait_for=[ev])
 
