@@ -11,8 +11,8 @@
  * weighting channels, default NC: with light AOVs, --light-aov, the first NCW channels are the
  * main pass's and only they decide usability, luminance and the noise variance; the centre of
  * every channel is repaired; noise_var is written for the first NCW channels only).
- * Four kernels, launched in order: acceptance_luma (NDRange (W, H, NS)) writes each sample's
- * luminance and usability once; acceptance_prep (NDRange (ceil(W / VW), H)) writes per pixel
+ * Four kernels, launched in order: acceptance_luma (NDRange (ceil(W / VW), H, NS)) writes each
+ * sample's luminance and usability once; acceptance_prep (NDRange (ceil(W / VW), H)) writes per pixel
  * the terms the box loops sum (the prep planes, below); acceptance_rows (the same NDRange) their
  * sums and maxima along each pixel's box row (the row planes, below); acceptance (NDRange
  * (ceil(W / VW), H)) adds the 2 BOX + 1 row sums of each pixel's box. A tap of a box loop reads
@@ -43,31 +43,23 @@
 #endif
 #include "lanes.h"
 
-/* Usable: mask 1 and every weighting channel finite; *y = their mean. */
-inline int sw_usable(__global const float *samples, __global const uchar *valid, int s, int y,
-                     int x, int H, int W, float *yv)
-{
-    if (!valid[PIX(s, y, x, H, W)]) return 0;
-    float acc = 0.0f;
-    for (int c = 0; c < NCW; ++c) {
-        float a = samples[RING(s, c, y, x, NC, H, W)];
-        if (!finite_f(a)) return 0;
-        acc += a;
-    }
-    *yv = acc / (float)NCW;
-    return 1;
-}
-
-/* Pre-pass: luma[s, y, x] = Y of the sample, luma_ok = whether it is usable (luma 0 if not). */
+/* Pre-pass, VW pixels a work-item: luma[s, y, x] = Y of the sample (the mean of its weighting
+ * channels, summed in channel order), luma_ok = whether it is usable (mask 1 and every
+ * weighting channel finite; luma 0 if not). */
 __kernel void acceptance_luma(__global const float *samples, __global const uchar *valid,
                           __global float *luma, __global uchar *luma_ok, const int H, const int W)
 {
-    const int x = get_global_id(0), y = get_global_id(1), s = get_global_id(2);
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1), s = get_global_id(2);
     if (x >= W || y >= H || s >= NS) return;
-    float t = 0.0f;
-    const int u = sw_usable(samples, valid, s, y, x, H, W, &t);
-    luma[PIX(s, y, x, H, W)] = u ? t : 0.0f;
-    luma_ok[PIX(s, y, x, H, W)] = (uchar)u;
+    intN u = lanes_mask_or_zero(valid + PIX(s, y, 0, H, W), x, W);
+    floatN acc = (floatN)(0.0f);
+    for (int c = 0; c < NCW; ++c) {
+        const floatN a = lanes_or_zero(samples + RING(s, c, y, 0, NC, H, W), x, W);
+        u &= lanes_finite(a);
+        acc += a;
+    }
+    lanes_store(luma + PIX(s, y, 0, H, W), x, W, select((floatN)(0.0f), acc / (float)NCW, u));
+    lanes_store_mask(luma_ok + PIX(s, y, 0, H, W), x, W, u);
 }
 
 /* ---- acceptance: VW x-adjacent pixels per work-item as lanes. Per lane: box taps in

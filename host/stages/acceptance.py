@@ -112,7 +112,7 @@ class Acceptance:
                                         self.row_planes(S, nw) * H * W)
         q = self.device.queue
         kl.set_args(samples, valid, luma, luma_ok, np.int32(H), np.int32(W))
-        glob, local = self.device.lanes_ndrange(W, 1, H, S)  # the device's shape (quieten.device)
+        glob, local = self.device.lanes_ndrange(W, self.vector_width, H, S)  # quieten.device
         ev = cl.enqueue_nd_range_kernel(q, kl, glob, local, wait_for=wait_for)
         kp.set_args(samples, luma, luma_ok, prep, np.int32(H), np.int32(W))
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H)
