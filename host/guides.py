@@ -9,9 +9,10 @@ centre frame's guide features f (kernels/spatial_filter.cl, NG > 0). Here:
   each feature's channel count (albedo/normal/position 3, depth 1);
 * ``guide_scales(stack, features)``: per channel 1 / (sqrt(2) h_f) with h_f = k_f * spread_f,
   spread_f the feature's robust global spread (1.4826 x median absolute deviation per channel,
-  RMS over its channels; non-finite values ignored). The pipeline computes each frame's
-  spreads once (``feature_spreads``) and gives every written frame the scales of the mean
-  spread over its own window of 2r+1 frames (``window_scales``): the bandwidths change only
+  RMS over its channels; non-finite values ignored; on a grid of at most SPREAD_SAMPLES
+  pixels). The pipeline computes each frame's spreads once (``feature_spreads``) and gives
+  every written frame the scales of the mean spread over its own window of 2r+1 frames
+  (``window_scales``): the bandwidths change only
   slowly from frame to frame (a per-frame choice would itself flicker), and a frame's output
   depends on its window alone, never on where a run or a chunk started (docs/farm.md).
   A feature with zero spread (constant) gets scale 0: it cannot discriminate, so it is off.
@@ -40,6 +41,11 @@ _CANDIDATES = {
 }
 
 MAD_TO_STD = 1.4826  # the median absolute deviation of a normal distribution times this is its std
+# Pixels a channel's spread is estimated on at most (a grid of every s-th row and column): two
+# float64 medians of every pixel of six 1080p guide channels took 0.33 s of the reader thread a
+# frame, beside the kernels on the same cores; 2^18 samples put a median within ~0.2 % (its
+# standard error) and leave frames up to 512 x 512 (the shared shots) on every pixel
+SPREAD_SAMPLES = 1 << 18
 
 
 @dataclass(frozen=True)
@@ -102,10 +108,24 @@ def load_guides(image, feats: list[Feature]) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate(planes, axis=0))
 
 
+def spread_stride(h: int, w: int) -> int:
+    """The grid step of :func:`spread`: the smallest s with ceil(h / s) ceil(w / s) <=
+    SPREAD_SAMPLES (1 up to 512 x 512)."""
+    s = 1
+    while -(-h // s) * -(-w // s) > SPREAD_SAMPLES:
+        s += 1
+    return s
+
+
 def spread(values: np.ndarray) -> float:
-    """Robust spread of one feature (c, H, W): per channel 1.4826 x MAD over finite values, RMS
-    over the channels; 0 when nothing is finite."""
-    v = np.asarray(values, np.float64)
+    """Robust spread of one feature (c, H, W): per channel 1.4826 x MAD over the finite values
+    of every s-th row and column (s = spread_stride: all pixels up to SPREAD_SAMPLES), RMS over
+    the channels; 0 when nothing is finite."""
+    v = np.asarray(values)
+    if v.ndim == 3:
+        s = spread_stride(v.shape[1], v.shape[2])
+        v = v[:, ::s, ::s]
+    v = np.asarray(v, np.float64)
     s2 = []
     for ch in v.reshape(v.shape[0], -1):
         ch = ch[np.isfinite(ch)]

@@ -78,3 +78,27 @@ def test_demodulation_round_trip_and_dark_albedo():
     d = guides.demodulate(c, f)
     assert np.allclose(guides.remodulate(d, f), c, rtol=2e-7)
     assert guides.demodulation_factor(a, channels=1).shape == (1, 8, 8)
+
+
+def test_spread_on_a_grid_above_its_sample_count():
+    """Up to SPREAD_SAMPLES pixels every pixel counts (the same value as the formula on all of
+    them); a 1080p frame is read on every 3rd row and column, within 1 % of all pixels' value on a
+    textured guide, and the grid is the one the stride names."""
+    def full(v):
+        v = np.asarray(v, np.float64)
+        s2 = []
+        for ch in v.reshape(v.shape[0], -1):
+            ch = ch[np.isfinite(ch)]
+            s2.append((guides.MAD_TO_STD * float(np.median(np.abs(ch - np.median(ch))))) ** 2)
+        return math.sqrt(sum(s2) / len(s2))
+    rng = np.random.default_rng(4)
+    small = rng.standard_normal((3, 512, 512)).astype(np.float32)
+    assert guides.spread_stride(512, 512) == 1
+    assert guides.spread(small) == full(small)
+    assert guides.spread_stride(1080, 1920) == 3 and guides.spread_stride(2160, 3840) == 6
+    yy, xx = np.mgrid[0:1080, 0:1920].astype(np.float32)
+    tex = np.stack([np.sin(xx / 37.0) * np.cos(yy / 23.0), (xx / 1920.0) ** 2, np.floor(yy / 100.0) * 0.1])
+    tex = (tex + 0.05 * rng.standard_normal(tex.shape)).astype(np.float32)
+    tex[0, 100:140, 200:260] = np.nan
+    assert guides.spread(tex) == pytest.approx(full(tex), rel=0.01)
+    assert guides.spread(tex) == full(tex[:, ::3, ::3])
