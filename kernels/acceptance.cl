@@ -373,30 +373,21 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
         svy += SW_RTAP(R_QV, yy) * f;
     }
     if (lanes_any(ey_finite == 0)) {
-        /* rare: a difference that is not finite; the squares tap by tap, as the rule states
-         * (scale 1: the power of two of a non-finite maximum) */
-        shy = svy = (floatN)(0.0f);
+        /* rare: a difference that is not finite; on those lanes the squares tap by tap, as
+         * the rule states (scale 1: the power of two of a non-finite maximum) */
+        floatN th = (floatN)(0.0f), tv = (floatN)(0.0f);
         for (int dy = -BOX; dy <= BOX; ++dy) {
             const int yy = y + dy;
             if (yy < 0 || yy >= H) continue;
             for (int dx = -BOX; dx <= BOX; ++dx) {
                 const int xx = x + dx;
                 const floatN eh = SW_TAP(P_DH, yy, xx), ev = SW_TAP(P_DV, yy, xx);
-                shy += eh * eh;
-                svy += ev * ev;
+                th += eh * eh;
+                tv += ev * ev;
             }
         }
-        /* lanes with finite differences keep the scaled sums */
-        floatN s2h = (floatN)(0.0f), s2v = (floatN)(0.0f);
-        for (int dy = -BOX; dy <= BOX; ++dy) {
-            const int yy = y + dy;
-            if (yy < 0 || yy >= H) continue;
-            const floatN f = sw_pow2_between(SW_RTAP(R_EY, yy), eymax);
-            s2h += SW_RTAP(R_QH, yy) * f;
-            s2v += SW_RTAP(R_QV, yy) * f;
-        }
-        shy = select(shy, s2h, ey_finite);
-        svy = select(svy, s2v, ey_finite);
+        shy = select(th, shy, ey_finite);
+        svy = select(tv, svy, ey_finite);
     }
     const floatN nvy = sw_half_min(shy, nh, svy, nv);
 
