@@ -12,9 +12,9 @@ centre frame's guide features f (kernels/spatial_filter.cl, NG > 0). Here:
   RMS over its channels; non-finite values ignored; on a grid of at most SPREAD_SAMPLES
   pixels). The pipeline computes each frame's spreads once (``feature_spreads``) and gives
   every written frame the scales of the mean spread over its own window of 2r+1 frames
-  (``window_scales``): the bandwidths change only
-  slowly from frame to frame (a per-frame choice would itself flicker), and a frame's output
-  depends on its window alone, never on where a run or a chunk started (docs/farm.md).
+  (``window_scales``): the bandwidths change only slowly from frame to frame (a per-frame
+  choice would itself flicker), and a frame's output depends on its window alone, never on
+  where a run or a chunk started (docs/farm.md).
   A feature with zero spread (constant) gets scale 0: it cannot discriminate, so it is off.
 * ``demodulation_factor`` / ``demodulate`` / ``remodulate``: colour / albedo before the stages
   and x albedo after, with albedo below ``eps`` left undivided (factor 1): dividing by ~0 would

@@ -158,8 +158,8 @@ __kernel void bv_gather(__global const float *fwd, __global const float *ident_p
     float thr_lo, thr_hi;
     square_bounds(thr, &thr_lo, &thr_hi);
 #endif
-    /* square roots only for points near R: the divider, shared by sqrt and division, bounds
-     * this kernel (common.h root_le) */
+    /* square roots only where a decision needs them (within 2^-20 of the bound: common.h
+     * root_le); the weight takes d itself */
     float r_lo, r_hi;
     square_bounds(R, &r_lo, &r_hi);
     float sw = 0.0f, swx = 0.0f, swy = 0.0f;

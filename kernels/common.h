@@ -42,26 +42,10 @@ inline int finite_f(float v) { return (v == v) && (fabs(v) <= FLT_MAX); }
 #define IDENT_DISTANCE 1
 #define IDENT_EXACT 2
 
-/* Distance of identifier a to b; both point at channel 0 of their pixel, planes `stride` apart. */
-inline float ident_distance(__global const float *a, __global const float *b, size_t stride,
-                            int ci, int mode)
-{
-    if (mode == IDENT_EXACT) {
-        float va = a[0], vb = b[0];
-        return (finite_f(va) && va == vb) ? 0.0f : NAN;
-    }
-    int n = ci < 3 ? ci : 3;
-    float s = 0.0f;
-    for (int c = 0; c < n; ++c) {
-        float d = a[c * stride] - b[c * stride];
-        s += d * d;
-    }
-    return (finite_f(s) ? sqrt(s) : NAN);
-}
-
-/* Squared identifier distance of a to b (IDENT_DISTANCE's channels), NaN where not finite:
- * ident_distance is its square root, and a correctly rounded square root is monotonic, so tests
- * and minima can be taken on the squares and one root taken last (the same bits). */
+/* Squared identifier distance of a to b (IDENT_DISTANCE's channels), NaN where not finite; both
+ * point at channel 0 of their pixel, planes `stride` apart. A correctly rounded square root is
+ * monotonic, so tests and minima can be taken on the squares and one root taken last (the same
+ * bits as on the distances). */
 inline float ident_distance2(__global const float *a, __global const float *b, size_t stride,
                              int ci)
 {
@@ -72,6 +56,17 @@ inline float ident_distance2(__global const float *a, __global const float *b, s
         s += d * d;
     }
     return finite_f(s) ? s : NAN;
+}
+
+/* Distance of identifier a to b in either mode (IDENT_EXACT: 0 where channel 0 matches). */
+inline float ident_distance(__global const float *a, __global const float *b, size_t stride,
+                            int ci, int mode)
+{
+    if (mode == IDENT_EXACT) {
+        float va = a[0], vb = b[0];
+        return (finite_f(va) && va == vb) ? 0.0f : NAN;
+    }
+    return sqrt(ident_distance2(a, b, stride, ci));
 }
 
 /* Pixel footprint of a Pref-like identifier at (x, y): per axis the smaller one-sided difference

@@ -6,8 +6,8 @@ scratch buffers that this object keeps (5 bytes per sample and pixel), a second 
 (acceptance_prep) the per-pixel terms of the box sums (``prep_planes(S, C)`` float32 planes:
 each non-centre sample's luminance difference to the centre and its mask, the centre's neighbour
 differences, their masks and per channel their squares), a third (acceptance_rows) their sums
-along each pixel's box row (``row_planes(S, C)`` planes), then acceptance adds the row sums over
-the box (and takes the taps the per-box mean and scale need).
+along each pixel's box row (``row_planes(S, C)`` planes), then acceptance adds the 2 BOX + 1 row
+sums of each box.
 Inputs are the gather's outputs (window order) plus, for the registration weight, its score
 buffer and the identifier ring with the centre's ring slot. Outputs: weights (S,H,W), the
 repaired centre (C,H,W), the spatial noise variance (C,H,W) and the confidence (H,W), all float32;
@@ -44,7 +44,7 @@ class Acceptance:
         self.kappa, self.box = float(kappa), int(box)
         self._dummy = device.empty(4)
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
-        self._prep_floats, self._prep, self._rows = (0, 0), None, None
+        self._scratch_floats, self._prep, self._rows = (0, 0), None, None
 
     def _kernels(self, S: int, C: int, reg: bool, cw: int | None = None):
         defines = {"NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg),
@@ -76,10 +76,10 @@ class Acceptance:
 
     def _prep_buffers(self, n: int, m: int):
         """acceptance_prep's planes (n floats) and acceptance_rows' (m), grown as needed (kept)."""
-        if self._prep_floats[0] < n or self._prep_floats[1] < m:
+        if self._scratch_floats[0] < n or self._scratch_floats[1] < m:
             self._prep = self.device.empty(4 * n)
             self._rows = self.device.empty(4 * m)
-            self._prep_floats = (n, m)
+            self._scratch_floats = (n, m)
         return self._prep, self._rows
 
     @staticmethod
