@@ -174,9 +174,9 @@ def test_defaults_every_mode_writes_the_whole_runs_bytes(mode, cyc_shot, whole, 
         res = denoise(dataclasses.replace(s, skip_existing=True), device=device)
         assert res.skipped == [1, 2, 3] and res.written == [4, 5, 6, 7]
     elif mode == "banded":
-        # 1.5 MiB holds 49 rows of this shot (stage 4's NLM work buffers included), its halo
-        # needs 45: two bands with halos over 64 rows
-        res = denoise(dataclasses.replace(s, max_memory="1.5M"), device=device)
+        # 1.75 MiB holds 50 rows of this shot (stage 4's NLM work buffers and stage 2b's row
+        # planes included), its halo needs 45: two bands with halos over 64 rows
+        res = denoise(dataclasses.replace(s, max_memory="1.75M"), device=device)
         assert res.plan is not None and res.complete
     elif mode == "farm":
         cluster, certs = request.getfixturevalue("tls_cluster"), request.getfixturevalue("certs")
@@ -192,7 +192,7 @@ def test_defaults_every_mode_writes_the_whole_runs_bytes(mode, cyc_shot, whole, 
 
 def test_banded_run_really_runs_in_bands(cyc_shot, tmp_path, device, caplog):
     with caplog.at_level("INFO", logger="quieten"):
-        denoise(_settings(cyc_shot, tmp_path / "o.####.exr", max_memory="1.5M", frames="4"),
+        denoise(_settings(cyc_shot, tmp_path / "o.####.exr", max_memory="1.75M", frames="4"),
                 device=device)
     assert "frames processed in bands of" in caplog.text
 
