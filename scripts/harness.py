@@ -21,6 +21,9 @@ DATA = Path(os.environ.get("QUIETEN_DATA", ROOT.parent / "shared" / "data"))
 BENCHMARKS = ROOT / "docs" / "benchmarks.md"
 CYCLES_FRAMES = (3, 12)
 GODDARD_FRAMES = (2, 3)     # frame 2 = samples 0..4 at r=2, what the C++ n=5 output saw; 3 adds a flicker pair
+# The author's C++ (goddardl/temporalDenoise, g++ -O3 -march=native) on one 512x512 frame at
+# n = 5, on this project's machine: python scripts/cpp_speed.py --source DIR (2026-12-22).
+CPP_SECONDS_512 = 9.6
 CYCLES_BASE = dict(passes=["ViewLayer.Combined"], ident="ViewLayer.Pref",
                    motion="ViewLayer.Vector", motion_convention="cycles")
 

@@ -56,10 +56,11 @@ def _program(device, defines: dict) -> "cl.Program":
 FMA_SWEEP = [(1, 8, 0, None), (1, 8, 1, 16), (1, 16, 1, 16), (1, 8, 1, 64), (4, 8, 0, None),
              (8, 8, 0, None), (8, 16, 0, None), (16, 4, 0, None), (16, 8, 0, None),
              (16, 16, 0, None)]
-FMA_QUICK = [(16, 8, 0, None), (1, 16, 1, 16)]
+# the best configurations of AVX-512 (float16 x 8) and AVX2 (float8 x 8; float16 x 8 spills there)
+FMA_QUICK = [(8, 8, 0, None), (16, 8, 0, None)]
 EXP_SWEEP = [(1, 8, 0, None), (1, 8, 1, 16), (8, 8, 0, None), (16, 4, 0, None),
              (16, 8, 0, None)]
-EXP_QUICK = [(16, 8, 0, None)]
+EXP_QUICK = [(8, 8, 0, None), (16, 4, 0, None), (16, 8, 0, None)]
 EXP_FLAVOURS = ("exp", "native_exp", "half_exp")
 
 
@@ -221,7 +222,7 @@ def measure_peak(device, repeat: int = 5, target_s: float = 0.15, mem_mib: int =
     ``exp.<flavour>.gexps`` and ``bandwidth.copy_gbs`` / ``read_gbs``, each
     ``{median, min, max, spread, runs}`` (spread = (max - min) / median), the sweep behind each
     best figure, and ``exp_accuracy`` (max and mean relative error of each exp flavour).
-    ``quick`` sweeps two configurations instead of the full set.
+    ``quick`` measures only the configurations that peak on AVX2 and AVX-512 CPUs.
     """
     timer = _Timer(device)
     t0 = time.perf_counter()
@@ -283,7 +284,8 @@ def main(argv=None) -> int:
     ap.add_argument("--target-s", type=float, default=0.15,
                     help="seconds per compute-kernel launch")
     ap.add_argument("--mem-mib", type=int, default=256, help="bandwidth buffer size, MiB each")
-    ap.add_argument("--quick", action="store_true", help="two configurations, not the sweep")
+    ap.add_argument("--quick", action="store_true",
+                    help="the configurations that peak on AVX2 and AVX-512 CPUs, not the sweep")
     ap.add_argument("--sweep", action="store_true", help="also print every configuration")
     ap.add_argument("--json", default=None, help="write the full results here")
     args = ap.parse_args(argv)

@@ -42,8 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from harness import (DATA, ROOT, Gathered, Shot, cycles_shot, device_label, read_rgb, score,
-                     shot_by_key, shot_settings, update_docs)  # scripts/ is on sys.path
+from harness import (CPP_SECONDS_512, DATA, ROOT, Gathered, Shot, cycles_shot, device_label,
+                     read_rgb, score, shot_by_key, shot_settings, update_docs)  # scripts/ is on sys.path
 
 CROP = 96                   # side of the square crops in the PNGs
 
@@ -318,7 +318,8 @@ def main(argv=None) -> int:
             if not a.no_oidn and oidn.available():   # Goddard has no guides: colour only
                 add("oidn", *run_oidn(shot, work / shot.name / "oidn"), dev="CPU (OIDN, 2 cores)")
             if shot.cpp:
-                res["cpp"] = {"images": shot.cpp, "seconds": 12.3, "device": "C++ 1 thread (README)",
+                res["cpp"] = {"images": shot.cpp, "seconds": CPP_SECONDS_512,
+                              "device": "C++ 1 thread (cpp_speed.py)",
                               "metrics": score(shot, shot.cpp, not a.no_flip)}
             if a.crops:
                 crops[shot.name] = save_crops(shot, res, a.crops,

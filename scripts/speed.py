@@ -45,12 +45,11 @@ import sys
 import time
 from pathlib import Path
 
-from harness import ROOT, update_docs  # scripts/ is on sys.path when run as a script
+from harness import CPP_SECONDS_512, ROOT, update_docs  # scripts/ is on sys.path when run as a script
 
 import numpy as np
 
-DOC_PEAK = {"gflops": 232.0, "gexps": 6.9, "copy_gbs": 32.0}   # docs/benchmarks.md "Device peak"
-CPP_S_PER_512 = 12.3            # author's C++, n=5, 512x512, this machine class (goddard README)
+DOC_PEAK = {"gflops": 194.0, "gexps": 4.0, "copy_gbs": 30.5}   # docs/benchmarks.md "Device peak"
 FLOPS_PER_SAMPLE = 25
 
 
@@ -480,7 +479,7 @@ def main(argv=None) -> int:
 
 def run_target(device, a, rep, peak_now):
     tgt = run_config(device, 1080, 1920, 2, 7, a.target_repeat)
-    cpp_pps = 512 * 512 / CPP_S_PER_512
+    cpp_pps = 512 * 512 / CPP_SECONDS_512
     q_pps = 1920 * 1080 / tgt["wall_median"]
     tgt["rates_doc_peak"] = stage_rates(tgt, DOC_PEAK)
     if peak_now:
