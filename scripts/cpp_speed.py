@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import statistics
 import subprocess
@@ -30,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import DATA  # noqa: E402
+from harness import DATA, read_ppm  # noqa: E402
 
 
 def read_bmp(path: Path) -> np.ndarray:
@@ -49,27 +50,6 @@ def read_bmp(path: Path) -> np.ndarray:
     img = rows.reshape(abs(height), stride)[:, :width * 3].reshape(abs(height), width, 3)
     img = img[:, :, ::-1]                          # BGR -> RGB
     return img[::-1] if height > 0 else img        # positive height: bottom row first
-
-
-def read_ppm(path: Path) -> np.ndarray:
-    """A binary (P6) 8-bit PPM as an (H, W, 3) uint8 array."""
-    raw = Path(path).read_bytes()
-    fields, pos = [], 0
-    while len(fields) < 4:                         # magic, width, height, maxval; '#' comments
-        while raw[pos:pos + 1].isspace():
-            pos += 1
-        if raw[pos:pos + 1] == b"#":
-            pos = raw.index(b"\n", pos) + 1
-            continue
-        end = pos
-        while not raw[end:end + 1].isspace():
-            end += 1
-        fields.append(raw[pos:end])
-        pos = end
-    if fields[0] != b"P6" or int(fields[3]) != 255:
-        raise ValueError(f"{path}: not an 8-bit binary PPM")
-    w, h = int(fields[1]), int(fields[2])
-    return np.frombuffer(raw, np.uint8, count=w * h * 3, offset=pos + 1).reshape(h, w, 3)
 
 
 def build(source: Path, flags: str, out: Path) -> Path:
@@ -105,7 +85,7 @@ def main(argv=None) -> int:
     args.flags = args.flags or ["-O0", "-O2", "-O3 -march=native"]
     source = args.source.resolve()
     ref_path = args.data / "goddard" / f"seq{args.sequence}" / "reference_cpp_n5.ppm"
-    reference = read_ppm(ref_path) if ref_path.exists() else None
+    reference = np.moveaxis(read_ppm(ref_path), 0, -1) if ref_path.exists() else None   # (H, W, 3)
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -122,7 +102,7 @@ def main(argv=None) -> int:
 
     rows = []
     print(f"author's C++, n=5, 512x512, sequence {args.sequence}; medians of {args.rounds} "
-          f"interleaved rounds; load {tuple(round(v, 2) for v in __import__('os').getloadavg())}")
+          f"interleaved rounds; load {tuple(round(v, 2) for v in os.getloadavg())}")
     print(f"{'g++ flags':20s} {'median s':>9s} {'kpx/s':>7s}  runs; vs stored reference")
     for f in args.flags:
         med = statistics.median(times[f])
