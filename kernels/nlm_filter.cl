@@ -57,6 +57,23 @@
 /* The patch radius is built in, so that the patch and channel loops unroll (F in the formulas);
  * the search radius R is an argument (one program serves every search radius). */
 #define F PATCH
+/* s += SHIFT(1); ... s += SHIFT(2 F); in that order, each shift a constant (the row sums'
+ * shuffles below); F <= quieten.stages.nlm_filter.MAX_PATCH = 4. */
+#if F == 0
+#define NLM_ADD_SHIFTS(s, SHIFT)
+#elif F == 1
+#define NLM_ADD_SHIFTS(s, SHIFT) s += SHIFT(1); s += SHIFT(2)
+#elif F == 2
+#define NLM_ADD_SHIFTS(s, SHIFT) s += SHIFT(1); s += SHIFT(2); s += SHIFT(3); s += SHIFT(4)
+#elif F == 3
+#define NLM_ADD_SHIFTS(s, SHIFT) s += SHIFT(1); s += SHIFT(2); s += SHIFT(3); s += SHIFT(4); \
+    s += SHIFT(5); s += SHIFT(6)
+#elif F == 4
+#define NLM_ADD_SHIFTS(s, SHIFT) s += SHIFT(1); s += SHIFT(2); s += SHIFT(3); s += SHIFT(4); \
+    s += SHIFT(5); s += SHIFT(6); s += SHIFT(7); s += SHIFT(8)
+#else
+#error "PATCH above 4 (MAX_PATCH): add its shifts to NLM_ADD_SHIFTS"
+#endif
 /* The search window: the taps within the disc of radius R + 1/2 (quieten.reference.nlm_filter
  * window_offsets), 69 of the square's 81 at R = 4. */
 #define NLM_IN_WINDOW(dy, dx) ((dx) * (dx) + (dy) * (dy) <= R * R + R)
@@ -96,21 +113,7 @@ inline floatN nlm_row_sum_inside(__global const float *p, int x)
 {
     const floatN a = lanes_load(p, x - F), b = lanes_load(p, x + F);   /* 2 F <= VW */
     floatN s = a;
-#if F >= 1
-    s += NLM_SHIFT(1); s += NLM_SHIFT(2);
-#endif
-#if F >= 2
-    s += NLM_SHIFT(3); s += NLM_SHIFT(4);
-#endif
-#if F >= 3
-    s += NLM_SHIFT(5); s += NLM_SHIFT(6);
-#endif
-#if F >= 4
-    s += NLM_SHIFT(7); s += NLM_SHIFT(8);
-#endif
-#if F >= 5
-#error "PATCH above 4: add its shifts"
-#endif
+    NLM_ADD_SHIFTS(s, NLM_SHIFT);
     return s;
 }
 #else   /* other widths, and VW = 1 (GPUs): plain loads */
@@ -453,18 +456,7 @@ inline floatN nlm_tile_row_sum(const floatN *dv, int k)
 {
     const floatN a = dv[k], b = dv[k + 1];
     floatN s = a;
-#if F >= 1   /* constant indices per shift, listed as in nlm_row_sum_inside */
-    s += NLM_PAIR(1); s += NLM_PAIR(2);
-#endif
-#if F >= 2
-    s += NLM_PAIR(3); s += NLM_PAIR(4);
-#endif
-#if F >= 3
-    s += NLM_PAIR(5); s += NLM_PAIR(6);
-#endif
-#if F >= 4
-    s += NLM_PAIR(7); s += NLM_PAIR(8);
-#endif
+    NLM_ADD_SHIFTS(s, NLM_PAIR);
     return s;
 }
 #else   /* other widths: through a private array */

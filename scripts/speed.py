@@ -45,7 +45,7 @@ import sys
 import time
 from pathlib import Path
 
-from harness import CPP_SECONDS_512, ROOT, update_docs  # scripts/ is on sys.path when run as a script
+from harness import CPP_SECONDS_512, ROOT, update_docs  # scripts/ is on sys.path
 
 import numpy as np
 
