@@ -7,6 +7,8 @@ the checkout; each script's ``--data`` overrides both.
 """
 from __future__ import annotations
 
+import argparse
+
 import dataclasses
 import json
 import os
@@ -275,3 +277,14 @@ class Gathered:
         self.win.denoise(f)
         samples, valid = self.win.samples(self.plan.passes[0].name)
         return samples, valid, time.perf_counter() - t0
+
+
+def parse_points(text: str) -> list[tuple[int, int]]:
+    """'2,2;1,4' -> [(2, 2), (1, 4)] (the scripts' --points)."""
+    try:
+        pts = [tuple(int(v) for v in p.split(",")) for p in text.split(";") if p.strip()]
+    except ValueError:
+        pts = None
+    if not pts or any(len(p) != 2 for p in pts):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 'radius,search;radius,search'")
+    return pts

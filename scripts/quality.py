@@ -17,6 +17,7 @@ pan (quieten.synthetic, exact clean reference and motion). Methods, each on the 
                input unchanged, so 'alone' means without stage 3's blend, not without the window)
   quieten      the full pipeline with default Settings (denoise())
   preset:NAME  the full pipeline with quieten.presets NAME
+  point:...    the full pipeline at each --points (radius, search), other knobs the defaults
   oidn         Intel Open Image Denoise 2.5 per frame, HDR, quality high, with albedo + normal
                where the shot has them (optional: skipped when pyoidn is missing)
   cpp          the author's C++ output (Goddard only, stored PPM, n=5)
@@ -43,7 +44,8 @@ from pathlib import Path
 import numpy as np
 
 from harness import (CPP_SECONDS_512, DATA, ROOT, Gathered, Shot, cycles_shot, device_label,
-                     read_rgb, score, shot_by_key, shot_settings, update_docs)  # scripts/ is on sys.path
+                     parse_points, read_rgb, score, shot_by_key, shot_settings,
+                     update_docs)  # scripts/ is on sys.path
 
 CROP = 96                   # side of the square crops in the PNGs
 
@@ -225,7 +227,7 @@ def table(name: str, res: dict, device: str) -> str:
              "|---|---|---|---|---|---|---|---|"]
     for m, r in res.items():
         k = r["metrics"]
-        label = LABEL.get(m, m.replace("preset:", "quieten preset ") if m.startswith("preset:") else m)
+        label = LABEL.get(m, m.replace("preset:", "quieten preset ").replace("point:", "quieten "))
         dev = r.get("device", device)
         lines.append(f"| {label} | {_f(k['relmse'], '.5f')} | {_f(k['psnr'], '.2f')} | "
                      f"{_f(k['ssim'], '.4f')} | {_f(k['flip'], '.4f')} | {_f(k['flicker'], '.5f')} | "
@@ -264,6 +266,9 @@ def main(argv=None) -> int:
                     default=["goddard_seq0", "goddard_seq1", "goddard_seq2", "fast_object",
                              "dynamic_light", "synthetic_pan"],
                     help="shots (by name) that also run each preset (default: all)")
+    ap.add_argument("--points", type=parse_points, default=[],
+                    help="more (radius, search) points of the full pipeline on every shot, "
+                         "'r,search;r,search' (the defaults otherwise)")
     ap.add_argument("--markdown-only", action="store_true",
                     help="print (and with --update-docs write) the tables of an existing --json")
     a = ap.parse_args(argv)
@@ -315,6 +320,10 @@ def main(argv=None) -> int:
                 for p in PRESET_NAMES:
                     add(f"preset:{p}", *run_pipeline(shot, device, work / shot.name, p,
                                                      lambda s, p=p: apply_preset(s, p, explicit=set(shot.base))))
+            for r, k in a.points:   # other (radius, search) points of the trade, on every shot
+                add(f"point:r={r}, search {k}",
+                    *run_pipeline(shot, device, work / shot.name, f"r{r}s{k}",
+                                  lambda s, r=r, k=k: dataclasses.replace(s, radius=r, search=k)))
             if not a.no_oidn and oidn.available():   # Goddard has no guides: colour only
                 add("oidn", *run_oidn(shot, work / shot.name / "oidn"), dev="CPU (OIDN, 2 cores)")
             if shot.cpp:

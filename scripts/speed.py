@@ -45,7 +45,7 @@ import sys
 import time
 from pathlib import Path
 
-from harness import CPP_SECONDS_512, ROOT, update_docs  # scripts/ is on sys.path
+from harness import CPP_SECONDS_512, ROOT, parse_points, update_docs  # scripts/ is on sys.path
 
 import numpy as np
 
@@ -361,6 +361,11 @@ def run_presets(device, a, rep):
                       "finish_s": None if fin is None else fin["median"],
                       "total_s": res["wall_median"] + (0.0 if fin is None else fin["median"])}
         print(f"preset {name}: {rows[name]}", flush=True)
+    for r, k in a.points:   # other (radius, search) points of the trade, stage 4 by NLM
+        res = run_config(device, 1080, 1920, r, 3, a.target_repeat, search=k, read="nearest")
+        rows[f"r={r}, search {k}"] = {"stages_s": res["wall_median"], "finish_s": None,
+                                      "total_s": res["wall_median"]}
+        print(f"r={r}, search {k}: {rows[f'r={r}, search {k}']}", flush=True)
     peer = oidn_time(1080, 1920, quality="high")
     rep["presets_1080p"] = {"presets": rows, "oidn_high_s": None if peer is None else peer["median"],
                             "loadavg": os.getloadavg()}
@@ -407,6 +412,8 @@ def main(argv=None) -> int:
     ap.add_argument("--axes", nargs="+", default=["resolution", "radius", "search", "window"],
                     choices=["resolution", "radius", "search", "window"],
                     help="the scaling table's axes (--sections scaling)")
+    ap.add_argument("--points", type=parse_points, default=[],
+                    help="section presets: more (radius, search) points, 'r,search;r,search'")
     ap.add_argument("--scaling-base", type=float, default=0.0625,
                     help="MP of the radius and window rows of the scaling table")
     a = ap.parse_args(argv)

@@ -62,3 +62,11 @@ def test_stage4_mode_leaves_the_pixels_alone(device):
         outs.append(np.stack(got))
     for o in outs[1:]:
         assert np.array_equal(outs[0].view(np.uint32), o.view(np.uint32))
+
+
+def test_points_option_parses_radius_search_pairs_and_refuses_others():
+    import argparse
+    assert speed.parse_points("2,2; 1,4") == [(2, 2), (1, 4)]
+    for bad in ("2", "2,2,2", "a,b", ";"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            speed.parse_points(bad)
