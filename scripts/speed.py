@@ -346,33 +346,57 @@ def pocl_isa(kernel: str) -> list:
 
 # ----------------------------------------------------------------------------- OIDN
 def run_presets(device, a, rep):
-    """Each preset at 1920x1080, with guides, in one process with OIDN high per frame: the
-    device stages through the preset's knobs (Bench) plus, for a preset with the OIDN finisher,
-    OIDN at its quality on the frame (the pipeline runs it on the host after the stages)."""
+    """Each preset, and each --points (radius, search), at 1920x1080 with guides, interleaved in
+    one process with OIDN high per frame: round i times frame i of every configuration and one
+    OIDN high run (the machine's speed moves between minutes; the ratios are the figures). A
+    configuration's time is its device stages (Bench) plus, for a preset with the OIDN
+    finisher, OIDN at that quality on the frame (the pipeline runs it on the host after them)."""
+    from quieten import oidn
     from quieten.presets import PRESET_NAMES, preset_values
-    rows = {}
+    configs = {}
     for name in PRESET_NAMES:
         v = preset_values(name)
-        knobs = {k: v[k] for k in ("search", "read", "spatial", "finish") if k in v}
-        res = run_config(device, 1080, 1920, v["radius"], v["window"], a.target_repeat, **knobs)
-        fin = oidn_time(1080, 1920, quality=v.get("finish_quality", "high")) \
-            if v.get("finish") == "oidn" else None
-        rows[name] = {"stages_s": res["wall_median"],
-                      "finish_s": None if fin is None else fin["median"],
-                      "total_s": res["wall_median"] + (0.0 if fin is None else fin["median"])}
-        print(f"preset {name}: {rows[name]}", flush=True)
-    for r, k in a.points:   # other (radius, search) points of the trade, stage 4 by NLM
-        res = run_config(device, 1080, 1920, r, 3, a.target_repeat, search=k, read="nearest")
-        rows[f"r={r}, search {k}"] = {"stages_s": res["wall_median"], "finish_s": None,
-                                      "total_s": res["wall_median"]}
-        print(f"r={r}, search {k}: {rows[f'r={r}, search {k}']}", flush=True)
-    peer = oidn_time(1080, 1920, quality="high")
-    rep["presets_1080p"] = {"presets": rows, "oidn_high_s": None if peer is None else peer["median"],
-                            "loadavg": os.getloadavg()}
-    if peer is not None:
+        configs[name] = (v["radius"], v["window"],
+                         {k: v[k] for k in ("search", "read", "spatial", "finish") if k in v},
+                         v.get("finish_quality", "high") if v.get("finish") == "oidn" else None)
+    for r, k in a.points:   # other points of the trade, stage 4 by NLM, the other knobs default
+        configs[f"r={r}, search {k}"] = (r, 3, {"search": k, "read": "nearest"}, None)
+    benches = {name: ready_bench(device, 1080, 1920, r, K, **knobs)
+               for name, (r, K, knobs, _) in configs.items()}
+    has_oidn = oidn.available()
+    first = make_frames(1080, 1920, 1)[0]
+    vals, alb, nrm = first[0], first[4][:3], first[4][3:]   # the frames' own guides
+
+    def oidn_run(quality):
+        t0 = time.perf_counter()
+        oidn.denoise_oidn(vals, alb, nrm, hdr=True, quality=quality)
+        return time.perf_counter() - t0
+    if has_oidn:
+        oidn_run("high")   # warm-up: OIDN's first call builds its filter
+    stages = {name: [] for name in configs}
+    finish = {name: [] for name in configs}
+    peer = []
+    for i in range(a.target_repeat):
+        for name, (r, _, _, fq) in configs.items():
+            stages[name].append(benches[name].frame(r + 1 + i)[0])
+            if fq is not None and has_oidn:
+                finish[name].append(oidn_run(fq))
+        if has_oidn:
+            peer.append(oidn_run("high"))
+    rows = {}
+    for name, (_, _, _, fq) in configs.items():
+        st = statistics.median(stages[name])
+        fin = statistics.median(finish[name]) if finish[name] else None
+        rows[name] = {"stages_s": st, "finish_s": fin, "total_s": st + (fin or 0.0),
+                      "stages_runs": stages[name], "finish_runs": finish[name]}
+        print(f"{name}: {rows[name]}", flush=True)
+    high = statistics.median(peer) if peer else None
+    rep["presets_1080p"] = {"presets": rows, "oidn_high_s": high, "oidn_high_runs": peer,
+                            "rounds": a.target_repeat, "loadavg": os.getloadavg()}
+    if high is not None:
         for name, r in rows.items():
-            print(f"  {name}: {r['total_s']:.3f} s = {r['total_s'] / peer['median']:.2f}x OIDN "
-                  f"high's time ({peer['median']:.3f} s)", flush=True)
+            print(f"  {name}: {r['total_s']:.3f} s = {r['total_s'] / high:.2f}x OIDN "
+                  f"high's time ({high:.3f} s)", flush=True)
 
 
 def oidn_time(h, w, repeat=3, quality="high"):
