@@ -32,8 +32,8 @@ PRESETS = MappingProxyType({
     "quality": MappingProxyType({"radius": 2, "window": 7, "search": 4, "read": "nearest",
                                  "temporal": True, "spatial": True}),   # = the defaults
     # the temporal stages (r = 1) and OIDN's fast model on their blend, stage 4 off (--spatial
-    # auto): lower error and flicker than OIDN high per frame on both Cycles shots in 0.72x its
-    # time at 1080p (docs/benchmarks.md "Presets"); needs pyoidn (pip install quieten[oidn]),
+    # auto): lower error, flicker and time than OIDN high per frame on every shot in ../shared
+    # (docs/benchmarks.md "Presets"); needs pyoidn (pip install quieten[oidn]),
     # and says so before any frame when it is missing
     "oidn": MappingProxyType({"radius": 1, "window": 3, "search": 2, "read": "nearest",
                               "temporal": True, "spatial": True, "finish": "oidn",
