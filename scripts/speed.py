@@ -387,7 +387,9 @@ def run_presets(device, a, rep):
     for name, (_, _, _, fq) in configs.items():
         st = statistics.median(stages[name])
         fin = statistics.median(finish[name]) if finish[name] else None
-        rows[name] = {"stages_s": st, "finish_s": fin, "total_s": st + (fin or 0.0),
+        # a finisher's preset without pyoidn has no whole time, not its stages' alone
+        total = None if fq is not None and fin is None else st + (fin or 0.0)
+        rows[name] = {"stages_s": st, "finish_s": fin, "total_s": total,
                       "stages_runs": stages[name], "finish_runs": finish[name]}
         print(f"{name}: {rows[name]}", flush=True)
     high = statistics.median(peer) if peer else None
@@ -395,6 +397,8 @@ def run_presets(device, a, rep):
                             "rounds": a.target_repeat, "loadavg": os.getloadavg()}
     if high is not None:
         for name, r in rows.items():
+            if r["total_s"] is None:
+                continue
             print(f"  {name}: {r['total_s']:.3f} s = {r['total_s'] / high:.2f}x OIDN "
                   f"high's time ({high:.3f} s)", flush=True)
 
@@ -441,6 +445,10 @@ def main(argv=None) -> int:
     ap.add_argument("--scaling-base", type=float, default=0.0625,
                     help="MP of the radius and window rows of the scaling table")
     a = ap.parse_args(argv)
+    for opt, n in (("--target-repeat", a.target_repeat),
+                   ("--repeat", a.repeat if "scaling" in a.sections else 1)):
+        if not 1 <= n <= 8:   # a Bench holds 2 r + 9 frames: 8 to time after its first
+            ap.error(f"{opt} must be 1..8, not {n}")
     if a.markdown_only:
         rep = json.loads(a.json.read_text())
         if "target" in rep:   # rates from the stored times, with this script's work models
