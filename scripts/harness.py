@@ -8,7 +8,6 @@ the checkout; each script's ``--data`` overrides both.
 from __future__ import annotations
 
 import argparse
-
 import dataclasses
 import json
 import os
@@ -288,3 +287,8 @@ def parse_points(text: str) -> list[tuple[int, int]]:
     if not pts or any(len(p) != 2 for p in pts):
         raise argparse.ArgumentTypeError(f"{text!r}: expected 'radius,search;radius,search'")
     return pts
+
+
+def point_label(radius: int, search: int) -> str:
+    """How the scripts name a --points entry in their tables and json."""
+    return f"r={radius}, search {search}"

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from harness import (CPP_SECONDS_512, DATA, ROOT, Gathered, Shot, cycles_shot, device_label,
-                     parse_points, read_rgb, score, shot_by_key, shot_settings,
+                     parse_points, point_label, read_rgb, score, shot_by_key, shot_settings,
                      update_docs)  # scripts/ is on sys.path
 
 CROP = 96                   # side of the square crops in the PNGs
@@ -321,7 +321,7 @@ def main(argv=None) -> int:
                     add(f"preset:{p}", *run_pipeline(shot, device, work / shot.name, p,
                                                      lambda s, p=p: apply_preset(s, p, explicit=set(shot.base))))
             for r, k in a.points:   # other (radius, search) points of the trade, on every shot
-                add(f"point:r={r}, search {k}",
+                add(f"point:{point_label(r, k)}",
                     *run_pipeline(shot, device, work / shot.name, f"r{r}s{k}",
                                   lambda s, r=r, k=k: dataclasses.replace(s, radius=r, search=k)))
             if not a.no_oidn and oidn.available():   # Goddard has no guides: colour only

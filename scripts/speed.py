@@ -45,7 +45,8 @@ import sys
 import time
 from pathlib import Path
 
-from harness import CPP_SECONDS_512, ROOT, parse_points, update_docs  # scripts/ is on sys.path
+from harness import (CPP_SECONDS_512, ROOT, parse_points, point_label,  # scripts/ is on sys.path
+                     update_docs)
 
 import numpy as np
 
@@ -351,7 +352,6 @@ def run_presets(device, a, rep):
     OIDN high run (the machine's speed moves between minutes; the ratios are the figures). A
     configuration's time is its device stages (Bench) plus, for a preset with the OIDN
     finisher, OIDN at that quality on the frame (the pipeline runs it on the host after them)."""
-    from quieten import oidn
     from quieten.presets import PRESET_NAMES, preset_values
     configs = {}
     for name in PRESET_NAMES:
@@ -360,17 +360,11 @@ def run_presets(device, a, rep):
                          {k: v[k] for k in ("search", "read", "spatial", "finish") if k in v},
                          v.get("finish_quality", "high") if v.get("finish") == "oidn" else None)
     for r, k in a.points:   # other points of the trade, stage 4 by NLM, the other knobs default
-        configs[f"r={r}, search {k}"] = (r, 3, {"search": k, "read": "nearest"}, None)
+        configs[point_label(r, k)] = (r, 3, {"search": k, "read": "nearest"}, None)
     benches = {name: ready_bench(device, 1080, 1920, r, K, **knobs)
                for name, (r, K, knobs, _) in configs.items()}
-    has_oidn = oidn.available()
-    first = make_frames(1080, 1920, 1)[0]
-    vals, alb, nrm = first[0], first[4][:3], first[4][3:]   # the frames' own guides
-
-    def oidn_run(quality):
-        t0 = time.perf_counter()
-        oidn.denoise_oidn(vals, alb, nrm, hdr=True, quality=quality)
-        return time.perf_counter() - t0
+    oidn_run = oidn_runner(1080, 1920)
+    has_oidn = oidn_run is not None
     if has_oidn:
         oidn_run("high")   # warm-up: OIDN's first call builds its filter
     stages = {name: [] for name in configs}
@@ -403,18 +397,28 @@ def run_presets(device, a, rep):
                   f"high's time ({high:.3f} s)", flush=True)
 
 
-def oidn_time(h, w, repeat=3, quality="high"):
+def oidn_runner(h, w):
+    """quality -> seconds of one OIDN run on an h x w bench frame with its own guides; None
+    without pyoidn."""
     from quieten import oidn
     if not oidn.available():
         return None
     first = make_frames(h, w, 1)[0]
     vals, alb, nrm = first[0], first[4][:3], first[4][3:]   # the frames' own guides
-    times = []
-    for i in range(repeat + 1):
+
+    def run(quality="high"):
         t0 = time.perf_counter()
         oidn.denoise_oidn(vals, alb, nrm, hdr=True, quality=quality)
-        if i:
-            times.append(time.perf_counter() - t0)
+        return time.perf_counter() - t0
+    return run
+
+
+def oidn_time(h, w, repeat=3, quality="high"):
+    run = oidn_runner(h, w)
+    if run is None:
+        return None
+    run(quality)   # warm-up: OIDN's first call builds its filter
+    times = [run(quality) for _ in range(repeat)]
     return {"median": statistics.median(times), "runs": times}
 
 
