@@ -20,10 +20,13 @@ import fnmatch
 from dataclasses import dataclass
 
 from quieten import channels as chan
+from quieten import exr
 from quieten.errors import BadInputError
+from quieten.recognise import base_name
+from quieten.settings import stage4
 
 # Layers that are not light (their values do not add up to the beauty), by the normalised base
-# name (quieten.recognise._norm): depth, normals, ids, vectors, positions, albedo / colour
+# name (quieten.recognise.base_name): depth, normals, ids, vectors, positions, albedo / colour
 # passes, UV, coverage. Naming one as a light AOV is an error.
 _NON_ADDITIVE_WORDS = ("depth", "normal", "vector", "velocity", "motion", "pref", "position",
                        "albedo", "color", "colour", "crypto", "index", "alpha", "mist",
@@ -35,8 +38,7 @@ _NON_ADDITIVE_EXACT = ("z", "p", "n", "id", "uv", "ao", "mv", "fwd", "forward", 
 
 def non_additive(layer: str) -> str | None:
     """Why ``layer`` is not a light pass (its base name says depth, normal, id, ...), or None."""
-    from quieten.recognise import _norm
-    n = _norm(layer)
+    n = base_name(layer)
     if n in _NON_ADDITIVE_EXACT:
         return n
     return next((w for w in _NON_ADDITIVE_WORDS if w in n), None)
@@ -57,7 +59,6 @@ def _components(chs: list[str]) -> list[str]:
 
 def _layer_channels(image, layer: str) -> list[str]:
     """The channels of ``layer`` that are denoised (as a --pass: alpha dropped; UINT refused)."""
-    from quieten import exr
     part, chs = image.locate(layer)
     if len(chs) == 4 and chs[3].rsplit(".", 1)[-1] in ("A", "a"):
         chs = chs[:3]
@@ -91,14 +92,13 @@ def expand(patterns: list[str], image, exclude: set[str]) -> list[str]:
 
 def resolve(settings, image, passes) -> None:
     """Attach the light AOVs of ``settings.light_aovs`` to the first (main) pass of ``passes``
-    (quieten.pipeline.PassPlan, its ``channels`` extended), from the first frame ``image``.
+    (quieten.shot.plan.PassPlan, its ``channels`` extended), from the first frame ``image``.
     ``BadInputError`` (exit 2, one line) for what cannot be co-denoised."""
     if not settings.light_aovs:
         return
     if settings.rules != "normal":
         raise BadInputError("--light-aov needs the normal rules: the author's rules "
                             "(--rules goddard) reproduce his program, which has no light AOVs")
-    from quieten.stages.stage_set import stage4
     if stage4(settings) == "goddard":
         raise BadInputError("--light-aov needs stage 4's NLM filter (the default) or "
                             "--no-spatial: --spatial goddard weighs each channel on its own, "

@@ -16,7 +16,7 @@ from quieten.errors import QuietenError
 from quieten.settings import RULES, RULES_ALIASES, Knob, knobs
 from quieten.version import __version__
 
-log = logging.getLogger("quieten")
+log = logging.getLogger(__name__)
 
 EXIT_CODES = f"""exit status:
   {errors.EXIT_OK}    every requested frame was written
@@ -221,7 +221,7 @@ def denoise_settings(ns: argparse.Namespace):
 
 
 def _cmd_denoise(ns) -> int:
-    from quieten.pipeline import denoise
+    from quieten.shot.run import denoise
     result = denoise(denoise_settings(ns))
     return errors.EXIT_OK if result.complete else errors.EXIT_IO
 

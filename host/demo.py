@@ -8,10 +8,10 @@ import numpy as np
 
 from quieten import exr, metrics, synthetic
 from quieten.frames import FramePattern
-from quieten.pipeline import denoise
+from quieten.shot.run import denoise
 from quieten.settings import Settings
 
-log = logging.getLogger("quieten")
+log = logging.getLogger(__name__)
 
 
 def run_demo(folder: str | Path = "quieten-demo", device: str | None = None,

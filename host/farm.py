@@ -34,7 +34,7 @@ from quieten.errors import BadInputError, DeviceError, QuietenError
 from quieten.frames import frames_text
 from quieten.settings import Settings
 
-log = logging.getLogger("quieten")
+log = logging.getLogger(__name__)
 
 EVENT_TOPIC = "quieten-farm"      # workers announce chunk starts on this Dask event topic
 DEFAULT_CHUNK = 10
@@ -99,13 +99,14 @@ def _drop_device(spec: str | None) -> None:
 
 def _worker_logging() -> None:
     # worker processes have no handler for "quieten": without one the per-frame lines are lost
-    if not log.handlers:
+    package = logging.getLogger("quieten")  # every quieten module's logger is a child of it
+    if not package.handlers:
         h = logging.StreamHandler(sys.stderr)
         h.setFormatter(logging.Formatter("%(asctime)s quieten[worker %(process)d] %(levelname)s: "
                                          "%(message)s", datefmt="%Y-%m-%dT%H:%M:%S"))
-        log.addHandler(h)
-        log.setLevel(logging.INFO)
-        log.propagate = False
+        package.addHandler(h)
+        package.setLevel(logging.INFO)
+        package.propagate = False
 
 
 class _Silent:
@@ -145,7 +146,7 @@ def run_chunk(settings: Settings, index: int, frames: str, attempt: int) -> dict
               "traceback": None}
     den = None
     try:
-        from quieten.pipeline import ShotDenoiser
+        from quieten.shot.run import ShotDenoiser
         device = _worker_device(spec)
         report["device"] = device.info.describe()
         # a retry keeps the frames the failed attempt completed (atomic renames: whole files)
@@ -335,7 +336,7 @@ def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str
     if settings.shot_range is None:
         # every chunk must see one shot range: fixed here, once, from the frames on disk
         from quieten.frames import FramePattern
-        from quieten.pipeline import shot_frames
+        from quieten.shot.job import shot_frames
         inp = FramePattern(settings.input)
         shot, step = shot_frames(settings, inp, inp.existing_frames())
         settings = dataclasses.replace(settings, shot_range=f"{shot[0]}-{shot[-1]}x{step}")

@@ -48,7 +48,7 @@ def recognise_renderer(headers: list[dict], layer_names: list[str]) -> tuple[str
         return "Blender", ", ".join(why) + " (no cycles.* attributes: Eevee or Workbench?)"
     if any(k == "quieten.synthetic" for k in keys):
         return "quieten.synthetic", "quieten.synthetic header"
-    lowered = {_norm(n) for n in layer_names}
+    lowered = {base_name(n) for n in layer_names}
     for name, prefixes, soft, hints in _RENDERERS:
         why = []
         hk = sorted(k for k in keys if k.lower().startswith(prefixes))
@@ -64,7 +64,7 @@ def recognise_renderer(headers: list[dict], layer_names: list[str]) -> tuple[str
     return "unknown", "no renderer-specific header attribute or channel name"
 
 
-def _norm(layer: str) -> str:
+def base_name(layer: str) -> str:
     """Base pass name, lower case, no separators: ``ViewLayer.Diffuse Direct`` -> ``diffusedirect``."""
     base = layer.rsplit(".", 1)[-1] if "." in layer else layer
     return re.sub(r"[\s_\-]+", "", base).lower()
@@ -87,7 +87,7 @@ _OTHER_MOTION = ("vector", "velocity", "vrayvelocity", "dpdtime", "motionvector"
 
 
 def _classify(name: str) -> str:
-    n = _norm(name)
+    n = base_name(name)
     if any(w in n for w in _DATA_FIRST):
         return "data"
     if n in _SKIP or any(n.startswith(w) for w in ("emit", "emission", "emissive", "selfillum",
@@ -146,7 +146,7 @@ def recognise(image) -> Layout:
     layer_names = [n for n, _ in cands]
     renderer, why = recognise_renderer(
         headers, layer_names + [c for p in image.parts for c in p.channel_types])
-    by_norm = [(name, chs, _norm(name)) for name, chs in cands]
+    by_norm = [(name, chs, base_name(name)) for name, chs in cands]
     blender = renderer.startswith("Blender")
     uint = {c for p in image.parts for c, t in p.channel_types.items()
             if t is not None and getattr(t, "name", str(t)).endswith("UINT")}
@@ -193,7 +193,7 @@ def recognise(image) -> Layout:
     denoise = [(n, chs, _classify(n)) for n, chs in cands if len(chs) >= 3]
     denoise = [(n, chs, c) for n, chs, c in denoise if c in ("beauty", "light")
                and not set(chs[:3]) & uint]
-    if blender and any(_norm(n) == "combined" for n, _, _ in denoise):
+    if blender and any(base_name(n) == "combined" for n, _, _ in denoise):
         denoise = [(n, chs, c) for n, chs, c in denoise if n != ""]  # no stray default layer
     skips = [(n, chs) for n, chs in cands if len(chs) >= 3 and _classify(n) == "skip"]
     used = {ident[0] if ident else None, motion[0] if motion else None}

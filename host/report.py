@@ -37,11 +37,15 @@ from pathlib import Path
 
 import numpy as np
 
-from quieten import exr, metrics, motion, plots
+from quieten import errors, exr, metrics, motion, plots
 from quieten.errors import BadInputError, OutputError
 from quieten.frames import FramePattern, frames_text, parse_frames
+from quieten.settings import Settings
+from quieten.shot.job import sequence_step  # the run's own rule for the frame step
+from quieten.shot.outputs import TIMING_ATTRIBUTE, confidence_channel
+from quieten.shot.plan import denoised_channels
 
-log = logging.getLogger("quieten")
+log = logging.getLogger(__name__)
 
 SHEET_FRAMES = 3     # frames on the before/after sheet: first, middle, last
 SHEET_WIDTH = 960    # wider frames are shown on the sheet as every k-th pixel (the crops are 1:1)
@@ -158,7 +162,6 @@ def _json_attr(header: dict, name: str):
 def resolve_inputs(inp, denoised, reference=None, frames=None, pass_name="") -> Inputs:
     """Patterns, frames and the checks that need no pixels; ``BadInputError`` naming what does
     not match."""
-    from quieten.pipeline import _sequence_step  # the pipeline's own rule for the frame step
     ip, dp = FramePattern(inp), FramePattern(denoised)
     rp = FramePattern(reference) if reference else None
     in_frames = ip.existing_frames()
@@ -188,7 +191,7 @@ def resolve_inputs(inp, denoised, reference=None, frames=None, pass_name="") -> 
         if len(ref_missing) == len(wanted):
             raise BadInputError(f"{rp.path(wanted[0])}: no reference frame of the report's "
                                 f"frames exists ({wanted[0]}-{wanted[-1]})")
-    return Inputs(ip, dp, rp, wanted, pass_name or "", _sequence_step(in_frames), in_frames,
+    return Inputs(ip, dp, rp, wanted, pass_name or "", sequence_step(in_frames), in_frames,
                   ref_missing)
 
 
@@ -218,12 +221,10 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
     """Read the shot, measure it, write the page to ``output`` atomically; returns its path and
     every number it shows (``data``, also embedded in the page as JSON)."""
     plt = plots.pyplot()  # first: no matplotlib, no work done
-    from quieten.pipeline import TIMING_ATTRIBUTE, _denoised_channels, confidence_channel
-    from quieten.settings import Settings
     io_ = resolve_inputs(inp, denoised, reference, frames, pass_name)
     layer = io_.pass_name
     first_in = exr.read_header(io_.inp.path(io_.frames[0]))
-    channels = _denoised_channels(first_in, layer)  # what the pipeline denoises (alpha kept out)
+    channels = denoised_channels(first_in, layer)  # what the pipeline denoises (alpha kept out)
     nch = len(channels)
     first_den = exr.read_header(io_.den.path(io_.frames[0]))
     den_part = _locate_denoised(first_den, layer)
@@ -699,7 +700,6 @@ def add_report_parser(sub) -> None:
 
 
 def cmd_report(ns) -> int:
-    from quieten import errors
     if not math.isfinite(ns.exposure):
         raise BadInputError(f"option --exposure: {ns.exposure} is not a finite number")
     rep = build_report(ns.input, ns.denoised, ns.output, ns.reference, ns.frames, ns.pass_name,

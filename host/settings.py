@@ -19,7 +19,7 @@ ZERO_MOTION = ("auto", "trust", "invalid")
 ACCEPT_MODES = ("on", "off")
 MU_MODES = ("mean", "blend")
 RULES = ("normal", "goddard")
-SPATIAL_FILTERS = ("auto", "nlm", "goddard")   # stage 4: quieten.stages.stage_set.stage4
+SPATIAL_FILTERS = ("auto", "nlm", "goddard")   # stage 4: stage4() below
 RULES_ALIASES = {"reference": "goddard"}   # --stats reference, the old spelling
 FINISHES = ("none", "oidn")
 OIDN_QUALITIES = ("fast", "balanced", "high", "default")
@@ -366,3 +366,17 @@ def parse_bytes(text: str) -> int:
         raise BadInputError(f"option --max-memory: {text!r} is not a size such as 512M or 2G")
     scale = {"": 1, "k": 2 ** 10, "m": 2 ** 20, "g": 2 ** 30, "t": 2 ** 40}[m.group(2).lower()]
     return int(float(m.group(1)) * scale)
+
+
+def stage4(s) -> str | None:
+    """The filter a pass's stage 4 runs: 'nlm' (quieten.stages.nlm_filter), 'goddard' (the
+    paper's, quieten.stages.spatial_filter: --spatial goddard, and always under --rules
+    goddard) or None (--no-spatial; --spatial auto before the OIDN finisher, which does better
+    on the temporal blend than on stage 4's output: docs/benchmarks.md 'Stage 4: NLM')."""
+    if not s.spatial:
+        return None
+    if s.rules != "normal":
+        return "goddard"
+    if s.spatial_filter == "auto":
+        return None if s.finish == "oidn" else "nlm"
+    return s.spatial_filter

@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     from quieten import metrics
     from quieten.device import Device
-    from quieten.pipeline import denoise
+    from quieten.shot.run import denoise
     from quieten.settings import Settings
 
     d = a.data / "cycles" / SHOT

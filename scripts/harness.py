@@ -239,14 +239,14 @@ def score(shot: Shot, images: dict, with_flip: bool = True) -> dict:
 # ----------------------------------------------------------------------------- the window loop
 class Gathered:
     """Stage 2's aligned window per frame, through the pipeline's own plan and window
-    (quieten.window.Window, the one window loop). ``ident=False`` drops the identifier (no
+    (quieten.shot.window.Window, the one window loop). ``ident=False`` drops the identifier (no
     rejection: the textbook mean along the motion)."""
 
     def __init__(self, shot: Shot, device, ident: bool = True, **kw):
         from quieten import exr
         from quieten.frames import FramePattern
-        from quieten.pipeline import make_plan
-        from quieten.window import Window
+        from quieten.shot.plan import make_plan
+        from quieten.shot.window import Window
         s = shot_settings(shot, "unused.####.exr", spatial=False, **kw)
         if not ident:
             s = dataclasses.replace(s, ident=None)
@@ -261,7 +261,7 @@ class Gathered:
 
     def window(self, f: int):
         """(samples (S,C,H,W), valid (S,H,W)) of frame f, and the seconds the device took."""
-        from quieten.pipeline import load_frame
+        from quieten.shot.inputs import load_frame
         r = self.plan.radius
         needed = [f + k for k in range(-r, r + 1) if f + k in self.existing]
         self.win.evict_before(needed[0])

@@ -3,7 +3,7 @@
     python scripts/nlm_sweep.py --shots fast_object dynamic_light goddard0 goddard1 goddard2 \\
         --grid "search=2;patch=1;nlm_k=0.3,0.45,0.6" --json build/nlm_sweep.json
 
-The pipeline (quieten.pipeline.denoise with the shot's settings, --spatial nlm) runs once per
+The pipeline (quieten.shot.run.denoise with the shot's settings, --spatial nlm) runs once per
 shot; what it hands stage 4 for each scored frame (stage 3's blend and stats, the centre frame's
 guides and their bandwidths) is captured, and stage 4 (quieten.stages.nlm_filter.NLMFilter, the
 same kernel) is rerun on it for each grid point: the pixels are those the pipeline would write
@@ -45,7 +45,7 @@ def parse_grid(text: str) -> list[dict]:
 
 def capture(shot, device, workdir: Path, overrides: dict | None = None):
     """Run the pipeline once; per scored frame what stage 4 received, and stage 3's blend."""
-    from quieten.pipeline import denoise
+    from quieten.shot.run import denoise
     import pyopencl as cl
 
     from quieten.stages import nlm_filter

@@ -99,12 +99,12 @@ def _driver(argv: list[str]) -> int:
     if argv and argv[0] == TILES_CASE:
         return _tiles(dev)
     if band is not None:
-        from quieten import pipeline
+        from quieten.shot import ring, run
 
         def rows(self, plan):  # the smallest band the halo allows (as a tight --max-memory)
-            halo = pipeline.band_halo(plan, 1.0)  # the synthetic pan: < 1 px per frame
+            halo = ring.band_halo(plan, 1.0)  # the synthetic pan: < 1 px per frame
             return min(plan.height - 1, 2 * halo + 1 + 2)
-        pipeline.ShotDenoiser._band_rows = rows
+        run.ShotDenoiser._band_rows = rows
     from quieten.cli import main
     return main(argv)
 

@@ -10,7 +10,7 @@ pan (quieten.synthetic, exact clean reference and motion). Methods, each on the 
   noisy        the input frame
   mean         plain temporal mean of the window along the renderer's motion (stage 2 gather
                without identifier rejection, then an unweighted mean of the valid samples)
-  stage3       quieten stages 1-3 only: Settings(spatial=False) through quieten.pipeline.denoise
+  stage3       quieten stages 1-3 only: Settings(spatial=False) through quieten.shot.run.denoise
   stage4       stage 4 on the aligned window without the blend: the gathered samples (stage 2,
                with rejection), their plain statistics, stage 4 with mu='mean' (the author's
                method; radius 0 would give one sample, zero variance and stage 4 returns the
@@ -54,7 +54,7 @@ CROP = 96                   # side of the square crops in the PNGs
 def run_pipeline(shot: Shot, device, workdir: Path, tag: str, settings_fn):
     """denoise() over the shot's frames; (frame -> image, seconds per frame)."""
     from quieten.frames import FramePattern
-    from quieten.pipeline import denoise
+    from quieten.shot.run import denoise
     out = str(workdir / tag / "o.####.exr")
     s = settings_fn(shot_settings(shot, out))
     # no warm-up frame: programs come from PoCL's/pyopencl's binary cache; a user pays that too

@@ -13,7 +13,7 @@ and the bound it hits; the 200x-the-author's-C++ target; OIDN per frame; a scali
       PoCL's CPU device holds the device buffers too; the first frame after the buffers are
       allocated pays their first-touch page faults, hence medians of 3)
 
-How: the pipeline's own plan and window (quieten.pipeline, quieten.window)
+How: the pipeline's own plan and window (quieten.shot.plan, quieten.shot.window)
 on an in-memory synthetic shot (smooth texture x log-normal noise, a uniform 1.3, 0.4 px/frame
 pan, Pref constant on the moving surface, forward vectors only, so stage 1 runs), one pass, RGB.
 A written frame in steady state costs one frame entering the ring (upload + stage 1) and stages
@@ -83,14 +83,14 @@ def make_frames(h, w, n, seed=0, vx=1.3, vy=0.4):
 
 class Bench:
     """One (size, radius, window) configuration on the pipeline's own window
-    (quieten.window.Window: the ring and the stages on it)."""
+    (quieten.shot.window.Window: the ring and the stages on it)."""
 
     def __init__(self, device, h, w, radius, window, read="nearest", spatial=True, temporal=True,
                  aovs=0, guides=True, **extra):
         from quieten.aovs import LightAov
-        from quieten.pipeline import PassPlan, Plan
+        from quieten.shot.plan import PassPlan, Plan
         from quieten.settings import Settings
-        from quieten.window import Window
+        from quieten.shot.window import Window
         s = Settings(input="x.####.exr", output="y.####.exr", ident="Pref", motion="motion",
                      radius=radius, window=window, read=read, spatial=spatial,
                      temporal=temporal, **extra).validate()
@@ -101,7 +101,7 @@ class Bench:
         p = PassPlan("", ["R", "G", "B"] + [c for a in light for c in a.channels], s, light)
         self.aovs = aovs
         from quieten import guides as qguides
-        from quieten.stages.stage_set import stage4
+        from quieten.settings import stage4
         feats = [qguides.Feature("albedo", "albedo", 3), qguides.Feature("normal", "normal", 3)] \
             if guides else []
         self.plan = Plan([p], radius, "Pref", "distance", 3,
@@ -121,7 +121,7 @@ class Bench:
 
     def _insert(self, t):
         from quieten import guides as qguides
-        from quieten.pipeline import FrameInputs
+        from quieten.shot.inputs import FrameInputs
         vals, fwd, fv, pref, guides = self.frames[t]
         g = guides if self.plan.guide_ring else None
         if g is not None and t not in self.spreads:  # the reader thread's work, not timed

@@ -29,7 +29,7 @@ def _child(spec: dict) -> dict:
     """One measured run, in its own process."""
     import resource
     from quieten.device import Device
-    from quieten.pipeline import denoise
+    from quieten.shot.run import denoise
     from quieten.progress import Progress
     from quieten.settings import Settings
     import logging

@@ -146,7 +146,8 @@ def check_pipeline(device, width=512, height=80, read="bilinear") -> list[str]:
     """A pan shot denoised twice whole and once in bands: bit-identical EXRs."""
     from quieten import exr, synthetic
     from quieten.frames import FramePattern
-    from quieten.pipeline import band_halo, denoise, device_bytes
+    from quieten.shot.ring import band_halo, device_bytes
+    from quieten.shot.run import denoise
     from quieten.settings import Settings
     fails = []
     with tempfile.TemporaryDirectory() as tmp:

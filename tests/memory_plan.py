@@ -1,7 +1,8 @@
 """What a window really allocates on the device against what the memory plan says
-(quieten.pipeline.device_bytes), for the tests that bound one by the other."""
-from quieten.pipeline import device_bytes, load_frame
-from quieten.window import Window
+(quieten.shot.ring.device_bytes), for the tests that bound one by the other."""
+from quieten.shot.inputs import load_frame
+from quieten.shot.ring import device_bytes
+from quieten.shot.window import Window
 
 
 def allocated_and_planned(device, plan, settings, pattern, frames):

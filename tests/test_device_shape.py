@@ -16,7 +16,7 @@ from quieten import exr
 from quieten.device import (GPU_GROUP_ITEMS, GPU_GROUP_X, VEC_GROUP, Device, DeviceInfo,
                             DeviceShape, choose_shape)
 from quieten.errors import DeviceError
-from quieten.pipeline import denoise
+from quieten.shot.run import denoise
 from quieten.settings import Settings
 from quieten.synthetic import make_shot
 

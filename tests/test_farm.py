@@ -10,7 +10,7 @@ from quieten import errors, synthetic
 from quieten.errors import BadInputError
 from quieten.farm import frames_text, run_farm, split_chunks
 from quieten.frames import FramePattern
-from quieten.pipeline import denoise
+from quieten.shot.run import denoise
 from quieten.settings import Settings
 
 

@@ -29,7 +29,8 @@ import pytest
 from quieten import errors, exr, farm, synthetic
 from quieten.errors import BadInputError
 from quieten.frames import FramePattern
-from quieten.pipeline import MISSING_HANDLES_ATTRIBUTE, denoise
+from quieten.shot.job import MISSING_HANDLES_ATTRIBUTE
+from quieten.shot.run import denoise
 from quieten.presets import PRESET_NAMES, apply_preset
 from quieten.settings import Settings
 

@@ -218,7 +218,9 @@ import OpenEXR  # noqa: E402
 
 from quieten import exr, synthetic  # noqa: E402
 from quieten.frames import FramePattern  # noqa: E402
-from quieten.pipeline import denoise, device_bytes, make_plan  # noqa: E402
+from quieten.shot.plan import make_plan  # noqa: E402
+from quieten.shot.ring import device_bytes
+from quieten.shot.run import denoise
 from quieten.presets import apply_preset  # noqa: E402
 from quieten.settings import Settings  # noqa: E402
 

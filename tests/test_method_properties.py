@@ -30,7 +30,7 @@ import pytest
 
 from quieten import exr, synthetic
 from quieten.frames import FramePattern
-from quieten.pipeline import denoise
+from quieten.shot.run import denoise
 from quieten.settings import Settings
 from quieten.stages.backward_vectors import BackwardVectors
 from quieten.stages.acceptance import Acceptance

@@ -8,7 +8,7 @@ import pytest
 
 from quieten import exr, synthetic
 from quieten.frames import FramePattern
-from quieten.pipeline import denoise
+from quieten.shot.run import denoise
 from quieten.settings import Settings
 
 BAD = {(3, 6, 9): np.nan, (3, 11, 20): np.inf}  # (frame, y, x): value, channel 0 of the beauty

@@ -322,7 +322,7 @@ def test_search_zero_is_identity_without_guard(device):
 
 def test_output_depends_only_on_the_halo(device):
     """A pixel's output depends on the rows and columns within halo(search, patch) of it (what
-    quieten.pipeline.band_halo reserves for stage 4): a crop keeps its interior bit for bit."""
+    quieten.shot.ring.band_halo reserves for stage 4): a crop keeps its interior bit for bit."""
     rng = np.random.default_rng(6)
     b, cnt, var = _random(rng, 3, 30, 40)
     g = rng.random((3, 30, 40)).astype(np.float32)
@@ -520,7 +520,7 @@ def tiny_shot(tmp_path_factory):
 def _run(tiny_shot, tmp_path, device, name, **kw):
     from quieten import exr
     from quieten.frames import FramePattern
-    from quieten.pipeline import denoise
+    from quieten.shot.run import denoise
     from quieten.settings import Settings
     out = tmp_path / name / "o.####.exr"
     res = denoise(Settings(input=str(tiny_shot[1]), output=str(out), ident="Pref",

@@ -11,7 +11,8 @@ import pytest
 from quieten import exr, metrics, synthetic
 from quieten.errors import BadInputError
 from quieten.frames import FramePattern
-from quieten.pipeline import STALE_TEMP_S, denoise
+from quieten.shot.job import STALE_TEMP_S
+from quieten.shot.run import denoise
 from quieten.settings import Settings
 
 

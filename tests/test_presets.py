@@ -35,8 +35,8 @@ def test_the_oidn_preset_says_it_needs_pyoidn(tmp_path, monkeypatch):
     fails before any frame with the install hint (exit 2)."""
     import builtins
     from quieten import synthetic
-    from quieten.pipeline import denoise
-    from quieten.stages.stage_set import stage4
+    from quieten.shot.run import denoise
+    from quieten.settings import stage4
     s = apply_preset(Settings(input="in.####.exr", output="out.####.exr"), "oidn")
     assert s.finish == "oidn" and stage4(s) is None
     shot = synthetic.make_shot(16, 12, 3, camera="pan", spp=8, seed=1)

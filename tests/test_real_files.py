@@ -28,7 +28,7 @@ import pytest
 from quieten import cli, config, exr, nonfinite, recognise, synthetic
 from quieten.errors import BadInputError
 from quieten.frames import FramePattern
-from quieten.pipeline import denoise
+from quieten.shot.run import denoise
 from quieten.settings import COMPRESSIONS, Settings
 
 pytestmark = pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")

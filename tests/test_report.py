@@ -34,7 +34,7 @@ pytest.importorskip("matplotlib")
 from quieten import exr, metrics, synthetic  # noqa: E402
 from quieten.cli import main  # noqa: E402
 from quieten.frames import FramePattern  # noqa: E402
-from quieten.pipeline import denoise  # noqa: E402
+from quieten.shot.run import denoise  # noqa: E402
 from quieten.settings import Settings  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,7 +12,7 @@ import pytest
 from quieten import exr, synthetic
 from quieten.exr import TEMP_PREFIX
 from quieten.frames import FramePattern, parse_frames
-from quieten.pipeline import denoise
+from quieten.shot.run import denoise
 from quieten.settings import Settings
 
 FRAMES = 12

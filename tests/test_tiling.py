@@ -4,7 +4,8 @@ import pytest
 
 from quieten import exr, synthetic
 from quieten.frames import FramePattern
-from quieten.pipeline import band_layout, denoise, device_bytes
+from quieten.shot.ring import band_layout, device_bytes
+from quieten.shot.run import denoise
 from quieten.settings import Settings, parse_bytes
 
 

@@ -1,4 +1,4 @@
-"""The one window loop (quieten.window.Window) and the stages' declared needs.
+"""The one window loop (quieten.shot.window.Window) and the stages' declared needs.
 
 - Driving the Window by hand, as scripts do (evict, insert, choose, denoise), gives the bytes
   the pipeline writes: there is no second loop that could drift.
@@ -14,9 +14,12 @@ import pytest
 
 from quieten import exr, synthetic
 from quieten.frames import FramePattern
-from quieten.pipeline import band_halo, denoise, load_frame, make_plan
+from quieten.shot.inputs import load_frame
+from quieten.shot.plan import make_plan
+from quieten.shot.ring import band_halo
+from quieten.shot.run import denoise
 from quieten.settings import Settings
-from quieten.window import Window
+from quieten.shot.window import Window
 
 from memory_plan import allocated_and_planned
 

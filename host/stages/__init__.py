@@ -20,7 +20,7 @@ class Needs:
 # (stage 4's distances and sums, when run as passes: tiles=False; CPU devices tile by default):
 # a strip's planes are still in the cores' caches when the next pass reads them (docs/
 # benchmarks.md "Launch strips": best on the AVX-512 machine's 2 MiB L2, slower than one strip
-# on the AVX2 one's 512 KiB). Strips are not the pipeline's bands (quieten.window.
+# on the AVX2 one's 512 KiB). Strips are not the pipeline's bands (quieten.shot.window.
 # denoise_in_bands, for memory): they need no halo of their own.
 CPU_STRIP_ROWS = 128
 

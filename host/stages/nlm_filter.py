@@ -32,7 +32,7 @@ TILE_ROWS = 32
 
 
 def halo(search: int, patch: int) -> int:
-    """Rows beyond a band's own rows that stage 4 reads (quieten.pipeline.band_halo): the
+    """Rows beyond a band's own rows that stage 4 reads (quieten.shot.ring.band_halo): the
     search radius, the patch radius and the 3x3 variance box / firefly neighbours."""
     return int(search) + int(patch) + 1
 

@@ -8,26 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from quieten.settings import stage4
 from quieten.stages import nlm_filter
 from quieten.stages.backward_vectors import BackwardOptions, BackwardVectors
 from quieten.stages.acceptance import Acceptance
 from quieten.stages.spatial_filter import SpatialFilter
 from quieten.stages.temporal_blend import TemporalBlend
 from quieten.stages.temporal_gather import GatherOptions, TemporalGather
-
-
-def stage4(s) -> str | None:
-    """The filter a pass's stage 4 runs: 'nlm' (quieten.stages.nlm_filter), 'goddard' (the
-    paper's, quieten.stages.spatial_filter: --spatial goddard, and always under --rules
-    goddard) or None (--no-spatial; --spatial auto before the OIDN finisher, which does better
-    on the temporal blend than on stage 4's output: docs/benchmarks.md 'Stage 4: NLM')."""
-    if not s.spatial:
-        return None
-    if s.rules != "normal":
-        return "goddard"
-    if s.spatial_filter == "auto":
-        return None if s.finish == "oidn" else "nlm"
-    return s.spatial_filter
 
 
 def uses_nlm(s) -> bool:

@@ -5,11 +5,20 @@ after the bands are put together) and applies to one pass of one frame.
 """
 from __future__ import annotations
 
+import json
+import logging
+import time
+
 import numpy as np
 
+from quieten import exr
 from quieten import guides as qguides
 from quieten.finish import finish, split_guides
+from quieten.shot.inputs import crop
+from quieten.shot.job import MISSING_HANDLES_ATTRIBUTE
 from quieten.stages import Needs
+
+log = logging.getLogger(__name__)
 
 
 class HostStep:
@@ -58,7 +67,6 @@ class Store(HostStep):
 
     @staticmethod
     def apply(plan, settings, fi, p, d, confidence):
-        from quieten.pipeline import crop
         part = fi.image.locate(p.name)[0]
         cw = p.weighting
         fi.image.set_channels(p.channels[:cw], crop(d[:cw], plan.data_window, part.data_window),
@@ -75,7 +83,7 @@ class Store(HostStep):
 
 class ConfidenceAOV(HostStep):
     """--confidence-aov: the effective number of temporal samples each pixel used, as a channel
-    beside the pass (quieten.pipeline.confidence_channel), so a lighter sees where the temporal
+    beside the pass (confidence_channel), so a lighter sees where the temporal
     stages helped."""
     @staticmethod
     def enabled(plan, settings) -> bool:
@@ -83,7 +91,6 @@ class ConfidenceAOV(HostStep):
 
     @staticmethod
     def apply(plan, settings, fi, p, d, confidence):
-        from quieten.pipeline import confidence_channel, crop
         if confidence is None:  # no acceptance ran: every pixel used only its own sample
             confidence = np.ones((plan.height, plan.width), np.float32)
         part = fi.image.locate(p.name)[0]
@@ -102,3 +109,32 @@ def finish_frame(plan, settings, fi, denoised: dict, confidence: dict) -> None:
         d = denoised[p.name]
         for st in steps:
             d = st.apply(plan, settings, fi, p, d, confidence.get(p.name))
+
+
+def confidence_channel(pass_name: str) -> str:
+    """The output channel ``--confidence-aov`` writes for a pass (read back by quieten.report)."""
+    return f"{pass_name}.quieten_confidence" if pass_name else "quieten.confidence"
+
+
+# Each output frame's header: the seconds its denoising took on the device (JSON, read back by
+# quieten.report); the settings are in the ``quieten`` attribute (quieten.exr).
+TIMING_ATTRIBUTE = "quieten.timing"
+
+
+def write_frame(settings, device_name: str, image, path, frame, seconds,
+                missing_handles=None) -> int:
+    """Frame ``frame``'s finished image written atomically to ``path``, with the settings
+    record, the handles it lacked and (--record-timing) its denoising time in its header."""
+    t0 = time.perf_counter()
+    extra = {}
+    if missing_handles:
+        extra[MISSING_HANDLES_ATTRIBUTE] = ",".join(map(str, missing_handles))
+    if settings.record_timing:  # off by default: reruns and chunks write equal bytes
+        extra[TIMING_ATTRIBUTE] = json.dumps({"denoise_seconds": round(seconds, 4),
+                                              "device": device_name})
+    exr.write_exr_atomic(image, path, extra or None,
+                         settings=json.loads(settings.record()),
+                         compression=settings.compression)
+    log.info("frame %d written to %s (denoise %.2f s, write %.2f s)", frame, path, seconds,
+             time.perf_counter() - t0)
+    return frame

@@ -15,12 +15,13 @@ import numpy as np
 
 from quieten import guides as qguides
 from quieten.device import Device
+from quieten.errors import BadInputError
+from quieten.shot.ring import FrameRing, band_halo, band_layout, device_bytes
+from quieten.stages.stage_set import StageSet
 
 
 class Window:
     def __init__(self, device: Device, plan, launches: dict[str, int] | None = None):
-        from quieten.pipeline import FrameRing
-        from quieten.stages.stage_set import StageSet
         self.device, self.plan = device, plan
         self.launches = launches if launches is not None else {}
         for name in ("backward_vectors", "temporal_gather", "acceptance", "temporal_blend",
@@ -87,8 +88,6 @@ def denoise_in_bands(window: Window, plan, frames: dict, needed: list[int], f: i
     """Frame ``f`` of the whole-frame ``plan`` in horizontal bands of the window's height: each
     band's frames are uploaded, traced and filtered with a halo wide enough that the rows it
     owns equal a whole-frame run bit for bit."""
-    from quieten.errors import BadInputError
-    from quieten.pipeline import band_halo, band_layout, device_bytes
     rows = window.plan.height
     motion_y = max(frames[g].max_motion_y() for g in needed)
     halo = band_halo(plan, motion_y)

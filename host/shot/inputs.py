@@ -1,0 +1,221 @@
+"""Frames in memory: one frame read from disk as the stages need it (``FrameInputs``,
+``load_frame``), placed on the shot's canvas (``place``, ``crop``, ``shot_canvas``)."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from quieten import exr, motion
+from quieten import guides as qguides
+from quieten.aovs import check_frame
+from quieten.errors import BadInputError
+from quieten.frames import FramePattern
+from quieten.nonfinite import describe as describe_nonfinite, fill_nonfinite
+from quieten.settings import Settings
+from quieten.shot.plan import Plan
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FrameInputs:
+    """One frame as the stages need it: planar float32 arrays, read once from disk."""
+    frame: int
+    image: "exr.ExrImage"
+    passes: dict[str, np.ndarray]     # the channels denoised, (C, H, W)
+    full: dict[str, np.ndarray]       # the whole pass as read (alpha included), for write-back
+    ident: np.ndarray | None
+    forward: np.ndarray | None
+    forward_valid: np.ndarray | None
+    backward: np.ndarray | None
+    backward_valid: np.ndarray | None
+    nonfinite: dict = field(default_factory=dict)  # pass -> quieten.nonfinite.Report
+    bad_vectors: int = 0                           # NaN, Inf or absurd motion vectors
+    guides: np.ndarray | None = None     # (G, H, W) guide planes (quieten.guides.load_guides)
+    factors: dict | None = None          # pass -> demodulation factor (C, H, W)
+    guide_spreads: list | None = None    # per guide feature, this frame's spread (whole frame)
+    id_integer: bool = False             # one finite integer-valued identifier channel
+
+    def band(self, y0: int, rows: int) -> "FrameInputs":
+        """Rows y0..y0+rows of every per-pixel array (for a frame processed in bands)."""
+        cut = lambda a: None if a is None else np.ascontiguousarray(a[..., y0:y0 + rows, :])
+        return FrameInputs(self.frame, self.image, {k: cut(v) for k, v in self.passes.items()},
+                           {}, cut(self.ident), cut(self.forward), cut(self.forward_valid),
+                           cut(self.backward), cut(self.backward_valid), self.nonfinite,
+                           self.bad_vectors, cut(self.guides), guide_spreads=self.guide_spreads,
+                           id_integer=self.id_integer)
+
+    def max_motion_y(self) -> float:
+        """Largest vertical motion of a valid vector, in pixels (what a band's halo must cover)."""
+        m = 0.0
+        for vec, ok in ((self.forward, self.forward_valid), (self.backward, self.backward_valid)):
+            if vec is not None and ok is not None and ok.any():
+                m = max(m, float(np.abs(vec[1][ok.astype(bool)]).max()))
+        return m
+
+
+def place(values: np.ndarray, window, canvas) -> np.ndarray:
+    """``values`` (C, h, w) of data window ``window`` on the canvas window ``canvas`` (both
+    ``((x0, y0), (x1, y1))`` in display-window pixel coordinates): pixels of the canvas outside
+    ``window`` are NaN, missing samples for every stage (the NaN policy), not zeros."""
+    if window == canvas:
+        return values
+    (cx0, cy0), (cx1, cy1) = canvas
+    (x0, y0), (x1, y1) = window
+    out = np.full(values.shape[:-2] + (cy1 - cy0 + 1, cx1 - cx0 + 1), np.nan, np.float32)
+    ix0, iy0, ix1, iy1 = max(x0, cx0), max(y0, cy0), min(x1, cx1), min(y1, cy1)
+    if ix0 <= ix1 and iy0 <= iy1:
+        out[..., iy0 - cy0:iy1 - cy0 + 1, ix0 - cx0:ix1 - cx0 + 1] = \
+            values[..., iy0 - y0:iy1 - y0 + 1, ix0 - x0:ix1 - x0 + 1]
+    return out
+
+
+def crop(values: np.ndarray, canvas, window) -> np.ndarray:
+    """The inverse of :func:`place`: the pixels of ``window`` from a canvas-sized array."""
+    if window == canvas:
+        return values
+    (cx0, cy0), _ = canvas
+    (x0, y0), (x1, y1) = window
+    return np.ascontiguousarray(values[..., y0 - cy0:y1 - cy0 + 1, x0 - cx0:x1 - cx0 + 1])
+
+
+def _inside(window, canvas) -> bool:
+    (x0, y0), (x1, y1) = window
+    (cx0, cy0), (cx1, cy1) = canvas
+    return cx0 <= x0 and cy0 <= y0 and x1 <= cx1 and y1 <= cy1
+
+
+def shot_canvas(plan: Plan, pattern: FramePattern, frames: list[int], first) -> tuple:
+    """The window every frame is placed on: the union of the data windows of the passes over
+    ``frames`` (headers only). A frame with another display window is another resolution:
+    ``BadInputError``. A frame whose header cannot be read is left to its own read."""
+    display = first.parts[0].display_window
+    x0, y0 = plan.data_window[0]
+    x1, y1 = plan.data_window[1]
+    for f in frames:
+        try:
+            head = exr.read_header(pattern.path(f))
+        except BadInputError:
+            continue  # reported (with its frame) when the frame is read
+        if head.parts[0].display_window != display:
+            (a, b), (c, d) = head.parts[0].display_window
+            (e, g), (h, i) = display
+            raise BadInputError(
+                f"{head.path}: frame size {c - a + 1}x{d - b + 1} (display window "
+                f"{head.parts[0].display_window}) differs from {first.path}: "
+                f"{h - e + 1}x{i - g + 1} (display window {display})")
+        for p in plan.passes:
+            try:
+                (a, b), (c, d) = head.locate(p.name)[0].data_window
+            except BadInputError:
+                continue  # an absent pass is reported when the frame is read
+            x0, y0, x1, y1 = min(x0, a), min(y0, b), max(x1, c), max(y1, d)
+            if p.aovs:  # every frame has them, as the first: before any frame is written
+                check_frame(head, p, first.path)
+    return (x0, y0), (x1, y1)
+
+
+def _placed_pass(image, layer, canvas) -> np.ndarray:
+    part = image.locate(layer)[0]
+    return place(image.get_pass(layer), part.data_window, canvas)
+
+
+def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int) -> FrameInputs:
+    path = pattern.path(frame)
+    image = exr.read_exr(path)
+    canvas = plan.data_window
+    passes, full, reports = {}, {}, {}
+    for p in plan.passes:
+        window = image.locate(p.name)[0].data_window
+        if not _inside(window, canvas):
+            h, w = image.data_window_shape(p.name)
+            raise BadInputError(f"{path}: pass {p.name!r} is {w}x{h} with data window {window}, "
+                                f"outside the shot's window {canvas} (of the frames read "
+                                "when the run started)")
+        raw = image.get_pass(p.name)
+        own = raw[:p.weighting]
+        if p.aovs:  # light AOVs: their channels after the pass's own (same data window)
+            own = np.concatenate([own] + [_aov_values(image, a, window) for a in p.aovs])
+        # per channel: a non-finite value is filled from its channel's finite neighbours, in its
+        # own frame and data window, so that the pixel's finite channels stay a sample
+        filled, reports[p.name] = fill_nonfinite(own)
+        full[p.name] = place(raw, window, canvas)
+        passes[p.name] = np.ascontiguousarray(place(filled, window, canvas))
+    ident, id_integer = None, False
+    if plan.ident is not None:
+        ident = np.ascontiguousarray(_placed_pass(image, plan.ident, canvas)[:plan.id_channels],
+                                     np.float32)
+        if plan.id_auto:  # judged on the frame's own pixels, not the canvas's missing ones
+            whole = image.get_pass(plan.ident)
+            id_integer = whole.shape[0] == 1 and bool(
+                np.all(np.isfinite(whole) & (whole == np.round(whole))))
+    fwd = fv = bwd = bv = None
+    bad_vectors = 0
+    if plan.motion is not None:
+        raw = image.get_pass(plan.motion)
+        conv = motion.convention(settings.motion_convention)
+        with np.errstate(invalid="ignore", over="ignore"):
+            usable = np.isfinite(raw[:conv.channels]).all(axis=0) & (
+                np.abs(raw[:conv.channels]).max(axis=0) <= motion.DEFAULT_BOUND_FACTOR
+                * max(plan.height, plan.width))
+        bad_vectors = int(usable.size - usable.sum())  # inside the layer's own data window
+        if bad_vectors == usable.size:
+            raise BadInputError(f"{path}: motion layer {plan.motion!r} has no usable vector "
+                                f"(every one is NaN, Inf or longer than "
+                                f"{motion.DEFAULT_BOUND_FACTOR:g}x the frame size)")
+        # vectors are display-window pixel offsets: placing them moves no vector
+        layer = place(raw, image.locate(plan.motion)[0].data_window, canvas)
+        m = motion.to_internal(conv.name, layer[:conv.channels], zero_vectors=settings.zero_vectors)
+        fwd, fv, bwd, bv = m.forward, m.forward_valid, m.backward, m.backward_valid
+    g = None
+    if plan.guides:
+        g = qguides.load_guides(image, plan.guides) if all(
+            image.locate(f.layer)[0].data_window == canvas for f in plan.guides) else \
+            np.ascontiguousarray(np.concatenate(
+                [_placed_pass(image, f.layer, canvas)[:f.channels] for f in plan.guides]),
+                np.float32)
+    spreads = qguides.feature_spreads(g, plan.guides) if plan.guide_ring else None
+    factors = None
+    if plan.demodulate is not None:
+        albedo = _placed_pass(image, plan.demodulate, canvas)
+        factors = {}
+        for p in plan.passes:
+            factors[p.name] = qguides.demodulation_factor(albedo, p.weighting)
+            if p.aovs:  # an AOV channel: the albedo of its pass channel (the same division)
+                factors[p.name] = factors[p.name][list(range(p.weighting)) + list(p.aov_map)]
+            passes[p.name] = qguides.demodulate(passes[p.name], factors[p.name])
+    nonfinite = {name: r for name, r in reports.items() if r.total}  # inside the data window
+    return FrameInputs(frame, image, passes, full, ident, fwd, fv, bwd, bv, nonfinite,
+                       bad_vectors, guides=g, factors=factors, guide_spreads=spreads,
+                       id_integer=id_integer)
+
+
+def _aov_values(image, aov, window) -> np.ndarray:
+    """A light AOV's denoised channels (C, h, w) float32, checked against its pass's window."""
+    part = image.locate(aov.name)[0]
+    if part.data_window != window:
+        raise BadInputError(f"{image.path}: light AOV {aov.name!r} has data window "
+                            f"{part.data_window}, its pass {window}")
+    return image.get_channels(aov.channels, part.index)
+
+
+
+def log_input_defects(fi: FrameInputs, plan: Plan) -> None:
+    """Say per frame what the NaN policy did (quieten.nonfinite: each non-finite value filled
+    from its channel's finite neighbours, or left as a missing sample, never spread)."""
+    for p in plan.passes:
+        report = fi.nonfinite.get(p.name)
+        if report is not None and report.total:
+            log.warning("frame %d: pass %r: %s", fi.frame, p.name,
+                        describe_nonfinite(report, p.channels))
+    if fi.bad_vectors:
+        log.warning("frame %d: %d motion vector(s) in %r are NaN, Inf or absurd: those pixels "
+                    "are not traced", fi.frame, fi.bad_vectors, plan.motion)
+
+
+def first_bytes(image) -> int:
+    """Decoded size of one frame's file (all parts and channels), for the memory statement."""
+    return sum(part.pixels(name).nbytes for part in image.parts for name in part.channel_types)
+

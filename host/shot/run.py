@@ -1,0 +1,189 @@
+"""The run: the job, the plan, the window on the device, each frame read (prefetched on a
+thread), denoised (whole or in bands), finished and written (on a writer thread)."""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import pyopencl as cl
+
+from quieten import exr
+from quieten.device import Device
+from quieten.errors import BadInputError, DeviceError
+from quieten.progress import Progress
+from quieten.recognise import unused_motion_warning
+from quieten.settings import Settings, parse_bytes
+from quieten.shot.inputs import first_bytes, load_frame, log_input_defects, shot_canvas
+from quieten.shot.job import Job, job_windows, make_job
+from quieten.shot.outputs import finish_frame, write_frame
+from quieten.shot.plan import Plan, log_compression, make_plan
+from quieten.shot.ring import device_bytes, largest_buffer
+from quieten.shot.window import Window, denoise_in_bands
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunResult:
+    written: list[int] = field(default_factory=list)
+    skipped: list[int] = field(default_factory=list)
+    requested: list[int] = field(default_factory=list)
+    launches: dict[str, int] = field(default_factory=dict)
+    plan: Plan | None = None
+    seconds: float = 0.0
+
+    @property
+    def complete(self) -> bool:
+        return set(self.written) | set(self.skipped) >= set(self.requested)
+
+
+
+class ShotDenoiser:
+    """Owns the device, the stage programs, the ring and the order of work for one shot."""
+
+    def __init__(self, settings: Settings, device: Device | None = None):
+        self.settings = settings.validate()
+        self.device = device
+        self.launches: dict[str, int] = {"backward_vectors": 0, "temporal_gather": 0,
+                                         "acceptance": 0, "temporal_blend": 0,
+                                         "spatial_filter": 0}
+
+    def run(self, progress: Progress | None = None) -> RunResult:
+        t_start = time.perf_counter()
+        exr.use_cpus()   # EXR chunks decoded and encoded on every CPU the job may use
+        job = make_job(self.settings)
+        result = self.result = RunResult(requested=job.requested, skipped=job.skipped)
+        if not job.todo:
+            result.seconds = time.perf_counter() - t_start
+            return result
+        plan, first = self._plan(job)
+        result.plan = plan
+        rows = self._band_rows(plan)
+        window = Window(self.device, dataclasses.replace(plan, height=rows), self.launches)
+        log.info("device memory %.1f MiB (ring of %d frames %.1f MiB)%s",
+                 device_bytes(window.plan) / 2 ** 20, window.size, window.ring.nbytes() / 2 ** 20,
+                 f"; frames processed in bands of {rows} rows" if rows < plan.height else "")
+        # host: the window's decoded frames, two prefetched, two waiting on the writer
+        log.info("host memory bound: %d decoded frames of %.1f MiB (whole file as read)",
+                 window.size + (4 if self.settings.io_overlap else 0), first_bytes(first) / 2 ** 20)
+        self._denoise_frames(job, plan, window, result, progress or Progress(len(job.todo)))
+        result.launches = dict(self.launches)
+        result.seconds = time.perf_counter() - t_start
+        log.info("%d frame(s) written in %.2f s", len(result.written), result.seconds)
+        return result
+
+    def _plan(self, job: Job) -> tuple[Plan, "exr.ExrImage"]:
+        """The plan from the first frame to denoise, placed on the canvas of every frame on
+        disk (a chunk of a farm job places its frames as the whole shot would), logged; the
+        device opened."""
+        s = self.settings
+        first = exr.read_exr(job.inp.path(job.todo[0]))
+        plan = make_plan(s, first, job.inp.path(job.todo[0]))
+        canvas = shot_canvas(plan, job.inp, job.existing, first)   # headers only, ~1 ms a frame
+        if canvas != plan.data_window:
+            (x0, y0), (x1, y1) = canvas
+            plan = dataclasses.replace(plan, data_window=canvas, height=y1 - y0 + 1,
+                                       width=x1 - x0 + 1)
+            log.info("data windows differ between frames: each frame is placed on their union "
+                     "%s (display-window pixels; outside its own data window a frame has no "
+                     "samples) and written back with its own data window", canvas)
+        for line in plan.describe():
+            log.info("%s", line)
+        log_compression(first, s.compression)
+        if plan.motion is None and plan.radius > 0:
+            unused_motion_warning(s, first, log)
+        if self.device is None:
+            self.device = Device(s.device, vector_width=s.vector_width)
+        elif s.vector_width is not None:
+            self.device.set_vector_width(s.vector_width)
+        log.info("device %s", self.device.info.describe())
+        log.info("device shape: %s", self.device.shape.describe())
+        return plan, first
+
+    # ------------------------------------------------------------------ the frames
+    def _denoise_frames(self, job: Job, plan: Plan, window: Window, result: RunResult,
+                        progress: Progress) -> None:
+        """Each frame in turn: its window loaded (each frame read once, prefetched), stages
+        1-4 on the device (whole or in bands), the steps after them, written on a thread."""
+        s, step = self.settings, job.step
+        needed, load_order, absent = job_windows(job, s, plan.radius)
+        banded = window.plan.height < plan.height
+        reader = ThreadPoolExecutor(1, thread_name_prefix="quieten-read")
+        writer = ThreadPoolExecutor(1, thread_name_prefix="quieten-write")
+        pending_reads, pending_writes, frames = {}, [], {}
+        # with overlap, the next frames decode and the last result encodes while the device works
+        prefetch = max_pending_writes = 2 if s.io_overlap else 0
+        next_read = 0  # load_order[:next_read] are read or being read: each frame once per run
+        try:
+            for f in job.todo:
+                window.evict_before(needed[f][0])
+                frames = {g: fi for g, fi in frames.items() if g >= needed[f][0]}
+                upto = min(max(load_order.index(g) for g in needed[f]) + 1 + prefetch,
+                           len(load_order))
+                while next_read < upto:
+                    g = load_order[next_read]
+                    pending_reads[g] = reader.submit(load_frame, plan, s, job.inp, g)
+                    next_read += 1
+                for g in needed[f]:
+                    if g not in frames:
+                        frames[g] = pending_reads.pop(g).result()
+                        log_input_defects(frames[g], plan)
+                        if not banded:  # whole frames: each is uploaded once, as it enters
+                            window.insert(frames[g], step, frames.get(g - step))
+                t0 = time.perf_counter()
+                window.choose([frames[g] for g in needed[f]])  # from its own window (farm.md)
+                if banded:
+                    denoised, confidence = denoise_in_bands(window, plan, frames, needed[f], f,
+                                                            step)
+                else:
+                    denoised, confidence = window.denoise(f, step)
+                finish_frame(plan, s, frames[f], denoised, confidence)
+                pending_writes.append(writer.submit(
+                    write_frame, s, self.device.info.name, frames[f].image, job.out.path(f), f,
+                    time.perf_counter() - t0, absent.get(f)))
+                # a bounded number of frames wait on the writer: memory stays O(window)
+                while len(pending_writes) > max_pending_writes:
+                    result.written.append(pending_writes.pop(0).result())
+                    progress.update(len(result.written))
+            while pending_writes:
+                result.written.append(pending_writes.pop(0).result())
+                progress.update(len(result.written))
+        except cl.Error as exc:
+            raise DeviceError(f"device failure on {self.device.info.name}: {exc}") from exc
+        finally:
+            for fut in pending_reads.values():
+                fut.cancel()
+            reader.shutdown(wait=True, cancel_futures=True)
+            writer.shutdown(wait=True)
+            # a run that fails still reports the frames it did write (farm.run_chunk)
+            for fut in pending_writes:
+                if not fut.cancelled() and fut.exception() is None:
+                    result.written.append(fut.result())
+        progress.done()
+
+    def _band_rows(self, plan: Plan) -> int:
+        """Rows of a frame the device holds at once: all of them unless --max-memory or the
+        device's memory or largest allocation says otherwise."""
+        info = self.device.info
+        limit = int(0.8 * info.global_mem)
+        if self.settings.max_memory:
+            limit = min(limit, parse_bytes(self.settings.max_memory))
+        if device_bytes(plan) <= limit and largest_buffer(plan) <= info.max_alloc:
+            return plan.height
+        rows = limit // max(device_bytes(plan, 1), 1)
+        while rows > 1 and largest_buffer(plan, rows) > info.max_alloc:
+            rows -= max(rows // 16, 1)
+        if rows < 16:
+            raise BadInputError(f"memory limit {limit / 2 ** 20:.1f} MiB is too small: one row "
+                                f"of this shot needs {device_bytes(plan, 1) / 2 ** 20:.2f} MiB")
+        return int(min(rows, plan.height))
+
+
+
+def denoise(settings: Settings, device: Device | None = None,
+            progress: Progress | None = None) -> RunResult:
+    """Denoise a shot as ``quieten denoise`` does; returns what was written."""
+    return ShotDenoiser(settings, device).run(progress)
