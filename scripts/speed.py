@@ -105,7 +105,7 @@ class Bench:
         feats = [qguides.Feature("albedo", "albedo", 3), qguides.Feature("normal", "normal", 3)] \
             if guides else []
         self.plan = Plan([p], radius, "Pref", "distance", 3,
-                         "motion", True, False, h, w, ((0, 0), (w - 1, h - 1)), feats, None,
+                         "motion", True, False, h, w, ((0, 0), (w - 1, h - 1)), feats,
                          bool(feats) and s.rules == "normal" and stage4(s) is not None)
         self.device = device
         self.win = Window(device, self.plan)

@@ -6,7 +6,6 @@ import dataclasses
 import logging
 from dataclasses import dataclass, field
 
-import numpy as np
 
 from quieten import aovs as qaovs
 from quieten import exr, motion
@@ -51,7 +50,6 @@ class Plan:
     width: int
     data_window: tuple = ()
     guides: list = field(default_factory=list)   # quieten.guides.Feature per guide layer
-    guide_scale: np.ndarray | None = None         # unused: scales are per window (guides.window_scales)
     guide_ring: bool = False                      # stage 4 reads guides (normal-mode spatial pass)
     demodulate: str | None = None                 # albedo layer dividing the passes
     id_auto: bool = False                         # --id-mode auto: decided per frame's window
@@ -173,7 +171,6 @@ def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
     check_finish(settings.finish, settings.finish_quality)  # missing pyoidn: before any frame
     names = qguides.find_guides(first.layers()) if settings.guides is None else list(settings.guides)
     feats = qguides.features(first, names) if names else []
-    scale = None  # per written frame, from its window (qguides.window_scales)
     guide_ring = bool(feats) and any(p.settings.rules == "normal" and stage4(p.settings)
                                      for p in passes)
     if settings.finish != "none" and any(p.aovs for p in passes):
@@ -185,7 +182,7 @@ def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
     if settings.demodulate is not None:
         first.get_pass(settings.demodulate)  # a missing layer fails here, not on frame 1
     return Plan(passes, radius, ident, id_mode, id_ch, settings.motion, fwd_given, bwd_given, h, w,
-                window, feats, scale, guide_ring, settings.demodulate, id_auto)
+                window, feats, guide_ring, settings.demodulate, id_auto)
 
 
 def _replace(s: Settings, **kw) -> Settings:

@@ -77,7 +77,7 @@ class FrameRing:
         self.ident = device.empty(s * plan.id_channels * px * 4) if plan.reject else None
         # stage 4's guides: (s, G, H, W), read at the centre frame's slot (quieten.stages.stage_set)
         self.guides = device.empty(s * plan.guide_channels * px * 4) if plan.guide_ring else None
-        self.guide_scale = plan.guide_scale if plan.guide_ring else None
+        self.guide_scale = None  # per written frame, from its own window (Window.choose)
         vectors = plan.gather
         self.forward = device.empty(s * 2 * px * 4) if vectors else None
         self.forward_valid = device.empty(s * px) if vectors else None

@@ -1,6 +1,6 @@
 """A shot's sliding window on the device: the ring of 2r+1 frames and the stages on it.
 
-This is the one window loop. The pipeline (whole frames and bands) and every script drive it
+This is the one window loop. The run (whole frames and bands) and every script drive it
 through the same five calls: ``evict_before``, ``insert`` (upload, and stage 1 when the
 renderer gave no backward vectors), ``choose`` (the frame's shot-level choices from its own
 window, docs/farm.md), ``denoise`` (stages 2-4 of every pass) and ``samples`` (the last
@@ -8,8 +8,6 @@ gathered window of a pass, for studies). Knobs are set through the plan's Settin
 patching stage classes.
 """
 from __future__ import annotations
-
-import dataclasses
 
 import numpy as np
 
@@ -111,7 +109,3 @@ def denoise_in_bands(window: Window, plan, frames: dict, needed: list[int], f: i
                 conf[p.name][own0:own1] = c[own0 - start:own1 - start]
     return out, conf
 
-
-def band_plan(plan, rows: int):
-    """The plan of what the device holds at once: frames of ``rows`` rows."""
-    return dataclasses.replace(plan, height=rows)
