@@ -6,7 +6,6 @@ import dataclasses
 import logging
 from dataclasses import dataclass, field
 
-
 from quieten import aovs as qaovs
 from quieten import exr, motion
 from quieten import guides as qguides
