@@ -6,14 +6,17 @@ means a bug (exit 1).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
-import re
 import sys
 
-from quieten import errors
-from quieten.errors import QuietenError
-from quieten.settings import RULES, RULES_ALIASES, Knob, knobs
+from quieten import args, errors
+from quieten.args import Parser, add_denoise_args, denoise_settings
+from quieten.config import init_config, write_config
+from quieten.demo import run_demo
+from quieten.device import Device, all_devices, choose_shape, self_test
+from quieten.farm import add_farm_parser, cmd_farm
+from quieten.report import add_report_parser, cmd_report
+from quieten.shot.run import denoise
 from quieten.version import __version__
 
 log = logging.getLogger(__name__)
@@ -58,108 +61,21 @@ examples:
 """
 
 
-GROUPS = {"io": "input and output", "temporal": "temporal stages",
-          "spatial": "spatial stage (stage 4: patch non-local means, or the paper's filter)", "device": "device"}
-
-
-def _help(f, k: Knob) -> str:
-    """The knob's help with its unit and default, as every option states them."""
-    if not k.show_default or isinstance(f.default, bool):
-        return k.help.replace("%", "%%")
-    unit = f"{k.unit}, " if k.unit else ""
-    default = f.default if not isinstance(f.default, float) else f"{f.default:g}"
-    return f"{k.help} ({unit}default {default})".replace("%", "%%")
-
-
-def _add_knob(group, f, k: Knob) -> None:
-    """One Settings knob as an argparse option (dest = the Settings field)."""
-    kw = dict(dest=f.name, help=_help(f, k))
-    if isinstance(f.default, bool):
-        kw["action"] = "store_false" if f.default else "store_true"
-    elif f.name in ("passes", "guides", "light_aovs"):
-        kw.update(action="append", metavar=k.metavar)
-    else:
-        kind = int if k.kind == "int" else {int: int, float: float}.get(type(f.default), str)
-        if f.default is not None:
-            kw["default"] = f.default
-        kw.update(type=kind, metavar=k.metavar)
-        if k.choices is not None:
-            kw["choices"] = k.choices
-    flags = ["-o", k.flag] if f.name == "output" else [k.flag]
-    group.add_argument(*flags, **kw)
-
-
-def add_knob_group(group, name: str) -> None:
-    """The knobs of one group (``farm``: the farm command's own) as options of ``group``."""
-    for f, k in knobs():
-        if k.flag is not None and k.group == name:
-            _add_knob(group, f, k)
-
-
-class _RulesAlias(argparse.Action):
-    """--stats reference|normal, the old spelling of --rules goddard|normal."""
-
-    def __call__(self, parser, ns, value, option_string=None):
-        setattr(ns, "rules", RULES_ALIASES.get(value, value))
-
-
-def _add_denoise_args(p: argparse.ArgumentParser) -> None:
-    groups = {name: p.add_argument_group(title) for name, title in GROUPS.items()}
-    groups["io"].add_argument("input", metavar="IN", nargs="?",
-                              help="input frame pattern, e.g. render/shot.####.exr (or [input] "
-                                   "pattern in --config)")
-    groups["io"].add_argument("--config", metavar="FILE",
-                              help="shot settings (TOML, docs/config.md); flags given here "
-                                   "override it")
-    groups["io"].add_argument("--no-auto", dest="auto", action="store_false",
-                              help="without --config, do not recognise the renderer's layout "
-                                   "(beauty, identifier, motion and its convention from the first "
-                                   "frame, as 'config --init' does): the default layer, static, "
-                                   "no identifier")
-    from quieten.presets import PRESET_NAMES
-    for f, k in knobs():
-        if k.flag is None or k.group == "farm":
-            continue
-        if f.name == "preset":   # its names live in quieten.presets
-            k = dataclasses.replace(k, choices=PRESET_NAMES)
-        _add_knob(groups[k.group], f, k)
-        if f.name == "guides":
-            groups[k.group].add_argument("--no-guides", dest="guides", action="store_const",
-                                         const=[], help="stage 4 on colour alone (the paper's "
-                                                        "filter)")
-        if f.name == "rules":
-            groups[k.group].add_argument("--stats", dest="rules", action=_RulesAlias,
-                                         choices=tuple(RULES_ALIASES) + RULES,
-                                         help="alias of --rules (--stats reference = --rules "
-                                              "goddard), kept for existing farm scripts")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-
-
-class _UsageError(errors.BadInputError):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # usage errors are bad input: exit 2, one line, no traceback
-        self.print_usage(sys.stderr)
-        raise _UsageError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
     fmt = argparse.RawDescriptionHelpFormatter
-    p = _Parser(prog="quieten", formatter_class=fmt,
+    p = Parser(prog="quieten", formatter_class=fmt,
                 description="Temporal denoiser for ray-traced EXR image sequences "
                             "(OpenCL: GPUs, or PoCL on CPUs).",
                 epilog="run 'quieten COMMAND --help' for a command's options\n\n" + EXIT_CODES)
     p.add_argument("--version", action="version", version=f"quieten {__version__}")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     dn = sub.add_parser("denoise", formatter_class=fmt, help="denoise a frame sequence",
                         description="Denoise EXR frames: trace each pixel through the frames "
                                     "around it, reject samples whose identifier differs, blend "
                                     "them, then refine with a non-local-means filter that acts "
                                     "where the frames disagree.",
                         epilog=DENOISE_EPILOG)
-    _add_denoise_args(dn)
+    add_denoise_args(dn)
     dv = sub.add_parser("devices", help="list OpenCL platforms and devices",
                         description="List every OpenCL device with what matters for quieten; "
                                     "the index or a name substring selects one with --device.")
@@ -171,9 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("-o", "--output", default="quieten-demo", metavar="DIR",
                     help="folder for the demo shot and its result (default ./quieten-demo)")
     dm.add_argument("--device", metavar="SPEC", help="device, as for denoise")
-    from quieten.farm import add_farm_parser
     add_farm_parser(sub)
-    from quieten.report import add_report_parser
     add_report_parser(sub)
     cf = sub.add_parser("config", help="write a starting shot config from a shot's first frame",
                         description="Inspect the first frame of IN (headers only): recognise the "
@@ -187,47 +101,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_devices(ns) -> int:
-    from quieten.device import Device, all_devices, choose_shape
     for info, _ in all_devices():
         line = info.describe()
         if ns.check:
             dev = Device(str(info.index))
-            from quieten.device import self_test
             line += f"  check: {self_test(dev)}"
         print(line + "\n    shape: " + choose_shape(info).describe())
     return errors.EXIT_OK
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
-    """The command line as main() reads it: for denoise and farm, ``explicit`` names the flags
-    typed (they override --config, whatever their value)."""
-    parser = build_parser()
-    ns = parser.parse_args(argv)
-    if ns.command in ("denoise", "farm"):
-        from quieten.config import explicit_args
-        ns.explicit = explicit_args(parser, argv)
-    return ns
-
-
-def denoise_settings(ns: argparse.Namespace):
-    """The Settings a parsed ``quieten denoise`` runs with: defaults < --config (else the
-    recognised layout) < typed flags."""
-    from quieten.config import settings_with_config
-    from quieten.recognise import auto_settings
-    settings = settings_with_config(ns.config, ns, ns.explicit)
-    if ns.config is None and ns.auto:  # no shot file: recognise the layout as config --init does
-        settings = auto_settings(settings, ns.explicit)
-    return settings
+    """The command line as main() reads it (quieten.args.parse on the whole CLI's parser)."""
+    return args.parse(build_parser(), argv)
 
 
 def _cmd_denoise(ns) -> int:
-    from quieten.shot.run import denoise
     result = denoise(denoise_settings(ns))
     return errors.EXIT_OK if result.complete else errors.EXIT_IO
 
 
 def _cmd_config(ns) -> int:
-    from quieten.config import init_config, write_config
     text = init_config(ns.init)
     if ns.output:
         write_config(ns.output, text, overwrite=ns.force)
@@ -238,38 +131,18 @@ def _cmd_config(ns) -> int:
 
 
 def _cmd_demo(ns) -> int:
-    from quieten.demo import run_demo
     run_demo(ns.output, device=ns.device)
     return errors.EXIT_OK
 
 
 def _cmd_report(ns) -> int:
-    from quieten.report import cmd_report
     return cmd_report(ns)
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        ns = parse(argv)
-        logging.basicConfig(level=logging.DEBUG if getattr(ns, "verbose", False) else logging.INFO,
-                            format="%(asctime)s quieten %(levelname)s: %(message)s",
-                            datefmt="%Y-%m-%dT%H:%M:%S", stream=sys.stderr)
-        if ns.command is None:
-            build_parser().print_help()
-            return errors.EXIT_BAD_INPUT
-        from quieten.farm import cmd_farm
-        return {"denoise": _cmd_denoise, "devices": _cmd_devices, "demo": _cmd_demo,
-                "config": _cmd_config, "farm": cmd_farm, "report": _cmd_report}[ns.command](ns)
-    except QuietenError as exc:  # names read from files may hold control characters: escaped
-        text = re.sub(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]", lambda m: repr(m.group())[1:-1], str(exc))
-        print(f"quieten: error: {text}", file=sys.stderr)
-        return exc.exit_code
-    except KeyboardInterrupt:
-        print("quieten: interrupted", file=sys.stderr)
-        return errors.EXIT_INTERRUPTED
-    except Exception:  # a bug: keep the traceback for the report, but still a clean exit code
-        log.exception("internal error (please report this with the log above)")
-        return errors.EXIT_INTERNAL
+    return args.run_command(argv, build_parser, {
+        "denoise": _cmd_denoise, "devices": _cmd_devices, "demo": _cmd_demo,
+        "config": _cmd_config, "farm": cmd_farm, "report": _cmd_report})
 
 
 if __name__ == "__main__":  # pragma: no cover

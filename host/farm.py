@@ -21,7 +21,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import ipaddress
 import logging
+import os
+import socket
 import sys
 import threading
 import time
@@ -29,10 +32,14 @@ import traceback
 import uuid
 from dataclasses import dataclass, field
 
-from quieten import errors
+from quieten import args, errors
+from quieten.device import ENV_DEVICE, Device, all_devices
 from quieten.errors import BadInputError, DeviceError, QuietenError
-from quieten.frames import frames_text
+from quieten.frames import FramePattern, frames_text, parse_frames
+from quieten.progress import Progress
 from quieten.settings import Settings
+from quieten.shot.job import shot_frames
+from quieten.shot.run import ShotDenoiser
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +60,6 @@ def _import_distributed():
 # ------------------------------------------------------------------------------------ chunks
 def requested_frames(settings: Settings) -> list[int]:
     """The frames a farm run writes: ``settings.frames``, else every input frame on disk."""
-    from quieten.frames import FramePattern, parse_frames
     if settings.frames:
         return parse_frames(settings.frames)
     if settings.shot_range:
@@ -83,7 +89,6 @@ def _assign_device(spec: str | None) -> str | None:
 
 
 def _worker_device(spec: str | None):
-    from quieten.device import Device
     cache = getattr(_local, "devices", None)
     if cache is None:
         cache = _local.devices = {}
@@ -146,7 +151,6 @@ def run_chunk(settings: Settings, index: int, frames: str, attempt: int) -> dict
               "traceback": None}
     den = None
     try:
-        from quieten.shot.run import ShotDenoiser
         device = _worker_device(spec)
         report["device"] = device.info.describe()
         # a retry keeps the frames the failed attempt completed (atomic renames: whole files)
@@ -224,8 +228,6 @@ def _local_device_specs(settings: Settings) -> list[str | None]:
     """One device spec per local worker: each GPU, else each device (a CPU under PoCL)."""
     if settings.device not in (None, ""):
         return [None]  # every worker uses --device
-    from quieten.device import ENV_DEVICE, all_devices
-    import os
     if os.environ.get(ENV_DEVICE):
         return [None]
     devices = [info for info, _ in all_devices()]
@@ -238,8 +240,6 @@ LOCAL_HOST = "127.0.0.1"  # a local cluster's scheduler, workers (and no dashboa
 
 def _is_this_machine(host: str) -> bool:
     """True when ``host`` resolves only to loopback addresses or to this machine's own."""
-    import ipaddress
-    import socket
     try:
         addrs = {a[4][0] for a in socket.getaddrinfo(host, None)}
     except OSError:
@@ -259,7 +259,6 @@ def scheduler_security(scheduler: str, settings: Settings):
     connection; ``BadInputError`` for a plain address on another machine without
     ``--trust-network`` (an open scheduler runs any code a client sends), for TLS files
     without a tls:// address, or for a tls:// address without all three files."""
-    import os
     proto, sep, rest = scheduler.partition("://")
     if not sep:
         proto, rest = "tcp", scheduler
@@ -335,8 +334,6 @@ def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str
                             "ones; write to another output pattern (docs/farm.md)")
     if settings.shot_range is None:
         # every chunk must see one shot range: fixed here, once, from the frames on disk
-        from quieten.frames import FramePattern
-        from quieten.shot.job import shot_frames
         inp = FramePattern(settings.input)
         shot, step = shot_frames(settings, inp, inp.existing_frames())
         settings = dataclasses.replace(settings, shot_range=f"{shot[0]}-{shot[-1]}x{step}")
@@ -365,7 +362,6 @@ def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str
         except Exception:  # older Dask: no start lines, the finish lines still come
             pass
 
-        from quieten.progress import Progress
         progress = progress or Progress(len(frames))
         done_frames = 0
         by_key = {}
@@ -449,14 +445,13 @@ exit status:
 
 def add_farm_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``farm`` on the CLI's subparsers: the denoise flags plus the farm's own."""
-    from quieten import cli
     p = subparsers.add_parser(
         "farm", formatter_class=argparse.RawDescriptionHelpFormatter,
         help="denoise a shot in frame-range chunks on a Dask cluster",
         description="Split a shot into frame-range chunks and denoise them on a Dask "
                     "distributed cluster (pip install quieten[farm]).",
         epilog=FARM_EPILOG)
-    cli._add_denoise_args(p)
+    args.add_denoise_args(p)
     g = p.add_argument_group("farm")
     g.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK, metavar="N",
                    help=f"frames per chunk (default {DEFAULT_CHUNK})")
@@ -468,7 +463,7 @@ def add_farm_parser(subparsers) -> argparse.ArgumentParser:
                         "with --scheduler: workers to wait for (default 1)")
     g.add_argument("--retries", type=int, default=1, metavar="N",
                    help="run a failed chunk again up to N times (default 1)")
-    cli.add_knob_group(g, "farm")   # --tls-ca/--tls-cert/--tls-key, --trust-network
+    args.add_knob_group(g, "farm")   # --tls-ca/--tls-cert/--tls-key, --trust-network
     # what each flag defaults to, so cmd_farm can tell typed flags from defaults on its own
     p.set_defaults(farm_defaults={a.dest: a.default for a in p._actions
                                   if a.dest not in ("help", "input")})
@@ -481,7 +476,6 @@ def _quiet_dask(record: logging.LogRecord) -> bool:
 
 def cmd_farm(ns: argparse.Namespace) -> int:
     """The ``farm`` subcommand: settings as for denoise (defaults < --config < flags)."""
-    from quieten import cli
     explicit = getattr(ns, "explicit", None)
     if explicit is None:  # main() did not compute it: flags whose value is not the default
         defaults = getattr(ns, "farm_defaults", {})
@@ -489,7 +483,7 @@ def cmd_farm(ns: argparse.Namespace) -> int:
         if ns.input is not None:
             explicit.add("input")
     ns.explicit = explicit
-    settings = cli.denoise_settings(ns)  # as denoise: --config, else the recognised layout
+    settings = args.denoise_settings(ns)  # as denoise: --config, else the recognised layout
     if not getattr(ns, "verbose", False):  # Dask's own INFO chatter would bury the chunk lines
         for handler in logging.getLogger().handlers:
             handler.addFilter(_quiet_dask)
@@ -500,8 +494,15 @@ def cmd_farm(ns: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m quieten.farm ARGS`` = ``quieten farm ARGS`` (the CLI's own error handling)."""
-    from quieten.cli import main as cli_main
-    return cli_main(["farm", *(sys.argv[1:] if argv is None else argv)])
+    return args.run_command(["farm", *(sys.argv[1:] if argv is None else argv)], _farm_parser,
+                            {"farm": cmd_farm})
+
+
+def _farm_parser() -> argparse.ArgumentParser:
+    """``quieten`` with its ``farm`` command only (what ``python -m quieten.farm`` parses)."""
+    p = args.Parser(prog="quieten")
+    add_farm_parser(p.add_subparsers(dest="command", metavar="COMMAND", parser_class=args.Parser))
+    return p
 
 
 if __name__ == "__main__":  # pragma: no cover - run the module's own copy, not __main__'s
