@@ -23,7 +23,10 @@ from typing import Any
 
 from quieten import channels as chan
 from quieten import recognise as layers
+from quieten.aovs import proposals
 from quieten.errors import BadInputError, OutputError
+from quieten.exr import read_header
+from quieten.frames import FramePattern, parse_frames, sequence_step
 from quieten.settings import RULES_ALIASES, PassSettings, Settings, knobs
 
 from quieten.presets import PRESET_NAMES, apply_preset
@@ -279,7 +282,6 @@ def apply_config(config: dict, source: str | os.PathLike = "<config>",
 
 
 def _check_patterns(fields: dict, source) -> None:
-    from quieten.frames import FramePattern, parse_frames
     for key, field in (("input.pattern", "input"), ("output.pattern", "output")):
         if fields.get(field):
             try:
@@ -402,7 +404,6 @@ def write_config(path: str | os.PathLike, text: str, overwrite: bool = False) ->
 
 def _first_frame(first: str | os.PathLike) -> tuple[Path, str]:
     """(the file to inspect, the input pattern to propose)."""
-    from quieten.frames import FramePattern
     text = os.fspath(first)
     try:
         pattern = FramePattern(text)
@@ -428,7 +429,6 @@ def _first_frame(first: str | os.PathLike) -> tuple[Path, str]:
 def _shot_section(pattern: str) -> list[str]:
     """``[shot] range`` from the frames of ``pattern`` on disk now: fixed here, so that a handle
     frame not rendered yet stops a later run instead of being dropped (docs/farm.md)."""
-    from quieten.frames import FramePattern
     try:
         frames = FramePattern(pattern).existing_frames()
     except BadInputError:
@@ -440,8 +440,7 @@ def _shot_section(pattern: str) -> list[str]:
         "window (docs/farm.md).")]
     if not frames:
         return lines + ["# range = \"1001-1100\"", "# allow_missing_handles = false", ""]
-    import math
-    step = math.gcd(*[b - a for a, b in zip(frames, frames[1:])]) or 1 if len(frames) > 1 else 1
+    step = sequence_step(frames)
     spec = f"{frames[0]}-{frames[-1]}" + (f"x{step}" if step > 1 else "")
     expected = set(range(frames[0], frames[-1] + 1, step))
     if len(frames) == 1:
@@ -466,7 +465,6 @@ def _toml_str(value: str) -> str:
 def _light_aov_proposal(found) -> list[str]:
     """The light passes recognised (Cycles, Arnold, Karma naming) as a commented light_aovs
     list: co-denoised with the beauty they keep adding up to it (docs/light_aovs.md)."""
-    from quieten.aovs import proposals
     names = proposals(found)
     if not names:
         return []
@@ -479,7 +477,6 @@ def _light_aov_proposal(found) -> list[str]:
 def init_config(first: str | os.PathLike) -> str:
     """A starting config (TOML text) for the shot whose first frame is ``first`` (a file, or a
     frame pattern: its first existing frame is read). Only headers are read."""
-    from quieten.exr import read_header
     path, pattern = _first_frame(first)
     image = read_header(path)
     found = layers.recognise(image)  # one recognition, shared with denoise (quieten.recognise)

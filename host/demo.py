@@ -6,8 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from quieten import exr, metrics, synthetic
+from quieten import exr, metrics, plots, synthetic
+from quieten.errors import BadInputError
 from quieten.frames import FramePattern
+from quieten.report import build_report
 from quieten.shot.run import denoise
 from quieten.settings import Settings
 
@@ -49,9 +51,6 @@ def run_demo(folder: str | Path = "quieten-demo", device: str | None = None,
 
 def _report(paths, out, page):
     """The review page of the demo shot (quieten report), or None without matplotlib."""
-    from quieten import plots
-    from quieten.errors import BadInputError
-    from quieten.report import build_report
     try:
         plots.pyplot()
     except BadInputError:

@@ -53,9 +53,11 @@ import ctypes
 import json
 import os
 import re
+import socket
 import sys
 import tempfile
 import threading
+import time
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -384,7 +386,6 @@ class ExrImage:
                     dtype=np.float16) -> None:
         """Add (or replace) channel ``name`` in ``part`` (an output AOV such as
         ``quieten.confidence``); ``plane`` is ``(H, W)`` of that part's data window."""
-        import OpenEXR
         self._need_pixels()
         target = self.parts[part]
         plane = np.asarray(plane)
@@ -792,8 +793,6 @@ def write_exr_atomic(image: ExrImage, path: str | os.PathLike,
 # ---- temp files and finished outputs (farm contract, docs/farm.md) ---------------------------
 
 def _host() -> str:
-    import re
-    import socket
     return re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname() or "host")
 
 
@@ -819,7 +818,6 @@ def temp_is_stale(folder: str | os.PathLike, entry: str, name: str, max_age_s: f
     """True when temp file ``entry`` (a temp of target ``name``) may be deleted: its writer is a
     process of this host that is gone, or the file was not touched for ``max_age_s`` seconds (a
     writer on another host, or a temp that names none)."""
-    import time
     head = f"{TEMP_PREFIX}{name}."
     if not entry.startswith(head):
         return False

@@ -36,6 +36,7 @@ Subframes (``1.5``) and empty specs are refused.
 """
 from __future__ import annotations
 
+import math
 import os
 import re
 from pathlib import Path
@@ -153,5 +154,11 @@ class FramePattern:
 
 def frames_text(frames: list[int]) -> str:
     """A frame-range spec parse_frames reads back to exactly ``frames`` (1-10, 1-9x2, 1,5,9)."""
-    import fileseq
     return str(fileseq.FrameSet(frames))
+
+
+def sequence_step(frames: list[int]) -> int:
+    """The step of a sorted frame list: the gcd of its gaps (1 for fewer than two frames)."""
+    if len(frames) < 2:
+        return 1
+    return math.gcd(*[b - a for a, b in zip(frames, frames[1:])]) or 1

@@ -6,11 +6,14 @@ without a config uses it (:func:`auto_settings`), so both share this one source.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import re
 from typing import Any
 
 from quieten import channels as chan
 from quieten.errors import BadInputError
+from quieten.exr import read_header
+from quieten.frames import FramePattern
 from quieten.settings import Settings
 
 # Renderer recognition: (name, header-key prefixes, Software substrings, channel-name hints).
@@ -218,9 +221,6 @@ def auto_settings(settings: Settings, explicit: set[str], log=None) -> Settings:
     convention), each logged in one line with the flag that overrides it. A vector-like layer
     left unused is said so (a moving shot is never taken as static silently). Where nothing is
     recognised the settings are returned unchanged (the default layer, and its clear error)."""
-    import logging
-    from quieten.exr import read_header
-    from quieten.frames import FramePattern
     log = log or logging.getLogger("quieten")
     try:
         frames = FramePattern(settings.input).existing_frames()

@@ -39,9 +39,8 @@ import numpy as np
 
 from quieten import errors, exr, metrics, motion, plots
 from quieten.errors import BadInputError, OutputError
-from quieten.frames import FramePattern, frames_text, parse_frames
+from quieten.frames import FramePattern, frames_text, parse_frames, sequence_step
 from quieten.settings import Settings
-from quieten.shot.job import sequence_step  # the run's own rule for the frame step
 from quieten.shot.outputs import TIMING_ATTRIBUTE, confidence_channel
 from quieten.shot.plan import denoised_channels
 

@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from dataclasses import dataclass, field
 
 from quieten.errors import BadInputError
+from quieten.frames import parse_frames
 
 MOTION_CONVENTIONS = ("forward", "cycles")
 ID_MODES = ("auto", "distance", "exact")
@@ -316,7 +318,6 @@ class Settings:
         if not self.passes:
             bad("--pass", "no pass to denoise")
         if self.shot_range is not None:
-            from quieten.frames import parse_frames
             try:
                 parse_frames(self.shot_range)
             except BadInputError as exc:
@@ -360,7 +361,6 @@ def knobs() -> list[tuple[dataclasses.Field, Knob]]:
 
 def parse_bytes(text: str) -> int:
     """'512M', '2G', '1.5GiB', '800000' -> bytes (binary units)."""
-    import re
     m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([kKmMgGtT]?)(i?[bB])?\s*", str(text))
     if not m:
         raise BadInputError(f"option --max-memory: {text!r} is not a size such as 512M or 2G")

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import OpenEXR
 
 from quieten import motion as qmotion
 
@@ -415,7 +416,6 @@ def _frame_path(pattern: Path, n: int) -> Path:
 
 def _write_exr(path: Path, parts, attrs):
     # Private minimal writer (quieten.exr is being written separately): ZIP scanline, one or more parts.
-    import OpenEXR
     objs = []
     for name, channels in parts:
         header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage} | attrs

@@ -5,23 +5,16 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 from dataclasses import dataclass
 
 from quieten import exr
 from quieten.errors import BadInputError, OutputError
-from quieten.frames import FramePattern, frames_text, parse_frames
+from quieten.frames import FramePattern, frames_text, parse_frames, sequence_step
 from quieten.settings import Settings
 from quieten.version import __version__
 
 log = logging.getLogger(__name__)
-
-
-def sequence_step(frames: list[int]) -> int:
-    if len(frames) < 2:
-        return 1
-    return math.gcd(*[b - a for a, b in zip(frames, frames[1:])]) or 1
 
 
 def _check_output(settings: Settings, inp: FramePattern, out: FramePattern) -> None:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class Needs:
@@ -64,7 +66,6 @@ class GuideArguments:
 
     def __call__(self, guides, guide_scale):
         """(NG, guide buffer, scale buffer) for one launch."""
-        import numpy as np
         NG = 0 if guides is None or guide_scale is None else int(np.size(guide_scale))
         if NG:
             key = np.asarray(guide_scale, np.float32).tobytes()

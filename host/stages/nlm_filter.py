@@ -17,7 +17,7 @@ import pyopencl as cl
 
 from quieten.guides import check_stack, feature_sizes
 from quieten.stages import GuideArguments, Needs, check_strip_rows, row_strips
-from quieten.stages.temporal_blend import stats_to_array
+from quieten.stages.temporal_blend import check_aov_map, stats_to_array
 
 MAX_SEARCH = 8
 MAX_PATCH = 4
@@ -156,7 +156,6 @@ class NLMFilter:
         channel count, in order; None: one feature of NG channels); None runs on colour alone.
         ``aov_map``: the last len(aov_map) channels are light AOVs, each following the
         weighting channel it names (quieten.reference.nlm_filter, aov_map)."""
-        from quieten.stages.temporal_blend import check_aov_map
         C, H, W = (int(v) for v in shape)
         aov_map = check_aov_map(aov_map, C)
         params = None if guides is None or guide_scale is None else guide_parameters(

@@ -6,6 +6,8 @@ each pass (samples, masks, stats, blend, output: allocated once per shot). The p
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from quieten.settings import stage4
@@ -115,7 +117,6 @@ class StageSet:
     def set_id_mode(self, mode: str) -> None:
         """The identifier match of the next launches ('distance' | 'exact'): --id-mode auto
         is decided per frame's window by the pipeline; each mode's program is built once."""
-        import dataclasses
         for wk in self.work.values():
             if wk.gather is not None and wk.gather.options.ident_mode != mode:
                 wk.gather.options = dataclasses.replace(wk.gather.options, ident_mode=mode)
