@@ -58,6 +58,7 @@ from __future__ import annotations
 import numpy as np
 
 from quieten.method import BOX, KAPPA  # noqa: F401 (re-exported for the tests)
+from quieten.reference.temporal_blend import nanmedian
 
 
 def _boxsum(a: np.ndarray, R: int) -> np.ndarray:
@@ -152,12 +153,11 @@ def acceptance(samples, valid, score=None, foot=None, *, kappa: float = KAPPA,
         Yc = centre.mean(0)
     # robust centre: the median of the pixel's usable Y (repaired centre included), so a
     # firefly at the centre does not reject every temporal sample
-    from quieten.reference.temporal_blend import _nanmedian
     okc = ok.copy()
     okc[r] = centre_ok
     Yall = Y.copy()
     Yall[r] = Yc
-    Ym = _nanmedian(np.where(okc, Yall, np.nan))
+    Ym = nanmedian(np.where(okc, Yall, np.nan))
     # noise level of the centre's luminance (gathered values, zeros where unusable)
     nvY = noise_variance(Y[r][None], ok[r], box)[0]
     w = np.zeros((S, H, W))

@@ -66,6 +66,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from quieten.guides import check_stack, feature_sizes
+
 MIN_COUNT = 3        # as quieten.reference.temporal_blend.MIN_COUNT (var: temporal at or above)
 EPS = 1e-4           # relative floor of the distance's denominator (step 3)
 FLT_MAX = float(np.finfo(np.float32).max)   # the largest inverse bandwidth (step 5)
@@ -158,7 +160,6 @@ def guide_gradient2(g) -> np.ndarray:
 def inverse_bandwidth(g, guide_scale, guide_features, feature_k: float,
                       feature_floor: float) -> np.ndarray:
     """Step 5's b_g(p), (NG, H, W) float64."""
-    from quieten.guides import feature_sizes
     g = np.asarray(g, np.float64)
     sizes = feature_sizes(guide_features, g.shape[0])
     n_f = np.repeat(np.asarray(sizes, np.float64), sizes)[:, None, None]
@@ -194,7 +195,6 @@ def nlm_filter(blend, count, var, *, search: int = 4, patch: int = 2, k: float =
     C, H, W = u.shape
     NG = 0
     if guides is not None:
-        from quieten.guides import check_stack
         g, gs = check_stack(guides, guide_scale, H, W)
         NG = g.shape[0]
         b = inverse_bandwidth(g, gs, guide_features, feature_k, feature_floor)

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from quieten.guides import check_stack
 from quieten.method import G_SIGMA, distance_weights  # noqa: F401 (G_SIGMA: re-exported)
 from quieten.reference.temporal_blend import Stats, counted_mask, reference_fill
 
@@ -106,7 +107,6 @@ def spatial_filter(samples: np.ndarray, valid: np.ndarray, stats: Stats,
     if guides is not None:
         if ref:
             raise ValueError("the Goddard rules take no guides (the C++ had none)")
-        from quieten.guides import check_stack
         g, gs = check_stack(guides, guide_scale, H, W)
     texture = float(texture)
     if not texture >= 0.0:

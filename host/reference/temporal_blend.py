@@ -105,7 +105,7 @@ def reference_fill(samples: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.where(m, v, mnz[None])
 
 
-def _nanmedian(a: np.ndarray) -> np.ndarray:
+def nanmedian(a: np.ndarray) -> np.ndarray:
     """Median over axis 0 ignoring NaN (mean of the two middle values for an even count)."""
     s = np.sort(a, axis=0)                        # NaN sort last
     n = np.sum(~np.isnan(a), axis=0)
@@ -121,7 +121,7 @@ def blend_width(v: np.ndarray, m: np.ndarray, med: np.ndarray, width: str, scale
         raise ValueError(f"width must be one of {WIDTH_RULES}, not {width!r}")
     if width == "std":
         return scale * std
-    mad = MAD_TO_SIGMA * _nanmedian(np.where(m, np.abs(v - med), np.nan))
+    mad = MAD_TO_SIGMA * nanmedian(np.where(m, np.abs(v - med), np.nan))
     if width == "mad_std":
         mad = np.where(mad > 0, mad, std)
     return scale * mad
@@ -137,7 +137,7 @@ def temporal_blend(samples: np.ndarray, valid: np.ndarray, *, rules: str = "norm
     v = v_all[:, :cw]
     stats = sample_stats(v, valid, rules)
     m = counted_mask(v, valid, rules)
-    med = _nanmedian(np.where(m, v, np.nan))
+    med = nanmedian(np.where(m, v, np.nan))
     n = m.sum(axis=0)
     mean = np.where(n > 0, np.where(m, v, 0.0).sum(axis=0) / np.maximum(n, 1), 0.0)
     std = np.sqrt(np.where(n > 0, np.where(m, (v - mean) ** 2, 0.0).sum(axis=0) / np.maximum(n, 1), 0.0))
@@ -226,7 +226,7 @@ def temporal_blend_weighted(samples, weights, centre, noise_var, *, width: str =
     accept = (w >= ACCEPT).astype(np.uint8)
     m = counted_mask(v, accept, "normal")
     st = sample_stats(v, accept, "normal")
-    med = _nanmedian(np.where(m, v, np.nan))
+    med = nanmedian(np.where(m, v, np.nan))
     std = np.sqrt(st.var)
     h = blend_width(v, m, med, width, width_scale, std)
     t, wt = _gaussian_blend(v, m, st.count, med, h, time_sigma, sample_weight=w,
