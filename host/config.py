@@ -21,6 +21,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from quieten import atomic
 from quieten import channels as chan
 from quieten import recognise as layers
 from quieten.aovs import proposals
@@ -393,12 +394,9 @@ def write_config(path: str | os.PathLike, text: str, overwrite: bool = False) ->
     path = Path(path)
     if path.exists() and not overwrite:
         raise BadInputError(f"{path}: exists (use --force to replace it)")
-    tmp = path.with_name(f".quieten-tmp-{path.name}.{os.getpid()}")
     try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
+        atomic.write_text(path, text)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise OutputError(f"{path}: cannot write ({exc.strerror})") from None
 
 

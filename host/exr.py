@@ -53,23 +53,21 @@ import ctypes
 import json
 import os
 import re
-import socket
 import sys
 import tempfile
 import threading
-import time
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 import OpenEXR
 
+from quieten import atomic
 from quieten import channels as chan
 from quieten.errors import BadInputError, OutputError
 from quieten.version import __version__
 
 QUIETEN_ATTRIBUTE = "quieten"
-TEMP_PREFIX = ".quieten-tmp-"  # temp files: "<folder>/.quieten-tmp-<name>.<host>.<pid>.<random>"
 
 # Codecs whose re-encoding of decoded pixels is not idempotent (see the module docstring).
 DRIFTING_COMPRESSIONS = frozenset({OpenEXR.DWAA_COMPRESSION, OpenEXR.DWAB_COMPRESSION})
@@ -724,18 +722,6 @@ def quieten_attribute(settings: Mapping | str | None = None) -> str:
     return json.dumps(record, sort_keys=True, default=str)
 
 
-def _umask() -> int:
-    # Read it without os.umask(), which sets it process-wide for a moment (unsafe with threads).
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except OSError:
-        pass
-    return 0o022
-
-
 def write_exr_atomic(image: ExrImage, path: str | os.PathLike,
                      extra_attributes: Mapping | None = None, *,
                      settings: Mapping | str | None = None, lossless: bool = False,
@@ -753,37 +739,20 @@ def write_exr_atomic(image: ExrImage, path: str | os.PathLike,
     if not image.has_pixels:
         raise ValueError(f"{image.path}: only the header was read; cannot write it")
     path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
     attributes = {QUIETEN_ATTRIBUTE: quieten_attribute(settings)}
     attributes.update(extra_attributes or {})
     saved = [dict(p.header) for p in image.parts]
-    fd, tmp_name = None, None
     try:
-        fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=temp_prefix(path.name))
-        os.close(fd)
-        fd = None
-        for part in image.parts:
-            part.header.update(attributes)
-            part.header["compression"] = output_compression(part.compression, policy)
-        _write_file(image, tmp_name)
-        with open(tmp_name, "rb+") as fh:
-            os.fsync(fh.fileno())  # the rename must not outlive the data on a power cut
-        mode = (path.stat().st_mode & 0o7777) if path.exists() else (0o666 & ~_umask())
-        os.chmod(tmp_name, mode)
-        os.replace(tmp_name, path)
-        tmp_name = None
+        with atomic.replacing(path) as tmp_name:
+            for part in image.parts:
+                part.header.update(attributes)
+                part.header["compression"] = output_compression(part.compression, policy)
+            _write_file(image, tmp_name)
     except OSError as exc:
         raise OutputError(f"{path}: cannot write ({exc.strerror or _first_line(exc)})") from None
     except Exception as exc:
         raise OutputError(f"{path}: cannot write ({_first_line(exc)})") from None
     finally:
-        if fd is not None:
-            os.close(fd)
-        if tmp_name is not None:
-            try:
-                os.unlink(tmp_name)
-            except OSError:
-                pass
         for part, header in zip(image.parts, saved):  # the image stays as it was read
             part.header.clear()
             part.header.update(header)
@@ -791,55 +760,6 @@ def write_exr_atomic(image: ExrImage, path: str | os.PathLike,
 
 
 # ---- temp files and finished outputs (farm contract, docs/farm.md) ---------------------------
-
-def _host() -> str:
-    return re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname() or "host")
-
-
-def temp_prefix(name: str) -> str:
-    """Prefix of the temp file that ``write_exr_atomic`` writes for target ``name``: it names its
-    writer (host and process id), so a cleanup can tell a live writer's temp from a dead one's."""
-    return f"{TEMP_PREFIX}{name}.{_host()}.{os.getpid()}."
-
-
-def temp_owner(entry: str, name: str) -> tuple[str, int] | None:
-    """(host, pid) of the writer of temp file ``entry`` for target ``name``; None when ``entry``
-    is not a temp of ``name`` or names no writer (a temp of an older quieten)."""
-    head = f"{TEMP_PREFIX}{name}."
-    if not entry.startswith(head):
-        return None
-    parts = entry[len(head):].rsplit(".", 2)  # host (no dots), pid, mkstemp's random part
-    if len(parts) != 3 or not parts[1].isdigit():
-        return None
-    return parts[0], int(parts[1])
-
-
-def temp_is_stale(folder: str | os.PathLike, entry: str, name: str, max_age_s: float) -> bool:
-    """True when temp file ``entry`` (a temp of target ``name``) may be deleted: its writer is a
-    process of this host that is gone, or the file was not touched for ``max_age_s`` seconds (a
-    writer on another host, or a temp that names none)."""
-    head = f"{TEMP_PREFIX}{name}."
-    if not entry.startswith(head):
-        return False
-    owner = temp_owner(entry, name)
-    if owner is not None and owner[0] == _host():
-        if owner[1] == os.getpid():
-            return False  # this process's own writer thread
-        try:
-            os.kill(owner[1], 0)
-            return False  # alive (or another process reusing the id: left until it is old)
-        except ProcessLookupError:
-            return True
-        except PermissionError:
-            return False  # alive, another user's
-        except OSError:
-            pass
-    try:
-        age = time.time() - os.stat(os.path.join(folder, entry)).st_mtime
-    except OSError:
-        return False
-    return age > max_age_s
-
 
 def output_problem(path: str | os.PathLike) -> str | None:
     """Why the finished output ``path`` cannot be kept by ``--skip-existing``, or None: it must

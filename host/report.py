@@ -30,14 +30,12 @@ import io
 import json
 import logging
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from quieten import errors, exr, metrics, motion, plots
+from quieten import atomic, errors, exr, metrics, motion, plots
 from quieten.errors import BadInputError, OutputError
 from quieten.frames import FramePattern, frames_text, parse_frames, sequence_step
 from quieten.settings import Settings
@@ -648,30 +646,14 @@ def _html(data, sheet, crops, conf_maps, plt) -> str:
 
 # ----------------------------------------------------------------------------- writing
 def write_text_atomic(path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temp file beside it and ``os.replace``: the page is
-    whole or absent (an existing page stays as it was on failure)."""
+    """Write ``text`` to ``path`` (quieten.atomic): the page is whole or absent (an existing
+    page stays as it was on failure)."""
     path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    tmp = None
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f"{exr.TEMP_PREFIX}{path.name}.")
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~exr._umask())
-        os.replace(tmp, path)
-        tmp = None
+        (path.parent if str(path.parent) else Path(".")).mkdir(parents=True, exist_ok=True)
+        return atomic.write_text(path, text)
     except OSError as exc:
         raise OutputError(f"{path}: cannot write the report ({exc.strerror or exc})") from None
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-    return path
 
 
 # ----------------------------------------------------------------------------- CLI

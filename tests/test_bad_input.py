@@ -13,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 
-from quieten import errors, exr, synthetic
+from quieten import atomic, errors, exr, synthetic
 
 FRAMES = 5
 
@@ -54,7 +54,7 @@ def assert_nothing_half_written(out, written_before=()):
         assert not written_before
         return
     names = sorted(os.listdir(out))
-    assert not [n for n in names if n.startswith(exr.TEMP_PREFIX)], names
+    assert not [n for n in names if n.startswith(atomic.TEMP_PREFIX)], names
     for n in names:  # whatever is there is a whole, readable frame
         exr.read_exr(out / n)
     for f in written_before:

@@ -13,7 +13,7 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from quieten import exr
+from quieten import atomic, exr
 from quieten.errors import BadInputError, OutputError
 from quieten.exr import read_exr, read_header, require_same_size, write_exr_atomic
 
@@ -413,7 +413,7 @@ def test_every_compression_passthrough(tmp_path, compression):
 # ---- atomic writes ---------------------------------------------------------------------------
 
 def leftovers(folder):
-    return [p.name for p in Path(folder).iterdir() if p.name.startswith(exr.TEMP_PREFIX)]
+    return [p.name for p in Path(folder).iterdir() if p.name.startswith(atomic.TEMP_PREFIX)]
 
 
 @pytest.mark.parametrize("exc", [RuntimeError("disk full"), KeyboardInterrupt()])

@@ -26,7 +26,7 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from quieten import errors, exr, farm, synthetic
+from quieten import atomic, errors, exr, farm, synthetic
 from quieten.errors import BadInputError
 from quieten.frames import FramePattern
 from quieten.shot.job import MISSING_HANDLES_ATTRIBUTE
@@ -135,7 +135,7 @@ def _retried(settings, device, monkeypatch):
     real = exr._write_file
 
     def fail_on_5(image, filename):
-        if os.path.basename(filename).startswith(exr.TEMP_PREFIX + "o.0005.exr."):
+        if os.path.basename(filename).startswith(atomic.TEMP_PREFIX + "o.0005.exr."):
             raise OSError(28, "No space left on device")
         return real(image, filename)
     monkeypatch.setattr(exr, "_write_file", fail_on_5)
@@ -372,12 +372,12 @@ def test_cleanup_keeps_a_live_writers_temp_and_removes_a_dead_or_old_one(cyc_sho
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                               capture_output=True, text=True, check=True).stdout)
-    host = exr._host()
+    host = atomic.host_name()
     try:
-        live_tmp = out / f"{exr.TEMP_PREFIX}o.0002.exr.{host}.{live.pid}.abc"
-        dead_tmp = out / f"{exr.TEMP_PREFIX}o.0002.exr.{host}.{dead}.def"
-        remote_new = out / f"{exr.TEMP_PREFIX}o.0002.exr.elsewhere.123.ghi"
-        remote_old = out / f"{exr.TEMP_PREFIX}o.0002.exr.elsewhere.456.jkl"
+        live_tmp = out / f"{atomic.TEMP_PREFIX}o.0002.exr.{host}.{live.pid}.abc"
+        dead_tmp = out / f"{atomic.TEMP_PREFIX}o.0002.exr.{host}.{dead}.def"
+        remote_new = out / f"{atomic.TEMP_PREFIX}o.0002.exr.elsewhere.123.ghi"
+        remote_old = out / f"{atomic.TEMP_PREFIX}o.0002.exr.elsewhere.456.jkl"
         for p in (live_tmp, dead_tmp, remote_new, remote_old):
             p.write_bytes(b"part of a frame")
         old = time.time() - 2 * 3600
@@ -400,7 +400,7 @@ def test_two_processes_on_overlapping_frames_keep_each_others_temps(cyc_shot, wh
                               text=True) for f in ("1-6", "2-7")]
     errs = [p.communicate(timeout=180)[1] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], errs
-    assert not [n for n in os.listdir(out.parent) if n.startswith(exr.TEMP_PREFIX)]
+    assert not [n for n in os.listdir(out.parent) if n.startswith(atomic.TEMP_PREFIX)]
     for f in range(1, FRAMES + 1):
         exr.read_exr(FramePattern(out).path(f))  # whole files only
     _assert_same(whole, out, list(range(1, FRAMES + 1)), "two processes at once")

@@ -9,8 +9,8 @@ import time
 import OpenEXR
 import pytest
 
-from quieten import exr, synthetic
-from quieten.exr import TEMP_PREFIX
+from quieten import atomic, exr, synthetic
+from quieten.atomic import TEMP_PREFIX
 from quieten.frames import FramePattern, parse_frames
 from quieten.shot.run import denoise
 from quieten.settings import Settings
@@ -98,7 +98,7 @@ def test_rerun_removes_temp_files_a_kill_left_for_its_frames(tmp_path, device):
     # of the writer, here a process that has exited) ...
     dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                               capture_output=True, text=True, check=True).stdout)
-    stale = outdir / f"{TEMP_PREFIX}o.0002.exr.{exr._host()}.{dead}.k1ll3d"
+    stale = outdir / f"{TEMP_PREFIX}o.0002.exr.{atomic.host_name()}.{dead}.k1ll3d"
     stale.write_bytes(b"half a file")
     # ... and a frame this run does not own: another chunk's writer may be live on it
     other = outdir / f"{TEMP_PREFIX}o.0009.exr.l1v3"

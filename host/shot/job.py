@@ -8,7 +8,7 @@ import logging
 import os
 from dataclasses import dataclass
 
-from quieten import exr
+from quieten import atomic, exr
 from quieten.errors import BadInputError, OutputError
 from quieten.frames import FramePattern, frames_text, parse_frames, sequence_step
 from quieten.settings import Settings
@@ -56,10 +56,10 @@ def _remove_stale_temps(out: FramePattern, frames: list[int]) -> None:
     except OSError:
         return
     for entry in entries:
-        if not entry.startswith(exr.TEMP_PREFIX):
+        if not entry.startswith(atomic.TEMP_PREFIX):
             continue
         for n in names:
-            if exr.temp_is_stale(folder or ".", entry, n, STALE_TEMP_S):
+            if atomic.temp_is_stale(folder or ".", entry, n, STALE_TEMP_S):
                 try:
                     os.unlink(os.path.join(folder or ".", entry))
                     log.info("removed %s, left by an interrupted run", entry)
