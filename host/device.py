@@ -8,6 +8,7 @@ finds "Portable Computing Language (OpenCL 3.0 PoCL 3.1)".
 """
 from __future__ import annotations
 
+import copy
 import importlib.util
 import os
 import re
@@ -70,18 +71,23 @@ def load_source(name: str) -> str:
     source text, and so every cache key, change whenever a header changes.
     """
     root = kernel_dir()
-    seen: set[str] = set()
+    if not (root / name).is_file():
+        raise DeviceError(f"kernel source {name} not found in {root}")
+    return inline_includes((root / name).read_text(), {name})
+
+
+def inline_includes(text: str, seen: set[str] | None = None) -> str:
+    """``text`` with its local ``#include "x.h"`` lines replaced by the headers of kernels/
+    (each once), as :func:`load_source` does for a shipped kernel file."""
+    root, seen = kernel_dir(), set() if seen is None else seen
 
     def expand(fname: str) -> str:
         if fname in seen:
             return ""
         seen.add(fname)
-        text = (root / fname).read_text()
-        return _INCLUDE.sub(lambda m: expand(m.group(1)), text)
+        return _INCLUDE.sub(lambda m: expand(m.group(1)), (root / fname).read_text())
 
-    if not (root / name).is_file():
-        raise DeviceError(f"kernel source {name} not found in {root}")
-    return expand(name)
+    return _INCLUDE.sub(lambda m: expand(m.group(1)), text)
 
 
 @dataclass(frozen=True)
@@ -282,6 +288,18 @@ class Device:
         self._transfer_kernels: dict[str, cl.Kernel] = {}
         self._lock = threading.Lock()
         self.builds = 0  # programs built (from source or binary cache) in this process
+        self.sources: dict[str, str] = {}  # kernel file -> source text used instead (with_sources)
+
+    def with_sources(self, sources: dict[str, str]) -> "Device":
+        """This device (same context, queue and shape: buffers are shared) building each kernel
+        file named in ``sources`` from the text given instead of kernels/ (its local includes
+        from kernels/, as for the shipped file), with a program table of its own: an A/B
+        comparison of a kernel edit in one process (scripts/acceptance_ab.py, stage4_ab.py)."""
+        other = copy.copy(self)
+        other.sources = {**self.sources, **sources}
+        other._programs, other._transfer_kernels = {}, {}
+        other._lock = threading.Lock()
+        return other
 
     def __repr__(self) -> str:
         return f"Device({self.info.platform} / {self.info.name})"
@@ -354,7 +372,8 @@ class Device:
             prog = self._programs.get(key)
             if prog is not None:
                 return prog
-            src = load_source(name)
+            src = (inline_includes(self.sources[name]) if name in self.sources
+                   else load_source(name))
             try:
                 prog = cl.Program(self.context, src).build(
                     options=list(opts) + ["-cl-std=CL1.2"], cache_dir=str(cache_dir()))

@@ -20,7 +20,7 @@ from types import MappingProxyType
 from quieten.errors import BadInputError
 from quieten.settings import Settings
 
-# Chosen by measurement on the Cycles shots (scripts/nlm_sweep.py; the figures and the trade:
+# Chosen by measurement on the Cycles shots (nlm_sweep.py, docs/studies.md; figures and trade:
 # docs/benchmarks.md "Presets" and "Stage 4: NLM"): the cost axis is the temporal radius and
 # stage 4's search radius; ``window`` is the paper's filter's (--spatial goddard). Nearest reads
 # throughout: bilinear lost at every point measured (docs/studies.md).

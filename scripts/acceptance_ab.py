@@ -36,31 +36,14 @@ def git_show(rev: str, path: str) -> str:
 
 def base_class(device, rev: str):
     """The base revision's Acceptance, its kernels built from the base's acceptance.cl."""
-    import quieten.device as qd
     with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
         f.write(git_show(rev, "host/stages/acceptance.py"))
     spec = importlib.util.spec_from_file_location("acceptance_base", f.name)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     source = git_show(rev, "kernels/acceptance.cl")
-
-    class Base(mod.Acceptance):
-        def _kernels(self, *args, **kw):
-            orig = qd.load_source
-
-            def load(name):   # the base's kernel file, the working tree's includes
-                if name != "acceptance.cl":
-                    return orig(name)
-                return qd._INCLUDE.sub(lambda m: orig(m.group(1)), source)
-            qd.load_source = load
-            try:   # a define of its own, so that the program cache keeps the two apart
-                program = device.program
-                device.program = lambda n, d=None: program(n, dict(d or {}, AB_BASE=1))
-                return super()._kernels(*args, **kw)
-            finally:
-                qd.load_source = orig
-                del device.program
-    return Base
+    base_device = device.with_sources({"acceptance.cl": source})  # the working tree's includes
+    return lambda dev, **kw: mod.Acceptance(base_device, **kw)
 
 
 def window(H: int, W: int, S: int = 5, C: int = 3):

@@ -86,7 +86,7 @@ class Bench:
     (quieten.shot.window.Window: the ring and the stages on it)."""
 
     def __init__(self, device, h, w, radius, window, read="nearest", spatial=True, temporal=True,
-                 aovs=0, guides=True, **extra):
+                 aovs=0, guides=True, stage4_mode="auto", **extra):
         from quieten.aovs import LightAov
         from quieten.shot.plan import PassPlan, Plan
         from quieten.settings import Settings
@@ -108,7 +108,7 @@ class Bench:
                          "motion", True, False, h, w, ((0, 0), (w - 1, h - 1)), feats,
                          bool(feats) and s.rules == "normal" and stage4(s) is not None)
         self.device = device
-        self.win = Window(device, self.plan)
+        self.win = Window(device, self.plan, stage4_mode=stage4_mode)
         self.inputs, self.spreads = {}, {}
         self.frames = list(make_frames(h, w, 2 * radius + 1 + 8))
         if aovs:  # light AOVs: shares of each frame with noise of their own, made untimed
@@ -593,38 +593,17 @@ def run_round_robin(device, h, w, radius, window, rounds, configs):
     for _, extra in configs:
         extra = dict(extra)
         strips.append(extra.pop("strip_rows", "tiles"))
-        with _stage4_mode(strips[-1]):
-            benches.append((ready_bench(device, h, w, radius, window, "nearest", **extra),
-                            extra))
+        mode = {"tiles": "auto", None: "passes"}.get(strips[-1], strips[-1])
+        benches.append((ready_bench(device, h, w, radius, window, "nearest", stage4_mode=mode,
+                                    **extra), extra))
     walls, kern = [[] for _ in configs], [[] for _ in configs]
     for i in range(rounds):
         for j, (b, _) in enumerate(benches):
-            with _stage4_mode(strips[j]):
-                wall, k = b.frame(radius + 1 + i)
+            wall, k = b.frame(radius + 1 + i)
             walls[j].append(wall)
             kern[j].append(k)
     return [dict(summary(b, window, "nearest", walls[j], kern[j], extra), kernel_runs=kern[j],
                  strip_rows=strips[j]) for j, (b, extra) in enumerate(benches)]
-
-
-class _stage4_mode:
-    """Stage 4 on CPU devices for a block: "tiles" (the default), or the three passes over
-    strips of ``rows`` rows (None: the frame as one strip)."""
-
-    def __init__(self, rows):
-        self.rows = rows
-
-    def __enter__(self):
-        import quieten.stages as stages
-        from quieten.stages import nlm_filter
-        self.kept = stages.CPU_STRIP_ROWS, nlm_filter.CPU_TILES
-        if self.rows != "tiles":
-            stages.CPU_STRIP_ROWS, nlm_filter.CPU_TILES = self.rows or 1 << 30, False
-
-    def __exit__(self, *exc):
-        import quieten.stages as stages
-        from quieten.stages import nlm_filter
-        stages.CPU_STRIP_ROWS, nlm_filter.CPU_TILES = self.kept
 
 
 def run_aovs(device, a, rep):

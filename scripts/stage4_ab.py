@@ -56,33 +56,11 @@ def capture(device, h: int, w: int) -> dict:
     return got
 
 
-def variant(device, source: str, tag: int, **knobs):
+def variant(device, source: str, **knobs):
     """An NLMFilter whose programs are built from ``source`` (includes resolved as for the
-    shipped file; ``tag`` keeps the two builds apart in the program cache)."""
-    import quieten.device as qd
+    shipped file), on a view of ``device`` with its own program table (Device.with_sources)."""
     from quieten.stages import nlm_filter as nf
-
-    class Variant(nf.NLMFilter):
-        def _kernels(self, C, NG, aov_map=()):
-            orig = qd.load_source
-
-            def load(name):
-                if name != "nlm_filter.cl":
-                    return orig(name)
-                return qd._INCLUDE.sub(lambda m: orig(m.group(1)), source)
-
-            qd.load_source = load
-            try:
-                return super()._kernels(C, NG, aov_map)
-            finally:
-                qd.load_source = orig
-
-        def _defines(self, C, NG, aov_map):
-            d = super()._defines(C, NG, aov_map)
-            d["STAGE4_AB_VARIANT"] = tag
-            return d
-
-    return Variant(device, **knobs)
+    return nf.NLMFilter(device.with_sources({"nlm_filter.cl": source}), **knobs)
 
 
 def main(argv=None) -> int:
@@ -106,8 +84,8 @@ def main(argv=None) -> int:
     guides = device.to_device(cap["g"])
     vw_a = a.vw_a or device.shape.vector_width
     kb = {k: v for k, v in (("patch", a.patch_b), ("search", a.search_b)) if v is not None}
-    filters = [variant(device, a.a.read_text(), 0, vector_width=vw_a),
-               variant(device, a.b.read_text(), 1, vector_width=a.vw_b or vw_a, **kb)]
+    filters = [variant(device, a.a.read_text(), vector_width=vw_a),
+               variant(device, a.b.read_text(), vector_width=a.vw_b or vw_a, **kb)]
 
     def run(f):
         ev = f.enqueue(*bufs, (C, H, W), guides=guides, guide_scale=cap["scale"],

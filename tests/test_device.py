@@ -3,6 +3,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from quieten import device as qd
@@ -66,6 +67,20 @@ def test_headers_are_inlined_so_cache_keys_follow_them(tmp_path, monkeypatch):
     (k / "x.cl").write_text('#include "common.h"\nint f() { return A; }\n')
     monkeypatch.setattr(qd, "kernel_dir", lambda: k)
     assert "#define A 1" in qd.load_source("x.cl")
+
+
+def test_with_sources_builds_the_given_text_and_shares_buffers(device):
+    # an A/B of a kernel edit (scripts/acceptance_ab.py, stage4_ab.py): no module global patched
+    import pyopencl as cl
+    text = '#include "common.h"\n__kernel void k(__global int *o) { o[0] = VALUE; }\n'
+    ab = device.with_sources({"ab_probe.cl": text})
+    buf = device.empty(4)   # a buffer of the original device, written by the view's program
+    cl.Kernel(ab.program("ab_probe.cl", {"VALUE": 7}), "k")(ab.queue, (1,), None, buf)
+    out = np.zeros(1, np.int32)
+    cl.enqueue_copy(device.queue, out, buf)
+    assert out[0] == 7 and ab.context is device.context
+    with pytest.raises(DeviceError, match="ab_probe.cl not found"):
+        device.program("ab_probe.cl", {"VALUE": 7})   # the original still reads kernels/ only
 
 
 def test_second_process_uses_the_binary_cache(tmp_path):

@@ -86,3 +86,26 @@ def test_band_halo_is_the_stages_reach(shot):
     assert band_halo(with_settings(search=5), 0.0) - still == 5 - plan.passes[0].settings.search
     paper = band_halo(with_settings(spatial_filter="goddard"), 0.0)
     assert band_halo(with_settings(spatial_filter="goddard", window=11), 0.0) - paper == 11 // 2 - 7 // 2
+
+
+def test_stage4_modes_give_the_same_bits_and_run_their_kernels(shot, device):
+    # Window(stage4_mode=...): what scripts/speed.py times (tiles, or the passes over strips)
+    s = _settings(shot, "unused.####.exr", spatial_filter="nlm")
+    pattern = FramePattern(s.input)
+    plan = make_plan(s, exr.read_exr(pattern.path(1)), pattern.path(1))
+    frames = [load_frame(plan, s, pattern, g) for g in range(1, 6)]
+    outs, kernels = {}, {}
+    for mode in ("tiles", "passes", 7, 1):
+        win = Window(device, plan, stage4_mode=mode)
+        nlm = win.stages.work["ViewLayer.Combined"].spatial
+        kernels[mode] = (nlm.tiles, nlm.strip_rows)
+        for fi in frames:
+            win.insert(fi, 1)
+        win.choose(frames)
+        outs[mode] = win.denoise(3)[0]["ViewLayer.Combined"]
+    assert kernels == {"tiles": (True, None), "passes": (False, 1 << 30), 7: (False, 7),
+                       1: (False, 1)}
+    for mode in ("passes", 7, 1):
+        assert np.array_equal(outs["tiles"].view(np.uint32), outs[mode].view(np.uint32)), mode
+    with pytest.raises(ValueError, match="stage 4 mode"):
+        Window(device, plan, stage4_mode="strips")

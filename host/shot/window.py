@@ -19,14 +19,16 @@ from quieten.stages.stage_set import StageSet
 
 
 class Window:
-    def __init__(self, device: Device, plan, launches: dict[str, int] | None = None):
+    def __init__(self, device: Device, plan, launches: dict[str, int] | None = None,
+                 stage4_mode="auto"):
+        """``stage4_mode``: how stage 4's NLM filter runs (quieten.stages.stage_set.nlm_mode)."""
         self.device, self.plan = device, plan
         self.launches = launches if launches is not None else {}
         for name in ("backward_vectors", "temporal_gather", "acceptance", "temporal_blend",
                      "spatial_filter"):
             self.launches.setdefault(name, 0)
         self.ring = FrameRing(device, plan)
-        self.stages = StageSet(device, plan, self.launches)
+        self.stages = StageSet(device, plan, self.launches, stage4_mode)
 
     @property
     def size(self) -> int:

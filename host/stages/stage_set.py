@@ -51,10 +51,29 @@ def halo_rows(plan, motion_y: float) -> int:
     return chain + (BackwardVectors.needs(plan, motion_y).halo_rows if plan.derive_backward else 0)
 
 
+STAGE4_MODES = ("auto", "tiles", "passes")  # or an int: the passes over strips of that many rows
+
+
+def nlm_mode(mode) -> dict:
+    """NLMFilter's arguments for a stage-4 mode: 'auto' (the device's choice: tiles on CPU
+    devices), 'tiles', 'passes' (three passes over the frame as one strip) or an int (the
+    passes over launch strips of that many rows, CPU devices): all give the same bits."""
+    if mode == "auto":
+        return {}
+    if mode == "tiles":
+        return {"tiles": True}
+    if mode == "passes":
+        return {"tiles": False, "strip_rows": 1 << 30}
+    if isinstance(mode, int) and not isinstance(mode, bool) and mode >= 1:
+        return {"tiles": False, "strip_rows": mode}
+    raise ValueError(f"stage 4 mode must be one of {STAGE4_MODES} or a row count >= 1, "
+                     f"not {mode!r}")
+
+
 class _PassWork:
     """A pass's stage objects and device buffers."""
 
-    def __init__(self, device, plan, p):
+    def __init__(self, device, plan, p, stage4_mode="auto"):
         s = p.settings
         self.S = 2 * s.radius + 1
         self.C = len(p.channels)   # the pass's own channels, then its light AOVs' (if any)
@@ -71,7 +90,8 @@ class _PassWork:
             self.spatial = nlm_filter.NLMFilter(device, search=s.search, patch=s.patch,
                                                 k=s.nlm_k, firefly=s.firefly,
                                                 feature_k=s.feature_k,
-                                                feature_floor=s.feature_floor, vector_width=vw)
+                                                feature_floor=s.feature_floor, vector_width=vw,
+                                                **nlm_mode(stage4_mode))
         else:
             self.spatial = SpatialFilter(device, K=s.window, alpha=s.alpha, beta=s.beta,
                                          blur_mode=s.blur_mode, mu=s.mu,
@@ -96,11 +116,13 @@ class _PassWork:
 
 
 class StageSet:
-    def __init__(self, device, plan, launches: dict[str, int]):
+    def __init__(self, device, plan, launches: dict[str, int], stage4_mode="auto"):
+        """``stage4_mode``: how the NLM filter runs (:func:`nlm_mode`; the same bits in each)."""
         self.device, self.plan, self.launches = device, plan, launches
         h, w = plan.height, plan.width
         self.px = h * w
-        self.work = {p.name: _PassWork(device, plan, p) for p in plan.passes}
+        nlm_mode(stage4_mode)  # refused here, whether or not a pass runs the NLM filter
+        self.work = {p.name: _PassWork(device, plan, p, stage4_mode) for p in plan.passes}
         self.backward = None
         if plan.derive_backward:
             ps = plan.passes[0].settings
