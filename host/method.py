@@ -42,3 +42,11 @@ def distance_weights(K: int) -> np.ndarray:
     corner = math.sqrt(R * R + R * R) if R > 0 else 1.0
     d = np.sqrt(kx * kx + ky * ky) / corner
     return G_SIGMA * math.sqrt(2 * math.pi) * np.exp(-(d * d) / (2 * G_SIGMA * G_SIGMA))
+
+
+
+def in_search_window(dy: int, dx: int, search: int) -> bool:
+    """Stage 4's search window: the taps (dy, dx) within the disc of radius search + 1/2,
+    dx^2 + dy^2 <= search^2 + search (69 of the square's 81 at 4; kernels/nlm_filter.cl's
+    NLM_IN_WINDOW is this test)."""
+    return dx * dx + dy * dy <= search * search + search

@@ -359,6 +359,14 @@ def knobs() -> list[tuple[dataclasses.Field, Knob]]:
     return [(f, f.metadata["knob"]) for f in dataclasses.fields(Settings) if "knob" in f.metadata]
 
 
+def knob_of(name: str) -> Knob:
+    """The declaration of the Settings knob ``name`` (its range: ``low``, ``high``)."""
+    for f, k in knobs():
+        if f.name == name:
+            return k
+    raise KeyError(f"no knob {name!r}")
+
+
 def parse_bytes(text: str) -> int:
     """'512M', '2G', '1.5GiB', '800000' -> bytes (binary units)."""
     m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([kKmMgGtT]?)(i?[bB])?\s*", str(text))

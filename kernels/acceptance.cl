@@ -118,7 +118,10 @@ inline floatN sw_half_min(floatN sh, floatN nh, floatN sv, floatN nv)
 #define P_DV (P_UH + 4)
 #define P_HZ(c) (P_UH + 5 + (c))
 #define P_VZ(c) (P_UH + 5 + NCW + (c))
-#define NPREP (P_UH + 5 + 2 * NCW)
+#ifndef NPREP
+#error "NPREP (the prep planes' count) is a build define: quieten.stages.acceptance.PREP_PLANES"
+#endif
+typedef char nprep_fits_the_layout[(NPREP == P_VZ(NCW)) ? 1 : -1];
 
 __kernel void acceptance_prep(__global const float *samples, __global const float *luma,
                               __global const uchar *luma_ok, __global float *prep, const int H,
@@ -188,7 +191,10 @@ __kernel void acceptance_prep(__global const float *samples, __global const floa
 #define R_QV (R_UH + 4)
 #define R_HZ(c) (R_UH + 5 + (c))
 #define R_VZ(c) (R_UH + 5 + NCW + (c))
-#define NROW (R_UH + 5 + 2 * NCW)
+#ifndef NROW
+#error "NROW (the row planes' count) is a build define: quieten.stages.acceptance.ROW_PLANES"
+#endif
+typedef char nrow_fits_the_layout[(NROW == R_VZ(NCW)) ? 1 : -1];
 
 /* The exponent of a row or box maximum m >= 0 as a float: -inf for 0, +inf if not finite. */
 inline floatN sw_exponent(floatN m)

@@ -74,8 +74,8 @@
 #else
 #error "PATCH above 4 (MAX_PATCH): add its shifts to NLM_ADD_SHIFTS"
 #endif
-/* The search window: the taps within the disc of radius R + 1/2 (quieten.reference.nlm_filter
- * window_offsets), 69 of the square's 81 at R = 4. */
+/* The search window: the taps within the disc of radius R + 1/2 (quieten.method.in_search_window,
+ * the one statement of it), 69 of the square's 81 at R = 4. */
 #define NLM_IN_WINDOW(dy, dx) ((dx) * (dx) + (dy) * (dy) <= R * R + R)
 
 #define NLM_EPS 1e-4f      /* quieten.reference.nlm_filter.EPS */

@@ -345,3 +345,16 @@ def test_vector_widths_and_row_tails(device, W, vw):
         np.testing.assert_allclose(b[3], a[3], rtol=16 * EPS * S, atol=16 * EPS)
     with pytest.raises(ValueError):
         Acceptance(device, vector_width=3)
+
+
+def test_plane_counts_reach_the_kernel_which_checks_them(device):
+    # the counts live in one Python table (PREP_PLANES, ROW_PLANES) and are build defines; the
+    # kernel refuses to build when its layout does not fill them exactly
+    from quieten.errors import DeviceError
+    from quieten.stages import acceptance as qa
+    defines = {"NS": 5, "NC": 3, "BOX": 3, "HAS_REG": 0, "VW": 1}
+    ok = dict(defines, NPREP=qa.Acceptance.prep_planes(5, 3), NROW=qa.Acceptance.row_planes(5, 3))
+    device.program("acceptance.cl", ok)
+    assert ok["NPREP"] == 2 * 4 + 5 + 2 * 3 and ok["NROW"] == 4 * 4 + 5 + 2 * 3
+    with pytest.raises(DeviceError):
+        device.program("acceptance.cl", dict(ok, NPREP=ok["NPREP"] + 1))

@@ -559,3 +559,28 @@ def test_goddard_rules_always_run_the_papers_filter(tiny_shot, tmp_path, device)
     a, _, _ = _run(tiny_shot, tmp_path, device, "ga", rules="goddard")
     b, _, _ = _run(tiny_shot, tmp_path, device, "gb", rules="goddard", spatial_filter="goddard")
     assert np.array_equal(a, b)
+
+
+def test_pass_argument_table_is_the_kernels_parameter_list():
+    # PASS_ARGS (quieten.stages.nlm_filter) is the one statement of the per-strip kernels'
+    # argument order, dy's position included: it must read as the kernel file declares them
+    import re
+    from quieten.device import load_source
+    from quieten.stages.nlm_filter import DY_ARG, PASS_ARGS
+    src = load_source("nlm_filter.cl")
+    for name, args in PASS_ARGS.items():
+        params = re.search(rf"__kernel void {name}\(([^)]*)\)", src).group(1)
+        names = tuple(re.findall(r"(\w+)\s*(?:,|$)", params.strip()))
+        assert names == args, name
+        assert args[DY_ARG[name]] == "dy"
+
+
+def test_search_range_and_window_are_stated_once():
+    from quieten.method import in_search_window
+    from quieten.reference.nlm_filter import window_offsets
+    from quieten.settings import knob_of
+    from quieten.stages import nlm_filter as nf
+    assert nf.MAX_SEARCH == knob_of("search").high
+    assert len(window_offsets(4)) == 69 and all(in_search_window(dy, dx, 4)
+                                                for dy, dx in window_offsets(4))
+    assert not in_search_window(4, 3, 4) and in_search_window(4, 2, 4)

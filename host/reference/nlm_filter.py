@@ -67,6 +67,7 @@ from __future__ import annotations
 import numpy as np
 
 from quieten.guides import check_stack, feature_sizes
+from quieten.method import in_search_window
 
 MIN_COUNT = 3        # as quieten.reference.temporal_blend.MIN_COUNT (var: temporal at or above)
 EPS = 1e-4           # relative floor of the distance's denominator (step 3)
@@ -175,7 +176,7 @@ def window_offsets(search: int) -> list[tuple[int, int]]:
     (step 3), the centre among them."""
     r = int(search)
     return [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)
-            if dx * dx + dy * dy <= r * r + r]
+            if in_search_window(dy, dx, r)]
 
 
 def nlm_filter(blend, count, var, *, search: int = 4, patch: int = 2, k: float = 1.0,
@@ -281,7 +282,7 @@ def nlm_filter_direct(blend, count, var, *, search: int = 4, patch: int = 2, k: 
             den = 0.0
             for dy in range(-search, search + 1):
                 for dx in range(-search, search + 1):
-                    if dx * dx + dy * dy > search * search + search:
+                    if not in_search_window(dy, dx, search):
                         continue   # outside the disc (step 3)
                     qy, qx = y + dy, x + dx
                     if not (0 <= qy < H and 0 <= qx < W):

@@ -22,6 +22,18 @@ from quieten.method import BOX, KAPPA
 from quieten.stages import Needs
 
 
+# The planes of acceptance_prep's and acceptance_rows' outputs (their layouts: kernels/
+# acceptance.cl): so many per non-centre sample, single ones, and so many per weighting
+# channel. The counts reach the kernel as the NPREP and NROW build defines, which it checks
+# against its layout.
+PREP_PLANES = {"per_sample": 2, "single": 5, "per_channel": 2}
+ROW_PLANES = {"per_sample": 4, "single": 5, "per_channel": 2}
+
+
+def _planes(table: dict, S: int, C: int) -> int:
+    return table["per_sample"] * (S - 1) + table["single"] + table["per_channel"] * C
+
+
 class Acceptance:
     """``Acceptance(device, kappa=KAPPA, box=BOX, vector_width=16)``.
 
@@ -51,20 +63,22 @@ class Acceptance:
                    "VW": self.vector_width}
         if cw is not None and int(cw) != int(C):  # light AOVs: the first cw channels weigh
             defines["NCW"] = int(cw)
+        nw = int(C) if cw is None else int(cw)
+        defines.update(NPREP=self.prep_planes(S, nw), NROW=self.row_planes(S, nw))
         prog = self.device.program("acceptance.cl", defines)
         return (cl.Kernel(prog, "acceptance_luma"), cl.Kernel(prog, "acceptance_prep"),
                 cl.Kernel(prog, "acceptance_rows"), cl.Kernel(prog, "acceptance"))
 
     @staticmethod
     def prep_planes(S: int, C: int) -> int:
-        """Float32 planes of acceptance_prep's output (NPREP in kernels/acceptance.cl), C the
+        """Float32 planes of acceptance_prep's output (the NPREP build define), C the
         weighting channels (NCW)."""
-        return 2 * (S - 1) + 5 + 2 * C
+        return _planes(PREP_PLANES, S, C)
 
     @staticmethod
     def row_planes(S: int, C: int) -> int:
-        """Float32 planes of acceptance_rows' output (NROW in kernels/acceptance.cl)."""
-        return 4 * (S - 1) + 5 + 2 * C
+        """Float32 planes of acceptance_rows' output (the NROW build define)."""
+        return _planes(ROW_PLANES, S, C)
 
     def _luma(self, n: int):
         """The pre-pass's (S, H, W) luminance and usability buffers, grown as needed (kept)."""

@@ -16,13 +16,18 @@ import numpy as np
 import pyopencl as cl
 
 from quieten.guides import check_stack, feature_sizes
+from quieten.settings import knob_of
 from quieten.stages import GuideArguments, Needs, check_strip_rows, row_strips
 from quieten.stages.temporal_blend import check_aov_map, stats_to_array
 
-MAX_SEARCH = 8
+MAX_SEARCH = int(knob_of("search").high)  # --search's range; the tile ring's size (build define)
 MAX_PATCH = 4
-# The position of the offset row's argument dy in each per-strip kernel's arguments.
-DY_ARG = {"nlm_distance": 7, "nlm_box_y": 5, "nlm_accumulate": 9}
+# Each per-strip kernel's arguments, in kernels/nlm_filter.cl's order: _passes sets them from
+# this table, and the offset row dy is set at its position here (tests/test_nlm_filter.py).
+PASS_ARGS = {"nlm_distance": ("u", "sd", "scale", "D", "H", "W", "R", "dy", "k2"),
+             "nlm_box_y": ("D", "Dv", "H", "W", "R", "dy"),
+             "nlm_accumulate": ("u", "Dv", "guides", "B", "Z", "V", "H", "W", "R", "dy", "gslot")}
+DY_ARG = {name: args.index("dy") for name, args in PASS_ARGS.items()}
 # CPU devices run nlm_tile (one pass over the window per tile) unless strips are asked for;
 # its work-item: TILE_VECTORS vectors of lanes by TILE_ROWS rows (docs/benchmarks.md, "Stage 4
 # in tiles": 8 x 32 fastest of 1-16 x 16-64).
@@ -188,11 +193,11 @@ class NLMFilter:
     def _passes(self, k, u, sd, sc, D, Dv, gbuf, B, Z, V, H, W, guide_slot):
         """The offsets' three passes, strip by strip of rows, each row of offsets at a time."""
         q, vw, R = self.device.queue, self.vector_width, self.search
-        k["nlm_distance"].set_args(u, sd, sc, D, np.int32(H), np.int32(W), np.int32(R),
-                                   np.int32(0), np.float32(self.k * self.k))
-        k["nlm_box_y"].set_args(D, Dv, np.int32(H), np.int32(W), np.int32(R), np.int32(0))
-        k["nlm_accumulate"].set_args(u, Dv, gbuf, B, Z, V, np.int32(H), np.int32(W),
-                                     np.int32(R), np.int32(0), np.int32(guide_slot))
+        value = dict(u=u, sd=sd, scale=sc, D=D, Dv=Dv, guides=gbuf, B=B, Z=Z, V=V,
+                     H=np.int32(H), W=np.int32(W), R=np.int32(R), dy=np.int32(0),
+                     k2=np.float32(self.k * self.k), gslot=np.int32(guide_slot))
+        for name, args in PASS_ARGS.items():
+            k[name].set_args(*(value[a] for a in args))
         # Strips of rows (quieten.stages.row_strips), every offset row dy of a strip before the
         # next strip: its distances, sums and Z, V stay in the cores' caches between the three
         # passes (the whole frame's planes did not). A strip's distances cover its rows +- F.
