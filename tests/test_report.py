@@ -390,7 +390,7 @@ def test_matplotlib_missing_is_exit_2(simple, tmp_path, capsys, monkeypatch):
 
 
 def test_write_is_atomic(simple, tmp_path, capsys, monkeypatch):
-    from quieten import report
+    from quieten import atomic
     shot, paths, out, _ = simple
     page = tmp_path / "r.html"
     page.write_text("previous page")
@@ -400,7 +400,7 @@ def test_write_is_atomic(simple, tmp_path, capsys, monkeypatch):
 
     def broken(src, dst):
         raise OSError(28, "No space left on device")
-    monkeypatch.setattr(report.os, "replace", broken)
+    monkeypatch.setattr(atomic.os, "replace", broken)
     assert _report([paths["noisy"], "-d", out, "-o", page]) == 4
     assert "No space left on device" in _err(capsys)
     assert page.read_text() == "previous page"
