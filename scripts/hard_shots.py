@@ -278,8 +278,8 @@ def jobs(shots):
     for s in shots:
         if s == "motion_blur":
             sub(s, "truth_src", TRUTH_SPP)
-    for h in "ab":
-        for s in shots:
+    for s in shots:   # shot by shot, so that a partial run leaves whole shots
+        for h in "ab":
             sub(s, "ref_" + h, REF_SPP)
 
 
