@@ -60,7 +60,7 @@ def _close(device, x, valid, score=None, ident=None, wbound=2e-4):
 
 
 @pytest.mark.parametrize("shape", [(5, 3, 13, 17), (5, 3, 1, 1), (3, 1, 1, 9), (7, 3, 6, 1),
-                                   (5, 2, 11, 8)])
+                                   (5, 2, 11, 8), (1, 3, 13, 17), (1, 1, 1, 1)])
 def test_random_matches_reference(device, shape):
     rng = np.random.default_rng(sum(shape))
     S, C, H, W = shape
@@ -171,7 +171,8 @@ def test_registration_weight(device):
     assert np.all(kw[2] == 1)
 
 
-@pytest.mark.parametrize("shape", [(5, 3, 7, 9), (3, 1, 1, 1), (5, 2, 1, 6), (5, 3, 4, 37)])
+@pytest.mark.parametrize("shape", [(5, 3, 7, 9), (3, 1, 1, 1), (5, 2, 1, 6), (5, 3, 4, 37),
+                                   (1, 3, 7, 9), (1, 1, 1, 1)])
 def test_weighted_blend_matches_reference(device, shape):
     rng = np.random.default_rng(sum(shape) + 1)
     S, C, H, W = shape

@@ -36,8 +36,12 @@ def uses_nlm(s) -> bool:
 
 
 def accepts(s) -> bool:
-    """Acceptance (stage 2b) runs in the normal rules whenever there are temporal samples."""
-    return s.radius > 0 and s.rules == "normal" and s.accept != "off"
+    """Acceptance (stage 2b) runs in the normal rules whenever there are temporal samples, and
+    at radius 0 before a stage 4, whose variance is then the frame's own spatial noise estimate
+    (its noise_var: with no other frame stage 4 would otherwise have nothing to normalise by)."""
+    if s.rules != "normal" or s.accept == "off":
+        return False
+    return s.radius > 0 or stage4(s) is not None
 
 
 def pass_stages(p) -> list:
