@@ -13,8 +13,9 @@ pan (quieten.synthetic, exact clean reference and motion). Methods, each on the 
   stage3       quieten stages 1-3 only: Settings(spatial=False) through quieten.pipeline.denoise
   stage4       stage 4 on the aligned window without the blend: the gathered samples (stage 2,
                with rejection), their plain statistics, stage 4 with mu='mean' (the author's
-               method; radius 0 would give one sample, zero variance and stage 4 returns the
-               input unchanged, so 'alone' means without stage 3's blend, not without the window)
+               method: 'alone' means without stage 3's blend, not without the window; for stage 4
+               on one frame, --points 0,SEARCH runs radius 0, where stage 4 reads the frame's
+               own spatial noise variance)
   quieten      the full pipeline with default Settings (denoise())
   preset:NAME  the full pipeline with quieten.presets NAME
   point:...    the full pipeline at each --points (radius, search), other knobs the defaults
