@@ -19,6 +19,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("QUIETEN_DATA", ROOT.parent / "shared" / "data"))
+# the hard-shot corpus that scripts/hard_shots.py renders (its compact layout, as DATA's)
+CORPUS = Path(os.environ.get("QUIETEN_CORPUS", ROOT.parent / "corpus"))
 BENCHMARKS = ROOT / "docs" / "benchmarks.md"
 CYCLES_FRAMES = (3, 12)
 GODDARD_FRAMES = (2, 3)     # frame 2 = samples 0..4 at r=2, what the C++ n=5 output saw; 3 adds a flicker pair
@@ -190,12 +192,22 @@ def synthetic_shot(workdir: Path) -> Shot:
     return sh
 
 
-def shot_by_key(key: str, workdir: Path, data: Path = DATA) -> Shot:
-    """'goddard0'..'goddard2', 'synthetic' or a Cycles shot's name."""
+def corpus_shots(corpus: Path = CORPUS) -> list[str]:
+    """The hard-shot corpus's shots that are complete (noisy frames, two reference groups, truth)."""
+    d = corpus / "cycles"
+    return sorted(p.name for p in d.iterdir() if (p / "baselines.json").is_file()) \
+        if d.is_dir() else []
+
+
+def shot_by_key(key: str, workdir: Path, data: Path = DATA, corpus: Path = CORPUS) -> Shot:
+    """'goddard0'..'goddard2', 'synthetic', a Cycles shot's name in the data folder, or one of
+    the hard-shot corpus (scripts/hard_shots.py); 'corpus' is not a key: see corpus_shots."""
     if key.startswith("goddard"):
         return goddard_shot(int(key[-1]), data)
     if key == "synthetic":
         return synthetic_shot(workdir)
+    if not (data / "cycles" / key).is_dir() and (corpus / "cycles" / key).is_dir():
+        return cycles_shot(key, data=corpus)
     return cycles_shot(key, data=data)
 
 

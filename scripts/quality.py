@@ -44,9 +44,9 @@ from pathlib import Path
 
 import numpy as np
 
-from harness import (CPP_SECONDS_512, DATA, ROOT, Gathered, Shot, cycles_shot, device_label,
-                     parse_points, point_label, read_rgb, score, shot_by_key, shot_settings,
-                     update_docs)  # scripts/ is on sys.path
+from harness import (CPP_SECONDS_512, DATA, ROOT, Gathered, Shot, corpus_shots, cycles_shot,
+                     device_label, parse_points, point_label, read_rgb, score, shot_by_key,
+                     shot_settings, update_docs)  # scripts/ is on sys.path
 
 CROP = 96                   # side of the square crops in the PNGs
 
@@ -249,7 +249,9 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shots", nargs="+",
                     default=["goddard0", "goddard1", "goddard2", "fast_object", "dynamic_light",
-                             "synthetic"])
+                             "synthetic"],
+                    help="shot keys; 'corpus' adds every complete shot of the hard-shot corpus "
+                         "(scripts/hard_shots.py, $QUIETEN_CORPUS)")
     ap.add_argument("--json", type=Path, default=ROOT / "build" / "quality.json")
     ap.add_argument("--crops", type=Path, default=None, help="write PNG crops to this folder")
     ap.add_argument("--update-docs", action="store_true",
@@ -292,7 +294,8 @@ def main(argv=None) -> int:
     report = {"device": dev_name, "device_full": info.describe(), "loadavg_start": load0, "command": " ".join(sys.argv),
               "shots": {}, "sweep": {}}
     crops = {}
-    for key in a.shots:
+    keys = [k for key in a.shots for k in (corpus_shots() if key == "corpus" else [key])]
+    for key in keys:
         shot = shot_by_key(key, work)
         print(f"== {shot.name}: frames {shot.frames[0]}..{shot.frames[-1]}", flush=True)
         res = {}
