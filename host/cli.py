@@ -231,7 +231,7 @@ def _cmd_config(ns) -> int:
     text = init_config(ns.init)
     if ns.output:
         write_config(ns.output, text, overwrite=ns.force)
-        log.info("wrote %s", ns.output)
+        log.info("wrote %s", errors.printable(ns.output))
     else:
         sys.stdout.write(text)
     return errors.EXIT_OK

@@ -2,6 +2,7 @@
 
 The codes are part of the farm interface (listed in ``quieten denoise --help``).
 """
+import re
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1      # a bug: please report it with the log
@@ -26,3 +27,13 @@ class DeviceError(QuietenError):
 
 class OutputError(QuietenError):
     exit_code = EXIT_IO
+
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+
+
+def printable(text) -> str:
+    """``text`` (a path, or a name read from a file) with control characters shown as escapes
+    (``\\n``, ``\\x07``): the one helper for every name in a log line or an error message, so
+    a name never breaks or forges a line of the log."""
+    return _CONTROL.sub(lambda m: repr(m.group())[1:-1], str(text))

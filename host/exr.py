@@ -48,14 +48,19 @@ offset table shifted, :func:`_strip_type_attribute`).
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
 import io
 import ctypes
 import json
 import os
 import re
+import socket
+import stat
 import sys
 import tempfile
 import threading
+import time
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -63,11 +68,11 @@ import numpy as np
 import OpenEXR
 
 from quieten import channels as chan
-from quieten.errors import BadInputError, OutputError
+from quieten.errors import BadInputError, OutputError, printable
 from quieten.version import __version__
 
 QUIETEN_ATTRIBUTE = "quieten"
-TEMP_PREFIX = ".quieten-tmp-"  # temp files: "<folder>/.quieten-tmp-<name>.<host>.<pid>.<random>"
+TEMP_PREFIX = ".quieten-tmp-"  # temp files: "<folder>/.quieten-tmp-<name>.<host>.locked.<random>"
 
 # Codecs whose re-encoding of decoded pixels is not idempotent (see the module docstring).
 DRIFTING_COMPRESSIONS = frozenset({OpenEXR.DWAA_COMPRESSION, OpenEXR.DWAB_COMPRESSION})
@@ -116,13 +121,6 @@ def codec_name(codec) -> str:
     return getattr(codec, "name", str(codec)).replace("_COMPRESSION", "")
 
 
-_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
-
-
-def printable(text) -> str:
-    """``text`` with control characters shown as escapes (\\x07), for one-line messages about
-    names read from a file."""
-    return _CONTROL.sub(lambda m: repr(m.group())[1:-1], str(text))
 
 _DTYPES = {
     OpenEXR.HALF: np.dtype(np.float16),
@@ -397,11 +395,28 @@ class ExrImage:
 
 # ---- reading --------------------------------------------------------------------------------
 
+def check_regular_file(path: str | os.PathLike) -> None:
+    """``BadInputError`` naming ``path`` unless it is a regular file (through symlinks), decided
+    by ``os.stat`` without opening it: opening a FIFO blocks until a writer comes, forever."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise BadInputError(f"{printable(path)}: no such file") from None
+    except OSError as exc:
+        raise OutputError(f"{printable(path)}: cannot read ({exc.strerror})") from None
+    if stat.S_ISDIR(mode):
+        raise BadInputError(f"{printable(path)}: is a folder, not an EXR file")
+    if not stat.S_ISREG(mode):
+        raise BadInputError(f"{printable(path)}: is a {_FILE_KINDS.get(stat.S_IFMT(mode), 'special file')}, "
+                            "not a regular file (not opened: only EXR files are read)")
+
+
+_FILE_KINDS = {stat.S_IFIFO: "FIFO (named pipe)", stat.S_IFSOCK: "socket",
+               stat.S_IFCHR: "character device", stat.S_IFBLK: "block device"}
+
+
 def _check_readable(path: Path) -> None:
-    if not path.exists():
-        raise BadInputError(f"{path}: no such file")
-    if path.is_dir():
-        raise BadInputError(f"{path}: is a folder, not an EXR file")
+    check_regular_file(path)
     try:
         with open(path, "rb") as fh:
             magic = fh.read(4)
@@ -758,15 +773,13 @@ def write_exr_atomic(image: ExrImage, path: str | os.PathLike,
     saved = [dict(p.header) for p in image.parts]
     fd, tmp_name = None, None
     try:
-        fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=temp_prefix(path.name))
-        os.close(fd)
-        fd = None
+        # the lock on the temp, held until it is renamed, tells a cleanup this writer lives
+        fd, tmp_name = _locked_temp(folder, temp_prefix(path.name))
         for part in image.parts:
             part.header.update(attributes)
             part.header["compression"] = output_compression(part.compression, policy)
         _write_file(image, tmp_name)
-        with open(tmp_name, "rb+") as fh:
-            os.fsync(fh.fileno())  # the rename must not outlive the data on a power cut
+        os.fsync(fd)  # the rename must not outlive the data on a power cut
         mode = (path.stat().st_mode & 0o7777) if path.exists() else (0o666 & ~_umask())
         os.chmod(tmp_name, mode)
         os.replace(tmp_name, path)
@@ -792,55 +805,95 @@ def write_exr_atomic(image: ExrImage, path: str | os.PathLike,
 # ---- temp files and finished outputs (farm contract, docs/farm.md) ---------------------------
 
 def _host() -> str:
-    import re
-    import socket
     return re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname() or "host")
 
 
+# Temp names: "<TEMP_PREFIX><name>.<host>.<TEMP_LOCKED>.<random>". A writer holds an advisory
+# lock (flock) on its temp from creation to rename; a cleanup deletes a temp only when it can
+# take that lock, i.e. its writer is gone. Process ids are not used: two containers with one
+# hostname (or one host's PID namespaces) reuse the same ids.
+TEMP_LOCKED = "locked"
+
+
 def temp_prefix(name: str) -> str:
-    """Prefix of the temp file that ``write_exr_atomic`` writes for target ``name``: it names its
-    writer (host and process id), so a cleanup can tell a live writer's temp from a dead one's."""
-    return f"{TEMP_PREFIX}{name}.{_host()}.{os.getpid()}."
+    """Prefix of the temp file that ``write_exr_atomic`` writes for target ``name``: the host
+    of its writer, and the mark of a writer that holds a lock on it."""
+    return f"{TEMP_PREFIX}{name}.{_host()}.{TEMP_LOCKED}."
 
 
-def temp_owner(entry: str, name: str) -> tuple[str, int] | None:
-    """(host, pid) of the writer of temp file ``entry`` for target ``name``; None when ``entry``
-    is not a temp of ``name`` or names no writer (a temp of an older quieten)."""
-    head = f"{TEMP_PREFIX}{name}."
-    if not entry.startswith(head):
-        return None
-    parts = entry[len(head):].rsplit(".", 2)  # host (no dots), pid, mkstemp's random part
-    if len(parts) != 3 or not parts[1].isdigit():
-        return None
-    return parts[0], int(parts[1])
-
-
-def temp_is_stale(folder: str | os.PathLike, entry: str, name: str, max_age_s: float) -> bool:
-    """True when temp file ``entry`` (a temp of target ``name``) may be deleted: its writer is a
-    process of this host that is gone, or the file was not touched for ``max_age_s`` seconds (a
-    writer on another host, or a temp that names none)."""
-    import time
-    head = f"{TEMP_PREFIX}{name}."
-    if not entry.startswith(head):
-        return False
-    owner = temp_owner(entry, name)
-    if owner is not None and owner[0] == _host():
-        if owner[1] == os.getpid():
-            return False  # this process's own writer thread
-        try:
-            os.kill(owner[1], 0)
-            return False  # alive (or another process reusing the id: left until it is old)
-        except ProcessLookupError:
-            return True
-        except PermissionError:
-            return False  # alive, another user's
-        except OSError:
-            pass
+def _lock(fd: int, blocking: bool) -> bool | None:
+    """flock ``fd`` exclusively: True when taken, False when another open file holds it,
+    None when this file system has no working locks."""
     try:
-        age = time.time() - os.stat(os.path.join(folder, entry)).st_mtime
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+        return True
+    except BlockingIOError:
+        return False
+    except OSError:  # ENOLCK, EOPNOTSUPP, EINVAL, ...: no locks here
+        return None
+
+
+def _same_file(fd: int, path: str) -> bool:
+    try:
+        a, b = os.fstat(fd), os.lstat(path)
     except OSError:
         return False
-    return age > max_age_s
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
+def _locked_temp(folder, prefix: str) -> tuple[int, str]:
+    """(fd, name) of a new temp file in ``folder``, locked by ``fd``. A cleanup that took the
+    lock between ``mkstemp`` and ``flock`` deletes the file: then a new one is made."""
+    for _ in range(100):
+        fd, name = tempfile.mkstemp(dir=folder, prefix=prefix)
+        got = _lock(fd, blocking=True)  # a cleanup holds it for an unlink at most
+        if got is None or _same_file(fd, name):
+            return fd, name  # None: no locks on this file system, the age rule protects it
+        os.close(fd)  # a cleanup deleted it before the lock was ours
+    raise OSError(errno.EAGAIN, "could not lock a temp file (another process keeps deleting it)")
+
+
+def _temp_host(entry: str, name: str) -> str | None:
+    """The writer's host of temp ``entry`` of target ``name`` when its writer locks it (this
+    quieten's naming); None for another name (an older quieten's temp: host and pid)."""
+    head = f"{TEMP_PREFIX}{name}."
+    parts = entry[len(head):].rsplit(".", 2)  # host (no dots), TEMP_LOCKED, mkstemp's part
+    if len(parts) != 3 or parts[1] != TEMP_LOCKED:
+        return None
+    return parts[0]
+
+
+def remove_stale_temp(folder: str | os.PathLike, entry: str, name: str, max_age_s: float) -> bool:
+    """Delete temp file ``entry`` (a temp of target ``name``) in ``folder`` when its writer is
+    gone: the lock on it can be taken (a dead process's locks are released). The age rule
+    (untouched for ``max_age_s`` seconds) decides instead where this file system has no locks,
+    for a writer on another host (a lock on a network file system may not reach across hosts)
+    and for a temp of an older quieten. True when it was deleted; a live writer's temp never is."""
+    if not entry.startswith(f"{TEMP_PREFIX}{name}."):
+        return False
+    full = os.path.join(folder, entry)
+    try:  # not following a symlink, not blocking on a FIFO named like a temp
+        fd = os.open(full, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError:
+        return False
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            return False
+        got = _lock(fd, blocking=False)
+        if got is False:
+            return False  # its writer holds the lock: alive
+        if got is None or _temp_host(entry, name) != _host():
+            if time.time() - st.st_mtime <= max_age_s:
+                return False
+        if not _same_file(fd, full):  # replaced meanwhile (a rename over it): not the one locked
+            return False
+        os.unlink(full)  # under the lock: no writer can have taken this file meanwhile
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
 
 
 def output_problem(path: str | os.PathLike) -> str | None:

@@ -30,7 +30,7 @@ import uuid
 from dataclasses import dataclass, field
 
 from quieten import errors
-from quieten.errors import BadInputError, DeviceError, QuietenError
+from quieten.errors import BadInputError, DeviceError, QuietenError, printable
 from quieten.frames import frames_text
 from quieten.settings import Settings
 
@@ -341,6 +341,8 @@ def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str
         settings = dataclasses.replace(settings, shot_range=f"{shot[0]}-{shot[-1]}x{step}")
         log.info("farm: every chunk runs with --shot-range %s", settings.shot_range)
     frames = requested_frames(settings)
+    from quieten.pipeline import check_output_is_not_input
+    check_output_is_not_input(settings, frames)  # exit 2 before any chunk can replace an input
     chunks = [ChunkResult(i + 1, c, frames_text(c))
               for i, c in enumerate(split_chunks(frames, chunk_size))]
     distributed = _import_distributed()
@@ -358,7 +360,7 @@ def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str
         def started(event):
             msg = event[1] if isinstance(event, tuple) else event
             log.info("chunk %d/%d frames %s started on %s (attempt %d)", msg["index"], total,
-                     msg["frames"], msg["worker"], msg["attempt"])
+                     msg["frames"], printable(msg["worker"]), msg["attempt"])
         try:
             client.subscribe_topic(EVENT_TOPIC, started)
         except Exception:  # older Dask: no start lines, the finish lines still come
@@ -393,20 +395,20 @@ def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str
                 setattr(chunk, k, rep[k])
             if chunk.ok:
                 log.info("chunk %d/%d frames %s finished in %.2f s on %s: %d written, %d skipped",
-                         chunk.index, total, chunk.spec, chunk.seconds, chunk.worker,
+                         chunk.index, total, chunk.spec, chunk.seconds, printable(chunk.worker),
                          len(rep["written"]), len(rep["skipped"]))
                 done_frames += len(chunk.frames)
                 progress.update(done_frames)
             elif chunk.attempts <= retries:
                 log.warning("chunk %d/%d frames %s failed in %.2f s on %s (exit %d, attempt %d "
                             "of %d): %s; retrying", chunk.index, total, chunk.spec, chunk.seconds,
-                            chunk.worker, chunk.exit_code, chunk.attempts, retries + 1,
-                            chunk.error)
+                            printable(chunk.worker), chunk.exit_code, chunk.attempts, retries + 1,
+                            printable(chunk.error))
                 pending.add(submit(chunk))
             else:
                 log.error("chunk %d/%d frames %s FAILED (exit %d) after %d attempt(s): %s",
                           chunk.index, total, chunk.spec, chunk.exit_code, chunk.attempts,
-                          chunk.error)
+                          printable(chunk.error))
                 if chunk.traceback:
                     log.error("%s", chunk.traceback.rstrip())
         progress.done()
@@ -421,7 +423,7 @@ def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str
              len(failed), result.seconds)
     for c in failed:
         log.error("failed chunk %d/%d: frames %s, exit %d: %s", c.index, total, c.spec,
-                  c.exit_code, c.error)
+                  c.exit_code, printable(c.error))
     return result
 
 

@@ -139,16 +139,34 @@ class FramePattern:
                 frames.append(int(match.group(1)))
         return sorted(frames)
 
-    def _key(self) -> tuple:
-        folder = os.path.realpath(self.directory if str(self.directory) else ".")
-        return (folder, self.prefix, self.suffix, self.padding)
 
-    def same_as(self, other: "FramePattern | str | os.PathLike") -> bool:
-        """True when both patterns name the same files (after resolving the folder), e.g. to
-        refuse an output pattern that would overwrite the input."""
-        if not isinstance(other, FramePattern):
-            other = FramePattern(other)
-        return self._key() == other._key()
+def _file_keys(path: Path) -> set:
+    """Every way ``path`` can name a file another path names too: its resolved path (through
+    symlinked folders and a symlinked file), the resolved directory entry a rename replaces,
+    and (device, inode) when it exists (a hard link)."""
+    keys = {("path", os.path.realpath(path)),
+            ("path", os.path.join(os.path.realpath(path.parent), path.name))}
+    try:
+        st = os.stat(path)
+    except OSError:  # absent (or unreadable): no identity to share
+        return keys
+    return keys | {("inode", st.st_dev, st.st_ino)}
+
+
+def coinciding(reads: dict[int, Path], writes: dict[int, Path]) -> list[tuple[int, int]]:
+    """(written frame, read frame) for each path of ``writes`` that names the same file as a
+    path of ``reads`` (frame -> path): compared by resolved path and by file identity, never
+    by spelling (``%d``, ``####`` and ``@`` name one file for frames 1000 and up)."""
+    owner = {}
+    for g, path in sorted(reads.items()):
+        for key in _file_keys(Path(path)):
+            owner.setdefault(key, g)
+    hits = []
+    for f, path in sorted(writes.items()):
+        found = [owner[k] for k in _file_keys(Path(path)) if k in owner]
+        if found:
+            hits.append((f, f if f in found else min(found)))
+    return hits
 
 
 def frames_text(frames: list[int]) -> str:

@@ -26,8 +26,8 @@ from quieten import guides as qguides
 from quieten.finish import check_finish
 from quieten.nonfinite import describe as describe_nonfinite, fill_nonfinite
 from quieten.device import Device
-from quieten.errors import BadInputError, DeviceError, OutputError
-from quieten.frames import FramePattern, frames_text, parse_frames
+from quieten.errors import BadInputError, DeviceError, OutputError, printable
+from quieten.frames import FramePattern, coinciding, frames_text, parse_frames
 from quieten.progress import Progress
 from quieten.settings import Settings, parse_bytes
 from quieten.stages.finishing import finish_frame
@@ -100,7 +100,7 @@ class Plan:
         lines = [f"frame size {self.width}x{self.height}, window {2 * self.radius + 1} frames"]
         for p in self.passes:
             s = p.settings
-            lines.append(f"pass {p.name or '(default layer)'}: "
+            lines.append(f"pass {printable(p.name or '(default layer)')}: "
                          f"{', '.join(p.channels[:p.weighting])}; radius "
                          f"{s.radius}, window {s.window}, alpha {s.alpha}, beta {s.beta}, "
                          f"{s.blur_mode}, stage 4 {stage4(s) or 'off'}"
@@ -108,7 +108,7 @@ class Plan:
                             if s.spatial and stage4(s) is None else ""))
             if p.aovs:
                 lines.append(f"light AOVs co-denoised with {p.name!r} (its weights, applied to "
-                             f"each: they still add up): {', '.join(a.name for a in p.aovs)}")
+                             f"each: they still add up): {', '.join(printable(a.name) for a in p.aovs)}")
         if self.motion is None:
             lines.append("no motion layer: the shot is taken as static, no tracing")
         else:
@@ -153,7 +153,7 @@ def _log_compression(first: "exr.ExrImage", policy: str) -> None:
             why = ("so that the channels and parts not denoised keep their bits "
                    "(--compression keep keeps it)" if policy == exr.WHEN_NEEDED
                    else f"(--compression {policy})")
-            log.info("%s: %s written as %s %s", part.label(), exr.codec_name(was),
+            log.info("%s: %s written as %s %s", printable(part.label()), exr.codec_name(was),
                      exr.codec_name(now), why)
 
 
@@ -568,10 +568,22 @@ def _sequence_step(frames: list[int]) -> int:
     return math.gcd(*[b - a for a, b in zip(frames, frames[1:])]) or 1
 
 
-def _check_output(settings: Settings, inp: FramePattern, out: FramePattern) -> None:
-    if inp.same_as(out) and not settings.overwrite_input:
-        raise BadInputError(f"output pattern {out} is the input pattern: refusing to overwrite "
-                            "the input frames (pass --overwrite-input to allow it)")
+def _check_output(settings: Settings, inp: FramePattern, out: FramePattern, existing: list[int],
+                  writes: list[int]) -> bool:
+    """Refuse (exit 2, naming the file) an output frame that is an input frame on disk, whatever
+    the spelling: same resolved path or same file (device and inode; symlinks, hard links).
+    With --overwrite-input a frame may replace its own input (True: the run overwrites its
+    inputs, and ``_check_overwrite_input``'s rules apply), never another frame's."""
+    hits = coinciding({g: inp.path(g) for g in existing}, {f: out.path(f) for f in writes})
+    for f, g in hits:
+        if not settings.overwrite_input or f != g:
+            same = "is" if f == g else f"is input frame {g},"
+            allow = ("pass --overwrite-input to allow it" if f == g else
+                     "--overwrite-input allows a frame to replace only its own input")
+            raise BadInputError(
+                f"{printable(out.path(f))}: output frame {f} {same} the same file as "
+                f"{printable(inp.path(g))} (output pattern {printable(out)}): refusing to "
+                f"overwrite the input frames ({allow})")
     folder = out.directory if str(out.directory) else "."
     try:
         os.makedirs(folder, exist_ok=True)
@@ -579,6 +591,14 @@ def _check_output(settings: Settings, inp: FramePattern, out: FramePattern) -> N
         raise OutputError(f"{folder}: cannot create the output folder ({exc.strerror})") from None
     if not os.access(folder, os.W_OK | os.X_OK):
         raise OutputError(f"{folder}: output folder is not writable")
+    return bool(hits)
+
+
+def check_output_is_not_input(settings: Settings, writes: list[int]) -> None:
+    """``quieten farm``, before any chunk runs: no output frame of ``writes`` is an input frame
+    on disk (the check each chunk's run makes, for the whole shot at once)."""
+    inp, out = FramePattern(settings.input), FramePattern(settings.output)
+    _check_output(settings, inp, out, inp.existing_frames(), writes)
 
 
 @dataclass
@@ -593,6 +613,7 @@ class Job:
     requested: list[int]
     todo: list[int]
     skipped: list[int]
+    overwrites_input: bool = False  # an output frame is its own input (--overwrite-input)
 
 
 class ShotDenoiser:
@@ -636,6 +657,8 @@ class ShotDenoiser:
         s = self.settings
         inp, out = FramePattern(s.input), FramePattern(s.output)
         existing = inp.existing_frames()
+        for g in existing:  # a FIFO named like a frame would block the header scan forever
+            exr.check_regular_file(inp.path(g))
         have = set(existing)
         shot, step = shot_frames(s, inp, existing)
         requested = parse_frames(s.frames) if s.frames else list(shot)
@@ -648,7 +671,7 @@ class ShotDenoiser:
         if outside:
             raise BadInputError(f"{inp.path(outside[0])}: requested frame {outside[0]} is not a "
                                 f"frame of the shot range {frames_text(shot)}")
-        _check_output(s, inp, out)
+        overwrites = _check_output(s, inp, out, existing, requested)
         record = json.loads(s.record())
         todo, skipped = [], []
         for f in requested:
@@ -657,13 +680,14 @@ class ShotDenoiser:
                 skipped.append(f)
             else:
                 if why not in ("-", "absent"):
-                    log.warning("frame %d: existing output %s is redone: %s", f, out.path(f), why)
+                    log.warning("frame %d: existing output %s is redone: %s", f, printable(out.path(f)),
+                                printable(why))
                 todo.append(f)
         if skipped:
             log.info("skipping %d frame(s) whose output exists: %s", len(skipped),
                      frames_text(skipped))
         _remove_stale_temps(out, todo)
-        return Job(inp, out, existing, shot, step, requested, todo, skipped)
+        return Job(inp, out, existing, shot, step, requested, todo, skipped, overwrites)
 
     def _plan(self, job: Job) -> tuple[Plan, "exr.ExrImage"]:
         """The plan from the first frame to denoise, placed on the canvas of every frame on
@@ -720,7 +744,7 @@ class ShotDenoiser:
         load_order: list[int] = []
         for f in job.todo:
             load_order += [g for g in needed[f] if g not in load_order]
-        if s.overwrite_input:
+        if job.overwrites_input:
             _check_overwrite_input(job.inp, job.requested, load_order)
         return needed, load_order, absent
 
@@ -813,7 +837,8 @@ class ShotDenoiser:
         exr.write_exr_atomic(image, path, extra or None,
                              settings=json.loads(self.settings.record()),
                              compression=self.settings.compression)
-        log.info("frame %d written to %s (denoise %.2f s, write %.2f s)", frame, path, seconds,
+        log.info("frame %d written to %s (denoise %.2f s, write %.2f s)", frame, printable(path),
+                 seconds,
                  time.perf_counter() - t0)
         return frame
 
@@ -848,8 +873,9 @@ def first_bytes(image) -> int:
 
 def _remove_stale_temps(out: FramePattern, frames: list[int]) -> None:
     """Delete temp files a killed run left beside the frames this run is about to write: only
-    those whose writer (named in the temp's name) is a gone process of this host, or that were
-    not touched for STALE_TEMP_S (docs/farm.md). A live writer's temp is never touched."""
+    those whose writer is gone (``exr.remove_stale_temp``: the lock its writer held can be
+    taken; the age rule, STALE_TEMP_S, where there are no locks: docs/farm.md). A live
+    writer's temp is never touched, whatever PID namespace or container it runs in."""
     folder = out.directory if str(out.directory) else None
     names = {out.path(f).name for f in frames}
     try:
@@ -860,18 +886,15 @@ def _remove_stale_temps(out: FramePattern, frames: list[int]) -> None:
         if not entry.startswith(exr.TEMP_PREFIX):
             continue
         for n in names:
-            if exr.temp_is_stale(folder or ".", entry, n, STALE_TEMP_S):
-                try:
-                    os.unlink(os.path.join(folder or ".", entry))
-                    log.info("removed %s, left by an interrupted run", entry)
-                except OSError:
-                    pass
+            if entry.startswith(f"{exr.TEMP_PREFIX}{n}."):
+                if exr.remove_stale_temp(folder or ".", entry, n, STALE_TEMP_S):
+                    log.info("removed %s, left by an interrupted run", printable(entry))
                 break
 
 
 # ----------------------------------------------------------------- the farm contract (docs/farm.md)
 MISSING_HANDLES_ATTRIBUTE = "quieten.missing_handles"  # frames a --allow-missing-handles run lacked
-STALE_TEMP_S = 3600.0  # a temp whose writer cannot be checked (another host) is stale after this
+STALE_TEMP_S = 3600.0  # a temp whose writer cannot be checked (no locks, another host) is stale after this
 
 
 def shot_frames(s: Settings, inp: FramePattern, existing: list[int]) -> tuple[list[int], int]:

@@ -10,7 +10,7 @@ import re
 from typing import Any
 
 from quieten import channels as chan
-from quieten.errors import BadInputError
+from quieten.errors import BadInputError, printable
 from quieten.settings import Settings
 
 # Renderer recognition: (name, header-key prefixes, Software substrings, channel-name hints).
@@ -276,4 +276,4 @@ def unused_motion_warning(settings: Settings, image, log) -> None:
     layers = ([found.motion[0]] if found.motion else []) + found.other_motion
     if layers:
         log.warning("%s holds vector layer(s) %s but no --motion was given: the shot is taken "
-                    "as static (no tracing)", image.path.name, ", ".join(map(repr, layers)))
+                    "as static (no tracing)", printable(image.path.name), ", ".join(map(repr, layers)))

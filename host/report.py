@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from quieten import exr, metrics, motion, plots
-from quieten.errors import BadInputError, OutputError
+from quieten.errors import BadInputError, OutputError, printable
 from quieten.frames import FramePattern, frames_text, parse_frames
 
 log = logging.getLogger("quieten")
@@ -705,6 +705,6 @@ def cmd_report(ns) -> int:
     rep = build_report(ns.input, ns.denoised, ns.output, ns.reference, ns.frames, ns.pass_name,
                        ns.exposure)
     for note in rep.data["notes"]:
-        log.warning("%s", note)
+        log.warning("%s", printable(note))
     print(rep.path)
     return errors.EXIT_OK

@@ -368,17 +368,20 @@ def test_cleanup_keeps_a_live_writers_temp_and_removes_a_dead_or_old_one(cyc_sho
                                                                          device):
     out = tmp_path / "out"
     out.mkdir()
-    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                              capture_output=True, text=True, check=True).stdout)
-    host = exr._host()
+    mine = exr.temp_prefix("o.0002.exr")  # this host's writers lock their temps
+    live_tmp, dead_tmp = out / f"{mine}abc", out / f"{mine}def"
+    remote_new = out / f"{exr.TEMP_PREFIX}o.0002.exr.elsewhere.locked.ghi"
+    remote_old = out / f"{exr.TEMP_PREFIX}o.0002.exr.elsewhere.locked.jkl"
+    for p in (live_tmp, dead_tmp, remote_new, remote_old):
+        p.write_bytes(b"part of a frame")
+    # a live writer: a process holding the lock on its temp (tests/test_output_safety.py has
+    # the same across PID namespaces)
+    live = subprocess.Popen([sys.executable, "-c", "import fcntl, os, sys, time; "
+                             "fd = os.open(sys.argv[1], os.O_RDWR); fcntl.flock(fd, "
+                             "fcntl.LOCK_EX); print('locked', flush=True); time.sleep(60)",
+                             str(live_tmp)], stdout=subprocess.PIPE, text=True)
     try:
-        live_tmp = out / f"{exr.TEMP_PREFIX}o.0002.exr.{host}.{live.pid}.abc"
-        dead_tmp = out / f"{exr.TEMP_PREFIX}o.0002.exr.{host}.{dead}.def"
-        remote_new = out / f"{exr.TEMP_PREFIX}o.0002.exr.elsewhere.123.ghi"
-        remote_old = out / f"{exr.TEMP_PREFIX}o.0002.exr.elsewhere.456.jkl"
-        for p in (live_tmp, dead_tmp, remote_new, remote_old):
-            p.write_bytes(b"part of a frame")
+        assert live.stdout.readline().strip() == "locked"
         old = time.time() - 2 * 3600
         os.utime(remote_old, (old, old))
         denoise(_settings(cyc_shot, out / "o.####.exr", frames="2"), device=device)

@@ -1,8 +1,10 @@
 """Frame patterns (tokens, padding, disk scans) and frame range parsing."""
+import os
+
 import pytest
 
 from quieten.errors import BadInputError
-from quieten.frames import FramePattern, parse_frames
+from quieten.frames import FramePattern, coinciding, parse_frames
 
 
 @pytest.mark.parametrize("spec, frames", [
@@ -81,14 +83,24 @@ def test_existing_frames_unpadded(tmp_path):
     assert FramePattern(tmp_path / "s.@.exr").existing_frames() == [1, 10, 100]
 
 
-def test_same_as(tmp_path):
+def test_coinciding_compares_files_not_spellings(tmp_path):
     (tmp_path / "a").mkdir()
     link = tmp_path / "link"
     link.symlink_to(tmp_path / "a")
     base = FramePattern(tmp_path / "a" / "s.####.exr")
-    assert base.same_as(tmp_path / "a" / "s.%04d.exr")         # same files, other token
-    assert base.same_as(FramePattern(link / "s.$F4.exr"))       # through a symlinked folder
-    assert base.same_as(tmp_path / "a" / ".." / "a" / "s.####.exr")
-    assert not base.same_as(tmp_path / "a" / "s.###.exr")       # other padding
-    assert not base.same_as(tmp_path / "a" / "t.####.exr")
-    assert not base.same_as(tmp_path / "s.####.exr")
+    reads = {f: base.path(f) for f in (1, 1001)}
+
+    def hits(pattern, frames=(1, 1001)):
+        return coinciding(reads, {f: FramePattern(pattern).path(f) for f in frames})
+    assert hits(tmp_path / "a" / "s.%04d.exr") == [(1, 1), (1001, 1001)]   # other token
+    assert hits(link / "s.$F4.exr") == [(1, 1), (1001, 1001)]               # symlinked folder
+    assert hits(tmp_path / "a" / ".." / "a" / "s.####.exr") == [(1, 1), (1001, 1001)]
+    assert hits(tmp_path / "a" / "s.%d.exr") == [(1001, 1001)]   # 1 digit: only from 1000 up
+    assert hits(tmp_path / "a" / "s.###.exr") == [(1001, 1001)]  # other padding, likewise
+    assert hits(tmp_path / "a" / "t.####.exr") == []
+    assert hits(tmp_path / "s.####.exr") == []
+    base.path(1).write_bytes(b"x")  # a hard link under another name: the same file
+    os.link(base.path(1), tmp_path / "h.0007.exr")
+    assert hits(tmp_path / "h.####.exr", (7,)) == [(7, 1)]
+    (tmp_path / "l.0008.exr").symlink_to(base.path(1001))  # a symlinked file, its target absent
+    assert hits(tmp_path / "l.####.exr", (8,)) == [(8, 1001)]

@@ -94,11 +94,9 @@ def test_rerun_removes_temp_files_a_kill_left_for_its_frames(tmp_path, device):
     shot = s.write(tmp_path, "t.####.exr", reference=False, truth=False)["noisy"]
     outdir = tmp_path / "out"
     outdir.mkdir()
-    # what SIGKILL during frame 2's write leaves (the atomic writer's own naming: host and pid
-    # of the writer, here a process that has exited) ...
-    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                              capture_output=True, text=True, check=True).stdout)
-    stale = outdir / f"{TEMP_PREFIX}o.0002.exr.{exr._host()}.{dead}.k1ll3d"
+    # what SIGKILL during frame 2's write leaves (the atomic writer's own naming; nobody holds
+    # its lock: the writer is gone) ...
+    stale = outdir / f"{exr.temp_prefix('o.0002.exr')}k1ll3d"
     stale.write_bytes(b"half a file")
     # ... and a frame this run does not own: another chunk's writer may be live on it
     other = outdir / f"{TEMP_PREFIX}o.0009.exr.l1v3"
