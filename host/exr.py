@@ -121,7 +121,6 @@ def codec_name(codec) -> str:
     return getattr(codec, "name", str(codec)).replace("_COMPRESSION", "")
 
 
-
 _DTYPES = {
     OpenEXR.HALF: np.dtype(np.float16),
     OpenEXR.FLOAT: np.dtype(np.float32),
@@ -407,8 +406,9 @@ def check_regular_file(path: str | os.PathLike) -> None:
     if stat.S_ISDIR(mode):
         raise BadInputError(f"{printable(path)}: is a folder, not an EXR file")
     if not stat.S_ISREG(mode):
-        raise BadInputError(f"{printable(path)}: is a {_FILE_KINDS.get(stat.S_IFMT(mode), 'special file')}, "
-                            "not a regular file (not opened: only EXR files are read)")
+        kind = _FILE_KINDS.get(stat.S_IFMT(mode), "special file")
+        raise BadInputError(f"{printable(path)}: is a {kind}, not a regular file (not opened: "
+                            "only EXR files are read)")
 
 
 _FILE_KINDS = {stat.S_IFIFO: "FIFO (named pipe)", stat.S_IFSOCK: "socket",
@@ -867,13 +867,16 @@ def remove_stale_temp(folder: str | os.PathLike, entry: str, name: str, max_age_
     """Delete temp file ``entry`` (a temp of target ``name``) in ``folder`` when its writer is
     gone: the lock on it can be taken (a dead process's locks are released). The age rule
     (untouched for ``max_age_s`` seconds) decides instead where this file system has no locks,
-    for a writer on another host (a lock on a network file system may not reach across hosts)
-    and for a temp of an older quieten. True when it was deleted; a live writer's temp never is."""
+    for a writer on another host (a lock on a network file system may not reach across hosts),
+    another user's temp (it cannot be opened) and a temp of an older quieten. True when it was
+    deleted; a live writer's temp never is."""
     if not entry.startswith(f"{TEMP_PREFIX}{name}."):
         return False
     full = os.path.join(folder, entry)
-    try:  # not following a symlink, not blocking on a FIFO named like a temp
-        fd = os.open(full, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    try:  # read-write: NFS emulates flock by a write lock; no symlink; no waiting on a FIFO
+        fd = os.open(full, os.O_RDWR | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except PermissionError:  # another user's temp: its lock cannot be tried, only its age
+        return _remove_if_old(full, max_age_s)
     except OSError:
         return False
     try:
@@ -894,6 +897,17 @@ def remove_stale_temp(folder: str | os.PathLike, entry: str, name: str, max_age_
         return False
     finally:
         os.close(fd)
+
+
+def _remove_if_old(path: str, max_age_s: float) -> bool:
+    try:
+        st = os.lstat(path)
+        if stat.S_ISREG(st.st_mode) and time.time() - st.st_mtime > max_age_s:
+            os.unlink(path)
+            return True
+    except OSError:
+        pass
+    return False
 
 
 def output_problem(path: str | os.PathLike) -> str | None:

@@ -140,12 +140,14 @@ class FramePattern:
         return sorted(frames)
 
 
-def _file_keys(path: Path) -> set:
+def _file_keys(path: Path, folders: dict) -> set:
     """Every way ``path`` can name a file another path names too: its resolved path (through
     symlinked folders and a symlinked file), the resolved directory entry a rename replaces,
-    and (device, inode) when it exists (a hard link)."""
+    and (device, inode) when it exists (a hard link). ``folders`` caches resolved folders."""
+    if path.parent not in folders:
+        folders[path.parent] = os.path.realpath(path.parent)
     keys = {("path", os.path.realpath(path)),
-            ("path", os.path.join(os.path.realpath(path.parent), path.name))}
+            ("path", os.path.join(folders[path.parent], path.name))}
     try:
         st = os.stat(path)
     except OSError:  # absent (or unreadable): no identity to share
@@ -157,13 +159,13 @@ def coinciding(reads: dict[int, Path], writes: dict[int, Path]) -> list[tuple[in
     """(written frame, read frame) for each path of ``writes`` that names the same file as a
     path of ``reads`` (frame -> path): compared by resolved path and by file identity, never
     by spelling (``%d``, ``####`` and ``@`` name one file for frames 1000 and up)."""
-    owner = {}
+    owner, folders = {}, {}
     for g, path in sorted(reads.items()):
-        for key in _file_keys(Path(path)):
+        for key in _file_keys(Path(path), folders):
             owner.setdefault(key, g)
     hits = []
     for f, path in sorted(writes.items()):
-        found = [owner[k] for k in _file_keys(Path(path)) if k in owner]
+        found = [owner[k] for k in _file_keys(Path(path), folders) if k in owner]
         if found:
             hits.append((f, f if f in found else min(found)))
     return hits

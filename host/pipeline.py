@@ -108,7 +108,8 @@ class Plan:
                             if s.spatial and stage4(s) is None else ""))
             if p.aovs:
                 lines.append(f"light AOVs co-denoised with {p.name!r} (its weights, applied to "
-                             f"each: they still add up): {', '.join(printable(a.name) for a in p.aovs)}")
+                             "each: they still add up): "
+                             + ", ".join(printable(a.name) for a in p.aovs))
         if self.motion is None:
             lines.append("no motion layer: the shot is taken as static, no tracing")
         else:
@@ -588,9 +589,10 @@ def _check_output(settings: Settings, inp: FramePattern, out: FramePattern, exis
     try:
         os.makedirs(folder, exist_ok=True)
     except OSError as exc:
-        raise OutputError(f"{folder}: cannot create the output folder ({exc.strerror})") from None
+        raise OutputError(f"{printable(folder)}: cannot create the output folder "
+                          f"({exc.strerror})") from None
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise OutputError(f"{folder}: output folder is not writable")
+        raise OutputError(f"{printable(folder)}: output folder is not writable")
     return bool(hits)
 
 
@@ -680,8 +682,8 @@ class ShotDenoiser:
                 skipped.append(f)
             else:
                 if why not in ("-", "absent"):
-                    log.warning("frame %d: existing output %s is redone: %s", f, printable(out.path(f)),
-                                printable(why))
+                    log.warning("frame %d: existing output %s is redone: %s", f,
+                                printable(out.path(f)), printable(why))
                 todo.append(f)
         if skipped:
             log.info("skipping %d frame(s) whose output exists: %s", len(skipped),
@@ -838,8 +840,7 @@ class ShotDenoiser:
                              settings=json.loads(self.settings.record()),
                              compression=self.settings.compression)
         log.info("frame %d written to %s (denoise %.2f s, write %.2f s)", frame, printable(path),
-                 seconds,
-                 time.perf_counter() - t0)
+                 seconds, time.perf_counter() - t0)
         return frame
 
 
@@ -894,7 +895,7 @@ def _remove_stale_temps(out: FramePattern, frames: list[int]) -> None:
 
 # ----------------------------------------------------------------- the farm contract (docs/farm.md)
 MISSING_HANDLES_ATTRIBUTE = "quieten.missing_handles"  # frames a --allow-missing-handles run lacked
-STALE_TEMP_S = 3600.0  # a temp whose writer cannot be checked (no locks, another host) is stale after this
+STALE_TEMP_S = 3600.0  # a temp whose lock cannot tell (no locks, another host) is stale after this
 
 
 def shot_frames(s: Settings, inp: FramePattern, existing: list[int]) -> tuple[list[int], int]:

@@ -276,4 +276,5 @@ def unused_motion_warning(settings: Settings, image, log) -> None:
     layers = ([found.motion[0]] if found.motion else []) + found.other_motion
     if layers:
         log.warning("%s holds vector layer(s) %s but no --motion was given: the shot is taken "
-                    "as static (no tracing)", printable(image.path.name), ", ".join(map(repr, layers)))
+                    "as static (no tracing)", printable(image.path.name),
+                    ", ".join(map(repr, layers)))

@@ -3,6 +3,8 @@
 
     python scripts/robustness.py                     # prints the markdown table
     python scripts/robustness.py --write docs/robustness.md   # replaces the table there
+    python scripts/robustness.py --safety [CASE ...] [--write docs/robustness.md]
+                                          # only the data-safety table (issue 28), or some rows
 
 Cases (each a small window, S = 5 unless stated): HDR samples 1e-30..1e6 in one window,
 fireflies 1e4 x their neighbours, all-equal samples (zero variance), denormals, one valid sample
@@ -14,11 +16,19 @@ gets the device's stage 3 statistics), so every figure is that stage's own error
 Per cell: worst relative error |dev - ref| / |ref| over elements with |ref| >= FLT_MIN, worst
 absolute error, and in brackets anything worse than rounding: non-finite outputs for finite
 input (nf), mask elements that disagree (mask), outputs where only one side is finite (1side).
+
+The data-safety table (``--safety``): one row per case of issue 28, each run as a user runs it
+(the CLI in a subprocess, on a small synthetic shot in a temp folder): what was run, the exit
+status, the wall time, and whether the input frames are byte-identical afterwards.
 """
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -204,11 +214,172 @@ def table(device) -> str:
     return "\n".join(lines)
 
 
+# ------------------------------------------------------------------ data safety (issue 28)
+SAFETY = {}  # case name -> function(folder) -> (what was run, result); rows in this order
+
+
+def safety_case(name):
+    def register(fn):
+        SAFETY[name] = fn
+        return fn
+    return register
+
+
+def _quieten(*args, timeout=120):
+    t0 = time.perf_counter()
+    try:
+        r = subprocess.run([sys.executable, "-m", "quieten", *map(str, args)],
+                           capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return None, time.perf_counter() - t0, f"no exit within {timeout} s"
+    return r.returncode, time.perf_counter() - t0, r.stderr
+
+
+def _shot(folder, first=1001, frames=3):
+    from quieten import synthetic
+    synthetic.make_shot(16, 12, frames, camera="pan", spp=4, seed=3, first_frame=first).write(
+        folder, "s.####.exr", reference=False, truth=False)
+    return folder
+
+
+def _snapshot(folder):
+    return {p.name: p.read_bytes() for p in sorted(Path(folder).iterdir()) if p.is_file()}
+
+
+def _refusals(runs):
+    """Summary of (exit, seconds, inputs identical) runs that should each be exit 2."""
+    exits = sorted({e for e, _, _ in runs})
+    ok = sum(e == 2 for e, _, _ in runs)
+    same = sum(s for _, _, s in runs)
+    worst = max(t for _, t, _ in runs)
+    return (f"exit 2 in {ok}/{len(runs)} (exits seen: {', '.join(map(str, exits))}); inputs "
+            f"byte-identical in {same}/{len(runs)}; slowest {worst:.1f} s")
+
+
+@safety_case("output names the input")
+def _output_is_input(folder):
+    runs = []
+    cases = [(1001, f"r/{o}") for o in ("s.%d.exr", "s.@.exr", "s.$F.exr", "s.##.exr",
+                                          "s.%03d.exr")]
+    cases += [(1, "r/s.0###.exr"), (1001, "link/s.%d.exr"), (1001, "hard/s.####.exr")]
+    for i, (first, out) in enumerate(cases):
+        d = Path(folder) / f"c{i}"
+        r = _shot(d / "r", first)
+        (d / "link").symlink_to(r, target_is_directory=True)
+        (d / "hard").mkdir()
+        os.link(r / "s.1003.exr" if first == 1001 else r / "s.0003.exr", d / "hard" / "s.1003.exr")
+        before = _snapshot(r)
+        code, secs, _ = _quieten("denoise", r / "s.####.exr", "-o", d / out, "--radius", "1")
+        runs.append((code, secs, _snapshot(r) == before))
+    what = ("`quieten denoise r/s.####.exr -o OUT`, frames 1001-1003, OUT = r/s.%d.exr, "
+            "s.@.exr, s.$F.exr, s.##.exr, s.%03d.exr, a symlink to r/ + s.%d.exr, a folder of "
+            "hard links; frames 1-3 with s.0###.exr")
+    return what, _refusals(runs)
+
+
+@safety_case("quieten farm, output names the input")
+def _farm_output_is_input(folder):
+    r = _shot(Path(folder) / "r")
+    before = _snapshot(r)
+    code, secs, err = _quieten("farm", r / "s.####.exr", "-o", r / "s.%d.exr", "--chunk-size", "1")
+    started = " started on " in err
+    return ("`quieten farm r/s.####.exr -o r/s.%d.exr --chunk-size 1`",
+            _refusals([(code, secs, _snapshot(r) == before)])
+            + ("; a chunk started" if started else "; no chunk started"))
+
+
+# In a new PID namespace: SPARE short-lived processes first (so the two runs' pids differ, as
+# in two containers), then three rounds of `quieten ARGS` in one process; worst exit status.
+_NAMESPACE = ("import subprocess, sys; [subprocess.run(['true']) for _ in range(int(sys.argv[1]))]; "
+              "from quieten.cli import main; sys.exit(max(main(sys.argv[2:]) for _ in range(3)))")
+
+
+@safety_case("two PID namespaces, one hostname")
+def _pid_namespaces(folder):
+    what = ("two `unshare -pf --mount-proc` runs (one hostname) writing frames 1001-1003 and "
+            "1002-1003 into one folder at once, 3 rounds each")
+    if shutil.which("unshare") is None or subprocess.run(
+            ["unshare", "-pf", "--mount-proc", "true"], capture_output=True).returncode != 0:
+        return what, "not run: `unshare -pf --mount-proc` is unavailable here"
+    from quieten import exr
+    r = _shot(Path(folder) / "r")
+    out = Path(folder) / "o" / "s.####.exr"
+    t0 = time.perf_counter()
+    runs = [subprocess.Popen(["unshare", "-pf", "--mount-proc", sys.executable, "-c", _NAMESPACE,
+                              str(spare), "denoise", str(r / "s.####.exr"), "-o", str(out),
+                              "--radius", "1", "--frames", frames],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            for spare, frames in ((0, "1001-1003"), (2, "1002-1003"))]
+    codes = [p.wait(timeout=300) for p in runs]
+    whole = 0
+    for f in (1001, 1002, 1003):
+        try:
+            exr.read_exr(out.parent / f"s.{f}.exr")
+            whole += 1
+        except Exception:
+            pass
+    temps = [n for n in os.listdir(out.parent) if n.startswith(exr.TEMP_PREFIX)]
+    return what, (f"exits {codes[0]} and {codes[1]}; {whole}/3 frames whole; {len(temps)} temp "
+                  f"file(s) left; {time.perf_counter() - t0:.1f} s")
+
+
+@safety_case("a FIFO named like a frame")
+def _fifo(folder):
+    r = _shot(Path(folder) / "r")
+    os.unlink(r / "s.1003.exr")
+    os.mkfifo(r / "s.1003.exr")
+    code, secs, err = _quieten("denoise", r / "s.####.exr", "-o", Path(folder) / "o" / "s.####.exr",
+                               "--frames", "1001", "--radius", "1", timeout=30)
+    named = "s.1003.exr: is a FIFO" in err
+    return ("frame 1003 a FIFO; `quieten denoise ... --frames 1001 --radius 1` (30 s limit)",
+            f"exit {code} in {secs:.1f} s; " + ("the FIFO named" if named else err.strip()[-200:]))
+
+
+@safety_case("a newline in the output name")
+def _newline(folder):
+    r = _shot(Path(folder) / "r")
+    out = Path(folder) / "new\nline" / "o\n.####.exr"
+    code, secs, err = _quieten("denoise", r / "s.####.exr", "-o", out, "--radius", "1")
+    lines = err.splitlines()
+    split = [l for l in lines if l.startswith(("line/", ".100"))]  # the rest of a name cut in two
+    escaped = sum("new\\nline/o\\n." in l for l in lines)
+    return ("`-o 'DIR/new<LF>line/o<LF>.####.exr'`, frames 1001-1003",
+            f"exit {code}; {escaped} log lines name the output, escaped "
+            f"(`new\\nline/o\\n.1001.exr`); {len(split)} lines begin with the rest of a split name")
+
+
+def safety_table(names) -> str:
+    lines = ["| case | what is run | result |", "|---|---|---|"]
+    with tempfile.TemporaryDirectory(prefix="quieten-safety-") as tmp:
+        for i, name in enumerate(names):
+            folder = Path(tmp) / f"case{i}"
+            folder.mkdir()
+            what, result = SAFETY[name](folder)
+            lines.append(f"| {name} | {what} | {result} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default=None)
     ap.add_argument("--write", metavar="MD", help="replace the table between the markers in MD")
+    ap.add_argument("--safety", nargs="*", metavar="CASE", choices=list(SAFETY),
+                    help="only the data-safety table (all its rows, or the named ones)")
     a = ap.parse_args(argv)
+    if a.safety is not None:
+        names = a.safety or list(SAFETY)
+        t0 = time.perf_counter()
+        text = safety_table(names)
+        rows = "" if names == list(SAFETY) else " " + " ".join(f"'{n}'" for n in names)
+        block = (f"Measured on {os.cpu_count()} host cores, load average "
+                 f"{tuple(round(v, 1) for v in os.getloadavg())}, {time.strftime('%Y-%m-%d')}, "
+                 f"`python scripts/robustness.py --safety{rows}` "
+                 f"({time.perf_counter() - t0:.0f} s).\n\n{text}")
+        print(block)
+        if a.write:
+            update_docs(block, "robustness-safety", "Data safety: the cases of issue 28",
+                        Path(a.write))
+        return 0
     from quieten.device import Device
     device = Device(a.device)
     t0 = time.perf_counter()
