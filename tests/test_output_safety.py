@@ -1,5 +1,8 @@
 """Data safety of issue 28 (items 1, 3, 6 and the smaller one), each case as a careless or
-hostile user meets it; every test here failed on the code before its fix.
+hostile user meets it. Each fix has tests here that failed on the code before it; two guard
+what already held and must go on holding: the --overwrite-input rules under another spelling,
+and the 3-round run of two PID namespaces (whose collision on the old code depended on timing;
+the stopped-writer test is the deterministic one).
 
 - Renders never overwritten: an output spelling that names an input file (another padding
   token, a symlinked folder, a hard link) is exit 2 naming the file, before anything is written,
