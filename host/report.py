@@ -3,9 +3,11 @@ denoised shot (docs/report.md).
 
 The page holds, for the frames of DENOISED (or ``--frames``):
 
-* a sheet of a few frames, noisy / denoised (/ reference), through one fixed view transform
-  (:data:`VIEW_TRANSFORM`, stated on the page);
-* crops at 4x where the denoiser changed the image most and where its confidence is lowest;
+* a sheet of a few frames, noisy / denoised (/ reference), through one view transform
+  (:mod:`quieten.colour`: OpenColorIO when installed, else the sRGB curve; named on the page);
+* crops at 4x where the denoiser changed the image most and where its confidence is lowest,
+  each with a flipbook (an animated PNG: noisy, denoised and reference side by side, so they
+  play in sync, over the frames around the crop's; the page stays script-free);
 * flicker over time: per frame pair, the change along the motion vectors of the noisy and of
   the denoised sequence (:func:`quieten.metrics.temporal_change_pair`), and with a reference
   the flicker against the reference's own change (:func:`quieten.metrics.flicker_pair`) and
@@ -17,7 +19,12 @@ The page holds, for the frames of DENOISED (or ``--frames``):
 Every image is embedded as base64 PNG: the page needs no network and no other file. The page is
 written atomically (temp file + rename): a failure leaves no page, or the previous one.
 
-Motion: the layer and convention recorded in DENOISED's ``quieten`` header, read from IN through
+The pass is recognised from IN's first frame by :func:`quieten.recognise.auto_settings`, the
+function ``quieten denoise`` runs without a config (its ``auto:`` lines; ``--pass`` overrides,
+``--no-auto`` turns it off).
+
+Motion: ``--motion``, else the layer and convention recorded in DENOISED's ``quieten`` header
+(what the denoiser used), else the recognised ones, read from IN through
 :func:`quieten.motion.to_internal`. With backward vectors frame t-1 is warped onto t along
 ``B_t``; with forward vectors only, frame t onto t-1 along ``F_{t-1}`` (the same pixels matched,
 measured on frame t-1's grid); with none the shot is taken as static.
@@ -25,6 +32,7 @@ measured on frame t-1's grid); with none the shot is taken as static.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html
 import io
 import json
@@ -38,8 +46,11 @@ from pathlib import Path
 import numpy as np
 
 from quieten import exr, metrics, motion, plots
+from quieten.colour import (BUILTIN_CONFIG, NAN_COLOUR, SRGB, ViewTransform,  # noqa: F401
+                            choose_view, srgb_oetf)
 from quieten.errors import BadInputError, OutputError
 from quieten.frames import FramePattern, frames_text, parse_frames
+from quieten.settings import MOTION_CONVENTIONS
 
 log = logging.getLogger("quieten")
 
@@ -48,31 +59,16 @@ SHEET_WIDTH = 960    # wider frames are shown on the sheet as every k-th pixel (
 CROP = 40            # crop side in pixels (smaller frames: the frame's shorter side)
 ZOOM = 4             # crops are shown at 4x, each pixel a 4x4 block
 CROPS_EACH = 2       # crops per criterion (largest change, lowest confidence)
-NAN_COLOUR = (255, 0, 255)  # non-finite pixels on the sheet and crops
-
-VIEW_TRANSFORM = ("display = sRGB(clip(2^EV &times; linear, 0, 1)) with the sRGB transfer curve "
-                  "of IEC 61966-2-1 (12.92&nbsp;x below 0.0031308, 1.055&nbsp;x<sup>1/2.4</sup>"
-                  "&nbsp;&minus;&nbsp;0.055 above), 8 bits; the first three channels of the pass "
-                  "(a one-channel pass as grey); NaN/Inf pixels in magenta")
+FLIPBOOK_FRAMES = 24  # frames of a crop's flipbook: the report's frames nearest the crop's
+FLIPBOOK_FPS = 8      # slow enough to follow one frame's noise, fast enough to see flicker
+FLIPBOOK_GAP = 4      # pixels between the panels of a flipbook
 
 
 # ----------------------------------------------------------------------------- view transform
-def srgb_oetf(x: np.ndarray) -> np.ndarray:
-    """The sRGB transfer curve on [0, 1] (IEC 61966-2-1)."""
-    x = np.clip(x, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
-
-
 def view(img: np.ndarray, exposure: float = 0.0) -> np.ndarray:
-    """(C, H, W) linear -> (H, W, 3) uint8 through :data:`VIEW_TRANSFORM`."""
-    a = np.asarray(img, np.float64)
-    a = np.repeat(a[:1], 3, axis=0) if a.shape[0] < 3 else a[:3]
-    bad = ~np.isfinite(a).all(axis=0)
-    with np.errstate(invalid="ignore", over="ignore"):
-        d = srgb_oetf(np.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0) * 2.0 ** exposure)
-    out = np.rint(d * 255.0).astype(np.uint8).transpose(1, 2, 0).copy()
-    out[bad] = NAN_COLOUR
-    return out
+    """(C, H, W) linear -> (H, W, 3) uint8 through the sRGB curve (:data:`quieten.colour.SRGB`,
+    the transform without OpenColorIO)."""
+    return SRGB.apply(img, exposure)
 
 
 def png_data_uri(rgb: np.ndarray) -> str:
@@ -81,6 +77,34 @@ def png_data_uri(rgb: np.ndarray) -> str:
     buf = io.BytesIO()
     plt.imsave(buf, np.ascontiguousarray(rgb), format="png")
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def apng_data_uri(frames: list[np.ndarray], fps: float = FLIPBOOK_FPS) -> str:
+    """(H, W, 3) uint8 frames -> an animated PNG (looping) ``data:`` URI, written by Pillow
+    (a dependency of matplotlib)."""
+    from PIL import Image
+    images = [Image.fromarray(np.ascontiguousarray(f)) for f in frames]
+    buf = io.BytesIO()
+    images[0].save(buf, format="PNG", save_all=True, append_images=images[1:],
+                   duration=round(1000 / fps), loop=0, disposal=0, blend=0)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def flipbook_frames(frames: list[int], centre: int, n: int = FLIPBOOK_FRAMES) -> list[int]:
+    """The ``n`` frames of ``frames`` nearest ``centre`` (a crop's own frame), in order."""
+    i = frames.index(centre)
+    lo = max(0, min(i - n // 2, len(frames) - n))
+    return frames[lo:lo + n]
+
+
+def flipbook_strip(panels: list[np.ndarray], k: int = ZOOM) -> np.ndarray:
+    """Panels (each (c, c, 3) uint8) side by side at k x, FLIPBOOK_GAP white pixels apart."""
+    zoomed = [zoom(p, k) for p in panels]
+    gap = np.full((zoomed[0].shape[0], FLIPBOOK_GAP, 3), 255, np.uint8)
+    out = [zoomed[0]]
+    for z in zoomed[1:]:
+        out += [gap, z]
+    return np.concatenate(out, axis=1)
 
 
 def figure_data_uri(fig) -> str:
@@ -213,28 +237,75 @@ def _finite(v):
     return None if v is None or not math.isfinite(v) else float(v)
 
 
-def build_report(inp, denoised, output, reference=None, frames=None, pass_name="",
-                 exposure: float = 0.0) -> Report:
+def _denoised_record(den: FramePattern, frame: int) -> dict:
+    """The ``quieten`` attribute of a denoised frame (any part: the first that has one)."""
+    for part in exr.read_header(den.path(frame)).parts:
+        rec = _json_attr(part.header, exr.QUIETEN_ATTRIBUTE)
+        if rec:
+            return rec
+    return {}
+
+
+def recognised_layout(inp: str, record_settings: dict, pass_name: str | None = None,
+                      motion_layer: str | None = None, convention: str | None = None,
+                      auto: bool = True):
+    """(pass, motion layer, convention) the report reads: the flags given, else (motion) what
+    the denoised frames' settings record, else what :func:`quieten.recognise.auto_settings`
+    recognises in IN's first frame, as ``quieten denoise`` without a config does (its
+    ``auto:`` lines)."""
+    from quieten.recognise import auto_settings
+    from quieten.settings import Settings
+    changes, explicit = {}, {"input", "ident", "id_mode", "guides"}  # the report uses neither
+    if pass_name is not None:
+        changes["passes"] = [pass_name]
+        explicit.add("passes")
+    if motion_layer is None and "motion" in record_settings:
+        motion_layer = record_settings["motion"]
+        if convention is None:
+            convention = record_settings.get("motion_convention")
+        if motion_layer:
+            log.info("motion %r, convention %s: what the denoised frames' settings record "
+                     "(--motion NAME and --motion-convention override)", motion_layer,
+                     convention or "forward")
+        explicit.add("motion")
+    elif motion_layer is not None:
+        explicit.add("motion")
+    changes["motion"] = motion_layer
+    if convention is not None:
+        changes["motion_convention"] = convention
+        explicit.add("motion_convention")
+    settings = dataclasses.replace(Settings(input=str(inp)), **changes).validate()
+    if auto:
+        settings = auto_settings(settings, explicit, log)
+    return settings.passes[0], settings.motion, settings.motion_convention
+
+
+def build_report(inp, denoised, output, reference=None, frames=None, pass_name=None,
+                 exposure: float = 0.0, *, motion_layer=None, motion_convention=None,
+                 auto: bool = True, view_options: dict | None = None) -> Report:
     """Read the shot, measure it, write the page to ``output`` atomically; returns its path and
-    every number it shows (``data``, also embedded in the page as JSON)."""
+    every number it shows (``data``, also embedded in the page as JSON). ``pass_name=None``:
+    the pass ``quieten denoise`` recognises; ``view_options``: :func:`quieten.colour.choose_view`'s
+    (``ocio``, ``display``, ``view``, ``colorspace``, ``use_ocio``)."""
     plt = plots.pyplot()  # first: no matplotlib, no work done
     from quieten.pipeline import TIMING_ATTRIBUTE, _denoised_channels, confidence_channel
     from quieten.settings import Settings
-    io_ = resolve_inputs(inp, denoised, reference, frames, pass_name)
-    layer = io_.pass_name
+    io_ = resolve_inputs(inp, denoised, reference, frames)
+    record = _denoised_record(io_.den, io_.frames[0])
+    settings = record.get("settings") if isinstance(record.get("settings"), dict) else {}
+    layer, motion_layer, conv = recognised_layout(inp, settings, pass_name, motion_layer,
+                                                  motion_convention, auto)
+    io_.pass_name = layer
     first_in = exr.read_header(io_.inp.path(io_.frames[0]))
     channels = _denoised_channels(first_in, layer)  # what the pipeline denoises (alpha kept out)
     nch = len(channels)
     first_den = exr.read_header(io_.den.path(io_.frames[0]))
-    den_part = _locate_denoised(first_den, layer)
-    record = _json_attr(den_part.header, exr.QUIETEN_ATTRIBUTE) or {}
-    settings = record.get("settings") if isinstance(record.get("settings"), dict) else {}
+    _locate_denoised(first_den, layer)
+    transform = choose_view(header=first_in.locate(layer)[0].header, **(view_options or {}))
     notes: list[str] = []
     if not record:
         notes.append(f"{io_.den.path(io_.frames[0])} has no '{exr.QUIETEN_ATTRIBUTE}' header: "
                      "no settings recorded (not written by quieten denoise?)")
-    motion_layer = settings.get("motion")
-    conv = settings.get("motion_convention", "forward")
     zero = Settings(motion=motion_layer, motion_convention=conv,
                     zero_motion=settings.get("zero_motion", "auto")).zero_vectors
     radius = int(settings.get("radius", 0) or 0) if settings.get("temporal", True) else 0
@@ -303,8 +374,8 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
                     "no_history_share": float(np.mean(conf < 1.5)), "window_frames": window,
                     "rejected_mean": _finite(float(np.nanmean(rejected)))}
         per_frame.append(row)
-        v_noisy, v_den = view(noisy, exposure), view(den, exposure)
-        v_ref = view(ref, exposure) if ref is not None else None
+        v_noisy, v_den = transform.apply(noisy, exposure), transform.apply(den, exposure)
+        v_ref = transform.apply(ref, exposure) if ref is not None else None
         if f in sheet_frames:
             k = sheet_step(shape[1])
             sheet.append((f,) + tuple(None if v is None else v[::k, ::k].copy()
@@ -329,6 +400,7 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
     conf_cands.sort(key=lambda t: t[0])
     crops = {"change": [t[:4] + (t[4],) for t in change_cands[:CROPS_EACH]],
              "confidence": [t[:4] + (t[4],) for t in conf_cands[:CROPS_EACH]]}
+    books = _flipbooks(io_, channels, layer, crops, transform, exposure, min(CROP, *shape))
     if not any(r.get("confidence_mean") is not None for r in per_frame):
         notes.append(f"no confidence channel '{conf_name}' in the denoised frames (denoise with "
                      "--confidence-aov to see where the denoiser was unsure)")
@@ -336,14 +408,48 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name="
             "reference": str(io_.ref) if io_.ref else None, "pass": layer,
             "channels": channels, "frames": io_.frames, "size": [int(shape[1]), int(shape[0])],
             "exposure": exposure, "settings": settings, "version": record.get("version"),
+            "view_transform": transform.record, "reference_missing": io_.ref_missing,
             "motion": {"layer": motion_layer if motion_note is None else None,
                        "convention": conv if motion_layer and motion_note is None else None},
             "per_frame": per_frame, "pairs": pairs, "notes": notes,
-            "crops": {k: [{"frame": f, "x": x, "y": y, "size": min(CROP, *shape), "mean": s}
+            "crops": {k: [{"frame": f, "x": x, "y": y, "size": min(CROP, *shape), "mean": s,
+                           "flipbook": books[(f, y, x)][0]}
                           for s, f, y, x, _ in v] for k, v in crops.items()}}
-    page = _html(data, sheet, crops, conf_maps, plt)
+    page = _html(data, sheet, crops, conf_maps, plt, transform, books)
     path = write_text_atomic(output, page)
     return Report(path, data)
+
+
+def _flipbooks(io_: Inputs, channels, layer, crops, transform: ViewTransform, exposure: float,
+               c: int) -> dict:
+    """Each crop's flipbook: {(frame, y, x): (frames shown, [(H, W, 3) uint8 per frame])}, the
+    panels noisy | denoised (| reference, where that frame has one). A second pass over the
+    frames the flipbooks show, each read once (memory: the crops, not the frames)."""
+    wins = {(f, y, x): flipbook_frames(io_.frames, f) for key in crops
+            for _, f, y, x, _ in crops[key]}
+    strips: dict = {w: {} for w in wins}
+    has_ref = io_.ref is not None
+    for g in sorted({g for fs in wins.values() for g in fs}):
+        users = [w for w, fs in wins.items() if g in fs]
+        im_in, im_den = exr.read_exr(io_.inp.path(g)), exr.read_exr(io_.den.path(g))
+        imgs = [im_in.get_channels(channels, im_in.locate(layer)[0].index),
+                im_den.get_channels(channels, im_den.locate(layer)[0].index)]
+        if has_ref:
+            if g in io_.ref_missing:
+                imgs.append(None)
+            else:
+                im_ref = exr.read_exr(io_.ref.path(g))
+                imgs.append(_pass(im_ref, layer if _has_pass(im_ref, layer) else "",
+                                  "reference", len(channels)))
+        for (f, y, x) in users:
+            panels = []
+            for a in imgs:
+                if a is None:  # no reference frame here: a grey panel in its place
+                    panels.append(np.full((c, c, 3), 128, np.uint8))
+                else:
+                    panels.append(transform.apply(a[:, y:y + c, x:x + c], exposure))
+            strips[(f, y, x)][g] = flipbook_strip(panels)
+    return {w: (fs, [strips[w][g] for g in fs]) for w, fs in wins.items()}
 
 
 def _locate_denoised(image: exr.ExrImage, layer: str):
@@ -501,12 +607,12 @@ def _fmt(v, digits=4):
     return html.escape(str(v))
 
 
-def _img(uri, alt, width=None):
+def _img(uri, alt, width=None, attrs=""):
     w = f' width="{width}"' if width else ""
-    return f'<img src="{uri}" alt="{html.escape(alt)}"{w}>'
+    return f'<img src="{uri}" alt="{html.escape(alt)}"{w}{attrs}>'
 
 
-def _html(data, sheet, crops, conf_maps, plt) -> str:
+def _html(data, sheet, crops, conf_maps, plt, transform: ViewTransform, books: dict) -> str:
     e = html.escape
     w, h = data["size"]
     parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
@@ -520,8 +626,8 @@ def _html(data, sheet, crops, conf_maps, plt) -> str:
                  f"{e(frames_text(data['frames']))}, {w}x{h}</p>")
     for note in data["notes"]:
         parts.append(f"<p class='note'>{e(note)}</p>")
-    parts.append("<p class='meta'>View transform (every picture on this page): "
-                 f"{VIEW_TRANSFORM}; EV = {data['exposure']:g}.</p>")
+    parts.append("<p class='meta' id='view-transform'>View transform (every picture on this "
+                 f"page): {transform.name}; EV = {data['exposure']:g}.</p>")
 
     # sheet
     cols = ["noisy", "denoised"] + (["reference"] if data["reference"] else [])
@@ -566,6 +672,16 @@ def _html(data, sheet, crops, conf_maps, plt) -> str:
             for name, v in shown:
                 parts.append(f"<figure>{_img(png_data_uri(zoom(v)), f'crop frame {f} {name}')}"
                              f"<figcaption>{e(name)}</figcaption></figure>")
+            fs, strips = books[(f, y, x)]
+            panels = "noisy | denoised" + (" | reference" if data["reference"] else "")
+            book = _img(apng_data_uri(strips), f"flipbook frame {f}",
+                        attrs=f' data-panels="{3 if data["reference"] else 2}"')
+            parts.append(f"<figure>{book}"
+                         f"<figcaption>flipbook, frames {e(frames_text(fs))} at "
+                         f"{FLIPBOOK_FPS} frames/s, looping: {panels}"
+                         + (" (grey: no reference frame)"
+                            if set(fs) & set(data["reference_missing"]) else "")
+                         + "</figcaption></figure>")
             parts.append("</div>")
 
     # flicker
@@ -691,10 +807,31 @@ def add_report_parser(sub) -> None:
     p.add_argument("--reference", metavar="REF",
                    help="clean reference frame pattern: adds relMSE and flicker against it")
     p.add_argument("--frames", metavar="SPEC", help="frames (default: every denoised frame)")
-    p.add_argument("--pass", dest="pass_name", default="", metavar="NAME",
-                   help="the pass to review (default: the default layer's RGB)")
+    p.add_argument("--pass", dest="pass_name", metavar="NAME",
+                   help="the pass to review (default: the beauty recognised in IN's first "
+                        "frame, as quieten denoise recognises it; '' = the default layer)")
+    p.add_argument("--motion", dest="motion_layer", metavar="NAME",
+                   help="motion layer for the flicker (default: the one the denoised frames' "
+                        "settings record, else the recognised one)")
+    p.add_argument("--motion-convention", metavar="CONV", choices=MOTION_CONVENTIONS,
+                   help="its convention (default: recorded, else recognised)")
+    p.add_argument("--no-auto", dest="auto", action="store_false",
+                   help="do not recognise the layout of IN (the default layer, and the "
+                        "recorded motion)")
     p.add_argument("--exposure", type=float, default=0.0, metavar="EV",
                    help="exposure of the view transform in stops (default 0)")
+    g = p.add_argument_group("colour (OpenColorIO: pip install 'quieten[report]')")
+    g.add_argument("--ocio", metavar="CONFIG",
+                   help=f"OCIO config file or URI (default $OCIO, else {BUILTIN_CONFIG}; without "
+                        "PyOpenColorIO the sRGB curve)")
+    g.add_argument("--display", metavar="D", help="OCIO display (default: the config's)")
+    g.add_argument("--view", dest="view_name", metavar="V",
+                   help="OCIO view (default: the display's default view)")
+    g.add_argument("--colorspace", metavar="NAME",
+                   help="colour space of the input's pixels (default: its colorInteropID or "
+                        "chromaticities header, else Rec.709 linear)")
+    g.add_argument("--no-ocio", dest="use_ocio", action="store_false",
+                   help="the plain sRGB curve even when PyOpenColorIO is installed")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
@@ -703,7 +840,11 @@ def cmd_report(ns) -> int:
     if not math.isfinite(ns.exposure):
         raise BadInputError(f"option --exposure: {ns.exposure} is not a finite number")
     rep = build_report(ns.input, ns.denoised, ns.output, ns.reference, ns.frames, ns.pass_name,
-                       ns.exposure)
+                       ns.exposure, motion_layer=ns.motion_layer,
+                       motion_convention=ns.motion_convention, auto=ns.auto,
+                       view_options={"ocio": ns.ocio, "display": ns.display,
+                                     "view": ns.view_name, "colorspace": ns.colorspace,
+                                     "use_ocio": ns.use_ocio})
     for note in rep.data["notes"]:
         log.warning("%s", note)
     print(rep.path)

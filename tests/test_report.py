@@ -20,10 +20,12 @@ Shots are 40x24, 4-5 frames: the module's denoise runs take a few seconds on PoC
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -62,9 +64,11 @@ def cycles(tmp_path_factory, device):
     tmp = tmp_path_factory.mktemp("report_cycles")
     shot, paths = _make(tmp, "cycles", frames=4, seed=5)
     out = tmp / "den" / "s.####.exr"
-    denoise(Settings(record_timing=True, input=str(paths["noisy"]), output=str(out), passes=["ViewLayer.Combined"],
-                     ident="ViewLayer.Pref", motion="ViewLayer.Vector",
-                     motion_convention="cycles"), device)
+    # no layout flags: denoise recognises the Cycles layout (Combined, Pref, Vector, cycles)
+    assert main(["denoise", str(paths["noisy"]), "-o", str(out), "--record-timing"]) == 0
+    rec = exr.recorded_attribute(FramePattern(out).path(1))["settings"]
+    assert (rec["passes"], rec["ident"], rec["motion"], rec["motion_convention"]) == (
+        ["ViewLayer.Combined"], "ViewLayer.Pref", "ViewLayer.Vector", "cycles")
     return shot, paths, out, tmp
 
 
@@ -151,6 +155,27 @@ def test_numbers_match_metrics_backward_vectors(cycles, tmp_path):
     assert data["crops"]["confidence"] == [] and len(data["crops"]["change"]) == 2
 
 
+def test_report_recognises_the_render_as_denoise_did(cycles, tmp_path, caplog):
+    """A Cycles render denoised with no flags: the report with no flags finds the same pass
+    (the auto: line of quieten.recognise, as denoise logs it) and the recorded motion; --pass
+    overrides, and --no-auto falls back to the default layer (which this render lacks)."""
+    import logging
+    shot, paths, out, _ = cycles
+    page = tmp_path / "r.html"
+    with caplog.at_level(logging.INFO, logger="quieten"):
+        assert _report([paths["noisy"], "-d", out, "-o", page]) == 0
+    data = page_data(page)
+    assert data["pass"] == "ViewLayer.Combined" and data["motion"] == {
+        "layer": "ViewLayer.Vector", "convention": "cycles"}
+    assert "auto: pass 'ViewLayer.Combined', the beauty of the layout of Blender Cycles" in caplog.text
+    assert "motion 'ViewLayer.Vector', convention cycles: what the denoised frames' settings " \
+           "record" in caplog.text
+    assert "auto: identifier" not in caplog.text  # the report uses none
+    assert _report([paths["noisy"], "-d", out, "-o", page, "--pass", "ViewLayer.Combined"]) == 0
+    assert page_data(page)["pass"] == "ViewLayer.Combined"
+    assert _report([paths["noisy"], "-d", out, "-o", tmp_path / "x.html", "--no-auto"]) == 2
+
+
 def test_without_reference_change_is_normalised_by_the_denoised_frames(simple, tmp_path):
     shot, paths, out, _ = simple
     page = tmp_path / "r.html"
@@ -198,7 +223,20 @@ window.__errors = [];
 window.addEventListener('error', e => window.__errors.push('error: ' + (e.message || e.target && e.target.src || '?').slice(0, 80)), true);
 const origError = console.error;
 console.error = function(...a) { window.__errors.push('console.error: ' + a.join(' ')); origError.apply(console, a); };
-window.addEventListener('load', () => {
+async function frames(img) {  // every frame of an animated image, as the browser decodes it
+  const dec = new ImageDecoder({data: await (await fetch(img.src)).arrayBuffer(), type: 'image/png'});
+  await dec.tracks.ready;
+  const track = dec.tracks.selectedTrack, out = [];
+  for (let i = 0; i < track.frameCount; i++) {
+    const r = await dec.decode({frameIndex: i});
+    const c = new OffscreenCanvas(r.image.displayWidth, r.image.displayHeight);
+    c.getContext('2d').drawImage(r.image, 0, 0);
+    out.push(Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data));
+    r.image.close();
+  }
+  return {animated: track.animated, count: track.frameCount, pixels: out};
+}
+window.__probe = new Promise(resolve => window.addEventListener('load', async () => {
   const out = [];
   for (const img of document.images) {
     let flat = null;
@@ -213,30 +251,110 @@ window.addEventListener('load', () => {
         if (d[i] !== d[0] || d[i + 1] !== d[1] || d[i + 2] !== d[2]) { flat = false; break; }
       }
     }
-    out.push({alt: img.alt, complete: img.complete, w: img.naturalWidth, h: img.naturalHeight, flat: flat});
+    const rec = {alt: img.alt, complete: img.complete, w: img.naturalWidth, h: img.naturalHeight, flat: flat};
+    if (img.alt.startsWith('flipbook')) {
+      try {
+        const f = await frames(img);
+        // per panel (noisy, denoised, reference; 4 white pixels apart): does any frame differ from the first
+        const w = img.naturalWidth, pw = Math.round((w + 4) / img.dataset.panels) - 4;
+        rec.animated = f.animated; rec.count = f.count; rec.changed = [];
+        for (let k = 0; k < img.dataset.panels; k++) {
+          let changed = false;
+          for (let i = 1; i < f.count && !changed; i++) {
+            for (let y = 0; y < img.naturalHeight && !changed; y++) {
+              for (let x = k * (pw + 4); x < k * (pw + 4) + pw; x++) {
+                const o = 4 * (y * w + x);
+                if (f.pixels[i][o] !== f.pixels[0][o] || f.pixels[i][o + 1] !== f.pixels[0][o + 1]) { changed = true; break; }
+              }
+            }
+          }
+          rec.changed.push(changed);
+        }
+      } catch (e) { window.__errors.push('decode: ' + e); }
+    }
+    out.push(rec);
   }
-  const pre = document.createElement('pre');
-  pre.id = 'probe';
-  pre.textContent = JSON.stringify({images: out, errors: window.__errors});
-  document.body.appendChild(pre);
-});
+  resolve({images: out, errors: window.__errors});
+}));
 </script>"""
+
+
+def cdp_probe(browser, url: str, profile: Path, timeout: float = 120.0):
+    """Open ``url`` in headless Chromium and return (the value of the page's ``window.__probe``
+    promise, the browser's stderr), over the DevTools protocol on a pipe (fds 3 and 4): in real
+    time, so that the image decoder's work finishes (--dump-dom's virtual time does not wait
+    for it)."""
+    import fcntl
+    to_r, to_w = os.pipe()
+    from_r, from_w = os.pipe()
+    moved = []
+    for fd in (to_r, from_w):  # above 4: bash's redirections to 3 and 4 cannot clobber them
+        moved.append(fcntl.fcntl(fd, fcntl.F_DUPFD, 5))
+        os.close(fd)
+    to_r, from_w = moved
+    proc = subprocess.Popen(
+        ["bash", "-c", f'exec "$0" "$@" 3<&{to_r} 4>&{from_w}', browser, "--headless",
+         "--no-sandbox", "--disable-gpu", "--no-first-run", f"--user-data-dir={profile}",
+         "--remote-debugging-pipe", "--enable-logging=stderr", "--v=0", "about:blank"],
+        pass_fds=(to_r, from_w), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    os.close(to_r)
+    os.close(from_w)
+    buf, ids, deadline = b"", [0], time.monotonic() + timeout
+
+    def call(method, params=None, session=None):
+        nonlocal buf
+        ids[0] += 1
+        msg = {"id": ids[0], "method": method, "params": params or {}}
+        if session:
+            msg["sessionId"] = session
+        os.write(to_w, json.dumps(msg).encode() + b"\0")
+        while time.monotonic() < deadline:
+            while b"\0" not in buf:
+                chunk = os.read(from_r, 1 << 20)
+                assert chunk, "the browser closed the DevTools pipe"
+                buf += chunk
+            line, buf = buf.split(b"\0", 1)
+            reply = json.loads(line)
+            if reply.get("id") == ids[0]:
+                return reply
+        raise TimeoutError(method)
+
+    try:
+        target = call("Target.createTarget", {"url": "about:blank"})["result"]["targetId"]
+        session = call("Target.attachToTarget", {"targetId": target,
+                                                 "flatten": True})["result"]["sessionId"]
+        call("Page.navigate", {"url": url}, session)
+        while True:  # until the probe's promise exists (an evaluation in about:blank may be cut)
+            reply = call("Runtime.evaluate", {"expression": "window.__probe", "awaitPromise": True,
+                                              "returnByValue": True}, session)
+            value = reply.get("result", {}).get("result", {}).get("value")
+            if value is not None:
+                break
+            time.sleep(0.1)
+        call("Browser.close")
+    finally:
+        os.close(to_w)
+        os.close(from_r)
+        err = proc.communicate(timeout=timeout)[1]
+    return value, err
 
 
 @pytest.mark.parametrize("variant", ["full", "bare"])
 def test_page_in_headless_chromium(simple, cycles, tmp_path, variant):
-    """full: reference and confidence, 5 frames; bare: one frame, no reference, no confidence
-    channel (no plots: the page says why instead of showing an empty picture)."""
+    """full: reference and confidence, 5 frames; bare: two frames of the Cycles shot denoised
+    and reviewed with no flags, no reference, no confidence channel (no confidence plot: the
+    page says why instead of showing an empty picture). Each flipbook, decoded by the browser
+    itself (ImageDecoder), is animated and every one of its panels changes over its frames."""
     browser = _chromium()
     page = tmp_path / "r.html"
     if variant == "full":
         shot, paths, out, _ = simple
         args = ["--reference", paths["reference"]]
-        per_crop, n_img = 4, 3 * 3 + 2  # noisy, denoised, reference, confidence; sheet, 2 figures
+        per_crop, n_img = 5, 3 * 3 + 2  # noisy, denoised, reference, confidence, flipbook; sheet, 2 figures
     else:
         shot, paths, out, _ = cycles
-        args = ["--pass", "ViewLayer.Combined", "--frames", "2"]
-        per_crop, n_img = 2, 1 * 2  # noisy, denoised; the sheet
+        args = ["--frames", "2-3"]  # the pass recognised as denoise recognised it
+        per_crop, n_img = 3, 2 * 2 + 1  # noisy, denoised, flipbook; the sheet, the change plot
     assert _report([paths["noisy"], "-d", out, "-o", page] + args) == 0
     crops = page_data(page)["crops"]
     n_img += per_crop * (len(crops["change"]) + len(crops["confidence"]))
@@ -247,18 +365,20 @@ def test_page_in_headless_chromium(simple, cycles, tmp_path, variant):
     base = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
             f"--user-data-dir={profile}", "--hide-scrollbars", "--window-size=1280,2400",
             "--virtual-time-budget=10000"]
-    dom = subprocess.run(base + ["--enable-logging=stderr", "--v=0", "--dump-dom",
-                                 probe.as_uri()], capture_output=True, text=True, timeout=120)
-    m = re.search(r'<pre id="probe">(.*?)</pre>', dom.stdout, re.S)
-    assert m, f"probe did not run: {dom.stderr[-2000:]}"
-    import html as _html
-    result = json.loads(_html.unescape(m.group(1)))
+    result, stderr = cdp_probe(browser, probe.as_uri(), profile)
     assert len(result["images"]) == n_img
+    books = 0
     for img in result["images"]:
         assert img["complete"] and img["w"] > 0 and img["h"] > 0, img
         assert img["flat"] is False, f"blank image: {img}"
+        if img["alt"].startswith("flipbook"):  # it plays: its frames differ, in every panel
+            books += 1
+            n_frames = len(page_data(page)["crops"]["change"][0]["flipbook"])
+            assert img["animated"] and img["count"] == n_frames > 1, img
+            assert img["changed"] == [True] * (3 if variant == "full" else 2), img
+    assert books == len(crops["change"]) + len(crops["confidence"])
     assert result["errors"] == []
-    console = [ln for ln in dom.stderr.splitlines() if "CONSOLE" in ln or "Uncaught" in ln]
+    console = [ln for ln in stderr.splitlines() if "CONSOLE" in ln or "Uncaught" in ln]
     assert console == [], console
     shot_png = tmp_path / "page.png"
     res = subprocess.run(base + [f"--screenshot={shot_png}", page.as_uri()],
@@ -443,3 +563,99 @@ def test_view_transform_windows_and_sheet_step():
             assert a is b or abs(a[1] - b[1]) >= 8 or abs(a[2] - b[2]) >= 8  # no overlap
     assert report.best_windows(-plane, 8, 1, largest=False)[0] == (-1.0, 5, 20)
     assert [report.sheet_step(w) for w in (40, 960, 961, 1920, 3840)] == [1, 1, 2, 2, 4]
+
+
+# ----------------------------------------------------------------------------- colour, flipbooks
+def test_ocio_view_by_default_named_on_the_page(simple, tmp_path):
+    """With PyOpenColorIO (the report extra) the page goes through the built-in cg-config's
+    default display and view from the input's colour space (no chromaticities: Rec.709 linear),
+    pixel for pixel what OCIO's own processor gives, and says so."""
+    OCIO = pytest.importorskip("PyOpenColorIO")
+    from quieten import report
+    shot, paths, out, _ = simple
+    page = tmp_path / "r.html"
+    rep = report.build_report(paths["noisy"], out, page)
+    vt = rep.data["view_transform"]
+    cfg = OCIO.Config.CreateFromFile("ocio://cg-config-latest")
+    display = cfg.getDefaultDisplay()
+    assert vt["kind"] == "ocio" and vt["config"] == "ocio://cg-config-latest"
+    assert (vt["colorspace"], vt["display"], vt["view"]) == (
+        "Linear Rec.709 (sRGB)", display, cfg.getDefaultView(display))
+    text = page.read_text()
+    named = re.search(r"<p class='meta' id='view-transform'>(.*?)</p>", text, re.S).group(1)
+    for fact in ("ocio://cg-config-latest", vt["colorspace"], vt["display"], vt["view"]):
+        assert report.html.escape(fact) in named
+    cpu = cfg.getProcessor(OCIO.DisplayViewTransform(
+        src="lin_rec709_scene", display=display, view=vt["view"])).getDefaultCPUProcessor()
+    img = shot.noisy[0][:3]
+    expect = np.ascontiguousarray(img.transpose(1, 2, 0).reshape(-1, 3), np.float32)
+    cpu.applyRGB(expect)
+    expect = np.rint(np.clip(expect, 0, 1) * 255).astype(np.uint8).reshape(H, W, 3)
+    tf = report.choose_view()
+    assert np.array_equal(tf.apply(img), expect)
+    assert not np.array_equal(tf.apply(img), report.view(img))  # not the sRGB curve
+
+
+def test_input_colour_space_from_the_header():
+    OCIO = pytest.importorskip("PyOpenColorIO")
+    from quieten import colour
+    cfg = OCIO.Config.CreateFromFile(colour.BUILTIN_CONFIG)
+    ap1 = (0.713, 0.293, 0.165, 0.830, 0.128, 0.044, 0.32168, 0.33767)
+    assert colour.input_colorspace(cfg, {"colorInteropID": "lin_ap1_scene"})[0] == "ACEScg"
+    assert colour.input_colorspace(cfg, {"chromaticities": ap1})[0] == "ACEScg"
+    assert colour.input_colorspace(cfg, {})[0] == "Linear Rec.709 (sRGB)"
+    odd = (0.6, 0.3, 0.3, 0.6, 0.2, 0.1, 0.3, 0.3)
+    name, why = colour.input_colorspace(cfg, {"chromaticities": odd})
+    assert name == "ACEScg" and "scene_linear role" in why  # the cg-config's scene_linear
+    tf = colour.choose_view(colorspace="ACES2065-1", display="sRGB - Display", view="Raw")
+    assert tf.record["colorspace"] == "ACES2065-1" and tf.record["view"] == "Raw"
+
+
+def test_colour_options_bad_input_and_srgb_without_ocio(simple, tmp_path, capsys, monkeypatch):
+    from quieten import colour
+    shot, paths, out, _ = simple
+    page = tmp_path / "r.html"
+    if colour._ocio_module() is not None:
+        assert _report([paths["noisy"], "-d", out, "-o", page, "--display", "Nope"]) == 2
+        assert "--display 'Nope': not a display of ocio://cg-config-latest" in _err(capsys)
+        assert _report([paths["noisy"], "-d", out, "-o", page, "--ocio", tmp_path / "x.ocio"]) == 2
+        assert "cannot load it" in _err(capsys) and not page.exists()
+    assert _report([paths["noisy"], "-d", out, "-o", page, "--no-ocio"]) == 0
+    assert page_data(page)["view_transform"] == {"kind": "srgb"}
+    assert "IEC 61966-2-1" in page.read_text()
+    monkeypatch.setattr(colour, "_ocio_module", lambda: None)  # PyOpenColorIO not installed
+    assert _report([paths["noisy"], "-d", out, "-o", page]) == 0
+    assert page_data(page)["view_transform"] == {"kind": "srgb"}
+    assert _report([paths["noisy"], "-d", out, "-o", page, "--view", "Raw"]) == 2
+    assert "--view need PyOpenColorIO" in _err(capsys)
+
+
+def test_flipbook_frames_are_the_crops_of_each_frame(simple, tmp_path):
+    """Decoded with Pillow: one frame per flipbook frame, each the noisy | denoised | reference
+    crops of that frame through the page's transform, at 4x, in sync."""
+    from PIL import Image
+    from quieten import report
+    shot, paths, out, _ = simple
+    page = tmp_path / "r.html"
+    rep = report.build_report(paths["noisy"], out, page, reference=paths["reference"],
+                              view_options={"use_ocio": False})
+    text = page.read_text()
+    uris = re.findall(r'<img src="data:image/png;base64,([^"]+)" alt="flipbook frame', text)
+    crops = rep.data["crops"]["change"] + rep.data["crops"]["confidence"]
+    assert len(uris) == len(crops) >= 2
+    import base64
+    import io as _io
+    for uri, crop in zip(uris, crops):
+        im = Image.open(_io.BytesIO(base64.b64decode(uri)))
+        assert im.n_frames == len(crop["flipbook"]) == shot.frames  # 5 frames < FLIPBOOK_FRAMES
+        assert im.info["loop"] == 0 and im.info["duration"] == round(1000 / report.FLIPBOOK_FPS)
+        c, y, x = crop["size"], crop["y"], crop["x"]
+        for i, f in enumerate(crop["flipbook"]):
+            im.seek(i)
+            got = np.asarray(im.convert("RGB"))
+            panels = [shot.noisy[f - 1], _read(out, f), shot.clean[f - 1]]
+            want = report.flipbook_strip([report.view(p[:3, y:y + c, x:x + c]) for p in panels])
+            assert np.array_equal(got, want), (crop, f)
+    assert report.flipbook_frames(list(range(1, 101)), 50, 24) == list(range(38, 62))
+    assert report.flipbook_frames(list(range(1, 101)), 99, 24) == list(range(77, 101))
+    assert report.flipbook_frames([1, 2, 3], 1, 24) == [1, 2, 3]
