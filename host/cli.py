@@ -175,6 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_farm_parser(sub)
     from quieten.report import add_report_parser
     add_report_parser(sub)
+    from quieten.farm_job import add_farm_job_parser
+    add_farm_job_parser(sub)
     cf = sub.add_parser("config", help="write a starting shot config from a shot's first frame",
                         description="Inspect the first frame of IN (headers only): recognise the "
                                     "renderer, list the passes, propose identifier and motion; "
@@ -203,6 +205,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     typed (they override --config, whatever their value)."""
     parser = build_parser()
     ns = parser.parse_args(argv)
+    ns.argv = list(sys.argv[1:] if argv is None else argv)  # farm-job passes its flags on
     if ns.command in ("denoise", "farm"):
         from quieten.config import explicit_args
         ns.explicit = explicit_args(parser, argv)
@@ -258,8 +261,10 @@ def main(argv: list[str] | None = None) -> int:
             build_parser().print_help()
             return errors.EXIT_BAD_INPUT
         from quieten.farm import cmd_farm
+        from quieten.farm_job import cmd_farm_job
         return {"denoise": _cmd_denoise, "devices": _cmd_devices, "demo": _cmd_demo,
-                "config": _cmd_config, "farm": cmd_farm, "report": _cmd_report}[ns.command](ns)
+                "config": _cmd_config, "farm": cmd_farm, "report": _cmd_report,
+                "farm-job": cmd_farm_job}[ns.command](ns)
     except QuietenError as exc:  # names read from files may hold control characters: escaped
         text = re.sub(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]", lambda m: repr(m.group())[1:-1], str(exc))
         print(f"quieten: error: {text}", file=sys.stderr)
