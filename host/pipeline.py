@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyopencl as cl
 
-from quieten import exr, motion
+from quieten import exr, motion, provenance
 from quieten import guides as qguides
 from quieten.finish import check_finish
 from quieten.nonfinite import describe as describe_nonfinite, fill_nonfinite
@@ -731,6 +731,7 @@ class ShotDenoiser:
         1-4 on the device (whole or in bands), the steps after them, written on a thread."""
         s, step = self.settings, job.step
         needed, load_order, absent = self._windows(job, plan)
+        sizes = provenance.input_sizes(job.inp, load_order)  # before any write (docs/farm.md)
         banded = window.plan.height < plan.height
         reader = ThreadPoolExecutor(1, thread_name_prefix="quieten-read")
         writer = ThreadPoolExecutor(1, thread_name_prefix="quieten-write")
@@ -764,7 +765,7 @@ class ShotDenoiser:
                 finish_frame(plan, s, frames[f], denoised, confidence)
                 pending_writes.append(writer.submit(
                     self._write, frames[f].image, job.out.path(f), f, time.perf_counter() - t0,
-                    absent.get(f)))
+                    absent.get(f), provenance.inputs_attribute(job.inp, needed[f], sizes)))
                 # a bounded number of frames wait on the writer: memory stays O(window)
                 while len(pending_writes) > max_pending_writes:
                     result.written.append(pending_writes.pop(0).result())
@@ -802,9 +803,9 @@ class ShotDenoiser:
                                 f"of this shot needs {device_bytes(plan, 1) / 2 ** 20:.2f} MiB")
         return int(min(rows, plan.height))
 
-    def _write(self, image, path, frame, seconds, missing_handles=None) -> int:
+    def _write(self, image, path, frame, seconds, missing_handles=None, inputs=None) -> int:
         t0 = time.perf_counter()
-        extra = {}
+        extra = {provenance.INPUTS_ATTRIBUTE: inputs} if inputs else {}
         if missing_handles:
             extra[MISSING_HANDLES_ATTRIBUTE] = ",".join(map(str, missing_handles))
         if self.settings.record_timing:  # off by default: reruns and chunks write equal bytes
