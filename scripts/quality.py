@@ -21,6 +21,8 @@ pan (quieten.synthetic, exact clean reference and motion). Methods, each on the 
   point:...    the full pipeline at each --points (radius, search), other knobs the defaults
   oidn         Intel Open Image Denoise 2.5 per frame, HDR, quality high, with albedo + normal
                where the shot has them (optional: skipped when pyoidn is missing)
+  oidn-mean5   Goddard only: OIDN (high, HDR) on the plain mean of the 5 frames around each
+               frame (the aligned samples r=2 sees), the peer of a static shot
   cpp          the author's C++ output (Goddard only, stored PPM, n=5)
 
 --sweep adds a grid of (radius, window, read) on the Cycles shots (what the presets are chosen
@@ -128,6 +130,24 @@ def run_oidn(shot: Shot, workdir: Path):
     return out, statistics.median(secs[1:] or secs)
 
 
+def run_oidn_mean(shot: Shot, radius: int = 2):
+    """OIDN (high, HDR, colour only) on the plain mean of the 2 radius + 1 frames around each
+    scored frame: the peer of a static shot whose frames are aligned samples (Goddard's Cornell
+    sequences, where that mean is what a temporal denoiser starts from)."""
+    from quieten.frames import FramePattern
+    from quieten.oidn import denoise_oidn
+    pat = FramePattern(shot.input)
+    out, secs = {}, []
+    for t in shot.frames:
+        t0 = time.perf_counter()
+        window = [read_rgb(pat.path(g), shot.layer) for g in range(t - radius, t + radius + 1)
+                  if pat.path(g).is_file()]
+        mean = np.mean(window, 0).astype(np.float32)
+        out[t] = denoise_oidn(mean, None, None, hdr=True, quality="high").astype(np.float64)
+        secs.append(time.perf_counter() - t0)
+    return out, statistics.median(secs)
+
+
 def run_noisy(shot: Shot):
     from quieten.frames import FramePattern
     pat = FramePattern(shot.input)
@@ -215,6 +235,7 @@ LABEL = {"noisy": "noisy input", "mean": "plain temporal mean (window, along mot
          "stage3": "quieten stage 3 alone (spatial off)",
          "stage4": "the paper's stage 4 alone (aligned window, no blend)",
          "quieten": "**quieten full pipeline (defaults)**", "oidn": "OIDN 2.5 high, per frame",
+         "oidn-mean5": "OIDN 2.5 high on the mean of the 5 frames around each",
          "quieten+oidn": "quieten + OIDN finish (--finish oidn)",
          "cpp": "author's C++ (n=5, stored)"}
 
@@ -330,6 +351,8 @@ def main(argv=None) -> int:
                                   lambda s, r=r, k=k: dataclasses.replace(s, radius=r, search=k)))
             if not a.no_oidn and oidn.available():   # Goddard has no guides: colour only
                 add("oidn", *run_oidn(shot, work / shot.name / "oidn"), dev="CPU (OIDN, 2 cores)")
+                if shot.kind == "goddard":   # aligned samples: OIDN on their 5-frame mean too
+                    add("oidn-mean5", *run_oidn_mean(shot), dev="CPU (OIDN, 2 cores)")
             if shot.cpp:
                 res["cpp"] = {"images": shot.cpp, "seconds": CPP_SECONDS_512,
                               "device": "C++ 1 thread (cpp_speed.py)",
