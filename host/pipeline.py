@@ -283,10 +283,29 @@ def _inside(window, canvas) -> bool:
     return cx0 <= x0 and cy0 <= y0 and x1 <= cx1 and y1 <= cy1
 
 
+def check_windows(head) -> None:
+    """Refuse (``BadInputError``, from the header alone, before any pixel is allocated) a part
+    whose data window reaches more than the display window's own width or height beyond the
+    display window on any side: overscan is a few percent of the frame, and a header claiming
+    more would make the run allocate what its frame size does not justify."""
+    (dx0, dy0), (dx1, dy1) = head.parts[0].display_window
+    dw, dh = dx1 - dx0 + 1, dy1 - dy0 + 1
+    for part in head.parts:
+        (x0, y0), (x1, y1) = window = part.data_window
+        if (x0 < dx0 - dw or y0 < dy0 - dh or x1 > dx1 + dw or y1 > dy1 + dh
+                or x1 < x0 or y1 < y0):
+            raise BadInputError(
+                f"{head.path}: {part.label()} has data window {window} "
+                f"({x1 - x0 + 1}x{y1 - y0 + 1}) for a display window "
+                f"{head.parts[0].display_window} ({dw}x{dh}): a data window may reach at most "
+                "the display window's own size beyond it (damaged or hostile header)")
+
+
 def shot_canvas(plan: Plan, pattern: FramePattern, frames: list[int], first) -> tuple:
     """The window every frame is placed on: the union of the data windows of the passes over
-    ``frames`` (headers only). A frame with another display window is another resolution:
-    ``BadInputError``. A frame whose header cannot be read is left to its own read."""
+    ``frames`` (headers only). A frame with another display window is another resolution, one
+    whose data window is out of bounds (:func:`check_windows`) damaged: ``BadInputError``.
+    A frame whose header cannot be read is left to its own read."""
     display = first.parts[0].display_window
     x0, y0 = plan.data_window[0]
     x1, y1 = plan.data_window[1]
@@ -295,6 +314,7 @@ def shot_canvas(plan: Plan, pattern: FramePattern, frames: list[int], first) -> 
             head = exr.read_header(pattern.path(f))
         except BadInputError:
             continue  # reported (with its frame) when the frame is read
+        check_windows(head)
         if head.parts[0].display_window != display:
             (a, b), (c, d) = head.parts[0].display_window
             (e, g), (h, i) = display
@@ -670,6 +690,7 @@ class ShotDenoiser:
         disk (a chunk of a farm job places its frames as the whole shot would), logged; the
         device opened."""
         s = self.settings
+        check_windows(exr.read_header(job.inp.path(job.todo[0])))  # before its pixels are read
         first = exr.read_exr(job.inp.path(job.todo[0]))
         plan = make_plan(s, first, job.inp.path(job.todo[0]))
         canvas = shot_canvas(plan, job.inp, job.existing, first)   # headers only, ~1 ms a frame

@@ -7,8 +7,10 @@ and frames written before the failure kept.
 import os
 import shutil
 import re
+import struct
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -116,6 +118,46 @@ def test_frame_with_a_shifted_data_window_is_denoised_in_place(shot):
     back = exr.read_exr(out / "o.0003.exr")
     assert back.parts[0].data_window == img.parts[0].data_window
     assert np.isfinite(back.get_pass("")).all()
+
+
+def _patch_data_window(path, x1, y1):
+    """Rewrite the box ints of the file's dataWindow attribute in its header bytes (a header
+    that lies about its size, as a damaged or hostile file does)."""
+    raw = bytearray(path.read_bytes())
+    key = b"dataWindow\0box2i\0"
+    at = raw.index(key) + len(key)
+    assert struct.unpack_from("<i", raw, at)[0] == 16
+    struct.pack_into("<4i", raw, at + 4, 0, 0, x1, y1)
+    path.write_bytes(bytes(raw))
+
+
+@pytest.mark.parametrize("side", [200000, 12000])
+def test_header_claiming_a_huge_data_window_is_refused_before_allocating(tmp_path, side):
+    """Issue 28: a frame (here one outside the requested frames) whose header claims a data
+    window far beyond its display window: exit 2 naming the file and the window, decided from
+    the headers within 5 s and under 500 MiB resident (ru_maxrss of the child), no traceback.
+    Before: a 596 GiB allocation (MemoryError, exit 1); 12000^2 grew past 2.3 GiB."""
+    synthetic.make_shot(64, 48, 3, spp=4, seed=1).write(tmp_path / "h", "s.####.exr",
+                                                        reference=False, truth=False)
+    _patch_data_window(tmp_path / "h" / "s.0003.exr", side - 1, side - 1)
+    t0 = time.monotonic()
+    with open(tmp_path / "stderr", "w+") as err_file:
+        proc = subprocess.Popen([sys.executable, "-m", "quieten", "denoise",
+                                 str(tmp_path / "h" / "s.####.exr"), "-o",
+                                 str(tmp_path / "o" / "s.####.exr"), "--frames", "1", "--radius",
+                                 "1"], stderr=err_file, stdout=subprocess.DEVNULL)
+        # this child's own peak (RUSAGE_CHILDREN would be the largest of every earlier child)
+        _, status, usage = os.wait4(proc.pid, 0)
+        seconds = time.monotonic() - t0
+        err_file.seek(0)
+        err = err_file.read()
+    rc, peak = os.waitstatus_to_exitcode(status), usage.ru_maxrss * 1024
+    assert rc == errors.BadInputError.exit_code, err
+    line = error_line(subprocess.CompletedProcess([], rc, "", err))
+    assert "s.0003.exr" in line and f"({side - 1}, {side - 1})" in line, line
+    assert seconds < 5, f"{seconds:.1f} s"
+    assert peak < 500 * 2 ** 20, f"peak RSS {peak / 2 ** 20:.0f} MiB"
+    assert not (tmp_path / "o" / "s.0001.exr").exists()
 
 
 @pytest.mark.parametrize("flag, name", [("--pass", "nosuch"), ("--id", "nosuch"),
