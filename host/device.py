@@ -102,6 +102,7 @@ class DeviceInfo:
     preferred_float_width: int = 1   # CL_DEVICE_PREFERRED_VECTOR_WIDTH_FLOAT (OpenCL 1.0)
     native_float_width: int = 1      # CL_DEVICE_NATIVE_VECTOR_WIDTH_FLOAT (OpenCL 1.1)
     max_item_sizes: tuple[int, ...] = (1, 1, 1)  # CL_DEVICE_MAX_WORK_ITEM_SIZES
+    host_unified: bool = False       # CL_DEVICE_HOST_UNIFIED_MEMORY: its buffers are host RAM
 
     def describe(self) -> str:
         gib = 1024 ** 3
@@ -113,6 +114,14 @@ class DeviceInfo:
                 f"{self.preferred_float_width} / native {self.native_float_width}, "
                 f"fp16 {'yes' if self.fp16 else 'no'}, "
                 f"fp64 {'yes' if self.fp64 else 'no'}")
+
+
+def _host_unified(dev) -> bool:
+    """CL_DEVICE_HOST_UNIFIED_MEMORY (deprecated in OpenCL 2.0: False where not answered)."""
+    try:
+        return bool(dev.host_unified_memory)
+    except (cl.Error, AttributeError):
+        return False
 
 
 def _type_name(dev) -> str:
@@ -227,7 +236,8 @@ def all_devices() -> list[tuple[DeviceInfo, "cl.Device"]]:
                 native_float_width=(dev.native_vector_width_float
                                     if _cl_version(dev.version) >= (1, 1)
                                     else dev.preferred_vector_width_float),
-                max_item_sizes=tuple(int(v) for v in dev.max_work_item_sizes))
+                max_item_sizes=tuple(int(v) for v in dev.max_work_item_sizes),
+                host_unified=bool(_host_unified(dev)) or _type_name(dev) == "CPU")
             out.append((info, dev))
     if not out:
         raise DeviceError("OpenCL platforms exist but expose no device")

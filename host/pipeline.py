@@ -75,6 +75,7 @@ class Plan:
     guide_ring: bool = False                      # stage 4 reads guides (normal-mode spatial pass)
     demodulate: str | None = None                 # albedo layer dividing the passes
     id_auto: bool = False                         # --id-mode auto: decided per frame's window
+    nlm_tiles: bool | None = None                 # stage 4 in tiles (a CPU device); None: unknown
 
     @property
     def guide_channels(self) -> int:
@@ -243,6 +244,28 @@ class FrameInputs:
                            self.bad_vectors, cut(self.guides), guide_spreads=self.guide_spreads,
                            id_integer=self.id_integer)
 
+    def release_planes(self, keep_guides: bool) -> None:
+        """Drop the float32 planes once the ring holds them (whole frames): what the steps after
+        stage 4 read (the image, the demodulation factors, the guides for --finish) stays."""
+        self.passes, self.full = {}, {}
+        self.ident = self.forward = self.forward_valid = self.backward = None
+        self.backward_valid = None
+        if not keep_guides:
+            self.guides = None
+
+    def plane_bytes(self) -> int:
+        """Bytes of the per-pixel arrays this frame holds (each underlying buffer once)."""
+        arrays = list(self.passes.values()) + list(self.full.values()) + [
+            self.ident, self.forward, self.forward_valid, self.backward, self.backward_valid,
+            self.guides] + list((self.factors or {}).values())
+        bases = {}
+        for a in arrays:
+            if a is not None:
+                while a.base is not None and isinstance(a.base, np.ndarray):
+                    a = a.base
+                bases[id(a)] = a.nbytes
+        return sum(bases.values())
+
     def max_motion_y(self) -> float:
         """Largest vertical motion of a valid vector, in pixels (what a band's halo must cover)."""
         m = 0.0
@@ -339,9 +362,10 @@ def _placed_pass(image, layer, canvas) -> np.ndarray:
     return place(image.get_pass(layer), part.data_window, canvas)
 
 
-def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int) -> FrameInputs:
+def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int,
+               image=None) -> FrameInputs:
     path = pattern.path(frame)
-    image = exr.read_exr(path)
+    image = exr.read_exr(path) if image is None else image
     canvas = plan.data_window
     passes, full, reports = {}, {}, {}
     for p in plan.passes:
@@ -431,6 +455,137 @@ def largest_buffer(plan: Plan, rows: int | None = None) -> int:
     px = (plan.height if rows is None else rows) * plan.width
     s = 2 * plan.radius + 1
     return max(max(s, 2 * p.settings.radius + 1) * len(p.channels) * 4 * px for p in plan.passes)
+
+
+def return_freed_memory() -> None:
+    """Have glibc give every freed buffer of 1 MiB or more back to the system at once (its
+    default threshold grows to 32 MiB, keeping freed frame-sized arrays resident), so that
+    the process's peak is the MemoryBudget's and not the allocator's; a no-op elsewhere."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").mallopt(-3, 2 ** 20)  # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
+def resident_bytes() -> int:
+    """This process's resident memory now (VmRSS; 0 where /proc is absent)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+@dataclass
+class MemoryBudget:
+    """Every buffer of a run, counted so that the logged peak is the measured one (issue 28):
+    the process's baseline (Python, OpenCL, programs), each decoded frame in flight (the whole
+    file as read), each frame's float32 planes while they live on the host (whole frames: from
+    the read until the ring holds them; bands: the window's frames for every band), the output
+    (the denoised planes and their stored copy) and the device ring and scratch, which are host
+    memory too where the device's memory is the host's (``unified``)."""
+    baseline: int
+    decoded: int          # one frame's file, decoded
+    planes: int           # one frame's float32 planes (quieten.pipeline.FrameInputs.plane_bytes)
+    output: int           # the denoised planes of one frame and their stored copy
+    device_row: int       # device bytes per row of a band (ring + scratch)
+    height: int
+    size: int             # frames of the window (2r+1)
+    unified: bool
+    reads: int = 1 << 30  # frames the run reads: no more than these are ever in flight
+    rows: int = 0
+    prefetch: int = 0     # decoded frames read ahead
+    pending: int = 0      # written frames waiting on the writer
+
+    @property
+    def banded(self) -> bool:
+        return self.rows < self.height
+
+    def host(self, rows: int | None = None, prefetch: int | None = None,
+             pending: int | None = None) -> int:
+        rows = self.rows if rows is None else rows
+        p = self.prefetch if prefetch is None else prefetch
+        w = self.pending if pending is None else pending
+        held = min(self.size + p if rows < self.height else p + 1, self.reads)  # with planes
+        # the band's copy of the window's planes (uploads in flight hold them) and its results
+        band = ((self.size * self.planes + self.output) * rows // self.height
+                if rows < self.height else 0)
+        # + 1 decoded frame: the encoder's copy of the frame being written
+        return (self.baseline + (self.in_flight(p, w) + 1) * self.decoded + held * self.planes
+                + band + self.output)
+
+    def in_flight(self, prefetch: int | None = None, pending: int | None = None) -> int:
+        """Decoded frames held at once: the window's, those read ahead, those being written."""
+        p = self.prefetch if prefetch is None else prefetch
+        w = self.pending if pending is None else pending
+        return min(self.size + p + w, self.reads)
+
+    def device(self, rows: int | None = None) -> int:
+        return self.device_row * (self.rows if rows is None else rows)
+
+    def peak(self, rows: int | None = None, prefetch: int | None = None,
+             pending: int | None = None) -> int:
+        """The process's peak resident memory (host, plus the device where it is host memory)."""
+        return self.host(rows, prefetch, pending) + (self.device(rows) if self.unified else 0)
+
+    def describe(self) -> str:
+        mib = 2 ** 20
+        parts = (f"baseline {self.baseline / mib:.0f} MiB, "
+                 f"{self.in_flight()} decoded frames (+ the encoder's copy) of "
+                 f"{self.decoded / mib:.1f} MiB, float32 "
+                 "planes of "
+                 f"{min(self.size + self.prefetch if self.banded else self.prefetch + 1, self.reads)}"
+                 " frames of "
+                 f"{self.planes / mib:.1f} MiB, output {self.output / mib:.1f} MiB")
+        if self.unified:
+            return (f"memory bound: peak {self.peak() / mib:.1f} MiB resident ({parts}, device "
+                    f"ring and scratch {self.device() / mib:.1f} MiB: the device's memory is "
+                    "the host's)")
+        return (f"memory bound: peak {self.host() / mib:.1f} MiB resident on the host ({parts}); "
+                f"device memory bound {self.device() / mib:.1f} MiB")
+
+
+# The share of --max-memory the counted buffers may fill: what the budget does not see (the
+# allocator, small buffers, the encoder's chunks) measured at up to 3 % of the peak
+CAP_HEADROOM = 0.95
+
+
+def fit_memory(budget: MemoryBudget, cap: int | None, device_cap: int, overlap: bool,
+               min_rows: int) -> MemoryBudget:
+    """The budget's frames in flight and band rows: whole frames with reads and writes
+    overlapped when they fit, else without overlap, else bands as tall as ``cap`` (the whole
+    process, --max-memory) and ``device_cap`` (the device buffers) allow. ``BadInputError``
+    when even ``min_rows`` rows without overlap exceed the cap, decided before any allocation."""
+    h = budget.height
+    cap = None if cap is None else int(cap * CAP_HEADROOM)
+    flights = ([(2, 2)] if overlap else []) + [(0, 0)]
+    if cap is None:
+        flights = flights[:1]
+    for p, w in flights:
+        if budget.device(h) <= device_cap and (cap is None or budget.peak(h, p, w) <= cap):
+            return dataclasses.replace(budget, rows=h, prefetch=p, pending=w)
+    p, w = flights[-1]
+    rows = device_cap // max(budget.device_row, 1)
+    if cap is not None:
+        band = budget.size * budget.planes + budget.output  # host bytes of a whole-frame band
+        fixed = budget.host(h - 1, p, w) - band * (h - 1) // h
+        per_row = band / h + (budget.device_row if budget.unified else 0)
+        rows = min(rows, int((cap - fixed) // per_row))
+        if not budget.unified and fixed > cap:
+            rows = 0
+    rows = min(rows, h)
+    if rows < min_rows:
+        need = dataclasses.replace(budget, rows=min(min_rows, h), prefetch=p, pending=w)
+        what = (f"--max-memory {cap / CAP_HEADROOM / 2 ** 20:.1f} MiB" if cap is not None and
+                (need.peak() > cap if budget.unified else need.host() > cap)
+                else f"device memory limit {device_cap / 2 ** 20:.1f} MiB")
+        raise BadInputError(f"{what} is too small for this shot: bands of {min_rows} rows need "
+                            f"{need.describe()}")
+    return dataclasses.replace(budget, rows=rows, prefetch=p, pending=w)
 
 
 def band_halo(plan: Plan, max_motion_y: float) -> int:
@@ -628,6 +783,7 @@ class ShotDenoiser:
     def run(self, progress: Progress | None = None) -> RunResult:
         t_start = time.perf_counter()
         exr.use_cpus()   # EXR chunks decoded and encoded on every CPU the job may use
+        return_freed_memory()
         job = self._job()
         result = self.result = RunResult(requested=job.requested, skipped=job.skipped)
         if not job.todo:
@@ -635,15 +791,16 @@ class ShotDenoiser:
             return result
         plan, first = self._plan(job)
         result.plan = plan
-        rows = self._band_rows(plan)
+        budget = self._budget(plan, job, first)
+        del first  # the loop reads it again: held here it would be one more decoded frame
+        rows = budget.rows
         window = Window(self.device, dataclasses.replace(plan, height=rows), self.launches)
         log.info("device memory %.1f MiB (ring of %d frames %.1f MiB)%s",
                  device_bytes(window.plan) / 2 ** 20, window.size, window.ring.nbytes() / 2 ** 20,
                  f"; frames processed in bands of {rows} rows" if rows < plan.height else "")
-        # host: the window's decoded frames, two prefetched, two waiting on the writer
-        log.info("host memory bound: %d decoded frames of %.1f MiB (whole file as read)",
-                 window.size + (4 if self.settings.io_overlap else 0), first_bytes(first) / 2 ** 20)
-        self._denoise_frames(job, plan, window, result, progress or Progress(len(job.todo)))
+        log.info("%s", budget.describe())
+        self._denoise_frames(job, plan, window, result, progress or Progress(len(job.todo)),
+                             budget)
         result.launches = dict(self.launches)
         result.seconds = time.perf_counter() - t_start
         log.info("%d frame(s) written in %.2f s", len(result.written), result.seconds)
@@ -713,6 +870,8 @@ class ShotDenoiser:
             self.device.set_vector_width(s.vector_width)
         log.info("device %s", self.device.info.describe())
         log.info("device shape: %s", self.device.shape.describe())
+        from quieten.stages.nlm_filter import CPU_TILES
+        plan = dataclasses.replace(plan, nlm_tiles=CPU_TILES and self.device.shape.group is None)
         return plan, first
 
     def _windows(self, job: Job, plan: Plan) -> tuple[dict, list[int], dict]:
@@ -747,7 +906,7 @@ class ShotDenoiser:
 
     # ------------------------------------------------------------------ the frames
     def _denoise_frames(self, job: Job, plan: Plan, window: Window, result: RunResult,
-                        progress: Progress) -> None:
+                        progress: Progress, budget: MemoryBudget) -> None:
         """Each frame in turn: its window loaded (each frame read once, prefetched), stages
         1-4 on the device (whole or in bands), the steps after them, written on a thread."""
         s, step = self.settings, job.step
@@ -756,8 +915,10 @@ class ShotDenoiser:
         reader = ThreadPoolExecutor(1, thread_name_prefix="quieten-read")
         writer = ThreadPoolExecutor(1, thread_name_prefix="quieten-write")
         pending_reads, pending_writes, frames = {}, [], {}
-        # with overlap, the next frames decode and the last result encodes while the device works
-        prefetch = max_pending_writes = 2 if s.io_overlap else 0
+        # with overlap, the next frames decode and the last result encodes while the device
+        # works; as many as the memory budget allows (fit_memory)
+        prefetch, max_pending_writes = budget.prefetch, budget.pending
+        keep_guides = s.finish != "none"   # the finisher reads the centre frame's guides
         next_read = 0  # load_order[:next_read] are read or being read: each frame once per run
         try:
             for f in job.todo:
@@ -775,6 +936,7 @@ class ShotDenoiser:
                         _log_input_defects(frames[g], plan)
                         if not banded:  # whole frames: each is uploaded once, as it enters
                             window.insert(frames[g], step, frames.get(g - step))
+                            frames[g].release_planes(keep_guides)  # the ring holds them now
                 t0 = time.perf_counter()
                 window.choose([frames[g] for g in needed[f]])  # from its own window (farm.md)
                 if banded:
@@ -806,22 +968,37 @@ class ShotDenoiser:
                     result.written.append(fut.result())
         progress.done()
 
-    def _band_rows(self, plan: Plan) -> int:
-        """Rows of a frame the device holds at once: all of them unless --max-memory or the
-        device's memory or largest allocation says otherwise."""
-        info = self.device.info
-        limit = int(0.8 * info.global_mem)
-        if self.settings.max_memory:
-            limit = min(limit, parse_bytes(self.settings.max_memory))
-        if device_bytes(plan) <= limit and largest_buffer(plan) <= info.max_alloc:
-            return plan.height
-        rows = limit // max(device_bytes(plan, 1), 1)
-        while rows > 1 and largest_buffer(plan, rows) > info.max_alloc:
+    def _budget(self, plan: Plan, job: Job, first) -> MemoryBudget:
+        """The run's memory: every buffer counted (MemoryBudget), then the frames in flight and
+        the band rows that fit --max-memory (the process), --max-device-memory, the device's
+        memory and its largest allocation; decided before the ring or any frame is allocated."""
+        s, info = self.settings, self.device.info
+        decoded = first_bytes(first)
+        baseline = max(resident_bytes() - decoded, 0)
+        fi = load_frame(plan, s, job.inp, job.todo[0], image=first)  # its planes, measured
+        planes = fi.plane_bytes()
+        del fi
+        px = plan.height * plan.width
+        output = 2 * 4 * px * sum(len(p.channels) + 1 for p in plan.passes)
+        reads = len({f + k * job.step for f in job.todo for k in range(-plan.radius,
+                                                                          plan.radius + 1)}
+                    & set(job.existing))
+        budget = MemoryBudget(baseline, decoded, planes, output, device_bytes(plan, 1),
+                              plan.height, 2 * plan.radius + 1, info.host_unified, reads)
+        device_cap = int(0.8 * info.global_mem)
+        if s.max_device_memory:
+            device_cap = min(device_cap, parse_bytes(s.max_device_memory))
+        cap = parse_bytes(s.max_memory) if s.max_memory else None
+        # bands need their halo (the still shot's; motion widens it per frame, denoise_in_bands)
+        min_rows = min(max(16, 2 * band_halo(plan, 0.0) + 1), plan.height)
+        budget = fit_memory(budget, cap, device_cap, s.io_overlap, min_rows)
+        rows = budget.rows
+        while rows > 16 and largest_buffer(plan, rows) > info.max_alloc:
             rows -= max(rows // 16, 1)
-        if rows < 16:
-            raise BadInputError(f"memory limit {limit / 2 ** 20:.1f} MiB is too small: one row "
-                                f"of this shot needs {device_bytes(plan, 1) / 2 ** 20:.2f} MiB")
-        return int(min(rows, plan.height))
+        if largest_buffer(plan, rows) > info.max_alloc:
+            raise BadInputError(f"the device's largest allocation {info.max_alloc / 2 ** 20:.1f} "
+                                "MiB is too small for bands of 16 rows of this shot")
+        return dataclasses.replace(budget, rows=rows)
 
     def _write(self, image, path, frame, seconds, missing_handles=None) -> int:
         t0 = time.perf_counter()

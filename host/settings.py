@@ -267,10 +267,18 @@ class Settings:
                               group="device", metavar="SPEC", kind="str_or_int",
                               show_default=False)
     max_memory: str | None = knob(None, "--max-memory", "defaults.max_memory",
-                                  "device memory cap such as 512M or 2G: frames are processed "
-                                  "in bands (with halos, identical output) to fit (default: 80% "
-                                  "of the device)", group="device", metavar="SIZE",
+                                  "peak resident memory cap of the whole process such as 3G "
+                                  "(device buffers included where the device's memory is the "
+                                  "host's, as on a CPU device): fewer frames in flight, then "
+                                  "bands (with halos, identical output) to fit; the log states "
+                                  "the bound (default: none)", group="device", metavar="SIZE",
                                   show_default=False)
+    max_device_memory: str | None = knob(None, "--max-device-memory",
+                                         "defaults.max_device_memory",
+                                         "device buffers cap such as 512M: frames are processed "
+                                         "in bands (with halos, identical output) to fit "
+                                         "(default: 80% of the device)", group="device",
+                                         metavar="SIZE", show_default=False)
     record_timing: bool = knob(False, "--record-timing", "output.record_timing",
                                "write each frame's denoising seconds and device into its header "
                                "(quieten.timing, shown by quieten report); off by default so that "
@@ -311,8 +319,10 @@ class Settings:
         why = _odd(self.window)
         if why:
             bad("--window", why)
-        if self.max_memory is not None and parse_bytes(self.max_memory) < 2 ** 20:
-            bad("--max-memory", f"{self.max_memory!r} is below 1 MiB")
+        for flag, cap in (("--max-memory", self.max_memory),
+                          ("--max-device-memory", self.max_device_memory)):
+            if cap is not None and parse_bytes(cap) < 2 ** 20:
+                bad(flag, f"{cap!r} is below 1 MiB")
         if not self.passes:
             bad("--pass", "no pass to denoise")
         if self.shot_range is not None:

@@ -99,12 +99,16 @@ def _driver(argv: list[str]) -> int:
     if argv and argv[0] == TILES_CASE:
         return _tiles(dev)
     if band is not None:
-        from quieten import pipeline
+        import dataclasses
 
-        def rows(self, plan):  # the smallest band the halo allows (as a tight --max-memory)
+        from quieten import pipeline
+        planned = pipeline.ShotDenoiser._budget
+
+        def budget(self, plan, job, first):  # the smallest band the halo allows (a tight cap)
             halo = pipeline.band_halo(plan, 1.0)  # the synthetic pan: < 1 px per frame
-            return min(plan.height - 1, 2 * halo + 1 + 2)
-        pipeline.ShotDenoiser._band_rows = rows
+            return dataclasses.replace(planned(self, plan, job, first),
+                                       rows=min(plan.height - 1, 2 * halo + 1 + 2))
+        pipeline.ShotDenoiser._budget = budget
     from quieten.cli import main
     return main(argv)
 

@@ -164,7 +164,7 @@ def check_pipeline(device, width=512, height=80, read="bilinear") -> list[str]:
                 rows = 2 * band_halo(r.plan, 2.0) + 9
                 if rows >= height:
                     raise ValueError(f"shot of {height} rows too short for bands of {rows}")
-                kw["max_memory"] = str(max(device_bytes(r.plan, rows), 2 ** 20))
+                kw["max_device_memory"] = str(max(device_bytes(r.plan, rows), 2 ** 20))
             r = denoise(Settings(output=str(tmp / name / "o.####.exr"), **common, **kw),
                         device=device)
             outs[name] = [exr.read_exr(FramePattern(tmp / name / "o.####.exr").path(f)).get_pass("")

@@ -176,7 +176,7 @@ def test_defaults_every_mode_writes_the_whole_runs_bytes(mode, cyc_shot, whole, 
     elif mode == "banded":
         # 1.75 MiB holds 50 rows of this shot (stage 4's NLM work buffers and stage 2b's row
         # planes included), its halo needs 45: two bands with halos over 64 rows
-        res = denoise(dataclasses.replace(s, max_memory="1.75M"), device=device)
+        res = denoise(dataclasses.replace(s, max_device_memory="1.75M"), device=device)
         assert res.plan is not None and res.complete
     elif mode == "farm":
         cluster, certs = request.getfixturevalue("tls_cluster"), request.getfixturevalue("certs")
@@ -192,7 +192,7 @@ def test_defaults_every_mode_writes_the_whole_runs_bytes(mode, cyc_shot, whole, 
 
 def test_banded_run_really_runs_in_bands(cyc_shot, tmp_path, device, caplog):
     with caplog.at_level("INFO", logger="quieten"):
-        denoise(_settings(cyc_shot, tmp_path / "o.####.exr", max_memory="1.75M", frames="4"),
+        denoise(_settings(cyc_shot, tmp_path / "o.####.exr", max_device_memory="1.75M", frames="4"),
                 device=device)
     assert "frames processed in bands of" in caplog.text
 

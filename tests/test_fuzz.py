@@ -95,7 +95,7 @@ def test_reader_on_random_header_attributes(fuzz_dir, attr_name, attr_type, size
 OPTION = st.one_of(
     st.sampled_from(["--radius", "--window", "--alpha", "--beta", "--id-threshold", "--read",
                      "--blur-mode", "--mu", "--stats", "--id-mode", "--motion-convention",
-                     "--zero-motion", "--max-memory", "--frames", "--pass", "--id", "--motion",
+                     "--zero-motion", "--max-memory", "--max-device-memory", "--frames", "--pass", "--id", "--motion",
                      "--no-spatial", "--skip-existing", "--overwrite-input", "-o"]),
     st.text(alphabet="-0123456789.eExabcnNiIfF#%$ ", max_size=8))
 

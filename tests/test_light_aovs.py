@@ -343,7 +343,7 @@ def test_bands_and_chunks_write_the_whole_runs_bytes(aov_shot, tmp_path, device,
     denoise(s, device=device)
     cap = f"{device_bytes(plan) * 0.75 / 2 ** 20:.3f}M"
     with caplog.at_level("INFO", logger="quieten"):
-        denoise(dataclasses.replace(s, output=str(banded), max_memory=cap), device=device)
+        denoise(dataclasses.replace(s, output=str(banded), max_device_memory=cap), device=device)
     assert "processed in bands" in caplog.text
     for c in ("1-2", "3-5"):
         denoise(dataclasses.replace(s, output=str(chunks), frames=c), device=device)

@@ -36,7 +36,7 @@ def test_8k_wide_frame_under_a_cap_equals_the_whole_frame(tmp_path, device, widt
                     device=device)
     cap = f"{int(device_bytes(whole.plan) / 2.2 / 2 ** 20)}M"
     assert device_bytes(whole.plan) > 2.1 * parse_bytes(cap), "the cap must force bands"
-    denoise(Settings(output=str(tmp_path / "band" / "o.####.exr"), max_memory=cap, **common),
+    denoise(Settings(output=str(tmp_path / "band" / "o.####.exr"), max_device_memory=cap, **common),
             device=device)
     for f in (1, 2, 3):
         a = exr.read_exr(FramePattern(tmp_path / "whole" / "o.####.exr").path(f)).get_pass("")
@@ -50,4 +50,4 @@ def test_cap_too_small_for_the_motion_is_a_clear_error(tmp_path, device):
     from quieten.errors import BadInputError
     with pytest.raises(BadInputError, match="max-memory|too small"):
         denoise(Settings(input=str(paths["noisy"]), output=str(tmp_path / "o.####.exr"),
-                         motion="motion", max_memory="2M"), device=device)
+                         motion="motion", max_device_memory="2M"), device=device)

@@ -144,8 +144,10 @@ class NLMFilter:
         search + patch + 1 rows beyond a band's own."""
         s = p.settings
         NG = plan.guide_channels if plan.guide_ring else 0
-        return Needs(len(p.channels) * 4 + work_bytes(len(p.channels), 1, s.search, NG),
-                     halo(s.search, s.patch))
+        work = work_bytes(len(p.channels), 1, s.search, NG)
+        if getattr(plan, "nlm_tiles", None):  # nlm_tile keeps its distances in the work-items
+            work -= 2 * (2 * s.search + 1) * 4 - (4 if NG == 0 else 0)  # (one B plane at least)
+        return Needs(len(p.channels) * 4 + work, halo(s.search, s.patch))
 
     def enqueue(self, stats: cl.Buffer, blend: cl.Buffer, out: cl.Buffer,
                 shape: tuple[int, int, int], guides: cl.Buffer | None = None, guide_scale=None,

@@ -1,0 +1,66 @@
+"""Issue 28: `--max-memory` bounds the whole process's peak resident memory, and the bound the
+log states is the measured one. On PoCL (a CPU device) the device's buffers are host memory,
+so the bound counts them with the baseline, the decoded frames, their float32 planes and the
+output (quieten.pipeline.MemoryBudget).
+
+Shot: 512x288, 5 frames, r=2 (Cycles-like: RGBA half, Vector and Pref float32), so that the
+buffers (~300 MiB) dominate the ~120 MiB baseline; each run takes a few seconds. The peak is
+the child's ru_maxrss (os.wait4: that child's own, whatever ran before it).
+"""
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+import memory_peak  # noqa: E402
+
+W, H, FRAMES = 512, 288, 5
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory):
+    if sys.platform != "linux":
+        pytest.skip("os.wait4's ru_maxrss and /proc/self/status are Linux's")
+    return memory_peak.write_shot(tmp_path_factory.mktemp("membound"), W, H, FRAMES)
+
+
+def _run(shot, out, *extra):
+    rc, peak, err = memory_peak.peak_run(["denoise", str(shot), "-o", str(out), "--radius", "2",
+                                          *extra])
+    assert rc == 0, err[-3000:]
+    m = memory_peak.BOUND_RE.search(err)
+    assert m, err[-3000:]
+    return peak, float(m.group(1)) * 2 ** 20, err
+
+
+def _bytes(out):
+    return [p.read_bytes() for p in sorted(Path(out).parent.glob("o.*.exr"))]
+
+
+def test_logged_bound_is_the_measured_peak_and_a_tight_cap_holds(shot, tmp_path):
+    # the uncapped run: its logged bound within 10 % of its measured peak (before issue 28 the
+    # log said "9 decoded frames of 4.9 MiB", a fifth of the peak: no plane, no device buffer)
+    peak, bound, err = _run(shot, tmp_path / "a" / "o.####.exr")
+    assert "the device's memory is the host's" in err
+    assert abs(peak - bound) <= 0.10 * peak, (peak / 2 ** 20, bound / 2 ** 20)
+    # a cap well under the uncapped peak: bands and no overlap, the peak under the cap, the
+    # logged bound still the truth, every output byte-identical
+    cap = int(0.85 * peak)
+    capped, cbound, cerr = _run(shot, tmp_path / "b" / "o.####.exr", "--max-memory", str(cap))
+    assert "frames processed in bands of" in cerr
+    assert capped <= cap, (capped / 2 ** 20, cap / 2 ** 20)
+    assert cbound <= cap and abs(capped - cbound) <= 0.10 * capped, (capped, cbound)
+    assert _bytes(tmp_path / "b" / "o.####.exr") == _bytes(tmp_path / "a" / "o.####.exr")
+
+
+def test_cap_below_what_the_shot_needs_is_refused_before_allocating(shot, tmp_path):
+    rc, peak, err = memory_peak.peak_run(["denoise", str(shot), "-o",
+                                          str(tmp_path / "o.####.exr"), "--max-memory", "150M"])
+    assert rc == 2, err[-2000:]
+    assert re.search(r"--max-memory 150\.0 MiB is too small for this shot", err), err[-2000:]
+    assert "Traceback" not in err
+    assert not list(tmp_path.glob("o.*.exr"))
