@@ -115,10 +115,11 @@ def denoise_settings(ns: argparse.Namespace):
 
 
 def parse(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> argparse.Namespace:
-    """The command line as main() reads it: for denoise and farm, ``explicit`` names the flags
-    typed (they override --config, whatever their value)."""
+    """The command line as main() reads it: for denoise, farm and farm-job, ``explicit`` names
+    the flags typed (they override --config, whatever their value); ``argv`` the command line."""
     ns = parser.parse_args(argv)
-    if ns.command in ("denoise", "farm"):
+    ns.argv = list(sys.argv[1:] if argv is None else argv)  # farm-job passes its flags on
+    if ns.command in ("denoise", "farm", "farm-job"):
         ns.explicit = explicit_args(parser, argv)
     return ns
 

@@ -15,6 +15,7 @@ from quieten.config import init_config, write_config
 from quieten.demo import run_demo
 from quieten.device import Device, all_devices, choose_shape, self_test
 from quieten.farm import add_farm_parser, cmd_farm
+from quieten.farm_job import add_farm_job_parser, cmd_farm_job
 from quieten.report import add_report_parser, cmd_report
 from quieten.shot.run import denoise
 from quieten.version import __version__
@@ -89,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--device", metavar="SPEC", help="device, as for denoise")
     add_farm_parser(sub)
     add_report_parser(sub)
+    add_farm_job_parser(sub)
     cf = sub.add_parser("config", help="write a starting shot config from a shot's first frame",
                         description="Inspect the first frame of IN (headers only): recognise the "
                                     "renderer, list the passes, propose identifier and motion; "
@@ -124,7 +126,7 @@ def _cmd_config(ns) -> int:
     text = init_config(ns.init)
     if ns.output:
         write_config(ns.output, text, overwrite=ns.force)
-        log.info("wrote %s", ns.output)
+        log.info("wrote %s", errors.printable(ns.output))
     else:
         sys.stdout.write(text)
     return errors.EXIT_OK
@@ -142,7 +144,8 @@ def _cmd_report(ns) -> int:
 def main(argv: list[str] | None = None) -> int:
     return args.run_command(argv, build_parser, {
         "denoise": _cmd_denoise, "devices": _cmd_devices, "demo": _cmd_demo,
-        "config": _cmd_config, "farm": cmd_farm, "report": _cmd_report})
+        "config": _cmd_config, "farm": cmd_farm, "report": _cmd_report,
+        "farm-job": cmd_farm_job})
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -52,7 +52,7 @@ import io
 import ctypes
 import json
 import os
-import re
+import stat
 import sys
 import tempfile
 import threading
@@ -64,7 +64,7 @@ import OpenEXR
 
 from quieten import atomic
 from quieten import channels as chan
-from quieten.errors import BadInputError, OutputError
+from quieten.errors import BadInputError, OutputError, printable
 from quieten.version import __version__
 
 QUIETEN_ATTRIBUTE = "quieten"
@@ -115,14 +115,6 @@ def output_compression(codec, policy: str = KEEP):
 def codec_name(codec) -> str:
     return getattr(codec, "name", str(codec)).replace("_COMPRESSION", "")
 
-
-_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
-
-
-def printable(text) -> str:
-    """``text`` with control characters shown as escapes (\\x07), for one-line messages about
-    names read from a file."""
-    return _CONTROL.sub(lambda m: repr(m.group())[1:-1], str(text))
 
 _DTYPES = {
     OpenEXR.HALF: np.dtype(np.float16),
@@ -396,11 +388,29 @@ class ExrImage:
 
 # ---- reading --------------------------------------------------------------------------------
 
+def check_regular_file(path: str | os.PathLike) -> None:
+    """``BadInputError`` naming ``path`` unless it is a regular file (through symlinks), decided
+    by ``os.stat`` without opening it: opening a FIFO blocks until a writer comes, forever."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise BadInputError(f"{printable(path)}: no such file") from None
+    except OSError as exc:
+        raise OutputError(f"{printable(path)}: cannot read ({exc.strerror})") from None
+    if stat.S_ISDIR(mode):
+        raise BadInputError(f"{printable(path)}: is a folder, not an EXR file")
+    if not stat.S_ISREG(mode):
+        kind = _FILE_KINDS.get(stat.S_IFMT(mode), "special file")
+        raise BadInputError(f"{printable(path)}: is a {kind}, not a regular file (not opened: "
+                            "only EXR files are read)")
+
+
+_FILE_KINDS = {stat.S_IFIFO: "FIFO (named pipe)", stat.S_IFSOCK: "socket",
+               stat.S_IFCHR: "character device", stat.S_IFBLK: "block device"}
+
+
 def _check_readable(path: Path) -> None:
-    if not path.exists():
-        raise BadInputError(f"{path}: no such file")
-    if path.is_dir():
-        raise BadInputError(f"{path}: is a folder, not an EXR file")
+    check_regular_file(path)
     try:
         with open(path, "rb") as fh:
             magic = fh.read(4)

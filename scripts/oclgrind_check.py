@@ -99,14 +99,28 @@ def _driver(argv: list[str]) -> int:
     if argv and argv[0] == TILES_CASE:
         return _tiles(dev)
     if band is not None:
-        from quieten.shot import ring, run
-
-        def rows(self, plan):  # the smallest band the halo allows (as a tight --max-memory)
-            halo = ring.band_halo(plan, 1.0)  # the synthetic pan: < 1 px per frame
-            return min(plan.height - 1, 2 * halo + 1 + 2)
-        run.ShotDenoiser._band_rows = rows
+        return _banded(argv)
     from quieten.cli import main
     return main(argv)
+
+
+def _banded(argv: list[str]) -> int:
+    """``quieten denoise`` in the smallest bands the halo allows (as a tight --max-memory
+    would), through ShotDenoiser's band_rows option."""
+    from quieten import args, cli, errors, exr
+    from quieten.frames import FramePattern
+    from quieten.shot import plan as qplan, ring, run
+
+    def denoise(ns) -> int:
+        settings = args.denoise_settings(ns)
+        inp = FramePattern(settings.input)
+        first = inp.path(inp.existing_frames()[0])
+        plan = qplan.make_plan(settings, exr.read_exr(first), first)  # structure only
+        halo = ring.band_halo(plan, 1.0)  # the synthetic pan: < 1 px per frame
+        rows = min(plan.height - 1, 2 * halo + 1 + 2)
+        result = run.ShotDenoiser(settings, band_rows=rows).run()
+        return errors.EXIT_OK if result.complete else errors.EXIT_IO
+    return args.run_command(argv, cli.build_parser, {"denoise": denoise})
 
 
 def _kernels(dev) -> int:

@@ -13,13 +13,16 @@ pan (quieten.synthetic, exact clean reference and motion). Methods, each on the 
   stage3       quieten stages 1-3 only: Settings(spatial=False) through quieten.shot.run.denoise
   stage4       stage 4 on the aligned window without the blend: the gathered samples (stage 2,
                with rejection), their plain statistics, stage 4 with mu='mean' (the author's
-               method; radius 0 would give one sample, zero variance and stage 4 returns the
-               input unchanged, so 'alone' means without stage 3's blend, not without the window)
+               method: 'alone' means without stage 3's blend, not without the window; for stage 4
+               on one frame, --points 0,SEARCH runs radius 0, where stage 4 reads the frame's
+               own spatial noise variance)
   quieten      the full pipeline with default Settings (denoise())
   preset:NAME  the full pipeline with quieten.presets NAME
   point:...    the full pipeline at each --points (radius, search), other knobs the defaults
   oidn         Intel Open Image Denoise 2.5 per frame, HDR, quality high, with albedo + normal
                where the shot has them (optional: skipped when pyoidn is missing)
+  oidn-mean5   Goddard only: OIDN (high, HDR) on the plain mean of the 5 frames around each
+               frame (the aligned samples r=2 sees), the peer of a static shot
   cpp          the author's C++ output (Goddard only, stored PPM, n=5)
 
 --sweep adds a grid of (radius, window, read) on the Cycles shots (what the presets are chosen
@@ -43,9 +46,9 @@ from pathlib import Path
 
 import numpy as np
 
-from harness import (CPP_SECONDS_512, DATA, ROOT, Gathered, Shot, cycles_shot, device_label,
-                     parse_points, point_label, read_rgb, score, shot_by_key, shot_settings,
-                     update_docs)  # scripts/ is on sys.path
+from harness import (CPP_SECONDS_512, DATA, ROOT, Gathered, Shot, corpus_shots, cycles_shot,
+                     device_label, parse_points, point_label, read_rgb, score, shot_by_key,
+                     shot_settings, update_docs)  # scripts/ is on sys.path
 
 CROP = 96                   # side of the square crops in the PNGs
 
@@ -125,6 +128,24 @@ def run_oidn(shot: Shot, workdir: Path):
         secs.append(time.perf_counter() - t0)
         out[t] = y.astype(np.float64)
     return out, statistics.median(secs[1:] or secs)
+
+
+def run_oidn_mean(shot: Shot, radius: int = 2):
+    """OIDN (high, HDR, colour only) on the plain mean of the 2 radius + 1 frames around each
+    scored frame: the peer of a static shot whose frames are aligned samples (Goddard's Cornell
+    sequences, where that mean is what a temporal denoiser starts from)."""
+    from quieten.frames import FramePattern
+    from quieten.oidn import denoise_oidn
+    pat = FramePattern(shot.input)
+    out, secs = {}, []
+    for t in shot.frames:
+        t0 = time.perf_counter()
+        window = [read_rgb(pat.path(g), shot.layer) for g in range(t - radius, t + radius + 1)
+                  if pat.path(g).is_file()]
+        mean = np.mean(window, 0).astype(np.float32)
+        out[t] = denoise_oidn(mean, None, None, hdr=True, quality="high").astype(np.float64)
+        secs.append(time.perf_counter() - t0)
+    return out, statistics.median(secs)
 
 
 def run_noisy(shot: Shot):
@@ -214,6 +235,7 @@ LABEL = {"noisy": "noisy input", "mean": "plain temporal mean (window, along mot
          "stage3": "quieten stage 3 alone (spatial off)",
          "stage4": "the paper's stage 4 alone (aligned window, no blend)",
          "quieten": "**quieten full pipeline (defaults)**", "oidn": "OIDN 2.5 high, per frame",
+         "oidn-mean5": "OIDN 2.5 high on the mean of the 5 frames around each",
          "quieten+oidn": "quieten + OIDN finish (--finish oidn)",
          "cpp": "author's C++ (n=5, stored)"}
 
@@ -248,7 +270,9 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shots", nargs="+",
                     default=["goddard0", "goddard1", "goddard2", "fast_object", "dynamic_light",
-                             "synthetic"])
+                             "synthetic"],
+                    help="shot keys; 'corpus' adds every complete shot of the hard-shot corpus "
+                         "(scripts/hard_shots.py, $QUIETEN_CORPUS)")
     ap.add_argument("--json", type=Path, default=ROOT / "build" / "quality.json")
     ap.add_argument("--crops", type=Path, default=None, help="write PNG crops to this folder")
     ap.add_argument("--update-docs", action="store_true",
@@ -291,7 +315,8 @@ def main(argv=None) -> int:
     report = {"device": dev_name, "device_full": info.describe(), "loadavg_start": load0, "command": " ".join(sys.argv),
               "shots": {}, "sweep": {}}
     crops = {}
-    for key in a.shots:
+    keys = [k for key in a.shots for k in (corpus_shots() if key == "corpus" else [key])]
+    for key in keys:
         shot = shot_by_key(key, work)
         print(f"== {shot.name}: frames {shot.frames[0]}..{shot.frames[-1]}", flush=True)
         res = {}
@@ -326,6 +351,8 @@ def main(argv=None) -> int:
                                   lambda s, r=r, k=k: dataclasses.replace(s, radius=r, search=k)))
             if not a.no_oidn and oidn.available():   # Goddard has no guides: colour only
                 add("oidn", *run_oidn(shot, work / shot.name / "oidn"), dev="CPU (OIDN, 2 cores)")
+                if shot.kind == "goddard":   # aligned samples: OIDN on their 5-frame mean too
+                    add("oidn-mean5", *run_oidn_mean(shot), dev="CPU (OIDN, 2 cores)")
             if shot.cpp:
                 res["cpp"] = {"images": shot.cpp, "seconds": CPP_SECONDS_512,
                               "device": "C++ 1 thread (cpp_speed.py)",

@@ -177,7 +177,7 @@ def test_defaults_every_mode_writes_the_whole_runs_bytes(mode, cyc_shot, whole, 
     elif mode == "banded":
         # 1.75 MiB holds 50 rows of this shot (stage 4's NLM work buffers and stage 2b's row
         # planes included), its halo needs 45: two bands with halos over 64 rows
-        res = denoise(dataclasses.replace(s, max_memory="1.75M"), device=device)
+        res = denoise(dataclasses.replace(s, max_device_memory="1.75M"), device=device)
         assert res.plan is not None and res.complete
     elif mode == "farm":
         cluster, certs = request.getfixturevalue("tls_cluster"), request.getfixturevalue("certs")
@@ -193,7 +193,7 @@ def test_defaults_every_mode_writes_the_whole_runs_bytes(mode, cyc_shot, whole, 
 
 def test_banded_run_really_runs_in_bands(cyc_shot, tmp_path, device, caplog):
     with caplog.at_level("INFO", logger="quieten"):
-        denoise(_settings(cyc_shot, tmp_path / "o.####.exr", max_memory="1.75M", frames="4"),
+        denoise(_settings(cyc_shot, tmp_path / "o.####.exr", max_device_memory="1.75M", frames="4"),
                 device=device)
     assert "frames processed in bands of" in caplog.text
 
@@ -369,17 +369,20 @@ def test_cleanup_keeps_a_live_writers_temp_and_removes_a_dead_or_old_one(cyc_sho
                                                                          device):
     out = tmp_path / "out"
     out.mkdir()
-    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                              capture_output=True, text=True, check=True).stdout)
-    host = atomic.host_name()
+    mine = atomic.temp_prefix("o.0002.exr")  # this host's writers lock their temps
+    live_tmp, dead_tmp = out / f"{mine}abc", out / f"{mine}def"
+    remote_new = out / f"{atomic.TEMP_PREFIX}o.0002.exr.elsewhere.locked.ghi"
+    remote_old = out / f"{atomic.TEMP_PREFIX}o.0002.exr.elsewhere.locked.jkl"
+    for p in (live_tmp, dead_tmp, remote_new, remote_old):
+        p.write_bytes(b"part of a frame")
+    # a live writer: a process holding the lock on its temp (tests/test_output_safety.py has
+    # the same across PID namespaces)
+    live = subprocess.Popen([sys.executable, "-c", "import fcntl, os, sys, time; "
+                             "fd = os.open(sys.argv[1], os.O_RDWR); fcntl.flock(fd, "
+                             "fcntl.LOCK_EX); print('locked', flush=True); time.sleep(60)",
+                             str(live_tmp)], stdout=subprocess.PIPE, text=True)
     try:
-        live_tmp = out / f"{atomic.TEMP_PREFIX}o.0002.exr.{host}.{live.pid}.abc"
-        dead_tmp = out / f"{atomic.TEMP_PREFIX}o.0002.exr.{host}.{dead}.def"
-        remote_new = out / f"{atomic.TEMP_PREFIX}o.0002.exr.elsewhere.123.ghi"
-        remote_old = out / f"{atomic.TEMP_PREFIX}o.0002.exr.elsewhere.456.jkl"
-        for p in (live_tmp, dead_tmp, remote_new, remote_old):
-            p.write_bytes(b"part of a frame")
+        assert live.stdout.readline().strip() == "locked"
         old = time.time() - 2 * 3600
         os.utime(remote_old, (old, old))
         denoise(_settings(cyc_shot, out / "o.####.exr", frames="2"), device=device)

@@ -9,7 +9,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 HOST = ROOT / "host"
 MAX_LINES = 80
-OPTIONAL = {"matplotlib", "distributed", "pyoidn", "flip_evaluator"}  # extras: imported when used
+OPTIONAL = {"matplotlib", "PIL", "distributed", "pyoidn", "flip_evaluator",
+            "PyOpenColorIO"}  # extras (PIL: matplotlib's): imported when used
 # Functions still over MAX_LINES: a shrinking list (issue 30); remove an entry when it is split.
 LONG_ALLOWED = {"report.py:_html", "report.py:build_report", "farm.py:run_farm", "synthetic.py:write"}
 

@@ -47,6 +47,28 @@ class FrameInputs:
                            self.bad_vectors, cut(self.guides), guide_spreads=self.guide_spreads,
                            id_integer=self.id_integer)
 
+    def release_planes(self, keep_guides: bool) -> None:
+        """Drop the float32 planes once the ring holds them (whole frames): what the steps after
+        stage 4 read (the image, the demodulation factors, the guides for --finish) stays."""
+        self.passes, self.full = {}, {}
+        self.ident = self.forward = self.forward_valid = self.backward = None
+        self.backward_valid = None
+        if not keep_guides:
+            self.guides = None
+
+    def plane_bytes(self) -> int:
+        """Bytes of the per-pixel arrays this frame holds (each underlying buffer once)."""
+        arrays = list(self.passes.values()) + list(self.full.values()) + [
+            self.ident, self.forward, self.forward_valid, self.backward, self.backward_valid,
+            self.guides] + list((self.factors or {}).values())
+        bases = {}
+        for a in arrays:
+            if a is not None:
+                while a.base is not None and isinstance(a.base, np.ndarray):
+                    a = a.base
+                bases[id(a)] = a.nbytes
+        return sum(bases.values())
+
     def max_motion_y(self) -> float:
         """Largest vertical motion of a valid vector, in pixels (what a band's halo must cover)."""
         m = 0.0
@@ -87,10 +109,29 @@ def _inside(window, canvas) -> bool:
     return cx0 <= x0 and cy0 <= y0 and x1 <= cx1 and y1 <= cy1
 
 
+def check_windows(head) -> None:
+    """Refuse (``BadInputError``, from the header alone, before any pixel is allocated) a part
+    whose data window reaches more than the display window's own width or height beyond the
+    display window on any side: overscan is a few percent of the frame, and a header claiming
+    more would make the run allocate what its frame size does not justify."""
+    (dx0, dy0), (dx1, dy1) = head.parts[0].display_window
+    dw, dh = dx1 - dx0 + 1, dy1 - dy0 + 1
+    for part in head.parts:
+        (x0, y0), (x1, y1) = window = part.data_window
+        if (x0 < dx0 - dw or y0 < dy0 - dh or x1 > dx1 + dw or y1 > dy1 + dh
+                or x1 < x0 or y1 < y0):
+            raise BadInputError(
+                f"{head.path}: {part.label()} has data window {window} "
+                f"({x1 - x0 + 1}x{y1 - y0 + 1}) for a display window "
+                f"{head.parts[0].display_window} ({dw}x{dh}): a data window may reach at most "
+                "the display window's own size beyond it (damaged or hostile header)")
+
+
 def shot_canvas(plan: Plan, pattern: FramePattern, frames: list[int], first) -> tuple:
     """The window every frame is placed on: the union of the data windows of the passes over
-    ``frames`` (headers only). A frame with another display window is another resolution:
-    ``BadInputError``. A frame whose header cannot be read is left to its own read."""
+    ``frames`` (headers only). A frame with another display window is another resolution, one
+    whose data window is out of bounds (:func:`check_windows`) damaged: ``BadInputError``.
+    A frame whose header cannot be read is left to its own read."""
     display = first.parts[0].display_window
     x0, y0 = plan.data_window[0]
     x1, y1 = plan.data_window[1]
@@ -99,6 +140,7 @@ def shot_canvas(plan: Plan, pattern: FramePattern, frames: list[int], first) -> 
             head = exr.read_header(pattern.path(f))
         except BadInputError:
             continue  # reported (with its frame) when the frame is read
+        check_windows(head)
         if head.parts[0].display_window != display:
             (a, b), (c, d) = head.parts[0].display_window
             (e, g), (h, i) = display
@@ -122,9 +164,10 @@ def _placed_pass(image, layer, canvas) -> np.ndarray:
     return place(image.get_pass(layer), part.data_window, canvas)
 
 
-def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int) -> FrameInputs:
+def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int,
+               image=None) -> FrameInputs:
     path = pattern.path(frame)
-    image = exr.read_exr(path)
+    image = exr.read_exr(path) if image is None else image
     canvas = plan.data_window
     passes, full, reports = {}, {}, {}
     for p in plan.passes:

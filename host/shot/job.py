@@ -9,25 +9,46 @@ import os
 from dataclasses import dataclass
 
 from quieten import atomic, exr
-from quieten.errors import BadInputError, OutputError
-from quieten.frames import FramePattern, frames_text, parse_frames, sequence_step
+from quieten.errors import BadInputError, OutputError, printable
+from quieten.frames import FramePattern, coinciding, frames_text, parse_frames, sequence_step
 from quieten.settings import Settings
 from quieten.version import __version__
 
 log = logging.getLogger(__name__)
 
 
-def _check_output(settings: Settings, inp: FramePattern, out: FramePattern) -> None:
-    if inp.same_as(out) and not settings.overwrite_input:
-        raise BadInputError(f"output pattern {out} is the input pattern: refusing to overwrite "
-                            "the input frames (pass --overwrite-input to allow it)")
+def _check_output(settings: Settings, inp: FramePattern, out: FramePattern, existing: list[int],
+                  writes: list[int]) -> bool:
+    """Refuse (exit 2, naming the file) an output frame that is an input frame on disk, whatever
+    the spelling: same resolved path or same file (device and inode; symlinks, hard links).
+    With --overwrite-input a frame may replace its own input (True: the run overwrites its
+    inputs, and ``_check_overwrite_input``'s rules apply), never another frame's."""
+    hits = coinciding({g: inp.path(g) for g in existing}, {f: out.path(f) for f in writes})
+    for f, g in hits:
+        if not settings.overwrite_input or f != g:
+            same = "is" if f == g else f"is input frame {g},"
+            allow = ("pass --overwrite-input to allow it" if f == g else
+                     "--overwrite-input allows a frame to replace only its own input")
+            raise BadInputError(
+                f"{printable(out.path(f))}: output frame {f} {same} the same file as "
+                f"{printable(inp.path(g))} (output pattern {printable(out)}): refusing to "
+                f"overwrite the input frames ({allow})")
     folder = out.directory if str(out.directory) else "."
     try:
         os.makedirs(folder, exist_ok=True)
     except OSError as exc:
-        raise OutputError(f"{folder}: cannot create the output folder ({exc.strerror})") from None
+        raise OutputError(f"{printable(folder)}: cannot create the output folder "
+                          f"({exc.strerror})") from None
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise OutputError(f"{folder}: output folder is not writable")
+        raise OutputError(f"{printable(folder)}: output folder is not writable")
+    return bool(hits)
+
+
+def check_output_is_not_input(settings: Settings, writes: list[int]) -> None:
+    """``quieten farm``, before any chunk runs: no output frame of ``writes`` is an input frame
+    on disk (the check each chunk's run makes, for the whole shot at once)."""
+    inp, out = FramePattern(settings.input), FramePattern(settings.output)
+    _check_output(settings, inp, out, inp.existing_frames(), writes)
 
 
 @dataclass
@@ -42,13 +63,14 @@ class Job:
     requested: list[int]
     todo: list[int]
     skipped: list[int]
-
+    overwrites_input: bool = False  # an output frame is its own input (--overwrite-input)
 
 
 def _remove_stale_temps(out: FramePattern, frames: list[int]) -> None:
     """Delete temp files a killed run left beside the frames this run is about to write: only
-    those whose writer (named in the temp's name) is a gone process of this host, or that were
-    not touched for STALE_TEMP_S (docs/farm.md). A live writer's temp is never touched."""
+    those whose writer is gone (``atomic.remove_stale_temp``: the lock its writer held can be
+    taken; the age rule, STALE_TEMP_S, where there are no locks: docs/farm.md). A live
+    writer's temp is never touched, whatever PID namespace or container it runs in."""
     folder = out.directory if str(out.directory) else None
     names = {out.path(f).name for f in frames}
     try:
@@ -59,18 +81,15 @@ def _remove_stale_temps(out: FramePattern, frames: list[int]) -> None:
         if not entry.startswith(atomic.TEMP_PREFIX):
             continue
         for n in names:
-            if atomic.temp_is_stale(folder or ".", entry, n, STALE_TEMP_S):
-                try:
-                    os.unlink(os.path.join(folder or ".", entry))
-                    log.info("removed %s, left by an interrupted run", entry)
-                except OSError:
-                    pass
+            if entry.startswith(f"{atomic.TEMP_PREFIX}{n}."):
+                if atomic.remove_stale_temp(folder or ".", entry, n, STALE_TEMP_S):
+                    log.info("removed %s, left by an interrupted run", printable(entry))
                 break
 
 
 # ----------------------------------------------------------------- the farm contract (docs/farm.md)
 MISSING_HANDLES_ATTRIBUTE = "quieten.missing_handles"  # frames a --allow-missing-handles run lacked
-STALE_TEMP_S = 3600.0  # a temp whose writer cannot be checked (another host) is stale after this
+STALE_TEMP_S = 3600.0  # a temp whose lock cannot tell (no locks, another host) is stale after this
 
 
 def shot_frames(s: Settings, inp: FramePattern, existing: list[int]) -> tuple[list[int], int]:
@@ -146,6 +165,8 @@ def make_job(s: Settings) -> Job:
     shot), and which of them a --skip-existing run keeps (complete, same settings)."""
     inp, out = FramePattern(s.input), FramePattern(s.output)
     existing = inp.existing_frames()
+    for g in existing:  # a FIFO named like a frame would block the header scan forever
+        exr.check_regular_file(inp.path(g))
     have = set(existing)
     shot, step = shot_frames(s, inp, existing)
     requested = parse_frames(s.frames) if s.frames else list(shot)
@@ -158,7 +179,7 @@ def make_job(s: Settings) -> Job:
     if outside:
         raise BadInputError(f"{inp.path(outside[0])}: requested frame {outside[0]} is not a "
                             f"frame of the shot range {frames_text(shot)}")
-    _check_output(s, inp, out)
+    overwrites = _check_output(s, inp, out, existing, requested)
     record = json.loads(s.record())
     todo, skipped = [], []
     for f in requested:
@@ -167,13 +188,14 @@ def make_job(s: Settings) -> Job:
             skipped.append(f)
         else:
             if why not in ("-", "absent"):
-                log.warning("frame %d: existing output %s is redone: %s", f, out.path(f), why)
+                log.warning("frame %d: existing output %s is redone: %s", f,
+                            printable(out.path(f)), printable(why))
             todo.append(f)
     if skipped:
         log.info("skipping %d frame(s) whose output exists: %s", len(skipped),
                  frames_text(skipped))
     _remove_stale_temps(out, todo)
-    return Job(inp, out, existing, shot, step, requested, todo, skipped)
+    return Job(inp, out, existing, shot, step, requested, todo, skipped, overwrites)
 
 
 def job_windows(job: Job, s: Settings, radius: int) -> tuple[dict, list[int], dict]:
@@ -202,6 +224,6 @@ def job_windows(job: Job, s: Settings, radius: int) -> tuple[dict, list[int], di
     load_order: list[int] = []
     for f in job.todo:
         load_order += [g for g in needed[f] if g not in load_order]
-    if s.overwrite_input:
+    if job.overwrites_input:
         _check_overwrite_input(job.inp, job.requested, load_order)
     return needed, load_order, absent

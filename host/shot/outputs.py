@@ -11,8 +11,9 @@ import time
 
 import numpy as np
 
-from quieten import exr
+from quieten import exr, provenance
 from quieten import guides as qguides
+from quieten.errors import printable
 from quieten.finish import finish, split_guides
 from quieten.shot.inputs import crop
 from quieten.shot.job import MISSING_HANDLES_ATTRIBUTE
@@ -122,11 +123,12 @@ TIMING_ATTRIBUTE = "quieten.timing"
 
 
 def write_frame(settings, device_name: str, image, path, frame, seconds,
-                missing_handles=None) -> int:
+                missing_handles=None, inputs=None) -> int:
     """Frame ``frame``'s finished image written atomically to ``path``, with the settings
-    record, the handles it lacked and (--record-timing) its denoising time in its header."""
+    record, its inputs (quieten.provenance: file names and sizes), the handles it lacked and
+    (--record-timing) its denoising time in its header."""
     t0 = time.perf_counter()
-    extra = {}
+    extra = {provenance.INPUTS_ATTRIBUTE: inputs} if inputs else {}
     if missing_handles:
         extra[MISSING_HANDLES_ATTRIBUTE] = ",".join(map(str, missing_handles))
     if settings.record_timing:  # off by default: reruns and chunks write equal bytes
@@ -135,6 +137,6 @@ def write_frame(settings, device_name: str, image, path, frame, seconds,
     exr.write_exr_atomic(image, path, extra or None,
                          settings=json.loads(settings.record()),
                          compression=settings.compression)
-    log.info("frame %d written to %s (denoise %.2f s, write %.2f s)", frame, path, seconds,
-             time.perf_counter() - t0)
+    log.info("frame %d written to %s (denoise %.2f s, write %.2f s)", frame, printable(path),
+             seconds, time.perf_counter() - t0)
     return frame

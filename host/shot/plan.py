@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from quieten import aovs as qaovs
 from quieten import exr, motion
 from quieten import guides as qguides
-from quieten.errors import BadInputError
+from quieten.errors import BadInputError, printable
 from quieten.finish import check_finish
 from quieten.settings import Settings, stage4
 
@@ -52,6 +52,7 @@ class Plan:
     guide_ring: bool = False                      # stage 4 reads guides (normal-mode spatial pass)
     demodulate: str | None = None                 # albedo layer dividing the passes
     id_auto: bool = False                         # --id-mode auto: decided per frame's window
+    nlm_tiles: bool | None = None                 # stage 4 in tiles (a CPU device); None: unknown
 
     @property
     def guide_channels(self) -> int:
@@ -77,7 +78,7 @@ class Plan:
         lines = [f"frame size {self.width}x{self.height}, window {2 * self.radius + 1} frames"]
         for p in self.passes:
             s = p.settings
-            lines.append(f"pass {p.name or '(default layer)'}: "
+            lines.append(f"pass {printable(p.name or '(default layer)')}: "
                          f"{', '.join(p.channels[:p.weighting])}; radius "
                          f"{s.radius}, window {s.window}, alpha {s.alpha}, beta {s.beta}, "
                          f"{s.blur_mode}, stage 4 {stage4(s) or 'off'}"
@@ -85,7 +86,8 @@ class Plan:
                             if s.spatial and stage4(s) is None else ""))
             if p.aovs:
                 lines.append(f"light AOVs co-denoised with {p.name!r} (its weights, applied to "
-                             f"each: they still add up): {', '.join(a.name for a in p.aovs)}")
+                             "each: they still add up): "
+                             + ", ".join(printable(a.name) for a in p.aovs))
         if self.motion is None:
             lines.append("no motion layer: the shot is taken as static, no tracing")
         else:
@@ -130,7 +132,7 @@ def log_compression(first: "exr.ExrImage", policy: str) -> None:
             why = ("so that the channels and parts not denoised keep their bits "
                    "(--compression keep keeps it)" if policy == exr.WHEN_NEEDED
                    else f"(--compression {policy})")
-            log.info("%s: %s written as %s %s", part.label(), exr.codec_name(was),
+            log.info("%s: %s written as %s %s", printable(part.label()), exr.codec_name(was),
                      exr.codec_name(now), why)
 
 

@@ -1,14 +1,18 @@
 """The device side of a shot: the ring of 2r+1 frame slots (``FrameRing``, ``SlotView``) and the
 memory and band arithmetic the planner sums from the ring and the stages' declared needs
-(``device_bytes``, ``largest_buffer``, ``band_halo``, ``band_layout``)."""
+(``device_bytes``, ``largest_buffer``, ``band_halo``, ``band_layout``), with the run's whole
+memory budget (``MemoryBudget``, ``fit_memory``: issue 28)."""
 from __future__ import annotations
 
+import ctypes
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import pyopencl as cl
 
 from quieten.device import Device
+from quieten.errors import BadInputError
 from quieten.shot.inputs import FrameInputs
 from quieten.shot.plan import Plan
 from quieten.stages.stage_set import bytes_per_pixel, halo_rows
@@ -25,6 +29,136 @@ def largest_buffer(plan: Plan, rows: int | None = None) -> int:
     px = (plan.height if rows is None else rows) * plan.width
     s = 2 * plan.radius + 1
     return max(max(s, 2 * p.settings.radius + 1) * len(p.channels) * 4 * px for p in plan.passes)
+
+
+def return_freed_memory() -> None:
+    """Have glibc give every freed buffer of 1 MiB or more back to the system at once (its
+    default threshold grows to 32 MiB, keeping freed frame-sized arrays resident), so that
+    the process's peak is the MemoryBudget's and not the allocator's; a no-op elsewhere."""
+    try:
+        ctypes.CDLL("libc.so.6").mallopt(-3, 2 ** 20)  # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
+def resident_bytes() -> int:
+    """This process's resident memory now (VmRSS; 0 where /proc is absent)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+@dataclass
+class MemoryBudget:
+    """Every buffer of a run, counted so that the logged peak is the measured one (issue 28):
+    the process's baseline (Python, OpenCL, programs), each decoded frame in flight (the whole
+    file as read), each frame's float32 planes while they live on the host (whole frames: from
+    the read until the ring holds them; bands: the window's frames for every band), the output
+    (the denoised planes and their stored copy) and the device ring and scratch, which are host
+    memory too where the device's memory is the host's (``unified``)."""
+    baseline: int
+    decoded: int          # one frame's file, decoded
+    planes: int           # one frame's float32 planes (FrameInputs.plane_bytes)
+    output: int           # the denoised planes of one frame and their stored copy
+    device_row: int       # device bytes per row of a band (ring + scratch)
+    height: int
+    size: int             # frames of the window (2r+1)
+    unified: bool
+    reads: int = 1 << 30  # frames the run reads: no more than these are ever in flight
+    rows: int = 0
+    prefetch: int = 0     # decoded frames read ahead
+    pending: int = 0      # written frames waiting on the writer
+
+    @property
+    def banded(self) -> bool:
+        return self.rows < self.height
+
+    def host(self, rows: int | None = None, prefetch: int | None = None,
+             pending: int | None = None) -> int:
+        rows = self.rows if rows is None else rows
+        p = self.prefetch if prefetch is None else prefetch
+        w = self.pending if pending is None else pending
+        held = min(self.size + p if rows < self.height else p + 1, self.reads)  # with planes
+        # the band's copy of the window's planes (uploads in flight hold them) and its results
+        band = ((self.size * self.planes + self.output) * rows // self.height
+                if rows < self.height else 0)
+        # + 1 decoded frame: the encoder's copy of the frame being written
+        return (self.baseline + (self.in_flight(p, w) + 1) * self.decoded + held * self.planes
+                + band + self.output)
+
+    def in_flight(self, prefetch: int | None = None, pending: int | None = None) -> int:
+        """Decoded frames held at once: the window's, those read ahead, those being written."""
+        p = self.prefetch if prefetch is None else prefetch
+        w = self.pending if pending is None else pending
+        return min(self.size + p + w, self.reads)
+
+    def device(self, rows: int | None = None) -> int:
+        return self.device_row * (self.rows if rows is None else rows)
+
+    def peak(self, rows: int | None = None, prefetch: int | None = None,
+             pending: int | None = None) -> int:
+        """The process's peak resident memory (host, plus the device where it is host memory)."""
+        return self.host(rows, prefetch, pending) + (self.device(rows) if self.unified else 0)
+
+    def describe(self) -> str:
+        mib = 2 ** 20
+        parts = (f"baseline {self.baseline / mib:.0f} MiB, "
+                 f"{self.in_flight()} decoded frames (+ the encoder's copy) of "
+                 f"{self.decoded / mib:.1f} MiB, float32 "
+                 "planes of "
+                 f"{min(self.size + self.prefetch if self.banded else self.prefetch + 1, self.reads)}"
+                 " frames of "
+                 f"{self.planes / mib:.1f} MiB, output {self.output / mib:.1f} MiB")
+        if self.unified:
+            return (f"memory bound: peak {self.peak() / mib:.1f} MiB resident ({parts}, device "
+                    f"ring and scratch {self.device() / mib:.1f} MiB: the device's memory is "
+                    "the host's)")
+        return (f"memory bound: peak {self.host() / mib:.1f} MiB resident on the host ({parts}); "
+                f"device memory bound {self.device() / mib:.1f} MiB")
+
+
+# The share of --max-memory the counted buffers may fill: what the budget does not see (the
+# allocator, small buffers, the encoder's chunks) measured at up to 3 % of the peak
+CAP_HEADROOM = 0.95
+
+
+def fit_memory(budget: MemoryBudget, cap: int | None, device_cap: int, overlap: bool,
+               min_rows: int) -> MemoryBudget:
+    """The budget's frames in flight and band rows: whole frames with reads and writes
+    overlapped when they fit, else without overlap, else bands as tall as ``cap`` (the whole
+    process, --max-memory) and ``device_cap`` (the device buffers) allow. ``BadInputError``
+    when even ``min_rows`` rows without overlap exceed the cap, decided before any allocation."""
+    h = budget.height
+    cap = None if cap is None else int(cap * CAP_HEADROOM)
+    flights = ([(2, 2)] if overlap else []) + [(0, 0)]
+    if cap is None:
+        flights = flights[:1]
+    for p, w in flights:
+        if budget.device(h) <= device_cap and (cap is None or budget.peak(h, p, w) <= cap):
+            return dataclasses.replace(budget, rows=h, prefetch=p, pending=w)
+    p, w = flights[-1]
+    rows = device_cap // max(budget.device_row, 1)
+    if cap is not None:
+        band = budget.size * budget.planes + budget.output  # host bytes of a whole-frame band
+        fixed = budget.host(h - 1, p, w) - band * (h - 1) // h
+        per_row = band / h + (budget.device_row if budget.unified else 0)
+        rows = min(rows, int((cap - fixed) // per_row))
+        if not budget.unified and fixed > cap:
+            rows = 0
+    rows = min(rows, h)
+    if rows < min_rows:
+        need = dataclasses.replace(budget, rows=min(min_rows, h), prefetch=p, pending=w)
+        what = (f"--max-memory {cap / CAP_HEADROOM / 2 ** 20:.1f} MiB" if cap is not None and
+                (need.peak() > cap if budget.unified else need.host() > cap)
+                else f"device memory limit {device_cap / 2 ** 20:.1f} MiB")
+        raise BadInputError(f"{what} is too small for this shot: bands of {min_rows} rows need "
+                            f"{need.describe()}")
+    return dataclasses.replace(budget, rows=rows, prefetch=p, pending=w)
 
 
 def band_halo(plan: Plan, max_motion_y: float) -> int:

@@ -10,18 +10,21 @@ from dataclasses import dataclass, field
 
 import pyopencl as cl
 
-from quieten import exr
+from quieten import exr, provenance
 from quieten.device import Device
 from quieten.errors import BadInputError, DeviceError
 from quieten.progress import Progress
 from quieten.recognise import unused_motion_warning
 from quieten.settings import Settings, parse_bytes
-from quieten.shot.inputs import first_bytes, load_frame, log_input_defects, shot_canvas
+from quieten.shot.inputs import (check_windows, first_bytes, load_frame, log_input_defects,
+                                 shot_canvas)
 from quieten.shot.job import Job, job_windows, make_job
 from quieten.shot.outputs import finish_frame, write_frame
 from quieten.shot.plan import Plan, log_compression, make_plan
-from quieten.shot.ring import device_bytes, largest_buffer
+from quieten.shot.ring import (MemoryBudget, band_halo, device_bytes, fit_memory, largest_buffer,
+                               resident_bytes, return_freed_memory)
 from quieten.shot.window import Window, denoise_in_bands
+from quieten.stages.nlm_filter import CPU_TILES
 
 log = logging.getLogger(__name__)
 
@@ -40,13 +43,16 @@ class RunResult:
         return set(self.written) | set(self.skipped) >= set(self.requested)
 
 
-
 class ShotDenoiser:
     """Owns the device, the stage programs, the ring and the order of work for one shot."""
 
-    def __init__(self, settings: Settings, device: Device | None = None):
+    def __init__(self, settings: Settings, device: Device | None = None,
+                 band_rows: int | None = None):
+        """``band_rows``: at most this many rows per band (a check of the band path on a small
+        frame, scripts/oclgrind_check.py); None: as many as the memory budget fits."""
         self.settings = settings.validate()
         self.device = device
+        self.band_rows = band_rows
         self.launches: dict[str, int] = {"backward_vectors": 0, "temporal_gather": 0,
                                          "acceptance": 0, "temporal_blend": 0,
                                          "spatial_filter": 0}
@@ -54,6 +60,7 @@ class ShotDenoiser:
     def run(self, progress: Progress | None = None) -> RunResult:
         t_start = time.perf_counter()
         exr.use_cpus()   # EXR chunks decoded and encoded on every CPU the job may use
+        return_freed_memory()
         job = make_job(self.settings)
         result = self.result = RunResult(requested=job.requested, skipped=job.skipped)
         if not job.todo:
@@ -61,15 +68,16 @@ class ShotDenoiser:
             return result
         plan, first = self._plan(job)
         result.plan = plan
-        rows = self._band_rows(plan)
+        budget = self._budget(plan, job, first)
+        del first  # the loop reads it again: held here it would be one more decoded frame
+        rows = budget.rows
         window = Window(self.device, dataclasses.replace(plan, height=rows), self.launches)
         log.info("device memory %.1f MiB (ring of %d frames %.1f MiB)%s",
                  device_bytes(window.plan) / 2 ** 20, window.size, window.ring.nbytes() / 2 ** 20,
                  f"; frames processed in bands of {rows} rows" if rows < plan.height else "")
-        # host: the window's decoded frames, two prefetched, two waiting on the writer
-        log.info("host memory bound: %d decoded frames of %.1f MiB (whole file as read)",
-                 window.size + (4 if self.settings.io_overlap else 0), first_bytes(first) / 2 ** 20)
-        self._denoise_frames(job, plan, window, result, progress or Progress(len(job.todo)))
+        log.info("%s", budget.describe())
+        self._denoise_frames(job, plan, window, result, progress or Progress(len(job.todo)),
+                             budget)
         result.launches = dict(self.launches)
         result.seconds = time.perf_counter() - t_start
         log.info("%d frame(s) written in %.2f s", len(result.written), result.seconds)
@@ -80,6 +88,7 @@ class ShotDenoiser:
         disk (a chunk of a farm job places its frames as the whole shot would), logged; the
         device opened."""
         s = self.settings
+        check_windows(exr.read_header(job.inp.path(job.todo[0])))  # before its pixels are read
         first = exr.read_exr(job.inp.path(job.todo[0]))
         plan = make_plan(s, first, job.inp.path(job.todo[0]))
         canvas = shot_canvas(plan, job.inp, job.existing, first)   # headers only, ~1 ms a frame
@@ -101,21 +110,25 @@ class ShotDenoiser:
             self.device.set_vector_width(s.vector_width)
         log.info("device %s", self.device.info.describe())
         log.info("device shape: %s", self.device.shape.describe())
+        plan = dataclasses.replace(plan, nlm_tiles=CPU_TILES and self.device.shape.group is None)
         return plan, first
 
     # ------------------------------------------------------------------ the frames
     def _denoise_frames(self, job: Job, plan: Plan, window: Window, result: RunResult,
-                        progress: Progress) -> None:
+                        progress: Progress, budget: MemoryBudget) -> None:
         """Each frame in turn: its window loaded (each frame read once, prefetched), stages
         1-4 on the device (whole or in bands), the steps after them, written on a thread."""
         s, step = self.settings, job.step
         needed, load_order, absent = job_windows(job, s, plan.radius)
+        sizes = provenance.input_sizes(job.inp, load_order)  # before any write (docs/farm.md)
         banded = window.plan.height < plan.height
         reader = ThreadPoolExecutor(1, thread_name_prefix="quieten-read")
         writer = ThreadPoolExecutor(1, thread_name_prefix="quieten-write")
         pending_reads, pending_writes, frames = {}, [], {}
-        # with overlap, the next frames decode and the last result encodes while the device works
-        prefetch = max_pending_writes = 2 if s.io_overlap else 0
+        # with overlap, the next frames decode and the last result encodes while the device
+        # works; as many as the memory budget allows (fit_memory)
+        prefetch, max_pending_writes = budget.prefetch, budget.pending
+        keep_guides = s.finish != "none"   # the finisher reads the centre frame's guides
         next_read = 0  # load_order[:next_read] are read or being read: each frame once per run
         try:
             for f in job.todo:
@@ -133,6 +146,7 @@ class ShotDenoiser:
                         log_input_defects(frames[g], plan)
                         if not banded:  # whole frames: each is uploaded once, as it enters
                             window.insert(frames[g], step, frames.get(g - step))
+                            frames[g].release_planes(keep_guides)  # the ring holds them now
                 t0 = time.perf_counter()
                 window.choose([frames[g] for g in needed[f]])  # from its own window (farm.md)
                 if banded:
@@ -143,7 +157,8 @@ class ShotDenoiser:
                 finish_frame(plan, s, frames[f], denoised, confidence)
                 pending_writes.append(writer.submit(
                     write_frame, s, self.device.info.name, frames[f].image, job.out.path(f), f,
-                    time.perf_counter() - t0, absent.get(f)))
+                    time.perf_counter() - t0, absent.get(f),
+                    provenance.inputs_attribute(job.inp, needed[f], sizes)))
                 # a bounded number of frames wait on the writer: memory stays O(window)
                 while len(pending_writes) > max_pending_writes:
                     result.written.append(pending_writes.pop(0).result())
@@ -164,23 +179,37 @@ class ShotDenoiser:
                     result.written.append(fut.result())
         progress.done()
 
-    def _band_rows(self, plan: Plan) -> int:
-        """Rows of a frame the device holds at once: all of them unless --max-memory or the
-        device's memory or largest allocation says otherwise."""
-        info = self.device.info
-        limit = int(0.8 * info.global_mem)
-        if self.settings.max_memory:
-            limit = min(limit, parse_bytes(self.settings.max_memory))
-        if device_bytes(plan) <= limit and largest_buffer(plan) <= info.max_alloc:
-            return plan.height
-        rows = limit // max(device_bytes(plan, 1), 1)
-        while rows > 1 and largest_buffer(plan, rows) > info.max_alloc:
+    def _budget(self, plan: Plan, job: Job, first) -> MemoryBudget:
+        """The run's memory: every buffer counted (MemoryBudget), then the frames in flight and
+        the band rows that fit --max-memory (the process), --max-device-memory, the device's
+        memory and its largest allocation; decided before the ring or any frame is allocated."""
+        s, info = self.settings, self.device.info
+        decoded = first_bytes(first)
+        baseline = max(resident_bytes() - decoded, 0)
+        fi = load_frame(plan, s, job.inp, job.todo[0], image=first)  # its planes, measured
+        planes = fi.plane_bytes()
+        del fi
+        px = plan.height * plan.width
+        output = 2 * 4 * px * sum(len(p.channels) + 1 for p in plan.passes)
+        reads = len({f + k * job.step for f in job.todo for k in range(-plan.radius,
+                                                                          plan.radius + 1)}
+                    & set(job.existing))
+        budget = MemoryBudget(baseline, decoded, planes, output, device_bytes(plan, 1),
+                              plan.height, 2 * plan.radius + 1, info.host_unified, reads)
+        device_cap = int(0.8 * info.global_mem)
+        if s.max_device_memory:
+            device_cap = min(device_cap, parse_bytes(s.max_device_memory))
+        cap = parse_bytes(s.max_memory) if s.max_memory else None
+        # bands need their halo (the still shot's; motion widens it per frame, denoise_in_bands)
+        min_rows = min(max(16, 2 * band_halo(plan, 0.0) + 1), plan.height)
+        budget = fit_memory(budget, cap, device_cap, s.io_overlap, min_rows)
+        rows = budget.rows if self.band_rows is None else min(budget.rows, self.band_rows)
+        while rows > 16 and largest_buffer(plan, rows) > info.max_alloc:
             rows -= max(rows // 16, 1)
-        if rows < 16:
-            raise BadInputError(f"memory limit {limit / 2 ** 20:.1f} MiB is too small: one row "
-                                f"of this shot needs {device_bytes(plan, 1) / 2 ** 20:.2f} MiB")
-        return int(min(rows, plan.height))
-
+        if largest_buffer(plan, rows) > info.max_alloc:
+            raise BadInputError(f"the device's largest allocation {info.max_alloc / 2 ** 20:.1f} "
+                                "MiB is too small for bands of 16 rows of this shot")
+        return dataclasses.replace(budget, rows=rows)
 
 
 def denoise(settings: Settings, device: Device | None = None,
