@@ -28,6 +28,8 @@ ENV_DEVICE = "QUIETEN_DEVICE"
 ENV_CACHE = "QUIETEN_CACHE_DIR"
 ENV_VECTOR_WIDTH = "QUIETEN_VECTOR_WIDTH"        # overrides the device shape's lanes per item
 ENV_KERNEL_TRANSFERS = "QUIETEN_KERNEL_TRANSFERS"  # 1: uploads/copies/fills by kernels (Device.write)
+ENV_FLUSH_DENORMALS = "QUIETEN_FLUSH_DENORMALS"    # 1: build with -cl-denorms-are-zero (Device)
+FLUSH_OPTION = "-cl-denorms-are-zero"   # PoCL honours it: FLT_MIN * 0.5f -> 0 (tests/test_device.py)
 VEC_GROUP = 4   # work-items per group of the lane kernels (stages 2b-4) on CPU devices (Device.lanes_ndrange)
 VECTOR_WIDTHS = (1, 2, 4, 8, 16)   # lanes per work-item the lane kernels are built for
 GPU_GROUP_ITEMS = 256   # work-items per group on GPU-type devices (DeviceShape)
@@ -102,6 +104,7 @@ class DeviceInfo:
     preferred_float_width: int = 1   # CL_DEVICE_PREFERRED_VECTOR_WIDTH_FLOAT (OpenCL 1.0)
     native_float_width: int = 1      # CL_DEVICE_NATIVE_VECTOR_WIDTH_FLOAT (OpenCL 1.1)
     max_item_sizes: tuple[int, ...] = (1, 1, 1)  # CL_DEVICE_MAX_WORK_ITEM_SIZES
+    denormals: bool = True   # CL_FP_DENORM in CL_DEVICE_SINGLE_FP_CONFIG: float denormals kept
 
     def describe(self) -> str:
         gib = 1024 ** 3
@@ -112,6 +115,7 @@ class DeviceInfo:
                 f"work-group <= {self.max_work_group}, float vector width preferred "
                 f"{self.preferred_float_width} / native {self.native_float_width}, "
                 f"fp16 {'yes' if self.fp16 else 'no'}, "
+                f"float denormals {'kept' if self.denormals else 'flushed'}, "
                 f"fp64 {'yes' if self.fp64 else 'no'}")
 
 
@@ -124,6 +128,14 @@ def _type_name(dev) -> str:
     if t & cl.device_type.ACCELERATOR:
         return "accelerator"
     return "other"
+
+
+def _keeps_denormals(dev) -> bool:
+    """CL_FP_DENORM of CL_DEVICE_SINGLE_FP_CONFIG (optional for float: most GPUs flush)."""
+    try:
+        return bool(dev.single_fp_config & cl.device_fp_config.DENORM)
+    except cl.Error:   # an implementation that does not answer: assume the worst
+        return False
 
 
 def _cl_version(text: str) -> tuple[int, int]:
@@ -227,7 +239,8 @@ def all_devices() -> list[tuple[DeviceInfo, "cl.Device"]]:
                 native_float_width=(dev.native_vector_width_float
                                     if _cl_version(dev.version) >= (1, 1)
                                     else dev.preferred_vector_width_float),
-                max_item_sizes=tuple(int(v) for v in dev.max_work_item_sizes))
+                max_item_sizes=tuple(int(v) for v in dev.max_work_item_sizes),
+                denormals=_keeps_denormals(dev))
             out.append((info, dev))
     if not out:
         raise DeviceError("OpenCL platforms exist but expose no device")
@@ -263,8 +276,15 @@ class Device:
     """One OpenCL device with its context, an in-order queue and a per-device program cache."""
 
     def __init__(self, spec: str | None = None, profiling: bool = False,
-                 vector_width: int | None = None):
+                 vector_width: int | None = None, flush_denormals: bool | None = None):
+        """``flush_denormals``: build every program with -cl-denorms-are-zero, which makes a
+        device that keeps denormals compute as one that flushes them (how the tests emulate a
+        flushing GPU); None: ``QUIETEN_FLUSH_DENORMALS=1`` asks for it."""
         self.info, self.cl_device = find_device(spec)
+        if flush_denormals is None:
+            flush_denormals = os.environ.get(ENV_FLUSH_DENORMALS, "") == "1"
+        self.flush_denormals = bool(flush_denormals)
+        self.build_options = ("-cl-std=CL1.2",) + ((FLUSH_OPTION,) if self.flush_denormals else ())
         env_vw = os.environ.get(ENV_VECTOR_WIDTH) or None
         self.shape = choose_shape(self.info, vector_width if vector_width is not None else env_vw,
                                   "--vector-width" if vector_width is not None else ENV_VECTOR_WIDTH)
@@ -284,7 +304,14 @@ class Device:
         self.builds = 0  # programs built (from source or binary cache) in this process
 
     def __repr__(self) -> str:
-        return f"Device({self.info.platform} / {self.info.name})"
+        flush = ", denormals flushed" if self.flush_denormals else ""
+        return f"Device({self.info.platform} / {self.info.name}{flush})"
+
+    @property
+    def keeps_denormals(self) -> bool:
+        """Whether float denormals survive this device's kernels (the device keeps them and no
+        build option flushes them)."""
+        return self.info.denormals and not self.flush_denormals
 
     def set_vector_width(self, vector_width: int | None, source: str = "--vector-width") -> None:
         """Override the lanes of this device's shape (None: back to the device's choice)."""
@@ -344,7 +371,7 @@ class Device:
     def program(self, name: str, defines: dict[str, object] | None = None) -> "cl.Program":
         """Build (once per device and options) the kernel file ``name`` from ``kernels/``.
 
-        ``defines`` become ``-D`` options. pyopencl's binary cache, kept in our cache folder,
+        ``defines`` become ``-D`` options, after ``build_options``. pyopencl's binary cache, kept in our cache folder,
         makes a second process skip the compile; for drivers with their own source-build cache
         (PoCL, in ``POCL_CACHE_DIR``) pyopencl defers to that one.
         """
@@ -357,7 +384,7 @@ class Device:
             src = load_source(name)
             try:
                 prog = cl.Program(self.context, src).build(
-                    options=list(opts) + ["-cl-std=CL1.2"], cache_dir=str(cache_dir()))
+                    options=list(opts) + list(self.build_options), cache_dir=str(cache_dir()))
             except cl.RuntimeError as exc:  # build failures carry the log
                 raise DeviceError(f"building {name} {' '.join(opts)} for {self.info.name} "
                                   f"failed:\n{exc}") from exc

@@ -3,6 +3,8 @@ import os
 import subprocess
 import sys
 
+import numpy as np
+import pyopencl as cl
 import pytest
 
 from quieten import device as qd
@@ -88,3 +90,39 @@ def test_second_process_uses_the_binary_cache(tmp_path):
 def test_kernel_dir_holds_every_stage_source():
     names = {p.name for p in qd.kernel_dir().iterdir()}
     assert {"common.h", "sanity.cl"} <= names
+
+
+_PROBE = """__kernel void probe(__global const float *x, __global float *o)
+{ const int i = get_global_id(0); o[2 * i] = x[i] * 0.5f; o[2 * i + 1] = x[i] + 0.0f; }"""
+
+
+def _probe(dev, x):
+    prog = cl.Program(dev.context, _PROBE).build(options=list(dev.build_options))
+    out = np.empty(2 * x.size, np.float32)
+    bo = dev.empty(out.nbytes)
+    prog.probe(dev.queue, (x.size,), None, dev.to_device(x), bo)
+    return dev.read(bo, out.shape)
+
+
+def test_flushing_device_flushes_denormals(device, flushing_device):
+    """Device(flush_denormals=True) builds with -cl-denorms-are-zero, and the implementation
+    honours it (PoCL does: FLT_MIN * 0.5f is 0, a denormal input reads as 0), so the stability
+    tests that run on `any_device` really compute as a flushing GPU does."""
+    x = np.array([np.finfo(np.float32).tiny, 1e-40, 1.0], np.float32)
+    assert qd.FLUSH_OPTION in flushing_device.build_options
+    assert not flushing_device.keeps_denormals and "flushed" in repr(flushing_device)
+    got = _probe(flushing_device, x)
+    assert list(got) == [0.0, x[0], 0.0, 0.0, 0.5, 1.0]
+    if device.info.denormals:
+        assert device.keeps_denormals and qd.FLUSH_OPTION not in device.build_options
+        assert list(_probe(device, x)) == [x[0] / 2, x[0], np.float32(1e-40) / 2, x[1], 0.5, 1.0]
+
+
+def test_denormal_support_is_read_from_the_device(monkeypatch):
+    info, dev = qd.all_devices()[0]
+    assert info.denormals == bool(dev.single_fp_config & cl.device_fp_config.DENORM)
+    assert ("denormals kept" if info.denormals else "denormals flushed") in info.describe()
+    monkeypatch.setenv(qd.ENV_FLUSH_DENORMALS, "1")
+    assert qd.Device().flush_denormals
+    monkeypatch.setenv(qd.ENV_FLUSH_DENORMALS, "0")
+    assert not qd.Device().flush_denormals
