@@ -86,8 +86,10 @@ inline intN sw_exp2_above(floatN a)
 inline void sw_inv_pow2(intN e, floatN *a, floatN *b)
 {
     const intN k = -e;
-    *a = ldexp((floatN)(1.0f), max(k - 127, (intN)(0)));
-    *b = ldexp((floatN)(1.0f), min(k, (intN)(127)));
+    /* e = 127, 128 (|x| from 2^126 to FLT_MAX): 2^-127, 2^-128 are denormals, 0 on a device that
+     * flushes, so a = 2^(k + 126) (x a stays normal, exact) and b = 2^-126 */
+    *a = ldexp((floatN)(1.0f), max(k - 127, (intN)(0)) + min(k + 126, (intN)(0)));
+    *b = ldexp((floatN)(1.0f), clamp(k, (intN)(-126), (intN)(127)));
 }
 
 /* Half the smaller of the mean squared horizontal and vertical neighbour differences, from their

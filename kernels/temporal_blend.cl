@@ -53,6 +53,20 @@
 
 #define MAD_TO_SIGMA 1.482602218505602f
 
+/* Huge values: a pixel whose largest counted |v| is 2^112 or more is computed on v 2^-24 and
+ * its results multiplied back (powers of two: exact), so that its offsets (< 2^106), their sums
+ * over the slots and w (v - med) stay finite up to FLT_MAX; var saturates at FLT_MAX, the
+ * largest float32 the plane holds. Other pixels take no scaled path (the same bits). */
+#define TB_BIG 0x1p112f
+#define TB_DOWN 0x1p-24f
+#define TB_UP 0x1p24f
+/* Tiny values: a pixel whose largest counted |v| is below 2^-62 is computed on v 2^64, so that
+ * its offsets and sums are normal numbers on a device that flushes denormals (1e-38 - 1.2e-38
+ * is one): the same answer there, within FLT_MIN; elsewhere one rounding, as before. */
+#define TB_SMALL 0x1p-62f
+#define TB_SMALL_UP 0x1p64f
+#define TB_SMALL_DOWN 0x1p-64f
+
 /* The arguments of both kernels (the host sets them the same way for either). */
 #define TB_ARGS \
     __global float *samples, __global uchar *valid, \
@@ -93,6 +107,10 @@ __kernel void temporal_blend(TB_ARGS)
     }
 
     float mean = 0.0f, var = 0.0f, vmin = 0.0f, vmax = 0.0f, t = 0.0f, cnt = (float)n;
+    float vabs = 0.0f;
+    for (int s = 0; s < NS; ++s) if (use[s]) vabs = fmax(vabs, fabs(v[s]));
+    const int big = vabs >= TB_BIG;           /* the pixel on v 2^-24, as the normal mode's */
+    if (big) { for (int s = 0; s < NS; ++s) v[s] *= TB_DOWN; shift *= TB_DOWN; }
     if (n > 0) {
         /* mean and std as the normal mode's (shifted two-pass, scaled squares) */
         float dsum = 0.0f;
@@ -149,7 +167,14 @@ __kernel void temporal_blend(TB_ARGS)
             wdev += w * (v[s] - med);
         }
         t = wsum > 0.0f ? med + wdev / wsum : med;
+        if (big) {   /* back to the values' scale; a rounding past FLT_MAX saturates */
+            t = clamp(t * TB_UP, -FLT_MAX, FLT_MAX);
+            mean = clamp(mean * TB_UP, -FLT_MAX, FLT_MAX);
+            var = (var * TB_UP) * TB_UP;
+            vmin *= TB_UP; vmax *= TB_UP;
+        }
     }
+    var = fmin(var, FLT_MAX);                  /* the float32 plane saturates */
     blend[PIX(c, y, x, H, W)] = t;
     stats[RING(0, c, y, x, C, H, W)] = cnt;
     stats[RING(1, c, y, x, C, H, W)] = mean;
@@ -216,6 +241,16 @@ __kernel void temporal_blend(TB_ARGS)
         v[s] = a; use[s] = ok; n += lanes_one(ok);
     }
     const floatN nf = convert_floatN(n);
+    floatN vabs = zero;
+    for (int s = 0; s < NS; ++s) vabs = select(vabs, fmax(vabs, fabs(v[s])), use[s]);
+    const intN big = vabs >= TB_BIG, small = vabs < TB_SMALL;
+    const int any_big = lanes_any(big), any_small = lanes_any(small);
+    if (any_big | any_small) {
+        const floatN down = select(select((floatN)(1.0f), (floatN)(TB_DOWN), big),
+                                   (floatN)(TB_SMALL_UP), small);
+        for (int s = 0; s < NS; ++s) v[s] *= down;
+        shift *= down;
+    }
 
     /* Shifted two-pass: offsets from the first counted sample are exact for nearby values, so
      * the mean of the offsets and the deviations from it keep full precision on 1e6 + noise. */
@@ -284,6 +319,19 @@ __kernel void temporal_blend(TB_ARGS)
         wdev += select(zero, w * (v[s] - med), use[s]);   /* offsets from the median */
     }
     floatN t = select(med, med + wdev / wsum, wsum > 0.0f);
+    if (any_big) {   /* back to the values' scale; a rounding past FLT_MAX saturates */
+        const floatN up = select((floatN)(1.0f), (floatN)(TB_UP), big);
+        t = clamp(t * up, -FLT_MAX, FLT_MAX);
+        mean = clamp(mean * up, -FLT_MAX, FLT_MAX);
+        var = (var * up) * up;
+        vmin *= up; vmax *= up;
+    }
+    if (any_small) { /* back down: one rounding each (var: 2^-128 as 2^-2, exact, then 2^-126) */
+        const floatN dn = select((floatN)(1.0f), (floatN)(TB_SMALL_DOWN), small);
+        t *= dn; mean *= dn; vmin *= dn; vmax *= dn;
+        var = select(var, (var * 0x1p-2f) * 0x1p-126f, small);
+    }
+    var = fmin(var, FLT_MAX);                  /* the float32 plane saturates */
     const intN live = n > 0;
     t = select(zero, t, live);
     mean = select(zero, mean, live);
@@ -303,15 +351,22 @@ __kernel void temporal_blend(TB_ARGS)
         if (amap[j] != c) continue;
         const int ca = C - NA + j;
         floatN sw = zero, swa = zero, sa = zero, na = zero;
+        floatN av[NS], amx = zero;
         for (int s = 0; s < NS; ++s) {
 #if WEIGHTED
-            const floatN a = s == (NS - 1) / 2
+            av[s] = s == (NS - 1) / 2
                 ? lanes_clamped(centre + PIX(ca, y, 0, H, W), x, W)
                 : lanes_clamped(samples + RING(s, ca, y, 0, C, H, W), x, W);
-            if (s == (NS - 1) / 2) lanes_store(samples + RING(s, ca, y, 0, C, H, W), x, W, a);
+            if (s == (NS - 1) / 2) lanes_store(samples + RING(s, ca, y, 0, C, H, W), x, W, av[s]);
 #else
-            const floatN a = lanes_clamped(samples + RING(s, ca, y, 0, C, H, W), x, W);
+            av[s] = lanes_clamped(samples + RING(s, ca, y, 0, C, H, W), x, W);
 #endif
+            amx = select(amx, fmax(amx, fabs(av[s])), use[s] & lanes_finite(av[s]));
+        }
+        const intN abig = amx >= TB_BIG;   /* the AOV's own huge values, as the pixel's above */
+        const floatN adown = select((floatN)(1.0f), (floatN)(TB_DOWN), abig);
+        for (int s = 0; s < NS; ++s) {
+            const floatN a = av[s] * adown;
             const intN ok = use[s] & lanes_finite(a);
             sw += select(zero, wk[s], ok);
             swa += select(zero, wk[s] * a, ok);
@@ -319,7 +374,9 @@ __kernel void temporal_blend(TB_ARGS)
             na += select(zero, (floatN)(1.0f), ok);
         }
         const floatN am = select(zero, sa / na, na > 0.0f);
-        lanes_store(blend + PIX(ca, y, 0, H, W), x, W, select(am, swa / sw, sw > 0.0f));
+        const floatN ab = select(am, swa / sw, sw > 0.0f);
+        lanes_store(blend + PIX(ca, y, 0, H, W), x, W,
+                    select(ab, clamp(ab * (floatN)(TB_UP), -FLT_MAX, FLT_MAX), abig));
     }
 #endif
 }

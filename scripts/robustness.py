@@ -27,7 +27,9 @@ import numpy as np
 from harness import update_docs  # scripts/ is on sys.path when run as a script
 
 FLT_MIN = float(np.finfo(np.float32).tiny)
-CASES = ["hdr", "firefly", "all_equal", "denormal", "one_valid", "large", "half"]
+CASES = ["hdr", "firefly", "all_equal", "denormal", "one_valid", "large", "half", "huge",
+         "huge_outlier"]
+HUGE = (2.0 ** 127, 3e38, float(np.finfo(np.float32).max))   # 2^127 .. FLT_MAX (issue 28)
 
 
 def case_values(name, rng, S=5, C=3, H=14, W=18):
@@ -54,6 +56,13 @@ def case_values(name, rng, S=5, C=3, H=14, W=18):
         v = (10.0 ** rng.uniform(-6, 4.8, (S, C, H, W)))
         v[:, :, 0, 0] = 65504.0
         v = v.astype(np.float16).astype(np.float32)
+    elif name == "huge":
+        v = np.asarray(HUGE)[rng.integers(0, 3, (S, C, H, W))] * rng.uniform(0.9, 1.0, (S, C, H, W))
+        v = np.minimum(v, HUGE[2])
+        v[:, :, :2] = np.asarray(HUGE)[rng.integers(0, 3, (S, C, 2, W))]
+    elif name == "huge_outlier":
+        v[rng.integers(0, S, (C, H, W)), np.arange(C)[:, None, None],
+          np.arange(H)[None, :, None], np.arange(W)[None, None, :]] = HUGE[2]
     return np.ascontiguousarray(v), m
 
 
@@ -78,6 +87,8 @@ def case_vectors(name, rng, H=14, W=18):
         radius = 16.0
     elif name == "half":
         F = (F * 37.3).astype(np.float16)
+    elif name.startswith("huge"):
+        F[:, 3, :5] = HUGE[2]      # beyond max_motion: dropped
     return np.ascontiguousarray(F, np.float32), fv, radius
 
 
@@ -208,9 +219,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default=None)
     ap.add_argument("--write", metavar="MD", help="replace the table between the markers in MD")
+    ap.add_argument("--flush-denormals", action="store_true",
+                    help="build the kernels with -cl-denorms-are-zero (a GPU that flushes)")
     a = ap.parse_args(argv)
     from quieten.device import Device
-    device = Device(a.device)
+    device = Device(a.device, flush_denormals=a.flush_denormals)
     t0 = time.perf_counter()
     text = table(device)
     stamp = (f"Measured on {device.info.name} ({device.info.platform_version}), "

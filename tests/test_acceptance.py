@@ -109,7 +109,7 @@ def test_nan_policy(device):
         assert np.all(np.isfinite(a))
 
 
-def test_adversarial_finite_and_bounded(device):
+def test_adversarial_finite_and_bounded(any_device):
     rng = np.random.default_rng(11)
     S, C, H, W = 5, 3, 12, 15
     mags = 10.0 ** rng.uniform(-30, 6, (S, C, H, W))
@@ -120,7 +120,7 @@ def test_adversarial_finite_and_bounded(device):
     x = np.where(rng.random(x.shape) < 0.5, np.minimum(x, 6e4).astype(np.float16).astype(np.float32), x)
     valid = (rng.random((S, H, W)) > 0.3).astype(np.uint8)
     valid[2] = 1
-    (kw, kc, kn, kf), (rw, rc, rn, rf) = _run(device, x, valid)
+    (kw, kc, kn, kf), (rw, rc, rn, rf) = _run(any_device, x, valid)
     for w in (kw, rw):
         assert np.all((w >= 0) & (w <= 1))
     for a in (kw, kc, kn, kf):
@@ -131,7 +131,7 @@ def test_adversarial_finite_and_bounded(device):
     assert np.all(np.abs(kc - rc) <= S * EPS * np.abs(rc) + TINY)
 
 
-def test_luminance_overflow_stays_local(device):
+def test_luminance_overflow_stays_local(any_device):
     """Channels near FLT_MAX whose mean overflows float32 (luminance +inf, usable: every channel
     is finite): in the centre frame (the noise estimate's rare tap-by-tap path, row exponent
     +inf) and in slot 0 (its box's largest |d| not finite: weight 0). Outputs stay finite and
@@ -141,7 +141,7 @@ def test_luminance_overflow_stays_local(device):
     S, C, H, W = 5, 3, 16, 21
     x = rng.normal(1.0, 0.2, (S, C, H, W)).astype(np.float32)
     valid = np.ones((S, H, W), np.uint8)
-    sw = Acceptance(device)
+    sw = Acceptance(any_device)
     w0, c0, n0, f0 = sw.run(x, valid)
     big = x.copy()
     big[2, :, 4, 5] = 3e38            # the centre frame
@@ -203,7 +203,7 @@ def test_weighted_blend_matches_reference(device, shape):
     assert np.all(rs.var[few & (rs.count > 0)] == nv.astype(np.float64)[few & (rs.count > 0)])
 
 
-def test_denormal_samples_keep_their_weights(device):
+def test_denormal_samples_keep_their_weights(any_device):
     """Denormal-sized samples: the box variance of frame differences used to underflow float32
     to 0, so every non-centre sample was rejected (confidence 1 instead of 5). d and e are now
     scaled by the box's largest |d| before squaring."""
@@ -211,14 +211,14 @@ def test_denormal_samples_keep_their_weights(device):
     S, C, H, W = 5, 3, 14, 18
     x = rng.uniform(1e-45, 2e-38, (S, C, H, W)).astype(np.float32)
     valid = np.ones((S, H, W), np.uint8)
-    kw, rw = _close(device, x, valid)
-    (_, _, _, kf), (_, _, _, rf) = _run(device, x, valid)
+    kw, rw = _close(any_device, x, valid)
+    (_, _, _, kf), (_, _, _, rf) = _run(any_device, x, valid)
     assert rf.min() > 4.0              # the reference keeps (nearly) all 5 samples
     assert np.all(np.abs(kf - rf) <= 1e-5 * S)
 
 
 @pytest.mark.parametrize("k", [-100, 100])
-def test_weights_scale_free_under_powers_of_two(device, k):
+def test_weights_scale_free_under_powers_of_two(any_device, k):
     """z^2 and the consistency ratio are ratios of squares: 2^k times the samples gives the same
     weights and confidence bit for bit (2^-100 underflowed the squares before, 2^100 overflowed)."""
     rng = np.random.default_rng(32)
@@ -227,7 +227,7 @@ def test_weights_scale_free_under_powers_of_two(device, k):
     x[0] += 0.5                        # a light change: weights spread over (0, 1)
     valid = (rng.random((S, H, W)) > 0.2).astype(np.uint8)
     valid[(S - 1) // 2] = 1
-    sw = Acceptance(device)
+    sw = Acceptance(any_device)
     w1, c1, _, f1 = sw.run(x, valid)
     w2, c2, _, f2 = sw.run(x * np.float32(2.0 ** k), valid)
     assert np.mean((w1 > 0.01) & (w1 < 0.99)) > 0.02 and np.mean(w1 < 0.5) > 0.05  # not all 0/1
@@ -235,7 +235,7 @@ def test_weights_scale_free_under_powers_of_two(device, k):
     np.testing.assert_array_equal(f2, f1)
 
 
-def test_largest_differences_keep_their_weights(device):
+def test_largest_differences_keep_their_weights(any_device):
     """|d| in [2^127, FLT_MAX]: the scale 2^sexp is 2^128, which is not a float; the kernel
     divides by it as two exact multiplications (via 2^-128, which is one), so the weights follow
     the reference. Spikes of 1.4 2^127 in slot 0 (one per 8 x 8 block: at most one per box):
@@ -246,7 +246,7 @@ def test_largest_differences_keep_their_weights(device):
     x = rng.normal(1.0, 0.1, (S, C, H, W)).astype(np.float32)
     x[0, 0, 4::8, 4::8] = np.float32(1.4 * 2.0 ** 127)
     valid = np.ones((S, H, W), np.uint8)
-    kw, rw = _close(device, x, valid)
+    kw, rw = _close(any_device, x, valid)
     near = np.zeros((H, W), bool)                             # boxes that hold a spike
     for y in range(4, H, 8):
         for xx in range(4, W, 8):

@@ -46,12 +46,16 @@ def _check(device, x, valid, rules="normal", **kw):
     vmax = xa.max(axis=0)
     rng = rs.max - rs.min
     assert np.array_equal(ks.count, rs.count)
-    assert np.array_equal(ks.min, rs.min.astype(np.float32))
-    assert np.array_equal(ks.max, rs.max.astype(np.float32))
+    # a device that flushes reads a denormal sample as 0: min and max are then within FLT_MIN
+    exact = 0.0 if device.keeps_denormals else TINY
+    assert np.all(np.abs(ks.min - rs.min.astype(np.float32)) <= exact)
+    assert np.all(np.abs(ks.max - rs.max.astype(np.float32)) <= exact)
+    # a flushing device reads samples below FLT_MIN as 0 and writes results below it as 0
+    floor = TINY if device.keeps_denormals else 2 * TINY
     for name, got, want, bound in (
-            ("mean", ks.mean, rs.mean, 4 * S * EPS * vmax + TINY),
-            ("var", ks.var, rs.var, 16 * S * EPS * (rs.var + rng ** 2) + TINY),
-            ("blend", kb, rb, 64 * S * S * EPS * rng + 4 * EPS * np.abs(rb) + TINY)):
+            ("mean", ks.mean, rs.mean, 4 * S * EPS * vmax + floor),
+            ("var", ks.var, rs.var, 16 * S * EPS * (rs.var + rng ** 2) + floor),
+            ("blend", kb, rb, 64 * S * S * EPS * rng + 4 * EPS * np.abs(rb) + floor)):
         assert np.all(np.isfinite(got)), name
         err = np.abs(got - want)
         bad = err > bound
@@ -80,18 +84,18 @@ def test_width_rules_and_time_falloff(device, width):
     _check(device, x, valid, width=width, width_scale=1.5, time_sigma=1.5)
 
 
-def test_hdr_dynamic_range_and_no_cancellation(device):
+def test_hdr_dynamic_range_and_no_cancellation(any_device):
     rng = np.random.default_rng(5)
     S, H, W = 5, 6, 7
     x = (10.0 ** rng.uniform(-30, 6, (S, 1, H, W))).astype(np.float32)   # 1e-30 .. 1e6 mixed
     big = (1e6 + rng.normal(0, 1, (S, 1, H, W))).astype(np.float32)      # var ~1 at 1e6
     x = np.concatenate([x, big], axis=1)
-    _, ks, _, rs = _check(device, x, np.ones((S, H, W), np.uint8))
+    _, ks, _, rs = _check(any_device, x, np.ones((S, H, W), np.uint8))
     # The naive E[x^2] - E[x]^2 in float32 would be off by ~eps * 1e12 ~ 1e5 here.
     assert np.allclose(ks.var[1], rs.var[1], rtol=1e-3, atol=1e-3)
 
 
-def test_degenerate_pixels(device):
+def test_degenerate_pixels(any_device):
     S, H, W = 5, 2, 3
     x = np.zeros((S, 2, H, W), np.float32)
     valid = np.ones((S, H, W), np.uint8)
@@ -103,8 +107,8 @@ def test_degenerate_pixels(device):
     valid[:, 1, 1] = 0                        # no valid sample at all -> zeros
     x[:, 1] = np.float16(np.random.default_rng(1).random((S, H, W)) * 100)  # half-rounded
     for mode in ("normal", "goddard"):
-        kb, ks, rb, rs = _check(device, x, valid, mode)
-    kb, ks, _, _ = _check(device, x, valid, "normal")
+        kb, ks, rb, rs = _check(any_device, x, valid, mode)
+    kb, ks, _, _ = _check(any_device, x, valid, "normal")
     assert ks.count[0, 0, 1] == 2 and ks.mean[0, 0, 1] == 1.5
     assert ks.var[0, 0, 0] == 0 and kb[0, 0, 0] == 3.0
     assert ks.count[0, 1, 0] == 1 and ks.var[0, 1, 0] == 0 and kb[0, 1, 0] == 7.0
@@ -134,7 +138,7 @@ def test_blend_resists_an_outlier(device):
     assert abs(kb[0, 0, 0] - 1.0) < 0.05
 
 
-def test_tiny_values_do_not_collapse_to_the_median(device):
+def test_tiny_values_do_not_collapse_to_the_median(any_device):
     """Values all below ~1e-19: the squared deviations used to underflow float32 (std 0, blend =
     the median; seen 2.6e-27 vs the reference's 5.3e-25). The deviations are now scaled before
     squaring, so the blend's bound holds relative to the pixel's own range, without the FLT_MIN
@@ -144,19 +148,53 @@ def test_tiny_values_do_not_collapse_to_the_median(device):
     x = (10.0 ** rng.uniform(-30, -23.3, (S, 1, H, W))).astype(np.float32)      # 1e-30 .. 5e-24
     x = np.concatenate([x, rng.uniform(1e-45, 2e-38, (S, 1, H, W)).astype(np.float32)], axis=1)
     valid = np.ones((S, H, W), np.uint8)
-    kb, ks, rb, rs = _check(device, x, valid)
+    kb, ks, rb, rs = _check(any_device, x, valid)
     rng_ = rs.max - rs.min
     err = np.abs(kb - rb)
-    # float32 denormals (channel 1) hold only ~|v| / 2^-149 bits: allow a few of their ulps
-    assert np.all(err <= 64 * S * S * EPS * rng_ + 4 * EPS * np.abs(rb) + 8 * 2.0 ** -149), err.max()
+    # float32 denormals (channel 1) hold only ~|v| / 2^-149 bits: allow a few of their ulps; a
+    # device that flushes reads them as 0 (within FLT_MIN)
+    floor = 8 * 2.0 ** -149 if any_device.keeps_denormals else 2 * TINY
+    assert np.all(err <= 64 * S * S * EPS * rng_ + 4 * EPS * np.abs(rb) + floor), err.max()
+    # channel 0 is normal numbers: relative 1e-5 on either device (the scaled squares)
     assert np.all(np.abs(kb[0] - rb[0]) <= 1e-5 * np.abs(rb[0])), np.abs(kb[0] / rb[0] - 1).max()
     # the float32 var plane cannot hold these variances (below FLT_MIN): it stores their float32
-    # rounding, a denormal or 0, which is what stage 4 reads
-    np.testing.assert_array_equal(ks.var[0], rs.var[0].astype(np.float32))
+    # rounding, a denormal or 0 (a flushing device: 0), which is what stage 4 reads
+    if any_device.keeps_denormals:
+        np.testing.assert_array_equal(ks.var[0], rs.var[0].astype(np.float32))
+    else:
+        assert np.all(ks.var[0] == np.where(np.abs(rs.var[0]) < TINY, 0, rs.var[0].astype(np.float32)))
+
+
+HUGE = np.array([2.0 ** 127, 3e38, np.finfo(np.float32).max], np.float32)
+
+
+@pytest.mark.parametrize("rules", ["normal", "goddard"])
+def test_values_up_to_flt_max_stay_finite(any_device, rules):
+    """2^127, 3e38 and FLT_MAX samples, alone, mixed with each other and with ordinary values:
+    the blend's scale 2^(ilogb + 1) was 2^128 = +Inf there (issue 28). Pixels whose largest
+    |v| is 2^112 or more are computed on v 2^-24 and scaled back; var saturates at FLT_MAX (the
+    reference's float32 store, reference.temporal_blend.stored). All outputs finite and within
+    the bounds of _check; a window of one repeated huge value comes back as that value."""
+    rng = np.random.default_rng(23)
+    S, C, H, W = 5, 3, 4, 18
+    x = HUGE[rng.integers(0, 3, (S, C, H, W))] * rng.uniform(0.5, 1.0, (S, C, H, W))
+    x[:, :, 0] = HUGE[rng.integers(0, 3, (S, C, W))]                    # exactly the three
+    x[:, 1, 1] = rng.normal(1.0, 0.1, (S, W))                           # with ordinary values
+    x[:, 1, 1, ::3] = HUGE[2]
+    x[:, 2, 2] = HUGE[np.arange(W) % 3][None] * np.ones((S, 1))           # repeated values
+    x = x.astype(np.float32)
+    valid = (rng.random((S, H, W)) < 0.85).astype(np.uint8)
+    valid[(S - 1) // 2] = 1
+    kb, ks, rb, rs = _check(any_device, x, valid, rules)
+    for a in (kb, *ks):
+        assert np.all(np.isfinite(a))
+    if rules == "normal":
+        np.testing.assert_array_equal(kb[2, 2], x[0, 2, 2])
+        assert ks.var.max() == np.finfo(np.float32).max
 
 
 @pytest.mark.parametrize("k", [-100, -60, 60, 100])
-def test_blend_scales_exactly_by_powers_of_two(device, k):
+def test_blend_scales_exactly_by_powers_of_two(any_device, k):
     """Scaling every sample by 2^k scales the blend and mean by 2^k bit for bit (the square-free
     deviations and the power-of-two scale of the kernel): 2^-100 made d * d underflow and 2^100
     overflow before."""
@@ -166,7 +204,7 @@ def test_blend_scales_exactly_by_powers_of_two(device, k):
     valid = (rng.random((S, H, W)) < 0.8).astype(np.uint8)
     valid[(S - 1) // 2] = 1
     f = np.float32(2.0 ** k)
-    tb = TemporalBlend(device)
+    tb = TemporalBlend(any_device)
     b1, s1 = tb.run(x, valid)
     b2, s2 = tb.run(x * f, valid)
     np.testing.assert_array_equal(b2, b1 * f)

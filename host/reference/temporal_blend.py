@@ -39,6 +39,9 @@ Range of the squares
   The float32 var plane still cannot hold a variance below FLT_MIN (std < ~1.1e-19): the device
   stores its float32 rounding, a denormal or 0 (std < ~2.6e-23), and stage 4 passes a pixel with
   var 0 through unfiltered and skips it as a neighbour; the blend keeps the true std.
+  At the other end the var plane saturates at FLT_MAX (:func:`stored`), and a pixel whose
+  largest counted |v| is 2^112 or more is computed by the kernel on v 2^-24 (exact) and scaled
+  back, so that offsets and sums stay finite up to FLT_MAX: no Inf for finite input.
 """
 from __future__ import annotations
 
@@ -46,6 +49,7 @@ import numpy as np
 
 from quieten.method import (ACCEPT, DEFAULT_SCALE, DEFAULT_WIDTH, MAD_TO_SIGMA,  # noqa: F401
                             MIN_COUNT, STAT_FIELDS, WIDTH_RULES, Stats)
+FLT_MAX = float(np.finfo(np.float32).max)
 # The C++ starts its running max at std::numeric_limits<double>::min().
 REF_MAX_START = np.finfo(np.float64).tiny
 
@@ -143,10 +147,17 @@ def temporal_blend(samples: np.ndarray, valid: np.ndarray, *, rules: str = "norm
     std = np.sqrt(np.where(n > 0, np.where(m, (v - mean) ** 2, 0.0).sum(axis=0) / np.maximum(n, 1), 0.0))
     h = blend_width(v, m, med, width, width_scale, std)
     t, w = _gaussian_blend(v, m, n, med, h, time_sigma, return_weights=True)
+    stats = stored(stats)
     if not len(aov_map):
         return t, stats
     ta, sa = apply_to_aovs(v_all[:, cw:], w, m, aov_map)
     return np.concatenate([t, ta]), Stats(*(np.concatenate([a, b]) for a, b in zip(stats, sa)))
+
+
+def stored(stats: Stats) -> Stats:
+    """The statistics as the float32 stats buffer holds them: a variance above FLT_MAX (values
+    past ~1.8e19 apart) saturates at FLT_MAX, the largest float32 (no Inf for finite input)."""
+    return stats._replace(var=np.minimum(stats.var, FLT_MAX))
 
 
 def apply_to_aovs(a, w, m, aov_map):
@@ -233,7 +244,7 @@ def temporal_blend_weighted(samples, weights, centre, noise_var, *, width: str =
                             return_weights=True)
     var = np.where(st.count < min_count, np.asarray(noise_var, np.float64)[:cw], st.var)
     var = np.where(st.count > 0, var, 0.0)
-    stats = Stats(st.count, st.mean, var, st.min, st.max)
+    stats = stored(Stats(st.count, st.mean, var, st.min, st.max))
     if len(aov_map):
         ta, sa = apply_to_aovs(v_all[:, cw:], wt, m, aov_map)
         t = np.concatenate([t, ta])
