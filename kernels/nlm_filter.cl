@@ -653,6 +653,7 @@ __kernel void nlm_finish(__global const float *u, __global const float *sd,
         const size_t row = PIX(c, y, 0, H, W);
         const floatN up = lanes_clamped(u + row, x, W);
         const floatN f = lanes_clamped(V + row, x, W) / Zs;
-        lanes_store(out + row, x, W, select(up, f, lanes_finite(up) & noisy));
+        /* a weighted sum past FLT_MAX (values near it, issue 28): the centre, unfiltered */
+        lanes_store(out + row, x, W, select(up, f, lanes_finite(up) & noisy & lanes_finite(f)));
     }
 }

@@ -203,16 +203,18 @@ def test_weighted_blend_matches_reference(device, shape):
     assert np.all(rs.var[few & (rs.count > 0)] == nv.astype(np.float64)[few & (rs.count > 0)])
 
 
-def test_denormal_samples_keep_their_weights(any_device):
+def test_denormal_samples_keep_their_weights(device):
     """Denormal-sized samples: the box variance of frame differences used to underflow float32
     to 0, so every non-centre sample was rejected (confidence 1 instead of 5). d and e are now
-    scaled by the box's largest |d| before squaring."""
+    scaled by the box's largest |d| before squaring. Not run with denormals flushed: such a
+    device reads these samples as 0, and their luminance differences are denormal (a known
+    limit, docs/robustness.md)."""
     rng = np.random.default_rng(31)
     S, C, H, W = 5, 3, 14, 18
     x = rng.uniform(1e-45, 2e-38, (S, C, H, W)).astype(np.float32)
     valid = np.ones((S, H, W), np.uint8)
-    kw, rw = _close(any_device, x, valid)
-    (_, _, _, kf), (_, _, _, rf) = _run(any_device, x, valid)
+    kw, rw = _close(device, x, valid)
+    (_, _, _, kf), (_, _, _, rf) = _run(device, x, valid)
     assert rf.min() > 4.0              # the reference keeps (nearly) all 5 samples
     assert np.all(np.abs(kf - rf) <= 1e-5 * S)
 

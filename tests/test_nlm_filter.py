@@ -209,8 +209,8 @@ def test_odd_sizes(device, shape):
 
 
 @pytest.mark.parametrize("case", ["hdr", "tiny", "zeros", "zero_var", "one_sample", "nonfinite",
-                                  "inf_var", "denormal"])
-def test_adversarial(device, case):
+                                  "inf_var", "denormal", "huge", "huge_isolated"])
+def test_adversarial(any_device, case):
     rng = np.random.default_rng(5)
     C, H, W = 3, 12, 29
     b, cnt, var = _random(rng, C, H, W)
@@ -240,8 +240,17 @@ def test_adversarial(device, case):
     elif case == "denormal":
         b = (b * 1e-39).astype(np.float32)
         var[:] = 0
+    elif case.startswith("huge"):   # 2^127, 3e38, FLT_MAX (issue 28): weighted sums overflow
+        huge = np.array([2.0 ** 127, 3e38, np.finfo(np.float32).max], np.float32)
+        if case == "huge":
+            b = huge[rng.integers(0, 3, (C, H, W))]
+            var = np.full((C, H, W), np.finfo(np.float32).max, np.float32)   # stage 3 saturated
+        else:
+            b[1, 6, ::3] = huge[np.arange(10) % 3]
     for vw in (1, 16):
-        got, want = _check(device, b, cnt, var, vector_width=vw, firefly=2.0)
+        got, want = _check(any_device, b, cnt, var, vector_width=vw, firefly=2.0)
+        if case.startswith("huge"):
+            assert np.isfinite(got).all()
     if case == "nonfinite":   # a centre that is not finite is left as it is, the rest is finite
         assert np.isnan(got[0, 3, 4]) and got[1, 8, 20] == np.inf and got[2, 0, 0] == -np.inf
         assert np.isfinite(got).sum() == got.size - 3 - 3

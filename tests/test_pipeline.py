@@ -174,3 +174,29 @@ def test_temp_files_of_a_killed_run_are_cleaned(pan_shot, tmp_path, device):
     os.utime(other, (old, old))
     denoise(Settings(input=str(paths["noisy"]), output=str(out), frames="2"), device=device)
     assert not stale.exists() and other.exists()
+
+
+def test_values_up_to_flt_max_stay_finite_and_pass_through(tmp_path, device):
+    """Issue 28: 2^127, 3e38 and FLT_MAX pixels (float32 EXR holds them; half does not) came out
+    +Inf, even with --radius 0 --no-spatial (stage 3's scale 2^(ilogb + 1) was 2^128). Every
+    output is finite with the defaults, and radius 0 without stage 4 returns every pixel bit
+    for bit."""
+    shot = synthetic.make_shot(32, 24, 3, camera="pan", spp=8, seed=7)
+    huge = np.array([2.0 ** 127, 3e38, np.finfo(np.float32).max], np.float32)
+    for t in range(3):
+        shot.noisy[t][:, 5, 3:9] = huge[(np.arange(6) + t) % 3]          # isolated, each kind
+        shot.noisy[t][:, 12:16, 20:24] = huge[t]                         # a block of one kind
+        shot.noisy[t][1, 18, 2:30:3] = huge[2]                           # one channel only
+    paths = shot.write(tmp_path / "in", "h.####.exr", layout="simple")
+    out = tmp_path / "o.####.exr"
+    res = denoise(Settings(input=str(paths["noisy"]), output=str(out), ident="Pref",
+                           motion="motion"), device=device)
+    assert res.complete
+    for f in res.written:
+        assert np.isfinite(_read(out, f)).all(), f
+    same = tmp_path / "r0.####.exr"
+    res = denoise(Settings(input=str(paths["noisy"]), output=str(same), radius=0, spatial=False),
+                  device=device)
+    for f in res.written:
+        got = _read(same, f)[:3]
+        np.testing.assert_array_equal(got.view(np.uint32), shot.noisy[f - 1].view(np.uint32))

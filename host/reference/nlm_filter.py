@@ -232,7 +232,9 @@ def nlm_filter(blend, count, var, *, search: int = 4, patch: int = 2, k: float =
             V = V + np.where(w[None] > 0, w[None] * uq, 0.0)
     out = V / Z[None]
     noisy = np.any(np.sqrt(vs) != 0, axis=0)[None]   # as the kernel tests its sd plane
-    out = np.where(np.isfinite(u_all) & noisy, out, u_all)
+    # a weighted sum past FLT_MAX (values near it) cannot be held by the float32 kernel: the
+    # centre passes through unfiltered there, finite (issue 28)
+    out = np.where(np.isfinite(u_all) & noisy & (np.abs(V) <= FLT_MAX), out, u_all)
     return (out, np.stack(weights)) if return_weights else out
 
 
