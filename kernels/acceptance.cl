@@ -315,7 +315,19 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
     const floatN nf = convert_floatN(nrep);
     floatN yc = (floatN)(0.0f);
     for (int c = 0; c < NC; ++c) {
-        const floatN rep = select((floatN)(0.0f), fill[c] / nf, nrep > 0);
+        floatN rep = select((floatN)(0.0f), fill[c] / nf, nrep > 0);
+        const intN over = (ok_r == 0) & !lanes_finite(rep);
+        if (lanes_any(over)) {
+            /* rare: the sum of samples near FLT_MAX overflowed (issue 28); again on v 2^-6
+             * (NS <= 64 slots), exact, and back, saturating at FLT_MAX */
+            floatN fs = (floatN)(0.0f);
+            for (int s = 0; s < NS; ++s) {
+                if (s == r) continue;
+                const intN u = SW_MASK(SW_UROW(s, y), x);
+                fs += select((floatN)(0.0f), SW_LOAD(SW_CROW(s, c, y), x) * 0x1p-6f, u);
+            }
+            rep = select(rep, clamp((fs / nf) * 0x1p6f, -FLT_MAX, FLT_MAX), over);
+        }
         cen[c] = select(rep, SW_LOAD(SW_CROW(r, c, y), x), ok_r);
         if (c < NCW) yc += cen[c];
     }

@@ -347,3 +347,21 @@ def test_vector_widths_and_row_tails(device, W, vw):
         np.testing.assert_allclose(b[3], a[3], rtol=16 * EPS * S, atol=16 * EPS)
     with pytest.raises(ValueError):
         Acceptance(device, vector_width=3)
+
+
+def test_values_up_to_flt_max_finite_and_bounded(any_device):
+    """2^127, 3e38 and FLT_MAX samples (issue 28): every output finite, weights in [0, 1]; a
+    repaired centre is a mean of finite samples, so within their range. (A box whose luminance
+    or sum of differences overflows float32 gives its sample weight 0: rejected, finite.)"""
+    rng = np.random.default_rng(13)
+    S, C, H, W = 5, 3, 10, 19
+    huge = np.array([2.0 ** 127, 3e38, np.finfo(np.float32).max], np.float32)
+    x = huge[rng.integers(0, 3, (S, C, H, W))]
+    x[:, :, 6:] = rng.normal(1.0, 0.1, (S, C, H - 6, W))
+    x[2, :, 3, 4] = np.nan                         # a centre repaired from huge samples
+    valid = np.ones((S, H, W), np.uint8)
+    (kw, kc, kn, kf), _ = _run(any_device, x.astype(np.float32), valid)
+    for a in (kw, kc, kn, kf):
+        assert np.all(np.isfinite(a))
+    assert np.all((kw >= 0) & (kw <= 1))
+    assert huge[0] <= kc[0, 3, 4] <= huge[2]

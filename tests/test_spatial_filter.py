@@ -17,6 +17,7 @@ import pytest
 from quieten.reference.spatial_filter import spatial_filter
 from quieten.reference.temporal_blend import temporal_blend
 from quieten.stages.spatial_filter import SpatialFilter
+from quieten.stages.temporal_blend import TemporalBlend
 
 EPS = float(np.finfo(np.float32).eps)
 
@@ -402,3 +403,21 @@ def test_texture_term_is_checked(device):
                        texture=3.0)
     with pytest.raises(ValueError):
         spatial_filter(x, np.ones((5, 4, 4), np.uint8), st, b, texture=float("nan"))
+
+
+def test_values_up_to_flt_max_stay_finite(any_device):
+    """2^127, 3e38 and FLT_MAX samples (issue 28) fed through the device's own stage 3 (var
+    saturated at FLT_MAX): every output finite. Where the weighted deviations summed past
+    FLT_MAX the filter leaves the pixel at its mean (its non-finite guard); outputs lie within
+    the samples' range."""
+    rng = np.random.default_rng(41)
+    S, C, H, W = 5, 2, 9, 20
+    huge = np.array([2.0 ** 127, 3e38, np.finfo(np.float32).max], np.float32)
+    x = huge[rng.integers(0, 3, (S, C, H, W))]
+    x[:, 1, ::2] = rng.gamma(2, 0.5, (S, (H + 1) // 2, W))
+    valid = np.ones((S, H, W), np.uint8)
+    blend, stats = TemporalBlend(any_device).run(x, valid)
+    for kw in (dict(), dict(texture=3.0), dict(rules="goddard")):
+        out = SpatialFilter(any_device, K=5, **kw).run(x, valid, stats, blend)
+        assert np.isfinite(out).all(), kw
+        assert np.all((out >= x.min() * (1 - 1e-6)) & (out <= x.max())), kw

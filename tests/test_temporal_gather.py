@@ -302,3 +302,19 @@ def test_vector_widths_and_row_tails(device, W, vw):
                 np.testing.assert_array_equal(a[1], ref[1])
     with pytest.raises(ValueError):
         TemporalGather(device, vector_width=3)
+
+
+def test_values_up_to_flt_max(any_device):
+    """2^127, 3e38 and FLT_MAX values (issue 28) traced along a sub-pixel pan: the bilinear
+    weights are a convex combination, so the float32 interpolation stays finite and within the
+    reference's bound, with and without denormals."""
+    rng = np.random.default_rng(19)
+    S, C, H, W = 5, 3, 9, 17
+    values, fw, bw, idn = _inputs(rng, S=S, C=C, H=H, W=W)
+    huge = np.array([2.0 ** 127, 3e38, np.finfo(np.float32).max], np.float32)
+    values = huge[rng.integers(0, 3, values.shape)]
+    values[:, 1, 3] = 1.0                      # ordinary values beside them
+    for bil in (False, True):
+        out = _compare(any_device, (values, np.ones(S, bool), fw, None, bw, None, idn),
+                       bilinear=bil, mode="distance")
+        assert np.isfinite(out[0]).all()
