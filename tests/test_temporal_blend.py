@@ -159,6 +159,12 @@ def test_tiny_values_do_not_collapse_to_the_median(any_device):
     assert np.all(np.abs(kb[0] - rb[0]) <= 1e-5 * np.abs(rb[0])), np.abs(kb[0] / rb[0] - 1).max()
     # the float32 var plane cannot hold these variances (below FLT_MIN): it stores their float32
     # rounding, a denormal or 0 (a flushing device: 0), which is what stage 4 reads
+    # normal numbers just above FLT_MIN whose offsets are denormals (1.3e-38 - 1.2e-38): on a
+    # device that flushes they are computed on v 2^64, so the blend holds relative to the range
+    y = rng.uniform(1.2e-38, 1.5e-38, (S, 1, H, W)).astype(np.float32)
+    yb, _ = TemporalBlend(any_device).run(y, valid)
+    rb_y, rs_y = temporal_blend(y.astype(np.float64), valid)
+    assert np.all(np.abs(yb - rb_y) <= 64 * S * S * EPS * (rs_y.max - rs_y.min) + 4 * EPS * np.abs(rb_y))
     if any_device.keeps_denormals:
         np.testing.assert_array_equal(ks.var[0], rs.var[0].astype(np.float32))
     else:
