@@ -86,8 +86,10 @@ inline intN sw_exp2_above(floatN a)
 inline void sw_inv_pow2(intN e, floatN *a, floatN *b)
 {
     const intN k = -e;
-    *a = ldexp((floatN)(1.0f), max(k - 127, (intN)(0)));
-    *b = ldexp((floatN)(1.0f), min(k, (intN)(127)));
+    /* e = 127, 128 (|x| from 2^126 to FLT_MAX): 2^-127, 2^-128 are denormals, 0 on a device that
+     * flushes, so a = 2^(k + 126) (x a stays normal, exact) and b = 2^-126 */
+    *a = ldexp((floatN)(1.0f), max(k - 127, (intN)(0)) + min(k + 126, (intN)(0)));
+    *b = ldexp((floatN)(1.0f), clamp(k, (intN)(-126), (intN)(127)));
 }
 
 /* Half the smaller of the mean squared horizontal and vertical neighbour differences, from their
@@ -319,7 +321,19 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
     const floatN nf = convert_floatN(nrep);
     floatN yc = (floatN)(0.0f);
     for (int c = 0; c < NC; ++c) {
-        const floatN rep = select((floatN)(0.0f), fill[c] / nf, nrep > 0);
+        floatN rep = select((floatN)(0.0f), fill[c] / nf, nrep > 0);
+        const intN over = (ok_r == 0) & !lanes_finite(rep);
+        if (lanes_any(over)) {
+            /* rare: the sum of samples near FLT_MAX overflowed (issue 28); again on v 2^-6
+             * (NS <= 64 slots), exact, and back, saturating at FLT_MAX */
+            floatN fs = (floatN)(0.0f);
+            for (int s = 0; s < NS; ++s) {
+                if (s == r) continue;
+                const intN u = SW_MASK(SW_UROW(s, y), x);
+                fs += select((floatN)(0.0f), SW_LOAD(SW_CROW(s, c, y), x) * 0x1p-6f, u);
+            }
+            rep = select(rep, clamp((fs / nf) * 0x1p6f, -FLT_MAX, FLT_MAX), over);
+        }
         cen[c] = select(rep, SW_LOAD(SW_CROW(r, c, y), x), ok_r);
         if (c < NCW) yc += cen[c];
     }
