@@ -332,7 +332,9 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
                 const intN u = SW_MASK(SW_UROW(s, y), x);
                 fs += select((floatN)(0.0f), SW_LOAD(SW_CROW(s, c, y), x) * 0x1p-6f, u);
             }
-            rep = select(rep, clamp((fs / nf) * 0x1p6f, -FLT_MAX, FLT_MAX), over);
+            /* an Inf or NaN among the samples (light AOVs) stays what the plain mean gives */
+            rep = select(rep, clamp((fs / nf) * 0x1p6f, -FLT_MAX, FLT_MAX),
+                         over & lanes_finite(fs));
         }
         cen[c] = select(rep, SW_LOAD(SW_CROW(r, c, y), x), ok_r);
         if (c < NCW) yc += cen[c];
