@@ -35,7 +35,8 @@
  * only, the weights are applied to every channel, and nlm_prepare (z = the weighting
  * channels) cuts an AOV channel by the same factor cap / u0 as its weighting channel where that
  * is cut and positive (left uncut elsewhere): so the filter stays linear in each AOV. NA = 0
- * builds today's kernels.
+ * builds today's kernels. NLM_JOINT (below) 1 or 2: the distance also reads each AOV channel,
+ * normalised by its own noise; the weights stay one set for every channel (one operator).
  */
 #ifndef VW
 #define VW 16
@@ -50,6 +51,22 @@
 #define NA 0
 #endif
 #define NCW (NC - NA)
+/* NLM_JOINT (--aov-distance, light AOVs only): 0 the distance of the weighting channels alone
+ * (beauty); 1 the mean of every channel's term, each AOV channel normalised by its own noise
+ * (stage 3's AOV_STATS planes) (mean); 2 the largest of the passes' own channel means (the
+ * beauty's and each AOV's, NCW channels each, in order) (max). NDC: the channels whose terms
+ * the distance reads. */
+#ifndef NLM_JOINT
+#define NLM_JOINT 0
+#endif
+#if NLM_JOINT == 0
+#define NDC NCW
+#else
+#define NDC NC
+#endif
+#if NLM_JOINT == 2 && NA % NCW != 0
+#error "NLM_JOINT 2 needs each AOV to have the NCW channels of its pass"
+#endif
 #ifndef PATCH
 #error "PATCH (the patch radius) must be defined"
 #endif
@@ -194,7 +211,27 @@ __kernel void nlm_prepare(__global const float *blend, __global const float *sta
         const floatN a0 = lanes_clamped(blend + ra, x, W);
         const floatN ua = select(a0, a0 * f, scale);
         lanes_store(u_out + ra, x, W, ua);
+#if NLM_JOINT
+        /* the AOV's own noise (its stats planes, AOV_STATS): step 1 as for c */
+        floatN sa = (floatN)(0.0f);
+        for (int dy = -1; dy <= 1; ++dy) {
+            const int yj = y + dy;
+            if (yj < 0 || yj >= H) continue;
+            const size_t rj = PIX(NCW + j, yj, 0, H, W);
+            for (int dx = -1; dx <= 1; ++dx) {
+                const int xj = x + dx;
+                const intN inx = ((xj + lane) >= 0) & ((xj + lane) < W);
+                const floatN vr = nlm_blend_var(lanes_clamped(stats + rj, xj, W),
+                                                lanes_clamped(stats + 2 * plane + rj, xj, W));
+                sa += select((floatN)(0.0f), vr, inx);
+            }
+        }
+        const floatN sda = sqrt(sa / n);
+        lanes_store(sd_out + ra, x, W, sda);
+        lanes_store(sc_out + ra, x, W, nlm_scale(fmax(fabs(ua), sda)));
+#else
         lanes_store(sd_out + ra, x, W, (floatN)(0.0f));   /* not read: the noise is c's */
+#endif
         lanes_store(V + ra, x, W, ua);
     }
 #endif
@@ -243,21 +280,34 @@ inline floatN nlm_term(floatN upc, floatN spc, floatN cpc, floatN uq, floatN sq,
 /* The channel mean of the terms, +inf where not finite (what the D plane holds). */
 inline floatN nlm_mean(floatN acc)
 {
-    const floatN Dm = acc * (1.0f / (float)NCW);
+    const floatN Dm = acc * (1.0f / (float)(NLM_JOINT == 1 ? NC : NCW));
     return select((floatN)(INFINITY), Dm, lanes_finite(Dm));
 }
+/* The distance of the terms t of channels c = 0 .. NDC - 1, added in that order:
+ * NLM_D_BEGIN; NLM_D_ADD(c, t) each; NLM_D_END is D. Max: per pass its mean (+inf where not
+ * finite), the largest of them. */
+#if NLM_JOINT == 2
+#define NLM_D_BEGIN floatN acc = (floatN)(-INFINITY), accp = (floatN)(0.0f);
+#define NLM_D_ADD(c, t) { accp += (t);                                                         \
+        if ((c) % NCW == NCW - 1) { acc = fmax(acc, nlm_mean(accp)); accp = (floatN)(0.0f); } }
+#define NLM_D_END acc
+#else
+#define NLM_D_BEGIN floatN acc = (floatN)(0.0f);
+#define NLM_D_ADD(c, t) acc += (t);
+#define NLM_D_END nlm_mean(acc)
+#endif
 
 /* The distances of one work-item's pixels to the offsets (dy, dx) of the row, read by LOAD. */
 #define NLM_DISTANCE_ROW(LOAD)                                                                 \
     for (int dx = -R; dx <= R; ++dx) {                                                         \
         if (!NLM_IN_WINDOW(dy, dx) || (dx == 0 && dy == 0)) continue;  /* the centre: weight 1 */\
-        floatN acc = (floatN)(0.0f);                                                           \
-        _Pragma("unroll") for (int c = 0; c < NCW; ++c) {                                      \
+        NLM_D_BEGIN                                                                            \
+        _Pragma("unroll") for (int c = 0; c < NDC; ++c) {                                      \
             const size_t rq = PIX(c, yq, 0, H, W);                                             \
-            acc += nlm_term(up[c], sp[c], cp[c], LOAD(u + rq, x + dx), LOAD(sd + rq, x + dx),  \
-                            LOAD(scale + rq, x + dx), k2);                                     \
+            NLM_D_ADD(c, nlm_term(up[c], sp[c], cp[c], LOAD(u + rq, x + dx),                   \
+                                  LOAD(sd + rq, x + dx), LOAD(scale + rq, x + dx), k2))        \
         }                                                                                      \
-        lanes_store(D + PIX(dx + R, y, 0, H, W), x, W, nlm_mean(acc));                         \
+        lanes_store(D + PIX(dx + R, y, 0, H, W), x, W, NLM_D_END);                             \
     }
 
 /* Step 3 for the window's offsets (dy, dx) of one row: D_o(x) = mean over the channels of t_c (+inf
@@ -274,8 +324,8 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
     const int yq = clamp_index(y + dy, H);
-    floatN up[NCW], sp[NCW], cp[NCW];
-    for (int c = 0; c < NCW; ++c) {
+    floatN up[NDC], sp[NDC], cp[NDC];
+    for (int c = 0; c < NDC; ++c) {
         const size_t rp = PIX(c, y, 0, H, W);
         up[c] = lanes_clamped(u + rp, x, W);
         sp[c] = lanes_clamped(sd + rp, x, W);
@@ -520,7 +570,7 @@ __kernel void nlm_tile(__global const float *u, __global const float *sd,
     const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
     const intN lane = lanes_iota();
     floatN ring[(2 * MAX_SEARCH + 1) * (2 * F + 1) * NLM_NV];
-    floatN up[NCW], sp[NCW], cp[NCW];
+    floatN up[NDC], sp[NDC], cp[NDC];
     /* a row's last work-item: its vectors past the row are neither computed nor used (0) */
     for (int o = 0; o < 2 * R + 1; ++o)
         for (int t = 0; t < 2 * F + 1; ++t)
@@ -534,7 +584,7 @@ __kernel void nlm_tile(__global const float *u, __global const float *sd,
                 if (j >= nj) break;
                 const int xs = x - F + j * VW;
                 if (xs - R >= 0 && xs + VW - 1 + R < W) {
-                    for (int c = 0; c < NCW; ++c) {
+                    for (int c = 0; c < NDC; ++c) {
                         const size_t rp = PIX(c, y, 0, H, W);
                         up[c] = lanes_load(u + rp, xs);
                         sp[c] = lanes_load(sd + rp, xs);
@@ -542,17 +592,17 @@ __kernel void nlm_tile(__global const float *u, __global const float *sd,
                     }
                     for (int dx = -R; dx <= R; ++dx) {
                         if (!NLM_IN_WINDOW(dy, dx) || (dx == 0 && dy == 0)) continue;
-                        floatN acc = (floatN)(0.0f);
-                        _Pragma("unroll") for (int c = 0; c < NCW; ++c) {
+                        NLM_D_BEGIN
+                        _Pragma("unroll") for (int c = 0; c < NDC; ++c) {
                             const size_t rq = PIX(c, yq, 0, H, W);
-                            acc += nlm_term(up[c], sp[c], cp[c], lanes_load(u + rq, xs + dx),
-                                            lanes_load(sd + rq, xs + dx),
-                                            lanes_load(scale + rq, xs + dx), k2);
+                            NLM_D_ADD(c, nlm_term(up[c], sp[c], cp[c], lanes_load(u + rq, xs + dx),
+                                                  lanes_load(sd + rq, xs + dx),
+                                                  lanes_load(scale + rq, xs + dx), k2))
                         }
-                        NLM_RING(dx + R, r, j) = nlm_mean(acc);
+                        NLM_RING(dx + R, r, j) = NLM_D_END;
                     }
                 } else {   /* a row's first and last vectors: per-lane clamped pixels */
-                    for (int c = 0; c < NCW; ++c) {
+                    for (int c = 0; c < NDC; ++c) {
                         const size_t rp = PIX(c, y, 0, H, W);
                         up[c] = lanes_clamped(u + rp, xs, W);
                         sp[c] = lanes_clamped(sd + rp, xs, W);
@@ -560,15 +610,15 @@ __kernel void nlm_tile(__global const float *u, __global const float *sd,
                     }
                     for (int dx = -R; dx <= R; ++dx) {
                         if (!NLM_IN_WINDOW(dy, dx) || (dx == 0 && dy == 0)) continue;
-                        floatN acc = (floatN)(0.0f);
-                        _Pragma("unroll") for (int c = 0; c < NCW; ++c) {
+                        NLM_D_BEGIN
+                        _Pragma("unroll") for (int c = 0; c < NDC; ++c) {
                             const size_t rq = PIX(c, yq, 0, H, W);
-                            acc += nlm_term(up[c], sp[c], cp[c],
-                                            nlm_offset_clamped(u + rq, xs, dx, W),
-                                            nlm_offset_clamped(sd + rq, xs, dx, W),
-                                            nlm_offset_clamped(scale + rq, xs, dx, W), k2);
+                            NLM_D_ADD(c, nlm_term(up[c], sp[c], cp[c],
+                                                  nlm_offset_clamped(u + rq, xs, dx, W),
+                                                  nlm_offset_clamped(sd + rq, xs, dx, W),
+                                                  nlm_offset_clamped(scale + rq, xs, dx, W), k2))
                         }
-                        NLM_RING(dx + R, r, j) = nlm_mean(acc);
+                        NLM_RING(dx + R, r, j) = NLM_D_END;
                     }
                 }
             }

@@ -21,7 +21,10 @@
  *              underflow, 0 where none): linear in the AOV (reference:
  *              temporal_blend(..., aov_map=...)). An AOV channel's stats planes are not
  *              written: nothing reads them (stage 4 takes its noise from the weighting
- *              channels), and the stores would be most of an AOV's cost here
+ *              channels), and the stores would be most of an AOV's cost here; with
+ *              AOV_STATS 1 (stage 4's joint distance, --aov-distance mean/max) its count and
+ *              var planes are written: the samples it took, their population variance (the
+ *              weighting channel's noise_var where fewer than MIN_COUNT)
  *   WEIGHTED   1 (normal mode): the acceptance of kernels/acceptance.cl (weights, repaired
  *              centre, noise variance; reference: temporal_blend_weighted): counted = weight >=
  *              ACCEPT, the blend weights times the acceptance weight, var = noise_var below
@@ -49,6 +52,9 @@
 #define MIN_COUNT 3
 #ifndef NA
 #define NA 0
+#endif
+#ifndef AOV_STATS
+#define AOV_STATS 0
 #endif
 
 #define MAD_TO_SIGMA 1.482602218505602f
@@ -377,6 +383,24 @@ __kernel void temporal_blend(TB_ARGS)
         const floatN ab = select(am, swa / sw, sw > 0.0f);
         lanes_store(blend + PIX(ca, y, 0, H, W), x, W,
                     select(ab, clamp(ab * (floatN)(TB_UP), -FLT_MAX, FLT_MAX), abig));
+#if AOV_STATS
+        /* the AOV's own noise for stage 4's joint distance: count, and the population variance
+         * of the samples it took (c's below MIN_COUNT: the spatial estimate of its pass) */
+        floatN d2 = zero;
+        for (int s = 0; s < NS; ++s) {
+            const floatN dv = av[s] * adown - am;
+            d2 += select(zero, dv * dv, use[s] & lanes_finite(av[s] * adown));
+        }
+        floatN avar = select(zero, d2 / na, na > 0.0f);
+        avar = select(avar, (avar * (floatN)(TB_UP)) * (floatN)(TB_UP), abig);
+        avar = fmin(avar, FLT_MAX);
+#if WEIGHTED
+        avar = select(avar, lanes_clamped(noise_var + PIX(c, y, 0, H, W), x, W),
+                      (na < (float)MIN_COUNT) & (na > 0.0f));
+#endif
+        lanes_store(stats + RING(0, ca, y, 0, C, H, W), x, W, na);
+        lanes_store(stats + RING(2, ca, y, 0, C, H, W), x, W, avar);
+#endif
     }
 #endif
 }

@@ -61,6 +61,16 @@ channel j following weighting channel aov_map[j] (one of the first CW). Steps 1,
 channel j by the factor cap / u0 of its weighting channel where that channel is cut and u0 > 0
 (uncut elsewhere), never by a guard of its own; step 6 applies the same weights to it. For
 fixed main-pass inputs the output is therefore linear in each AOV.
+
+Joint distance (``joint``, --aov-distance; AOV channels then have their own count and var,
+quieten.reference.temporal_blend apply_to_aovs aov_stats): step 1 gives each AOV channel its
+own vs, and step 3's D_o reads every pass, each channel's t_c normalised by its own noise:
+``'beauty'`` the mean over the weighting channels (the above), ``'mean'`` the mean over all C
+channels, ``'max'`` the largest of the passes' own means (the beauty's CW channels, then each
+AOV's CW channels in order; +inf where one is not finite). The weights stay one set for every
+channel: the same operator is applied to every pass, so passes that add up still do (not
+linear in an AOV any more: its values shape the weights). Step 6's "no noise" test still reads
+the weighting channels.
 """
 from __future__ import annotations
 
@@ -94,9 +104,10 @@ def _box_mean3(a: np.ndarray) -> np.ndarray:
     return s / n
 
 
-def prepare(blend, count, var, firefly: float = 0.0, aov_map=()):
+def prepare(blend, count, var, firefly: float = 0.0, aov_map=(), aov_noise: bool = False):
     """Steps 1-2: (u, vs), each (C, H, W) float64 (with ``aov_map``: u of every channel, vs of
-    the weighting channels)."""
+    the weighting channels; with ``aov_noise`` too vs of the AOV channels from their own count
+    and var)."""
     if len(aov_map):
         b = np.asarray(blend, np.float64)
         cw = b.shape[0] - len(aov_map)
@@ -108,6 +119,9 @@ def prepare(blend, count, var, firefly: float = 0.0, aov_map=()):
         a = b[cw:]
         with np.errstate(invalid="ignore", over="ignore"):
             ua = np.where(f[idx] != 1.0, a * f[idx], a)
+        if aov_noise:
+            vs = np.concatenate([vs, _box_mean3(blend_variance(np.asarray(count)[cw:],
+                                                               np.asarray(var)[cw:]))])
         return np.concatenate([u, ua]), vs
     u0 = np.asarray(blend, np.float64)
     vr = blend_variance(count, var)
@@ -180,17 +194,23 @@ def window_offsets(search: int) -> list[tuple[int, int]]:
 def nlm_filter(blend, count, var, *, search: int = 4, patch: int = 2, k: float = 1.0,
                firefly: float = 2.0, guides=None, guide_scale=None, guide_features=None,
                feature_k: float = 0.85, feature_floor: float = 0.25,
-               return_weights: bool = False, aov_map=()):
+               return_weights: bool = False, aov_map=(), joint: str = "beauty"):
     """-> filtered (C, H, W) float64 (and with return_weights the (O, H, W) tap weights, in the
-    order of :func:`window_offsets`). ``aov_map``: light AOVs (module
-    doc)."""
+    order of :func:`window_offsets`). ``aov_map``: light AOVs, ``joint`` their distance
+    ('beauty', 'mean', 'max': module doc)."""
     if search < 0 or patch < 0:
         raise ValueError("search and patch radii must be >= 0")
     if not k > 0 or not feature_k > 0 or not feature_floor > 0:
         raise ValueError("k, feature_k and feature_floor must be > 0")
-    u_all, vs = prepare(blend, count, var, firefly, aov_map)
+    if joint not in ("beauty", "mean", "max"):
+        raise ValueError(f"joint must be 'beauty', 'mean' or 'max', not {joint!r}")
+    joint = joint if len(aov_map) else "beauty"
+    u_all, vs_all = prepare(blend, count, var, firefly, aov_map, joint != "beauty")
     cw = u_all.shape[0] - len(aov_map)
-    u = u_all[:cw]
+    if joint == "max" and len(aov_map) % cw:
+        raise ValueError("joint 'max' needs whole passes of the weighting channels")
+    u, vs = u_all[:cw], vs_all[:cw]
+    ud, vd = (u, vs) if joint == "beauty" else (u_all, vs_all)   # what the distance reads
     C, H, W = u.shape
     NG = 0
     if guides is not None:
@@ -209,9 +229,14 @@ def nlm_filter(blend, count, var, *, search: int = 4, patch: int = 2, k: float =
         if dy == 0 and dx == 0:
             w = np.ones((H, W))
         else:
-            uq, vq = u[:, yq[:, None], xq[None, :]], vs[:, yq[:, None], xq[None, :]]
-            D = pixel_distance(u, uq, vs, vq, k).mean(axis=0)
-            D = np.where(np.isfinite(D), D, np.inf)
+            uq, vq = ud[:, yq[:, None], xq[None, :]], vd[:, yq[:, None], xq[None, :]]
+            t = pixel_distance(ud, uq, vd, vq, k)
+            if joint == "max":   # each pass's mean, +inf where not finite; the largest
+                Dp = t.reshape(-1, cw, H, W).mean(axis=1)
+                D = np.where(np.isfinite(Dp), Dp, np.inf).max(axis=0)
+            else:
+                D = t.mean(axis=0)
+                D = np.where(np.isfinite(D), D, np.inf)
             pd = np.pad(D, patch, mode="edge")
             P = np.zeros((H, W))
             for ty in range(2 * patch + 1):

@@ -133,9 +133,10 @@ def blend_width(v: np.ndarray, m: np.ndarray, med: np.ndarray, width: str, scale
 
 def temporal_blend(samples: np.ndarray, valid: np.ndarray, *, rules: str = "normal",
                    width: str = DEFAULT_WIDTH, width_scale: float = DEFAULT_SCALE,
-                   time_sigma: float | None = None, aov_map=()) -> tuple[np.ndarray, Stats]:
-    """-> (blend (C, H, W) float64, Stats). ``aov_map``: light AOVs (:func:`apply_to_aovs`),
-    the last len(aov_map) channels."""
+                   time_sigma: float | None = None, aov_map=(),
+                   aov_stats: bool = False) -> tuple[np.ndarray, Stats]:
+    """-> (blend (C, H, W) float64, Stats). ``aov_map``: light AOVs (:func:`apply_to_aovs`,
+    ``aov_stats`` too), the last len(aov_map) channels."""
     v_all = np.asarray(samples, np.float64)
     cw = v_all.shape[1] - len(aov_map)
     v = v_all[:, :cw]
@@ -150,7 +151,7 @@ def temporal_blend(samples: np.ndarray, valid: np.ndarray, *, rules: str = "norm
     stats = stored(stats)
     if not len(aov_map):
         return t, stats
-    ta, sa = apply_to_aovs(v_all[:, cw:], w, m, aov_map)
+    ta, sa = apply_to_aovs(v_all[:, cw:], w, m, aov_map, aov_stats)
     return np.concatenate([t, ta]), Stats(*(np.concatenate([a, b]) for a, b in zip(stats, sa)))
 
 
@@ -160,7 +161,8 @@ def stored(stats: Stats) -> Stats:
     return stats._replace(var=np.minimum(stats.var, FLT_MAX))
 
 
-def apply_to_aovs(a, w, m, aov_map):
+def apply_to_aovs(a, w, m, aov_map, aov_stats: bool = False, noise_var=None,
+                  min_count: int = MIN_COUNT):
     """Light AOVs (--light-aov): stage 3 of each AOV channel j with the weights of its
     weighting channel aov_map[j], never statistics of its own (those are not linear).
 
@@ -170,8 +172,13 @@ def apply_to_aovs(a, w, m, aov_map):
     weights are all 0 (underflow) the plain mean of those samples, 0 where there is none. For a
     fixed set of weights this is linear in a: if AOV C = A + B, T_C = T_A + T_B up to rounding.
     Stats of an AOV channel are not defined (NaN here; the kernel does not write them):
-    nothing reads them, stage 4 takes its noise from the weighting channels.
-    -> (blend (NA, H, W), Stats of (NA, H, W), all NaN)."""
+    nothing reads them, stage 4 takes its noise from the weighting channels. With
+    ``aov_stats`` (stage 4's joint distance, --aov-distance mean/max) count and var are the
+    AOV's own: the samples it took and their population variance (not linear, but they only
+    shape the weights every channel shares), var = ``noise_var`` of its weighting channel (the
+    pass's spatial noise: an AOV's noise is at most about its beauty's) where 0 < count <
+    ``min_count`` and ``noise_var`` is given; the other fields stay NaN.
+    -> (blend (NA, H, W), Stats of (NA, H, W))."""
     a = np.asarray(a, np.float64)
     idx = np.asarray(aov_map, int)
     wj, mj = w[:, idx], m[:, idx] & np.isfinite(a)
@@ -181,8 +188,14 @@ def apply_to_aovs(a, w, m, aov_map):
         na = mj.sum(0).astype(np.float64)
         mean = np.where(na > 0, np.where(mj, a, 0.0).sum(0) / np.maximum(na, 1), 0.0)
         t = np.where(sw > 0, swa / sw, mean)
-    undefined = np.full_like(t, np.nan)
-    return t, Stats(*([undefined] * len(STAT_FIELDS)))
+        undefined = np.full_like(t, np.nan)
+        if not aov_stats:
+            return t, Stats(*([undefined] * len(STAT_FIELDS)))
+        var = np.where(na > 0, np.where(mj, (a - mean) ** 2, 0.0).sum(0) / np.maximum(na, 1), 0.0)
+    if noise_var is not None:
+        nv = np.asarray(noise_var, np.float64)[idx]
+        var = np.where((na > 0) & (na < min_count), nv, var)
+    return t, stored(Stats(na, undefined, var, undefined, undefined))
 
 
 def _gaussian_blend(v, m, n, med, h, time_sigma, sample_weight=None, return_weights=False):
@@ -212,7 +225,7 @@ def _gaussian_blend(v, m, n, med, h, time_sigma, sample_weight=None, return_weig
 
 def temporal_blend_weighted(samples, weights, centre, noise_var, *, width: str = DEFAULT_WIDTH,
                             width_scale: float = DEFAULT_SCALE, time_sigma: float | None = None,
-                            min_count: int = MIN_COUNT, aov_map=()):
+                            min_count: int = MIN_COUNT, aov_map=(), aov_stats: bool = False):
     """Stage 3 on the acceptance of quieten.reference.acceptance (normal mode only).
 
     samples (S,C,H,W) as gathered, weights (S,H,W) (slot r: 1 if the centre is usable), centre
@@ -246,7 +259,7 @@ def temporal_blend_weighted(samples, weights, centre, noise_var, *, width: str =
     var = np.where(st.count > 0, var, 0.0)
     stats = stored(Stats(st.count, st.mean, var, st.min, st.max))
     if len(aov_map):
-        ta, sa = apply_to_aovs(v_all[:, cw:], wt, m, aov_map)
+        ta, sa = apply_to_aovs(v_all[:, cw:], wt, m, aov_map, aov_stats, noise_var, min_count)
         t = np.concatenate([t, ta])
         stats = Stats(*(np.concatenate([a, b]) for a, b in zip(stats, sa)))
     return t, stats, accept, v_all

@@ -29,6 +29,10 @@ DY_ARG = {"nlm_distance": 7, "nlm_box_y": 5, "nlm_accumulate": 9}
 CPU_TILES = True
 TILE_VECTORS = 8
 TILE_ROWS = 32
+# The joint distance of light AOVs (--aov-distance; kernels/nlm_filter.cl NLM_JOINT,
+# quieten.reference.nlm_filter): the beauty's channels alone, the mean over every pass's
+# channels, the largest of the passes' means.
+JOINT_CODE = {"beauty": 0, "mean": 1, "max": 2}
 
 
 def halo(search: int, patch: int) -> int:
@@ -67,12 +71,13 @@ class NLMFilter:
     within search + 1/2 pixels (a disc), patches (2 patch + 1)^2, k the colour distance's noise
     multiple, feature_k the guides' (a larger one lets guides that differ more count),
     feature_floor the guides' flat-region bandwidth as a multiple of the window's, firefly the
-    guard's noise multiple (0 = off)."""
+    guard's noise multiple (0 = off); joint: the distance with light AOVs (JOINT_CODE; their
+    stats planes must then hold their own count and var, TemporalBlend aov_stats)."""
 
     def __init__(self, device, search: int = 4, patch: int = 2, k: float = 1.0,
                  firefly: float = 2.0, feature_k: float = 0.85, feature_floor: float = 0.25,
                  vector_width: int = 16, strip_rows: int | None = None,
-                 tiles: bool | None = None):
+                 tiles: bool | None = None, joint: str = "beauty"):
         if not (isinstance(search, int) and 0 <= search <= MAX_SEARCH):
             raise ValueError(f"search radius must be an integer in 0..{MAX_SEARCH}, not {search!r}")
         if not (isinstance(patch, int) and 0 <= patch <= MAX_PATCH):
@@ -83,6 +88,8 @@ class NLMFilter:
             raise ValueError(f"feature_k must be > 0, not {feature_k}")
         if not (float(feature_floor) > 0 and np.isfinite(feature_floor)):
             raise ValueError(f"feature_floor must be > 0 and finite, not {feature_floor}")
+        if joint not in JOINT_CODE:
+            raise ValueError(f"joint must be one of {', '.join(JOINT_CODE)}, not {joint!r}")
         if not float(firefly) >= 0:
             raise ValueError(f"firefly must be >= 0, not {firefly}")
         if int(vector_width) not in (1, 2, 4, 8, 16):
@@ -98,6 +105,7 @@ class NLMFilter:
         if tiles and strip_rows is not None:
             raise ValueError("strip_rows applies to the passes (tiles=False), not to tiles")
         self._tiles = tiles
+        self.joint = joint
         self.tile_vectors, self.tile_rows = TILE_VECTORS, TILE_ROWS
         self._bufs = {}
         self._guide_args = GuideArguments(device)
@@ -119,6 +127,8 @@ class NLMFilter:
         if aov_map:  # light AOVs (kernels/nlm_filter.cl NA, AMAP); none: today's build
             defines["NA"] = len(aov_map)
             defines["AMAP"] = ",".join(str(int(m)) for m in aov_map)
+            if self.joint != "beauty":  # every pass's distance (stage 3's AOV_STATS planes)
+                defines["NLM_JOINT"] = JOINT_CODE[self.joint]
         return defines
 
     def _kernels(self, C: int, NG: int, aov_map=()):
@@ -159,6 +169,9 @@ class NLMFilter:
         from quieten.stages.temporal_blend import check_aov_map
         C, H, W = (int(v) for v in shape)
         aov_map = check_aov_map(aov_map, C)
+        if aov_map and self.joint == "max" and len(aov_map) % (C - len(aov_map)):
+            raise ValueError(f"joint 'max' needs whole passes: {len(aov_map)} AOV channels for "
+                             f"{C - len(aov_map)} weighting channels")
         params = None if guides is None or guide_scale is None else guide_parameters(
             guide_scale, guide_features, self.feature_k, self.feature_floor)
         NG, gbuf, pbuf = self._guide_args(guides, params)

@@ -71,6 +71,8 @@ class _PassWork:
         self.C = len(p.channels)   # the pass's own channels, then its light AOVs' (if any)
         self.cw = p.weighting   # the channels that give the weights
         self.aov_map = p.aov_map
+        # stage 4's joint distance reads the AOVs' own noise, which stage 3 then writes
+        self.aov_stats = bool(p.aov_map) and uses_nlm(s) and s.aov_distance != "beauty"
         px = plan.height * plan.width
         self.gather = TemporalGather(device, GatherOptions(
             bilinear=s.read == "bilinear", ident_mode=plan.id_mode or "distance",
@@ -82,7 +84,8 @@ class _PassWork:
             self.spatial = nlm_filter.NLMFilter(device, search=s.search, patch=s.patch,
                                                 k=s.nlm_k, firefly=s.firefly,
                                                 feature_k=s.feature_k,
-                                                feature_floor=s.feature_floor, vector_width=vw)
+                                                feature_floor=s.feature_floor, vector_width=vw,
+                                                joint=s.aov_distance)
         else:
             self.spatial = SpatialFilter(device, K=s.window, alpha=s.alpha, beta=s.beta,
                                          blur_mode=s.blur_mode, mu=s.mu,
@@ -201,10 +204,10 @@ class StageSet:
             self.launches["acceptance"] = self.launches.get("acceptance", 0) + 1
             wk.blend.enqueue(wk.samples, wk.valid, wk.blend_buf, wk.stats, shape,
                              weights=wk.weights, centre=wk.centre, noise_var=wk.noise_var,
-                             aov_map=wk.aov_map)
+                             aov_map=wk.aov_map, aov_stats=wk.aov_stats)
         else:
             wk.blend.enqueue(wk.samples, wk.valid, wk.blend_buf, wk.stats, shape,
-                             aov_map=wk.aov_map)
+                             aov_map=wk.aov_map, aov_stats=wk.aov_stats)
         self.launches["temporal_blend"] += 1
         if wk.spatial is None:
             return self.device.read(wk.blend_buf, (wk.C, h, w))

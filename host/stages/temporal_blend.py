@@ -67,7 +67,7 @@ class TemporalBlend:
         self.time_sigma = float(time_sigma) if time_sigma else 0.0  # <= 0: no time falloff
         self._dummy = device.empty(4)
 
-    def _kernel(self, S: int, weighted: bool = False, aov_map=()):
+    def _kernel(self, S: int, weighted: bool = False, aov_map=(), aov_stats: bool = False):
         defines = {"NS": int(S), "GODDARD": int(self.rules == "goddard"),
                    "WIDTH_RULE": _WIDTH_CODE[self.width], "WEIGHTED": int(weighted)}
         if self.rules == "normal":
@@ -75,6 +75,8 @@ class TemporalBlend:
         if aov_map:  # light AOVs (kernels/temporal_blend.cl: NA, AMAP); none: today's build
             defines["NA"] = len(aov_map)
             defines["AMAP"] = ",".join(str(int(m)) for m in aov_map)
+            if aov_stats:  # the AOVs' own count and var, for stage 4's joint distance
+                defines["AOV_STATS"] = 1
         return cl.Kernel(self.device.program("temporal_blend.cl", defines), "temporal_blend")
 
     @staticmethod
@@ -84,7 +86,7 @@ class TemporalBlend:
 
     def enqueue(self, samples: cl.Buffer, valid: cl.Buffer, blend: cl.Buffer, stats: cl.Buffer,
                 shape: tuple[int, int, int, int], wait_for=None, *, weights=None, centre=None,
-                noise_var=None, aov_map=()) -> cl.Event:
+                noise_var=None, aov_map=(), aov_stats: bool = False) -> cl.Event:
         """Launch on buffers; ``shape`` = (S, C, H, W). ``stats`` holds 5 * C * H * W floats.
 
         With ``weights`` (S,H,W), ``centre`` (C,H,W) and ``noise_var`` (C,H,W) from
@@ -94,7 +96,8 @@ class TemporalBlend:
 
         ``aov_map`` (light AOVs, normal mode only): for each of the last ``len(aov_map)`` of the
         C channels, the weighting channel (one of the first C - len(aov_map)) whose weights it
-        takes (quieten.reference.temporal_blend.apply_to_aovs).
+        takes (quieten.reference.temporal_blend.apply_to_aovs); ``aov_stats``: their own count
+        and var planes written too (stage 4's joint distance).
         """
         S, C, H, W = (int(v) for v in shape)
         weighted = weights is not None
@@ -103,7 +106,7 @@ class TemporalBlend:
         aov_map = check_aov_map(aov_map, C)
         if aov_map and self.rules == "goddard":
             raise ValueError("light AOVs are the normal mode's; the Goddard rules have none")
-        k = self._kernel(S, weighted, aov_map)
+        k = self._kernel(S, weighted, aov_map, aov_stats)
         d = self._dummy
         k.set_args(samples, valid, blend, stats, np.int32(C), np.int32(H), np.int32(W),
                    np.float32(self.width_scale), np.float32(self.time_sigma),
@@ -115,7 +118,7 @@ class TemporalBlend:
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H, C - len(aov_map))
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
 
-    def run_weighted(self, samples, weights, centre, noise_var, aov_map=()):
+    def run_weighted(self, samples, weights, centre, noise_var, aov_map=(), aov_stats=False):
         """numpy in/out for tests: -> (blend, Stats, accept (S,H,W) uint8, samples (S,C,H,W))."""
         x = np.ascontiguousarray(samples, np.float32)
         S, C, H, W = x.shape
@@ -128,11 +131,12 @@ class TemporalBlend:
         bn = d.to_device(np.ascontiguousarray(noise_var, np.float32))
         if C * H * W:
             self.enqueue(bx, bm, bb, bs, x.shape, weights=bw, centre=bc, noise_var=bn,
-                         aov_map=aov_map)
+                         aov_map=aov_map, aov_stats=aov_stats)
         return (d.read(bb, (C, H, W)), stats_from_array(d.read(bs, (5, C, H, W))),
                 d.read(bm, (S, H, W), np.uint8), d.read(bx, (S, C, H, W)))
 
-    def run(self, samples: np.ndarray, valid: np.ndarray, aov_map=()) -> tuple[np.ndarray, Stats]:
+    def run(self, samples: np.ndarray, valid: np.ndarray, aov_map=(),
+            aov_stats: bool = False) -> tuple[np.ndarray, Stats]:
         """numpy in, numpy out: -> (blend (C, H, W) float32, Stats of (C, H, W) float32)."""
         x = np.ascontiguousarray(samples, np.float32)
         m = np.ascontiguousarray(valid, np.uint8)
@@ -143,7 +147,7 @@ class TemporalBlend:
         bx, bm = d.to_device(x), d.to_device(m)
         bb, bs = d.empty(4 * C * H * W), d.empty(4 * 5 * C * H * W)
         if C * H * W:
-            self.enqueue(bx, bm, bb, bs, x.shape, aov_map=aov_map)
+            self.enqueue(bx, bm, bb, bs, x.shape, aov_map=aov_map, aov_stats=aov_stats)
         blend = d.read(bb, (C, H, W))
         stats = d.read(bs, (5, C, H, W))
         return blend, stats_from_array(stats)
