@@ -10,16 +10,21 @@ the reference parts of Combined and of the four light passes (one mean, not two 
 per-pass scores are plain relMSE against it, biased up by the reference's own noise, the same
 amount for both runs; Combined is also scored with the two-group estimate of reference/a, b).
 
-Reported:
+Reported, for each joint distance of stage 4 (--aov-distance max, mean, beauty; one set of
+weights for every pass in each):
   * per light AOV: relMSE of the noisy input, co-denoised, denoised alone, and the ratio;
   * the sum of the four light passes (co-denoised, and denoised alone) against the sum of their
     references. The beauty cannot be rebuilt from these four: Combined = sum of the light
     passes TIMES their colour passes (Diffuse/Glossy Color), which were dropped from the
     shared data, plus the emission and environment passes, dropped too (README). So "the
     beauty rebuilt from co-denoised AOVs" is measured as that sum of the four;
-  * the beauty (Combined) denoised with and without AOVs: it must be the same (its weights
-    are its own), checked bit for bit.
-Runs: one denoise with the four as light AOVs, one with the five layers as passes of their own.
+  * the beauty (Combined) denoised with the AOVs against without them (two-group relMSE; bit
+    for bit with --aov-distance beauty, whose weights are the beauty's own);
+  * the cost (--cost): stage 4 alone (quieten.stages.nlm_filter.NLMFilter) per frame at
+    --cost-size on the fast_object frame tiled to that size, the beauty alone and with the 4 RGB
+    light AOVs under each distance, interleaved rounds in one process, medians.
+Runs: one denoise per distance with the four as light AOVs, one with the five layers as passes
+of their own.
 """
 from __future__ import annotations
 
@@ -32,12 +37,44 @@ from pathlib import Path
 
 import numpy as np
 
+from quieten.settings import AOV_DISTANCES
+
 from harness import CYCLES_BASE, CYCLES_FRAMES, DATA, machine_line, read_rgb, update_docs
 
 L = "ViewLayer."
 LIGHT = [L + n for n in ("Diffuse Direct", "Diffuse Indirect", "Glossy Direct",
                          "Glossy Indirect")]
 SHOT = "fast_object"
+
+
+def stage4_cost(device, frame, size, dists, rounds) -> dict:
+    """Median seconds of stage 4 per frame (enqueue to finish, buffers on the device), the
+    beauty alone and with the four light AOVs per distance, interleaved rounds."""
+
+    from quieten.stages.nlm_filter import NLMFilter
+    W, H = (int(v) for v in size.lower().split("x"))
+    layers = [read_rgb(frame, L + "Combined")] + [read_rgb(frame, n) for n in LIGHT]
+    tile = lambda x: np.tile(x, (1, -(-H // x.shape[1]), -(-W // x.shape[2])))[:, :H, :W]
+    full = np.concatenate([tile(x) for x in layers]).astype(np.float32)
+    stats = np.zeros((5,) + full.shape, np.float32)
+    stats[0] = 5.0
+    stats[2] = (0.05 * np.abs(full)) ** 2 + 1e-6
+    cases = {"beauty alone": (3, ())} | {k: (15, (0, 1, 2) * 4) for k in dists}
+    bufs, filt = {}, {}
+    for name, (C, amap) in cases.items():
+        bufs[name] = (device.to_device(np.ascontiguousarray(stats[:, :C])),
+                      device.to_device(np.ascontiguousarray(full[:C])), device.empty(4 * C * H * W))
+        filt[name] = NLMFilter(device, vector_width=device.shape.vector_width,
+                               joint=name if name in dists else "beauty")
+        filt[name].enqueue(*bufs[name], (C, H, W), aov_map=amap).wait()   # build, warm
+    times = {n: [] for n in cases}
+    for _ in range(rounds):
+        for name, (C, amap) in cases.items():
+            t0 = time.perf_counter()
+            filt[name].enqueue(*bufs[name], (C, H, W), aov_map=amap)
+            device.queue.finish()
+            times[name].append(time.perf_counter() - t0)
+    return {n: float(np.median(v)) for n, v in times.items()}
 
 
 def main(argv=None) -> int:
@@ -48,7 +85,15 @@ def main(argv=None) -> int:
     ap.add_argument("--update-docs", action="store_true",
                     help="replace the block light-aovs-quality of docs/benchmarks.md")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--distances", default=",".join(AOV_DISTANCES),
+                    help="the --aov-distance choices to measure, comma separated")
+    ap.add_argument("--cost", action="store_true", help="also time stage 4 (see above)")
+    ap.add_argument("--cost-size", default="1920x1080", help="WxH of the timed frame")
+    ap.add_argument("--cost-rounds", type=int, default=5)
     a = ap.parse_args(argv)
+    dists = [x for x in a.distances.split(",") if x]
+    if not dists or set(dists) - set(AOV_DISTANCES):
+        ap.error(f"--distances: choose among {', '.join(AOV_DISTANCES)}")
     from quieten import metrics
     from quieten.device import Device
     from quieten.pipeline import denoise
@@ -63,31 +108,36 @@ def main(argv=None) -> int:
     inp = str(d / "noisy_016spp" / f"{SHOT}.####.exr")
     device = Device()
     base = dict(input=inp, frames=f"{frames[0]}-{frames[-1]}", **CYCLES_BASE)
-    co, alone = work / "co" / "o.####.exr", work / "alone" / "o.####.exr"
-    t0 = time.perf_counter()
-    denoise(Settings(output=str(co), light_aovs=list(LIGHT), **base), device=device)
-    t_co = time.perf_counter() - t0
+    alone = work / "alone" / "o.####.exr"
     t0 = time.perf_counter()
     denoise(Settings(output=str(alone), **{**base, "passes": [L + "Combined"] + LIGHT}),
             device=device)
     t_alone = time.perf_counter() - t0
+    cos, t_co = {}, {}
+    for dist in dists:
+        cos[dist] = work / f"co_{dist}" / "o.####.exr"
+        t0 = time.perf_counter()
+        denoise(Settings(output=str(cos[dist]), light_aovs=list(LIGHT), aov_distance=dist,
+                         **base), device=device)
+        t_co[dist] = time.perf_counter() - t0
 
     fn = lambda t: f"{SHOT}.{t:04d}.exr"
     base_json = json.loads((d / "baselines.json").read_text())
     parts = base_json["reference_parts"]
     ga, gb = parts[:len(parts) // 2], parts[len(parts) // 2:]
-    rows, sums = {}, {"noisy": [], "co": [], "alone": []}
-    beauty = {"co": [], "alone": []}
-    same_beauty = True
+    keys = ["noisy", "alone"] + dists
+    out_of = lambda k, t: (d / "noisy_016spp" / fn(t) if k == "noisy" else
+                           (alone if k == "alone" else cos[k]).parent / fn(t).replace(SHOT, "o"))
+    rows, sums = {}, {k: [] for k in keys}
+    beauty = {k: [] for k in keys[1:]}
+    same_beauty = {k: True for k in dists}
     for t in frames:
         refp = d / "reference_passes" / fn(t)
         tot_ref = 0.0
-        tot = {"noisy": 0.0, "co": 0.0, "alone": 0.0}
+        tot = {k: 0.0 for k in keys}
         for n in LIGHT:
             ref = read_rgb(refp, n)
-            got = {"noisy": read_rgb(d / "noisy_016spp" / fn(t), n),
-                   "co": read_rgb(co.parent / fn(t).replace(SHOT, "o"), n),
-                   "alone": read_rgb(alone.parent / fn(t).replace(SHOT, "o"), n)}
+            got = {k: read_rgb(out_of(k, t), n) for k in keys}
             for k, v in got.items():
                 rows.setdefault(n, {}).setdefault(k, []).append(metrics.relmse(v, ref))
                 tot[k] = tot[k] + v
@@ -96,44 +146,58 @@ def main(argv=None) -> int:
             sums[k].append(metrics.relmse(tot[k], tot_ref))
         ra = np.mean([read_rgb(d / "reference" / p / fn(t), L + "Combined") for p in ga], 0)
         rb = np.mean([read_rgb(d / "reference" / p / fn(t), L + "Combined") for p in gb], 0)
-        bc = read_rgb(co.parent / fn(t).replace(SHOT, "o"), L + "Combined")
-        bl = read_rgb(alone.parent / fn(t).replace(SHOT, "o"), L + "Combined")
-        same_beauty &= bool(np.array_equal(bc, bl))
-        beauty["co"].append(metrics.relmse_unbiased(bc, ra, rb))
+        bl = read_rgb(out_of("alone", t), L + "Combined")
         beauty["alone"].append(metrics.relmse_unbiased(bl, ra, rb))
+        for k in dists:
+            bc = read_rgb(out_of(k, t), L + "Combined")
+            same_beauty[k] &= bool(np.array_equal(bc, bl))
+            beauty[k].append(metrics.relmse_unbiased(bc, ra, rb))
 
     mean = lambda v: float(np.mean(v))
     rep = {"frames": frames, "per_aov": {n: {k: mean(v) for k, v in r.items()}
                                          for n, r in rows.items()},
            "sum_of_four": {k: mean(v) for k, v in sums.items()},
            "beauty_two_group": {k: mean(v) for k, v in beauty.items()},
-           "beauty_bit_identical": same_beauty, "seconds": {"co": t_co, "alone": t_alone}}
-    cmd = "python scripts/aov_quality.py" + (" --update-docs" if a.update_docs else "")
+           "beauty_bit_identical": same_beauty, "seconds": {"alone": t_alone, **t_co}}
+    cmd = "python scripts/aov_quality.py" + (" --cost" if a.cost else "") + \
+        (" --update-docs" if a.update_docs else "")
     lines = [
         f"fast_object, 16 spp, frames {frames[0]}-{frames[-1]}, the defaults (r = 2, NLM stage "
         "4, Pref, Vector, the Denoising guides). relMSE (mean over frames) against "
         "`reference_passes/` (the mean of the reference parts: plain relMSE, biased up by the "
-        "reference's own noise by the same amount in every column). " + machine_line(device, cmd),
+        "reference's own noise by the same amount in every column); co / alone the ratio of "
+        "co-denoised (`--light-aov`, `--aov-distance` as headed) to alone (own `--pass`). "
+        + machine_line(device, cmd),
         "",
-        "| light AOV | noisy | co-denoised (`--light-aov`) | alone (own `--pass`) | co / alone |",
-        "|---|---|---|---|---|"]
-    for n, r in rep["per_aov"].items():
-        lines.append(f"| {n.removeprefix(L)} | {r['noisy']:.5f} | {r['co']:.5f} | "
-                     f"{r['alone']:.5f} | {r['co'] / r['alone']:.2f} |")
-    s = rep["sum_of_four"]
-    lines.append(f"| sum of the four | {s['noisy']:.5f} | {s['co']:.5f} | {s['alone']:.5f} | "
-                 f"{s['co'] / s['alone']:.2f} |")
+        "| light AOV | noisy | alone | " + " | ".join(f"{k}: co, co / alone" for k in dists)
+        + " |", "|---|---|---|" + "---|" * len(dists)]
+    allrows = list(rep["per_aov"].items()) + [("sum of the four", rep["sum_of_four"])]
+    for n, r in allrows:
+        lines.append(f"| {n.removeprefix(L)} | {r['noisy']:.5f} | {r['alone']:.5f} | " +
+                     " | ".join(f"{r[k]:.5f}, **{r[k] / r['alone']:.2f}**" for k in dists) + " |")
     b = rep["beauty_two_group"]
+    lines.append("| Combined (two-group relMSE) | | " + f"{b['alone']:.5f} | " +
+                 " | ".join(f"{b[k]:.5f}, **{b[k] / b['alone']:.3f}**" for k in dists) + " |")
     lines += ["",
-              f"Beauty (Combined, two-group relMSE of reference/a, b): {b['co']:.5f} with the "
-              f"AOVs co-denoised, {b['alone']:.5f} without; the beauty's pixels are "
-              f"{'bit-identical' if same_beauty else 'NOT identical'} in the two runs (its "
-              "weights are its own). The beauty cannot be rebuilt from these four passes "
-              "(Combined = light passes x colour passes + emission + environment, and those "
-              "were dropped from the shared data), so the rebuilt-beauty check is the sum of "
-              f"the four against the sum of their references (row above). Wall time for "
-              f"frames {frames[0]}-{frames[-1]} with their handles: {t_co:.1f} s co-denoised "
-              f"(5 layers, weights once), {t_alone:.1f} s as five passes."]
+              "Beauty: `alone` is its run without AOVs; its pixels are " +
+              ", ".join(f"{'bit-identical' if same_beauty[k] else 'not identical'} with "
+                        f"`{k}`" for k in dists) +
+              ". The beauty cannot be rebuilt from these four passes (Combined = light passes x "
+              "colour passes + emission + environment, and those were dropped from the shared "
+              "data), so the rebuilt-beauty check is the sum of the four against the sum of "
+              f"their references. Wall time for frames {frames[0]}-{frames[-1]} with their "
+              f"handles: {t_alone:.1f} s as five passes; co-denoised " +
+              ", ".join(f"{t_co[k]:.1f} s ({k})" for k in dists) + "."]
+    if a.cost:
+        cost = stage4_cost(device, d / "noisy_016spp" / fn(frames[0]), a.cost_size, dists,
+                           a.cost_rounds)
+        rep["stage4_cost"] = cost
+        base_t = cost["beauty alone"]
+        lines += ["", f"Stage 4 alone per frame at {a.cost_size} (NLMFilter, the defaults, "
+                  f"guides off; {a.cost_rounds} interleaved rounds, medians): beauty alone "
+                  f"**{base_t:.3f} s**; with 4 RGB light AOVs " +
+                  ", ".join(f"{k} **{cost[k]:.3f} s** ({100 * (cost[k] / base_t - 1) / 4:.1f} % "
+                            "of the beauty's per AOV)" for k in dists) + "."]
     md = "\n".join(lines)
     print(md)
     if a.json:

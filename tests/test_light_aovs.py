@@ -209,6 +209,104 @@ def test_nlm_firefly_cut_is_a_factor(device, vw):
     assert np.all(np.abs(got[0] - s) <= LIN * s)     # main = A + B, as its input was
 
 
+# --------------------------------------------------- the joint distance (--aov-distance)
+FLT_MAX = float(np.finfo(np.float32).max)
+
+
+def _joint_inputs(rng, kind, CW=3, NAOV=2, H=11, W=23):
+    """Blend, count and var of a pass and NAOV AOVs, each with its own noise; ``kind`` makes
+    the AOVs adversarial (and the main pass too for the scales)."""
+    C = CW * (1 + NAOV)
+    b = rng.random((C, H, W)).astype(np.float32)
+    cnt = rng.integers(1, 6, (C, H, W)).astype(np.float32)
+    var = (rng.random((C, H, W)) * 0.05 * b * b).astype(np.float32)
+    if kind == "flt_max":   # values and variances near FLT_MAX (var saturated there)
+        b[CW:] *= np.float32(3e38)
+        var[CW:] = np.minimum(var[CW:].astype(np.float64) * 9e76, FLT_MAX).astype(np.float32)
+    elif kind in ("hdr", "tiny"):
+        s = np.float32(1e6 if kind == "hdr" else 1e-30)
+        b *= s
+        var = (var.astype(np.float64) * float(s) ** 2).astype(np.float32)
+    else:
+        b[CW:] = _adversarial(b[CW:][None], rng, kind)[0]
+    return b, cnt, var, tuple(list(range(CW)) * NAOV)
+
+
+@pytest.mark.parametrize("joint", ["mean", "max"])
+@pytest.mark.parametrize("vw,tiles", [(1, False), (16, False), (16, True)])
+@pytest.mark.parametrize("kind", ["random", "nonfinite", "zeros", "hdr", "tiny", "flt_max"])
+def test_nlm_joint_distance_matches_reference(device, joint, vw, tiles, kind):
+    """Every channel (the beauty's too: the weights now see the AOVs) against the float64
+    reference's joint distance, within the weights' error times the window's largest value."""
+    rng = np.random.default_rng(hash((joint, vw, tiles, kind)) % 2 ** 32)
+    b, cnt, var, amap = _joint_inputs(rng, kind)
+    st = _stats(b, cnt, var)
+    f = NLMFilter(device, vector_width=vw, tiles=tiles, search=3, joint=joint)
+    got = f.run(b, st, aov_map=amap)
+    want = nlm_ref(st[1], st[0], st[2], search=3, patch=f.patch, k=f.k, firefly=f.firefly,
+                   aov_map=amap, joint=joint)
+    O = (2 * 3 + 1) ** 2
+    _close(got, want, 256 * O * EPS * _spread(b, 3) + TINY)
+    assert np.all(np.isfinite(got) | ~np.isfinite(b))   # finite in, finite out (up to FLT_MAX)
+
+
+def test_nlm_joint_distance_sees_the_aovs(device):
+    """A sharp spot only an AOV shows: 'beauty' averages it away, 'max' and 'mean' keep it
+    (what the joint distance is for); in every mode the beauty still equals the sum of its
+    AOVs (one operator)."""
+    H, W = 15, 15
+    base = np.ones((3, H, W), np.float32)
+    A = 0.5 * base.copy()
+    A[:, 7, 7] += 20.0                            # the AOV's spot
+    B = base - A                                  # B = beauty - A: the beauty is flat
+    full = np.concatenate([A + B, A, B]).astype(np.float32)
+    var = np.full(full.shape, 0.01, np.float32)
+    st = _stats(full, np.full(full.shape, 5.0, np.float32), var)
+    amap = (0, 1, 2) * 2
+    peak = {}
+    for joint in ("beauty", "mean", "max"):
+        got = NLMFilter(device, joint=joint, firefly=0.0).run(full, st, aov_map=amap)
+        peak[joint] = got[3, 7, 7] - 0.5
+        s = got[3:6].astype(np.float64) + got[6:9]
+        assert np.all(np.abs(got[:3] - s) <= LIN * np.abs(s) + LIN * 20), joint
+    assert peak["beauty"] < 10.0
+    assert peak["max"] > 18.0 and peak["mean"] > 18.0, peak
+
+
+@pytest.mark.parametrize("vw", [1, 16])
+@pytest.mark.parametrize("kind", ["random", "nonfinite", "hdr", "tiny", "flt_max"])
+def test_blend_aov_stats_match_reference(device, vw, kind):
+    """AOV_STATS: each AOV channel's count and population variance of the samples it took,
+    the pass's noise_var below MIN_COUNT; blend and the main channels unchanged by it."""
+    rng = np.random.default_rng(hash((vw, kind, 33)) % 2 ** 32)
+    S, CW, H, W = 5, 3, 7, 19
+    main = _noisy(rng, S, CW, H, W)
+    aovs = _noisy(rng, S, 2 * CW, H, W)
+    if kind == "flt_max":
+        aovs = (aovs.astype(np.float64) * 1.1e38).astype(np.float32)
+    else:
+        aovs = _adversarial(aovs, rng, kind)
+    x = np.concatenate([main, aovs], axis=1)
+    weights = rng.random((S, H, W)).astype(np.float32)
+    weights[2] = 1.0
+    centre = x[2].copy()
+    noise_var = (rng.random((3 * CW, H, W)) * 0.01).astype(np.float32)
+    amap = tuple(list(range(CW)) * 2)
+    tb = TemporalBlend(device, vector_width=vw)
+    got, st, _, _ = tb.run_weighted(x, weights, centre, noise_var, aov_map=amap, aov_stats=True)
+    plain, st0, _, _ = tb.run_weighted(x, weights, centre, noise_var, aov_map=amap)
+    assert np.array_equal(got, plain, equal_nan=True)
+    assert np.array_equal(st.var[:CW], st0.var[:CW])
+    want, wst, _, _ = blend_weighted_ref(x, weights, centre, noise_var[:CW], aov_map=amap,
+                                         aov_stats=True)
+    assert np.array_equal(st.count[CW:], wst.count[CW:])
+    fin = np.where(np.isfinite(aovs), np.abs(aovs.astype(np.float64)), 0.0).max(axis=0)
+    bound = np.minimum(64 * S * EPS * fin * fin, FLT_MAX) + TINY
+    assert np.all(np.isfinite(st.var[CW:]))
+    assert np.all(np.abs(st.var[CW:] - wst.var[CW:]) <= bound), \
+        float(np.max(np.abs(st.var[CW:] - wst.var[CW:]) / bound))
+
+
 # ------------------------------------------------------------------------------ the pipeline
 import dataclasses  # noqa: E402
 import subprocess  # noqa: E402
@@ -293,6 +391,9 @@ def _options():
         "no spatial": {"spatial": False},
         "demodulate": {"demodulate": L + "Denoising Albedo"},
         "radius 0": {"radius": 0},
+        "aov distance mean": {"aov_distance": "mean"},
+        "aov distance beauty": {"aov_distance": "beauty"},
+        "aov distance mean, accept off": {"aov_distance": "mean", "accept": "off"},
         **{f"preset {n}": {"preset": n} for n in ("fast", "balanced", "quality")},
     }
 
@@ -306,11 +407,13 @@ def test_denoised_aovs_add_up(option, aov_shot, tmp_path, device):
     _check_linear(tmp_path / "o.####.exr")
 
 
-def test_main_pass_and_other_layers_are_unchanged_by_aovs(aov_shot, tmp_path, device):
-    """The beauty's bits do not depend on the AOVs (its weights are its own), and every layer
-    not denoised keeps its bits."""
+@pytest.mark.parametrize("dist", ["beauty", "max"])
+def test_main_pass_and_other_layers_are_unchanged_by_aovs(dist, aov_shot, tmp_path, device):
+    """With --aov-distance beauty the beauty's bits do not depend on the AOVs (its weights are
+    its own); with a joint distance they do (the weights see every pass), within the noise.
+    Every layer not denoised keeps its bits."""
     with_, without = tmp_path / "w.####.exr", tmp_path / "n.####.exr"
-    denoise(_base(aov_shot, with_), device=device)
+    denoise(_base(aov_shot, with_, aov_distance=dist), device=device)
     denoise(_base(aov_shot, without, light_aovs=[]), device=device)
     for f in range(1, FRAMES + 1):
         a = OpenEXR.File(str(FramePattern(with_).path(f)), separate_channels=True)
@@ -318,8 +421,11 @@ def test_main_pass_and_other_layers_are_unchanged_by_aovs(aov_shot, tmp_path, de
         i = OpenEXR.File(str(FramePattern(aov_shot).path(f)), separate_channels=True)
         for pa, pb, pi in zip(a.parts, b.parts, i.parts):
             for n, ch in pa.channels.items():
-                if n.startswith(L + "Combined"):
+                if n.startswith(L + "Combined") and dist == "beauty":
                     assert np.array_equal(ch.pixels, pb.channels[n].pixels), n
+                elif n.startswith(L + "Combined"):
+                    x, y = ch.pixels.astype(np.float64), pb.channels[n].pixels
+                    assert np.all(np.isfinite(x)) and np.mean(np.abs(x - y)) < 0.05 * np.mean(np.abs(y)), n
                 elif any(n.startswith(x + ".") for x in FOUR + [SUM]):
                     assert np.array_equal(pb.channels[n].pixels, pi.channels[n].pixels), n
                     assert not np.array_equal(ch.pixels, pi.channels[n].pixels), n
