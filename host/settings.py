@@ -22,7 +22,7 @@ RULES = ("normal", "goddard")
 SPATIAL_FILTERS = ("auto", "nlm", "goddard")   # stage 4: quieten.stages.stage_set.stage4
 RULES_ALIASES = {"reference": "goddard"}   # --stats reference, the old spelling
 FINISHES = ("none", "oidn")
-AOV_DISTANCES = ("max", "mean", "beauty")   # quieten.stages.nlm_filter.JOINT_CODE
+AOV_DISTANCES = ("beauty", "mean", "max")   # quieten.stages.nlm_filter.JOINT_CODE
 OIDN_QUALITIES = ("fast", "balanced", "high", "default")
 # Output compression (quieten.exr.COMPRESSIONS maps each to its rule or codec).
 COMPRESSIONS = ("lossless-when-needed", "keep", "none", "rle", "zips", "zip", "piz", "zstd",
@@ -100,11 +100,12 @@ class Settings:
                                  "Direct'; the pass's weights are applied to it, so AOVs that add "
                                  "up to the beauty still do (docs/light_aovs.md)", group="io",
                                  metavar="NAME", record=True, show_default=False)
-    aov_distance: str = knob("max", "--aov-distance", "defaults.aov_distance",
+    aov_distance: str = knob("beauty", "--aov-distance", "defaults.aov_distance",
                              "with --light-aov, stage 4's weights (one set for every pass) from: "
-                             "max = the largest of the passes' own noise-normalised distances, "
-                             "mean = their channel mean, beauty = the beauty's alone "
-                             "(docs/light_aovs.md)", group="io", choices=AOV_DISTANCES,
+                             "beauty = the beauty's distance alone, mean = the channel mean over "
+                             "every pass, max = the largest pass's, each pass normalised by its "
+                             "own noise (docs/light_aovs.md: on fast_object beauty is best)",
+                             group="io", choices=AOV_DISTANCES,
                              record=True)
     skip_existing: bool = knob(False, "--skip-existing", "output.skip_existing",
                                "skip frames whose complete output already exists", group="io")

@@ -392,7 +392,7 @@ def _options():
         "demodulate": {"demodulate": L + "Denoising Albedo"},
         "radius 0": {"radius": 0},
         "aov distance mean": {"aov_distance": "mean"},
-        "aov distance beauty": {"aov_distance": "beauty"},
+        "aov distance max": {"aov_distance": "max"},
         "aov distance mean, accept off": {"aov_distance": "mean", "accept": "off"},
         **{f"preset {n}": {"preset": n} for n in ("fast", "balanced", "quality")},
     }
@@ -689,3 +689,48 @@ def test_oidn_finisher_bypasses_the_aovs(aov_shot, tmp_path, device, caplog):
     denoise(_base(aov_shot, plain4, frames="3"), device=device)
     for n in FOUR + [SUM]:
         assert np.array_equal(_read(fin4, 3, n), _read(plain4, 3, n)), n
+
+
+def _highlight_shot(d, frames=5, H=40, W=48):
+    """A static shot whose beauty (Combined) is a smooth ramp and whose light pass Glossy Direct
+    carries a small sharp highlight (3x3, peak HL over 0.05) the beauty does not show (as in
+    Cycles, where Combined is not the plain sum of the light passes); Diffuse Direct is the
+    ramp's share. Independent noise per frame, layer and pixel, ~10 % of each value."""
+    rng = np.random.default_rng(33)
+    yy, xx = np.mgrid[0:H, 0:W]
+    ramp = 0.3 + 0.4 * xx / W
+    spec = np.full((H, W), 0.05)
+    spec[18:21, 22:25] += HL
+    clean = {"Combined": ramp, "Diffuse Direct": 0.6 * ramp, "Glossy Direct": spec}
+    for f in range(1, frames + 1):
+        ch = {}
+        for layer, v in clean.items():
+            for c in "RGB":
+                n = v * (1 + 0.1 * rng.standard_normal((H, W)))
+                ch[f"{L}{layer}.{c}"] = n.astype(np.float32)
+        synthetic._write_exr(d / f"h.{f:04d}.exr", [("", ch)], {})
+    return d / "h.####.exr", clean
+
+
+HL = 2.0   # the highlight's height over its pass's background
+
+
+@pytest.mark.parametrize("dist", ["max", "beauty"])
+def test_a_highlight_only_one_pass_shows_is_kept(dist, tmp_path, device):
+    """Co-denoised with the default joint distance, the highlight of Glossy Direct keeps its
+    peak within 10 % (the weights see that pass, normalised by its own noise); with the
+    beauty's distance alone (the old behaviour) it is averaged away, which is what this guards."""
+    shot, clean = _highlight_shot(tmp_path)
+    out = tmp_path / "o.####.exr"
+    assert denoise(Settings(input=str(shot), output=str(out), passes=[L + "Combined"],
+                            light_aovs=[L + "Diffuse Direct", L + "Glossy Direct"],
+                            aov_distance=dist), device=device).complete
+    for f in (2, 3, 4):
+        g = _read(out, f, L + "Glossy Direct")
+        peak = g[:, 18:21, 22:25].mean() - 0.05
+        if dist == "beauty":
+            assert peak < 0.9 * HL, peak
+        else:
+            assert abs(peak - HL) <= 0.1 * HL, peak
+        parts = _read(out, f, L + "Diffuse Direct") + g
+        assert np.all(np.isfinite(parts))
