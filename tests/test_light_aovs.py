@@ -717,9 +717,9 @@ HL = 2.0   # the highlight's height over its pass's background
 
 @pytest.mark.parametrize("dist", ["max", "beauty"])
 def test_a_highlight_only_one_pass_shows_is_kept(dist, tmp_path, device):
-    """Co-denoised with the default joint distance, the highlight of Glossy Direct keeps its
-    peak within 10 % (the weights see that pass, normalised by its own noise); with the
-    beauty's distance alone (the old behaviour) it is averaged away, which is what this guards."""
+    """Co-denoised with --aov-distance max, the highlight of Glossy Direct keeps its peak
+    within 10 % (the weights see that pass, normalised by its own noise); with the beauty's
+    distance alone (the default) it is averaged away, which is what max is for."""
     shot, clean = _highlight_shot(tmp_path)
     out = tmp_path / "o.####.exr"
     assert denoise(Settings(input=str(shot), output=str(out), passes=[L + "Combined"],
