@@ -793,3 +793,17 @@ def _write_file(image: ExrImage, filename: str) -> None:
     image._file.write(filename)
     if not image.had_type and len(image.parts) == 1:
         _strip_type_attribute(filename)
+
+
+def in_memory(channels: dict[str, np.ndarray], path: str | os.PathLike = "<memory>") -> ExrImage:
+    """A one-part image of ``channels`` (name -> (H, W) float16 or float32: HALF or FLOAT) held
+    in memory, as read_exr gives a file's (quieten.arrays: a compositor's frames)."""
+    first = next(iter(channels.values()))
+    h, w = first.shape
+    box = ((0, 0), (w - 1, h - 1))
+    header = {"dataWindow": box, "displayWindow": box, "compression": OpenEXR.NO_COMPRESSION,
+              "type": OpenEXR.scanlineimage}
+    exr_file = OpenEXR.File(header, {n: np.ascontiguousarray(a) for n, a in channels.items()})
+    part = exr_file.parts[0]
+    part.header["channels"] = list(part.channels.values())  # as a file's header lists them
+    return ExrImage(Path(path), exr_file, pixels=True)

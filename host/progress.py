@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import Callable
 
 
 class Progress:
@@ -37,3 +38,30 @@ class Progress:
         if self.tty and self.last_pct >= 0:
             self.stream.write("\n")
             self.stream.flush()
+
+
+class Callback:
+    """A run's frames reported to ``fn(done, total)`` (the Python API's ``progress=``)."""
+
+    def __init__(self, fn: Callable[[int, int], object], total: int):
+        self.fn, self.total = fn, int(total)
+
+    def update(self, done: int) -> None:
+        self.fn(done, self.total)
+
+    def done(self) -> None:
+        pass
+
+
+def for_run(progress, total: int):
+    """What a run of ``total`` frames reports to: None, the command's :class:`Progress`; a
+    ``Progress`` (its total set to the run's); else a callable ``(done, total)``."""
+    if progress is None:
+        return Progress(total)
+    if isinstance(progress, Progress):
+        progress.total = max(int(total), 1)
+        return progress
+    if callable(progress):
+        return Callback(progress, total)
+    raise TypeError(f"progress must be a callable(done, total) or a quieten.progress.Progress, "
+                    f"not {type(progress).__name__}")

@@ -7,14 +7,21 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import re
+import sys
+import types
+from pathlib import Path
 from typing import Any
 
 from quieten import channels as chan
 from quieten.errors import BadInputError
 from quieten.exr import read_header
 from quieten.frames import FramePattern
+from quieten.guides import find_guides
 from quieten.settings import Settings
+
+log = logging.getLogger(__name__)
 
 # Renderer recognition: (name, header-key prefixes, Software substrings, channel-name hints).
 # Evidence is heuristic; it only picks comments and conventions that are stated in the file.
@@ -233,6 +240,11 @@ def auto_settings(settings: Settings, explicit: set[str], log=None) -> Settings:
         found = recognise(image)
     except BadInputError:
         return settings  # unreadable or no colour pass: the run gives today's clear error
+    return apply_layout(settings, explicit, image, found, log)
+
+
+def apply_layout(settings: Settings, explicit: set[str], image, found: Layout, log) -> Settings:
+    """:func:`auto_settings`' choices from the layout ``found`` in ``image``, each logged."""
     changes: dict[str, Any] = {}
     note = "layout of %s (%s)" % (found.renderer, image.path.name)
     if "passes" not in explicit and found.beauty is not None:
@@ -277,3 +289,62 @@ def unused_motion_warning(settings: Settings, image, log) -> None:
     if layers:
         log.warning("%s holds vector layer(s) %s but no --motion was given: the shot is taken "
                     "as static (no tracing)", image.path.name, ", ".join(map(repr, layers)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Recognised:
+    """What ``quieten denoise IN`` without a config would choose for a shot (``quieten.recognise``,
+    docs/api.md): the passes, the identifier and its match, the motion layer and its convention,
+    stage 4's guides; with the light passes found (``config --init`` proposes them as light
+    AOVs; denoise co-denoises them only when asked: ``light_aovs=``)."""
+    path: Path                    # the frame whose headers were read
+    renderer: str
+    why: str
+    passes: tuple[str, ...]       # '' is the default layer
+    identifier: str | None
+    id_mode: str | None           # 'distance' | 'exact' | None
+    motion: str | None
+    motion_convention: str | None
+    guides: tuple[str, ...]
+    light_aovs: tuple[str, ...]
+    unused_motion: tuple[str, ...]   # vector-like layers in no known convention: not used
+    layout: Layout                # everything recognise() found (config --init's proposals)
+
+
+def first_frame(path: str | os.PathLike) -> Path:
+    """The file a shot's layout is read from: ``path`` itself when it is a file, else the
+    first frame of the pattern on disk."""
+    text = os.fspath(path)
+    if Path(text).is_file():
+        return Path(text)
+    frames = FramePattern(text).existing_frames()
+    if not frames:
+        raise BadInputError(f"{text}: no frame of this pattern exists")
+    return Path(FramePattern(text).path(frames[0]))
+
+
+def recognise_shot(path: str | os.PathLike) -> Recognised:
+    """The layout ``quieten denoise`` recognises in the shot ``path`` (a frame pattern or one
+    frame), by the same functions (:func:`recognise`, :func:`apply_layout`, the guides'
+    ``find_guides``); ``BadInputError`` when its first frame cannot be read or holds no colour."""
+    frame = first_frame(path)
+    image = read_header(frame)
+    found = recognise(image)
+    s = apply_layout(Settings(input=os.fspath(path)), set(), image, found, log)
+    return Recognised(frame, found.renderer, found.why, tuple(s.passes), s.ident,
+                      s.id_mode if s.ident else None, s.motion,
+                      s.motion_convention if s.motion else None,
+                      tuple(find_guides(image.layers())),
+                      tuple(n for n, _, kind in found.denoise if kind == "light"),
+                      tuple(found.other_motion) if s.motion is None else (), found)
+
+
+class _CallableModule(types.ModuleType):
+    """``quieten.recognise(path)``: the package's public name is this module, called: it stays
+    the module for ``from quieten.recognise import ...`` and runs :func:`recognise_shot`."""
+
+    def __call__(self, path: str | os.PathLike) -> Recognised:
+        return recognise_shot(path)
+
+
+sys.modules[__name__].__class__ = _CallableModule

@@ -123,8 +123,13 @@ def _placed_pass(image, layer, canvas) -> np.ndarray:
 
 
 def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int) -> FrameInputs:
-    path = pattern.path(frame)
-    image = exr.read_exr(path)
+    return frame_inputs(plan, settings, exr.read_exr(pattern.path(frame)), frame)
+
+
+def frame_inputs(plan: Plan, settings: Settings, image, frame: int) -> FrameInputs:
+    """Frame ``frame``'s image (read from its file, or made in memory by quieten.arrays) as the
+    stages need it, the NaN policy applied."""
+    path = image.path
     canvas = plan.data_window
     passes, full, reports = {}, {}, {}
     for p in plan.passes:

@@ -13,7 +13,7 @@ import pyopencl as cl
 from quieten import exr
 from quieten.device import Device
 from quieten.errors import BadInputError, DeviceError
-from quieten.progress import Progress
+from quieten.progress import Progress, for_run
 from quieten.recognise import unused_motion_warning
 from quieten.settings import Settings, parse_bytes
 from quieten.shot.inputs import first_bytes, load_frame, log_input_defects, shot_canvas
@@ -34,6 +34,7 @@ class RunResult:
     launches: dict[str, int] = field(default_factory=dict)
     plan: Plan | None = None
     seconds: float = 0.0
+    frame_seconds: dict[int, float] = field(default_factory=dict)  # each frame's denoising
 
     @property
     def complete(self) -> bool:
@@ -51,7 +52,9 @@ class ShotDenoiser:
                                          "acceptance": 0, "temporal_blend": 0,
                                          "spatial_filter": 0}
 
-    def run(self, progress: Progress | None = None) -> RunResult:
+    def run(self, progress=None) -> RunResult:
+        """``progress``: None (the command's bar or lines), a Progress or a callable(done,
+        total) (quieten.progress.for_run)."""
         t_start = time.perf_counter()
         exr.use_cpus()   # EXR chunks decoded and encoded on every CPU the job may use
         job = make_job(self.settings)
@@ -69,7 +72,7 @@ class ShotDenoiser:
         # host: the window's decoded frames, two prefetched, two waiting on the writer
         log.info("host memory bound: %d decoded frames of %.1f MiB (whole file as read)",
                  window.size + (4 if self.settings.io_overlap else 0), first_bytes(first) / 2 ** 20)
-        self._denoise_frames(job, plan, window, result, progress or Progress(len(job.todo)))
+        self._denoise_frames(job, plan, window, result, for_run(progress, len(job.todo)))
         result.launches = dict(self.launches)
         result.seconds = time.perf_counter() - t_start
         log.info("%d frame(s) written in %.2f s", len(result.written), result.seconds)
@@ -141,9 +144,10 @@ class ShotDenoiser:
                 else:
                     denoised, confidence = window.denoise(f, step)
                 finish_frame(plan, s, frames[f], denoised, confidence)
+                result.frame_seconds[f] = time.perf_counter() - t0
                 pending_writes.append(writer.submit(
                     write_frame, s, self.device.info.name, frames[f].image, job.out.path(f), f,
-                    time.perf_counter() - t0, absent.get(f)))
+                    result.frame_seconds[f], absent.get(f)))
                 # a bounded number of frames wait on the writer: memory stays O(window)
                 while len(pending_writes) > max_pending_writes:
                     result.written.append(pending_writes.pop(0).result())
@@ -183,7 +187,6 @@ class ShotDenoiser:
 
 
 
-def denoise(settings: Settings, device: Device | None = None,
-            progress: Progress | None = None) -> RunResult:
+def denoise(settings: Settings, device: Device | None = None, progress=None) -> RunResult:
     """Denoise a shot as ``quieten denoise`` does; returns what was written."""
     return ShotDenoiser(settings, device).run(progress)
