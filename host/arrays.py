@@ -92,9 +92,8 @@ def _planar(key: str, value, layout: str, size) -> np.ndarray:
     return a
 
 
-def frame_image(frame: Mapping, layout: str, size=None) -> "exr.ExrImage":
-    """One frame's arrays as an image in memory: layer ``key`` holds channels ``key.R`` ...
-    (``key.X`` ... for motion and normal); each light AOV its own layer."""
+def check_keys(frame: Mapping) -> None:
+    """A frame's keys are FRAME_KEYS, its beauty among them."""
     unknown = [k for k in frame if k not in FRAME_KEYS]
     if unknown:
         close = difflib.get_close_matches(unknown[0], FRAME_KEYS, n=1)
@@ -102,6 +101,12 @@ def frame_image(frame: Mapping, layout: str, size=None) -> "exr.ExrImage":
                             + (f" (did you mean {close[0]!r}?)" if close else ""))
     if "beauty" not in frame:
         raise BadInputError("a frame needs its 'beauty'")
+
+
+def frame_image(frame: Mapping, layout: str, size=None) -> "exr.ExrImage":
+    """One frame's arrays as an image in memory: layer ``key`` holds channels ``key.R`` ...
+    (``key.X`` ... for motion and normal); each light AOV its own layer."""
+    check_keys(frame)
     beauty = _planar("beauty", frame["beauty"], layout, size)
     if beauty.shape[0] not in (3, 4):
         raise BadInputError(f"beauty has {beauty.shape[0]} channels: 3 (RGB) or 4 (RGBA)")
@@ -198,6 +203,7 @@ class Denoiser:
         'motion' (in the ``motion_convention`` knob's convention), 'albedo', 'normal', 'aovs'
         (name -> array). ``layout``: 'chw', 'hwc' or 'auto' (from the beauty's shape)."""
         frames, centre = window_frames(window, centre)
+        check_keys(frames[centre])
         layout = _layout(frames[centre].get("beauty"), layout)
         r = self.radius
         first = frame_image(frames[centre], layout)
