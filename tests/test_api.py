@@ -214,3 +214,25 @@ def test_the_docs_example_runs(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "Blender Cycles" in p.stdout and "3/3" in p.stdout
     assert "2 option --radius: 99 is not an integer in 0..16 (frames)" in p.stdout
+
+
+def test_denoiser_light_aovs_as_the_file_path(tmp_path, device):
+    synthetic.make_shot(32, 24, 4, camera="pan").write(
+        tmp_path / "in", "s.####.exr", layout="cycles", guides=True, reference=False,
+        truth=False, light_aovs=True)
+    shot = str(tmp_path / "in" / "s.####.exr")
+    names = [L + a for a in synthetic.LIGHT_AOVS]
+    quieten.denoise(shot, tmp_path / "out/s.####.exr", frames="2", radius=1, device=device,
+                    light_aovs=names)
+    window = []
+    for n in (1, 2, 3):
+        fr = _frame(shot, n)
+        image = exr.read_exr(shot.replace("####", f"{n:04d}"))
+        fr["aovs"] = {a: image.get_pass(a) for a in names}
+        window.append(fr)
+    out = quieten.Denoiser(device=device, radius=1, motion_convention="cycles").denoise(window)
+    written = exr.read_exr(tmp_path / "out/s.0002.exr")
+    assert np.array_equal(out.beauty, written.get_pass(L + "Combined"))
+    assert sorted(out.aovs) == sorted(names)
+    for a in names:
+        assert np.array_equal(out.aovs[a], written.get_pass(a)), a
