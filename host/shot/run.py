@@ -13,7 +13,7 @@ import pyopencl as cl
 from quieten import exr, provenance
 from quieten.device import Device
 from quieten.errors import BadInputError, DeviceError
-from quieten.progress import Progress
+from quieten.progress import Progress, for_run
 from quieten.recognise import unused_motion_warning
 from quieten.settings import Settings, parse_bytes
 from quieten.shot.inputs import (check_windows, first_bytes, load_frame, log_input_defects,
@@ -37,6 +37,7 @@ class RunResult:
     launches: dict[str, int] = field(default_factory=dict)
     plan: Plan | None = None
     seconds: float = 0.0
+    frame_seconds: dict[int, float] = field(default_factory=dict)  # each frame's denoising
 
     @property
     def complete(self) -> bool:
@@ -57,7 +58,9 @@ class ShotDenoiser:
                                          "acceptance": 0, "temporal_blend": 0,
                                          "spatial_filter": 0}
 
-    def run(self, progress: Progress | None = None) -> RunResult:
+    def run(self, progress=None) -> RunResult:
+        """``progress``: None (the command's bar or lines), a Progress or a callable(done,
+        total) (quieten.progress.for_run)."""
         t_start = time.perf_counter()
         exr.use_cpus()   # EXR chunks decoded and encoded on every CPU the job may use
         return_freed_memory()
@@ -76,7 +79,7 @@ class ShotDenoiser:
                  device_bytes(window.plan) / 2 ** 20, window.size, window.ring.nbytes() / 2 ** 20,
                  f"; frames processed in bands of {rows} rows" if rows < plan.height else "")
         log.info("%s", budget.describe())
-        self._denoise_frames(job, plan, window, result, progress or Progress(len(job.todo)),
+        self._denoise_frames(job, plan, window, result, for_run(progress, len(job.todo)),
                              budget)
         result.launches = dict(self.launches)
         result.seconds = time.perf_counter() - t_start
@@ -155,9 +158,10 @@ class ShotDenoiser:
                 else:
                     denoised, confidence = window.denoise(f, step)
                 finish_frame(plan, s, frames[f], denoised, confidence)
+                result.frame_seconds[f] = time.perf_counter() - t0
                 pending_writes.append(writer.submit(
                     write_frame, s, self.device.info.name, frames[f].image, job.out.path(f), f,
-                    time.perf_counter() - t0, absent.get(f),
+                    result.frame_seconds[f], absent.get(f),
                     provenance.inputs_attribute(job.inp, needed[f], sizes)))
                 # a bounded number of frames wait on the writer: memory stays O(window)
                 while len(pending_writes) > max_pending_writes:
@@ -212,7 +216,6 @@ class ShotDenoiser:
         return dataclasses.replace(budget, rows=rows)
 
 
-def denoise(settings: Settings, device: Device | None = None,
-            progress: Progress | None = None) -> RunResult:
+def denoise(settings: Settings, device: Device | None = None, progress=None) -> RunResult:
     """Denoise a shot as ``quieten denoise`` does; returns what was written."""
     return ShotDenoiser(settings, device).run(progress)
