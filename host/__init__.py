@@ -10,19 +10,21 @@ import importlib
 from quieten.errors import BadInputError, DeviceError, OutputError, QuietenError
 from quieten.version import __version__
 
-# public name -> the module that defines it, imported on first use (PEP 562)
-_LAZY = {"denoise": "quieten.api", "DenoiseResult": "quieten.api",
-         "Denoiser": "quieten.arrays", "DenoisedFrame": "quieten.arrays"}
+# public name -> (the module that defines it, its name there), imported on first use (PEP 562)
+_LAZY = {"denoise": ("quieten.api", "denoise"), "DenoiseResult": ("quieten.api", "DenoiseResult"),
+         "recognise": ("quieten.recognition", "recognise_shot"),
+         "Recognised": ("quieten.recognition", "Recognised"),
+         "Denoiser": ("quieten.arrays", "Denoiser"),
+         "DenoisedFrame": ("quieten.arrays", "DenoisedFrame")}
 
 __all__ = ["__version__", "denoise", "DenoiseResult", "Denoiser", "DenoisedFrame", "recognise",
-           "QuietenError", "BadInputError", "DeviceError", "OutputError"]
+           "Recognised", "QuietenError", "BadInputError", "DeviceError", "OutputError"]
 
 
 def __getattr__(name: str):
-    if name == "recognise":  # the module, called: quieten.recognise(path)
-        return importlib.import_module("quieten.recognise")
     if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
+        module, attr = _LAZY[name]
+        value = getattr(importlib.import_module(module), attr)
         globals()[name] = value
         return value
     raise AttributeError(f"module 'quieten' has no attribute {name!r}")

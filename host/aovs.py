@@ -22,11 +22,11 @@ from dataclasses import dataclass
 from quieten import channels as chan
 from quieten import exr
 from quieten.errors import BadInputError
-from quieten.recognise import base_name
+from quieten.recognition import base_name
 from quieten.settings import stage4
 
 # Layers that are not light (their values do not add up to the beauty), by the normalised base
-# name (quieten.recognise.base_name): depth, normals, ids, vectors, positions, albedo / colour
+# name (quieten.recognition.base_name): depth, normals, ids, vectors, positions, albedo / colour
 # passes, UV, coverage. Naming one as a light AOV is an error.
 _NON_ADDITIVE_WORDS = ("depth", "normal", "vector", "velocity", "motion", "pref", "position",
                        "albedo", "color", "colour", "crypto", "index", "alpha", "mist",
@@ -166,7 +166,7 @@ def check_frame(head, p, first_path) -> None:
 
 
 def proposals(found) -> list[str]:
-    """The light passes ``quieten.recognise.recognise`` found that can be co-denoised with the
+    """The light passes ``quieten.recognition.recognise`` found that can be co-denoised with the
     beauty (config --init's proposal): those classed light, RGB, not non-additive."""
     return [n for n, chs, kind in found.denoise if kind == "light" and non_additive(n) is None
             and sorted(_components(chs[:3])) == ["B", "G", "R"]]

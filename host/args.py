@@ -13,7 +13,7 @@ from quieten import errors
 from quieten.config import explicit_args, settings_with_config
 from quieten.errors import QuietenError
 from quieten.presets import PRESET_NAMES
-from quieten.recognise import auto_settings
+from quieten.recognition import auto_settings
 from quieten.settings import RULES, RULES_ALIASES, Knob, knobs
 
 log = logging.getLogger(__name__)

@@ -23,7 +23,7 @@ from typing import Any
 
 from quieten import atomic
 from quieten import channels as chan
-from quieten import recognise as layers
+from quieten import recognition as layers
 from quieten.aovs import proposals
 from quieten.errors import BadInputError, OutputError
 from quieten.exr import read_header
@@ -477,7 +477,7 @@ def init_config(first: str | os.PathLike) -> str:
     frame pattern: its first existing frame is read). Only headers are read."""
     path, pattern = _first_frame(first)
     image = read_header(path)
-    found = layers.recognise(image)  # one recognition, shared with denoise (quieten.recognise)
+    found = layers.recognise(image)  # one recognition, shared with denoise (quieten.recognition)
     renderer, why, ident, motion = found.renderer, found.why, found.ident, found.motion
 
     lines = [

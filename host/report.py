@@ -19,7 +19,7 @@ The page holds, for the frames of DENOISED (or ``--frames``):
 Every image is embedded as base64 PNG: the page needs no network and no other file. The page is
 written atomically (temp file + rename): a failure leaves no page, or the previous one.
 
-The pass is recognised from IN's first frame by :func:`quieten.recognise.auto_settings`, the
+The pass is recognised from IN's first frame by :func:`quieten.recognition.auto_settings`, the
 function ``quieten denoise`` runs without a config (its ``auto:`` lines; ``--pass`` overrides,
 ``--no-auto`` turns it off).
 
@@ -48,7 +48,7 @@ from quieten.colour import (BUILTIN_CONFIG, NAN_COLOUR, SRGB, ViewTransform,  # 
                             choose_view, srgb_oetf)
 from quieten.errors import BadInputError, OutputError, printable
 from quieten.frames import FramePattern, frames_text, parse_frames, sequence_step
-from quieten.recognise import auto_settings
+from quieten.recognition import auto_settings
 from quieten.settings import MOTION_CONVENTIONS, Settings
 from quieten.shot.outputs import TIMING_ATTRIBUTE, confidence_channel
 from quieten.shot.plan import denoised_channels
@@ -250,7 +250,7 @@ def recognised_layout(inp: str, record_settings: dict, pass_name: str | None = N
                       motion_layer: str | None = None, convention: str | None = None,
                       auto: bool = True):
     """(pass, motion layer, convention) the report reads: the flags given, else (motion) what
-    the denoised frames' settings record, else what :func:`quieten.recognise.auto_settings`
+    the denoised frames' settings record, else what :func:`quieten.recognition.auto_settings`
     recognises in IN's first frame, as ``quieten denoise`` without a config does (its
     ``auto:`` lines)."""
     changes, explicit = {}, {"input", "ident", "id_mode", "guides"}  # the report uses neither

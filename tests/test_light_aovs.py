@@ -665,7 +665,7 @@ def test_config_init_proposes_arnold_and_karma_light_passes(renderer, attrs, lay
     path = tmp_path / "r.0001.exr"
     synthetic._write_exr(path, [("", ch)], attrs)
     text = init_config(str(path))
-    # (quieten.recognise names the renderer from header keys and channel hints; Karma's
+    # (quieten.recognition names the renderer from header keys and channel hints; Karma's
     # directdiffuse is also a RenderMan hint, so only the proposal is asserted here)
     line = next(ln for ln in text.splitlines() if ln.startswith("# light_aovs = ["))
     import tomllib

@@ -25,7 +25,7 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from quieten import cli, config, exr, nonfinite, recognise, synthetic
+from quieten import cli, config, exr, nonfinite, recognition, synthetic
 from quieten.errors import BadInputError
 from quieten.frames import FramePattern
 from quieten.shot.run import denoise
@@ -455,7 +455,7 @@ def test_default_pass_skips_an_aux_first_part(tmp_path):
                                              "beauty.B": noisy()})])
     with pytest.raises(BadInputError, match=r"holds no R,G,B; colour passes: 'beauty'.*--pass"):
         exr.read_exr(p).locate("")
-    assert recognise.recognise(exr.read_header(p)).beauty == "beauty"
+    assert recognition.recognise(exr.read_header(p)).beauty == "beauty"
 
 
 # ---- 6. the first command on a renderer's layout ---------------------------------------------
@@ -489,9 +489,9 @@ def test_flags_override_recognition_and_no_auto_warns_of_unused_vectors(cycles_l
                  passes=["ViewLayer.Combined"], motion=None)
     handler = _collect()
     try:
-        got = recognise.auto_settings(s, explicit)
+        got = recognition.auto_settings(s, explicit)
         img = exr.read_exr(FramePattern(s.input).path(1))
-        recognise.unused_motion_warning(got, img, logging.getLogger("quieten"))
+        recognition.unused_motion_warning(got, img, logging.getLogger("quieten"))
     finally:
         handler.close()
     assert got.motion is None and got.ident == "ViewLayer.Pref"  # only what no flag gave
@@ -499,12 +499,12 @@ def test_flags_override_recognition_and_no_auto_warns_of_unused_vectors(cycles_l
 
 
 def test_config_init_and_denoise_share_one_recognition(cycles_like, monkeypatch):
-    fake = recognise.Layout("Test", "monkeypatched", ("ViewLayer.Object Index", "exact", "n"),
+    fake = recognition.Layout("Test", "monkeypatched", ("ViewLayer.Object Index", "exact", "n"),
                          None, ["ViewLayer.Vector"], [("ViewLayer.Pref", [], "beauty")], [], [])
-    monkeypatch.setattr(recognise, "recognise", lambda image: fake)
+    monkeypatch.setattr(recognition, "recognise", lambda image: fake)
     text = config.init_config(cycles_like / "shot.0001.exr")
     assert '[passes."ViewLayer.Pref"]' in text and 'layer = "ViewLayer.Object Index"' in text
-    got = recognise.auto_settings(Settings(input=str(cycles_like / "shot.####.exr"), output="o"), set())
+    got = recognition.auto_settings(Settings(input=str(cycles_like / "shot.####.exr"), output="o"), set())
     assert got.passes == ["ViewLayer.Pref"] and got.ident == "ViewLayer.Object Index"
     assert got.motion is None
 
@@ -555,7 +555,7 @@ def test_multipart_frames_with_per_part_windows(tmp_path, device):
                 ch.pixels = np.ascontiguousarray(ch.pixels[t:y1 - y0 + 1 - b, l:x1 - x0 + 1 - r])
             part.header["dataWindow"] = ((x0 + l, y0 + t), (x1 - r, y1 - b))
         exr.write_exr_atomic(img, p)
-    denoise(recognise.auto_settings(Settings(input=str(tmp_path / "in" / "s.####.exr"),
+    denoise(recognition.auto_settings(Settings(input=str(tmp_path / "in" / "s.####.exr"),
                                           output=str(tmp_path / "out" / "s.####.exr"), radius=1),
                                  set()), device=device)
     for f in (1, 2, 3):

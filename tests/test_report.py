@@ -157,7 +157,7 @@ def test_numbers_match_metrics_backward_vectors(cycles, tmp_path):
 
 def test_report_recognises_the_render_as_denoise_did(cycles, tmp_path, caplog):
     """A Cycles render denoised with no flags: the report with no flags finds the same pass
-    (the auto: line of quieten.recognise, as denoise logs it) and the recorded motion; --pass
+    (the auto: line of quieten.recognition, as denoise logs it) and the recorded motion; --pass
     overrides, and --no-auto falls back to the default layer (which this render lacks)."""
     import logging
     shot, paths, out, _ = cycles

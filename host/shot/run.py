@@ -14,7 +14,7 @@ from quieten import exr, provenance
 from quieten.device import Device
 from quieten.errors import BadInputError, DeviceError
 from quieten.progress import Progress, for_run
-from quieten.recognise import unused_motion_warning
+from quieten.recognition import unused_motion_warning
 from quieten.settings import Settings, parse_bytes
 from quieten.shot.inputs import (check_windows, first_bytes, load_frame, log_input_defects,
                                  shot_canvas)

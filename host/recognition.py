@@ -294,7 +294,7 @@ def unused_motion_warning(settings: Settings, image, log) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class Recognised:
-    """What ``quieten denoise IN`` without a config would choose for a shot (``quieten.recognise``,
+    """What ``quieten denoise IN`` without a config would choose for a shot (``quieten.recognition``,
     docs/api.md): the passes, the identifier and its match, the motion layer and its convention,
     stage 4's guides; with the light passes found (``config --init`` proposes them as light
     AOVs; denoise co-denoises them only when asked: ``light_aovs=``)."""
@@ -338,14 +338,3 @@ def recognise_shot(path: str | os.PathLike) -> Recognised:
                       tuple(find_guides(image.layers())),
                       tuple(n for n, _, kind in found.denoise if kind == "light"),
                       tuple(found.other_motion) if s.motion is None else (), found)
-
-
-class _CallableModule(types.ModuleType):
-    """``quieten.recognise(path)``: the package's public name is this module, called: it stays
-    the module for ``from quieten.recognise import ...`` and runs :func:`recognise_shot`."""
-
-    def __call__(self, path: str | os.PathLike) -> Recognised:
-        return recognise_shot(path)
-
-
-sys.modules[__name__].__class__ = _CallableModule
