@@ -25,7 +25,14 @@ W, H, FRAMES = 512, 288, 5
 def shot(tmp_path_factory):
     if sys.platform != "linux":
         pytest.skip("os.wait4's ru_maxrss and /proc/self/status are Linux's")
-    return memory_peak.write_shot(tmp_path_factory.mktemp("membound"), W, H, FRAMES)
+    d = tmp_path_factory.mktemp("membound")
+    path = memory_peak.write_shot(d, W, H, FRAMES)
+    # the programs built once before any measured run: a cold kernel cache (a fresh machine, CI)
+    # adds LLVM's transient (~150 MiB on PoCL) to the first run's peak, which no bound counts
+    rc, _, err = memory_peak.peak_run(["denoise", str(path), "-o", str(d / "warm" / "o.####.exr"),
+                                       "--radius", "2", "--frames", "3"])
+    assert rc == 0, err[-3000:]
+    return path
 
 
 def _run(shot, out, *extra):
