@@ -32,6 +32,9 @@ VEC_GROUP = 4   # work-items per group of the lane kernels (stages 2b-4) on CPU 
 VECTOR_WIDTHS = (1, 2, 4, 8, 16)   # lanes per work-item the lane kernels are built for
 GPU_GROUP_ITEMS = 256   # work-items per group on GPU-type devices (DeviceShape)
 GPU_GROUP_X = 32        # of which along x: one warp / half a wavefront of adjacent pixels
+# Mesa's llvmpipe (rusticl's CPU driver) ends a work-item's loops after this many iterations of
+# all its loops together (gallivm's loop limiter, Mesa 22.3): results are silently wrong past it
+LLVMPIPE_LOOP_LIMIT = 65535
 
 
 def kernel_dir() -> Path:
@@ -272,6 +275,8 @@ class Device:
         # host write or fill (docs/gpu.md): there, transfers at an offset go through kernels
         self.kernel_transfers = (self.info.platform.lower().startswith("oclgrind")
                                  or os.environ.get(ENV_KERNEL_TRANSFERS, "") == "1")
+        # the most loop iterations a work-item may run (None: unbounded); docs/gpu.md, rusticl
+        self.loop_limit = LLVMPIPE_LOOP_LIMIT if "llvmpipe" in self.info.name.lower() else None
         try:
             self.context = cl.Context([self.cl_device])
             props = cl.command_queue_properties.PROFILING_ENABLE if profiling else 0

@@ -105,9 +105,12 @@ class NLMFilter:
     @property
     def tiles(self) -> bool:
         """One pass over the window per tile (nlm_tile): CPU devices unless told; GPU-type
-        devices run the three passes (a private ring per pixel would not stay in registers)."""
+        devices run the three passes (a private ring per pixel would not stay in registers),
+        and so do devices that bound a work-item's loops (llvmpipe: a tile's loops run ~10^5
+        iterations, Device.loop_limit)."""
         if self._tiles is None:
-            return CPU_TILES and self.device.shape.group is None and self.strip_rows is None
+            return (CPU_TILES and self.device.shape.group is None and self.strip_rows is None
+                    and self.device.loop_limit is None)
         return self._tiles
 
     def _defines(self, C: int, NG: int, aov_map=()) -> dict:
