@@ -201,6 +201,13 @@ def choose_shape(info: DeviceInfo, vector_width: int | None = None, source: str 
     return DeviceShape(vw, group, "device", why)
 
 
+def loop_limit(info: DeviceInfo) -> int | None:
+    """The most loop iterations (all of a work-item's loops together) the device runs correctly,
+    None where unbounded: Mesa's llvmpipe, under rusticl, stops them at LLVMPIPE_LOOP_LIMIT
+    without an error (tests/test_rusticl.py keeps a reproducer)."""
+    return LLVMPIPE_LOOP_LIMIT if "llvmpipe" in info.name.lower() else None
+
+
 def all_devices() -> list[tuple[DeviceInfo, "cl.Device"]]:
     """Every OpenCL device of every platform, in a stable flat order."""
     try:
@@ -276,7 +283,7 @@ class Device:
         self.kernel_transfers = (self.info.platform.lower().startswith("oclgrind")
                                  or os.environ.get(ENV_KERNEL_TRANSFERS, "") == "1")
         # the most loop iterations a work-item may run (None: unbounded); docs/gpu.md, rusticl
-        self.loop_limit = LLVMPIPE_LOOP_LIMIT if "llvmpipe" in self.info.name.lower() else None
+        self.loop_limit = loop_limit(self.info)
         try:
             self.context = cl.Context([self.cl_device])
             props = cl.command_queue_properties.PROFILING_ENABLE if profiling else 0

@@ -29,10 +29,12 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 vpy="$venv/bin/python"
 
-# 2. The package itself (not editable: tests then run against the installed wheel layout).
+# 2. The package itself (not editable: tests then run against the installed wheel layout), at
+#    the versions the suite last passed with (constraints.txt, scripts/refresh_constraints.py;
+#    scripts/test_newest.sh tries the newest instead).
 "$vpy" -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null 2>&1 || true
-say "installing quieten[${QUIETEN_EXTRAS:-test}] into $venv"
-"$vpy" -m pip install -q --disable-pip-version-check ".[${QUIETEN_EXTRAS:-test}]" 2>&1 \
+say "installing quieten[${QUIETEN_EXTRAS:-test}] into $venv (versions of constraints.txt)"
+"$vpy" -m pip install -q --disable-pip-version-check -c "$here/constraints.txt" ".[${QUIETEN_EXTRAS:-test}]" 2>&1 \
   | grep -v -e '^WARNING: Location' -e 'is ignored' >&2 || true
 "$vpy" -c "import quieten" || { say "installing quieten failed"; exit 1; }
 
@@ -64,6 +66,22 @@ if [ "$job" = test ] && ! command -v oclgrind >/dev/null; then
     say "oclgrind not installed and not root: tests/test_oclgrind.py will skip"
   fi
 fi
+# 4b. For the test job: Mesa's rusticl on llvmpipe, the third implementation (SPIR-V to NIR, the
+#    compiler path of Mesa's GPU drivers; devices that flush denormals): tests/test_rusticl.py
+#    (it skips without it). Debian's mesa-opencl-icd; rusticl lists llvmpipe only when
+#    RUSTICL_ENABLE names it, which the test job sets.
+if [ "$job" = test ]; then
+  export RUSTICL_ENABLE="${RUSTICL_ENABLE:-llvmpipe}"
+  if [ ! -e /etc/OpenCL/vendors/rusticl.icd ]; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+      say "installing Debian's mesa-opencl-icd (rusticl, tests/test_rusticl.py)"
+      { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-opencl-icd >/dev/null; } \
+        || say "could not install mesa-opencl-icd: tests/test_rusticl.py will skip"
+    else
+      say "mesa-opencl-icd not installed and not root: tests/test_rusticl.py will skip"
+    fi
+  fi
+fi
 "$venv/bin/quieten" devices >&2
 
 # 5. Headless Chromium for the browser test of `quieten report` (tests/test_report.py skips
@@ -76,7 +94,7 @@ fi
 
 case "$job" in
   demo) exec "$venv/bin/quieten" demo "$@" ;;
-  test) exec "$vpy" -m pytest -q -rs -p no:cacheprovider "$@" tests ;;
+  test) exec "$vpy" -m pytest -q -rs -p no:cacheprovider --durations=25 "$@" tests ;;
   env)  say "ready: source $venv/bin/activate" ;;
   *)    say "unknown job '$job' (demo, test or env)"; exit 2 ;;
 esac

@@ -88,3 +88,12 @@ def test_second_process_uses_the_binary_cache(tmp_path):
 def test_kernel_dir_holds_every_stage_source():
     names = {p.name for p in qd.kernel_dir().iterdir()}
     assert {"common.h", "sanity.cl"} <= names
+
+
+def test_loop_limit_only_on_llvmpipe(device):
+    # llvmpipe (rusticl's CPU driver) stops a work-item's loops at 65535 iterations in all
+    # (tests/test_rusticl.py); every other device is unbounded, so nothing changes there
+    import dataclasses
+    assert qd.loop_limit(device.info) is None and device.loop_limit is None
+    name = "llvmpipe (LLVM 15.0.6, 256 bits)"
+    assert qd.loop_limit(dataclasses.replace(device.info, name=name)) == qd.LLVMPIPE_LOOP_LIMIT == 65535

@@ -295,8 +295,15 @@ def test_tiled_multipart_mixed_with_scanline(tmp_path):
 
 
 def test_subsampled_channels_refused(tmp_path):
-    # the bindings read them but cannot write them beside full-size channels: refuse up front
-    src = write_raw(tmp_path / "sub.exr", [(None, {}, {"C": OpenEXR.Channel("C", half((H // 2, W // 2)), 2, 2)})])
+    # the bindings read them but cannot write them beside full-size channels: refuse up front.
+    # The file: one 2x2-subsampled channel of the subsampled size under an explicit H x W data
+    # window (OpenEXR 3.5 infers the window from the array when the header has none, and then
+    # refuses the sampling; 3.3 took the window from the sampling)
+    box = (np.array([0, 0], np.int32), np.array([W - 1, H - 1], np.int32))
+    src = write_raw(tmp_path / "sub.exr", [(None, {"dataWindow": box, "displayWindow": box},
+                                            {"C": OpenEXR.Channel("C", half((H // 2, W // 2)), 2, 2)})])
+    on_disk = OpenEXR.File(str(src), separate_channels=True).channels()["C"]
+    assert (on_disk.xSampling, on_disk.ySampling, on_disk.pixels.shape) == (2, 2, (H // 2, W // 2))
     for reader in (read_exr, read_header):
         with pytest.raises(BadInputError, match=r"sub.exr: subsampled channels .*C \(2x2\)"):
             reader(src)

@@ -472,11 +472,14 @@ def test_tiles_give_the_passes_bits(device, vw, H, W):
 
 
 def test_tiles_by_device():
-    # CPU devices tile unless strips are asked for; GPU-type devices run the passes
+    # CPU devices tile unless strips are asked for; GPU-type devices run the passes, and so do
+    # devices that bound a work-item's loops (llvmpipe: a tile runs ~10^5 iterations)
     class Dev:
-        def __init__(self, group):
+        def __init__(self, group, loop_limit=None):
             self.shape = type("Shape", (), {"group": group})()
+            self.loop_limit = loop_limit
     assert NLMFilter(Dev(None)).tiles and not NLMFilter(Dev((32, 8))).tiles
+    assert not NLMFilter(Dev(None, loop_limit=65535)).tiles
     assert not NLMFilter(Dev(None), strip_rows=16).tiles
     assert NLMFilter(Dev((32, 8)), tiles=True).tiles
     with pytest.raises(ValueError, match="strip_rows"):
