@@ -22,11 +22,13 @@ Steps (each recorded in the JSON, a failed step does not stop the later ones):
 3. devices: every device with its shape (quieten devices).
 4. tests: the device-relevant test files with QUIETEN_DEVICE set to the GPU.
 5. timings: stage 1 (backward vectors), 2 (gather), 2b (sample weights), 3 (blend) and 4
-   (spatial filter) on synthetic inputs (radius 2: 5 frames, 3 channels, Pref, 7x7 window),
+   (Goddard's spatial filter, and the default NLM filter) on synthetic inputs (radius 2: 5 frames, 3 channels, Pref, 7x7 window),
    each stage timed by wall clock around its enqueue and a queue.finish (median of --reps
    after one warm-up), on the GPU and on PoCL, same inputs, same process.
 6. agreement: the largest difference of each stage's output between the GPU and PoCL, and the
-   accuracy of exp / native_exp / half_exp on each device (scripts/peak.py's probe).
+   accuracy of exp / native_exp / half_exp on each device (scripts/peak.py's probe); every
+   --compare device (default: rusticl's llvmpipe where installed) runs the same stages once
+   and is compared with PoCL the same way.
 Exit status 0 when every step ran and the tests passed, 1 otherwise, 2 for bad options.
 """
 from __future__ import annotations
@@ -57,7 +59,10 @@ FAST_TESTS = ["tests/test_device.py"]
 SIZES = {"1080p": (1920, 1080), "4K": (3840, 2160)}
 FAST_SIZES = {"tiny": (64, 36), "small": (128, 72)}
 STAGES = ("backward_vectors", "temporal_gather", "acceptance", "temporal_blend",
-          "spatial_filter")
+          "spatial_filter", "nlm_filter")
+# --compare's default: Mesa's rusticl on llvmpipe where it is installed (a third compiler path,
+# SPIR-V to NIR; docs/gpu.md), listed once RUSTICL_ENABLE names it
+COMPARE_DEFAULT = "rusticl"
 NVIDIA_DIRS = ["/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/nvidia/lib64",
                "/usr/local/nvidia/lib", "/run/nvidia/driver/usr/lib/x86_64-linux-gnu",
                "/run/nvidia/driver/usr/lib64", "/usr/lib/x86_64-linux-gnu/nvidia/current",
@@ -213,6 +218,7 @@ def run_stages(dev, H: int, W: int, reps: int, inputs=None) -> dict:
     import numpy as np
     from quieten.stages.backward_vectors import BackwardVectors
     from quieten.stages.acceptance import Acceptance
+    from quieten.stages.nlm_filter import NLMFilter
     from quieten.stages.spatial_filter import SpatialFilter
     from quieten.stages.temporal_blend import TemporalBlend
     from quieten.stages.temporal_gather import TemporalGather
@@ -229,11 +235,12 @@ def run_stages(dev, H: int, W: int, reps: int, inputs=None) -> dict:
     o = dict(bwd=e(2 * px * 4), bvalid=e(px), samples=e(S * C * px * 4), valid=e(S * px),
              score=e(S * px * 4), weights=e(S * px * 4), centre=e(C * px * 4),
              noise=e(C * px * 4), conf=e(px * 4), blend=e(C * px * 4), stats=e(5 * C * px * 4),
-             out=e(C * px * 4))
+             out=e(C * px * 4), nlm=e(C * px * 4))
     st = dict(backward_vectors=BackwardVectors(dev), temporal_gather=TemporalGather(dev),
               acceptance=Acceptance(dev, vector_width=vw),
               temporal_blend=TemporalBlend(dev, vector_width=vw),
-              spatial_filter=SpatialFilter(dev, K=7, vector_width=vw, texture=3.0))
+              spatial_filter=SpatialFilter(dev, K=7, vector_width=vw, texture=3.0),
+              nlm_filter=NLMFilter(dev, vector_width=vw))
     shape = (S, C, H, W)
     launch = {
         "backward_vectors": lambda: st["backward_vectors"].enqueue(
@@ -249,6 +256,7 @@ def run_stages(dev, H: int, W: int, reps: int, inputs=None) -> dict:
             centre=o["centre"], noise_var=o["noise"]),
         "spatial_filter": lambda: st["spatial_filter"].enqueue(
             o["samples"], o["valid"], o["stats"], o["blend"], o["out"], shape),
+        "nlm_filter": lambda: st["nlm_filter"].enqueue(o["stats"], o["blend"], o["nlm"], (C, H, W)),
     }
     times = {s: [] for s in STAGES}
     gathered = None
@@ -268,6 +276,7 @@ def run_stages(dev, H: int, W: int, reps: int, inputs=None) -> dict:
                       "temporal_gather": gathered,
                       "temporal_blend": dev.read(o["blend"], (C, H, W)),
                       "spatial_filter": dev.read(o["out"], (C, H, W)),
+                      "nlm_filter": dev.read(o["nlm"], (C, H, W)),
                       "acceptance": dev.read(o["weights"], (S, H, W))}
     return res
 
@@ -301,8 +310,29 @@ def pick_devices(args):
     return devs, target, pocl
 
 
+def compared_devices(args, devs, target, pocl) -> list:
+    """The --compare devices (default: rusticl's llvmpipe where listed), less the two above."""
+    from quieten.device import find_device
+    specs = args.compare or [COMPARE_DEFAULT]
+    out = []
+    for spec in specs:
+        if spec == "none":
+            return []
+        try:
+            info = find_device(spec)[0]
+        except Exception:
+            if args.compare:   # asked for by name: an error; the default is optional
+                raise
+            continue
+        if info.index not in {target.index, getattr(pocl, "index", None)} | {i.index for i in out}:
+            out.append(info)
+    return out
+
+
 def child(args) -> int:
     t_start = time.perf_counter()
+    # rusticl lists llvmpipe only when told to, and reads this once, when OpenCL first starts
+    os.environ.setdefault("RUSTICL_ENABLE", "llvmpipe")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rep = {"date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
@@ -331,6 +361,8 @@ def child(args) -> int:
                           for i, _ in devs]
         rep["target"] = target.describe()
         rep["reference"] = pocl.describe() if pocl else None
+        extra = compared_devices(args, devs, target, pocl)
+        rep["compared"] = {i.describe(): {} for i in extra}
         rep["steps"]["devices"] = "ok"
         for d in rep["devices"]:
             say(d["describe"]); say("    shape:", d["shape"])
@@ -400,6 +432,14 @@ def child(args) -> int:
             rep["timings"][label] = row
             say(f"{label}: target {t['seconds']['total'] * 1e3:.1f} ms per frame"
                 + (f", PoCL {row['reference']['total'] * 1e3:.1f} ms" if rdev else ""))
+            # the other implementations: one timed run each, every stage against the reference
+            for info in extra:
+                c = run_stages(Device(str(info.index)), H, W, 1, x)
+                rep["compared"][info.describe()][label] = {
+                    "seconds": c["seconds"],
+                    "agreement": ({s: max_diff(c["outputs"][s], r["outputs"][s]) for s in c["outputs"]}
+                                  if rdev is not None else {})}
+                say(f"{label}: {info.name} {c['seconds']['total'] * 1e3:.1f} ms per frame")
         rep["steps"]["timings"] = "ok"
     except Exception as exc:
         import traceback
@@ -432,6 +472,15 @@ def markdown(rep: dict) -> str:
                 + (f"{row['speedup'][s]:.1f}x" if ref is not None else "-") + " | "
                 + (f"{ag['max_abs']:.2e}" if ag else "") + " | "
                 + (f"{ag['max_rel']:.2e}" if ag else "") + " |")
+    if rep.get("compared"):
+        lines += ["", "Other implementations against the reference (one run each):", "",
+                  "| device | size | stage | ms | max abs diff | max rel diff |", "|---|---|---|---|---|---|"]
+        for who, rows in rep["compared"].items():
+            for label, c in rows.items():
+                for s in list(STAGES) + ["total"]:
+                    ag = c["agreement"].get(s, {})
+                    lines.append(f"| {who.split(' (')[0][:40]} | {label} | {c['seconds'][s] * 1e3:.2f} | "
+                                 + (f"{ag['max_abs']:.2e} | {ag['max_rel']:.2e}" if ag else " | ") + " |")
     ea = rep.get("exp_accuracy", {})
     if ea:
         lines += ["", "exp accuracy (max relative error vs float64 on [-20, 20]): " + "; ".join(
@@ -464,6 +513,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="device-check", help="folder for the JSON and markdown")
     ap.add_argument("--device", help="target device spec (default: the first GPU)")
     ap.add_argument("--reference", help="reference device spec (default: PoCL)")
+    ap.add_argument("--compare", action="append", metavar="SPEC",
+                    help="another device to run every stage on and compare with the reference, "
+                         "repeatable; 'none': no other (default: rusticl's llvmpipe where "
+                         "installed)")
     ap.add_argument("--fast", action="store_true", help="tiny sizes and one test file")
     ap.add_argument("--reps", type=int, default=None, help="timed runs per stage (default 5, fast 1)")
     ap.add_argument("--no-tests", action="store_true", help="skip the test step")

@@ -19,7 +19,9 @@ SCRIPT = ROOT / "scripts" / "device_check.py"
 
 
 def test_fast_run_writes_complete_real_figures(tmp_path):
-    p = subprocess.run([sys.executable, str(SCRIPT), "--fast", "--out", str(tmp_path)],
+    # --compare none: rusticl's comparison is tests/test_rusticl.py's (its compiles are slow)
+    p = subprocess.run([sys.executable, str(SCRIPT), "--fast", "--out", str(tmp_path),
+                        "--compare", "none"],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
     rep = json.loads((tmp_path / "device_check.json").read_text())

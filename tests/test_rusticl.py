@@ -5,10 +5,10 @@ Runs where rusticl's llvmpipe device exists (CI: scripts/bootstrap.sh test insta
 mesa-opencl-icd as root and sets RUSTICL_ENABLE=llvmpipe) and skips, saying why, elsewhere.
 Everything runs in subprocesses with RUSTICL_ENABLE=llvmpipe (the ICD reads it once, when a
 process first lists platforms). What it asserts:
-* REFERENCE_SUBSET, a CI-sized list of every kernel's float64-reference tests, passes with
-  QUIETEN_DEVICE=rusticl (the device's own shape: 4 lanes per work-item, CPU-type), except
-  DENORMAL_CASES, which fail there only because llvmpipe flushes denormals (CL_FP_DENORM
-  unset; issue 29, item 2): expected to fail until that work lands;
+* REFERENCE_SUBSET, a CI-sized list of every kernel file's reference tests (builds of 1 to 4
+  lanes: rusticl's device shape is 4), passes with QUIETEN_DEVICE=rusticl; DENORMAL_CASES
+  fail there only because llvmpipe flushes denormals (CL_FP_DENORM unset; issue 29, item 2)
+  and are expected to fail until that work lands;
 * a whole denoise of a Cycles-layout synthetic shot with every layer (guides, light AOVs)
   matches PoCL within the GPU tolerance of docs/gpu.md: relative to max(|PoCL|, 1e-3), at
   most 1e-3 at the 99.9th percentile and 1e-2 anywhere, finite everywhere (measured 2026-12-24:
@@ -36,7 +36,10 @@ pytestmark = pytest.mark.skipif(not ICD.is_file(), reason=(
     "rusticl not installed (apt-get install mesa-opencl-icd; scripts/bootstrap.sh test does it "
     "as root)"))
 
-# Every kernel file's reference tests, a few cases each (tests/test_<stage>.py)
+# Every kernel file's tests against its float64 reference (or, for stages 2b and 3, a lane
+# build against the scalar one, which tests/test_acceptance.py and test_temporal_blend.py hold
+# to the reference), a few cases each; builds of 1 to 4 lanes only: rusticl compiles a 16-lane
+# build of stage 2b for over 10 minutes (the stage classes' default width outside the pipeline)
 REFERENCE_SUBSET = (
     "tests/test_backward_vectors.py::test_random_vs_reference[1.7-shape3]",
     "tests/test_backward_vectors.py::test_identifiers_vs_reference[distance]",
@@ -44,19 +47,17 @@ REFERENCE_SUBSET = (
     "tests/test_temporal_gather.py::test_random_vs_reference[distance-True]",
     "tests/test_temporal_gather.py::test_random_vs_reference[exact-False]",
     "tests/test_temporal_gather.py::test_adversarial",
-    "tests/test_acceptance.py::test_random_matches_reference[shape0]",
-    "tests/test_acceptance.py::test_weighted_blend_matches_reference[shape0]",
-    "tests/test_acceptance.py::test_adversarial_finite_and_bounded",
-    "tests/test_temporal_blend.py::test_random_shapes[normal-shape0]",
-    "tests/test_temporal_blend.py::test_random_shapes[goddard-shape0]",
-    "tests/test_temporal_blend.py::test_degenerate_pixels",
+    "tests/test_acceptance.py::test_vector_widths_and_row_tails[2-17]",
+    "tests/test_temporal_blend.py::test_vector_widths_and_row_tails[std-2-17]",
+    "tests/test_temporal_blend.py::test_vector_widths_and_row_tails[mad-2-17]",
     "tests/test_nlm_filter.py::test_kernel_matches_reference_random[kw0-1]",
     "tests/test_nlm_filter.py::test_kernel_matches_reference_with_guides[4]",
-    "tests/test_nlm_filter.py::test_adversarial[hdr]",
-    "tests/test_spatial_filter.py::test_normal_mode_random[kw0-shape0-7]",
-    "tests/test_spatial_filter.py::test_guided_random[kw0-shape0-7]",
+    "tests/test_nlm_filter.py::test_kernel_matches_reference_extreme_guides[huge-1]",
+    "tests/test_spatial_filter.py::test_normal_mode_random[kw6-shape0-7]",
+    "tests/test_spatial_filter.py::test_vector_widths_odd_widths[kw0-4-17]",
 )
-# fail on rusticl only because llvmpipe flushes denormals (issue 29, item 2)
+# fail on rusticl only because llvmpipe flushes denormals (issue 29, item 2); run by
+# test_denormal_cases_on_rusticl, expected to fail until then
 DENORMAL_CASES = (
     "tests/test_temporal_blend.py::test_tiny_values_do_not_collapse_to_the_median",
 )
