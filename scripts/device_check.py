@@ -479,7 +479,7 @@ def markdown(rep: dict) -> str:
             for label, c in rows.items():
                 for s in list(STAGES) + ["total"]:
                     ag = c["agreement"].get(s, {})
-                    lines.append(f"| {who.split(' (')[0][:40]} | {label} | {c['seconds'][s] * 1e3:.2f} | "
+                    lines.append(f"| {who.split(' (')[0][:40]} | {label} | {s} | {c['seconds'][s] * 1e3:.2f} | "
                                  + (f"{ag['max_abs']:.2e} | {ag['max_rel']:.2e}" if ag else " | ") + " |")
     ea = rep.get("exp_accuracy", {})
     if ea:

@@ -197,3 +197,20 @@ def test_reproducer_llvmpipe_stops_loops_at_65535_iterations(rusticl, request):
     got = {int(a): (int(lo), int(hi)) for a, lo, hi in (ln.split() for ln in p.stdout.split("\n") if ln)}
     assert got[1000] == (1000, 1000)          # short loops are right
     assert got[70000] == (70000, 70000), got  # Mesa 22.3.6: 65535
+
+
+def test_device_check_compares_rusticl_with_pocl(rusticl, tmp_path):
+    # scripts/device_check.py, the GPU check, runs every stage on rusticl too (--compare's
+    # default where it is installed) and compares each output with PoCL's
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "device_check.py"), "--fast",
+                        "--no-tests", "--sizes", "tiny", "--out", str(tmp_path)], env=_env(),
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    rep = json.loads((tmp_path / "device_check.json").read_text())
+    (who, rows), = rep["compared"].items()
+    assert "rusticl" in who and "llvmpipe" in who and set(rows) == {"tiny"}
+    ag = rows["tiny"]["agreement"]
+    assert set(ag) == set(rep["stages"]) and "nlm_filter" in ag
+    for s, d in ag.items():   # one stage at a time, the same inputs: rounding only
+        assert d["same_non_finite"] and d["max_rel"] <= 1e-5, (s, d)
+    assert f"| {who.split(' (')[0]} | tiny | nlm_filter |" in (tmp_path / "device_check.md").read_text()
