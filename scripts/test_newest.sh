@@ -19,7 +19,9 @@ say() { printf '[test_newest] %s\n' "$*" >&2; }
 [ -x "$venv/bin/python" ] || "$py" -m venv "$venv"
 "$venv/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null
 say "installing the newest quieten[test] dependencies into $venv"
-"$venv/bin/python" -m pip install -q --disable-pip-version-check --upgrade --upgrade-strategy eager ".[test]"
+"$venv/bin/python" -m pip install -q --disable-pip-version-check --upgrade --upgrade-strategy eager ".[test]" 2>&1 \
+  | grep -v -e '^WARNING: Location' -e 'is ignored' >&2 || true
+"$venv/bin/python" -c "import quieten" || { say "installing quieten[test] failed"; exit 1; }
 say "versions that differ from constraints.txt (constraints.txt < newest):"
 "$venv/bin/python" - "$here/constraints.txt" <<'PY' >&2
 import re, sys
