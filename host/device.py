@@ -35,6 +35,9 @@ VEC_GROUP = 4   # work-items per group of the lane kernels (stages 2b-4) on CPU 
 VECTOR_WIDTHS = (1, 2, 4, 8, 16)   # lanes per work-item the lane kernels are built for
 GPU_GROUP_ITEMS = 256   # work-items per group on GPU-type devices (DeviceShape)
 GPU_GROUP_X = 32        # of which along x: one warp / half a wavefront of adjacent pixels
+# Mesa's llvmpipe (rusticl's CPU driver) ends a work-item's loops after this many iterations of
+# all its loops together (gallivm's loop limiter, Mesa 22.3): results are silently wrong past it
+LLVMPIPE_LOOP_LIMIT = 65535
 
 
 def kernel_dir() -> Path:
@@ -225,6 +228,13 @@ def choose_shape(info: DeviceInfo, vector_width: int | None = None, source: str 
     return DeviceShape(vw, group, "device", why)
 
 
+def loop_limit(info: DeviceInfo) -> int | None:
+    """The most loop iterations (all of a work-item's loops together) the device runs correctly,
+    None where unbounded: Mesa's llvmpipe, under rusticl, stops them at LLVMPIPE_LOOP_LIMIT
+    without an error (tests/test_rusticl.py keeps a reproducer)."""
+    return LLVMPIPE_LOOP_LIMIT if "llvmpipe" in info.name.lower() else None
+
+
 def all_devices() -> list[tuple[DeviceInfo, "cl.Device"]]:
     """Every OpenCL device of every platform, in a stable flat order."""
     try:
@@ -308,6 +318,8 @@ class Device:
         # host write or fill (docs/gpu.md): there, transfers at an offset go through kernels
         self.kernel_transfers = (self.info.platform.lower().startswith("oclgrind")
                                  or os.environ.get(ENV_KERNEL_TRANSFERS, "") == "1")
+        # the most loop iterations a work-item may run (None: unbounded); docs/gpu.md, rusticl
+        self.loop_limit = loop_limit(self.info)
         try:
             self.context = cl.Context([self.cl_device])
             props = cl.command_queue_properties.PROFILING_ENABLE if profiling else 0

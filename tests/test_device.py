@@ -1,4 +1,5 @@
 """Device selection, listing and the kernel build cache."""
+import dataclasses
 import os
 import subprocess
 import sys
@@ -140,3 +141,11 @@ def test_denormal_support_is_read_from_the_device(monkeypatch):
     assert qd.Device().flush_denormals
     monkeypatch.setenv(qd.ENV_FLUSH_DENORMALS, "0")
     assert not qd.Device().flush_denormals
+
+
+def test_loop_limit_only_on_llvmpipe(device):
+    # llvmpipe (rusticl's CPU driver) stops a work-item's loops at 65535 iterations in all
+    # (tests/test_rusticl.py); every other device is unbounded, so nothing changes there
+    assert qd.loop_limit(device.info) is None and device.loop_limit is None
+    name = "llvmpipe (LLVM 15.0.6, 256 bits)"
+    assert qd.loop_limit(dataclasses.replace(device.info, name=name)) == qd.LLVMPIPE_LOOP_LIMIT == 65535
