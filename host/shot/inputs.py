@@ -10,7 +10,7 @@ import numpy as np
 from quieten import exr, motion
 from quieten import guides as qguides
 from quieten.aovs import check_frame
-from quieten.errors import BadInputError
+from quieten.errors import BadInputError, printable
 from quieten.frames import FramePattern
 from quieten.nonfinite import describe as describe_nonfinite, fill_nonfinite
 from quieten.settings import Settings
@@ -164,6 +164,22 @@ def _placed_pass(image, layer, canvas) -> np.ndarray:
     return place(image.get_pass(layer), part.data_window, canvas)
 
 
+def check_motion_recorded(path, plan: Plan, settings: Settings, vectors: np.ndarray) -> None:
+    """Refuse a frame whose motion layer is exactly zero at every pixel where zero means "not
+    recorded" (the cycles convention: Blender writes an all-zero Vector pass when motion blur is
+    on): nothing could be traced, and denoising it as if it were traced would be a silent
+    single-frame run. The user says what to do instead (docs/robustness.md, "Motion blur")."""
+    if plan.radius == 0 or settings.zero_vectors != "invalid" or np.any(vectors != 0):
+        return
+    raise BadInputError(
+        f"{printable(path)}: motion layer {printable(plan.motion)!r} is exactly zero at every "
+        "pixel, which its convention reads as motion not recorded (Blender writes it so when "
+        "motion blur is on, and for a shot where nothing moves), so no pixel can be followed to "
+        "the other frames. Render the Vector pass without motion blur, or say what to do: "
+        "--zero-motion trust (nothing moves: the frames are aligned) or --radius 0 (each frame "
+        "denoised from itself alone)")
+
+
 def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int,
                image=None) -> FrameInputs:
     """Frame ``frame`` read from its file (or ``image``, already read) as the stages need it."""
@@ -215,6 +231,7 @@ def frame_inputs(plan: Plan, settings: Settings, image, frame: int) -> FrameInpu
             raise BadInputError(f"{path}: motion layer {plan.motion!r} has no usable vector "
                                 f"(every one is NaN, Inf or longer than "
                                 f"{motion.DEFAULT_BOUND_FACTOR:g}x the frame size)")
+        check_motion_recorded(path, plan, settings, raw[:conv.channels])
         # vectors are display-window pixel offsets: placing them moves no vector
         layer = place(raw, image.locate(plan.motion)[0].data_window, canvas)
         m = motion.to_internal(conv.name, layer[:conv.channels], zero_vectors=settings.zero_vectors)
