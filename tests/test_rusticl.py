@@ -5,12 +5,13 @@ Runs where rusticl's llvmpipe device exists (CI: scripts/bootstrap.sh test insta
 mesa-opencl-icd as root and sets RUSTICL_ENABLE=llvmpipe) and skips, saying why, elsewhere.
 Everything runs in subprocesses with RUSTICL_ENABLE=llvmpipe (the ICD reads it once, when a
 process first lists platforms). What it asserts:
-* REFERENCE_SUBSET, a CI-sized list of every kernel file's reference tests (builds of 1 to 4
-  lanes: rusticl's device shape is 4), passes with QUIETEN_DEVICE=rusticl; DENORMAL_CASES
+* REFERENCE_SUBSET, a CI-sized list of every kernel file's reference tests (the scalar shape,
+  QUIETEN_VECTOR_WIDTH=1, and builds of 1 or 2 lanes), passes with QUIETEN_DEVICE=rusticl;
+  DENORMAL_CASES
   fail there only because llvmpipe flushes denormals (CL_FP_DENORM unset; issue 29, item 2)
   and are expected to fail until that work lands;
-* a whole denoise of a Cycles-layout synthetic shot with every layer (guides, light AOVs)
-  matches PoCL within the GPU tolerance of docs/gpu.md: relative to max(|PoCL|, 1e-3), at
+* a whole denoise of a Cycles-layout synthetic shot with every layer (guides, light AOVs),
+  scalar shape on rusticl, matches PoCL within the GPU tolerance of docs/gpu.md: relative to max(|PoCL|, 1e-3), at
   most 1e-3 at the 99.9th percentile and 1e-2 anywhere, finite everywhere (measured 2026-12-24:
   6e-6 at worst; before stage 4 ran its passes there, 190 %);
 * the defect behind that: llvmpipe (Mesa 22.3) ends a work-item's loops after 65535 iterations
@@ -18,7 +19,8 @@ process first lists platforms). What it asserts:
   expected to fail on the Mesa versions known to have it; quieten.device.loop_limit marks the
   device, and stage 4 runs its three passes there in place of nlm_tile (~10^5 iterations a
   work-item), which changes nothing on other devices.
-About 3 minutes on 2 cores with an empty kernel cache (rusticl's compiles dominate), ~40 s warm."""
+Cost: rusticl's first compiles dominate (pyopencl's binary cache and Mesa's shader cache keep them):
+with both caches empty 3.0 min of CPU (10 min wall at load 6 on 2 cores, 2026-12-24); warm, ~20 s."""
 import json
 import os
 import subprocess
@@ -36,10 +38,11 @@ pytestmark = pytest.mark.skipif(not ICD.is_file(), reason=(
     "rusticl not installed (apt-get install mesa-opencl-icd; scripts/bootstrap.sh test does it "
     "as root)"))
 
-# Every kernel file's tests against its float64 reference (or, for stages 2b and 3, a lane
+# Every kernel file's tests against its float64 reference (or, for stages 2b and 3, a 2-lane
 # build against the scalar one, which tests/test_acceptance.py and test_temporal_blend.py hold
-# to the reference), a few cases each; builds of 1 to 4 lanes only: rusticl compiles a 16-lane
-# build of stage 2b for over 10 minutes (the stage classes' default width outside the pipeline)
+# to the reference), a few cases each, run in the scalar shape (QUIETEN_VECTOR_WIDTH=1, what
+# GPUs run) and builds of 1 or 2 lanes only: rusticl's compiles grow fast with the lanes (stage
+# 4's passes: 2 s at 1 lane, 20 s at 4; a 16-lane stage 2b over 10 minutes)
 REFERENCE_SUBSET = (
     "tests/test_backward_vectors.py::test_random_vs_reference[1.7-shape3]",
     "tests/test_backward_vectors.py::test_identifiers_vs_reference[distance]",
@@ -51,10 +54,10 @@ REFERENCE_SUBSET = (
     "tests/test_temporal_blend.py::test_vector_widths_and_row_tails[std-2-17]",
     "tests/test_temporal_blend.py::test_vector_widths_and_row_tails[mad-2-17]",
     "tests/test_nlm_filter.py::test_kernel_matches_reference_random[kw0-1]",
-    "tests/test_nlm_filter.py::test_kernel_matches_reference_with_guides[4]",
+    "tests/test_nlm_filter.py::test_kernel_matches_reference_with_guides[1]",
     "tests/test_nlm_filter.py::test_kernel_matches_reference_extreme_guides[huge-1]",
     "tests/test_spatial_filter.py::test_normal_mode_random[kw6-shape0-7]",
-    "tests/test_spatial_filter.py::test_vector_widths_odd_widths[kw0-4-17]",
+    "tests/test_spatial_filter.py::test_vector_widths_odd_widths[kw0-1-17]",
 )
 # fail on rusticl only because llvmpipe flushes denormals (issue 29, item 2); run by
 # test_denormal_cases_on_rusticl, expected to fail until then
@@ -69,9 +72,9 @@ LOOP_LIMIT_MESA = ((22, 3, 6),)
 
 
 def _env(**extra) -> dict:
-    env = dict(os.environ, RUSTICL_ENABLE="llvmpipe", **extra)
-    env.pop("QUIETEN_VECTOR_WIDTH", None)
-    return env
+    """rusticl's llvmpipe listed; the scalar shape (GPUs' shape; rusticl's 4-lane builds take
+    ~10x as long to compile, and PoCL and Oclgrind run the lane builds)."""
+    return dict(os.environ, RUSTICL_ENABLE="llvmpipe", QUIETEN_VECTOR_WIDTH="1", **extra)
 
 
 @pytest.fixture(scope="module")
