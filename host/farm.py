@@ -114,13 +114,8 @@ def _worker_logging() -> None:
         package.propagate = False
 
 
-class _Silent:
-    """Progress for a chunk: the client reports the farm's progress, not each worker."""
-    def update(self, done: int) -> None:
-        pass
-
-    def done(self) -> None:
-        pass
+def _silent(done: int, total: int) -> None:
+    """A chunk's progress: the client reports the farm's, not each worker."""
 
 
 def _worker_address() -> str:
@@ -157,7 +152,7 @@ def run_chunk(settings: Settings, index: int, frames: str, attempt: int) -> dict
         run = dataclasses.replace(settings, frames=frames,
                                   skip_existing=settings.skip_existing or attempt > 1)
         den = ShotDenoiser(run, device=device)
-        res = den.run(progress=_Silent())
+        res = den.run(progress=_silent)  # the client reports the farm's progress, not each worker
         report.update(written=list(res.written), skipped=list(res.skipped), ok=res.complete)
         if not res.complete:
             missing = sorted(set(res.requested) - set(res.written) - set(res.skipped))
