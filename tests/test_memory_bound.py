@@ -15,8 +15,10 @@ from pathlib import Path
 
 import pytest
 
+from peak_rss import peak_run
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-import memory_peak  # noqa: E402
+import memory_peak  # noqa: E402  (the shot the 4K figures use)
 
 W, H, FRAMES = 512, 288, 5
 
@@ -29,14 +31,14 @@ def shot(tmp_path_factory):
     path = memory_peak.write_shot(d, W, H, FRAMES)
     # the programs built once before any measured run: a cold kernel cache (a fresh machine, CI)
     # adds LLVM's transient (~150 MiB on PoCL) to the first run's peak, which no bound counts
-    rc, _, err = memory_peak.peak_run(["denoise", str(path), "-o", str(d / "warm" / "o.####.exr"),
+    rc, _, err = peak_run(["denoise", str(path), "-o", str(d / "warm" / "o.####.exr"),
                                        "--radius", "2", "--frames", "3"])
     assert rc == 0, err[-3000:]
     return path
 
 
 def _run(shot, out, *extra):
-    rc, peak, err = memory_peak.peak_run(["denoise", str(shot), "-o", str(out), "--radius", "2",
+    rc, peak, err = peak_run(["denoise", str(shot), "-o", str(out), "--radius", "2",
                                           *extra])
     assert rc == 0, err[-3000:]
     m = memory_peak.BOUND_RE.search(err)
@@ -65,7 +67,7 @@ def test_logged_bound_is_the_measured_peak_and_a_tight_cap_holds(shot, tmp_path)
 
 
 def test_cap_below_what_the_shot_needs_is_refused_before_allocating(shot, tmp_path):
-    rc, peak, err = memory_peak.peak_run(["denoise", str(shot), "-o",
+    rc, peak, err = peak_run(["denoise", str(shot), "-o",
                                           str(tmp_path / "o.####.exr"), "--max-memory", "150M"])
     assert rc == 2, err[-2000:]
     assert re.search(r"--max-memory 150\.0 MiB is too small for this shot", err), err[-2000:]
