@@ -47,6 +47,7 @@ offset table shifted, :func:`_strip_type_attribute`).
 """
 from __future__ import annotations
 
+import copy
 import contextlib
 import io
 import ctypes
@@ -142,6 +143,7 @@ class ExrPart:
     def __init__(self, part, index: int, types: dict | None = None):
         self._part = part
         self.index = index
+        self._kept: dict | None = None  # the pixels as they were (ExrImage.as_read)
         self.header: dict = part.header  # the bindings' own dict: edits go into the write
         self.name: str | None = self.header.get("name")
         # name -> pixel type (OpenEXR.HALF/FLOAT/UINT), in header order. Header-only reads
@@ -174,6 +176,8 @@ class ExrPart:
         return self._part.channels
 
     def pixels(self, name: str) -> np.ndarray:
+        if self._kept is not None:
+            return self._kept[name]
         return self._part.channels[name].pixels
 
     def label(self) -> str:
@@ -192,6 +196,18 @@ class ExrImage:
         self.modified: set[tuple[int, str]] = set()  # (part index, channel) set by set_pass
         # a single-part file read without a `type` attribute is written without one
         self.had_type = True
+
+    def as_read(self) -> "ExrImage":
+        """A read-only view of the pixels as they are now: what set_channels/add_channel later
+        store into this image (new arrays) does not change it (bands read a frame's inputs
+        after its denoised pass is stored into it)."""
+        view = copy.copy(self)
+        view.parts = []
+        for p in self.parts:
+            kept = copy.copy(p)
+            kept._kept = {name: c.pixels for name, c in p._part.channels.items()}
+            view.parts.append(kept)
+        return view
 
     # ---- naming -------------------------------------------------------------------------
     @property
@@ -324,23 +340,28 @@ class ExrImage:
         missing = next(n for n in names if not any(n in p.channel_types for p in self.parts))
         raise BadInputError(f"{self.path}: no channel {missing!r}; passes: {self.describe_passes()}")
 
-    def get_pass(self, layer: str | None = None) -> np.ndarray:
-        """The pass as a new ``(C, H, W)`` float32 array (H, W: its part's data window).
+    def get_pass(self, layer: str | None = None,
+                 rows: tuple[int, int] | None = None) -> np.ndarray:
+        """The pass as a new ``(C, H, W)`` float32 array (H, W: its part's data window, or its
+        rows ``rows[0]:rows[1]`` of it).
 
         HALF converts exactly; UINT is exact up to 2**24 (read ids above that with
         ``part.pixels(name)``)."""
         part, names = self.locate(layer)
-        return self.get_channels(names, part.index)
+        return self.get_channels(names, part.index, rows)
 
-    def get_channels(self, names: list[str], part: str | int | None = None) -> np.ndarray:
+    def get_channels(self, names: list[str], part: str | int | None = None,
+                     rows: tuple[int, int] | None = None) -> np.ndarray:
         """Channels as a new ``(C, H, W)`` float32 array. ``part`` (name or index) defaults to
         the first part holding all of them: pass it for files whose parts repeat channel names
-        (Nuke-style parts each with R,G,B); :meth:`locate` gives the part of a pass."""
+        (Nuke-style parts each with R,G,B); :meth:`locate` gives the part of a pass. ``rows``:
+        only data-window rows ``rows[0]:rows[1]`` (a band, without converting the whole part)."""
         self._need_pixels()
         chosen = self._part_holding(list(names), part)
-        out = np.empty((len(names),) + chosen.shape, dtype=np.float32)
+        y0, y1 = (0, chosen.shape[0]) if rows is None else rows
+        out = np.empty((len(names), y1 - y0, chosen.shape[1]), dtype=np.float32)
         for i, name in enumerate(names):
-            out[i] = chosen.pixels(name)
+            out[i] = chosen.pixels(name)[y0:y1]
         return out
 
     def set_pass(self, layer: str | None, values: np.ndarray) -> None:

@@ -37,6 +37,9 @@ class FrameInputs:
     factors: dict | None = None          # pass -> demodulation factor (C, H, W)
     guide_spreads: list | None = None    # per guide feature, this frame's spread (whole frame)
     id_integer: bool = False             # one finite integer-valued identifier channel
+    fills: dict = field(default_factory=dict)  # pass -> the non-finite fill (c, y, x, value)
+    motion_y: float | None = None        # max_motion_y, kept when the planes are released
+    source: "exr.ExrImage | None" = None  # the image as read, for bands (release_planes)
 
     def band(self, y0: int, rows: int) -> "FrameInputs":
         """Rows y0..y0+rows of every per-pixel array (for a frame processed in bands)."""
@@ -47,9 +50,14 @@ class FrameInputs:
                            self.bad_vectors, cut(self.guides), guide_spreads=self.guide_spreads,
                            id_integer=self.id_integer)
 
-    def release_planes(self, keep_guides: bool) -> None:
-        """Drop the float32 planes once the ring holds them (whole frames): what the steps after
-        stage 4 read (the image, the demodulation factors, the guides for --finish) stays."""
+    def release_planes(self, keep_guides: bool, bands: bool = False) -> None:
+        """Drop the float32 planes once the ring holds them (whole frames), or once the frame's
+        whole-frame statistics are taken (bands: band_inputs makes each band's rows from the
+        image): what the steps after stage 4 read (the image, the demodulation factors, the
+        guides for --finish) and what bands read (the fill, the motion's reach) stays."""
+        if bands:
+            self.motion_y = self.max_motion_y()
+            self.source = self.image.as_read()  # the inputs, whatever the output stores
         self.passes, self.full = {}, {}
         self.ident = self.forward = self.forward_valid = self.backward = None
         self.backward_valid = None
@@ -71,6 +79,8 @@ class FrameInputs:
 
     def max_motion_y(self) -> float:
         """Largest vertical motion of a valid vector, in pixels (what a band's halo must cover)."""
+        if self.motion_y is not None:
+            return self.motion_y
         m = 0.0
         for vec, ok in ((self.forward, self.forward_valid), (self.backward, self.backward_valid)):
             if vec is not None and ok is not None and ok.any():
@@ -160,8 +170,9 @@ def shot_canvas(plan: Plan, pattern: FramePattern, frames: list[int], first) -> 
 
 
 def _placed_pass(image, layer, canvas) -> np.ndarray:
-    part = image.locate(layer)[0]
-    return place(image.get_pass(layer), part.data_window, canvas)
+    """A pass on ``canvas`` (the shot's, or a band's rows of it), only its rows converted."""
+    rows, cut = _rows_in(image.locate(layer)[0].data_window, canvas)
+    return place(image.get_pass(layer, rows), cut, canvas)
 
 
 def check_motion_recorded(path, plan: Plan, settings: Settings, vectors: np.ndarray) -> None:
@@ -187,63 +198,86 @@ def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int
                         else image, frame)
 
 
-def frame_inputs(plan: Plan, settings: Settings, image, frame: int) -> FrameInputs:
+def frame_inputs(plan: Plan, settings: Settings, image, frame: int,
+                 band: tuple[int, int] | None = None,
+                 whole: FrameInputs | None = None) -> FrameInputs:
     """Frame ``frame``'s image (read from its file, or made in memory by quieten.arrays) as the
-    stages need it, the NaN policy applied."""
+    stages need it, the NaN policy applied. ``band`` (first canvas row, rows): only those rows,
+    made from the image with what is decided per whole frame (the non-finite fill, the vector
+    statistics, the id and guide statistics) taken from ``whole``, that frame's whole-frame
+    FrameInputs (its planes may be released): the same values as the whole frame's rows."""
     path = image.path
     canvas = plan.data_window
-    passes, full, reports = {}, {}, {}
+    if band is not None:
+        (cx0, cy0), (cx1, _) = canvas
+        canvas = ((cx0, cy0 + band[0]), (cx1, cy0 + band[0] + band[1] - 1))
+    passes, full, reports, fills = {}, {}, {}, {}
     for p in plan.passes:
         window = image.locate(p.name)[0].data_window
-        if not _inside(window, canvas):
+        if band is None and not _inside(window, canvas):
             h, w = image.data_window_shape(p.name)
             raise BadInputError(f"{path}: pass {p.name!r} is {w}x{h} with data window {window}, "
                                 f"outside the shot's window {canvas} (of the frames read "
                                 "when the run started)")
-        raw = image.get_pass(p.name)
+        rows, cut = _rows_in(window, canvas)
+        raw = image.get_pass(p.name, rows)
         own = raw[:p.weighting]
         if p.aovs:  # light AOVs: their channels after the pass's own (same data window)
-            own = np.concatenate([own] + [_aov_values(image, a, window) for a in p.aovs])
+            own = np.concatenate([own] + [_aov_values(image, a, window, rows) for a in p.aovs])
         # per channel: a non-finite value is filled from its channel's finite neighbours, in its
         # own frame and data window, so that the pixel's finite channels stay a sample
-        filled, reports[p.name] = fill_nonfinite(own)
-        full[p.name] = place(raw, window, canvas)
-        passes[p.name] = np.ascontiguousarray(place(filled, window, canvas))
+        if band is None:
+            filled, reports[p.name] = fill_nonfinite(own)
+            if filled is not own:  # kept sparse for the bands: where the fill changed a value
+                c, ys, xs = np.nonzero(~np.isfinite(own))
+                fills[p.name] = (c, ys, xs, filled[c, ys, xs])
+        else:
+            filled = _refill(own, whole.fills.get(p.name), rows)
+        full[p.name] = place(raw, cut, canvas) if band is None else None
+        passes[p.name] = np.ascontiguousarray(place(filled, cut, canvas))
     ident, id_integer = None, False
     if plan.ident is not None:
         ident = np.ascontiguousarray(_placed_pass(image, plan.ident, canvas)[:plan.id_channels],
                                      np.float32)
-        if plan.id_auto:  # judged on the frame's own pixels, not the canvas's missing ones
-            whole = image.get_pass(plan.ident)
-            id_integer = whole.shape[0] == 1 and bool(
-                np.all(np.isfinite(whole) & (whole == np.round(whole))))
+        if band is not None:
+            id_integer = whole.id_integer
+        elif plan.id_auto:  # judged on the frame's own pixels, not the canvas's missing ones
+            whole_id = image.get_pass(plan.ident)
+            id_integer = whole_id.shape[0] == 1 and bool(
+                np.all(np.isfinite(whole_id) & (whole_id == np.round(whole_id))))
     fwd = fv = bwd = bv = None
-    bad_vectors = 0
+    bad_vectors = 0 if band is None else whole.bad_vectors
     if plan.motion is not None:
-        raw = image.get_pass(plan.motion)
         conv = motion.convention(settings.motion_convention)
-        with np.errstate(invalid="ignore", over="ignore"):
-            usable = np.isfinite(raw[:conv.channels]).all(axis=0) & (
-                np.abs(raw[:conv.channels]).max(axis=0) <= motion.DEFAULT_BOUND_FACTOR
-                * max(plan.height, plan.width))
-        bad_vectors = int(usable.size - usable.sum())  # inside the layer's own data window
-        if bad_vectors == usable.size:
-            raise BadInputError(f"{path}: motion layer {plan.motion!r} has no usable vector "
-                                f"(every one is NaN, Inf or longer than "
-                                f"{motion.DEFAULT_BOUND_FACTOR:g}x the frame size)")
-        check_motion_recorded(path, plan, settings, raw[:conv.channels])
+        bound = motion.DEFAULT_BOUND_FACTOR * max(plan.height, plan.width)
+        if band is None:
+            raw = image.get_pass(plan.motion)
+            with np.errstate(invalid="ignore", over="ignore"):
+                usable = np.isfinite(raw[:conv.channels]).all(axis=0) & (
+                    np.abs(raw[:conv.channels]).max(axis=0) <= bound)
+            bad_vectors = int(usable.size - usable.sum())  # inside the layer's own data window
+            if bad_vectors == usable.size:
+                raise BadInputError(f"{path}: motion layer {plan.motion!r} has no usable vector "
+                                    f"(every one is NaN, Inf or longer than "
+                                    f"{motion.DEFAULT_BOUND_FACTOR:g}x the frame size)")
+            check_motion_recorded(path, plan, settings, raw[:conv.channels])
+            del usable
         # vectors are display-window pixel offsets: placing them moves no vector
-        layer = place(raw, image.locate(plan.motion)[0].data_window, canvas)
-        m = motion.to_internal(conv.name, layer[:conv.channels], zero_vectors=settings.zero_vectors)
+        layer = _placed_pass(image, plan.motion, canvas) if band is not None else place(
+            raw, image.locate(plan.motion)[0].data_window, canvas)
+        m = motion.to_internal(conv.name, layer[:conv.channels], bound=bound,
+                               zero_vectors=settings.zero_vectors)
         fwd, fv, bwd, bv = m.forward, m.forward_valid, m.backward, m.backward_valid
     g = None
     if plan.guides:
-        g = qguides.load_guides(image, plan.guides) if all(
+        g = qguides.load_guides(image, plan.guides) if band is None and all(
             image.locate(f.layer)[0].data_window == canvas for f in plan.guides) else \
             np.ascontiguousarray(np.concatenate(
                 [_placed_pass(image, f.layer, canvas)[:f.channels] for f in plan.guides]),
                 np.float32)
-    spreads = qguides.feature_spreads(g, plan.guides) if plan.guide_ring else None
+    spreads = None
+    if plan.guide_ring:
+        spreads = qguides.feature_spreads(g, plan.guides) if band is None else whole.guide_spreads
     factors = None
     if plan.demodulate is not None:
         albedo = _placed_pass(image, plan.demodulate, canvas)
@@ -253,19 +287,50 @@ def frame_inputs(plan: Plan, settings: Settings, image, frame: int) -> FrameInpu
             if p.aovs:  # an AOV channel: the albedo of its pass channel (the same division)
                 factors[p.name] = factors[p.name][list(range(p.weighting)) + list(p.aov_map)]
             passes[p.name] = qguides.demodulate(passes[p.name], factors[p.name])
-    nonfinite = {name: r for name, r in reports.items() if r.total}  # inside the data window
-    return FrameInputs(frame, image, passes, full, ident, fwd, fv, bwd, bv, nonfinite,
-                       bad_vectors, guides=g, factors=factors, guide_spreads=spreads,
-                       id_integer=id_integer)
+    nonfinite = ({name: r for name, r in reports.items() if r.total} if band is None
+                 else whole.nonfinite)  # inside the data window
+    return FrameInputs(frame, image, passes, full if band is None else {}, ident, fwd, fv, bwd,
+                       bv, nonfinite, bad_vectors, guides=g, factors=factors,
+                       guide_spreads=spreads, id_integer=id_integer, fills=fills)
 
 
-def _aov_values(image, aov, window) -> np.ndarray:
+def band_inputs(plan: Plan, settings: Settings, fi: FrameInputs, y0: int,
+                rows: int) -> FrameInputs:
+    """Rows y0..y0+rows of frame ``fi`` for a band: cut from its planes while it holds them,
+    else made from its decoded image (frame_inputs with ``band``: the same values)."""
+    if fi.passes:
+        return fi.band(y0, rows)
+    return frame_inputs(plan, settings, fi.source, fi.frame, band=(y0, rows), whole=fi)
+
+
+def _rows_in(window, canvas) -> tuple[tuple[int, int], tuple]:
+    """The data-window rows of ``window`` that lie in ``canvas``'s rows (a slice, possibly
+    empty) and the window of those rows (for :func:`place`)."""
+    (x0, y0), (x1, y1) = window
+    (_, cy0), (_, cy1) = canvas
+    a = min(max(cy0 - y0, 0), y1 - y0 + 1)
+    b = max(min(cy1 - y0 + 1, y1 - y0 + 1), a)
+    return (a, b), ((x0, y0 + a), (x1, y0 + b - 1))
+
+
+def _refill(own: np.ndarray, fill, rows: tuple[int, int]) -> np.ndarray:
+    """A band's rows ``rows`` of a pass with its whole frame's non-finite fill (sparse) applied."""
+    if fill is None:
+        return own
+    c, ys, xs, vals = fill
+    sel = (ys >= rows[0]) & (ys < rows[1])
+    out = own.copy()
+    out[c[sel], ys[sel] - rows[0], xs[sel]] = vals[sel]
+    return out
+
+
+def _aov_values(image, aov, window, rows=None) -> np.ndarray:
     """A light AOV's denoised channels (C, h, w) float32, checked against its pass's window."""
     part = image.locate(aov.name)[0]
     if part.data_window != window:
         raise BadInputError(f"{image.path}: light AOV {aov.name!r} has data window "
                             f"{part.data_window}, its pass {window}")
-    return image.get_channels(aov.channels, part.index)
+    return image.get_channels(aov.channels, part.index, rows)
 
 
 

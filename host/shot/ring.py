@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,8 +58,9 @@ def resident_bytes() -> int:
 class MemoryBudget:
     """Every buffer of a run, counted so that the logged peak is the measured one (issue 28):
     the process's baseline (Python, OpenCL, programs), each decoded frame in flight (the whole
-    file as read), each frame's float32 planes while they live on the host (whole frames: from
-    the read until the ring holds them; bands: the window's frames for every band), the output
+    file as read), each frame's float32 planes while they live on the host (from the read until
+    the ring holds them, or until its whole-frame statistics are taken for bands; then each band's
+    rows of the window's frames, made from the decoded images), the output
     (the denoised planes and their stored copy) and the device ring and scratch, which are host
     memory too where the device's memory is the host's (``unified``)."""
     baseline: int
@@ -83,13 +85,20 @@ class MemoryBudget:
         rows = self.rows if rows is None else rows
         p = self.prefetch if prefetch is None else prefetch
         w = self.pending if pending is None else pending
-        held = min(self.size + p if rows < self.height else p + 1, self.reads)  # with planes
+        held = self.held(p)
         # the band's copy of the window's planes (uploads in flight hold them) and its results
         band = ((self.size * self.planes + self.output) * rows // self.height
                 if rows < self.height else 0)
         # + 1 decoded frame: the encoder's copy of the frame being written
         return (self.baseline + (self.in_flight(p, w) + 1) * self.decoded + held * self.planes
                 + band + self.output)
+
+    def held(self, prefetch: int | None = None) -> int:
+        """Frames whose whole-frame planes are on the host at once: the one being read and those
+        read ahead (whole frames drop them once the ring holds them; bands once the frame's
+        statistics are taken, each band making its rows from the decoded image)."""
+        p = self.prefetch if prefetch is None else prefetch
+        return min(p + 1, self.reads)
 
     def in_flight(self, prefetch: int | None = None, pending: int | None = None) -> int:
         """Decoded frames held at once: the window's, those read ahead, those being written."""
@@ -111,7 +120,7 @@ class MemoryBudget:
                  f"{self.in_flight()} decoded frames (+ the encoder's copy) of "
                  f"{self.decoded / mib:.1f} MiB, float32 "
                  "planes of "
-                 f"{min(self.size + self.prefetch if self.banded else self.prefetch + 1, self.reads)}"
+                 f"{self.held()}"
                  " frames of "
                  f"{self.planes / mib:.1f} MiB, output {self.output / mib:.1f} MiB")
         if self.unified:
@@ -120,6 +129,27 @@ class MemoryBudget:
                     "the host's)")
         return (f"memory bound: peak {self.host() / mib:.1f} MiB resident on the host ({parts}); "
                 f"device memory bound {self.device() / mib:.1f} MiB")
+
+
+# Without --max-memory, a run whose device memory is the host's keeps its peak to this share of
+# the machine's RAM (fewer frames in flight, then bands: the same bytes); a farm host runs
+# several jobs, and whole 4K frames on a CPU device would take 8 GiB (docs/benchmarks.md)
+DEFAULT_RAM_SHARE = 0.25
+
+
+def physical_memory() -> int:
+    """The machine's RAM in bytes (0 where the system does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 0
+
+
+def default_memory_cap(unified: bool) -> int | None:
+    """The process's cap when --max-memory is not given: DEFAULT_RAM_SHARE of the RAM where the
+    device's memory is the host's, else none (a GPU's buffers are its own)."""
+    ram = physical_memory()
+    return int(DEFAULT_RAM_SHARE * ram) if unified and ram else None
 
 
 # The share of --max-memory the counted buffers may fill: what the budget does not see (the

@@ -21,8 +21,9 @@ from quieten.shot.inputs import (check_windows, first_bytes, load_frame, log_inp
 from quieten.shot.job import Job, job_windows, make_job
 from quieten.shot.outputs import finish_frame, write_frame
 from quieten.shot.plan import Plan, log_compression, make_plan
-from quieten.shot.ring import (MemoryBudget, band_halo, device_bytes, fit_memory, largest_buffer,
-                               resident_bytes, return_freed_memory)
+from quieten.shot.ring import (DEFAULT_RAM_SHARE, MemoryBudget, band_halo, default_memory_cap,
+                               device_bytes, fit_memory, largest_buffer, resident_bytes,
+                               return_freed_memory)
 from quieten.shot.window import Window, denoise_in_bands
 from quieten.stages.nlm_filter import CPU_TILES
 
@@ -149,11 +150,12 @@ class ShotDenoiser:
                         log_input_defects(frames[g], plan)
                         if not banded:  # whole frames: each is uploaded once, as it enters
                             window.insert(frames[g], step, frames.get(g - step))
-                            frames[g].release_planes(keep_guides)  # the ring holds them now
+                        # the ring holds them now, or each band makes its rows from the image
+                        frames[g].release_planes(keep_guides, bands=banded)
                 t0 = time.perf_counter()
                 window.choose([frames[g] for g in needed[f]])  # from its own window (farm.md)
                 if banded:
-                    denoised, confidence = denoise_in_bands(window, plan, frames, needed[f], f,
+                    denoised, confidence = denoise_in_bands(window, plan, s, frames, needed[f], f,
                                                             step)
                 else:
                     denoised, confidence = window.denoise(f, step)
@@ -204,9 +206,20 @@ class ShotDenoiser:
         if s.max_device_memory:
             device_cap = min(device_cap, parse_bytes(s.max_device_memory))
         cap = parse_bytes(s.max_memory) if s.max_memory else None
+        default = None if cap is not None else default_memory_cap(info.host_unified)
         # bands need their halo (the still shot's; motion widens it per frame, denoise_in_bands)
         min_rows = min(max(16, 2 * band_halo(plan, 0.0) + 1), plan.height)
-        budget = fit_memory(budget, cap, device_cap, s.io_overlap, min_rows)
+        try:
+            budget = fit_memory(budget, cap or default, device_cap, s.io_overlap, min_rows)
+        except BadInputError:
+            if default is None:
+                raise
+            budget = fit_memory(budget, None, device_cap, s.io_overlap, min_rows)
+            default = None
+        if default is not None and (budget.banded or (s.io_overlap and not budget.prefetch)):
+            log.info("no --max-memory: the run keeps to %.0f %% of this machine's RAM (%.1f "
+                     "GiB), the device's memory being the host's", 100 * DEFAULT_RAM_SHARE,
+                     default / 2 ** 30)
         rows = budget.rows if self.band_rows is None else min(budget.rows, self.band_rows)
         while rows > 16 and largest_buffer(plan, rows) > info.max_alloc:
             rows -= max(rows // 16, 1)

@@ -14,6 +14,7 @@ import numpy as np
 from quieten import guides as qguides
 from quieten.device import Device
 from quieten.errors import BadInputError
+from quieten.shot.inputs import band_inputs
 from quieten.shot.ring import FrameRing, band_halo, band_layout, device_bytes
 from quieten.stages.stage_set import StageSet
 
@@ -83,11 +84,12 @@ class Window:
                 self.device.read(wk.valid, (wk.S, H, W), np.uint8))
 
 
-def denoise_in_bands(window: Window, plan, frames: dict, needed: list[int], f: int,
+def denoise_in_bands(window: Window, plan, settings, frames: dict, needed: list[int], f: int,
                      step: int) -> tuple[dict, dict]:
     """Frame ``f`` of the whole-frame ``plan`` in horizontal bands of the window's height: each
     band's frames are uploaded, traced and filtered with a halo wide enough that the rows it
-    owns equal a whole-frame run bit for bit."""
+    owns equal a whole-frame run bit for bit. A frame whose planes are released is cut into
+    each band's rows from its decoded image (quieten.shot.inputs.band_inputs)."""
     rows = window.plan.height
     motion_y = max(frames[g].max_motion_y() for g in needed)
     halo = band_halo(plan, motion_y)
@@ -101,7 +103,7 @@ def denoise_in_bands(window: Window, plan, frames: dict, needed: list[int], f: i
     for start, own0, own1 in band_layout(plan.height, rows, halo):
         window.reset()
         for g in needed:
-            window.insert(frames[g].band(start, rows), step, frames.get(g - step))
+            window.insert(band_inputs(plan, settings, frames[g], start, rows), step, frames.get(g - step))
         window.choose([frames[g] for g in needed])  # the frame's own choice (stage 1: each pair's)
         res, res_conf = window.denoise(f, step)
         for p in plan.passes:
