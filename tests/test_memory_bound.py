@@ -7,6 +7,7 @@ Shot: 512x288, 5 frames, r=2 (Cycles-like: RGBA half, Vector and Pref float32), 
 buffers (~300 MiB) dominate the ~120 MiB baseline; each run takes a few seconds. The peak is
 the child's ru_maxrss (os.wait4: that child's own, whatever ran before it).
 """
+import logging
 import os
 import re
 import subprocess
@@ -71,3 +72,29 @@ def test_cap_below_what_the_shot_needs_is_refused_before_allocating(shot, tmp_pa
     assert re.search(r"--max-memory 150\.0 MiB is too small for this shot", err), err[-2000:]
     assert "Traceback" not in err
     assert not list(tmp_path.glob("o.*.exr"))
+
+
+def test_without_a_cap_a_cpu_device_run_keeps_to_a_share_of_the_ram(shot, tmp_path, device,
+                                                                     monkeypatch, caplog):
+    # whole 4K frames on PoCL would take 8 GiB: without --max-memory the run keeps to a quarter
+    # of the machine's RAM where the device's memory is the host's, in bands (the same bytes)
+    import quieten
+    from quieten.shot import ring
+    caplog.set_level(logging.INFO, logger="quieten")
+    monkeypatch.setattr(ring, "physical_memory", lambda: 1 << 50)
+    quieten.denoise(str(shot), str(tmp_path / "whole" / "o.####.exr"), radius=2, device=device)
+    assert "bands of" not in caplog.text and "no --max-memory" not in caplog.text
+    whole = float(memory_peak.BOUND_RE.search(caplog.text).group(1)) * 2 ** 20
+    dev = float(re.search(r"device ring and scratch ([\d.]+) MiB", caplog.text).group(1)) * 2 ** 20
+    caplog.clear()
+    # a machine whose quarter holds this run with half its device buffers: bands
+    ram = int((whole - dev / 2) / ring.CAP_HEADROOM / ring.DEFAULT_RAM_SHARE)
+    monkeypatch.setattr(ring, "physical_memory", lambda: ram)
+    quieten.denoise(str(shot), str(tmp_path / "band" / "o.####.exr"), radius=2, device=device)
+    assert "no --max-memory: the run keeps to 25 % of this machine's RAM" in caplog.text, [
+        r.getMessage() for r in caplog.records if "memory" in r.getMessage()]
+    assert "frames processed in bands of" in caplog.text
+    banded = float(memory_peak.BOUND_RE.search(caplog.text).group(1)) * 2 ** 20
+    assert banded <= ring.CAP_HEADROOM * ring.DEFAULT_RAM_SHARE * ram < whole
+    assert _bytes(tmp_path / "band" / "o.####.exr") == _bytes(tmp_path / "whole" / "o.####.exr")
+    assert ring.default_memory_cap(False) is None  # a GPU's buffers are its own

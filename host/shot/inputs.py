@@ -206,11 +206,56 @@ def frame_inputs(plan: Plan, settings: Settings, image, frame: int,
     made from the image with what is decided per whole frame (the non-finite fill, the vector
     statistics, the id and guide statistics) taken from ``whole``, that frame's whole-frame
     FrameInputs (its planes may be released): the same values as the whole frame's rows."""
-    path = image.path
     canvas = plan.data_window
     if band is not None:
         (cx0, cy0), (cx1, _) = canvas
         canvas = ((cx0, cy0 + band[0]), (cx1, cy0 + band[0] + band[1] - 1))
+    passes, full, reports, fills = _pass_planes(plan, image, canvas, band, whole)
+    ident, id_integer = None, False
+    if plan.ident is not None:
+        ident = np.ascontiguousarray(_placed_pass(image, plan.ident, canvas)[:plan.id_channels],
+                                     np.float32)
+        if band is not None:
+            id_integer = whole.id_integer
+        elif plan.id_auto:  # judged on the frame's own pixels, not the canvas's missing ones
+            whole_id = image.get_pass(plan.ident)
+            id_integer = whole_id.shape[0] == 1 and bool(
+                np.all(np.isfinite(whole_id) & (whole_id == np.round(whole_id))))
+    fwd = fv = bwd = bv = None
+    bad_vectors = 0 if band is None else whole.bad_vectors
+    if plan.motion is not None:
+        fwd, fv, bwd, bv, bad_vectors = _vectors(plan, settings, image, canvas, band, bad_vectors)
+    g = None
+    if plan.guides:
+        g = qguides.load_guides(image, plan.guides) if band is None and all(
+            image.locate(f.layer)[0].data_window == canvas for f in plan.guides) else \
+            np.ascontiguousarray(np.concatenate(
+                [_placed_pass(image, f.layer, canvas)[:f.channels] for f in plan.guides]),
+                np.float32)
+    spreads = None
+    if plan.guide_ring:
+        spreads = qguides.feature_spreads(g, plan.guides) if band is None else whole.guide_spreads
+    factors = None
+    if plan.demodulate is not None:
+        albedo = _placed_pass(image, plan.demodulate, canvas)
+        factors = {}
+        for p in plan.passes:
+            factors[p.name] = qguides.demodulation_factor(albedo, p.weighting)
+            if p.aovs:  # an AOV channel: the albedo of its pass channel (the same division)
+                factors[p.name] = factors[p.name][list(range(p.weighting)) + list(p.aov_map)]
+            passes[p.name] = qguides.demodulate(passes[p.name], factors[p.name])
+    nonfinite = ({name: r for name, r in reports.items() if r.total} if band is None
+                 else whole.nonfinite)  # inside the data window
+    return FrameInputs(frame, image, passes, full, ident, fwd, fv, bwd, bv, nonfinite,
+                       bad_vectors, guides=g, factors=factors, guide_spreads=spreads,
+                       id_integer=id_integer, fills=fills)
+
+
+def _pass_planes(plan: Plan, image, canvas, band, whole) -> tuple[dict, dict, dict, dict]:
+    """Each pass's planes on ``canvas`` (frame_inputs): the denoised channels with the NaN
+    policy's fill (made here for a whole frame, taken from ``whole`` for a band), the whole
+    pass as read (whole frames), the fill's reports and the fill kept sparse for the bands."""
+    path = image.path
     passes, full, reports, fills = {}, {}, {}, {}
     for p in plan.passes:
         window = image.locate(p.name)[0].data_window
@@ -233,65 +278,37 @@ def frame_inputs(plan: Plan, settings: Settings, image, frame: int,
                 fills[p.name] = (c, ys, xs, filled[c, ys, xs])
         else:
             filled = _refill(own, whole.fills.get(p.name), rows)
-        full[p.name] = place(raw, cut, canvas) if band is None else None
-        passes[p.name] = np.ascontiguousarray(place(filled, cut, canvas))
-    ident, id_integer = None, False
-    if plan.ident is not None:
-        ident = np.ascontiguousarray(_placed_pass(image, plan.ident, canvas)[:plan.id_channels],
-                                     np.float32)
-        if band is not None:
-            id_integer = whole.id_integer
-        elif plan.id_auto:  # judged on the frame's own pixels, not the canvas's missing ones
-            whole_id = image.get_pass(plan.ident)
-            id_integer = whole_id.shape[0] == 1 and bool(
-                np.all(np.isfinite(whole_id) & (whole_id == np.round(whole_id))))
-    fwd = fv = bwd = bv = None
-    bad_vectors = 0 if band is None else whole.bad_vectors
-    if plan.motion is not None:
-        conv = motion.convention(settings.motion_convention)
-        bound = motion.DEFAULT_BOUND_FACTOR * max(plan.height, plan.width)
         if band is None:
-            raw = image.get_pass(plan.motion)
-            with np.errstate(invalid="ignore", over="ignore"):
-                usable = np.isfinite(raw[:conv.channels]).all(axis=0) & (
-                    np.abs(raw[:conv.channels]).max(axis=0) <= bound)
-            bad_vectors = int(usable.size - usable.sum())  # inside the layer's own data window
-            if bad_vectors == usable.size:
-                raise BadInputError(f"{path}: motion layer {plan.motion!r} has no usable vector "
-                                    f"(every one is NaN, Inf or longer than "
-                                    f"{motion.DEFAULT_BOUND_FACTOR:g}x the frame size)")
-            check_motion_recorded(path, plan, settings, raw[:conv.channels])
-            del usable
-        # vectors are display-window pixel offsets: placing them moves no vector
-        layer = _placed_pass(image, plan.motion, canvas) if band is not None else place(
-            raw, image.locate(plan.motion)[0].data_window, canvas)
-        m = motion.to_internal(conv.name, layer[:conv.channels], bound=bound,
-                               zero_vectors=settings.zero_vectors)
-        fwd, fv, bwd, bv = m.forward, m.forward_valid, m.backward, m.backward_valid
-    g = None
-    if plan.guides:
-        g = qguides.load_guides(image, plan.guides) if band is None and all(
-            image.locate(f.layer)[0].data_window == canvas for f in plan.guides) else \
-            np.ascontiguousarray(np.concatenate(
-                [_placed_pass(image, f.layer, canvas)[:f.channels] for f in plan.guides]),
-                np.float32)
-    spreads = None
-    if plan.guide_ring:
-        spreads = qguides.feature_spreads(g, plan.guides) if band is None else whole.guide_spreads
-    factors = None
-    if plan.demodulate is not None:
-        albedo = _placed_pass(image, plan.demodulate, canvas)
-        factors = {}
-        for p in plan.passes:
-            factors[p.name] = qguides.demodulation_factor(albedo, p.weighting)
-            if p.aovs:  # an AOV channel: the albedo of its pass channel (the same division)
-                factors[p.name] = factors[p.name][list(range(p.weighting)) + list(p.aov_map)]
-            passes[p.name] = qguides.demodulate(passes[p.name], factors[p.name])
-    nonfinite = ({name: r for name, r in reports.items() if r.total} if band is None
-                 else whole.nonfinite)  # inside the data window
-    return FrameInputs(frame, image, passes, full if band is None else {}, ident, fwd, fv, bwd,
-                       bv, nonfinite, bad_vectors, guides=g, factors=factors,
-                       guide_spreads=spreads, id_integer=id_integer, fills=fills)
+            full[p.name] = place(raw, cut, canvas)
+        passes[p.name] = np.ascontiguousarray(place(filled, cut, canvas))
+    return passes, full, reports, fills
+
+
+def _vectors(plan: Plan, settings: Settings, image, canvas, band, bad_vectors: int) -> tuple:
+    """The motion layer on ``canvas`` as internal vectors and masks (frame_inputs), with the
+    count of unusable vectors and the refusals, decided on the whole frame (a band: ``band``
+    set, ``bad_vectors`` its whole frame's)."""
+    path = image.path
+    conv = motion.convention(settings.motion_convention)
+    bound = motion.DEFAULT_BOUND_FACTOR * max(plan.height, plan.width)
+    if band is None:
+        raw = image.get_pass(plan.motion)
+        with np.errstate(invalid="ignore", over="ignore"):
+            usable = np.isfinite(raw[:conv.channels]).all(axis=0) & (
+                np.abs(raw[:conv.channels]).max(axis=0) <= bound)
+        bad_vectors = int(usable.size - usable.sum())  # inside the layer's own data window
+        if bad_vectors == usable.size:
+            raise BadInputError(f"{path}: motion layer {plan.motion!r} has no usable vector "
+                                f"(every one is NaN, Inf or longer than "
+                                f"{motion.DEFAULT_BOUND_FACTOR:g}x the frame size)")
+        check_motion_recorded(path, plan, settings, raw[:conv.channels])
+        del usable
+    # vectors are display-window pixel offsets: placing them moves no vector
+    layer = _placed_pass(image, plan.motion, canvas) if band is not None else place(
+        raw, image.locate(plan.motion)[0].data_window, canvas)
+    m = motion.to_internal(conv.name, layer[:conv.channels], bound=bound,
+                           zero_vectors=settings.zero_vectors)
+    return m.forward, m.forward_valid, m.backward, m.backward_valid, bad_vectors
 
 
 def band_inputs(plan: Plan, settings: Settings, fi: FrameInputs, y0: int,

@@ -103,7 +103,8 @@ def denoise_in_bands(window: Window, plan, settings, frames: dict, needed: list[
     for start, own0, own1 in band_layout(plan.height, rows, halo):
         window.reset()
         for g in needed:
-            window.insert(band_inputs(plan, settings, frames[g], start, rows), step, frames.get(g - step))
+            window.insert(band_inputs(plan, settings, frames[g], start, rows), step,
+                          frames.get(g - step))
         window.choose([frames[g] for g in needed])  # the frame's own choice (stage 1: each pair's)
         res, res_conf = window.denoise(f, step)
         for p in plan.passes:
