@@ -54,6 +54,11 @@ def resident_bytes() -> int:
     return 0
 
 
+# A band's planes at their peak, in frames' planes of its rows: the frame's band being made, the
+# float64 temporaries of its vectors' checks (quieten.motion.validity) and the one uploaded
+BAND_PLANE_COPIES = 3
+
+
 @dataclass
 class MemoryBudget:
     """Every buffer of a run, counted so that the logged peak is the measured one (issue 28):
@@ -86,12 +91,17 @@ class MemoryBudget:
         p = self.prefetch if prefetch is None else prefetch
         w = self.pending if pending is None else pending
         held = self.held(p)
-        # the band's copy of the window's planes (uploads in flight hold them) and its results
-        band = ((self.size * self.planes + self.output) * rows // self.height
-                if rows < self.height else 0)
+        band = self.band_bytes * rows // self.height if rows < self.height else 0
         # + 1 decoded frame: the encoder's copy of the frame being written
         return (self.baseline + (self.in_flight(p, w) + 1) * self.decoded + held * self.planes
                 + band + self.output)
+
+    @property
+    def band_bytes(self) -> int:
+        """Host bytes of a band of the frame's whole height: one frame's planes of its rows (a
+        frame's band is uploaded, blocking, before the next frame's is made) with the
+        temporaries of making them (BAND_PLANE_COPIES), and its results."""
+        return BAND_PLANE_COPIES * self.planes + self.output
 
     def held(self, prefetch: int | None = None) -> int:
         """Frames whose whole-frame planes are on the host at once: the one being read and those
@@ -174,7 +184,7 @@ def fit_memory(budget: MemoryBudget, cap: int | None, device_cap: int, overlap: 
     p, w = flights[-1]
     rows = device_cap // max(budget.device_row, 1)
     if cap is not None:
-        band = budget.size * budget.planes + budget.output  # host bytes of a whole-frame band
+        band = budget.band_bytes
         fixed = budget.host(h - 1, p, w) - band * (h - 1) // h
         per_row = band / h + (budget.device_row if budget.unified else 0)
         rows = min(rows, int((cap - fixed) // per_row))
