@@ -281,7 +281,9 @@ class Settings:
                                   "(device buffers included where the device's memory is the "
                                   "host's, as on a CPU device): fewer frames in flight, then "
                                   "bands (with halos, identical output) to fit; the log states "
-                                  "the bound (default: none)", group="device", metavar="SIZE",
+                                  "the bound (default: a quarter of the RAM where the device's "
+                                  "memory is the host's, else none)", group="device",
+                                  metavar="SIZE",
                                   show_default=False)
     max_device_memory: str | None = knob(None, "--max-device-memory",
                                          "defaults.max_device_memory",
