@@ -278,14 +278,42 @@ def recognised_layout(inp: str, record_settings: dict, pass_name: str | None = N
     return settings.passes[0], settings.motion, settings.motion_convention
 
 
-def build_report(inp, denoised, output, reference=None, frames=None, pass_name=None,
-                 exposure: float = 0.0, *, motion_layer=None, motion_convention=None,
-                 auto: bool = True, view_options: dict | None = None) -> Report:
-    """Read the shot, measure it, write the page to ``output`` atomically; returns its path and
-    every number it shows (``data``, also embedded in the page as JSON). ``pass_name=None``:
-    the pass ``quieten denoise`` recognises; ``view_options``: :func:`quieten.colour.choose_view`'s
-    (``ocio``, ``display``, ``view``, ``colorspace``, ``use_ocio``)."""
-    plt = plots.pyplot()  # first: no matplotlib, no work done
+@dataclass
+class _Shot:
+    """What the report knows of the shot before reading its pixels: the inputs, the recorded
+    settings, the pass, motion and view it reads, and the notes gathered so far."""
+    io: Inputs
+    record: dict
+    settings: dict
+    layer: str
+    motion_layer: str | None
+    conv: str | None
+    channels: list[str]
+    first_in: exr.ExrImage
+    transform: ViewTransform
+    zero: object
+    radius: int
+    conf_name: str
+    exposure: float
+    notes: list[str]
+    motion_note: str | None = None
+
+
+@dataclass
+class _Frame:
+    """One frame's pixels as the report measures them (float planes, (C, H, W))."""
+    frame: int
+    noisy: np.ndarray
+    den: np.ndarray
+    ref: np.ndarray | None
+    conf: np.ndarray | None
+    timing: dict
+    mot: object
+
+
+def _open_shot(inp, denoised, reference, frames, pass_name, exposure, motion_layer,
+               motion_convention, auto, view_options) -> _Shot:
+    """The checks that need no pixels, the recognised layout and the view transform."""
     io_ = resolve_inputs(inp, denoised, reference, frames)
     record = _denoised_record(io_.den, io_.frames[0])
     settings = record.get("settings") if isinstance(record.get("settings"), dict) else {}
@@ -294,7 +322,6 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name=N
     io_.pass_name = layer
     first_in = exr.read_header(io_.inp.path(io_.frames[0]))
     channels = denoised_channels(first_in, layer)  # what the pipeline denoises (alpha kept out)
-    nch = len(channels)
     first_den = exr.read_header(io_.den.path(io_.frames[0]))
     _locate_denoised(first_den, layer)
     transform = choose_view(header=first_in.locate(layer)[0].header, **(view_options or {}))
@@ -305,113 +332,188 @@ def build_report(inp, denoised, output, reference=None, frames=None, pass_name=N
     zero = Settings(motion=motion_layer, motion_convention=conv,
                     zero_motion=settings.get("zero_motion", "auto")).zero_vectors
     radius = int(settings.get("radius", 0) or 0) if settings.get("temporal", True) else 0
-    conf_name = confidence_channel(layer)
     if io_.ref_missing:
         notes.append(f"reference frame(s) missing: {frames_text(io_.ref_missing)} "
                      f"(e.g. {io_.ref.path(io_.ref_missing[0])}); relMSE and flicker against the "
                      "reference are left out there")
+    return _Shot(io_, record, settings, layer, motion_layer, conv, channels, first_in, transform,
+                 zero, radius, confidence_channel(layer), exposure, notes)
 
-    n = len(io_.frames)
-    sheet_idx = sorted({0, n // 2, n - 1}) if n >= SHEET_FRAMES else list(range(n))
-    sheet_frames = [io_.frames[i] for i in sheet_idx]
-    per_frame, pairs, sheet, change_cands, conf_cands, conf_maps = [], [], [], [], [], []
-    shape = None
-    prev = None
-    have_in = set(io_.in_frames)
-    motion_note = None
-    for f in io_.frames:
-        im_in = exr.read_exr(io_.inp.path(f))
-        im_den = exr.read_exr(io_.den.path(f))
-        dpart = _locate_denoised(im_den, layer)
-        den_channels = im_den.pass_channels(layer)
-        exr.require_same_size(first_in, im_in, layer)
-        exr.require_same_size(im_in, im_den, layer)
-        if [c for c in channels if c not in den_channels]:
-            raise BadInputError(f"{im_den.path}: pass {layer or 'default layer'!r} has channels "
-                                f"{', '.join(den_channels)}, the input's {', '.join(channels)}")
-        noisy = im_in.get_channels(channels, im_in.locate(layer)[0].index)
-        den = im_den.get_channels(channels, im_den.locate(layer)[0].index)
-        shape = noisy.shape[1:]
-        ref = None
-        if io_.ref is not None and f not in io_.ref_missing:
-            im_ref = exr.read_exr(io_.ref.path(f))
-            rl = layer if _has_pass(im_ref, layer) else ""
-            if im_ref.data_window_shape(rl) != shape:
-                raise BadInputError(f"{im_ref.path}: reference size {im_ref.data_window_shape(rl)[1]}"
-                                    f"x{im_ref.data_window_shape(rl)[0]} differs from the input's "
-                                    f"{shape[1]}x{shape[0]}")
-            ref = _pass(im_ref, rl, "reference", nch)
-        conf = None
-        if conf_name in dpart.channel_types:
-            conf = im_den.get_channels([conf_name], dpart.index)[0].astype(np.float64)
-        timing = _json_attr(dpart.header, TIMING_ATTRIBUTE) or {}
-        mot = None
-        if motion_layer:
-            if _has_pass(im_in, motion_layer):
-                c = motion.convention(conv)
-                mot = motion.to_internal(conv, im_in.get_pass(motion_layer)[:c.channels],
-                                         zero_vectors=zero)
-            elif motion_note is None:
-                motion_note = (f"{im_in.path}: motion layer {motion_layer!r} (from the settings "
-                               "header) is not in the input: flicker is measured as for a "
-                               "static shot")
-                notes.append(motion_note)
-        row = {"frame": f,
-               "relmse_noisy": _finite(metrics.relmse(noisy, ref)) if ref is not None else None,
-               "relmse_denoised": _finite(metrics.relmse(den, ref)) if ref is not None else None,
-               "denoise_seconds": _finite(timing.get("denoise_seconds"))
-               if isinstance(timing.get("denoise_seconds"), (int, float)) else None,
-               "device": timing.get("device")}
-        if conf is not None:
-            window = sum(1 for k in range(-radius, radius + 1)
-                         if f + k * io_.step in have_in)
-            rejected = np.maximum(window - conf, 0.0)
-            row |= {"confidence_mean": _finite(float(np.nanmean(conf))),
-                    "no_history_share": float(np.mean(conf < 1.5)), "window_frames": window,
-                    "rejected_mean": _finite(float(np.nanmean(rejected)))}
-        per_frame.append(row)
-        v_noisy, v_den = transform.apply(noisy, exposure), transform.apply(den, exposure)
-        v_ref = transform.apply(ref, exposure) if ref is not None else None
-        if f in sheet_frames:
-            k = sheet_step(shape[1])
-            sheet.append((f,) + tuple(None if v is None else v[::k, ::k].copy()
-                                      for v in (v_noisy, v_den, v_ref)))
-            if conf is not None:
-                conf_maps.append((f, conf, rejected, window))
-        c = min(CROP, *shape)
+
+def _read_reference(shot: _Shot, f: int, shape) -> np.ndarray | None:
+    io_ = shot.io
+    if io_.ref is None or f in io_.ref_missing:
+        return None
+    im_ref = exr.read_exr(io_.ref.path(f))
+    rl = shot.layer if _has_pass(im_ref, shot.layer) else ""
+    if im_ref.data_window_shape(rl) != shape:
+        raise BadInputError(f"{im_ref.path}: reference size {im_ref.data_window_shape(rl)[1]}"
+                            f"x{im_ref.data_window_shape(rl)[0]} differs from the input's "
+                            f"{shape[1]}x{shape[0]}")
+    return _pass(im_ref, rl, "reference", len(shot.channels))
+
+
+def _read_motion(shot: _Shot, im_in: exr.ExrImage):
+    """The frame's vectors (quieten.motion), or None: no motion layer, or not in this frame
+    (noted once: flicker measured as for a static shot)."""
+    if not shot.motion_layer:
+        return None
+    if _has_pass(im_in, shot.motion_layer):
+        c = motion.convention(shot.conv)
+        return motion.to_internal(shot.conv, im_in.get_pass(shot.motion_layer)[:c.channels],
+                                  zero_vectors=shot.zero)
+    if shot.motion_note is None:
+        shot.motion_note = (f"{im_in.path}: motion layer {shot.motion_layer!r} (from the "
+                            "settings header) is not in the input: flicker is measured as for a "
+                            "static shot")
+        shot.notes.append(shot.motion_note)
+    return None
+
+
+def _read_frame(shot: _Shot, f: int) -> _Frame:
+    """Frame ``f`` of the input, the denoised sequence and the reference, checked against each
+    other; the confidence channel, the timing record and the motion vectors."""
+    io_, layer, channels = shot.io, shot.layer, shot.channels
+    im_in = exr.read_exr(io_.inp.path(f))
+    im_den = exr.read_exr(io_.den.path(f))
+    dpart = _locate_denoised(im_den, layer)
+    den_channels = im_den.pass_channels(layer)
+    exr.require_same_size(shot.first_in, im_in, layer)
+    exr.require_same_size(im_in, im_den, layer)
+    if [c for c in channels if c not in den_channels]:
+        raise BadInputError(f"{im_den.path}: pass {layer or 'default layer'!r} has channels "
+                            f"{', '.join(den_channels)}, the input's {', '.join(channels)}")
+    noisy = im_in.get_channels(channels, im_in.locate(layer)[0].index)
+    den = im_den.get_channels(channels, im_den.locate(layer)[0].index)
+    ref = _read_reference(shot, f, noisy.shape[1:])
+    conf = None
+    if shot.conf_name in dpart.channel_types:
+        conf = im_den.get_channels([shot.conf_name], dpart.index)[0].astype(np.float64)
+    timing = _json_attr(dpart.header, TIMING_ATTRIBUTE) or {}
+    return _Frame(f, noisy, den, ref, conf, timing, _read_motion(shot, im_in))
+
+
+def _frame_row(shot: _Shot, fr: _Frame) -> tuple[dict, np.ndarray | None, int | None]:
+    """The frame's numbers; with a confidence channel also its rejected samples and window."""
+    timing = fr.timing
+    row = {"frame": fr.frame,
+           "relmse_noisy": _finite(metrics.relmse(fr.noisy, fr.ref)) if fr.ref is not None else None,
+           "relmse_denoised": _finite(metrics.relmse(fr.den, fr.ref)) if fr.ref is not None else None,
+           "denoise_seconds": _finite(timing.get("denoise_seconds"))
+           if isinstance(timing.get("denoise_seconds"), (int, float)) else None,
+           "device": timing.get("device")}
+    if fr.conf is None:
+        return row, None, None
+    have_in = set(shot.io.in_frames)
+    window = sum(1 for k in range(-shot.radius, shot.radius + 1)
+                 if fr.frame + k * shot.io.step in have_in)
+    rejected = np.maximum(window - fr.conf, 0.0)
+    row |= {"confidence_mean": _finite(float(np.nanmean(fr.conf))),
+            "no_history_share": float(np.mean(fr.conf < 1.5)), "window_frames": window,
+            "rejected_mean": _finite(float(np.nanmean(rejected)))}
+    return row, rejected, window
+
+
+@dataclass
+class _Scan:
+    """What one pass over the frames gathers: per-frame rows, frame pairs, the sheet, the crop
+    candidates (the best CROPS_EACH kept as it goes) and the confidence maps."""
+    sheet_frames: list[int]
+    per_frame: list = field(default_factory=list)
+    pairs: list = field(default_factory=list)
+    sheet: list = field(default_factory=list)
+    change_cands: list = field(default_factory=list)
+    conf_cands: list = field(default_factory=list)
+    conf_maps: list = field(default_factory=list)
+    shape: tuple | None = None
+    prev: dict | None = None
+
+    def add(self, shot: _Shot, fr: _Frame) -> None:
+        self.shape = fr.noisy.shape[1:]
+        row, rejected, window = _frame_row(shot, fr)
+        self.per_frame.append(row)
+        views = (shot.transform.apply(fr.noisy, shot.exposure),
+                 shot.transform.apply(fr.den, shot.exposure),
+                 shot.transform.apply(fr.ref, shot.exposure) if fr.ref is not None else None)
+        if fr.frame in self.sheet_frames:
+            k = sheet_step(self.shape[1])
+            self.sheet.append((fr.frame,) + tuple(None if v is None else v[::k, ::k].copy()
+                                                  for v in views))
+            if fr.conf is not None:
+                self.conf_maps.append((fr.frame, fr.conf, rejected, window))
+        self._add_crop_candidates(fr, *views)
+        self._add_pair(shot, fr)
+
+    def _add_crop_candidates(self, fr: _Frame, v_noisy, v_den, v_ref) -> None:
+        c = min(CROP, *self.shape)
+        f, conf = fr.frame, fr.conf
         change = np.abs(v_den.astype(np.float64) - v_noisy.astype(np.float64)).mean(axis=2)
         for score, y, x in best_windows(change, c, CROPS_EACH, largest=True):
-            change_cands.append((score, f, y, x, _crops(v_noisy, v_den, v_ref, conf, y, x, c)))
+            self.change_cands.append((score, f, y, x, _crops(v_noisy, v_den, v_ref, conf, y, x, c)))
         if conf is not None:
             for score, y, x in best_windows(conf, c, CROPS_EACH, largest=False):
-                conf_cands.append((score, f, y, x, _crops(v_noisy, v_den, v_ref, conf, y, x, c)))
-        change_cands = sorted(change_cands, key=lambda t: -t[0])[:CROPS_EACH]
-        conf_cands = sorted(conf_cands, key=lambda t: t[0])[:CROPS_EACH]
-        if prev is not None and f - prev["frame"] == io_.step:
-            pairs.append(_pair(prev, {"frame": f, "noisy": noisy, "den": den, "ref": ref,
-                                      "motion": mot}))
-        prev = {"frame": f, "noisy": noisy, "den": den, "ref": ref, "motion": mot}
+                self.conf_cands.append((score, f, y, x, _crops(v_noisy, v_den, v_ref, conf, y, x, c)))
+        self.change_cands = sorted(self.change_cands, key=lambda t: -t[0])[:CROPS_EACH]
+        self.conf_cands = sorted(self.conf_cands, key=lambda t: t[0])[:CROPS_EACH]
 
-    change_cands.sort(key=lambda t: -t[0])
-    conf_cands.sort(key=lambda t: t[0])
-    crops = {"change": [t[:4] + (t[4],) for t in change_cands[:CROPS_EACH]],
-             "confidence": [t[:4] + (t[4],) for t in conf_cands[:CROPS_EACH]]}
-    books = _flipbooks(io_, channels, layer, crops, transform, exposure, min(CROP, *shape))
-    if not any(r.get("confidence_mean") is not None for r in per_frame):
-        notes.append(f"no confidence channel '{conf_name}' in the denoised frames (denoise with "
-                     "--confidence-aov to see where the denoiser was unsure)")
-    data = {"input": str(io_.inp), "denoised": str(io_.den),
-            "reference": str(io_.ref) if io_.ref else None, "pass": layer,
-            "channels": channels, "frames": io_.frames, "size": [int(shape[1]), int(shape[0])],
-            "exposure": exposure, "settings": settings, "version": record.get("version"),
-            "view_transform": transform.record, "reference_missing": io_.ref_missing,
-            "motion": {"layer": motion_layer if motion_note is None else None,
-                       "convention": conv if motion_layer and motion_note is None else None},
-            "per_frame": per_frame, "pairs": pairs, "notes": notes,
+    def _add_pair(self, shot: _Shot, fr: _Frame) -> None:
+        cur = {"frame": fr.frame, "noisy": fr.noisy, "den": fr.den, "ref": fr.ref, "motion": fr.mot}
+        if self.prev is not None and fr.frame - self.prev["frame"] == shot.io.step:
+            self.pairs.append(_pair(self.prev, cur))
+        self.prev = cur
+
+    def crops(self) -> dict:
+        self.change_cands.sort(key=lambda t: -t[0])
+        self.conf_cands.sort(key=lambda t: t[0])
+        return {"change": self.change_cands[:CROPS_EACH],
+                "confidence": self.conf_cands[:CROPS_EACH]}
+
+
+def _sheet_frames(frames: list[int]) -> list[int]:
+    """First, middle and last (every frame of a shorter shot)."""
+    n = len(frames)
+    idx = sorted({0, n // 2, n - 1}) if n >= SHEET_FRAMES else list(range(n))
+    return [frames[i] for i in idx]
+
+
+def _report_data(shot: _Shot, scan: _Scan, crops: dict, books: dict) -> dict:
+    """Every number the page shows (embedded in it as JSON)."""
+    io_, shape, mnote = shot.io, scan.shape, shot.motion_note
+    return {"input": str(io_.inp), "denoised": str(io_.den),
+            "reference": str(io_.ref) if io_.ref else None, "pass": shot.layer,
+            "channels": shot.channels, "frames": io_.frames, "size": [int(shape[1]), int(shape[0])],
+            "exposure": shot.exposure, "settings": shot.settings,
+            "version": shot.record.get("version"),
+            "view_transform": shot.transform.record, "reference_missing": io_.ref_missing,
+            "motion": {"layer": shot.motion_layer if mnote is None else None,
+                       "convention": shot.conv if shot.motion_layer and mnote is None else None},
+            "per_frame": scan.per_frame, "pairs": scan.pairs, "notes": shot.notes,
             "crops": {k: [{"frame": f, "x": x, "y": y, "size": min(CROP, *shape), "mean": s,
                            "flipbook": books[(f, y, x)][0]}
                           for s, f, y, x, _ in v] for k, v in crops.items()}}
-    page = _html(data, sheet, crops, conf_maps, plt, transform, books)
+
+
+def build_report(inp, denoised, output, reference=None, frames=None, pass_name=None,
+                 exposure: float = 0.0, *, motion_layer=None, motion_convention=None,
+                 auto: bool = True, view_options: dict | None = None) -> Report:
+    """Read the shot, measure it, write the page to ``output`` atomically; returns its path and
+    every number it shows (``data``, also embedded in the page as JSON). ``pass_name=None``:
+    the pass ``quieten denoise`` recognises; ``view_options``: :func:`quieten.colour.choose_view`'s
+    (``ocio``, ``display``, ``view``, ``colorspace``, ``use_ocio``)."""
+    plt = plots.pyplot()  # first: no matplotlib, no work done
+    shot = _open_shot(inp, denoised, reference, frames, pass_name, exposure, motion_layer,
+                      motion_convention, auto, view_options)
+    scan = _Scan(_sheet_frames(shot.io.frames))
+    for f in shot.io.frames:
+        scan.add(shot, _read_frame(shot, f))
+    crops = scan.crops()
+    books = _flipbooks(shot.io, shot.channels, shot.layer, crops, shot.transform, exposure,
+                       min(CROP, *scan.shape))
+    if not any(r.get("confidence_mean") is not None for r in scan.per_frame):
+        shot.notes.append(f"no confidence channel '{shot.conf_name}' in the denoised frames "
+                          "(denoise with --confidence-aov to see where the denoiser was unsure)")
+    data = _report_data(shot, scan, crops, books)
+    page = _html(data, scan.sheet, crops, scan.conf_maps, plt, shot.transform, books)
     path = write_text_atomic(output, page)
     return Report(path, data)
 
@@ -609,6 +711,17 @@ def _img(uri, alt, width=None, attrs=""):
 
 
 def _html(data, sheet, crops, conf_maps, plt, transform: ViewTransform, books: dict) -> str:
+    """The page: its sections in reading order, each written by its own function."""
+    parts = [*_html_head(data, transform), *_html_sheet(data, sheet),
+             *_html_crops(data, crops, conf_maps, plt, books), *_html_flicker(data, plt),
+             *_html_confidence(conf_maps, plt), *_html_numbers(data), *_html_settings(data)]
+    blob = json.dumps(data, sort_keys=True).replace("</", "<\\/")
+    parts.append(f"<script type='application/json' id='quieten-report-data'>{blob}</script>")
+    parts.append("</body></html>\n")
+    return "".join(parts)
+
+
+def _html_head(data, transform: ViewTransform) -> list[str]:
     e = html.escape
     w, h = data["size"]
     parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
@@ -624,14 +737,16 @@ def _html(data, sheet, crops, conf_maps, plt, transform: ViewTransform, books: d
         parts.append(f"<p class='note'>{e(note)}</p>")
     parts.append("<p class='meta' id='view-transform'>View transform (every picture on this "
                  f"page): {transform.name}; EV = {data['exposure']:g}.</p>")
+    return parts
 
-    # sheet
+
+def _html_sheet(data, sheet) -> list[str]:
     cols = ["noisy", "denoised"] + (["reference"] if data["reference"] else [])
-    k = sheet_step(w)
-    parts.append("<h2>Before / after</h2>" + (
+    k = sheet_step(data["size"][0])
+    parts = ["<h2>Before / after</h2>" + (
         "" if k == 1 else f"<p class='meta'>Shown as every {k}th pixel (subsampled, not "
                           "averaged: the noise looks as at 1:1); the crops below are 1:1 at "
-                          f"{ZOOM}x.</p>"))
+                          f"{ZOOM}x.</p>")]
     for f, vn, vd, vr in sheet:
         parts.append("<div class='row'>")
         for name, v in zip(cols, (vn, vd, vr)):
@@ -641,8 +756,11 @@ def _html(data, sheet, crops, conf_maps, plt, transform: ViewTransform, books: d
             parts.append(f"<figure>{_img(png_data_uri(v), f'frame {f} {name}')}"
                          f"<figcaption>frame {f}: {name}</figcaption></figure>")
         parts.append("</div>")
+    return parts
 
-    # crops
+
+def _html_crops(data, crops, conf_maps, plt, books: dict) -> list[str]:
+    parts = []
     vmax = max([cm[3] for cm in conf_maps] or [1])
     for key, title, what in (("change", "Where the denoiser changed the image most",
                               "mean display change"),
@@ -655,52 +773,64 @@ def _html(data, sheet, crops, conf_maps, plt, transform: ViewTransform, books: d
                          else "<p class='meta'>No crop.</p>")
             continue
         for score, f, y, x, cr in crops[key]:
-            c = cr["noisy"].shape[0]
-            label = (f"frame {f}, x {x}-{x + c - 1}, y {y}-{y + c - 1} (EXR rows from the top "
-                     f"of the data window); {what} {score:.3g}")
-            parts.append(f"<p class='meta'>{e(label)}</p><div class='row'>")
-            shown = [("noisy", cr["noisy"]), ("denoised", cr["denoised"])]
-            if cr["reference"] is not None:
-                shown.append(("reference", cr["reference"]))
-            if cr["confidence"] is not None:
-                shown.append((f"effective samples (0 dark .. {vmax} yellow)",
-                              _colour_conf(cr["confidence"], vmax, plt)))
-            for name, v in shown:
-                parts.append(f"<figure>{_img(png_data_uri(zoom(v)), f'crop frame {f} {name}')}"
-                             f"<figcaption>{e(name)}</figcaption></figure>")
-            fs, strips = books[(f, y, x)]
-            panels = "noisy | denoised" + (" | reference" if data["reference"] else "")
-            book = _img(apng_data_uri(strips), f"flipbook frame {f}",
-                        attrs=f' data-panels="{3 if data["reference"] else 2}"')
-            parts.append(f"<figure>{book}"
-                         f"<figcaption>flipbook, frames {e(frames_text(fs))} at "
-                         f"{FLIPBOOK_FPS} frames/s, looping: {panels}"
-                         + (" (grey: no reference frame)"
-                            if set(fs) & set(data["reference_missing"]) else "")
-                         + "</figcaption></figure>")
-            parts.append("</div>")
+            parts += _html_crop(data, what, score, f, y, x, cr, vmax, plt, books[(f, y, x)])
+    return parts
 
-    # flicker
-    parts.append("<h2>Flicker over time</h2>")
+
+def _html_crop(data, what, score, f, y, x, cr, vmax, plt, book) -> list[str]:
+    """One crop: its panels at ZOOM x, then its flipbook."""
+    e = html.escape
+    c = cr["noisy"].shape[0]
+    label = (f"frame {f}, x {x}-{x + c - 1}, y {y}-{y + c - 1} (EXR rows from the top "
+             f"of the data window); {what} {score:.3g}")
+    parts = [f"<p class='meta'>{e(label)}</p><div class='row'>"]
+    shown = [("noisy", cr["noisy"]), ("denoised", cr["denoised"])]
+    if cr["reference"] is not None:
+        shown.append(("reference", cr["reference"]))
+    if cr["confidence"] is not None:
+        shown.append((f"effective samples (0 dark .. {vmax} yellow)",
+                      _colour_conf(cr["confidence"], vmax, plt)))
+    for name, v in shown:
+        parts.append(f"<figure>{_img(png_data_uri(zoom(v)), f'crop frame {f} {name}')}"
+                     f"<figcaption>{e(name)}</figcaption></figure>")
+    fs, strips = book
+    panels = "noisy | denoised" + (" | reference" if data["reference"] else "")
+    img = _img(apng_data_uri(strips), f"flipbook frame {f}",
+               attrs=f' data-panels="{3 if data["reference"] else 2}"')
+    parts.append(f"<figure>{img}"
+                 f"<figcaption>flipbook, frames {e(frames_text(fs))} at "
+                 f"{FLIPBOOK_FPS} frames/s, looping: {panels}"
+                 + (" (grey: no reference frame)"
+                    if set(fs) & set(data["reference_missing"]) else "")
+                 + "</figcaption></figure>")
+    parts.append("</div>")
+    return parts
+
+
+def _html_flicker(data, plt) -> list[str]:
+    e = html.escape
+    parts = ["<h2>Flicker over time</h2>"]
     fig = flicker_figure(data, plt)
     if fig is None:
         parts.append("<p class='meta'>Needs two consecutive frames (or a reference for relMSE)."
                      "</p>")
-    else:
-        mo = data["motion"]
-        how = (f"along the motion layer {mo['layer']!r} ({mo['convention']} convention)"
-               if mo["layer"] else "with no motion vectors (as a static shot)")
-        norm = data["pairs"][0]["change_normaliser"] if data["pairs"] else "denoised"
-        parts.append(f"<figure>{_img(figure_data_uri(fig), 'flicker over time')}<figcaption>"
-                     f"Temporal change: frame t-1 warped onto t {e(how)}, mean of d<sup>2</sup> / "
-                     f"(brightness<sup>2</sup> + 0.01) with d = frame t &minus; warped t-1 and the "
-                     f"{e(norm)} frames' brightness (quieten.metrics.temporal_change_pair). "
-                     "Flicker: the relMSE of that change against the reference's change "
-                     "(quieten.metrics.flicker_pair). relMSE: quieten.metrics.relmse."
-                     "</figcaption></figure>")
+        return parts
+    mo = data["motion"]
+    how = (f"along the motion layer {mo['layer']!r} ({mo['convention']} convention)"
+           if mo["layer"] else "with no motion vectors (as a static shot)")
+    norm = data["pairs"][0]["change_normaliser"] if data["pairs"] else "denoised"
+    parts.append(f"<figure>{_img(figure_data_uri(fig), 'flicker over time')}<figcaption>"
+                 f"Temporal change: frame t-1 warped onto t {e(how)}, mean of d<sup>2</sup> / "
+                 f"(brightness<sup>2</sup> + 0.01) with d = frame t &minus; warped t-1 and the "
+                 f"{e(norm)} frames' brightness (quieten.metrics.temporal_change_pair). "
+                 "Flicker: the relMSE of that change against the reference's change "
+                 "(quieten.metrics.flicker_pair). relMSE: quieten.metrics.relmse."
+                 "</figcaption></figure>")
+    return parts
 
-    # confidence
-    parts.append("<h2>Confidence and rejected samples</h2>")
+
+def _html_confidence(conf_maps, plt) -> list[str]:
+    parts = ["<h2>Confidence and rejected samples</h2>"]
     if conf_maps:
         parts.append(f"<figure>{_img(figure_data_uri(confidence_figure(conf_maps, plt)), 'confidence maps')}"
                      "<figcaption>Effective number of temporal samples each pixel used "
@@ -710,11 +840,14 @@ def _html(data, sheet, crops, conf_maps, plt, transform: ViewTransform, books: d
     else:
         parts.append("<p class='meta'>No confidence channel in the denoised frames (denoise with "
                      "<code>--confidence-aov</code>).</p>")
+    return parts
 
-    # numbers
-    parts.append("<h2>Numbers</h2><table><tr><th>frame</th><th>relMSE noisy</th>"
-                 "<th>relMSE denoised</th><th>mean effective samples</th>"
-                 "<th>no history (&lt; 1.5)</th><th>denoise s</th></tr>")
+
+def _html_numbers(data) -> list[str]:
+    e = html.escape
+    parts = ["<h2>Numbers</h2><table><tr><th>frame</th><th>relMSE noisy</th>"
+             "<th>relMSE denoised</th><th>mean effective samples</th>"
+             "<th>no history (&lt; 1.5)</th><th>denoise s</th></tr>"]
     for r in data["per_frame"]:
         nh = r.get("no_history_share")
         parts.append(f"<tr><td>{r['frame']}</td><td>{_fmt(r['relmse_noisy'])}</td>"
@@ -730,9 +863,12 @@ def _html(data, sheet, crops, conf_maps, plt, transform: ViewTransform, books: d
                          f"<td>{_fmt(p['change_noisy'])}</td><td>{_fmt(p['change_denoised'])}</td>"
                          f"<td>{_fmt(p['flicker_noisy'])}</td><td>{_fmt(p['flicker_denoised'])}</td></tr>")
         parts.append("</table>")
+    return parts
 
-    # settings and timings
-    parts.append("<h2>Settings and timings (from the denoised frames' headers)</h2>")
+
+def _html_settings(data) -> list[str]:
+    e = html.escape
+    parts = ["<h2>Settings and timings (from the denoised frames' headers)</h2>"]
     if data["settings"]:
         parts.append(f"<p class='meta'>quieten {e(str(data['version']))}</p><table>"
                      "<tr><th class='k'>setting</th><th class='k'>value</th></tr>")
@@ -752,10 +888,7 @@ def _html(data, sheet, crops, conf_maps, plt, transform: ViewTransform, books: d
     else:
         parts.append("<p class='meta'>No timings recorded (denoise with --record-timing to "
                      "record them in each frame's header).</p>")
-    blob = json.dumps(data, sort_keys=True).replace("</", "<\\/")
-    parts.append(f"<script type='application/json' id='quieten-report-data'>{blob}</script>")
-    parts.append("</body></html>\n")
-    return "".join(parts)
+    return parts
 
 
 # ----------------------------------------------------------------------------- writing
