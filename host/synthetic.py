@@ -27,7 +27,7 @@ import OpenEXR
 
 from quieten import motion as qmotion
 
-__all__ = ["make_shot", "Shot", "Scene", "render_noise", "OBJECT_NAMES"]
+__all__ = ["make_shot", "Shot", "Scene", "render_noise", "OBJECT_NAMES", "write_pan_shot"]
 
 OBJECT_NAMES = ("ground", "crate", "ball", "slab", "lamp")
 _AMBIENT = 0.08
@@ -315,70 +315,82 @@ class Shot:
         for p in out.values():
             p.parent.mkdir(parents=True, exist_ok=True)
         colour = np.float16 if half else np.float32
-        H, W = self.shape
-        one = np.ones((H, W), colour)
         for i in range(self.frames):
             n = self.first_frame + i
-            rgb = self.noisy[i].astype(colour)
-            aovs = None
-            if light_aovs and layout == "cycles":
-                aovs = [a.astype(colour) for a in light_aov_values(self.noisy[i], self.seed, i)]
-                tot = np.zeros_like(aovs[0], np.float32)
-                for a in aovs:
-                    tot = tot + a.astype(np.float32)
-                rgb = tot.astype(colour)
-            pref = self.pref[i].astype(colour)
+            path = _frame_path(out["noisy"], n)
             if layout == "simple":
-                ch = {"R": rgb[0], "G": rgb[1], "B": rgb[2], "A": one,
-                      "Pref.R": pref[0], "Pref.G": pref[1], "Pref.B": pref[2],
-                      "motion.X": self.forward[i, 0], "motion.Y": self.forward[i, 1],
-                      "id": (self.object_id[i] if id_type == "uint"
-                             else self.object_id[i].astype(np.float32))}
-                _write_exr(_frame_path(out["noisy"], n), [("", ch)], self._attrs(n))
+                _write_exr(path, [("", self._simple_channels(i, colour, id_type))], self._attrs(n))
             else:
-                vec = qmotion.from_internal("cycles", self.forward[i], self.backward[i])
-                L = "ViewLayer."
-                parts = [
-                    (L + "Combined", {L + "Combined." + c: rgb[k] for k, c in enumerate("RGB")}
-                     | {L + "Combined.A": one}),
-                    (L + "Vector", {L + "Vector." + c: vec[k] for k, c in enumerate("XYZW")}),
-                    (L + "Pref", {L + "Pref." + c: pref[k] for k, c in enumerate("RGB")}
-                     | {L + "Pref.A": one}),
-                    (L + "Object Index", {L + "Object Index.X": self.object_id[i].astype(np.float32)}),
-                ]
-                if guides:
-                    for layer, arr, comps in (("Denoising Albedo", self.albedo, "RGB"),
-                                              ("Denoising Normal", self.normal, "XYZ"),
-                                              ("Normal", self.normal, "XYZ"),
-                                              ("Position", self.position, "XYZ")):
-                        a = arr[i].astype(colour)
-                        parts.append((L + layer, {f"{L}{layer}.{c}": a[k]
-                                                  for k, c in enumerate(comps)}))
-                if aovs is not None:
-                    for layer, a in zip(LIGHT_AOVS, aovs):
-                        parts.append((L + layer, {f"{L}{layer}.{c}": a[k]
-                                                  for k, c in enumerate("RGB")}))
-                _write_exr(_frame_path(out["noisy"], n), parts, self._attrs(n, blender=True))
+                _write_exr(path, self._cycles_parts(i, colour, guides, light_aovs),
+                           self._attrs(n, blender=True))
             if reference:
-                c = self.clean[i]
-                ch = {"R": c[0], "G": c[1], "B": c[2], "A": np.ones((H, W), np.float32)}
-                _write_exr(_frame_path(out["reference"], n), [("", ch)], self._attrs(n))
+                _write_exr(_frame_path(out["reference"], n), [("", self._reference_channels(i))],
+                           self._attrs(n))
             if truth:
-                # -1 = unknown at the ends of the shot, as in the Cycles truth files
-                fv = self.forward_valid[i].astype(np.float16)
-                bv = self.backward_valid[i].astype(np.float16)
-                if i == self.frames - 1:
-                    fv[:] = -1
-                if i == 0:
-                    bv[:] = -1
-                ch = {"forward.X": self.forward[i, 0], "forward.Y": self.forward[i, 1],
-                      "backward.X": self.backward[i, 0], "backward.Y": self.backward[i, 1],
-                      "forward.valid": fv, "backward.valid": bv,
-                      "Pref.R": self.pref[i, 0], "Pref.G": self.pref[i, 1], "Pref.B": self.pref[i, 2],
-                      "IndexOB": self.object_id[i].astype(np.float32)}
-                _write_exr(_frame_path(out["truth"], n), [("", ch)], self._attrs(n))
+                _write_exr(_frame_path(out["truth"], n), [("", self._truth_channels(i))],
+                           self._attrs(n))
         self.written = out
         return out
+
+    def _simple_channels(self, i, colour, id_type) -> dict:
+        """Layout 'simple': one part, beauty RGBA, Pref, forward motion and the object id."""
+        rgb, pref = self.noisy[i].astype(colour), self.pref[i].astype(colour)
+        return {"R": rgb[0], "G": rgb[1], "B": rgb[2], "A": np.ones(self.shape, colour),
+                "Pref.R": pref[0], "Pref.G": pref[1], "Pref.B": pref[2],
+                "motion.X": self.forward[i, 0], "motion.Y": self.forward[i, 1],
+                "id": (self.object_id[i] if id_type == "uint"
+                       else self.object_id[i].astype(np.float32))}
+
+    def _cycles_parts(self, i, colour, guides, light_aovs) -> list:
+        """Layout 'cycles': Blender's parts (see :meth:`write`), the guides and light AOVs
+        when asked; with light AOVs the beauty is their sum."""
+        rgb, aovs = self.noisy[i].astype(colour), None
+        if light_aovs:
+            aovs = [a.astype(colour) for a in light_aov_values(self.noisy[i], self.seed, i)]
+            tot = np.zeros_like(aovs[0], np.float32)
+            for a in aovs:  # summed in LIGHT_AOVS order, in float32, as the docstring says
+                tot = tot + a.astype(np.float32)
+            rgb = tot.astype(colour)
+        pref, one = self.pref[i].astype(colour), np.ones(self.shape, colour)
+        vec = qmotion.from_internal("cycles", self.forward[i], self.backward[i])
+        L = "ViewLayer."
+        parts = [
+            (L + "Combined", {L + "Combined." + c: rgb[k] for k, c in enumerate("RGB")}
+             | {L + "Combined.A": one}),
+            (L + "Vector", {L + "Vector." + c: vec[k] for k, c in enumerate("XYZW")}),
+            (L + "Pref", {L + "Pref." + c: pref[k] for k, c in enumerate("RGB")}
+             | {L + "Pref.A": one}),
+            (L + "Object Index", {L + "Object Index.X": self.object_id[i].astype(np.float32)}),
+        ]
+        if guides:
+            for layer, arr, comps in (("Denoising Albedo", self.albedo, "RGB"),
+                                      ("Denoising Normal", self.normal, "XYZ"),
+                                      ("Normal", self.normal, "XYZ"),
+                                      ("Position", self.position, "XYZ")):
+                a = arr[i].astype(colour)
+                parts.append((L + layer, {f"{L}{layer}.{c}": a[k] for k, c in enumerate(comps)}))
+        for layer, a in zip(LIGHT_AOVS, aovs or []):
+            parts.append((L + layer, {f"{L}{layer}.{c}": a[k] for k, c in enumerate("RGB")}))
+        return parts
+
+    def _reference_channels(self, i) -> dict:
+        c = self.clean[i]
+        return {"R": c[0], "G": c[1], "B": c[2], "A": np.ones(self.shape, np.float32)}
+
+    def _truth_channels(self, i) -> dict:
+        """Exact motion, its validity and Pref, the layout of the Cycles truth files."""
+        # -1 = unknown at the ends of the shot, as in the Cycles truth files
+        fv = self.forward_valid[i].astype(np.float16)
+        bv = self.backward_valid[i].astype(np.float16)
+        if i == self.frames - 1:
+            fv[:] = -1
+        if i == 0:
+            bv[:] = -1
+        return {"forward.X": self.forward[i, 0], "forward.Y": self.forward[i, 1],
+                "backward.X": self.backward[i, 0], "backward.Y": self.backward[i, 1],
+                "forward.valid": fv, "backward.valid": bv,
+                "Pref.R": self.pref[i, 0], "Pref.G": self.pref[i, 1], "Pref.B": self.pref[i, 2],
+                "IndexOB": self.object_id[i].astype(np.float32)}
 
     def _attrs(self, n, blender=False):
         a = {"quieten.synthetic": (f"camera={self.scene.camera} light={self.scene.light} "
@@ -483,3 +495,31 @@ def make_shot(width=64, height=48, frames=8, *, camera="static", spp=16, light="
     light = np.array([sc.light_scale(t) for t in range(N)])
     return Shot(sc, spp, seed, clean, noisy, fwd, bwd, fval, bval, pref, oids, light, first_frame,
                 albedo=albedo, normal=normal, position=position)
+
+
+# ----------------------------------------------------------------------------- a large pan, cheap
+def write_pan_shot(folder, width: int, height: int, frames: int, seed: int = 1) -> Path:
+    """Frames s.0001.exr...: a smooth textured image panning 1 px/frame right, with noise, in
+    Cycles' layout (RGBA half beauty, Vector XYZW and Pref RGB float32), for shots too large for
+    :func:`make_shot`'s scene (the memory bounds' 4K shot). Returns the frame pattern."""
+    folder = Path(folder)
+    rng = np.random.default_rng(seed)
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    fwd = np.zeros((2, height, width), np.float32)
+    fwd[0] = 1.0  # every pixel lands 1 px to the right in the next frame
+    vec = qmotion.from_internal("cycles", fwd, -fwd)
+    L = "ViewLayer."
+    for t in range(frames):
+        u = xs - t
+        clean = np.stack([0.5 + 0.4 * np.sin(u / 37.0), 0.5 + 0.4 * np.cos(ys / 23.0),
+                          0.5 + 0.2 * np.sin((u + ys) / 51.0)])
+        noisy = (clean * rng.gamma(4.0, 0.25, clean.shape)).astype(np.float16)
+        pref = np.stack([u / width, ys / height, np.zeros_like(u)]).astype(np.float32)
+        one = np.ones((height, width), np.float16)
+        parts = [(L + "Combined", {L + "Combined." + c: noisy[k] for k, c in enumerate("RGB")}
+                  | {L + "Combined.A": one}),
+                 (L + "Vector", {L + "Vector." + c: vec[k] for k, c in enumerate("XYZW")}),
+                 (L + "Pref", {L + "Pref." + c: pref[k] for k, c in enumerate("RGB")})]
+        _write_exr(folder / f"s.{t + 1:04d}.exr", parts,
+                   {"BlenderMultiChannel": "Blender V2.55.1 and newer"})
+    return folder / "s.####.exr"

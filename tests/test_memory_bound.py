@@ -17,9 +17,8 @@ from pathlib import Path
 import pytest
 
 from peak_rss import peak_run
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-import memory_peak  # noqa: E402  (the shot the 4K figures use)
+from quieten.shot.ring import MemoryBudget, logged_bound
+from quieten.synthetic import write_pan_shot  # the shot scripts/memory_peak.py's 4K figures use
 
 W, H, FRAMES = 512, 288, 5
 
@@ -29,7 +28,7 @@ def shot(tmp_path_factory):
     if sys.platform != "linux":
         pytest.skip("os.wait4's ru_maxrss and /proc/self/status are Linux's")
     d = tmp_path_factory.mktemp("membound")
-    path = memory_peak.write_shot(d, W, H, FRAMES)
+    path = write_pan_shot(d, W, H, FRAMES)
     # the programs built once before any measured run: a cold kernel cache (a fresh machine, CI)
     # adds LLVM's transient (~150 MiB on PoCL) to the first run's peak, which no bound counts
     rc, _, err = peak_run(["denoise", str(path), "-o", str(d / "warm" / "o.####.exr"),
@@ -42,9 +41,9 @@ def _run(shot, out, *extra):
     rc, peak, err = peak_run(["denoise", str(shot), "-o", str(out), "--radius", "2",
                                           *extra])
     assert rc == 0, err[-3000:]
-    m = memory_peak.BOUND_RE.search(err)
-    assert m, err[-3000:]
-    return peak, float(m.group(1)) * 2 ** 20, err
+    bound = logged_bound(err)
+    assert bound is not None, err[-3000:]
+    return peak, bound, err
 
 
 def _bytes(out):
@@ -86,7 +85,7 @@ def test_without_a_cap_a_cpu_device_run_keeps_to_a_share_of_the_ram(shot, tmp_pa
     monkeypatch.setattr(ring, "physical_memory", lambda: 1 << 50)
     quieten.denoise(str(shot), str(tmp_path / "whole" / "o.####.exr"), radius=2, device=device)
     assert "bands of" not in caplog.text and "no --max-memory" not in caplog.text
-    whole = float(memory_peak.BOUND_RE.search(caplog.text).group(1)) * 2 ** 20
+    whole = logged_bound(caplog.text)
     dev = float(re.search(r"device ring and scratch ([\d.]+) MiB", caplog.text).group(1)) * 2 ** 20
     caplog.clear()
     # a machine whose quarter holds this run with half its device buffers: bands
@@ -96,7 +95,19 @@ def test_without_a_cap_a_cpu_device_run_keeps_to_a_share_of_the_ram(shot, tmp_pa
     assert "no --max-memory: the run keeps to 25 % of this machine's RAM" in caplog.text, [
         r.getMessage() for r in caplog.records if "memory" in r.getMessage()]
     assert "frames processed in bands of" in caplog.text
-    banded = float(memory_peak.BOUND_RE.search(caplog.text).group(1)) * 2 ** 20
+    banded = logged_bound(caplog.text)
     assert banded <= ring.CAP_HEADROOM * ring.DEFAULT_RAM_SHARE * ram < whole
     assert _bytes(tmp_path / "band" / "o.####.exr") == _bytes(tmp_path / "whole" / "o.####.exr")
     assert ring.default_memory_cap(False) is None  # a GPU's buffers are its own
+
+
+@pytest.mark.parametrize("unified", [True, False])
+def test_logged_bound_reads_back_the_peak_describe_states(unified):
+    # the log line and its parser live together in quieten.shot.ring: the tests and
+    # scripts/memory_peak.py read the bound through logged_bound, not a pattern of their own
+    mib = 2 ** 20
+    budget = MemoryBudget(baseline=120 * mib, decoded=5 * mib, planes=9 * mib, output=6 * mib,
+                          device_row=3 * 4096, height=288, size=5, unified=unified, rows=288)
+    stated = budget.peak() if unified else budget.host()
+    assert logged_bound(budget.describe()) == pytest.approx(stated, abs=0.05 * mib)
+    assert logged_bound("no bound here") is None

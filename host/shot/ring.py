@@ -7,6 +7,7 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import os
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -139,6 +140,16 @@ class MemoryBudget:
                     "the host's)")
         return (f"memory bound: peak {self.host() / mib:.1f} MiB resident on the host ({parts}); "
                 f"device memory bound {self.device() / mib:.1f} MiB")
+
+
+# MemoryBudget.describe's figure, read back by the scripts and tests that check it against a peak
+BOUND_RE = re.compile(r"memory bound: peak ([\d.]+) MiB")
+
+
+def logged_bound(log_text: str) -> float | None:
+    """The peak (bytes) the first ``memory bound:`` line of ``log_text`` states, or None."""
+    m = BOUND_RE.search(log_text)
+    return float(m.group(1)) * 2 ** 20 if m else None
 
 
 # Without --max-memory, a run whose device memory is the host's keeps its peak to this share of
