@@ -311,13 +311,8 @@ def _open_cluster(distributed, scheduler, workers, settings):
     return client, cluster, specs
 
 
-def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str | None = None,
-             workers: int | None = None, retries: int = 1, progress=None) -> FarmResult:
-    """Denoise ``settings``' frames in chunks of ``chunk_size`` on a Dask cluster.
-
-    Never raises for a failing chunk (see :class:`FarmResult`); raises ``BadInputError`` for
-    bad arguments or a missing Dask, ``DeviceError`` when the cluster cannot be reached."""
-    t_start = time.perf_counter()
+def _farm_settings(settings: Settings, retries, workers) -> Settings:
+    """``settings`` checked for a farm run, with the shot range fixed once for every chunk."""
     settings = settings.validate()
     if not isinstance(retries, int) or retries < 0:
         raise BadInputError(f"option --retries: {retries!r} is not an integer >= 0")
@@ -333,6 +328,104 @@ def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str
         shot, step = shot_frames(settings, inp, inp.existing_frames())
         settings = dataclasses.replace(settings, shot_range=f"{shot[0]}-{shot[-1]}x{step}")
         log.info("farm: every chunk runs with --shot-range %s", settings.shot_range)
+    return settings
+
+
+def _prepare_workers(client, specs, total: int) -> list[str]:
+    """The workers' addresses; on a local cluster worker i drives device i (round robin); chunk
+    starts are logged as the workers announce them."""
+    addresses = sorted(client.scheduler_info()["workers"])
+    if specs is not None:
+        for i, addr in enumerate(addresses):
+            client.run(_assign_device, specs[i % len(specs)], workers=[addr])
+
+    def started(event):
+        msg = event[1] if isinstance(event, tuple) else event
+        log.info("chunk %d/%d frames %s started on %s (attempt %d)", msg["index"], total,
+                 msg["frames"], printable(msg["worker"]), msg["attempt"])
+    try:
+        client.subscribe_topic(EVENT_TOPIC, started)
+    except Exception:  # older Dask: no start lines, the finish lines still come
+        pass
+    return addresses
+
+
+def _chunk_report(fut) -> dict:
+    """The chunk's report (run_chunk's), or one for a task that could not run at all."""
+    try:
+        return fut.result()
+    except Exception as exc:  # the worker died or the task could not run at all
+        return {"ok": False, "written": [], "skipped": [], "seconds": 0.0, "worker": "?",
+                "device": "", "exit_code": errors.EXIT_INTERNAL, "traceback": None,
+                "error": f"worker lost or task failed: {type(exc).__name__}: {exc}"}
+
+
+def _record_attempt(chunk: ChunkResult, rep: dict) -> None:
+    """An attempt's report into its chunk: the frames written so far over every attempt."""
+    chunk.written = sorted(set(chunk.written) | set(rep["written"]))
+    chunk.skipped = sorted((set(chunk.skipped) | set(rep["skipped"])) - set(chunk.written))
+    for k in ("ok", "seconds", "worker", "device", "error", "exit_code", "traceback"):
+        setattr(chunk, k, rep[k])
+
+
+def _run_chunks(client, distributed, settings: Settings, chunks: list[ChunkResult],
+                retries: int, progress) -> None:
+    """Every chunk submitted, each failed one again up to ``retries`` times, as they finish."""
+    total, done_frames, by_key = len(chunks), 0, {}
+
+    def submit(chunk: ChunkResult):
+        chunk.attempts += 1
+        fut = client.submit(run_chunk, settings, chunk.index, chunk.spec, chunk.attempts,
+                            key=f"quieten-chunk-{chunk.index}-a{chunk.attempts}-"
+                                f"{uuid.uuid4().hex[:8]}", pure=False, retries=0)
+        by_key[fut.key] = chunk
+        return fut
+
+    pending = distributed.as_completed([submit(c) for c in chunks])
+    for fut in pending:
+        chunk = by_key.pop(fut.key)
+        rep = _chunk_report(fut)
+        fut.release()
+        _record_attempt(chunk, rep)
+        if chunk.ok:
+            log.info("chunk %d/%d frames %s finished in %.2f s on %s: %d written, %d skipped",
+                     chunk.index, total, chunk.spec, chunk.seconds, printable(chunk.worker),
+                     len(rep["written"]), len(rep["skipped"]))
+            done_frames += len(chunk.frames)
+            progress.update(done_frames)
+        elif chunk.attempts <= retries:
+            log.warning("chunk %d/%d frames %s failed in %.2f s on %s (exit %d, attempt %d "
+                        "of %d): %s; retrying", chunk.index, total, chunk.spec, chunk.seconds,
+                        printable(chunk.worker), chunk.exit_code, chunk.attempts, retries + 1,
+                        printable(chunk.error))
+            pending.add(submit(chunk))
+        else:
+            log.error("chunk %d/%d frames %s FAILED (exit %d) after %d attempt(s): %s",
+                      chunk.index, total, chunk.spec, chunk.exit_code, chunk.attempts,
+                      printable(chunk.error))
+            if chunk.traceback:
+                log.error("%s", chunk.traceback.rstrip())
+    progress.done()
+
+
+def _log_summary(result: FarmResult, total: int) -> None:
+    failed = result.failed
+    log.info("farm: %d of %d chunk(s) done (%d frame(s) written, %d skipped), %d failed, "
+             "in %.2f s", total - len(failed), total, len(result.written), len(result.skipped),
+             len(failed), result.seconds)
+    for c in failed:
+        log.error("failed chunk %d/%d: frames %s, exit %d: %s", c.index, total, c.spec,
+                  c.exit_code, printable(c.error))
+
+
+def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str | None = None,
+             workers: int | None = None, retries: int = 1, progress=None) -> FarmResult:
+    """Denoise ``settings``' frames in chunks of ``chunk_size`` on a Dask cluster.
+
+    Never raises for a failing chunk (see :class:`FarmResult`); raises ``BadInputError`` for
+    bad arguments or a missing Dask, ``DeviceError`` when the cluster cannot be reached."""
+    t_start = time.perf_counter()
+    settings = _farm_settings(settings, retries, workers)
     frames = requested_frames(settings)
     check_output_is_not_input(settings, frames)  # exit 2 before any chunk can replace an input
     chunks = [ChunkResult(i + 1, c, frames_text(c))
@@ -341,80 +434,18 @@ def run_farm(settings: Settings, chunk_size: int = DEFAULT_CHUNK, scheduler: str
     client, cluster, specs = _open_cluster(distributed, scheduler, workers, settings)
     total = len(chunks)
     try:
-        addresses = sorted(client.scheduler_info()["workers"])
-        if specs is not None:  # local cluster: worker i drives device i (round robin)
-            for i, addr in enumerate(addresses):
-                client.run(_assign_device, specs[i % len(specs)], workers=[addr])
+        addresses = _prepare_workers(client, specs, total)
         log.info("farm: %d frame(s) in %d chunk(s) of up to %d on %d worker(s) (%s)",
                  len(frames), total, chunk_size, len(addresses),
                  scheduler or "local cluster")
-
-        def started(event):
-            msg = event[1] if isinstance(event, tuple) else event
-            log.info("chunk %d/%d frames %s started on %s (attempt %d)", msg["index"], total,
-                     msg["frames"], printable(msg["worker"]), msg["attempt"])
-        try:
-            client.subscribe_topic(EVENT_TOPIC, started)
-        except Exception:  # older Dask: no start lines, the finish lines still come
-            pass
-
-        progress = progress or Progress(len(frames))
-        done_frames = 0
-        by_key = {}
-
-        def submit(chunk: ChunkResult):
-            chunk.attempts += 1
-            fut = client.submit(run_chunk, settings, chunk.index, chunk.spec, chunk.attempts,
-                                key=f"quieten-chunk-{chunk.index}-a{chunk.attempts}-"
-                                    f"{uuid.uuid4().hex[:8]}", pure=False, retries=0)
-            by_key[fut.key] = chunk
-            return fut
-
-        pending = distributed.as_completed([submit(c) for c in chunks])
-        for fut in pending:
-            chunk = by_key.pop(fut.key)
-            try:
-                rep = fut.result()
-            except Exception as exc:  # the worker died or the task could not run at all
-                rep = {"ok": False, "written": [], "skipped": [], "seconds": 0.0, "worker": "?",
-                       "device": "", "exit_code": errors.EXIT_INTERNAL, "traceback": None,
-                       "error": f"worker lost or task failed: {type(exc).__name__}: {exc}"}
-            fut.release()
-            chunk.written = sorted(set(chunk.written) | set(rep["written"]))
-            chunk.skipped = sorted((set(chunk.skipped) | set(rep["skipped"])) - set(chunk.written))
-            for k in ("ok", "seconds", "worker", "device", "error", "exit_code", "traceback"):
-                setattr(chunk, k, rep[k])
-            if chunk.ok:
-                log.info("chunk %d/%d frames %s finished in %.2f s on %s: %d written, %d skipped",
-                         chunk.index, total, chunk.spec, chunk.seconds, printable(chunk.worker),
-                         len(rep["written"]), len(rep["skipped"]))
-                done_frames += len(chunk.frames)
-                progress.update(done_frames)
-            elif chunk.attempts <= retries:
-                log.warning("chunk %d/%d frames %s failed in %.2f s on %s (exit %d, attempt %d "
-                            "of %d): %s; retrying", chunk.index, total, chunk.spec, chunk.seconds,
-                            printable(chunk.worker), chunk.exit_code, chunk.attempts, retries + 1,
-                            printable(chunk.error))
-                pending.add(submit(chunk))
-            else:
-                log.error("chunk %d/%d frames %s FAILED (exit %d) after %d attempt(s): %s",
-                          chunk.index, total, chunk.spec, chunk.exit_code, chunk.attempts,
-                          printable(chunk.error))
-                if chunk.traceback:
-                    log.error("%s", chunk.traceback.rstrip())
-        progress.done()
+        _run_chunks(client, distributed, settings, chunks, retries,
+                    progress or Progress(len(frames)))
         result = FarmResult(chunks, time.perf_counter() - t_start, len(addresses))
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
-    failed = result.failed
-    log.info("farm: %d of %d chunk(s) done (%d frame(s) written, %d skipped), %d failed, "
-             "in %.2f s", total - len(failed), total, len(result.written), len(result.skipped),
-             len(failed), result.seconds)
-    for c in failed:
-        log.error("failed chunk %d/%d: frames %s, exit %d: %s", c.index, total, c.spec,
-                  c.exit_code, printable(c.error))
+    _log_summary(result, total)
     return result
 
 
