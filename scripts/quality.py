@@ -265,7 +265,7 @@ SWEEP = [(1, 3, "nearest"), (1, 5, "nearest"), (2, 3, "nearest"), (2, 5, "neares
          (4, 3, "nearest"), (2, 1, "nearest")]
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shots", nargs="+",
@@ -295,7 +295,112 @@ def main(argv=None) -> int:
                          "'r,search;r,search' (the defaults otherwise)")
     ap.add_argument("--markdown-only", action="store_true",
                     help="print (and with --update-docs write) the tables of an existing --json")
-    a = ap.parse_args(argv)
+    return ap
+
+
+@dataclasses.dataclass
+class Run:
+    """What every shot of one run shares: the options, the device, the work folder and the
+    report and crops gathered so far."""
+    opts: argparse.Namespace
+    device: object
+    dev_name: str
+    work: Path
+    report: dict
+    crops: dict = dataclasses.field(default_factory=dict)
+
+
+def add_method(run: Run, shot: Shot, res: dict, m: str, imgs, sec: float, dev=None) -> None:
+    """Score one method's images into ``res`` and print its line."""
+    res[m] = {"images": imgs, "seconds": sec, "device": run.dev_name if dev is None else dev,
+              "metrics": score(shot, imgs, not run.opts.no_flip)}
+    k = res[m]["metrics"]
+    print(f"  {m:18s} relMSE {k['relmse']:.5f} PSNR {k['psnr']:.2f} SSIM {k['ssim']:.4f} "
+          f"FLIP {_f(k['flip'], '.4f')} flicker {_f(k['flicker'], '.5f')} {sec:.3f} s/frame",
+          flush=True)
+
+
+def run_methods(run: Run, shot: Shot) -> dict:
+    """Every method of the docstring on ``shot``: {method: images, seconds, device, metrics}."""
+    from quieten import oidn
+    from quieten.presets import PRESET_NAMES, apply_preset
+    from quieten.settings import Settings
+    a, device, wd, res = run.opts, run.device, run.work / shot.name, {}
+    add_method(run, shot, res, "noisy", *run_noisy(shot), dev="-")
+    add_method(run, shot, res, "mean", *run_mean(shot, device))
+    add_method(run, shot, res, "stage3", *run_pipeline(
+        shot, device, wd, "stage3", lambda s: dataclasses.replace(s, spatial=False)))
+    add_method(run, shot, res, "stage4", *run_stage4_alone(shot, device))
+    add_method(run, shot, res, "quieten", *run_pipeline(shot, device, wd, "full", lambda s: s))
+    if "finish" in {f.name for f in dataclasses.fields(Settings)} and oidn.available():
+        # issue 7's --finish oidn: OIDN on quieten's result
+        add_method(run, shot, res, "quieten+oidn", *run_pipeline(
+            shot, device, wd, "finish", lambda s: dataclasses.replace(s, finish="oidn")))
+    if not a.no_presets and shot.name in a.preset_shots:
+        for p in PRESET_NAMES:
+            add_method(run, shot, res, f"preset:{p}", *run_pipeline(
+                shot, device, wd, p, lambda s, p=p: apply_preset(s, p, explicit=set(shot.base))))
+    for r, k in a.points:   # other (radius, search) points of the trade, on every shot
+        add_method(run, shot, res, f"point:{point_label(r, k)}", *run_pipeline(
+            shot, device, wd, f"r{r}s{k}",
+            lambda s, r=r, k=k: dataclasses.replace(s, radius=r, search=k)))
+    if not a.no_oidn and oidn.available():   # Goddard has no guides: colour only
+        add_method(run, shot, res, "oidn", *run_oidn(shot, wd / "oidn"), dev="CPU (OIDN, 2 cores)")
+        if shot.kind == "goddard":   # aligned samples: OIDN on their 5-frame mean too
+            add_method(run, shot, res, "oidn-mean5", *run_oidn_mean(shot),
+                       dev="CPU (OIDN, 2 cores)")
+    if shot.cpp:
+        res["cpp"] = {"images": shot.cpp, "seconds": CPP_SECONDS_512,
+                      "device": "C++ 1 thread (cpp_speed.py)",
+                      "metrics": score(shot, shot.cpp, not a.no_flip)}
+    return res
+
+
+def record_methods(run: Run, shot: Shot, res: dict) -> None:
+    """The shot's crops (--crops), its table row and, for fast_object, the render time saved."""
+    if run.opts.crops:
+        run.crops[shot.name] = save_crops(shot, res, run.opts.crops,
+                                          ["noisy", "mean", "stage3", "stage4", "oidn", "cpp",
+                                           "quieten", "quieten+oidn"])
+    run.report["shots"][shot.name] = {
+        "size": list(shot.size), "frames": shot.frames,
+        "methods": {m: {k: v for k, v in r.items() if k != "images"} for m, r in res.items()}}
+    if shot.name == "fast_object":
+        scene = json.loads((DATA / "cycles" / "fast_object" / "scene.json").read_text())
+        other = {}
+        for spp in (4, 64):
+            s2 = cycles_shot("fast_object", spp)
+            s2.ref_a, s2.ref_b = shot.ref_a, shot.ref_b
+            other[spp] = score(s2, run_noisy(s2)[0], not run.opts.no_flip)
+            print(f"  noisy {spp} spp: {other[spp]}", flush=True)
+        run.report["render_time"] = render_time_saved(res, other[4], other[64], scene)
+
+
+def run_sweep(run: Run, shot: Shot) -> None:
+    """The (radius, window, read) grid on --sweep-frames of a Cycles shot, into the report."""
+    a = run.opts
+    f0, f1 = (int(v) for v in a.sweep_frames.split("-"))
+    full_frames, shot.frames = shot.frames, list(range(f0, f1 + 1))
+    rows = {}
+    grid = SWEEP if not a.sweep_grid else [
+        (int(p.split(",")[0]), int(p.split(",")[1]), p.split(",")[2])
+        for p in a.sweep_grid.split(";")]
+    for r, k, read in grid:
+        tag = f"r{r}_K{k}_{read}"
+        imgs, sec = run_pipeline(shot, run.device, run.work / shot.name, tag,
+                                 lambda s: dataclasses.replace(s, radius=r, window=k, read=read))
+        m = score(shot, imgs, with_flip=False)
+        rows[tag] = {"radius": r, "window": k, "read": read, "seconds": sec,
+                     "relmse": m["relmse"], "flicker": m["flicker"], "psnr": m["psnr"]}
+        print(f"  sweep {tag:20s} relMSE {m['relmse']:.5f} flicker {m['flicker']:.5f} "
+              f"{sec:.3f} s/frame", flush=True)
+    run.report["sweep"].setdefault(shot.name, {}).update(rows)
+    run.report["sweep_frames"] = a.sweep_frames
+    shot.frames = full_frames
+
+
+def main(argv=None) -> int:
+    a = _parser().parse_args(argv)
     if a.markdown_only:
         md = markdown(json.loads(a.json.read_text()))
         print(md)
@@ -303,97 +408,25 @@ def main(argv=None) -> int:
             update_docs(md, "quality", "Quality per shot")
         return 0
 
-    from quieten import oidn
     from quieten.device import Device
-    from quieten.presets import PRESET_NAMES, apply_preset
     device = Device()
-    info = device.info
     dev_name = device_label(device)
     load0 = os.getloadavg()
     print(f"device: {dev_name}; load average {load0}", flush=True)
     work = Path(tempfile.mkdtemp(prefix="quieten-quality-"))
-    report = {"device": dev_name, "device_full": info.describe(), "loadavg_start": load0, "command": " ".join(sys.argv),
-              "shots": {}, "sweep": {}}
-    crops = {}
+    report = {"device": dev_name, "device_full": device.info.describe(), "loadavg_start": load0,
+              "command": " ".join(sys.argv), "shots": {}, "sweep": {}}
+    run = Run(a, device, dev_name, work, report)
     keys = [k for key in a.shots for k in (corpus_shots() if key == "corpus" else [key])]
     for key in keys:
         shot = shot_by_key(key, work)
         print(f"== {shot.name}: frames {shot.frames[0]}..{shot.frames[-1]}", flush=True)
-        res = {}
-
-        def add(m, imgs, sec, dev=dev_name):
-            res[m] = {"images": imgs, "seconds": sec, "device": dev,
-                      "metrics": score(shot, imgs, not a.no_flip)}
-            k = res[m]["metrics"]
-            print(f"  {m:18s} relMSE {k['relmse']:.5f} PSNR {k['psnr']:.2f} SSIM {k['ssim']:.4f} "
-                  f"FLIP {_f(k['flip'], '.4f')} flicker {_f(k['flicker'], '.5f')} {sec:.3f} s/frame",
-                  flush=True)
-
         if not a.sweep_only:
-            add("noisy", *run_noisy(shot), dev="-")
-            add("mean", *run_mean(shot, device))
-            add("stage3", *run_pipeline(shot, device, work / shot.name, "stage3",
-                                        lambda s: dataclasses.replace(s, spatial=False)))
-            add("stage4", *run_stage4_alone(shot, device))
-            add("quieten", *run_pipeline(shot, device, work / shot.name, "full", lambda s: s))
-            from quieten.settings import Settings
-            if "finish" in {f.name for f in dataclasses.fields(Settings)} and oidn.available():
-                # issue 7's --finish oidn: OIDN on quieten's result
-                add("quieten+oidn", *run_pipeline(shot, device, work / shot.name, "finish",
-                                                  lambda s: dataclasses.replace(s, finish="oidn")))
-            if not a.no_presets and shot.name in a.preset_shots:
-                for p in PRESET_NAMES:
-                    add(f"preset:{p}", *run_pipeline(shot, device, work / shot.name, p,
-                                                     lambda s, p=p: apply_preset(s, p, explicit=set(shot.base))))
-            for r, k in a.points:   # other (radius, search) points of the trade, on every shot
-                add(f"point:{point_label(r, k)}",
-                    *run_pipeline(shot, device, work / shot.name, f"r{r}s{k}",
-                                  lambda s, r=r, k=k: dataclasses.replace(s, radius=r, search=k)))
-            if not a.no_oidn and oidn.available():   # Goddard has no guides: colour only
-                add("oidn", *run_oidn(shot, work / shot.name / "oidn"), dev="CPU (OIDN, 2 cores)")
-                if shot.kind == "goddard":   # aligned samples: OIDN on their 5-frame mean too
-                    add("oidn-mean5", *run_oidn_mean(shot), dev="CPU (OIDN, 2 cores)")
-            if shot.cpp:
-                res["cpp"] = {"images": shot.cpp, "seconds": CPP_SECONDS_512,
-                              "device": "C++ 1 thread (cpp_speed.py)",
-                              "metrics": score(shot, shot.cpp, not a.no_flip)}
-            if a.crops:
-                crops[shot.name] = save_crops(shot, res, a.crops,
-                                              ["noisy", "mean", "stage3", "stage4", "oidn", "cpp",
-                                               "quieten", "quieten+oidn"])
-            report["shots"][shot.name] = {
-                "size": list(shot.size), "frames": shot.frames,
-                "methods": {m: {k: v for k, v in r.items() if k != "images"} for m, r in res.items()}}
-            if shot.name == "fast_object":
-                scene = json.loads((DATA / "cycles" / "fast_object" / "scene.json").read_text())
-                other = {}
-                for spp in (4, 64):
-                    s2 = cycles_shot("fast_object", spp)
-                    s2.ref_a, s2.ref_b = shot.ref_a, shot.ref_b
-                    other[spp] = score(s2, run_noisy(s2)[0], not a.no_flip)
-                    print(f"  noisy {spp} spp: {other[spp]}", flush=True)
-                report["render_time"] = render_time_saved(res, other[4], other[64], scene)
+            record_methods(run, shot, run_methods(run, shot))
         if a.sweep and shot.kind == "cycles":
-            f0, f1 = (int(v) for v in a.sweep_frames.split("-"))
-            full_frames, shot.frames = shot.frames, list(range(f0, f1 + 1))
-            rows = {}
-            grid = SWEEP if not a.sweep_grid else [
-                (int(p.split(",")[0]), int(p.split(",")[1]), p.split(",")[2])
-                for p in a.sweep_grid.split(";")]
-            for r, k, read in grid:
-                tag = f"r{r}_K{k}_{read}"
-                imgs, sec = run_pipeline(shot, device, work / shot.name, tag,
-                                         lambda s: dataclasses.replace(s, radius=r, window=k, read=read))
-                m = score(shot, imgs, with_flip=False)
-                rows[tag] = {"radius": r, "window": k, "read": read, "seconds": sec,
-                             "relmse": m["relmse"], "flicker": m["flicker"], "psnr": m["psnr"]}
-                print(f"  sweep {tag:20s} relMSE {m['relmse']:.5f} flicker {m['flicker']:.5f} "
-                      f"{sec:.3f} s/frame", flush=True)
-            report["sweep"].setdefault(shot.name, {}).update(rows)
-            report["sweep_frames"] = a.sweep_frames
-            shot.frames = full_frames
-        save(report, crops, a.json)          # after every shot: a long run leaves its tables
-    save(report, crops, a.json)
+            run_sweep(run, shot)
+        save(report, run.crops, a.json)          # after every shot: a long run leaves its tables
+    save(report, run.crops, a.json)
     md = markdown(report)
     print(md)
     if a.update_docs:

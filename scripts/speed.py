@@ -423,7 +423,7 @@ def oidn_time(h, w, repeat=3, quality="high"):
 
 
 # ----------------------------------------------------------------------------- main
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", type=Path, default=ROOT / "build" / "speed.json")
@@ -448,25 +448,44 @@ def main(argv=None) -> int:
                     help="section presets: more (radius, search) points, 'r,search;r,search'")
     ap.add_argument("--scaling-base", type=float, default=0.0625,
                     help="MP of the radius and window rows of the scaling table")
+    return ap
+
+
+def _print_stored(a) -> int:
+    """--markdown-only: the tables of a saved --json, rates recomputed with this script's work
+    models (and with --update-docs written)."""
+    rep = json.loads(a.json.read_text())
+    if "target" in rep:   # rates from the stored times, with this script's work models
+        rep["target"]["rates_doc_peak"] = stage_rates(rep["target"], DOC_PEAK)
+        if rep.get("peak_same_process"):
+            rep["target"]["rates_same_process"] = stage_rates(rep["target"],
+                                                              rep["peak_same_process"])
+    md = markdown(rep)
+    print(md)
+    if a.update_docs:
+        update_docs(md, "speed", "Stage speed against peak")
+    return 0
+
+
+def _peak_now(device) -> dict:
+    """The device's peak measured in this process (scripts/peak.py, beside this script)."""
+    from peak import measure_peak
+    pk = measure_peak(device, repeat=3, quick=True, mem_mib=128)
+    best = lambda d: d["median"]
+    return {"gflops": best(pk["fma"]["gflops"]), "gexps": best(pk["exp"]["exp"]["gexps"]),
+            "copy_gbs": best(pk["bandwidth"]["copy_gbs"])}
+
+
+def main(argv=None) -> int:
+    ap = _parser()
     a = ap.parse_args(argv)
     for opt, n in (("--target-repeat", a.target_repeat),
                    ("--repeat", a.repeat if "scaling" in a.sections else 1)):
         if not 1 <= n <= 8:   # a Bench holds 2 r + 9 frames: 8 to time after its first
             ap.error(f"{opt} must be 1..8, not {n}")
     if a.markdown_only:
-        rep = json.loads(a.json.read_text())
-        if "target" in rep:   # rates from the stored times, with this script's work models
-            rep["target"]["rates_doc_peak"] = stage_rates(rep["target"], DOC_PEAK)
-            if rep.get("peak_same_process"):
-                rep["target"]["rates_same_process"] = stage_rates(rep["target"],
-                                                                  rep["peak_same_process"])
-        md = markdown(rep)
-        print(md)
-        if a.update_docs:
-            update_docs(md, "speed", "Stage speed against peak")
-        return 0
+        return _print_stored(a)
     from quieten.device import Device
-    from peak import measure_peak          # scripts/peak.py, beside this script
     device = Device(profiling=True)
     rep = json.loads(a.json.read_text()) if a.json.exists() else {}
     rep.update({"device": device.info.describe(), "loadavg": [os.getloadavg()], "doc_peak": DOC_PEAK})
@@ -475,10 +494,7 @@ def main(argv=None) -> int:
     save = lambda: a.json.write_text(json.dumps(rep, indent=1, default=float))
     peak_now = None
     if not a.no_peak:
-        pk = measure_peak(device, repeat=3, quick=True, mem_mib=128)
-        best = lambda d: d["median"]
-        peak_now = {"gflops": best(pk["fma"]["gflops"]), "gexps": best(pk["exp"]["exp"]["gexps"]),
-                    "copy_gbs": best(pk["bandwidth"]["copy_gbs"])}
+        peak_now = _peak_now(device)
         rep["peak_same_process"] = peak_now
         print(f"peak now {peak_now}", flush=True)
 

@@ -67,7 +67,7 @@ def _run_child(spec: dict) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     src = ap.add_argument_group("shot (synthetic unless --input)")
     src.add_argument("--input", metavar="PATTERN", help="an EXR frame pattern to denoise")
@@ -87,47 +87,58 @@ def main(argv=None) -> int:
                     help="the two modes timed (module docstring)")
     ap.add_argument("--json", metavar="FILE", help="also write the runs and medians here")
     ap.add_argument("--child", help=argparse.SUPPRESS)
-    a = ap.parse_args(argv)
+    return ap
+
+
+def _shot(a, tmp: str) -> tuple[str, list[int], str | None, str | None, str]:
+    """(pattern, frames, id layer, motion layer, label): --input's first frames, else a
+    synthetic pan written to ``tmp``."""
+    from quieten.frames import FramePattern
+    if a.input:
+        frames = FramePattern(a.input).existing_frames()[:a.frames]
+        if not frames:
+            sys.exit(f"{a.input}: no frames found")
+        return a.input, frames, a.ident, a.motion, f"{a.input}"
+    from quieten import synthetic
+    shot = synthetic.make_shot(a.width, a.height, a.frames, camera="pan", spp=8, seed=1)
+    pattern = str(shot.write(tmp, "s.####.exr", layout="simple", reference=False,
+                             truth=False)["noisy"])
+    return (pattern, list(range(1, a.frames + 1)), a.ident if a.ident is not None else "Pref",
+            a.motion if a.motion is not None else "motion", f"synthetic {a.width}x{a.height} pan")
+
+
+def _timed_runs(a, spec: dict, tmp: str) -> tuple[list[str], dict]:
+    """(the two modes, their runs): a.repeat rounds, the order alternating round by round."""
+    if a.compare == "overlap":
+        modes = {"io overlap on": dict(io_overlap=True), "io overlap off": dict(io_overlap=False)}
+    else:
+        modes = {"exr threads: CPUs": dict(io_overlap=True),
+                 "exr threads: 0": dict(io_overlap=True, exr_threads=0)}
+    names = list(modes)
+    runs = {m: [] for m in names}
+    for i in range(a.repeat):
+        for m in names if i % 2 == 0 else names[::-1]:
+            out = os.path.join(tmp, f"out-{names.index(m)}-{i}", "o.####.exr")
+            r = _run_child(dict(spec, **modes[m], output=out))
+            runs[m].append(r)
+            print(f"  run {i + 1}/{a.repeat} {m}: {r['fps']:.3f} fps, {r['seconds']:.2f} s, "
+                  f"peak {r['peak_bytes'] / 2**20:.0f} MiB", file=sys.stderr)
+    return names, runs
+
+
+def main(argv=None) -> int:
+    a = _parser().parse_args(argv)
     if a.child:
         print(json.dumps(_child(json.loads(a.child))))
         return 0
 
-    from quieten.frames import FramePattern
     with tempfile.TemporaryDirectory(prefix="quieten-throughput-") as tmp:
-        if a.input:
-            pattern = a.input
-            frames = FramePattern(pattern).existing_frames()[:a.frames]
-            if not frames:
-                sys.exit(f"{pattern}: no frames found")
-            ident, mot = a.ident, a.motion
-            label = f"{pattern}"
-        else:
-            from quieten import synthetic
-            shot = synthetic.make_shot(a.width, a.height, a.frames, camera="pan", spp=8, seed=1)
-            pattern = str(shot.write(tmp, "s.####.exr", layout="simple", reference=False,
-                                     truth=False)["noisy"])
-            frames = list(range(1, a.frames + 1))
-            ident = a.ident if a.ident is not None else "Pref"
-            mot = a.motion if a.motion is not None else "motion"
-            label = f"synthetic {a.width}x{a.height} pan"
+        pattern, frames, ident, mot, label = _shot(a, tmp)
         spec = dict(input=pattern, passes=a.passes, ident=ident, motion=mot,
                     motion_convention=a.motion_convention, radius=a.radius, window=a.window,
                     device=a.device, first=frames[0], frames=f"{frames[0]}-{frames[-1]}",
                     scratch=tmp)
-        if a.compare == "overlap":
-            modes = {"io overlap on": dict(io_overlap=True), "io overlap off": dict(io_overlap=False)}
-        else:
-            modes = {"exr threads: CPUs": dict(io_overlap=True),
-                     "exr threads: 0": dict(io_overlap=True, exr_threads=0)}
-        names = list(modes)
-        runs = {m: [] for m in names}
-        for i in range(a.repeat):
-            for m in names if i % 2 == 0 else names[::-1]:
-                out = os.path.join(tmp, f"out-{names.index(m)}-{i}", "o.####.exr")
-                r = _run_child(dict(spec, **modes[m], output=out))
-                runs[m].append(r)
-                print(f"  run {i + 1}/{a.repeat} {m}: {r['fps']:.3f} fps, {r['seconds']:.2f} s, "
-                      f"peak {r['peak_bytes'] / 2**20:.0f} MiB", file=sys.stderr)
+        names, runs = _timed_runs(a, spec, tmp)
 
     med = {}
     for m, rs in runs.items():

@@ -1,18 +1,22 @@
 """The package's shape (docs/architecture.md, the module contract), read from the source with ast:
 no import circle among quieten's modules (imports inside functions count), no module importing
 another's private name, imports at module level unless the dependency is optional, every
-setup.cfg package listed, and no function over 80 lines in host/ outside the float64 references."""
+setup.cfg package listed, no function over 80 lines in host/ (outside the float64 references)
+or scripts/, and no test importing a script (scripts/harness.py: tests run scripts as a user
+does; what both need lives in the package or in a tests/ helper)."""
 import ast
 import configparser
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 HOST = ROOT / "host"
+SCRIPTS = ROOT / "scripts"
+TESTS = ROOT / "tests"
 MAX_LINES = 80
 OPTIONAL = {"matplotlib", "PIL", "distributed", "pyoidn", "flip_evaluator",
             "PyOpenColorIO"}  # extras (PIL: matplotlib's): imported when used
 # Functions still over MAX_LINES: a shrinking list (issue 30); remove an entry when it is split.
-LONG_ALLOWED = {"report.py:_html", "report.py:build_report", "farm.py:run_farm", "synthetic.py:write"}
+LONG_ALLOWED = {"scripts/aov_quality.py:main", "scripts/device_check.py:child"}
 
 
 def _modules() -> dict[str, Path]:
@@ -129,14 +133,59 @@ def test_every_package_is_in_setup_cfg():
     assert packages <= listed, packages - listed
 
 
-def test_no_function_over_80_lines_outside_the_references():
+def _long_functions(files) -> set[str]:
     long = set()
-    for name, f in MODS.items():
-        if "reference" in f.relative_to(HOST).parts:
-            continue  # the float64 references favour one readable formula over splitting
-        for node in ast.walk(TREES[name]):
+    for f in files:
+        for node in ast.walk(ast.parse(f.read_text(), str(f))):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 if node.end_lineno - node.lineno + 1 > MAX_LINES:
-                    long.add(f"{f.relative_to(HOST)}:{node.name}")
+                    long.add(f"{f.relative_to(ROOT)}:{node.name}")
+    return long
+
+
+def test_no_function_over_80_lines_outside_the_references():
+    # the float64 references favour one readable formula over splitting
+    host = [f for f in MODS.values() if "reference" not in f.relative_to(HOST).parts]
+    long = _long_functions([*host, *sorted(SCRIPTS.glob("*.py"))])
     assert long <= LONG_ALLOWED, f"functions over {MAX_LINES} lines: {sorted(long - LONG_ALLOWED)}"
     assert LONG_ALLOWED <= long, f"split now, drop from LONG_ALLOWED: {sorted(LONG_ALLOWED - long)}"
+
+
+def _is_sys_path_call(node) -> bool:
+    """``sys.path.insert(...)``, ``sys.path.append(...)``: any method of ``sys.path``."""
+    f = getattr(node, "func", None) if isinstance(node, ast.Call) else None
+    owner = getattr(f, "value", None) if isinstance(f, ast.Attribute) else None
+    return (isinstance(owner, ast.Attribute) and owner.attr == "path"
+            and isinstance(owner.value, ast.Name) and owner.value.id == "sys")
+
+
+def _script_imports(tree, scripts: set[str]) -> list[int]:
+    """Lines of ``tree`` that import one of ``scripts`` (module names) or put scripts/ on
+    sys.path."""
+    lines = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            roots = {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            roots = {(node.module or "").split(".")[0]}
+        elif _is_sys_path_call(node) and any("scripts" in ast.unparse(a) for a in node.args):
+            roots = {"scripts"}
+        else:
+            continue
+        if roots & (scripts | {"scripts"}):
+            lines.append(node.lineno)
+    return lines
+
+
+def test_no_test_imports_a_script():
+    scripts = {f.stem for f in SCRIPTS.glob("*.py")} - {f.stem for f in TESTS.glob("*.py")}
+    bad = [f"{f.relative_to(ROOT)}:{line}" for f in sorted(TESTS.glob("*.py"))
+           for line in _script_imports(ast.parse(f.read_text(), str(f)), scripts)]
+    assert bad == []
+
+
+def test_the_script_import_check_sees_one():
+    # guards the check itself: a plain import, a from-import and scripts/ put on sys.path
+    src = ("import speed\nfrom harness import ROOT\nimport sys\n"
+           "sys.path.insert(0, str(ROOT / 'scripts'))\nimport numpy\n")
+    assert _script_imports(ast.parse(src), {"speed", "harness"}) == [1, 2, 4]
