@@ -2,7 +2,8 @@
 scores, the machine line, the marked blocks of docs/benchmarks.md and the window loop.
 
 Scripts import it as a sibling (``scripts/`` is on ``sys.path`` when one runs as a script);
-tests never import scripts. The data folder is ``$QUIETEN_DATA`` or ``../shared/data`` beside
+tests never import scripts (tests/test_structure.py checks it): what both need lives in the
+package. The data folder is ``$QUIETEN_DATA`` or ``../shared/data`` beside
 the checkout; each script's ``--data`` overrides both.
 """
 from __future__ import annotations
