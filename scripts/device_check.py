@@ -329,31 +329,28 @@ def compared_devices(args, devs, target, pocl) -> list:
     return out
 
 
-def child(args) -> int:
-    t_start = time.perf_counter()
-    # rusticl lists llvmpipe only when told to, and reads this once, when OpenCL first starts
-    os.environ.setdefault("RUSTICL_ENABLE", "llvmpipe")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    rep = {"date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
-           "host": platform.node(), "python": platform.python_version(),
-           "cpu_count": os.cpu_count(), "mode": "fast" if args.fast else "full",
-           "argv": getattr(args, "rep_argv", ""),
-           "steps": {}, "notes": json.loads(os.environ.get("QUIETEN_DEVICE_CHECK_NOTES", "[]"))}
-    ok = True
-    site = Path(args.site) if args.site else None
-    rep["opencl"] = setup_vendors(site, out / "work")
+def _new_report(args) -> dict:
+    return {"date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+            "host": platform.node(), "python": platform.python_version(),
+            "cpu_count": os.cpu_count(), "mode": "fast" if args.fast else "full",
+            "argv": getattr(args, "rep_argv", ""),
+            "steps": {}, "notes": json.loads(os.environ.get("QUIETEN_DEVICE_CHECK_NOTES", "[]"))}
+
+
+def _find_devices(args, rep: dict):
+    """Steps imports and devices: (target, PoCL reference or None, the other implementations
+    compared), or None when either failed (nothing else can run)."""
     try:
         import numpy as np
         import pyopencl as cl
         from quieten.version import __version__
-        from quieten.device import Device, choose_shape
+        from quieten.device import choose_shape
         rep["versions"] = {"quieten": __version__,
                            "pyopencl": cl.VERSION_TEXT, "numpy": np.__version__}
         rep["steps"]["imports"] = "ok"
     except Exception as exc:  # nothing else can run
         rep["steps"]["imports"] = f"failed: {exc}"
-        return _finish(rep, out, False, t_start)
+        return None
     try:
         devs, target, pocl = pick_devices(args)
         rep["devices"] = [{"index": i.index, "describe": i.describe(),
@@ -368,31 +365,68 @@ def child(args) -> int:
             say(d["describe"]); say("    shape:", d["shape"])
     except Exception as exc:
         rep["steps"]["devices"] = f"failed: {exc}"
-        return _finish(rep, out, False, t_start)
-    if target.type != "GPU":
-        rep["notes"].append(f"no GPU among the devices: the target is {target.name} ({target.type})")
+        return None
+    return target, pocl, extra
 
-    # 4. tests on the target
-    if not args.no_tests:
-        files = FAST_TESTS if args.fast else DEVICE_TESTS
-        env = dict(os.environ, QUIETEN_DEVICE=str(target.index))
-        t0 = time.perf_counter()
-        try:
-            r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                                "-x", *files], cwd=ROOT, env=env, capture_output=True, text=True,
-                               timeout=args.test_timeout)
-            tail = (r.stdout.strip().splitlines() or [""])[-1]
-            rep["tests"] = {"files": files, "rc": r.returncode, "summary": tail,
-                            "seconds": round(time.perf_counter() - t0, 1),
-                            "device_index": target.index}
-            if r.returncode:
-                rep["tests"]["output_tail"] = r.stdout[-4000:] + r.stderr[-2000:]
-            rep["steps"]["tests"] = "ok" if r.returncode == 0 else "failed"
-            ok &= r.returncode == 0
-        except subprocess.TimeoutExpired:
-            rep["steps"]["tests"] = f"timed out after {args.test_timeout} s"
-            ok = False
-    # 5-6. stage timings and agreement
+
+def _run_tests(args, rep: dict, target) -> bool:
+    """Step 4: the device tests on the target, in a pytest subprocess; True when they passed."""
+    files = FAST_TESTS if args.fast else DEVICE_TESTS
+    env = dict(os.environ, QUIETEN_DEVICE=str(target.index))
+    t0 = time.perf_counter()
+    try:
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                            "-x", *files], cwd=ROOT, env=env, capture_output=True, text=True,
+                           timeout=args.test_timeout)
+    except subprocess.TimeoutExpired:
+        rep["steps"]["tests"] = f"timed out after {args.test_timeout} s"
+        return False
+    tail = (r.stdout.strip().splitlines() or [""])[-1]
+    rep["tests"] = {"files": files, "rc": r.returncode, "summary": tail,
+                    "seconds": round(time.perf_counter() - t0, 1),
+                    "device_index": target.index}
+    if r.returncode:
+        rep["tests"]["output_tail"] = r.stdout[-4000:] + r.stderr[-2000:]
+    rep["steps"]["tests"] = "ok" if r.returncode == 0 else "failed"
+    return r.returncode == 0
+
+
+def _time_size(args, rep: dict, label: str, W: int, H: int, tdev, rdev, extra) -> None:
+    """One size: the target's stage timings, PoCL's and their agreement, then each other
+    implementation's one timed run against the reference."""
+    from quieten.device import Device
+    x = _inputs(H, W)
+    t = run_stages(tdev, H, W, args.reps, x)
+    row = {"target": t["seconds"]}
+    if rdev is not None:
+        # PoCL is the slow side (about 6 s per 1080p frame on 2 cores): at most two
+        # timed runs after its warm-up, so that the check stays inside its budget
+        r_reps = min(args.reps, 2)
+        r = run_stages(rdev, H, W, r_reps, x)
+        row["reference"] = r["seconds"]
+        row["reference_reps"] = r_reps
+        row["speedup"] = {s: r["seconds"][s] / max(t["seconds"][s], 1e-9)
+                          for s in list(STAGES) + ["total"]}
+        rep["agreement"][label] = {s: max_diff(t["outputs"][s], r["outputs"][s])
+                                   for s in t["outputs"]}
+    row["megapixels_per_s"] = (W * H / 1e6) / max(t["seconds"]["total"], 1e-9)
+    rep["timings"][label] = row
+    say(f"{label}: target {t['seconds']['total'] * 1e3:.1f} ms per frame"
+        + (f", PoCL {row['reference']['total'] * 1e3:.1f} ms" if rdev else ""))
+    # the other implementations: one timed run each, every stage against the reference
+    for info in extra:
+        c = run_stages(Device(str(info.index)), H, W, 1, x)
+        rep["compared"][info.describe()][label] = {
+            "seconds": c["seconds"],
+            "agreement": ({s: max_diff(c["outputs"][s], r["outputs"][s]) for s in c["outputs"]}
+                          if rdev is not None else {})}
+        say(f"{label}: {info.name} {c['seconds']['total'] * 1e3:.1f} ms per frame")
+
+
+def _time_stages(args, rep: dict, target, pocl, extra, t_start: float) -> bool:
+    """Steps 5-6: stage timings and agreement at each size, inside the time budget; True
+    when they ran."""
+    from quieten.device import Device
     sizes = FAST_SIZES if args.fast else SIZES
     if args.sizes:
         sizes = {k: v for k, v in sizes.items() if k in args.sizes.split(",")}
@@ -410,42 +444,39 @@ def child(args) -> int:
         if rdev is not None:
             rep["exp_accuracy"]["reference"] = _exp_accuracy(rdev, n=1 << 16)
         for label, (W, H) in sizes.items():
-            x = _inputs(H, W)
             left = args.budget - (time.perf_counter() - t_start)
             if left < 20:
                 rep["notes"].append(f"{label}: skipped, time budget spent")
                 continue
-            t = run_stages(tdev, H, W, args.reps, x)
-            row = {"target": t["seconds"]}
-            if rdev is not None:
-                # PoCL is the slow side (about 6 s per 1080p frame on 2 cores): at most two
-                # timed runs after its warm-up, so that the check stays inside its budget
-                r_reps = min(args.reps, 2)
-                r = run_stages(rdev, H, W, r_reps, x)
-                row["reference"] = r["seconds"]
-                row["reference_reps"] = r_reps
-                row["speedup"] = {s: r["seconds"][s] / max(t["seconds"][s], 1e-9)
-                                  for s in list(STAGES) + ["total"]}
-                rep["agreement"][label] = {s: max_diff(t["outputs"][s], r["outputs"][s])
-                                           for s in t["outputs"]}
-            row["megapixels_per_s"] = (W * H / 1e6) / max(t["seconds"]["total"], 1e-9)
-            rep["timings"][label] = row
-            say(f"{label}: target {t['seconds']['total'] * 1e3:.1f} ms per frame"
-                + (f", PoCL {row['reference']['total'] * 1e3:.1f} ms" if rdev else ""))
-            # the other implementations: one timed run each, every stage against the reference
-            for info in extra:
-                c = run_stages(Device(str(info.index)), H, W, 1, x)
-                rep["compared"][info.describe()][label] = {
-                    "seconds": c["seconds"],
-                    "agreement": ({s: max_diff(c["outputs"][s], r["outputs"][s]) for s in c["outputs"]}
-                                  if rdev is not None else {})}
-                say(f"{label}: {info.name} {c['seconds']['total'] * 1e3:.1f} ms per frame")
+            _time_size(args, rep, label, W, H, tdev, rdev, extra)
         rep["steps"]["timings"] = "ok"
     except Exception as exc:
         import traceback
         rep["steps"]["timings"] = f"failed: {exc}"
         rep["notes"].append(traceback.format_exc()[-2000:])
-        ok = False
+        return False
+    return True
+
+
+def child(args) -> int:
+    t_start = time.perf_counter()
+    # rusticl lists llvmpipe only when told to, and reads this once, when OpenCL first starts
+    os.environ.setdefault("RUSTICL_ENABLE", "llvmpipe")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rep = _new_report(args)
+    site = Path(args.site) if args.site else None
+    rep["opencl"] = setup_vendors(site, out / "work")
+    found = _find_devices(args, rep)
+    if found is None:
+        return _finish(rep, out, False, t_start)
+    target, pocl, extra = found
+    if target.type != "GPU":
+        rep["notes"].append(f"no GPU among the devices: the target is {target.name} ({target.type})")
+    ok = True
+    if not args.no_tests:  # 4. tests on the target
+        ok &= _run_tests(args, rep, target)
+    ok &= _time_stages(args, rep, target, pocl, extra, t_start)
     return _finish(rep, out, ok, t_start)
 
 

@@ -16,7 +16,7 @@ MAX_LINES = 80
 OPTIONAL = {"matplotlib", "PIL", "distributed", "pyoidn", "flip_evaluator",
             "PyOpenColorIO"}  # extras (PIL: matplotlib's): imported when used
 # Functions still over MAX_LINES: a shrinking list (issue 30); remove an entry when it is split.
-LONG_ALLOWED = {"scripts/aov_quality.py:main", "scripts/device_check.py:child"}
+LONG_ALLOWED = {"scripts/aov_quality.py:main"}
 
 
 def _modules() -> dict[str, Path]:
