@@ -291,7 +291,7 @@ class _Shot:
     channels: list[str]
     first_in: exr.ExrImage
     transform: ViewTransform
-    zero: object
+    zero: str             # how exactly-zero vectors are read (Settings.zero_vectors)
     radius: int
     conf_name: str
     exposure: float
@@ -308,7 +308,7 @@ class _Frame:
     ref: np.ndarray | None
     conf: np.ndarray | None
     timing: dict
-    mot: object
+    mot: motion.Motion | None
 
 
 def _open_shot(inp, denoised, reference, frames, pass_name, exposure, motion_layer,
