@@ -77,7 +77,7 @@ def stage4_cost(device, frame, size, dists, rounds) -> dict:
     return {n: float(np.median(v)) for n, v in times.items()}
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=DATA)
@@ -90,24 +90,14 @@ def main(argv=None) -> int:
     ap.add_argument("--cost", action="store_true", help="also time stage 4 (see above)")
     ap.add_argument("--cost-size", default="1920x1080", help="WxH of the timed frame")
     ap.add_argument("--cost-rounds", type=int, default=5)
-    a = ap.parse_args(argv)
-    dists = [x for x in a.distances.split(",") if x]
-    if not dists or set(dists) - set(AOV_DISTANCES):
-        ap.error(f"--distances: choose among {', '.join(AOV_DISTANCES)}")
-    from quieten import metrics
-    from quieten.device import Device
-    from quieten.shot.run import denoise
-    from quieten.settings import Settings
+    return ap
 
-    d = a.data / "cycles" / SHOT
-    if not (d / "reference_passes").is_dir():
-        print(f"{d}/reference_passes not found", file=sys.stderr)
-        return 2
-    work = a.work or Path(tempfile.mkdtemp(prefix="aov_quality_"))
-    frames = list(range(CYCLES_FRAMES[0], CYCLES_FRAMES[1] + 1))
-    inp = str(d / "noisy_016spp" / f"{SHOT}.####.exr")
-    device = Device()
-    base = dict(input=inp, frames=f"{frames[0]}-{frames[-1]}", **CYCLES_BASE)
+
+def _denoise_runs(device, base: dict, work: Path, dists: list[str]):
+    """The five layers as passes of their own, then one run per distance with the four as
+    light AOVs: (alone's output pattern, {distance: pattern}, seconds alone, {distance: s})."""
+    from quieten.settings import Settings
+    from quieten.shot.run import denoise
     alone = work / "alone" / "o.####.exr"
     t0 = time.perf_counter()
     denoise(Settings(output=str(alone), **{**base, "passes": [L + "Combined"] + LIGHT}),
@@ -120,7 +110,13 @@ def main(argv=None) -> int:
         denoise(Settings(output=str(cos[dist]), light_aovs=list(LIGHT), aov_distance=dist,
                          **base), device=device)
         t_co[dist] = time.perf_counter() - t0
+    return alone, cos, t_alone, t_co
 
+
+def _scores(d: Path, frames: list[int], dists: list[str], alone: Path, cos: dict) -> dict:
+    """relMSE per light AOV and of their sum against reference_passes/, the beauty's
+    two-group relMSE, and whether each co-denoised beauty is alone's, bit for bit."""
+    from quieten import metrics
     fn = lambda t: f"{SHOT}.{t:04d}.exr"
     base_json = json.loads((d / "baselines.json").read_text())
     parts = base_json["reference_parts"]
@@ -152,22 +148,25 @@ def main(argv=None) -> int:
             bc = read_rgb(out_of(k, t), L + "Combined")
             same_beauty[k] &= bool(np.array_equal(bc, bl))
             beauty[k].append(metrics.relmse_unbiased(bc, ra, rb))
-
     mean = lambda v: float(np.mean(v))
-    rep = {"frames": frames, "per_aov": {n: {k: mean(v) for k, v in r.items()}
-                                         for n, r in rows.items()},
-           "sum_of_four": {k: mean(v) for k, v in sums.items()},
-           "beauty_two_group": {k: mean(v) for k, v in beauty.items()},
-           "beauty_bit_identical": same_beauty, "seconds": {"alone": t_alone, **t_co}}
-    cmd = "python scripts/aov_quality.py" + (" --cost" if a.cost else "") + \
-        (" --update-docs" if a.update_docs else "")
+    return {"frames": frames, "per_aov": {n: {k: mean(v) for k, v in r.items()}
+                                          for n, r in rows.items()},
+            "sum_of_four": {k: mean(v) for k, v in sums.items()},
+            "beauty_two_group": {k: mean(v) for k, v in beauty.items()},
+            "beauty_bit_identical": same_beauty}
+
+
+def _table(rep: dict, dists: list[str], machine: str) -> list[str]:
+    """The block's lines: what was measured, the table, the beauty and the wall times."""
+    frames, same_beauty = rep["frames"], rep["beauty_bit_identical"]
+    t_alone, t_co = rep["seconds"]["alone"], {k: rep["seconds"][k] for k in dists}
     lines = [
         f"fast_object, 16 spp, frames {frames[0]}-{frames[-1]}, the defaults (r = 2, NLM stage "
         "4, Pref, Vector, the Denoising guides). relMSE (mean over frames) against "
         "`reference_passes/` (the mean of the reference parts: plain relMSE, biased up by the "
         "reference's own noise by the same amount in every column); co / alone the ratio of "
         "co-denoised (`--light-aov`, `--aov-distance` as headed) to alone (own `--pass`). "
-        + machine_line(device, cmd),
+        + machine,
         "",
         "| light AOV | noisy | alone | " + " | ".join(f"{k}: co, co / alone" for k in dists)
         + " |", "|---|---|---|" + "---|" * len(dists)]
@@ -188,16 +187,45 @@ def main(argv=None) -> int:
               f"their references. Wall time for frames {frames[0]}-{frames[-1]} with their "
               f"handles: {t_alone:.1f} s as five passes; co-denoised " +
               ", ".join(f"{t_co[k]:.1f} s ({k})" for k in dists) + "."]
+    return lines
+
+
+def _cost_lines(cost: dict, a, dists: list[str]) -> list[str]:
+    base_t = cost["beauty alone"]
+    return ["", f"Stage 4 alone per frame at {a.cost_size} (NLMFilter, the defaults, "
+            f"guides off; {a.cost_rounds} interleaved rounds, medians): beauty alone "
+            f"**{base_t:.3f} s**; with 4 RGB light AOVs " +
+            ", ".join(f"{k} **{cost[k]:.3f} s** ({100 * (cost[k] / base_t - 1) / 4:.1f} % "
+                      "of the beauty's per AOV)" for k in dists) + "."]
+
+
+def main(argv=None) -> int:
+    ap = _parser()
+    a = ap.parse_args(argv)
+    dists = [x for x in a.distances.split(",") if x]
+    if not dists or set(dists) - set(AOV_DISTANCES):
+        ap.error(f"--distances: choose among {', '.join(AOV_DISTANCES)}")
+    from quieten.device import Device
+
+    d = a.data / "cycles" / SHOT
+    if not (d / "reference_passes").is_dir():
+        print(f"{d}/reference_passes not found", file=sys.stderr)
+        return 2
+    work = a.work or Path(tempfile.mkdtemp(prefix="aov_quality_"))
+    frames = list(range(CYCLES_FRAMES[0], CYCLES_FRAMES[1] + 1))
+    inp = str(d / "noisy_016spp" / f"{SHOT}.####.exr")
+    device = Device()
+    base = dict(input=inp, frames=f"{frames[0]}-{frames[-1]}", **CYCLES_BASE)
+    alone, cos, t_alone, t_co = _denoise_runs(device, base, work, dists)
+    rep = _scores(d, frames, dists, alone, cos)
+    rep["seconds"] = {"alone": t_alone, **t_co}
+    cmd = "python scripts/aov_quality.py" + (" --cost" if a.cost else "") + \
+        (" --update-docs" if a.update_docs else "")
+    lines = _table(rep, dists, machine_line(device, cmd))
     if a.cost:
-        cost = stage4_cost(device, d / "noisy_016spp" / fn(frames[0]), a.cost_size, dists,
-                           a.cost_rounds)
-        rep["stage4_cost"] = cost
-        base_t = cost["beauty alone"]
-        lines += ["", f"Stage 4 alone per frame at {a.cost_size} (NLMFilter, the defaults, "
-                  f"guides off; {a.cost_rounds} interleaved rounds, medians): beauty alone "
-                  f"**{base_t:.3f} s**; with 4 RGB light AOVs " +
-                  ", ".join(f"{k} **{cost[k]:.3f} s** ({100 * (cost[k] / base_t - 1) / 4:.1f} % "
-                            "of the beauty's per AOV)" for k in dists) + "."]
+        rep["stage4_cost"] = stage4_cost(device, d / "noisy_016spp" / f"{SHOT}.{frames[0]:04d}.exr",
+                                         a.cost_size, dists, a.cost_rounds)
+        lines += _cost_lines(rep["stage4_cost"], a, dists)
     md = "\n".join(lines)
     print(md)
     if a.json:

@@ -15,8 +15,6 @@ TESTS = ROOT / "tests"
 MAX_LINES = 80
 OPTIONAL = {"matplotlib", "PIL", "distributed", "pyoidn", "flip_evaluator",
             "PyOpenColorIO"}  # extras (PIL: matplotlib's): imported when used
-# Functions still over MAX_LINES: a shrinking list (issue 30); remove an entry when it is split.
-LONG_ALLOWED = {"scripts/aov_quality.py:main"}
 
 
 def _modules() -> dict[str, Path]:
@@ -133,22 +131,29 @@ def test_every_package_is_in_setup_cfg():
     assert packages <= listed, packages - listed
 
 
-def _long_functions(files) -> set[str]:
+def _long_functions(files, root: Path = ROOT) -> set[str]:
     long = set()
     for f in files:
         for node in ast.walk(ast.parse(f.read_text(), str(f))):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 if node.end_lineno - node.lineno + 1 > MAX_LINES:
-                    long.add(f"{f.relative_to(ROOT)}:{node.name}")
+                    long.add(f"{f.relative_to(root)}:{node.name}")
     return long
+
+
+def test_the_length_check_sees_a_long_function(tmp_path):
+    # guards the check itself: a method of MAX_LINES + 1 lines counts, one of MAX_LINES does not
+    body = "        x = 1\n"
+    (tmp_path / "m.py").write_text("class C:\n    def long(self):\n" + body * MAX_LINES
+                                   + "    def short(self):\n" + body * (MAX_LINES - 1))
+    assert _long_functions([tmp_path / "m.py"], tmp_path) == {"m.py:long"}
 
 
 def test_no_function_over_80_lines_outside_the_references():
     # the float64 references favour one readable formula over splitting
     host = [f for f in MODS.values() if "reference" not in f.relative_to(HOST).parts]
     long = _long_functions([*host, *sorted(SCRIPTS.glob("*.py"))])
-    assert long <= LONG_ALLOWED, f"functions over {MAX_LINES} lines: {sorted(long - LONG_ALLOWED)}"
-    assert LONG_ALLOWED <= long, f"split now, drop from LONG_ALLOWED: {sorted(LONG_ALLOWED - long)}"
+    assert long == set(), f"functions over {MAX_LINES} lines: {sorted(long)}"
 
 
 def _is_sys_path_call(node) -> bool:
