@@ -328,6 +328,7 @@ class Device:
             raise DeviceError(f"cannot open device {self.info.describe()}: {exc}") from exc
         self._programs: dict[tuple[str, tuple[str, ...]], cl.Program] = {}
         self._transfer_kernels: dict[str, cl.Kernel] = {}
+        self._kernels = threading.local()  # per thread: a kernel's arguments are its caller's
         self._lock = threading.Lock()
         self.builds = 0  # programs built (from source or binary cache) in this process
         self.sources: dict[str, str] = {}  # kernel file -> source text used instead (with_sources)
@@ -432,6 +433,19 @@ class Device:
             self._programs[key] = prog
             self.builds += 1
             return prog
+
+    def kernel(self, program: "cl.Program", name: str) -> "cl.Kernel":
+        """Kernel ``name`` of ``program``, made once per thread and reused: a new cl.Kernel per
+        launch costs pyopencl's invoker lookup (an SQLite read) and the driver's kernel setup,
+        milliseconds a frame at small sizes (issue 31). Callers set every argument each launch."""
+        cache = getattr(self._kernels, "by_program", None)
+        if cache is None:
+            cache = self._kernels.by_program = {}
+        key = (id(program), name)
+        hit = cache.get(key)
+        if hit is None or hit[0] is not program:  # the program kept: its id is not reused
+            hit = cache[key] = (program, cl.Kernel(program, name))
+        return hit[1]
 
     # Small helpers for host code that reads top to bottom: upload, allocate, read back.
     def to_device(self, array: np.ndarray) -> "cl.Buffer":

@@ -66,8 +66,8 @@ class Acceptance:
         nw = int(C) if cw is None else int(cw)
         defines.update(NPREP=self.prep_planes(S, nw), NROW=self.row_planes(S, nw))
         prog = self.device.program("acceptance.cl", defines)
-        return (cl.Kernel(prog, "acceptance_luma"), cl.Kernel(prog, "acceptance_prep"),
-                cl.Kernel(prog, "acceptance_rows"), cl.Kernel(prog, "acceptance"))
+        return tuple(self.device.kernel(prog, n) for n in ("acceptance_luma", "acceptance_prep",
+                                                           "acceptance_rows", "acceptance"))
 
     @staticmethod
     def prep_planes(S: int, C: int) -> int:

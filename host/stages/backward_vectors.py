@@ -103,25 +103,25 @@ class BackwardVectors:
         self.device.fill(b["counts"], zero, 0, GW * GH * 4,  # Device.fill: tracked on Oclgrind
                          wait_for=wait_for)
         self.device.fill(b["cursor"], zero, 0, GW * GH * 4)
-        k = cl.Kernel(prog, "bv_count")
+        k = self.device.kernel(prog, "bv_count")
         k.set_args(forward_prev, _or(forward_valid_prev, d), np.int32(forward_valid_prev is not None),
                    np.int32(H), np.int32(W), np.int32(M), np.float32(o.max_motion),
                    b["counts"], b["pt_bin"])
         cl.enqueue_nd_range_kernel(q, k, (N,), None)
-        k = cl.Kernel(prog, "bv_scan_rows")
+        k = self.device.kernel(prog, "bv_scan_rows")
         k.set_args(b["counts"], b["offsets"], b["row_total"], np.int32(GW), np.int32(GH))
         cl.enqueue_nd_range_kernel(q, k, (GH,), None)
-        k = cl.Kernel(prog, "bv_scan_total")
+        k = self.device.kernel(prog, "bv_scan_total")
         k.set_args(b["row_total"], b["row_base"], np.int32(GH))
         cl.enqueue_nd_range_kernel(q, k, (1,), None)
-        k = cl.Kernel(prog, "bv_fill")
+        k = self.device.kernel(prog, "bv_fill")
         k.set_args(b["pt_bin"], b["offsets"], b["row_base"], b["cursor"], b["entries"],
                    np.int32(GW), np.int32(N))
         cl.enqueue_nd_range_kernel(q, k, (N,), None)
-        k = cl.Kernel(prog, "bv_sort")
+        k = self.device.kernel(prog, "bv_sort")
         k.set_args(b["counts"], b["offsets"], b["row_base"], b["entries"], np.int32(GW), np.int32(GH))
         cl.enqueue_nd_range_kernel(q, k, (GW, GH), None)
-        k = cl.Kernel(prog, "bv_gather")
+        k = self.device.kernel(prog, "bv_gather")
         k.set_args(forward_prev, _or(ident_prev, d), _or(ident_cur, d), b["counts"], b["offsets"],
                    b["row_base"], b["entries"], backward, valid, np.int32(H), np.int32(W),
                    np.int32(M), np.int32(max(CI, 1)), np.float32(o.radius),

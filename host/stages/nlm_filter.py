@@ -142,7 +142,8 @@ class NLMFilter:
     def _kernels(self, C: int, NG: int, aov_map=()):
         p = self.device.program("nlm_filter.cl", self._defines(C, NG, aov_map))
         names = ("nlm_tile",) if self.tiles else ("nlm_distance", "nlm_box_y", "nlm_accumulate")
-        return {n: cl.Kernel(p, n) for n in ("nlm_prepare", "nlm_guides", "nlm_finish") + names}
+        return {n: self.device.kernel(p, n)
+                for n in ("nlm_prepare", "nlm_guides", "nlm_finish") + names}
 
     def _work(self, C: int, NG: int, H: int, W: int):
         key = (C, NG, H, W, self.tiles)

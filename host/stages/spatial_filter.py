@@ -82,7 +82,8 @@ class SpatialFilter:
             defines["TEXTURE"] = 1
         if self.rules == "normal":
             defines["VW"] = self.vector_width
-        return cl.Kernel(self.device.program("spatial_filter.cl", defines), "spatial_filter")
+        prog = self.device.program("spatial_filter.cl", defines)
+        return self.device.kernel(prog, "spatial_filter")
 
     def _g_buffer(self) -> cl.Buffer:
         if self._G is None:

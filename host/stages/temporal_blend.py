@@ -77,7 +77,8 @@ class TemporalBlend:
             defines["AMAP"] = ",".join(str(int(m)) for m in aov_map)
             if aov_stats:  # the AOVs' own count and var, for stage 4's joint distance
                 defines["AOV_STATS"] = 1
-        return cl.Kernel(self.device.program("temporal_blend.cl", defines), "temporal_blend")
+        prog = self.device.program("temporal_blend.cl", defines)
+        return self.device.kernel(prog, "temporal_blend")
 
     @staticmethod
     def needs(plan, p, motion_y: float = 0.0) -> Needs:

@@ -70,7 +70,7 @@ class TemporalGather:
         prog = self.device.program("temporal_gather.cl", {
             "BILINEAR": int(bool(self.options.bilinear)), "IDENT_MODE": _MODE_DEFINE[mode],
             "VW": self.vector_width})
-        return cl.Kernel(prog, "temporal_gather")
+        return self.device.kernel(prog, "temporal_gather")
 
     @staticmethod
     def needs(plan, p, motion_y: float = 0.0) -> Needs:

@@ -1,0 +1,227 @@
+#!/usr/bin/env python3
+"""Per-frame fixed costs of ``quieten denoise`` against OIDN high, in one process (issue 31).
+
+Each round runs ``quieten denoise`` (the command's own settings: the recognised layout, the
+defaults, or the flags after ``--``) on the first N frames and on the first frame alone; the
+marginal seconds per frame are (wall N - wall 1) / (N - 1). The N-frame run is split: EXR decode
+(``exr.read_exr``, on the reader thread), input preparation (the rest of ``load_frame``: planes,
+vectors, guides), EXR encode (``exr._write_file``, on the writer thread), kernel time (OpenCL
+profiling of every launch), host work on the main thread (each frame's ``frame_seconds`` less
+its kernels) and the launches per frame. The threads overlap, so the parts do not add up to the
+wall. In the same round OIDN high (pyoidn, HDR, albedo and normal) denoises each of the N frames
+(decoded untimed). Rounds interleave the three; the table gives medians.
+
+    python scripts/frame_costs.py --input ../shared/data/cycles/fast_object/noisy_016spp/fast_object.####.exr
+    python scripts/frame_costs.py --width 320 --height 180 --frames 8 --rounds 3
+    python scripts/frame_costs.py --input IN.####.exr -- --radius 1 --no-spatial
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))   # speed.py's Recorder
+from speed import Recorder  # noqa: E402
+
+
+class Split:
+    """Wall seconds of the instrumented functions, summed per name, while it is entered."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    def _wrap(self, module, attr: str, label: str):
+        inner = getattr(module, attr)
+
+        def timed(*a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return inner(*a, **kw)
+            finally:
+                self.seconds[label] = self.seconds.get(label, 0.0) + time.perf_counter() - t0
+        setattr(module, attr, timed)
+        self._undo.append((module, attr, inner))
+
+    def __enter__(self):
+        from quieten import exr
+        import quieten.shot.run as run
+        self._undo = []
+        self._wrap(exr, "read_exr", "decode")
+        self._wrap(run, "load_frame", "load")
+        self._wrap(exr, "_write_file", "encode")
+        return self
+
+    def __exit__(self, *exc):
+        for module, attr, inner in reversed(self._undo):
+            setattr(module, attr, inner)
+
+
+def _settings(pattern: str, frames: str, output: str, extra: list[str]):
+    from quieten import cli
+    from quieten.args import denoise_settings
+    ns = cli.parse(["denoise", pattern, "-o", output, "--frames", frames, *extra])
+    return denoise_settings(ns)
+
+
+def _oidn_inputs(pattern: str, frames: list[int]):
+    """(colour, albedo, normal) planes of each frame, as OIDN takes them (decoded untimed)."""
+    from quieten import exr
+    from quieten.frames import FramePattern
+    fp = FramePattern(pattern)
+    out = []
+    for f in frames:
+        im = exr.read_exr(fp.path(f))
+        out.append((im.get_pass(_layer(im, "Combined"))[:3], im.get_pass(_layer(im, "Denoising Albedo"))[:3],
+                    im.get_pass(_layer(im, "Denoising Normal"))[:3]))
+    return out
+
+
+def _layer(im, suffix: str) -> str:
+    names = [n for n in im.layers() if n.endswith(suffix)]
+    if not names:
+        sys.exit(f"{im.path}: no layer ending in {suffix!r} for OIDN")
+    return names[0]
+
+
+def one_run(device, pattern, frames, scratch, extra, label):
+    from quieten.progress import Progress
+    from quieten.shot.run import denoise
+    out = os.path.join(scratch, label, "o.####.exr")
+    quiet = Progress(1, stream=open(os.devnull, "w"), tty=False)
+    s = _settings(pattern, frames, out, extra)
+    with Split() as split, Recorder() as rec:
+        t0 = time.perf_counter()
+        res = denoise(s, device=device, progress=quiet)
+        wall = time.perf_counter() - t0
+    kernels = rec.times()
+    return {"wall": wall, "frames": len(res.written), "launches": len(rec.events),
+            "kernel": sum(kernels.values()), "kernels": kernels,
+            "frame_seconds": sum(res.frame_seconds.values()), **split.seconds}
+
+
+def per_frame(run_n: dict, n: int) -> dict:
+    """The N-frame run's parts per frame (decode and load count the window's extra reads)."""
+    return {"decode": run_n.get("decode", 0.0) / n,
+            "prepare": (run_n.get("load", 0.0) - run_n.get("decode", 0.0)) / n,
+            "encode": run_n.get("encode", 0.0) / n,
+            "kernel": run_n["kernel"] / n,
+            "host": (run_n["frame_seconds"] - run_n["kernel"]) / n,
+            "launches": run_n["launches"] / n}
+
+
+def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
+    from quieten import oidn
+    from quieten.device import Device
+    device = Device(a.device, profiling=True)
+    n = len(frames)
+    span, first = f"{frames[0]}-{frames[-1]}", str(frames[0])
+    one_run(device, pattern, first, scratch, a.extra, "warm")   # programs built, untimed
+    oidn_in = _oidn_inputs(pattern, frames) if oidn.available() else None
+    if oidn_in:
+        oidn.denoise_oidn(*oidn_in[0], hdr=True, quality="high")  # OIDN's filter built
+    rounds = []
+    for i in range(a.rounds):
+        r1 = one_run(device, pattern, first, scratch, a.extra, f"one{i}")
+        rn = one_run(device, pattern, span, scratch, a.extra, f"all{i}")
+        oidn_s = None
+        if oidn_in:
+            ts = []
+            for c, al, nr in oidn_in:
+                t0 = time.perf_counter()
+                oidn.denoise_oidn(c, al, nr, hdr=True, quality="high")
+                ts.append(time.perf_counter() - t0)
+            oidn_s = statistics.median(ts)
+        marginal = (rn["wall"] - r1["wall"]) / (n - 1)
+        rounds.append({"marginal": marginal, "one": r1["wall"], "all": rn["wall"],
+                       "oidn": oidn_s, "parts": per_frame(rn, n), "kernels": rn["kernels"]})
+        print(f"round {i + 1}/{a.rounds}: marginal {marginal * 1e3:.1f} ms/frame, OIDN high "
+              f"{(oidn_s or 0) * 1e3:.1f} ms; load {os.getloadavg()[0]:.1f}", file=sys.stderr,
+              flush=True)
+    med = {k: statistics.median(r[k] for r in rounds) for k in ("marginal", "one", "all")}
+    med["oidn"] = statistics.median(r["oidn"] for r in rounds) if oidn_in else None
+    med["ratio"] = statistics.median(r["marginal"] / r["oidn"] for r in rounds) if oidn_in \
+        else None
+    med["parts"] = {k: statistics.median(r["parts"][k] for r in rounds)
+                    for k in rounds[0]["parts"]}
+    return {"device": device.info.name, "frames": n, "rounds": rounds, "median": med,
+            "pyoidn": _pyoidn_version(), "loadavg": os.getloadavg(),
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+
+
+def _pyoidn_version() -> str | None:
+    try:
+        from importlib.metadata import version
+        return version("pyoidn")
+    except Exception:  # noqa: BLE001  not installed
+        return None
+
+
+def report(res: dict, label: str) -> str:
+    m, p = res["median"], res["median"]["parts"]
+    ms = 1e3
+    lines = [f"shot: {label}, {res['frames']} frames; device {res['device']}; pyoidn "
+             f"{res['pyoidn']}; {res['date']}; load {tuple(round(v, 1) for v in res['loadavg'])}",
+             f"medians of {len(res['rounds'])} interleaved rounds:",
+             f"  quieten marginal per frame {m['marginal'] * ms:.1f} ms (1 frame {m['one']:.2f} s,"
+             f" {res['frames']} frames {m['all']:.2f} s)"]
+    if m["oidn"] is not None:
+        lines.append(f"  OIDN high per frame        {m['oidn'] * ms:.1f} ms: quieten/OIDN "
+                     f"{m['ratio']:.2f}x the time (median of the rounds' ratios)")
+    lines.append(f"  per frame: decode {p['decode'] * ms:.1f} ms, prepare {p['prepare'] * ms:.1f} "
+                 f"ms (reader thread), encode {p['encode'] * ms:.1f} ms (writer thread), kernels "
+                 f"{p['kernel'] * ms:.1f} ms, host {p['host'] * ms:.1f} ms (main thread), "
+                 f"{p['launches']:.1f} launches")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[:argv.index("--")] if "--" in argv else argv
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--input", metavar="PATTERN",
+                    help="EXR frames (default: a synthetic Cycles-layout shot, every layer)")
+    ap.add_argument("--frames", type=int, default=8, help="N, the frames of the long run")
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=180)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--device")
+    ap.add_argument("--json", metavar="FILE")
+    a = ap.parse_args(argv)
+    a.extra = extra
+    import logging
+    logging.getLogger("quieten").setLevel(logging.WARNING)
+    from quieten import exr
+    from quieten.frames import FramePattern
+    with tempfile.TemporaryDirectory(prefix="quieten-costs-") as tmp:
+        if a.input:
+            pattern = a.input
+            frames = FramePattern(pattern).existing_frames()[:a.frames]
+            label = pattern
+        else:
+            from quieten import synthetic
+            shot = synthetic.make_shot(a.width, a.height, a.frames, camera="pan", seed=3)
+            pattern = str(Path(tmp) / "in" / "s.####.exr")
+            shot.write(Path(tmp) / "in", "s.####.exr", layout="cycles", guides=True,
+                       light_aovs=True, reference=False, truth=False)
+            frames = list(range(1, a.frames + 1))
+            label = f"synthetic {a.width}x{a.height} Cycles layout, every layer"
+        if len(frames) < 2:
+            sys.exit("need at least 2 frames")
+        parts = len(exr.read_header(FramePattern(pattern).path(frames[0])).parts)
+        label += f" ({parts} parts)" + (f", flags {' '.join(extra)}" if extra else "")
+        res = measure(a, pattern, frames, tmp)
+    print(report(res, label))
+    if a.json:
+        Path(a.json).write_text(json.dumps(dict(res, shot=label), indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
