@@ -548,14 +548,43 @@ def _check_layout(path: Path, exr_file) -> None:
                 "EXRs are supported (the OpenEXR bindings cannot write mip/rip levels)")
 
 
-def _cstring(fh) -> bytes:
-    """A NUL-terminated string of an EXR header (EOFError at the end of the file)."""
-    out = bytearray()
-    while (byte := fh.read(1)) not in (b"", b"\0"):
-        out += byte
-    if not byte:
-        raise EOFError
-    return bytes(out)
+class _HeaderStream:
+    """A file's header read forwards in 64 KiB blocks: NUL-terminated strings found with one
+    search instead of a Python call per byte (every frame's header is walked: shot_canvas)."""
+    BLOCK = 1 << 16
+
+    def __init__(self, fh, start: int):
+        fh.seek(start)
+        self.fh, self.start, self.buf, self.pos = fh, start, bytearray(), 0
+
+    def _more(self) -> bool:
+        block = self.fh.read(self.BLOCK)
+        self.buf += block
+        return bool(block)
+
+    def cstring(self) -> bytes:
+        """The string up to the next NUL, which is passed (EOFError at the end of the file)."""
+        while (end := self.buf.find(b"\0", self.pos)) < 0:
+            if not self._more():
+                raise EOFError
+        out, self.pos = bytes(self.buf[self.pos:end]), end + 1
+        return out
+
+    def read(self, n: int) -> bytes:
+        """Up to ``n`` bytes (fewer at the end of the file), as a file's read gives them."""
+        if n < 0:  # a negative size field: the header is damaged
+            raise ValueError("negative attribute size")
+        while len(self.buf) < self.pos + n and self._more():
+            pass
+        out = bytes(self.buf[self.pos:self.pos + n])
+        self.pos += len(out)
+        return out
+
+    def skip(self, n: int) -> None:
+        self.read(n)
+
+    def tell(self) -> int:
+        return self.start + self.pos
 
 
 def _raw_channel_types(path: Path, n_parts: int) -> list[dict]:
@@ -569,15 +598,15 @@ def _raw_channel_types(path: Path, n_parts: int) -> list[dict]:
 
     result = []
     try:
-        with open(path, "rb") as fh:
-            fh.seek(8)
+        with open(path, "rb") as raw:
+            fh = _HeaderStream(raw, 8)
             for _ in range(n_parts):
                 types = {}
-                while _cstring(fh):  # an attribute name; only the channel lists matter
-                    kind = _cstring(fh)
+                while fh.cstring():  # an attribute name; only the channel lists matter
+                    kind = fh.cstring()
                     size = int.from_bytes(fh.read(4), "little", signed=True)
                     if kind != b"chlist":
-                        fh.seek(size, os.SEEK_CUR)
+                        fh.skip(size)
                         continue
                     value = fh.read(size)
                     pos = 0
@@ -597,27 +626,20 @@ def _single_part_layout(path: Path) -> tuple[list[str], int] | None:
     multi-part file or one whose header cannot be walked (``_raw_channel_types`` layout)."""
     names = []
     try:
-        with open(path, "rb") as fh:
-            fh.seek(4)
+        with open(path, "rb") as raw:
+            fh = _HeaderStream(raw, 4)
             flags = int.from_bytes(fh.read(4), "little")
             if flags & 0x1000 or flags & 0x800:  # multi-part or deep ("non-image")
                 return None
-            while True:
-                name = bytearray()
-                while (byte := fh.read(1)) not in (b"", b"\0"):
-                    name += byte
-                if not byte:
-                    return None
-                if not name:
-                    return names, fh.tell()
-                while (byte := fh.read(1)) not in (b"", b"\0"):
-                    pass
+            while name := fh.cstring():
+                fh.cstring()
                 size = int.from_bytes(fh.read(4), "little", signed=True)
-                if not byte or size < 0:
+                if size < 0:
                     return None
-                fh.seek(size, os.SEEK_CUR)
+                fh.skip(size)
                 names.append(name.decode("utf-8", "replace"))
-    except OSError:
+            return names, fh.tell()
+    except (OSError, EOFError):
         return None
 
 
@@ -669,16 +691,16 @@ def _check_names_utf8(path: Path, n_parts: int) -> None:
             raise BadInputError(f"{path}: corrupt EXR header ({what} {shown!r} is not UTF-8 "
                                 f"text: byte 0x{raw[exc.start]:02x})") from None
     try:
-        with open(path, "rb") as fh:
-            fh.seek(4)
+        with open(path, "rb") as raw:
+            fh = _HeaderStream(raw, 4)
             multipart = bool(int.from_bytes(fh.read(4), "little") & 0x1000)
             for part in range(n_parts if multipart else 1):
-                name = _cstring(fh)
+                name = fh.cstring()
                 if not name:  # the empty header that ends a multi-part file's headers
                     return
                 while name:
                     check(name, f"part {part}: attribute name")
-                    kind = _cstring(fh)
+                    kind = fh.cstring()
                     size = int.from_bytes(fh.read(4), "little", signed=True)
                     value = fh.read(max(size, 0))
                     if kind == b"chlist":
@@ -689,7 +711,7 @@ def _check_names_utf8(path: Path, n_parts: int) -> None:
                             pos = end + 17
                     elif kind == b"string":
                         check(value, f"part {part}: attribute {name.decode('utf-8', 'replace')}")
-                    name = _cstring(fh)
+                    name = fh.cstring()
     except (EOFError, ValueError, OSError):
         return  # a damaged layout: the bindings' own message says more
 

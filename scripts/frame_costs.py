@@ -9,11 +9,16 @@ vectors, guides), EXR encode (``exr._write_file``, on the writer thread), kernel
 profiling of every launch), host work on the main thread (each frame's ``frame_seconds`` less
 its kernels) and the launches per frame. The threads overlap, so the parts do not add up to the
 wall. In the same round OIDN high (pyoidn, HDR, albedo and normal) denoises each of the N frames
-(decoded untimed). Rounds interleave the three; the table gives medians.
+(decoded untimed). Rounds interleave the three; the table gives medians. On a shared machine
+the process's CPU seconds (every thread: PoCL's, OpenEXR's, OIDN's) are printed beside the
+wall: they depend less on what else runs.
 
     python scripts/frame_costs.py --input ../shared/data/cycles/fast_object/noisy_016spp/fast_object.####.exr
     python scripts/frame_costs.py --width 320 --height 180 --frames 8 --rounds 3
     python scripts/frame_costs.py --input IN.####.exr -- --radius 1 --no-spatial
+
+``--without-kernel-cache`` adds, in each round, the same two runs with a new cl.Kernel made
+for every launch (as before ``Device.kernel``): the cache's gain measured in the same rounds.
 """
 from __future__ import annotations
 
@@ -89,20 +94,33 @@ def _layer(im, suffix: str) -> str:
     return names[0]
 
 
-def one_run(device, pattern, frames, scratch, extra, label):
+def one_run(device, pattern, frames, scratch, extra, label, kernel_cache=True):
+    import pyopencl as cl
     from quieten.progress import Progress
     from quieten.shot.run import denoise
     out = os.path.join(scratch, label, "o.####.exr")
     quiet = Progress(1, stream=open(os.devnull, "w"), tty=False)
     s = _settings(pattern, frames, out, extra)
-    with Split() as split, Recorder() as rec:
-        t0 = time.perf_counter()
-        res = denoise(s, device=device, progress=quiet)
-        wall = time.perf_counter() - t0
+    if not kernel_cache:  # the baseline of --without-kernel-cache: a kernel per launch
+        device.kernel = lambda program, name: cl.Kernel(program, name)
+    try:
+        with Split() as split, Recorder() as rec:
+            t0, c0 = time.perf_counter(), _cpu()
+            res = denoise(s, device=device, progress=quiet)
+            wall, cpu = time.perf_counter() - t0, _cpu() - c0
+    finally:
+        device.__dict__.pop("kernel", None)
     kernels = rec.times()
-    return {"wall": wall, "frames": len(res.written), "launches": len(rec.events),
+    return {"wall": wall, "cpu": cpu, "frames": len(res.written), "launches": len(rec.events),
             "kernel": sum(kernels.values()), "kernels": kernels,
             "frame_seconds": sum(res.frame_seconds.values()), **split.seconds}
+
+
+def _cpu() -> float:
+    """CPU seconds of this process so far, every thread."""
+    import resource
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
 
 
 def per_frame(run_n: dict, n: int) -> dict:
@@ -129,26 +147,37 @@ def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
     for i in range(a.rounds):
         r1 = one_run(device, pattern, first, scratch, a.extra, f"one{i}")
         rn = one_run(device, pattern, span, scratch, a.extra, f"all{i}")
-        oidn_s = None
+        oidn_s = oidn_cpu = None
         if oidn_in:
-            ts = []
+            ts, c0 = [], _cpu()
             for c, al, nr in oidn_in:
                 t0 = time.perf_counter()
                 oidn.denoise_oidn(c, al, nr, hdr=True, quality="high")
                 ts.append(time.perf_counter() - t0)
-            oidn_s = statistics.median(ts)
+            oidn_s, oidn_cpu = statistics.median(ts), (_cpu() - c0) / n
         marginal = (rn["wall"] - r1["wall"]) / (n - 1)
         rounds.append({"marginal": marginal, "one": r1["wall"], "all": rn["wall"],
+                       "marginal_cpu": (rn["cpu"] - r1["cpu"]) / (n - 1), "oidn_cpu": oidn_cpu,
                        "oidn": oidn_s, "parts": per_frame(rn, n), "kernels": rn["kernels"]})
+        if a.without_kernel_cache:
+            b1 = one_run(device, pattern, first, scratch, a.extra, f"bone{i}", False)
+            bn = one_run(device, pattern, span, scratch, a.extra, f"ball{i}", False)
+            rounds[-1]["uncached"] = {"marginal": (bn["wall"] - b1["wall"]) / (n - 1),
+                                      "parts": per_frame(bn, n)}
         print(f"round {i + 1}/{a.rounds}: marginal {marginal * 1e3:.1f} ms/frame, OIDN high "
               f"{(oidn_s or 0) * 1e3:.1f} ms; load {os.getloadavg()[0]:.1f}", file=sys.stderr,
               flush=True)
-    med = {k: statistics.median(r[k] for r in rounds) for k in ("marginal", "one", "all")}
+    med = {k: statistics.median(r[k] for r in rounds)
+           for k in ("marginal", "one", "all", "marginal_cpu")}
     med["oidn"] = statistics.median(r["oidn"] for r in rounds) if oidn_in else None
+    med["oidn_cpu"] = statistics.median(r["oidn_cpu"] for r in rounds) if oidn_in else None
     med["ratio"] = statistics.median(r["marginal"] / r["oidn"] for r in rounds) if oidn_in \
         else None
     med["parts"] = {k: statistics.median(r["parts"][k] for r in rounds)
                     for k in rounds[0]["parts"]}
+    if a.without_kernel_cache:
+        med["uncached_marginal"] = statistics.median(r["uncached"]["marginal"] for r in rounds)
+        med["uncached_host"] = statistics.median(r["uncached"]["parts"]["host"] for r in rounds)
     return {"device": device.info.name, "frames": n, "rounds": rounds, "median": med,
             "pyoidn": _pyoidn_version(), "loadavg": os.getloadavg(),
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
@@ -173,10 +202,16 @@ def report(res: dict, label: str) -> str:
     if m["oidn"] is not None:
         lines.append(f"  OIDN high per frame        {m['oidn'] * ms:.1f} ms: quieten/OIDN "
                      f"{m['ratio']:.2f}x the time (median of the rounds' ratios)")
+        lines.append(f"  CPU seconds per frame: quieten {m['marginal_cpu'] * ms:.1f} ms (marginal), "
+                     f"OIDN high {m['oidn_cpu'] * ms:.1f} ms: "
+                     f"{m['marginal_cpu'] / m['oidn_cpu']:.2f}x")
     lines.append(f"  per frame: decode {p['decode'] * ms:.1f} ms, prepare {p['prepare'] * ms:.1f} "
                  f"ms (reader thread), encode {p['encode'] * ms:.1f} ms (writer thread), kernels "
                  f"{p['kernel'] * ms:.1f} ms, host {p['host'] * ms:.1f} ms (main thread), "
                  f"{p['launches']:.1f} launches")
+    if "uncached_marginal" in m:
+        lines.append(f"  without the kernel cache: marginal {m['uncached_marginal'] * ms:.1f} ms, "
+                     f"host {m['uncached_host'] * ms:.1f} ms (main thread)")
     return "\n".join(lines)
 
 
@@ -192,6 +227,8 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=180)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--device")
+    ap.add_argument("--without-kernel-cache", action="store_true",
+                    help="also time each round with a new cl.Kernel per launch")
     ap.add_argument("--json", metavar="FILE")
     a = ap.parse_args(argv)
     a.extra = extra
