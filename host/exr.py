@@ -581,7 +581,15 @@ class _HeaderStream:
         return out
 
     def skip(self, n: int) -> None:
-        self.read(n)
+        """Past ``n`` bytes, without reading them when they lie beyond the block in hand."""
+        if n < 0:
+            raise ValueError("negative attribute size")
+        if self.pos + n <= len(self.buf):
+            self.pos += n
+            return
+        self.start += self.pos + n
+        self.fh.seek(self.start)
+        self.buf, self.pos = bytearray(), 0
 
     def tell(self) -> int:
         return self.start + self.pos

@@ -73,7 +73,6 @@ class ShotDenoiser:
         plan, first = self._plan(job)
         result.plan = plan
         budget = self._budget(plan, job, first)
-        del first  # the loop reads it again: held here it would be one more decoded frame
         rows = budget.rows
         window = Window(self.device, dataclasses.replace(plan, height=rows), self.launches)
         log.info("device memory %.1f MiB (ring of %d frames %.1f MiB)%s",
@@ -81,7 +80,7 @@ class ShotDenoiser:
                  f"; frames processed in bands of {rows} rows" if rows < plan.height else "")
         log.info("%s", budget.describe())
         self._denoise_frames(job, plan, window, result, for_run(progress, len(job.todo)),
-                             budget)
+                             budget, first)
         result.launches = dict(self.launches)
         result.seconds = time.perf_counter() - t_start
         log.info("%d frame(s) written in %.2f s", len(result.written), result.seconds)
@@ -119,9 +118,10 @@ class ShotDenoiser:
 
     # ------------------------------------------------------------------ the frames
     def _denoise_frames(self, job: Job, plan: Plan, window: Window, result: RunResult,
-                        progress: Progress, budget: MemoryBudget) -> None:
-        """Each frame in turn: its window loaded (each frame read once, prefetched), stages
-        1-4 on the device (whole or in bands), the steps after them, written on a thread."""
+                        progress: Progress, budget: MemoryBudget, first) -> None:
+        """Each frame in turn: its window loaded (each frame read once, prefetched; ``first``,
+        the first frame to write as _plan decoded it, not decoded again), stages 1-4 on the
+        device (whole or in bands), the steps after them, written on a thread."""
         s, step = self.settings, job.step
         needed, load_order, absent = job_windows(job, s, plan.radius)
         sizes = provenance.input_sizes(job.inp, load_order)  # before any write (docs/farm.md)
@@ -142,7 +142,9 @@ class ShotDenoiser:
                            len(load_order))
                 while next_read < upto:
                     g = load_order[next_read]
-                    pending_reads[g] = reader.submit(load_frame, plan, s, job.inp, g)
+                    # the first frame's window holds it: held until then, it is counted there
+                    image, first = (first, None) if g == job.todo[0] else (None, first)
+                    pending_reads[g] = reader.submit(load_frame, plan, s, job.inp, g, image)
                     next_read += 1
                 for g in needed[f]:
                     if g not in frames:
