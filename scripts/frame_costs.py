@@ -4,7 +4,7 @@
 Each round runs ``quieten denoise`` (the command's own settings: the recognised layout, the
 defaults, or the flags after ``--``) on the first N frames and on the first frame alone; the
 marginal seconds per frame are (wall N - wall 1) / (N - 1). The N-frame run is split: EXR decode
-(``exr.read_exr``, on the reader thread), input preparation (the rest of ``load_frame``: planes,
+(``exr.read_exr``, on the reader thread), input preparation (``frame_inputs``: planes,
 vectors, guides), EXR encode (``exr._write_file``, on the writer thread), kernel time (OpenCL
 profiling of every launch), host work on the main thread (each frame's ``frame_seconds`` less
 its kernels) and the launches per frame. The threads overlap, so the parts do not add up to the
@@ -17,8 +17,10 @@ wall: they depend less on what else runs.
     python scripts/frame_costs.py --width 320 --height 180 --frames 8 --rounds 3
     python scripts/frame_costs.py --input IN.####.exr -- --radius 1 --no-spatial
 
-``--without-kernel-cache`` adds, in each round, the same two runs with a new cl.Kernel made
-for every launch (as before ``Device.kernel``): the cache's gain measured in the same rounds.
+``--compare kernel-cache`` adds, in each round, the same two runs with a new cl.Kernel made
+for every launch (as before ``Device.kernel``); ``--compare exr-threads`` the same two runs with
+OpenEXR's chunks in the calling thread (``exr.use_cpus(0)``) instead of on every CPU: each
+alternative measured in the same rounds as the default.
 """
 from __future__ import annotations
 
@@ -55,10 +57,10 @@ class Split:
 
     def __enter__(self):
         from quieten import exr
-        import quieten.shot.run as run
+        import quieten.shot.inputs as inputs
         self._undo = []
         self._wrap(exr, "read_exr", "decode")
-        self._wrap(run, "load_frame", "load")
+        self._wrap(inputs, "frame_inputs", "prepare")
         self._wrap(exr, "_write_file", "encode")
         return self
 
@@ -94,15 +96,19 @@ def _layer(im, suffix: str) -> str:
     return names[0]
 
 
-def one_run(device, pattern, frames, scratch, extra, label, kernel_cache=True):
+def one_run(device, pattern, frames, scratch, extra, label, alternative=None):
     import pyopencl as cl
     from quieten.progress import Progress
     from quieten.shot.run import denoise
     out = os.path.join(scratch, label, "o.####.exr")
     quiet = Progress(1, stream=open(os.devnull, "w"), tty=False)
     s = _settings(pattern, frames, out, extra)
-    if not kernel_cache:  # the baseline of --without-kernel-cache: a kernel per launch
+    from quieten import exr
+    use_cpus = exr.use_cpus
+    if alternative == "kernel-cache":  # a kernel per launch, as before Device.kernel
         device.kernel = lambda program, name: cl.Kernel(program, name)
+    elif alternative == "exr-threads":  # every chunk in the reading or writing thread
+        exr.use_cpus = lambda n=None: use_cpus(0)
     try:
         with Split() as split, Recorder() as rec:
             t0, c0 = time.perf_counter(), _cpu()
@@ -110,6 +116,7 @@ def one_run(device, pattern, frames, scratch, extra, label, kernel_cache=True):
             wall, cpu = time.perf_counter() - t0, _cpu() - c0
     finally:
         device.__dict__.pop("kernel", None)
+        exr.use_cpus = use_cpus
     kernels = rec.times()
     return {"wall": wall, "cpu": cpu, "frames": len(res.written), "launches": len(rec.events),
             "kernel": sum(kernels.values()), "kernels": kernels,
@@ -124,9 +131,10 @@ def _cpu() -> float:
 
 
 def per_frame(run_n: dict, n: int) -> dict:
-    """The N-frame run's parts per frame (decode and load count the window's extra reads)."""
+    """The N-frame run's parts per frame (decode and prepare count the window's handles and the
+    plan's reads)."""
     return {"decode": run_n.get("decode", 0.0) / n,
-            "prepare": (run_n.get("load", 0.0) - run_n.get("decode", 0.0)) / n,
+            "prepare": run_n.get("prepare", 0.0) / n,
             "encode": run_n.get("encode", 0.0) / n,
             "kernel": run_n["kernel"] / n,
             "host": (run_n["frame_seconds"] - run_n["kernel"]) / n,
@@ -159,11 +167,12 @@ def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
         rounds.append({"marginal": marginal, "one": r1["wall"], "all": rn["wall"],
                        "marginal_cpu": (rn["cpu"] - r1["cpu"]) / (n - 1), "oidn_cpu": oidn_cpu,
                        "oidn": oidn_s, "parts": per_frame(rn, n), "kernels": rn["kernels"]})
-        if a.without_kernel_cache:
-            b1 = one_run(device, pattern, first, scratch, a.extra, f"bone{i}", False)
-            bn = one_run(device, pattern, span, scratch, a.extra, f"ball{i}", False)
-            rounds[-1]["uncached"] = {"marginal": (bn["wall"] - b1["wall"]) / (n - 1),
-                                      "parts": per_frame(bn, n)}
+        if a.compare:
+            b1 = one_run(device, pattern, first, scratch, a.extra, f"bone{i}", a.compare)
+            bn = one_run(device, pattern, span, scratch, a.extra, f"ball{i}", a.compare)
+            rounds[-1]["alternative"] = {"marginal": (bn["wall"] - b1["wall"]) / (n - 1),
+                                         "marginal_cpu": (bn["cpu"] - b1["cpu"]) / (n - 1),
+                                         "parts": per_frame(bn, n)}
         print(f"round {i + 1}/{a.rounds}: marginal {marginal * 1e3:.1f} ms/frame, OIDN high "
               f"{(oidn_s or 0) * 1e3:.1f} ms; load {os.getloadavg()[0]:.1f}", file=sys.stderr,
               flush=True)
@@ -175,9 +184,12 @@ def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
         else None
     med["parts"] = {k: statistics.median(r["parts"][k] for r in rounds)
                     for k in rounds[0]["parts"]}
-    if a.without_kernel_cache:
-        med["uncached_marginal"] = statistics.median(r["uncached"]["marginal"] for r in rounds)
-        med["uncached_host"] = statistics.median(r["uncached"]["parts"]["host"] for r in rounds)
+    if a.compare:
+        alt = [r["alternative"] for r in rounds]
+        med["alternative"] = {
+            "name": a.compare, "marginal": statistics.median(x["marginal"] for x in alt),
+            "marginal_cpu": statistics.median(x["marginal_cpu"] for x in alt),
+            "parts": {k: statistics.median(x["parts"][k] for x in alt) for k in alt[0]["parts"]}}
     return {"device": device.info.name, "frames": n, "rounds": rounds, "median": med,
             "pyoidn": _pyoidn_version(), "loadavg": os.getloadavg(),
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
@@ -209,9 +221,13 @@ def report(res: dict, label: str) -> str:
                  f"ms (reader thread), encode {p['encode'] * ms:.1f} ms (writer thread), kernels "
                  f"{p['kernel'] * ms:.1f} ms, host {p['host'] * ms:.1f} ms (main thread), "
                  f"{p['launches']:.1f} launches")
-    if "uncached_marginal" in m:
-        lines.append(f"  without the kernel cache: marginal {m['uncached_marginal'] * ms:.1f} ms, "
-                     f"host {m['uncached_host'] * ms:.1f} ms (main thread)")
+    if "alternative" in m:
+        x, q = m["alternative"], m["alternative"]["parts"]
+        what = {"kernel-cache": "a new cl.Kernel per launch",
+                "exr-threads": "OpenEXR chunks in the calling thread"}[x["name"]]
+        lines.append(f"  with {what}: marginal {x['marginal'] * ms:.1f} ms, CPU "
+                     f"{x['marginal_cpu'] * ms:.1f} ms; decode {q['decode'] * ms:.1f} ms, encode "
+                     f"{q['encode'] * ms:.1f} ms, host {q['host'] * ms:.1f} ms (main thread)")
     return "\n".join(lines)
 
 
@@ -227,8 +243,8 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=180)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--device")
-    ap.add_argument("--without-kernel-cache", action="store_true",
-                    help="also time each round with a new cl.Kernel per launch")
+    ap.add_argument("--compare", choices=["kernel-cache", "exr-threads"],
+                    help="also time each round with this alternative (module docstring)")
     ap.add_argument("--json", metavar="FILE")
     a = ap.parse_args(argv)
     a.extra = extra
