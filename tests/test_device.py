@@ -149,3 +149,19 @@ def test_loop_limit_only_on_llvmpipe(device):
     assert qd.loop_limit(device.info) is None and device.loop_limit is None
     name = "llvmpipe (LLVM 15.0.6, 256 bits)"
     assert qd.loop_limit(dataclasses.replace(device.info, name=name)) == qd.LLVMPIPE_LOOP_LIMIT == 65535
+
+
+def test_kernel_is_made_once_per_program_and_thread(device):
+    """Device.kernel reuses a kernel object within a thread (issue 31: a new one per launch
+    cost an invoker lookup) and never hands one thread's object to another, whose arguments
+    would race with it."""
+    import threading
+    prog = device.program("transfer.cl")
+    k = device.kernel(prog, "fill_bytes")
+    assert device.kernel(prog, "fill_bytes") is k
+    assert device.kernel(prog, "fill_bytes") is not device.kernel(prog, "copy_bytes")
+    other = []
+    t = threading.Thread(target=lambda: other.append(device.kernel(prog, "fill_bytes")))
+    t.start()
+    t.join()
+    assert other[0] is not k and other[0].function_name == "fill_bytes"
