@@ -84,7 +84,8 @@ def _oidn_inputs(pattern: str, frames: list[int]):
     out = []
     for f in frames:
         im = exr.read_exr(fp.path(f))
-        out.append((im.get_pass(_layer(im, "Combined"))[:3], im.get_pass(_layer(im, "Denoising Albedo"))[:3],
+        out.append((im.get_pass(_layer(im, "Combined"))[:3],
+                    im.get_pass(_layer(im, "Denoising Albedo"))[:3],
                     im.get_pass(_layer(im, "Denoising Normal"))[:3]))
     return out
 
@@ -214,7 +215,8 @@ def report(res: dict, label: str) -> str:
     if m["oidn"] is not None:
         lines.append(f"  OIDN high per frame        {m['oidn'] * ms:.1f} ms: quieten/OIDN "
                      f"{m['ratio']:.2f}x the time (median of the rounds' ratios)")
-        lines.append(f"  CPU seconds per frame: quieten {m['marginal_cpu'] * ms:.1f} ms (marginal), "
+        lines.append(f"  CPU seconds per frame: quieten {m['marginal_cpu'] * ms:.1f} ms "
+                     "(marginal), "
                      f"OIDN high {m['oidn_cpu'] * ms:.1f} ms: "
                      f"{m['marginal_cpu'] / m['oidn_cpu']:.2f}x")
     lines.append(f"  per frame: decode {p['decode'] * ms:.1f} ms, prepare {p['prepare'] * ms:.1f} "
