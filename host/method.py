@@ -48,5 +48,5 @@ def distance_weights(K: int) -> np.ndarray:
 def in_search_window(dy: int, dx: int, search: int) -> bool:
     """Stage 4's search window: the taps (dy, dx) within the disc of radius search + 1/2,
     dx^2 + dy^2 <= search^2 + search (69 of the square's 81 at 4; kernels/nlm_filter.cl's
-    NLM_IN_WINDOW is this test)."""
+    nlm_in_window is this test)."""
     return dx * dx + dy * dy <= search * search + search

@@ -74,36 +74,75 @@
 /* The patch radius is built in, so that the patch and channel loops unroll (F in the formulas);
  * the search radius R is an argument (one program serves every search radius). */
 #define F PATCH
-/* s += SHIFT(1); ... s += SHIFT(2 F); in that order, each shift a constant (the row sums'
- * shuffles below); F <= quieten.stages.nlm_filter.MAX_PATCH = 4. */
+/* s += SHIFT(a, b, 1); ... s += SHIFT(a, b, 2 F); in that order, each shift a constant (the row
+ * sums' shuffles below: __builtin_shufflevector takes constant indices, hence a macro);
+ * F <= quieten.stages.nlm_filter.MAX_PATCH = 4. */
 #if F == 0
-#define NLM_ADD_SHIFTS(s, SHIFT)
+#define NLM_ADD_SHIFTS(s, SHIFT, a, b)
 #elif F == 1
-#define NLM_ADD_SHIFTS(s, SHIFT) s += SHIFT(1); s += SHIFT(2)
+#define NLM_ADD_SHIFTS(s, SHIFT, a, b) s += SHIFT(a, b, 1); s += SHIFT(a, b, 2)
 #elif F == 2
-#define NLM_ADD_SHIFTS(s, SHIFT) s += SHIFT(1); s += SHIFT(2); s += SHIFT(3); s += SHIFT(4)
+#define NLM_ADD_SHIFTS(s, SHIFT, a, b) s += SHIFT(a, b, 1); s += SHIFT(a, b, 2); \
+    s += SHIFT(a, b, 3); s += SHIFT(a, b, 4)
 #elif F == 3
-#define NLM_ADD_SHIFTS(s, SHIFT) s += SHIFT(1); s += SHIFT(2); s += SHIFT(3); s += SHIFT(4); \
-    s += SHIFT(5); s += SHIFT(6)
+#define NLM_ADD_SHIFTS(s, SHIFT, a, b) s += SHIFT(a, b, 1); s += SHIFT(a, b, 2); \
+    s += SHIFT(a, b, 3); s += SHIFT(a, b, 4); s += SHIFT(a, b, 5); s += SHIFT(a, b, 6)
 #elif F == 4
-#define NLM_ADD_SHIFTS(s, SHIFT) s += SHIFT(1); s += SHIFT(2); s += SHIFT(3); s += SHIFT(4); \
-    s += SHIFT(5); s += SHIFT(6); s += SHIFT(7); s += SHIFT(8)
+#define NLM_ADD_SHIFTS(s, SHIFT, a, b) s += SHIFT(a, b, 1); s += SHIFT(a, b, 2); \
+    s += SHIFT(a, b, 3); s += SHIFT(a, b, 4); s += SHIFT(a, b, 5); s += SHIFT(a, b, 6); \
+    s += SHIFT(a, b, 7); s += SHIFT(a, b, 8)
 #else
 #error "PATCH above 4 (MAX_PATCH): add its shifts to NLM_ADD_SHIFTS"
 #endif
+
+/* The helpers below are called with constant mode arguments, so that inlining leaves one
+ * specialised copy per call (what the macros they replace expanded to). */
+#if defined(__clang__)
+#define NLM_INLINE inline __attribute__((always_inline))
+#else
+#define NLM_INLINE inline
+#endif
+
 /* The search window: the taps within the disc of radius R + 1/2 (quieten.method.in_search_window,
  * the one statement of it), 69 of the square's 81 at R = 4. */
-#define NLM_IN_WINDOW(dy, dx) ((dx) * (dx) + (dy) * (dy) <= R * R + R)
+NLM_INLINE int nlm_in_window(int dy, int dx, int R) { return dx * dx + dy * dy <= R * R + R; }
 
 #define NLM_EPS 1e-4f      /* quieten.reference.nlm_filter.EPS */
 #define NLM_MIN_COUNT 3.0f /* quieten.reference.nlm_filter.MIN_COUNT */
 #define NLM_E_CUT 40.0f    /* quieten.reference.nlm_filter.E_CUT: no denormal weights (slow on CPUs) */
+/* Guide arrays' length (1 without guides: declared, never read). */
+#define NLM_NGA (NG > 0 ? NG : 1)
 
-/* Loads of VW pixels at xx: where every lane lies inside the row, and clamped per lane. */
-#define NLM_LOAD_INSIDE(p, xx) lanes_load((p), (xx))
-#define NLM_LOAD_CLAMPED(p, xx) lanes_clamped((p), (xx), W)
-#define NLM_ROW_SUM_INSIDE(p, xx) nlm_row_sum_inside((p), (xx))
-#define NLM_ROW_SUM_CLAMPED(p, xx) nlm_row_sum_clamped((p), (xx), W)
+/* How a work-item reads the pixels x + dx of a row: NLM_PLAIN where every lane's pixel lies on
+ * the row (plain vector loads), NLM_CLAMPED per lane clamped, NLM_CLAMPED_TWICE the offset pixel
+ * of a clamped pixel, clamp(clamp(x + l) + dx) (nlm_tile's ring: the D plane's values past a
+ * row's ends are its end pixels'). One test per work-item, not per load: a test in every load
+ * had left LLVM assembling the loads from 2-float pieces. */
+#define NLM_PLAIN 0
+#define NLM_CLAMPED 1
+#define NLM_CLAMPED_TWICE 2
+NLM_INLINE floatN nlm_offset_clamped(__global const float *p, int xs, int dx, int W)
+{
+#if VW == 1
+    return p[clamp_index(clamp_index(xs, W) + dx, W)];
+#else
+    float v[VW];
+    for (int l = 0; l < VW; ++l) v[l] = p[clamp_index(clamp_index(xs + l, W) + dx, W)];
+    return vloadN(0, v);
+#endif
+}
+NLM_INLINE floatN nlm_load(__global const float *p, int x, int dx, int mode, int W)
+{
+    if (mode == NLM_PLAIN) return lanes_load(p, x + dx);
+    if (mode == NLM_CLAMPED) return lanes_clamped(p, x + dx, W);
+    return nlm_offset_clamped(p, x, dx, W);
+}
+/* The lanes of pixels x .. x + VW - 1 that lie on the row (all of them for NLM_PLAIN). */
+NLM_INLINE intN nlm_on_row(int x, int mode, int W)
+{
+    const intN lane = lanes_iota();
+    return mode == NLM_PLAIN ? (intN)(LANES_TRUE) : ((x + lane) >= 0) & ((x + lane) < W);
+}
 
 /* The patch's row sum, sum of p[x + t] for t = -F .. F in that order, per lane: clamped, and
  * where the span lies inside the row. Inside (VW = 16) from two loads and a shuffle per t: LLVM
@@ -119,18 +158,18 @@ inline floatN nlm_row_sum_clamped(__global const float *p, int x, int W)
 /* lane l of shift t (1 .. 2 F): x + l - F + t, a's lane l + t, else b's lane l + t - 2 F */
 #define NLM_I(l, t) ((l) + (t) < VW ? (l) + (t) : VW + (l) + (t) - 2 * F)
 #if VW == 16
-#define NLM_SHIFT(t) __builtin_shufflevector(a, b, NLM_I(0, t), NLM_I(1, t), NLM_I(2, t),       \
+#define NLM_SHIFT(a, b, t) __builtin_shufflevector(a, b, NLM_I(0, t), NLM_I(1, t), NLM_I(2, t), \
     NLM_I(3, t), NLM_I(4, t), NLM_I(5, t), NLM_I(6, t), NLM_I(7, t), NLM_I(8, t), NLM_I(9, t),  \
     NLM_I(10, t), NLM_I(11, t), NLM_I(12, t), NLM_I(13, t), NLM_I(14, t), NLM_I(15, t))
 #else
-#define NLM_SHIFT(t) __builtin_shufflevector(a, b, NLM_I(0, t), NLM_I(1, t), NLM_I(2, t),       \
+#define NLM_SHIFT(a, b, t) __builtin_shufflevector(a, b, NLM_I(0, t), NLM_I(1, t), NLM_I(2, t), \
     NLM_I(3, t), NLM_I(4, t), NLM_I(5, t), NLM_I(6, t), NLM_I(7, t))
 #endif
 inline floatN nlm_row_sum_inside(__global const float *p, int x)
 {
     const floatN a = lanes_load(p, x - F), b = lanes_load(p, x + F);   /* 2 F <= VW */
     floatN s = a;
-    NLM_ADD_SHIFTS(s, NLM_SHIFT);
+    NLM_ADD_SHIFTS(s, NLM_SHIFT, a, b);
     return s;
 }
 #else   /* other widths, and VW = 1 (GPUs): plain loads */
@@ -141,6 +180,11 @@ inline floatN nlm_row_sum_inside(__global const float *p, int x)
     return s;
 }
 #endif
+/* mode NLM_PLAIN or NLM_CLAMPED */
+NLM_INLINE floatN nlm_row_sum(__global const float *p, int x, int mode, int W)
+{
+    return mode == NLM_PLAIN ? nlm_row_sum_inside(p, x) : nlm_row_sum_clamped(p, x, W);
+}
 
 /* Step 1: the variance of the blend from stage 3's count and var. */
 inline floatN nlm_blend_var(floatN n, floatN var)
@@ -283,32 +327,64 @@ inline floatN nlm_mean(floatN acc)
     const floatN Dm = acc * (1.0f / (float)(NLM_JOINT == 1 ? NC : NCW));
     return select((floatN)(INFINITY), Dm, lanes_finite(Dm));
 }
-/* The distance of the terms t of channels c = 0 .. NDC - 1, added in that order:
- * NLM_D_BEGIN; NLM_D_ADD(c, t) each; NLM_D_END is D. Max: per pass its mean (+inf where not
- * finite), the largest of them. */
+/* D of offset (dy, dx) for the pixels x .. x + VW - 1 (centre values up, sp, cp of channels
+ * 0 .. NDC - 1), the offset pixels in row yq read by mode: the terms of the channels added in
+ * order, their mean. Max (NLM_JOINT 2): per pass its mean (+inf where not finite), the largest. */
+NLM_INLINE floatN nlm_offset_distance(const floatN *up, const floatN *sp, const floatN *cp,
+                                      __global const float *u, __global const float *sd,
+                                      __global const float *scale, int yq, int x, int dx,
+                                      int mode, float k2, int H, int W)
+{
 #if NLM_JOINT == 2
-#define NLM_D_BEGIN floatN acc = (floatN)(-INFINITY), accp = (floatN)(0.0f);
-#define NLM_D_ADD(c, t) { accp += (t);                                                         \
-        if ((c) % NCW == NCW - 1) { acc = fmax(acc, nlm_mean(accp)); accp = (floatN)(0.0f); } }
-#define NLM_D_END acc
+    floatN acc = (floatN)(-INFINITY), accp = (floatN)(0.0f);
 #else
-#define NLM_D_BEGIN floatN acc = (floatN)(0.0f);
-#define NLM_D_ADD(c, t) acc += (t);
-#define NLM_D_END nlm_mean(acc)
+    floatN acc = (floatN)(0.0f);
 #endif
-
-/* The distances of one work-item's pixels to the offsets (dy, dx) of the row, read by LOAD. */
-#define NLM_DISTANCE_ROW(LOAD)                                                                 \
-    for (int dx = -R; dx <= R; ++dx) {                                                         \
-        if (!NLM_IN_WINDOW(dy, dx) || (dx == 0 && dy == 0)) continue;  /* the centre: weight 1 */\
-        NLM_D_BEGIN                                                                            \
-        _Pragma("unroll") for (int c = 0; c < NDC; ++c) {                                      \
-            const size_t rq = PIX(c, yq, 0, H, W);                                             \
-            NLM_D_ADD(c, nlm_term(up[c], sp[c], cp[c], LOAD(u + rq, x + dx),                   \
-                                  LOAD(sd + rq, x + dx), LOAD(scale + rq, x + dx), k2))        \
-        }                                                                                      \
-        lanes_store(D + PIX(dx + R, y, 0, H, W), x, W, NLM_D_END);                             \
+    _Pragma("unroll") for (int c = 0; c < NDC; ++c) {
+        const size_t rq = PIX(c, yq, 0, H, W);
+        const floatN t = nlm_term(up[c], sp[c], cp[c], nlm_load(u + rq, x, dx, mode, W),
+                                  nlm_load(sd + rq, x, dx, mode, W),
+                                  nlm_load(scale + rq, x, dx, mode, W), k2);
+#if NLM_JOINT == 2
+        accp += t;
+        if (c % NCW == NCW - 1) { acc = fmax(acc, nlm_mean(accp)); accp = (floatN)(0.0f); }
+#else
+        acc += t;
+#endif
     }
+#if NLM_JOINT == 2
+    return acc;
+#else
+    return nlm_mean(acc);
+#endif
+}
+
+/* The centre values of the distance's channels at pixels x .. of row y (mode NLM_PLAIN or
+ * NLM_CLAMPED). */
+NLM_INLINE void nlm_load_centre(__global const float *u, __global const float *sd,
+                                __global const float *scale, int y, int x, int mode, int H, int W,
+                                floatN *up, floatN *sp, floatN *cp)
+{
+    for (int c = 0; c < NDC; ++c) {
+        const size_t rp = PIX(c, y, 0, H, W);
+        up[c] = nlm_load(u + rp, x, 0, mode, W);
+        sp[c] = nlm_load(sd + rp, x, 0, mode, W);
+        cp[c] = nlm_load(scale + rp, x, 0, mode, W);
+    }
+}
+
+/* The distances of one work-item's pixels to the offsets (dy, dx) of the row into D. */
+NLM_INLINE void nlm_distance_row(const floatN *up, const floatN *sp, const floatN *cp,
+                                 __global const float *u, __global const float *sd,
+                                 __global const float *scale, __global float *D, int y, int yq,
+                                 int x, int dy, int R, int mode, float k2, int H, int W)
+{
+    for (int dx = -R; dx <= R; ++dx) {
+        if (!nlm_in_window(dy, dx, R) || (dx == 0 && dy == 0)) continue;  /* the centre: weight 1 */
+        lanes_store(D + PIX(dx + R, y, 0, H, W), x, W,
+                    nlm_offset_distance(up, sp, cp, u, sd, scale, yq, x, dx, mode, k2, H, W));
+    }
+}
 
 /* Step 3 for the window's offsets (dy, dx) of one row: D_o(x) = mean over the channels of t_c (+inf
  * where not finite). Each channel's four values are first scaled by the power of two that
@@ -325,20 +401,13 @@ __kernel void nlm_distance(__global const float *u, __global const float *sd,
     if (x >= W || y >= H) return;
     const int yq = clamp_index(y + dy, H);
     floatN up[NDC], sp[NDC], cp[NDC];
-    for (int c = 0; c < NDC; ++c) {
-        const size_t rp = PIX(c, y, 0, H, W);
-        up[c] = lanes_clamped(u + rp, x, W);
-        sp[c] = lanes_clamped(sd + rp, x, W);
-        cp[c] = lanes_clamped(scale + rp, x, W);
-    }
-    /* A work-item whose taps all lie inside the row reads them with plain vector loads, the
-     * first and last of a row clamp per lane (the same values; one branch per item, where a
-     * test in every load had left LLVM assembling the loads from 2-float pieces) */
-    if (x - R >= 0 && x + VW - 1 + R < W) {
-        NLM_DISTANCE_ROW(NLM_LOAD_INSIDE)
-    } else {
-        NLM_DISTANCE_ROW(NLM_LOAD_CLAMPED)
-    }
+    nlm_load_centre(u, sd, scale, y, x, NLM_CLAMPED, H, W, up, sp, cp);
+    /* a work-item whose taps all lie inside the row reads them with plain vector loads, the
+     * first and last of a row clamp per lane (the same values) */
+    if (x - R >= 0 && x + VW - 1 + R < W)
+        nlm_distance_row(up, sp, cp, u, sd, scale, D, y, yq, x, dy, R, NLM_PLAIN, k2, H, W);
+    else
+        nlm_distance_row(up, sp, cp, u, sd, scale, D, y, yq, x, dy, R, NLM_CLAMPED, k2, H, W);
 }
 
 /* Step 4, first half: sums of D_o over rows y - F .. y + F (clamped), every window offset of
@@ -352,7 +421,7 @@ __kernel void nlm_box_y(__global const float *D, __global float *Dv, const int H
     size_t rows[2 * F + 1];
     for (int t = 0; t < 2 * F + 1; ++t) rows[t] = (size_t)clamp_index(y + t - F, H) * W;
     for (int o = 0; o < 2 * R + 1; ++o) {
-        if (!NLM_IN_WINDOW(dy, o - R) || (o == R && dy == 0)) continue;
+        if (!nlm_in_window(dy, o - R, R) || (o == R && dy == 0)) continue;
         __global const float *Do = D + PIX(o, 0, 0, H, W);
         floatN s = lanes_clamped(Do + rows[0], x, W);
         _Pragma("unroll") for (int t = 1; t < 2 * F + 1; ++t)
@@ -361,57 +430,91 @@ __kernel void nlm_box_y(__global const float *D, __global float *Dv, const int H
     }
 }
 
-
 #if NG > 0
-/* The feature distance as sum_g (g_q s_g - g_p s_g)^2 with s = sqrt(b): two FMAs per guide
- * channel; a lane where that is not finite marks the row's taps for the exact rule. */
-#define NLM_FEATURE_FAST(LOAD)                                                                 \
-        floatN df = (floatN)(0.0f);                                                            \
-        _Pragma("unroll") for (int g = 0; g < NG; ++g) {                                       \
-            const floatN t = fma(LOAD(guides + RING(gslot, g, yq, 0, NG, H, W), xq), sb[g],     \
-                                 -gs[g]);                                                      \
-            df = fma(t, t, df);                                                                \
-        }                                                                                      \
-        bad |= !(df <= FLT_MAX);                                                               \
-        e = nlm_max(e, df);
+/* The feature distance as sum_g (g_q s_g - g_p s_g)^2 with s = sqrt(b) (sb; gs = g_p s): two
+ * FMAs per guide channel; a lane where that is not finite marks the row's taps for the exact
+ * rule (bad). */
+NLM_INLINE floatN nlm_feature_fast(__global const float *guides, const floatN *sb,
+                                   const floatN *gs, intN *bad, int gslot, int yq, int xq,
+                                   int mode, int H, int W)
+{
+    floatN df = (floatN)(0.0f);
+    _Pragma("unroll") for (int g = 0; g < NG; ++g) {
+        const floatN t = fma(nlm_load(guides + RING(gslot, g, yq, 0, NG, H, W), xq, 0, mode, W),
+                             sb[g], -gs[g]);
+        df = fma(t, t, df);
+    }
+    *bad |= !(df <= FLT_MAX);
+    return df;
+}
 /* The rule as stated: (g_q - g_p)^2 b, non-finite differences and b = 0 adding 0 (xp: the
- * work-item's first pixel). */
-#define NLM_FEATURE_EXACT(LOAD)                                                                \
-        floatN df = (floatN)(0.0f);                                                            \
-        for (int g = 0; g < NG; ++g) {                                                         \
-            const floatN bg = lanes_clamped(B + PIX(g, y, 0, H, W), xp, W);                    \
-            const floatN d = LOAD(guides + RING(gslot, g, yq, 0, NG, H, W), xq)                 \
-                             - lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), xp, W);  \
-            df += select((floatN)(0.0f), d * d * bg, lanes_finite(d) & (bg > 0.0f));           \
-        }                                                                                      \
-        e = nlm_max(e, df);
-#else
-#define NLM_FEATURE_FAST(LOAD)
-#define NLM_FEATURE_EXACT(LOAD)
+ * work-item's first pixel; clamped loads, the rare path's). */
+NLM_INLINE floatN nlm_feature_exact(__global const float *guides, __global const float *B,
+                                    int gslot, int y, int yq, int xp, int xq, int H, int W)
+{
+    floatN df = (floatN)(0.0f);
+    for (int g = 0; g < NG; ++g) {
+        const floatN bg = lanes_clamped(B + PIX(g, y, 0, H, W), xp, W);
+        const floatN d = lanes_clamped(guides + RING(gslot, g, yq, 0, NG, H, W), xq, W)
+                         - lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), xp, W);
+        df += select((floatN)(0.0f), d * d * bg, lanes_finite(d) & (bg > 0.0f));
+    }
+    return df;
+}
 #endif
 
-/* The taps of row dy for one work-item, reading x-shifted rows with LOAD, the feature distance
- * by FEATURE; the patch distance the sum of 2 F + 1 vertical sums along the row; INSIDE (a
- * constant): every lane's taps lie on the row, so no lane mask. */
-#define NLM_TAPS(LOAD, ROWSUM, FEATURE, INSIDE)                                                \
-    for (int dx = -R; dx <= R; ++dx) {                                                         \
-        if (dx == 0 && dy == 0) continue;                                                      \
-        if (!NLM_IN_WINDOW(dy, dx)) continue;                                                  \
-        const int xq = x + dx;                                                                 \
-        const intN inx = (INSIDE) ? (intN)(LANES_TRUE) : ((xq + lane) >= 0) & ((xq + lane) < W);\
-        __global const float *Vo = Dv + PIX(dx + R, y, 0, H, W);                               \
-        floatN P = ROWSUM(Vo, x);                                                              \
-        floatN e = nlm_max(P * inv_area, (floatN)(0.0f));                                      \
-        FEATURE(LOAD)                                                                          \
-        const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)),                      \
-                                inx & (e < NLM_E_CUT));                                        \
-        const intN pos = w > 0.0f;                                                             \
-        Zs += w;                                                                               \
-        _Pragma("unroll") for (int c = 0; c < NC; ++c) {                                       \
-            const floatN uq = LOAD(u + PIX(c, yq, 0, H, W), xq);                               \
-            Vc[c] += select((floatN)(0.0f), w * uq, pos);                                      \
-        }                                                                                      \
+/* Steps 4 (second half) and 5 for one tap of the pixels xp .. xp + VW - 1 of row y, its pixels
+ * xq .. of row yq read by mode (NLM_PLAIN or NLM_CLAMPED): from the patch sum P the exponent
+ * (with guides the feature distance, fast or exact), one exp, the weight added to Zs and the
+ * weighted values to Vc (the one statement of the weight-and-sum for nlm_accumulate and
+ * nlm_tile). */
+NLM_INLINE void nlm_add_tap(floatN P, int exact, int mode, __global const float *u,
+                            __global const float *guides, __global const float *B,
+                            const floatN *sb, const floatN *gs, intN *bad, int gslot, int y,
+                            int yq, int xp, int xq, int H, int W, floatN *Zs, floatN *Vc)
+{
+    const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
+    const intN inx = nlm_on_row(xq, mode, W);
+    floatN e = nlm_max(P * inv_area, (floatN)(0.0f));
+#if NG > 0
+    e = nlm_max(e, exact ? nlm_feature_exact(guides, B, gslot, y, yq, xp, xq, H, W)
+                         : nlm_feature_fast(guides, sb, gs, bad, gslot, yq, xq, mode, H, W));
+#endif
+    const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)), inx & (e < NLM_E_CUT));
+    const intN pos = w > 0.0f;
+    *Zs += w;
+    _Pragma("unroll") for (int c = 0; c < NC; ++c) {
+        const floatN uq = nlm_load(u + PIX(c, yq, 0, H, W), xq, 0, mode, W);
+        Vc[c] += select((floatN)(0.0f), w * uq, pos);
     }
+}
+
+/* g_p s and s = sqrt(b) of the guide channels at pixels x .. of row y (nlm_feature_fast's). */
+NLM_INLINE void nlm_load_guides(__global const float *guides, __global const float *B, int gslot,
+                                int y, int x, int H, int W, floatN *sb, floatN *gs)
+{
+    for (int g = 0; g < NG; ++g) {
+        sb[g] = sqrt(lanes_clamped(B + PIX(g, y, 0, H, W), x, W));
+        gs[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W) * sb[g];
+    }
+}
+
+/* The taps of row dy for one work-item: the patch distance the sum of 2 F + 1 vertical sums
+ * along the row, read by mode (NLM_PLAIN: every lane's taps on the row, so no lane mask). */
+NLM_INLINE void nlm_taps_row(int exact, int mode, __global const float *u,
+                             __global const float *Dv, __global const float *guides,
+                             __global const float *B, const floatN *sb, const floatN *gs,
+                             intN *bad, int gslot, int y, int yq, int x, int dy, int R, int H,
+                             int W, floatN *Zs, floatN *Vc)
+{
+    for (int dx = -R; dx <= R; ++dx) {
+        if (dx == 0 && dy == 0) continue;
+        if (!nlm_in_window(dy, dx, R)) continue;
+        const floatN P = nlm_row_sum(Dv + PIX(dx + R, y, 0, H, W), x, mode, W);
+        nlm_add_tap(P, exact, mode, u, guides, B, sb, gs, bad, gslot, y, yq, x, x + dx, H, W,
+                    Zs, Vc);
+    }
+}
 
 /* Steps 4 (second half) and 5 for the taps of row dy: per tap the patch distance, the feature
  * distance, one exp; the weighted sums of every channel added to Z and V. */
@@ -422,38 +525,34 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Dv,
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
-    const int yq = y + dy, xp = x;
+    const int yq = y + dy;
     if (yq < 0 || yq >= H) return;
-    const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
-    const intN lane = lanes_iota();
     floatN Vc[NC], V0[NC];
     for (int c = 0; c < NC; ++c) V0[c] = Vc[c] = lanes_clamped(V + PIX(c, y, 0, H, W), x, W);
     const floatN Z0 = lanes_clamped(Z + PIX(0, y, 0, H, W), x, W);
     floatN Zs = Z0;
     intN bad = (intN)(0);
+    floatN sb[NLM_NGA], gs[NLM_NGA];
 #if NG > 0
-    floatN sb[NG], gs[NG];
-    for (int g = 0; g < NG; ++g) {
-        sb[g] = sqrt(lanes_clamped(B + PIX(g, y, 0, H, W), x, W));
-        gs[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W) * sb[g];
-    }
+    nlm_load_guides(guides, B, gslot, y, x, H, W, sb, gs);
 #endif
     /* A work-item whose taps all lie inside the row reads them with plain vector loads; the
      * others (the first and last of a row) clamp per lane: the same values. */
     const int reach = max(R, F);
-    const int inside = x - reach >= 0 && x + VW - 1 + reach < W;
-    if (inside) {
-        NLM_TAPS(NLM_LOAD_INSIDE, NLM_ROW_SUM_INSIDE, NLM_FEATURE_FAST, 1)
-    } else {
-        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_ROW_SUM_CLAMPED, NLM_FEATURE_FAST, 0)
-    }
+    if (x - reach >= 0 && x + VW - 1 + reach < W)
+        nlm_taps_row(0, NLM_PLAIN, u, Dv, guides, B, sb, gs, &bad, gslot, y, yq, x, dy, R, H, W,
+                     &Zs, Vc);
+    else
+        nlm_taps_row(0, NLM_CLAMPED, u, Dv, guides, B, sb, gs, &bad, gslot, y, yq, x, dy, R, H,
+                     W, &Zs, Vc);
     /* Rare (a non-finite guide, an overflow): the row again by the exact rule, from the start
      * (one test per row, not per tap; g_p and b read again there; clamped loads everywhere,
      * the same values as the plain ones inside the row). */
     if (lanes_any(bad)) {
         Zs = Z0;
         for (int c = 0; c < NC; ++c) Vc[c] = V0[c];
-        NLM_TAPS(NLM_LOAD_CLAMPED, NLM_ROW_SUM_CLAMPED, NLM_FEATURE_EXACT, 0)   /* rare: one copy */
+        nlm_taps_row(1, NLM_CLAMPED, u, Dv, guides, B, sb, gs, &bad, gslot, y, yq, x, dy, R, H,
+                     W, &Zs, Vc);
     }
     lanes_store(Z + PIX(0, y, 0, H, W), x, W, Zs);
     for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x, W, Vc[c]);
@@ -476,26 +575,15 @@ __kernel void nlm_accumulate(__global const float *u, __global const float *Dv,
 #error "MAX_SEARCH must be defined with NLM_TH"
 #endif
 #define NLM_NV (NLM_M + (2 * F + VW - 1) / VW)
-#define NLM_RING(o, t, j) ring[((o) * (2 * F + 1) + (t)) * NLM_NV + (j)]
-
-/* Lanes l of pixel clamp(clamp(xs + l) + dx) of row p: the offset pixel of a clamped pixel
- * (the D plane's values past a row's ends are its end pixels'). */
-inline floatN nlm_offset_clamped(__global const float *p, int xs, int dx, int W)
-{
-#if VW == 1
-    return p[clamp_index(clamp_index(xs, W) + dx, W)];
-#else
-    float v[VW];
-    for (int l = 0; l < VW; ++l) v[l] = p[clamp_index(clamp_index(xs + l, W) + dx, W)];
-    return vloadN(0, v);
-#endif
-}
+#define NLM_RING_SIZE ((2 * MAX_SEARCH + 1) * (2 * F + 1) * NLM_NV)
+/* The ring's entry of offset o (dx + R), ring row t, vector j. */
+NLM_INLINE int nlm_ring(int o, int t, int j) { return (o * (2 * F + 1) + t) * NLM_NV + j; }
 
 /* The patch's row sum for vector k from the vertical sums dv of the ring row (pixel x - F + l
  * of the row at lane l of dv[0], the vectors contiguous): per lane l the sum over t = 0 .. 2 F
  * of pixel k VW + l + t in that order, as nlm_row_sum_* add them. */
 #if (VW == 16 || VW == 8) && defined(__clang__) && NLM_NV == NLM_M + 1
-#define NLM_PAIR(t) __builtin_shufflevector(a, b, NLM_P8(t) NLM_P16(t))
+#define NLM_PAIR(a, b, t) __builtin_shufflevector(a, b, NLM_P8(t) NLM_P16(t))
 #define NLM_P8(t) (t), 1 + (t), 2 + (t), 3 + (t), 4 + (t), 5 + (t), 6 + (t), 7 + (t)
 #if VW == 16
 #define NLM_P16(t) , 8 + (t), 9 + (t), 10 + (t), 11 + (t), 12 + (t), 13 + (t), 14 + (t), 15 + (t)
@@ -506,7 +594,7 @@ inline floatN nlm_tile_row_sum(const floatN *dv, int k)
 {
     const floatN a = dv[k], b = dv[k + 1];
     floatN s = a;
-    NLM_ADD_SHIFTS(s, NLM_PAIR);
+    NLM_ADD_SHIFTS(s, NLM_PAIR, a, b);
     return s;
 }
 #else   /* other widths: through a private array */
@@ -525,37 +613,135 @@ inline floatN nlm_tile_row_sum(const floatN *dv, int k)
 }
 #endif
 
-/* One tap (dy, dx) for vector k at row y (INSIDE as in NLM_TAPS): the patch distance from the
- * ring, the feature distance by FEATURE (NLM_FEATURE_FAST / _EXACT read g_p, b as x, y below),
- * one exp. */
-#define NLM_TILE_TAP(LOAD, FEATURE, INSIDE)                                                    \
-    {                                                                                          \
-        const int x0 = x + k * VW, xq = x0 + dx, xp = x0;                                      \
-        const intN inx = (INSIDE) ? (intN)(LANES_TRUE) : ((xq + lane) >= 0) & ((xq + lane) < W);\
-        floatN e = nlm_max(nlm_tile_row_sum(dv, k) * inv_area, (floatN)(0.0f));                \
-        FEATURE(LOAD)                                                                          \
-        const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)),                      \
-                                inx & (e < NLM_E_CUT));                                        \
-        const intN pos = w > 0.0f;                                                             \
-        Zs[k] += w;                                                                            \
-        _Pragma("unroll") for (int c = 0; c < NC; ++c) {                                       \
-            const floatN uq = LOAD(u + PIX(c, yq, 0, H, W), xq);                               \
-            Vc[k][c] += select((floatN)(0.0f), w * uq, pos);                                   \
-        }                                                                                      \
-    }
-
-/* The vertical patch sums of offset o for the output row whose rows y - F .. y + F lie at
+/* The vertical patch sums dv of offset o for the output row whose rows y - F .. y + F lie at
  * ring rows r0, r0 + 1, .. (mod 2 F + 1), added in that order (nlm_box_y's). */
-#define NLM_TILE_DV(o)                                                                         \
-    floatN dv[NLM_NV];                                                                         \
-    for (int j = 0; j < NLM_NV; ++j) {                                                         \
-        floatN s = NLM_RING(o, r0, j);                                                         \
-        _Pragma("unroll") for (int t = 1; t < 2 * F + 1; ++t) {                                \
-            const int rt = r0 + t;                                                             \
-            s += NLM_RING(o, rt >= 2 * F + 1 ? rt - (2 * F + 1) : rt, j);                      \
-        }                                                                                      \
-        dv[j] = s;                                                                             \
+NLM_INLINE void nlm_tile_dv(const floatN *ring, int o, int r0, floatN *dv)
+{
+    for (int j = 0; j < NLM_NV; ++j) {
+        floatN s = ring[nlm_ring(o, r0, j)];
+        _Pragma("unroll") for (int t = 1; t < 2 * F + 1; ++t) {
+            const int rt = r0 + t;
+            s += ring[nlm_ring(o, rt >= 2 * F + 1 ? rt - (2 * F + 1) : rt, j)];
+        }
+        dv[j] = s;
     }
+}
+
+/* The distances of row y (clamp(v), as the D plane holds them) to its offsets in row yq for
+ * ring vector j (pixels xs ..), into ring row r; cmode / qmode: how the centre / offset pixels
+ * are read. */
+NLM_INLINE void nlm_tile_distances(floatN *ring, __global const float *u,
+                                   __global const float *sd, __global const float *scale, int y,
+                                   int yq, int xs, int j, int r, int dy, int R, int cmode,
+                                   int qmode, float k2, int H, int W)
+{
+    floatN up[NDC], sp[NDC], cp[NDC];
+    nlm_load_centre(u, sd, scale, y, xs, cmode, H, W, up, sp, cp);
+    for (int dx = -R; dx <= R; ++dx) {
+        if (!nlm_in_window(dy, dx, R) || (dx == 0 && dy == 0)) continue;
+        ring[nlm_ring(dx + R, r, j)] =
+            nlm_offset_distance(up, sp, cp, u, sd, scale, yq, xs, dx, qmode, k2, H, W);
+    }
+}
+
+/* A work-item's ring row r for row v of offsets dy: each vector j < nj (the others: 0). */
+NLM_INLINE void nlm_tile_ring_row(floatN *ring, __global const float *u,
+                                  __global const float *sd, __global const float *scale, int v,
+                                  int x, int r, int nj, int dy, int R, float k2, int H, int W)
+{
+    const int y = clamp_index(v, H), yq = clamp_index(y + dy, H);
+    for (int j = 0; j < NLM_NV; ++j) {
+        if (j >= nj) break;
+        const int xs = x - F + j * VW;
+        if (xs - R >= 0 && xs + VW - 1 + R < W)
+            nlm_tile_distances(ring, u, sd, scale, y, yq, xs, j, r, dy, R, NLM_PLAIN, NLM_PLAIN,
+                               k2, H, W);
+        else   /* a row's first and last vectors: per-lane clamped pixels */
+            nlm_tile_distances(ring, u, sd, scale, y, yq, xs, j, r, dy, R, NLM_CLAMPED,
+                               NLM_CLAMPED_TWICE, k2, H, W);
+    }
+}
+
+/* The fast taps of row dy for output row y (offset row yq, rows y - F .. at ring row r0) of the
+ * work-item's nk vectors, added to Zs and Vc; badv: the vectors' lanes for the exact rule. */
+NLM_INLINE void nlm_tile_taps(const floatN *ring, __global const float *u,
+                              __global const float *guides, __global const float *B,
+                              floatN (*sbk)[NLM_NGA], floatN (*gsk)[NLM_NGA],
+                              intN *badv, int gslot, int y, int yq, int x, int r0, int nk, int dy,
+                              int R, int H, int W, floatN *Zs, floatN (*Vc)[NC])
+{
+    for (int dx = -R; dx <= R; ++dx) {
+        if (dx == 0 && dy == 0) continue;
+        if (!nlm_in_window(dy, dx, R)) continue;
+        floatN dv[NLM_NV];
+        nlm_tile_dv(ring, dx + R, r0, dv);
+        for (int k = 0; k < NLM_M; ++k) {
+            if (k >= nk) break;
+            const int x0 = x + k * VW;
+            intN bad = badv[k];
+            if (x0 - R >= 0 && x0 + VW - 1 + R < W)
+                nlm_add_tap(nlm_tile_row_sum(dv, k), 0, NLM_PLAIN, u, guides, B, sbk[k], gsk[k],
+                            &bad, gslot, y, yq, x0, x0 + dx, H, W, &Zs[k], Vc[k]);
+            else
+                nlm_add_tap(nlm_tile_row_sum(dv, k), 0, NLM_CLAMPED, u, guides, B, sbk[k],
+                            gsk[k], &bad, gslot, y, yq, x0, x0 + dx, H, W, &Zs[k], Vc[k]);
+            badv[k] = bad;
+        }
+    }
+}
+
+/* Vector k's taps of row dy again by the exact rule, from the sums Zs = Z0, Vc = V0 (rare). */
+NLM_INLINE void nlm_tile_exact(const floatN *ring, __global const float *u,
+                               __global const float *guides, __global const float *B, int gslot,
+                               int y, int yq, int x0, int k, int r0, int dy, int R, int H, int W,
+                               floatN *Zs, floatN *Vc)
+{
+    intN bad = (intN)(0);   /* not read: the exact rule marks nothing */
+    for (int dx = -R; dx <= R; ++dx) {
+        if (dx == 0 && dy == 0) continue;
+        if (!nlm_in_window(dy, dx, R)) continue;
+        floatN dv[NLM_NV];
+        nlm_tile_dv(ring, dx + R, r0, dv);
+        nlm_add_tap(nlm_tile_row_sum(dv, k), 1, NLM_CLAMPED, u, guides, B, 0, 0, &bad, gslot, y,
+                    yq, x0, x0 + dx, H, W, Zs, Vc);
+    }
+}
+
+/* Output row y of the work-item for the taps of row dy, once the ring holds its rows y - F ..
+ * y + F (from ring row r0): the sums Z and V read, the taps added, the sums stored. */
+NLM_INLINE void nlm_tile_row(const floatN *ring, __global const float *u,
+                             __global const float *guides, __global const float *B,
+                             __global float *Z, __global float *V, int gslot, int y, int x,
+                             int r0, int nk, int dy, int R, int H, int W)
+{
+    const int yq = y + dy;
+    floatN Zs[NLM_M], Z0[NLM_M], Vc[NLM_M][NC], V0[NLM_M][NC];
+    floatN sbk[NLM_M][NLM_NGA], gsk[NLM_M][NLM_NGA];
+    intN badv[NLM_M];
+    for (int k = 0; k < NLM_M; ++k) {
+        const int x0 = min(x + k * VW, W - 1);   /* a vector past the row: unused */
+        Z0[k] = Zs[k] = lanes_clamped(Z + PIX(0, y, 0, H, W), x0, W);
+        for (int c = 0; c < NC; ++c)
+            V0[k][c] = Vc[k][c] = lanes_clamped(V + PIX(c, y, 0, H, W), x0, W);
+        badv[k] = (intN)(0);
+#if NG > 0
+        nlm_load_guides(guides, B, gslot, y, x0, H, W, sbk[k], gsk[k]);
+#endif
+    }
+    nlm_tile_taps(ring, u, guides, B, sbk, gsk, badv, gslot, y, yq, x, r0, nk, dy, R, H, W, Zs,
+                  Vc);
+    for (int k = 0; k < nk; ++k) {
+        const int x0 = x + k * VW;
+        if (lanes_any(badv[k])) {   /* rare: this vector's row of taps by the exact rule */
+            Zs[k] = Z0[k];
+            for (int c = 0; c < NC; ++c) Vc[k][c] = V0[k][c];
+            nlm_tile_exact(ring, u, guides, B, gslot, y, yq, x0, k, r0, dy, R, H, W, &Zs[k],
+                           Vc[k]);
+        }
+        lanes_store(Z + PIX(0, y, 0, H, W), x0, W, Zs[k]);
+        for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x0, W, Vc[k][c]);
+    }
+}
 
 __kernel void nlm_tile(__global const float *u, __global const float *sd,
                        __global const float *scale, __global const float *guides,
@@ -567,121 +753,20 @@ __kernel void nlm_tile(__global const float *u, __global const float *sd,
     const int ty1 = min(H, ty0 + NLM_TH);
     /* the vectors with pixels on the row, and the ring vectors their row sums read */
     const int nk = min(NLM_M, (W - x + VW - 1) / VW), nj = nk + (NLM_NV - NLM_M);
-    const float inv_area = 1.0f / (float)((2 * F + 1) * (2 * F + 1));
-    const intN lane = lanes_iota();
-    floatN ring[(2 * MAX_SEARCH + 1) * (2 * F + 1) * NLM_NV];
-    floatN up[NDC], sp[NDC], cp[NDC];
+    floatN ring[NLM_RING_SIZE];
     /* a row's last work-item: its vectors past the row are neither computed nor used (0) */
     for (int o = 0; o < 2 * R + 1; ++o)
         for (int t = 0; t < 2 * F + 1; ++t)
-            for (int j = nj; j < NLM_NV; ++j) NLM_RING(o, t, j) = (floatN)(0.0f);
+            for (int j = nj; j < NLM_NV; ++j) ring[nlm_ring(o, t, j)] = (floatN)(0.0f);
     for (int dy = -R; dy <= R; ++dy) {
         for (int v = ty0 - F; v < ty1 + F; ++v) {
-            /* the distances of row clamp(v) (as the D plane holds them) into ring row r */
-            const int y = clamp_index(v, H), yq = clamp_index(y + dy, H);
-            const int r = (v - (ty0 - F)) % (2 * F + 1);
-            for (int j = 0; j < NLM_NV; ++j) {
-                if (j >= nj) break;
-                const int xs = x - F + j * VW;
-                if (xs - R >= 0 && xs + VW - 1 + R < W) {
-                    for (int c = 0; c < NDC; ++c) {
-                        const size_t rp = PIX(c, y, 0, H, W);
-                        up[c] = lanes_load(u + rp, xs);
-                        sp[c] = lanes_load(sd + rp, xs);
-                        cp[c] = lanes_load(scale + rp, xs);
-                    }
-                    for (int dx = -R; dx <= R; ++dx) {
-                        if (!NLM_IN_WINDOW(dy, dx) || (dx == 0 && dy == 0)) continue;
-                        NLM_D_BEGIN
-                        _Pragma("unroll") for (int c = 0; c < NDC; ++c) {
-                            const size_t rq = PIX(c, yq, 0, H, W);
-                            NLM_D_ADD(c, nlm_term(up[c], sp[c], cp[c], lanes_load(u + rq, xs + dx),
-                                                  lanes_load(sd + rq, xs + dx),
-                                                  lanes_load(scale + rq, xs + dx), k2))
-                        }
-                        NLM_RING(dx + R, r, j) = NLM_D_END;
-                    }
-                } else {   /* a row's first and last vectors: per-lane clamped pixels */
-                    for (int c = 0; c < NDC; ++c) {
-                        const size_t rp = PIX(c, y, 0, H, W);
-                        up[c] = lanes_clamped(u + rp, xs, W);
-                        sp[c] = lanes_clamped(sd + rp, xs, W);
-                        cp[c] = lanes_clamped(scale + rp, xs, W);
-                    }
-                    for (int dx = -R; dx <= R; ++dx) {
-                        if (!NLM_IN_WINDOW(dy, dx) || (dx == 0 && dy == 0)) continue;
-                        NLM_D_BEGIN
-                        _Pragma("unroll") for (int c = 0; c < NDC; ++c) {
-                            const size_t rq = PIX(c, yq, 0, H, W);
-                            NLM_D_ADD(c, nlm_term(up[c], sp[c], cp[c],
-                                                  nlm_offset_clamped(u + rq, xs, dx, W),
-                                                  nlm_offset_clamped(sd + rq, xs, dx, W),
-                                                  nlm_offset_clamped(scale + rq, xs, dx, W), k2))
-                        }
-                        NLM_RING(dx + R, r, j) = NLM_D_END;
-                    }
-                }
-            }
-            /* output row y - F once its rows up to y + F are in the ring */
+            nlm_tile_ring_row(ring, u, sd, scale, v, x, (v - (ty0 - F)) % (2 * F + 1), nj, dy, R,
+                              k2, H, W);
+            /* output row v - F once its rows up to v are in the ring (ring row of v - 2 F: r0) */
             const int yo = v - F;
-            if (yo < ty0) continue;
-            {
-                const int y = yo, yq = y + dy;
-                if (yq < 0 || yq >= H) continue;
-                const int r0 = (yo - ty0) % (2 * F + 1);   /* ring row of yo - F */
-                floatN Zs[NLM_M], Z0[NLM_M], Vc[NLM_M][NC], V0[NLM_M][NC];
-                intN badv[NLM_M];
-#if NG > 0
-                floatN sbk[NLM_M][NG], gsk[NLM_M][NG];
-#endif
-                for (int k = 0; k < NLM_M; ++k) {
-                    const int x0 = min(x + k * VW, W - 1);   /* a vector past the row: unused */
-                    Z0[k] = Zs[k] = lanes_clamped(Z + PIX(0, y, 0, H, W), x0, W);
-                    for (int c = 0; c < NC; ++c)
-                        V0[k][c] = Vc[k][c] = lanes_clamped(V + PIX(c, y, 0, H, W), x0, W);
-                    badv[k] = (intN)(0);
-#if NG > 0
-                    for (int g = 0; g < NG; ++g) {
-                        sbk[k][g] = sqrt(lanes_clamped(B + PIX(g, y, 0, H, W), x0, W));
-                        gsk[k][g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x0, W)
-                                    * sbk[k][g];
-                    }
-#endif
-                }
-                for (int dx = -R; dx <= R; ++dx) {
-                    if (dx == 0 && dy == 0) continue;
-                    if (!NLM_IN_WINDOW(dy, dx)) continue;
-                    NLM_TILE_DV(dx + R)
-                    for (int k = 0; k < NLM_M; ++k) {
-                        if (k >= nk) break;
-                        const int x0 = x + k * VW;
-#if NG > 0
-                        const floatN *sb = sbk[k], *gs = gsk[k];
-#endif
-                        intN bad = badv[k];
-                        if (x0 - R >= 0 && x0 + VW - 1 + R < W)
-                            NLM_TILE_TAP(NLM_LOAD_INSIDE, NLM_FEATURE_FAST, 1)
-                        else
-                            NLM_TILE_TAP(NLM_LOAD_CLAMPED, NLM_FEATURE_FAST, 0)
-                        badv[k] = bad;
-                    }
-                }
-                for (int k = 0; k < nk; ++k) {
-                    const int x0 = x + k * VW;
-                    if (lanes_any(badv[k])) {   /* rare: this vector's row of taps by the exact rule */
-                        Zs[k] = Z0[k];
-                        for (int c = 0; c < NC; ++c) Vc[k][c] = V0[k][c];
-                        for (int dx = -R; dx <= R; ++dx) {
-                            if (dx == 0 && dy == 0) continue;
-                            if (!NLM_IN_WINDOW(dy, dx)) continue;
-                            NLM_TILE_DV(dx + R)
-                            NLM_TILE_TAP(NLM_LOAD_CLAMPED, NLM_FEATURE_EXACT, 0)
-                        }
-                    }
-                    lanes_store(Z + PIX(0, y, 0, H, W), x0, W, Zs[k]);
-                    for (int c = 0; c < NC; ++c) lanes_store(V + PIX(c, y, 0, H, W), x0, W, Vc[k][c]);
-                }
-            }
+            if (yo < ty0 || yo + dy < 0 || yo + dy >= H) continue;
+            nlm_tile_row(ring, u, guides, B, Z, V, gslot, yo, x, (yo - ty0) % (2 * F + 1), nk, dy,
+                         R, H, W);
         }
     }
 }

@@ -157,6 +157,13 @@ __kernel void spatial_filter(SF_ARGS)
 #endif
 #include "lanes.h"
 
+/* Called once each per tap: inlined, as the one body they were written in. */
+#if defined(__clang__)
+#define SF_INLINE inline __attribute__((always_inline))
+#else
+#define SF_INLINE inline
+#endif
+
 /* The limit weight: 1 inside [lo, hi] away from the ends, x^2-shaped over the outer 10 %
  * (x = 0.05 + 0.95 * position in the band), 0 outside (a NaN bound gives 1). */
 inline floatN sf_soft_step(floatN x, floatN lo, floatN hi)
@@ -172,6 +179,139 @@ inline floatN sf_soft_step(floatN x, floatN lo, floatN hi)
     return select(r, (floatN)(0.0f), (x < lo) | (x > hi));
 }
 
+/* Pixel i's values, read once per work-item (se2: TEXTURE's var / n). */
+typedef struct {
+    floatN mu, var, rng, cnt, s, se2;
+    intN live;
+} sf_centre;
+
+/* The running log-sum-exp: weights stay relative to the largest exponent seen, so a window whose
+ * weights all lie below the float32 range still normalises correctly. */
+typedef struct {
+    floatN m, Z, V;
+} sf_sums;
+
+SF_INLINE sf_centre sf_load_centre(__global const float *stats, __global const float *blend,
+                                       size_t plane, size_t row, int x, int W, float beta)
+{
+    sf_centre p;
+#if MU_BLEND
+    p.mu = lanes_clamped(blend + row, x, W);
+#else
+    p.mu = lanes_clamped(stats + plane + row, x, W);
+#endif
+    p.var = lanes_clamped(stats + 2 * plane + row, x, W);
+    p.rng = lanes_clamped(stats + 4 * plane + row, x, W) - lanes_clamped(stats + 3 * plane + row, x, W);
+    p.cnt = lanes_clamped(stats + row, x, W);
+    p.live = (p.var > 0.0f) & (p.cnt > 0.0f);
+#if TEXTURE
+    p.se2 = p.var / fmax(p.cnt, 1.0f);
+#else
+    p.se2 = (floatN)(0.0f);
+#endif
+    p.s = sqrt(p.var) * (1.0f + beta);   /* pixel i's widened deviation */
+    return p;
+}
+
+/* The exponent's penalty of neighbour j (pixels xj .. of row yj): with guides the guide
+ * distance (features that differ make every sample of j count less), with TEXTURE the texture
+ * term (means apart by more than their own noise are different surface); 0 without either. */
+SF_INLINE floatN sf_penalty(__global const float *guides, __constant float *gscale,
+                                int gslot, int yj, int xj, int H, int W, const floatN *g_i,
+                                floatN dmu, float inv_kappa, floatN se2_i, floatN var_j,
+                                floatN cnt_j)
+{
+    floatN Dg = (floatN)(0.0f);
+#if NG > 0
+    for (int g = 0; g < NG; ++g) {
+        floatN d = lanes_clamped(guides + RING(gslot, g, yj, 0, NG, H, W), xj, W) - g_i[g];
+        d = select((floatN)(0.0f), d * gscale[g], lanes_finite(d));   /* unknown: adds 0 */
+        Dg += d * d;
+    }
+#endif
+#if TEXTURE
+    const floatN u = dmu * inv_kappa / sqrt(se2_i + var_j / fmax(cnt_j, 1.0f));
+    const floatN q = u * u;
+    Dg += select(0.5f * q * q, (floatN)(0.0f), dmu == 0.0f);
+#endif
+    return Dg;
+}
+
+/* Neighbour j's NS samples (row rj of the planes, pixels xj ..) added to the sums, in slot
+ * order, for the lanes ok_j; A: its range term, Dg its penalty, mu_j .. hi_j its stats. */
+SF_INLINE void sf_add_samples(__global const float *samples, __global const uchar *valid,
+                                  size_t plane, size_t rj, int yj, int xj, int H, int W,
+                                  intN ok_j, const sf_centre *ci, floatN mu_j, floatN sig_j,
+                                  floatN lo_j, floatN hi_j, intN use_limit, floatN A, floatN Dg,
+                                  float alpha, sf_sums *acc)
+{
+    const float keep = 1.0f - alpha;
+    const intN A0 = A == 0.0f;
+    for (int s = 0; s < NS; ++s) {
+        const floatN a = lanes_clamped(samples + (size_t)s * plane + rj, xj, W);
+        const intN ok = ok_j & lanes_mask_clamped(valid + PIX(s, yj, 0, H, W), xj, W) & lanes_finite(a);
+        const floatN zi = (a - ci->mu) / ci->s;
+        const floatN zj = (a - mu_j) / sig_j;
+        const floatN S = exp(-0.5f * (zi * zi + zj * zj));
+        const floatN contrib = fma(S, (floatN)(keep), (floatN)(alpha));
+        const floatN L = select((floatN)(1.0f), sf_soft_step(a, lo_j, hi_j), use_limit);
+#if NG > 0 || TEXTURE
+        const floatN e = select(-(A / (contrib * L)), (floatN)(0.0f), A0) - Dg;
+#else
+        const floatN e = select(-(A / (contrib * L)), (floatN)(0.0f), A0);
+#endif
+        const intN use = ok & (e > -INFINITY);   /* weight 0, or NaN counted as 0 */
+        const floatN d = e - acc->m;
+        const floatN q = exp(-fabs(d));
+        const floatN dev = a - ci->mu;
+        const intN up = d > 0.0f;
+        const floatN Zn = select(acc->Z + q, fma(acc->Z, q, (floatN)(1.0f)), up);
+        const floatN Vn = select(fma(dev, q, acc->V), fma(acc->V, q, dev), up);
+        acc->Z = select(acc->Z, Zn, use);
+        acc->V = select(acc->V, Vn, use);
+        acc->m = select(acc->m, e, use & up);
+    }
+}
+
+/* Tap (dy, dx), neighbour j at pixels xj .. of row yj (lanes inx), added to the sums; Gd its
+ * distance weight. */
+SF_INLINE void sf_add_neighbour(__global const float *samples, __global const uchar *valid,
+                                    __global const float *stats, __global const float *blend,
+                                    __global const float *guides, __constant float *gscale,
+                                    int gslot, float inv_kappa, float alpha, float Gd, int c,
+                                    int yj, int xj, intN inx, int H, int W, size_t plane,
+                                    const sf_centre *ci, const floatN *g_i, sf_sums *acc)
+{
+    const size_t rj = PIX(c, yj, 0, H, W);
+    const floatN var_j = lanes_clamped(stats + 2 * plane + rj, xj, W);
+    const floatN cnt_j = lanes_clamped(stats + rj, xj, W);
+    /* zero variance: no weights (NaN in the C++) */
+    const intN ok_j = inx & ci->live & (var_j > 0.0f) & (cnt_j > 0.0f);
+    if (!lanes_any(ok_j)) return;
+#if MU_BLEND
+    const floatN mu_j = lanes_clamped(blend + rj, xj, W);
+#else
+    const floatN mu_j = lanes_clamped(stats + plane + rj, xj, W);
+#endif
+    const floatN lo_j = lanes_clamped(stats + 3 * plane + rj, xj, W);
+    const floatN hi_j = lanes_clamped(stats + 4 * plane + rj, xj, W);
+    const floatN sig_j = sqrt(var_j);
+    const floatN rng_j = hi_j - lo_j;
+    const floatN dmu = mu_j - ci->mu;
+    /* t^2 = B / sigma_j^2 without forming a value^4 product that leaves float range. */
+#if AGGRESSIVE
+    const floatN t = select(dmu / sig_j * (rng_j - ci->rng), (floatN)(0.0f),
+                            (dmu == 0.0f) | (rng_j == ci->rng));
+#else
+    const floatN t = select(dmu / sig_j, (floatN)(0.0f), dmu == 0.0f);
+#endif
+    const floatN A = t * t / Gd;
+    const floatN Dg = sf_penalty(guides, gscale, gslot, yj, xj, H, W, g_i, dmu, inv_kappa,
+                                 ci->se2, var_j, cnt_j);
+    sf_add_samples(samples, valid, plane, rj, yj, xj, H, W, ok_j, ci, mu_j, sig_j, lo_j, hi_j,
+                   cnt_j > 2.0f, A, Dg, alpha, acc);
+}
+
 __kernel void spatial_filter(SF_ARGS)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), c = get_global_id(2);
@@ -179,32 +319,17 @@ __kernel void spatial_filter(SF_ARGS)
     const int K = 2 * RAD + 1;
     const size_t plane = (size_t)C * H * W;
     const size_t row = PIX(c, y, 0, H, W);
-#if MU_BLEND
-    const floatN mu_i = lanes_clamped(blend + row, x, W);
-#else
-    const floatN mu_i = lanes_clamped(stats + plane + row, x, W);
-#endif
-    const floatN var_i = lanes_clamped(stats + 2 * plane + row, x, W);
-    const floatN rng_i = lanes_clamped(stats + 4 * plane + row, x, W) - lanes_clamped(stats + 3 * plane + row, x, W);
-    const floatN cnt_i = lanes_clamped(stats + row, x, W);
-    const intN live = (var_i > 0.0f) & (cnt_i > 0.0f);
-#if TEXTURE
-    const floatN se2_i = var_i / fmax(cnt_i, 1.0f);
-#endif
-    const floatN s_i = sqrt(var_i) * (1.0f + beta);   /* pixel i's widened deviation */
-    const float keep = 1.0f - alpha;
+    const sf_centre ci = sf_load_centre(stats, blend, plane, row, x, W, beta);
+    floatN g_i[NG > 0 ? NG : 1];   /* without guides: declared, never read */
 #if NG > 0
-    floatN g_i[NG];
     for (int g = 0; g < NG; ++g)
         g_i[g] = lanes_clamped(guides + RING(gslot, g, y, 0, NG, H, W), x, W);
 #endif
 #if EDGE_SKIP
     const intN lane = lanes_iota();
 #endif
-    /* Running log-sum-exp: weights stay relative to the largest exponent seen, so a window whose
-     * weights all lie below the float32 range still normalises correctly. */
-    floatN m = (floatN)(-INFINITY), Z = (floatN)(0.0f), V = (floatN)(0.0f);
-    if (lanes_any(live)) {
+    sf_sums acc = {(floatN)(-INFINITY), (floatN)(0.0f), (floatN)(0.0f)};
+    if (lanes_any(ci.live)) {
         for (int dy = -RAD; dy <= RAD; ++dy) {
             int yj = y + dy;
 #if EDGE_SKIP
@@ -212,7 +337,6 @@ __kernel void spatial_filter(SF_ARGS)
 #else
             yj = clamp_index(yj, H);
 #endif
-            const size_t rj = PIX(c, yj, 0, H, W);
             for (int dx = -RAD; dx <= RAD; ++dx) {
                 if (dx == 0 && dy == 0) continue;     /* centre skipped: it would bias the deviations */
                 const int xj = x + dx;
@@ -221,78 +345,14 @@ __kernel void spatial_filter(SF_ARGS)
 #else
                 const intN inx = (intN)(LANES_TRUE);   /* the clamped loads are the clamped taps */
 #endif
-                const floatN var_j = lanes_clamped(stats + 2 * plane + rj, xj, W);
-                const floatN cnt_j = lanes_clamped(stats + rj, xj, W);
-                /* zero variance: no weights (NaN in the C++) */
-                const intN ok_j = inx & live & (var_j > 0.0f) & (cnt_j > 0.0f);
-                if (!lanes_any(ok_j)) continue;
-#if MU_BLEND
-                const floatN mu_j = lanes_clamped(blend + rj, xj, W);
-#else
-                const floatN mu_j = lanes_clamped(stats + plane + rj, xj, W);
-#endif
-                const floatN lo_j = lanes_clamped(stats + 3 * plane + rj, xj, W);
-                const floatN hi_j = lanes_clamped(stats + 4 * plane + rj, xj, W);
-                const floatN sig_j = sqrt(var_j);
-                const floatN rng_j = hi_j - lo_j;
-                const floatN dmu = mu_j - mu_i;
-                /* t^2 = B / sigma_j^2 without forming a value^4 product that leaves float range. */
-#if AGGRESSIVE
-                const floatN t = select(dmu / sig_j * (rng_j - rng_i), (floatN)(0.0f),
-                                        (dmu == 0.0f) | (rng_j == rng_i));
-#else
-                const floatN t = select(dmu / sig_j, (floatN)(0.0f), dmu == 0.0f);
-#endif
-                const floatN A = t * t / G[(dy + RAD) * K + (dx + RAD)];
-                const intN A0 = A == 0.0f;
-                floatN Dg = (floatN)(0.0f);
-#if NG > 0
-                /* Guide distance, once per neighbour: features that differ make every sample of j
-                 * count less. */
-                for (int g = 0; g < NG; ++g) {
-                    floatN d = lanes_clamped(guides + RING(gslot, g, yj, 0, NG, H, W), xj, W) - g_i[g];
-                    d = select((floatN)(0.0f), d * gscale[g], lanes_finite(d));   /* unknown: adds 0 */
-                    Dg += d * d;
-                }
-#endif
-#if TEXTURE
-                /* Texture: means apart by more than their own noise are different surface. */
-                {
-                    const floatN u = dmu * inv_kappa / sqrt(se2_i + var_j / fmax(cnt_j, 1.0f));
-                    const floatN q = u * u;
-                    Dg += select(0.5f * q * q, (floatN)(0.0f), dmu == 0.0f);
-                }
-#endif
-                const intN use_limit = cnt_j > 2.0f;
-                for (int s = 0; s < NS; ++s) {
-                    const floatN a = lanes_clamped(samples + (size_t)s * plane + rj, xj, W);
-                    const intN ok = ok_j & lanes_mask_clamped(valid + PIX(s, yj, 0, H, W), xj, W) & lanes_finite(a);
-                    const floatN zi = (a - mu_i) / s_i;
-                    const floatN zj = (a - mu_j) / sig_j;
-                    const floatN S = exp(-0.5f * (zi * zi + zj * zj));
-                    const floatN contrib = fma(S, (floatN)(keep), (floatN)(alpha));
-                    const floatN L = select((floatN)(1.0f), sf_soft_step(a, lo_j, hi_j), use_limit);
-#if NG > 0 || TEXTURE
-                    const floatN e = select(-(A / (contrib * L)), (floatN)(0.0f), A0) - Dg;
-#else
-                    const floatN e = select(-(A / (contrib * L)), (floatN)(0.0f), A0);
-#endif
-                    const intN use = ok & (e > -INFINITY);   /* weight 0, or NaN counted as 0 */
-                    const floatN d = e - m;
-                    const floatN q = exp(-fabs(d));
-                    const floatN dev = a - mu_i;
-                    const intN up = d > 0.0f;
-                    const floatN Zn = select(Z + q, fma(Z, q, (floatN)(1.0f)), up);
-                    const floatN Vn = select(fma(dev, q, V), fma(V, q, dev), up);
-                    Z = select(Z, Zn, use);
-                    V = select(V, Vn, use);
-                    m = select(m, e, use & up);
-                }
+                sf_add_neighbour(samples, valid, stats, blend, guides, gscale, gslot, inv_kappa,
+                                 alpha, G[(dy + RAD) * K + (dx + RAD)], c, yj, xj, inx, H, W,
+                                 plane, &ci, g_i, &acc);
             }
         }
     }
-    const floatN f = mu_i + V / Z;
-    const floatN res = select(mu_i, f, live & (Z > 0.0f) & lanes_finite(f));
+    const floatN f = ci.mu + acc.V / acc.Z;
+    const floatN res = select(ci.mu, f, ci.live & (acc.Z > 0.0f) & lanes_finite(f));
     lanes_store(out + row, x, W, res);
 }
 #endif

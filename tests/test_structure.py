@@ -140,3 +140,90 @@ def test_no_function_over_80_lines_outside_the_references():
                     long.add(f"{f.relative_to(HOST)}:{node.name}")
     assert long <= LONG_ALLOWED, f"functions over {MAX_LINES} lines: {sorted(long - LONG_ALLOWED)}"
     assert LONG_ALLOWED <= long, f"split now, drop from LONG_ALLOWED: {sorted(LONG_ALLOWED - long)}"
+
+
+# ---- kernels/: the same bound on the OpenCL C sources (issue 30) ----
+KERNELS = ROOT / "kernels"
+# Kernel functions still over MAX_LINES (a shrinking list, as LONG_ALLOWED): acceptance_item,
+# temporal_blend and temporal_gather are being split in another branch (issue 30 item 4).
+KERNEL_LONG_ALLOWED = {"acceptance.cl:acceptance_item", "temporal_blend.cl:temporal_blend",
+                       "temporal_gather.cl:temporal_gather"}
+
+
+def _blank_comments_and_directives(src: str) -> str:
+    """The source with comments and preprocessor lines (with their continuations) blanked,
+    newlines kept, so that braces count and line numbers stay."""
+    out, i, n = [], 0, len(src)
+    while i < n:
+        if src.startswith("/*", i):
+            j = src.find("*/", i + 2)
+            j = n if j < 0 else j + 2
+            out.append("".join(ch if ch == "\n" else " " for ch in src[i:j]))
+            i = j
+        elif src.startswith("//", i):
+            j = src.find("\n", i)
+            j = n if j < 0 else j
+            out.append(" " * (j - i))
+            i = j
+        else:
+            out.append(src[i])
+            i += 1
+    lines = "".join(out).split("\n")
+    directive = False
+    for k, line in enumerate(lines):
+        if directive or line.lstrip().startswith("#"):
+            directive = line.rstrip().endswith("\\")
+            lines[k] = ""
+    return "\n".join(lines)
+
+
+def _c_functions(src: str) -> list[tuple[str, int]]:
+    """(name, lines from the line of its name to its closing brace) of every function defined
+    at file level: a top-level brace whose preceding token is a parameter list's ')'."""
+    text = _blank_comments_and_directives(src)
+    found, depth, i = [], 0, 0
+    while i < len(text):
+        ch = text[i]
+        if ch == "{" and depth == 0 and text[:i].rstrip().endswith(")"):
+            close = len(text[:i].rstrip()) - 1
+            level, j = 0, close
+            while True:  # back to the '(' matching that ')'
+                level += {")": 1, "(": -1}.get(text[j], 0)
+                if level == 0:
+                    break
+                j -= 1
+            head = text[:j].rstrip()
+            k = len(head)
+            while k > 0 and (head[k - 1].isalnum() or head[k - 1] == "_"):
+                k -= 1
+            start = text.count("\n", 0, k) + 1
+            end, level = i, 0
+            while True:  # forward to the matching '}'
+                level += {"{": 1, "}": -1}.get(text[end], 0)
+                if level == 0:
+                    break
+                end += 1
+            found.append((head[k:], text.count("\n", 0, end) + 1 - start + 1))
+            i = end + 1
+            continue
+        depth += {"{": 1, "}": -1}.get(ch, 0)
+        i += 1
+    return found
+
+
+def test_the_kernel_function_parser_sees_functions():
+    # guards the parser itself: a macro's braces, a comment's and a struct's are not functions
+    src = ("#define M(a) { \\\n  a; }\n/* f() { */\ntypedef struct { int a; } s;\n"
+           "inline int\nf(int a,\n  int b)\n{\n  if (a) { return b; }\n  return a;\n}\n"
+           "__kernel void g(void) {}\n")
+    assert _c_functions(src) == [("f", 6), ("g", 1)]
+
+
+def test_no_kernel_function_over_80_lines():
+    long = set()
+    for f in sorted(KERNELS.glob("*.cl")) + sorted(KERNELS.glob("*.h")):
+        for name, lines in _c_functions(f.read_text()):
+            if lines > MAX_LINES:
+                long.add(f"{f.name}:{name}")
+    assert long <= KERNEL_LONG_ALLOWED, f"functions over {MAX_LINES} lines: {sorted(long - KERNEL_LONG_ALLOWED)}"
+    assert KERNEL_LONG_ALLOWED <= long, f"split now, drop from KERNEL_LONG_ALLOWED: {sorted(KERNEL_LONG_ALLOWED - long)}"
