@@ -102,28 +102,22 @@ inline floatN sw_half_min(floatN sh, floatN nh, floatN sv, floatN nv)
     return select((floatN)(0.0f), r, lanes_finite(r));
 }
 
-/* ---- the prep planes, (NPREP, H, W) float32, in this order:
+/* ---- the prep planes, (NPREP, H, W) float32. Their order and counts are the host's
+ * (quieten.stages.acceptance.PREP_PLANES), which passes each name's first plane as the build
+ * define P_<name>; plane P_DZ + j is DZ's for non-centre sample j:
  * for each slot s != r, j = s - (s > r):
- *   P_DZ(j)  d = Y_s - Y_r where both are usable, else 0
- *   P_MF(j)  1 where both are usable, else 0
+ *   DZ  d = Y_s - Y_r where both are usable, else 0
+ *   MF  1 where both are usable, else 0
  * for the centre's neighbour pairs (counted at their left / upper pixel, both pixels usable):
- *   P_UH, P_UV   1 where the horizontal / vertical pair is usable, else 0
- *   P_MAX        the larger of its usable |Y differences| (0 if neither)
- *   P_DH, P_DV   the Y difference of the usable pair, else 0
- *   P_HZ(c), P_VZ(c)  the squared difference of channel c of the usable pair, else 0 */
-#define P_DZ(j) (j)
-#define P_MF(j) (NS - 1 + (j))
-#define P_UH (2 * (NS - 1))
-#define P_UV (P_UH + 1)
-#define P_MAX (P_UH + 2)
-#define P_DH (P_UH + 3)
-#define P_DV (P_UH + 4)
-#define P_HZ(c) (P_UH + 5 + (c))
-#define P_VZ(c) (P_UH + 5 + NCW + (c))
-#ifndef NPREP
-#error "NPREP (the prep planes' count) is a build define: quieten.stages.acceptance.PREP_PLANES"
+ *   UH, UV   1 where the horizontal / vertical pair is usable, else 0
+ *   MAX      the larger of its usable |Y differences| (0 if neither)
+ *   DH, DV   the Y difference of the usable pair, else 0
+ * for each weighting channel c:
+ *   HZ, VZ   the squared difference of channel c of the usable pair, else 0 */
+#if !defined(P_DZ) || !defined(P_VZ) || !defined(NPREP)
+#error "the prep planes' indices (P_<name>, NPREP) are build defines: quieten.stages.acceptance"
 #endif
-typedef char nprep_fits_the_layout[(NPREP == P_VZ(NCW)) ? 1 : -1];
+typedef char nprep_ends_with_the_vz_planes[(NPREP == P_VZ + NCW) ? 1 : -1];
 
 __kernel void acceptance_prep(__global const float *samples, __global const float *luma,
                               __global const uchar *luma_ok, __global float *prep, const int H,
@@ -140,8 +134,8 @@ __kernel void acceptance_prep(__global const float *samples, __global const floa
         const int j = s - (s > r);
         const intN m2 = ur & lanes_mask_or_zero(luma_ok + PIX(s, y, 0, H, W), x, W);
         const floatN d = lanes_or_zero(luma + PIX(s, y, 0, H, W), x, W) - yr;
-        lanes_store(SW_PLANE(P_DZ(j), y), x, W, select((floatN)(0.0f), d, m2));
-        lanes_store(SW_PLANE(P_MF(j), y), x, W, select((floatN)(0.0f), (floatN)(1.0f), m2));
+        lanes_store(SW_PLANE(P_DZ + j, y), x, W, select((floatN)(0.0f), d, m2));
+        lanes_store(SW_PLANE(P_MF + j, y), x, W, select((floatN)(0.0f), (floatN)(1.0f), m2));
     }
     const intN uh = ur & lanes_mask_or_zero(luma_ok + PIX(r, y, 0, H, W), x + 1, W);
     const floatN dh = lanes_or_zero(luma + PIX(r, y, 0, H, W), x + 1, W) - yr;
@@ -164,39 +158,31 @@ __kernel void acceptance_prep(__global const float *samples, __global const floa
         const floatN eh = lanes_or_zero(row, x + 1, W) - v0;
         floatN ev = (floatN)(0.0f);
         if (y + 1 < H) ev = lanes_or_zero(row + W, x, W) - v0;
-        lanes_store(SW_PLANE(P_HZ(c), y), x, W, select((floatN)(0.0f), eh * eh, uh));
-        lanes_store(SW_PLANE(P_VZ(c), y), x, W, select((floatN)(0.0f), ev * ev, uv));
+        lanes_store(SW_PLANE(P_HZ + c, y), x, W, select((floatN)(0.0f), eh * eh, uh));
+        lanes_store(SW_PLANE(P_VZ + c, y), x, W, select((floatN)(0.0f), ev * ev, uv));
     }
 #undef SW_PLANE
 }
 
-/* ---- the row planes, (NROW, H, W) float32: per pixel, over its box row x - BOX .. x + BOX (taps
- * in dx order, taps off the image 0):
- *   R_N(j), R_S(j)   the sums of P_MF(j) and of P_DZ(j)
- *   R_E(j)           the row's exponent: the power of two just above its largest |P_DZ(j)|
- *                    (sw_exp2_above) as a float, -inf where that is 0, +inf where not finite
- *   R_Q(j)           the sum of the squares of P_DZ(j) / 2^R_E(j) (each in [0, 1))
- *   R_UH, R_UV       the sums of P_UH and of P_UV
- *   R_EY             the exponent of the row's largest P_MAX (as R_E)
- *   R_QH, R_QV       the sums of the squares of P_DH and of P_DV over 2^R_EY
- *   R_HZ(c), R_VZ(c) the sums of P_HZ(c) and of P_VZ(c)
- * A box's sum of squares over its largest scale 2^e is then the sum over its rows of R_Q times
- * 2^(2 (R_E - e)), powers of two (exact), so the box loops take 2 BOX + 1 row taps. */
-#define R_N(j) (j)
-#define R_S(j) (NS - 1 + (j))
-#define R_E(j) (2 * (NS - 1) + (j))
-#define R_Q(j) (3 * (NS - 1) + (j))
-#define R_UH (4 * (NS - 1))
-#define R_UV (R_UH + 1)
-#define R_EY (R_UH + 2)
-#define R_QH (R_UH + 3)
-#define R_QV (R_UH + 4)
-#define R_HZ(c) (R_UH + 5 + (c))
-#define R_VZ(c) (R_UH + 5 + NCW + (c))
-#ifndef NROW
-#error "NROW (the row planes' count) is a build define: quieten.stages.acceptance.ROW_PLANES"
+/* ---- the row planes, (NROW, H, W) float32 (order, counts and the R_<name> defines: the host's
+ * ROW_PLANES, as the prep planes): per pixel, over its box row x - BOX .. x + BOX (taps in dx
+ * order, taps off the image 0), for each non-centre sample j:
+ *   N, S     the sums of its MF and of its DZ prep planes
+ *   E        the row's exponent: the power of two just above its largest |DZ| (sw_exp2_above)
+ *            as a float, -inf where that is 0, +inf where not finite
+ *   Q        the sum of the squares of DZ / 2^E (each in [0, 1))
+ * single:
+ *   UH, UV   the sums of the UH and of the UV prep planes
+ *   EY       the exponent of the row's largest MAX (as E)
+ *   QH, QV   the sums of the squares of DH and of DV over 2^EY
+ * for each weighting channel c:
+ *   HZ, VZ   the sums of its HZ and of its VZ prep planes
+ * A box's sum of squares over its largest scale 2^e is then the sum over its rows of Q times
+ * 2^(2 (E - e)), powers of two (exact), so the box loops take 2 BOX + 1 row taps. */
+#if !defined(R_N) || !defined(R_VZ) || !defined(NROW)
+#error "the row planes' indices (R_<name>, NROW) are build defines: quieten.stages.acceptance"
 #endif
-typedef char nrow_fits_the_layout[(NROW == R_VZ(NCW)) ? 1 : -1];
+typedef char nrow_ends_with_the_vz_planes[(NROW == R_VZ + NCW) ? 1 : -1];
 
 /* The exponent of a row or box maximum m >= 0 as a float: -inf for 0, +inf if not finite. */
 inline floatN sw_exponent(floatN m)
@@ -245,16 +231,16 @@ inline floatN sw_pow2_between(floatN e, floatN emax)
 #define SW_SAME(v) (v)
 #define SW_ROWS(LOAD)                                                                          \
     for (int j = 0; j < NS - 1; ++j) {                                                         \
-        SW_ROW_SUM(LOAD, P_MF(j), R_N(j))                                                      \
-        SW_ROW_SUM(LOAD, P_DZ(j), R_S(j))                                                      \
-        SW_ROW_SQUARES(LOAD, P_DZ(j), fabs, R_E(j), P_DZ(j), R_Q(j), P_DZ(j), R_Q(j), 0)       \
+        SW_ROW_SUM(LOAD, P_MF + j, R_N + j)                                                    \
+        SW_ROW_SUM(LOAD, P_DZ + j, R_S + j)                                                    \
+        SW_ROW_SQUARES(LOAD, P_DZ + j, fabs, R_E + j, P_DZ + j, R_Q + j, P_DZ + j, R_Q + j, 0) \
     }                                                                                          \
     SW_ROW_SUM(LOAD, P_UH, R_UH)                                                               \
     SW_ROW_SUM(LOAD, P_UV, R_UV)                                                               \
     SW_ROW_SQUARES(LOAD, P_MAX, SW_SAME, R_EY, P_DH, R_QH, P_DV, R_QV, 1)                      \
     for (int c = 0; c < NCW; ++c) {                                                            \
-        SW_ROW_SUM(LOAD, P_HZ(c), R_HZ(c))                                                     \
-        SW_ROW_SUM(LOAD, P_VZ(c), R_VZ(c))                                                     \
+        SW_ROW_SUM(LOAD, P_HZ + c, R_HZ + c)                                                   \
+        SW_ROW_SUM(LOAD, P_VZ + c, R_VZ + c)                                                   \
     }
 #define SW_LOAD_INSIDE(p, xx) lanes_load(p, xx)
 #define SW_LOAD_OR_ZERO(p, xx) lanes_or_zero(p, xx, W)
@@ -271,83 +257,97 @@ __kernel void acceptance_rows(__global const float *prep, __global float *rows, 
     }
 }
 
-/* The kernel's body for the work-item at (x, y); inside: every lane's box lies on the row
- * (plain loads), a constant at each of the kernel's two calls, so that each copy's box loops are
- * compiled for their case (one test per work-item, not one per load). */
-__attribute__((always_inline))
-inline void acceptance_item(__global const float *samples, __global const uchar *valid,
-                            __global const float *score, __global const float *ident,
-                            __global float *weights, __global float *centre,
-                            __global float *noise_var, __global float *conf,
-                            __global const float *luma, __global const uchar *luma_ok,
-                            __global const float *prep, __global const float *rows,
-                            const int H, const int W, const int CI, const int s0,
-                            const float kappa, const int x, const int y, const int inside)
+/* ---- acceptance's body, in steps. inside: every lane's box lies on the row (plain loads), a
+ * constant at each of the kernel's two calls, so that each copy's box loops are compiled for their
+ * case (one test per work-item, not one per load); every step is inlined into its copy. */
+#define SW_INLINE static inline __attribute__((always_inline))
+
+/* A row's VW floats (masks) at xx: plain loads inside, else 0 off the row. */
+SW_INLINE floatN sw_load(__global const float *p, int xx, int W, int inside)
+{
+    return inside ? lanes_load(p, xx) : lanes_or_zero(p, xx, W);
+}
+SW_INLINE intN sw_mask(__global const uchar *p, int xx, int W, int inside)
+{
+    return inside ? lanes_mask_load(p, xx) : lanes_mask_or_zero(p, xx, W);
+}
+
+/* Channels c0 .. c1 - 1 of the usable non-centre samples summed into fill[c] (slot order);
+ * returns how many are usable. */
+SW_INLINE intN sw_add_samples(__global const float *samples, __global const uchar *luma_ok,
+                              int H, int W, int x, int y, int inside, int c0, int c1, floatN *fill)
 {
     const int r = (NS - 1) / 2;
-    const float k2 = kappa * kappa;
-#define SW_ROW(s, yy) (luma + PIX(s, yy, 0, H, W))
-#define SW_UROW(s, yy) (luma_ok + PIX(s, yy, 0, H, W))
-#define SW_CROW(s, c, yy) (samples + RING(s, c, yy, 0, NC, H, W))
-#define SW_LOAD(p, xx) (inside ? lanes_load(p, xx) : lanes_or_zero(p, xx, W))
-#define SW_MASK(p, xx) (inside ? lanes_mask_load(p, xx) : lanes_mask_or_zero(p, xx, W))
-#define SW_TAP(p, yy, xx) SW_LOAD(prep + PIX(p, yy, 0, H, W), xx)
-#define SW_RTAP(p, yy) SW_LOAD(rows + PIX(p, yy, 0, H, W), x)
-
-    /* centre and its repair */
-    const intN ok_r = SW_MASK(SW_UROW(r, y), x);
-    floatN cen[NC];
-    floatN fill[NC];
-    intN nrep = (intN)(0);
-    for (int c = 0; c < NC; ++c) fill[c] = (floatN)(0.0f);
+    intN n = (intN)(0);
     for (int s = 0; s < NS; ++s) {
         if (s == r) continue;
-        const intN u = SW_MASK(SW_UROW(s, y), x);
-        for (int c = 0; c < NCW; ++c)
-            fill[c] += select((floatN)(0.0f), SW_LOAD(SW_CROW(s, c, y), x), u);
-        nrep += lanes_one(u);
+        const intN u = sw_mask(luma_ok + PIX(s, y, 0, H, W), x, W, inside);
+        for (int c = c0; c < c1; ++c)
+            fill[c] += select((floatN)(0.0f),
+                              sw_load(samples + RING(s, c, y, 0, NC, H, W), x, W, inside), u);
+        n += lanes_one(u);
     }
+    return n;
+}
+
+/* The repair of channel c, the mean of the usable non-centre samples (fill[c] / nf), where its
+ * sum overflowed (issue 28): again on v 2^-6 (NS <= 64 slots), exact, and back, saturating at
+ * FLT_MAX; an Inf or NaN among the samples (light AOVs) stays what the plain mean gives. */
+SW_INLINE floatN sw_repair_overflow(__global const float *samples, __global const uchar *luma_ok,
+                                    int H, int W, int x, int y, int inside, int c, floatN rep,
+                                    intN over, floatN nf)
+{
+    const int r = (NS - 1) / 2;
+    floatN fs = (floatN)(0.0f);
+    for (int s = 0; s < NS; ++s) {
+        if (s == r) continue;
+        const intN u = sw_mask(luma_ok + PIX(s, y, 0, H, W), x, W, inside);
+        fs += select((floatN)(0.0f),
+                     sw_load(samples + RING(s, c, y, 0, NC, H, W), x, W, inside) * 0x1p-6f, u);
+    }
+    return select(rep, clamp((fs / nf) * 0x1p6f, -FLT_MAX, FLT_MAX), over & lanes_finite(fs));
+}
+
+/* The centre, repaired where unusable, into cen[NC]; returns its luminance (the mean of the
+ * weighting channels) and sets *centre_ok (usable or repaired). */
+SW_INLINE floatN sw_centre(__global const float *samples, __global const uchar *luma_ok, int H,
+                           int W, int x, int y, int inside, floatN *cen, intN *centre_ok)
+{
+    const int r = (NS - 1) / 2;
+    const intN ok_r = sw_mask(luma_ok + PIX(r, y, 0, H, W), x, W, inside);
+    floatN fill[NC];
+    for (int c = 0; c < NC; ++c) fill[c] = (floatN)(0.0f);
+    const intN nrep = sw_add_samples(samples, luma_ok, H, W, x, y, inside, 0, NCW, fill);
 #if NCW < NC
     /* light AOV channels: the same mean of the same samples, summed only where a lane needs
      * it (their centre is repaired where the weighting channels' is) */
-    if (lanes_any(ok_r == 0))
-        for (int s = 0; s < NS; ++s) {
-            if (s == r) continue;
-            const intN u = SW_MASK(SW_UROW(s, y), x);
-            for (int c = NCW; c < NC; ++c)
-                fill[c] += select((floatN)(0.0f), SW_LOAD(SW_CROW(s, c, y), x), u);
-        }
+    if (lanes_any(ok_r == 0)) sw_add_samples(samples, luma_ok, H, W, x, y, inside, NCW, NC, fill);
 #endif
     const floatN nf = convert_floatN(nrep);
     floatN yc = (floatN)(0.0f);
     for (int c = 0; c < NC; ++c) {
         floatN rep = select((floatN)(0.0f), fill[c] / nf, nrep > 0);
         const intN over = (ok_r == 0) & !lanes_finite(rep);
-        if (lanes_any(over)) {
-            /* rare: the sum of samples near FLT_MAX overflowed (issue 28); again on v 2^-6
-             * (NS <= 64 slots), exact, and back, saturating at FLT_MAX */
-            floatN fs = (floatN)(0.0f);
-            for (int s = 0; s < NS; ++s) {
-                if (s == r) continue;
-                const intN u = SW_MASK(SW_UROW(s, y), x);
-                fs += select((floatN)(0.0f), SW_LOAD(SW_CROW(s, c, y), x) * 0x1p-6f, u);
-            }
-            /* an Inf or NaN among the samples (light AOVs) stays what the plain mean gives */
-            rep = select(rep, clamp((fs / nf) * 0x1p6f, -FLT_MAX, FLT_MAX),
-                         over & lanes_finite(fs));
-        }
-        cen[c] = select(rep, SW_LOAD(SW_CROW(r, c, y), x), ok_r);
+        if (lanes_any(over))   /* rare */
+            rep = sw_repair_overflow(samples, luma_ok, H, W, x, y, inside, c, rep, over, nf);
+        cen[c] = select(rep, sw_load(samples + RING(r, c, y, 0, NC, H, W), x, W, inside), ok_r);
         if (c < NCW) yc += cen[c];
     }
-    yc /= (float)NCW;
-    const intN centre_ok = ok_r | (nrep > 0);
+    *centre_ok = ok_r | (nrep > 0);
+    return yc / (float)NCW;
+}
 
-    /* robust centre: the median network on lanes */
+/* The robust centre: the median of the usable luminances (the centre's yc where centre_ok), by
+ * the median network on lanes; 0 where none is usable. */
+SW_INLINE floatN sw_median(__global const float *luma, __global const uchar *luma_ok, int H,
+                           int W, int x, int y, int inside, floatN yc, intN centre_ok)
+{
+    const int r = (NS - 1) / 2;
     floatN srt[NS];
     intN nu = (intN)(0);
     for (int s = 0; s < NS; ++s) {
-        const intN u = s == r ? centre_ok : SW_MASK(SW_UROW(s, y), x);
-        const floatN t = s == r ? yc : SW_LOAD(SW_ROW(s, y), x);
+        const intN u = s == r ? centre_ok : sw_mask(luma_ok + PIX(s, y, 0, H, W), x, W, inside);
+        const floatN t = s == r ? yc : sw_load(luma + PIX(s, y, 0, H, W), x, W, inside);
         srt[s] = select((floatN)(INFINITY), t, u);
         nu += lanes_one(u);
     }
@@ -358,121 +358,179 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
         mlo = select(mlo, srt[i], ilo == i);
         mhi = select(mhi, srt[i], ihi == i);
     }
-    const floatN ym = select((floatN)(0.0f), 0.5f * (mlo + mhi), nu > 0);
-#if HAS_REG
-    const floatN foot = lanes_ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x, y, H, W, CI);
-#endif
+    return select((floatN)(0.0f), 0.5f * (mlo + mhi), nu > 0);
+}
 
-    /* The box sums of the centre's neighbour pairs (row sums in dy order): the pair counts and,
-     * per channel, the squared differences (the spatial noise variance of the centre frame
-     * below); then the Y differences' squares divided by 2^nexp, the power of two just above
-     * their largest |difference| (the noise level of the centre's luminance, for the structure
-     * test), from the rows' sums of squares over their own powers of two. */
-    floatN nh = (floatN)(0.0f), nv = (floatN)(0.0f), eymax = (floatN)(-INFINITY);
-    floatN shc[NCW], svc[NCW];
+/* Row plane p at (x, yy). */
+SW_INLINE floatN sw_row_tap(__global const float *rows, int p, int yy, int H, int W, int x,
+                            int inside)
+{
+    return sw_load(rows + PIX(p, yy, 0, H, W), x, W, inside);
+}
+
+/* The box sums of the squares of the centre's neighbour Y differences tap by tap, as the rule
+ * states (scale 1): for lanes whose largest difference is not finite (rare). */
+SW_INLINE void sw_pair_squares_by_tap(__global const float *prep, int H, int W, int x, int y,
+                                      int inside, floatN *th, floatN *tv)
+{
+    *th = *tv = (floatN)(0.0f);
+    for (int dy = -BOX; dy <= BOX; ++dy) {
+        const int yy = y + dy;
+        if (yy < 0 || yy >= H) continue;
+        for (int dx = -BOX; dx <= BOX; ++dx) {
+            const int xx = x + dx;
+            const floatN eh = sw_load(prep + PIX(P_DH, yy, 0, H, W), xx, W, inside);
+            const floatN ev = sw_load(prep + PIX(P_DV, yy, 0, H, W), xx, W, inside);
+            *th += eh * eh;
+            *tv += ev * ev;
+        }
+    }
+}
+
+/* The box sums of the centre's neighbour pairs (row sums in dy order): the pair counts *nh, *nv
+ * and, per weighting channel, the squared differences shc[c], svc[c] (the spatial noise
+ * variance of the centre frame); then the Y differences' squares divided by 2^*nexp, the power
+ * of two just above their largest |difference|, from the rows' sums of squares over their own
+ * powers of two. Returns the noise level of the centre's luminance (for the structure test),
+ * scaled by 2^(-2 *nexp). */
+SW_INLINE floatN sw_pair_sums(__global const float *prep, __global const float *rows, int H,
+                              int W, int x, int y, int inside, floatN *nh, floatN *nv,
+                              floatN *shc, floatN *svc, intN *nexp)
+{
+    floatN eymax = (floatN)(-INFINITY);
+    *nh = *nv = (floatN)(0.0f);
 #pragma unroll
     for (int c = 0; c < NCW; ++c) shc[c] = svc[c] = (floatN)(0.0f);
     for (int dy = -BOX; dy <= BOX; ++dy) {
         const int yy = y + dy;
         if (yy < 0 || yy >= H) continue;
-        nh += SW_RTAP(R_UH, yy);
-        nv += SW_RTAP(R_UV, yy);
-        eymax = fmax(eymax, SW_RTAP(R_EY, yy));
+        *nh += sw_row_tap(rows, R_UH, yy, H, W, x, inside);
+        *nv += sw_row_tap(rows, R_UV, yy, H, W, x, inside);
+        eymax = fmax(eymax, sw_row_tap(rows, R_EY, yy, H, W, x, inside));
 #pragma unroll
         for (int c = 0; c < NCW; ++c) {
-            shc[c] += SW_RTAP(R_HZ(c), yy);
-            svc[c] += SW_RTAP(R_VZ(c), yy);
+            shc[c] += sw_row_tap(rows, R_HZ + c, yy, H, W, x, inside);
+            svc[c] += sw_row_tap(rows, R_VZ + c, yy, H, W, x, inside);
         }
     }
     const intN ey_finite = eymax < INFINITY;
-    const intN nexp = convert_intN(select((floatN)(0.0f), eymax, ey_finite & (eymax > -INFINITY)));
+    *nexp = convert_intN(select((floatN)(0.0f), eymax, ey_finite & (eymax > -INFINITY)));
     floatN shy = (floatN)(0.0f), svy = (floatN)(0.0f);
     for (int dy = -BOX; dy <= BOX; ++dy) {
         const int yy = y + dy;
         if (yy < 0 || yy >= H) continue;
-        const floatN f = sw_pow2_between(SW_RTAP(R_EY, yy), eymax);
-        shy += SW_RTAP(R_QH, yy) * f;
-        svy += SW_RTAP(R_QV, yy) * f;
+        const floatN f = sw_pow2_between(sw_row_tap(rows, R_EY, yy, H, W, x, inside), eymax);
+        shy += sw_row_tap(rows, R_QH, yy, H, W, x, inside) * f;
+        svy += sw_row_tap(rows, R_QV, yy, H, W, x, inside) * f;
     }
     if (lanes_any(ey_finite == 0)) {
-        /* rare: a difference that is not finite; on those lanes the squares tap by tap, as
-         * the rule states (scale 1: the power of two of a non-finite maximum) */
-        floatN th = (floatN)(0.0f), tv = (floatN)(0.0f);
-        for (int dy = -BOX; dy <= BOX; ++dy) {
-            const int yy = y + dy;
-            if (yy < 0 || yy >= H) continue;
-            for (int dx = -BOX; dx <= BOX; ++dx) {
-                const int xx = x + dx;
-                const floatN eh = SW_TAP(P_DH, yy, xx), ev = SW_TAP(P_DV, yy, xx);
-                th += eh * eh;
-                tv += ev * ev;
-            }
-        }
+        floatN th, tv;
+        sw_pair_squares_by_tap(prep, H, W, x, y, inside, &th, &tv);
         shy = select(th, shy, ey_finite);
         svy = select(tv, svy, ey_finite);
     }
-    const floatN nvy = sw_half_min(shy, nh, svy, nv);
+    return sw_half_min(shy, *nh, svy, *nv);
+}
+
+/* Count *n, sum *sd and largest row exponent *emax of d = Y_s - Y_r (non-centre sample j) over
+ * each lane's box, from the row sums (d = 0 where not both usable: adds nothing). */
+SW_INLINE void sw_box_of_sample(__global const float *rows, int H, int W, int x, int y,
+                                int inside, int j, floatN *n, floatN *sd, floatN *emax)
+{
+    *n = *sd = (floatN)(0.0f);
+    *emax = (floatN)(-INFINITY);
+    for (int dy = -BOX; dy <= BOX; ++dy) {
+        const int yy = y + dy;
+        if (yy < 0 || yy >= H) continue;
+        *n += sw_row_tap(rows, R_N + j, yy, H, W, x, inside);
+        *sd += sw_row_tap(rows, R_S + j, yy, H, W, x, inside);
+        *emax = fmax(*emax, sw_row_tap(rows, R_E + j, yy, H, W, x, inside));
+    }
+}
+
+/* The weight of non-centre slot s: its box's difference test (z2), the centre test (cq) and the
+ * structure test (q) against the centre's luminance noise nvy (scaled by 2^(-2 nexp)), times the
+ * registration weight where HAS_REG (foot: the footprint); 0 where not usable. */
+SW_INLINE floatN sw_sample_weight(__global const float *luma, __global const uchar *luma_ok,
+                                  __global const float *score, __global const float *rows,
+                                  int H, int W, int x, int y, int inside, int s, floatN ym,
+                                  floatN nvy, intN nexp, float kappa, floatN foot)
+{
+    const int r = (NS - 1) / 2, j = s - (s > r);
+    const float k2 = kappa * kappa;
+    const intN us = sw_mask(luma_ok + PIX(s, y, 0, H, W), x, W, inside);
+    const floatN ys = sw_load(luma + PIX(s, y, 0, H, W), x, W, inside);
+    floatN n, sd, emax;
+    sw_box_of_sample(rows, H, W, x, y, inside, j, &n, &sd, &emax);
+    /* Scaled squares: d, its box mean m and e are divided by 2^sexp, the power of two just
+     * above the box's largest |d|, before squaring, so that denormal-sized differences do not
+     * underflow to var = 0 (z2 = INFINITY: every sample rejected) and huge ones do not
+     * overflow. z2 and cq are ratios of squares, so the scale cancels, and powers of two
+     * rescale exactly. The box's largest |d| is not finite (emax = +inf) only where a
+     * luminance overflowed: its weight is 0. */
+    const intN e_finite = emax < INFINITY;
+    const intN sexp = convert_intN(select((floatN)(0.0f), emax, e_finite & (emax > -INFINITY)));
+    floatN sa, sb;                           /* x / 2^sexp = (x * sa) * sb */
+    sw_inv_pow2(sexp, &sa, &sb);
+    const floatN mu = sd / n;
+    const floatN m = (mu * sa) * sb;
+    floatN q2 = (floatN)(0.0f);
+    for (int dy = -BOX; dy <= BOX; ++dy) {
+        const int yy = y + dy;
+        if (yy < 0 || yy >= H) continue;
+        q2 += sw_row_tap(rows, R_Q + j, yy, H, W, x, inside) *
+              sw_pow2_between(sw_row_tap(rows, R_E + j, yy, H, W, x, inside), emax);
+    }
+    /* the squared deviations from the box mean: sum of d^2 less n m^2 (its cancellation costs
+     * relative eps (n + n m^2 / var), small where a weight is not ~0) */
+    const floatN dq = q2 - n * m * m;
+    const floatN dev2 = select(dq, (floatN)(0.0f), dq < 0.0f);   /* NaN stays NaN */
+    const floatN var = dev2 / (n - 1.0f);
+    const floatN e = ((ys - ym) * sa) * sb;
+    const intN vpos = var > 0.0f;
+    const floatN z2 = select(select((floatN)(INFINITY), (floatN)(0.0f), m == 0.0f),
+                             n * m * m / var, vpos);
+    const floatN cq = select(select((floatN)(INFINITY), (floatN)(0.0f), e == 0.0f),
+                             e * e / (k2 * var), vpos);
+    /* structure: q = var_true / (2 nvY_true); var and nvy carry the scales 2^(-2 sexp) and
+     * 2^(-2 nexp), put back exactly by ldexp (overflow: +inf) */
+    const floatN q = select(select((floatN)(INFINITY), (floatN)(0.0f), var == 0.0f),
+                            ldexp(var / (2.0f * nvy), 2 * (sexp - nexp)), nvy > 0.0f);
+    floatN w = sw_step(z2 / k2) * sw_step(cq) * sw_step(q / kappa);
+#if HAS_REG
+    const floatN u = sw_load(score + PIX(s, y, 0, H, W), x, W, inside) / foot;
+    w = select(w, w * exp(-0.5f * u * u), foot > 0.0f);
+#endif
+    return select((floatN)(0.0f), w, lanes_finite(w) & us & (n >= 2.0f) & e_finite);
+}
+
+SW_INLINE void acceptance_item(__global const float *samples, __global const float *score,
+                               __global const float *ident, __global float *weights,
+                               __global float *centre, __global float *noise_var,
+                               __global float *conf, __global const float *luma,
+                               __global const uchar *luma_ok, __global const float *prep,
+                               __global const float *rows, const int H, const int W,
+                               const int CI, const int s0, const float kappa, const int x,
+                               const int y, const int inside)
+{
+    const int r = (NS - 1) / 2;
+    floatN cen[NC];
+    intN centre_ok;
+    const floatN yc = sw_centre(samples, luma_ok, H, W, x, y, inside, cen, &centre_ok);
+    const floatN ym = sw_median(luma, luma_ok, H, W, x, y, inside, yc, centre_ok);
+    floatN foot = (floatN)(0.0f);
+#if HAS_REG
+    foot = lanes_ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x, y, H, W, CI);
+#endif
+    floatN nh, nv, shc[NCW], svc[NCW];
+    intN nexp;
+    const floatN nvy = sw_pair_sums(prep, rows, H, W, x, y, inside, &nh, &nv, shc, svc, &nexp);
 
     floatN s1w = (floatN)(0.0f), s2w = (floatN)(0.0f);
     for (int s = 0; s < NS; ++s) {
-        floatN w;
-        if (s == r) {
-            w = select((floatN)(0.0f), (floatN)(1.0f), centre_ok);
-        } else {
-            const int j = s - (s > r);
-            const intN us = SW_MASK(SW_UROW(s, y), x);
-            const floatN ys = SW_LOAD(SW_ROW(s, y), x);
-            /* count, mean and scaled squares of d = Y_s - Y_r over each lane's box, from the row
-             * sums (d = 0 where not both usable: adds nothing) */
-            floatN n = (floatN)(0.0f), sd = (floatN)(0.0f), emax = (floatN)(-INFINITY);
-            for (int dy = -BOX; dy <= BOX; ++dy) {
-                const int yy = y + dy;
-                if (yy < 0 || yy >= H) continue;
-                n += SW_RTAP(R_N(j), yy);
-                sd += SW_RTAP(R_S(j), yy);
-                emax = fmax(emax, SW_RTAP(R_E(j), yy));
-            }
-            /* Scaled squares: d, its box mean m and e are divided by 2^sexp, the power of two
-             * just above the box's largest |d|, before squaring, so that denormal-sized
-             * differences do not underflow to var = 0 (z2 = INFINITY: every sample rejected)
-             * and huge ones do not overflow. z2 and cq are ratios of squares, so the scale
-             * cancels, and powers of two rescale exactly. The box's largest |d| is not finite
-             * (emax = +inf) only where a luminance overflowed: its weight is 0. */
-            const intN e_finite = emax < INFINITY;
-            const intN sexp = convert_intN(select((floatN)(0.0f), emax,
-                                                  e_finite & (emax > -INFINITY)));
-            floatN sa, sb;                           /* x / 2^sexp = (x * sa) * sb */
-            sw_inv_pow2(sexp, &sa, &sb);
-            const floatN mu = sd / n;
-            const floatN m = (mu * sa) * sb;
-            floatN q2 = (floatN)(0.0f);
-            for (int dy = -BOX; dy <= BOX; ++dy) {
-                const int yy = y + dy;
-                if (yy < 0 || yy >= H) continue;
-                q2 += SW_RTAP(R_Q(j), yy) * sw_pow2_between(SW_RTAP(R_E(j), yy), emax);
-            }
-            /* the squared deviations from the box mean: sum of d^2 less n m^2 (its cancellation
-             * costs relative eps (n + n m^2 / var), small where a weight is not ~0) */
-            const floatN dq = q2 - n * m * m;
-            const floatN dev2 = select(dq, (floatN)(0.0f), dq < 0.0f);   /* NaN stays NaN */
-            const floatN var = dev2 / (n - 1.0f);
-            const floatN e = ((ys - ym) * sa) * sb;
-            const intN vpos = var > 0.0f;
-            const floatN z2 = select(select((floatN)(INFINITY), (floatN)(0.0f), m == 0.0f),
-                                     n * m * m / var, vpos);
-            const floatN cq = select(select((floatN)(INFINITY), (floatN)(0.0f), e == 0.0f),
-                                     e * e / (k2 * var), vpos);
-            /* structure: q = var_true / (2 nvY_true); var and nvy carry the scales
-             * 2^(-2 sexp) and 2^(-2 nexp), put back exactly by ldexp (overflow: +inf) */
-            const floatN q = select(select((floatN)(INFINITY), (floatN)(0.0f), var == 0.0f),
-                                    ldexp(var / (2.0f * nvy), 2 * (sexp - nexp)), nvy > 0.0f);
-            w = sw_step(z2 / k2) * sw_step(cq) * sw_step(q / kappa);
-#if HAS_REG
-            const floatN u = SW_LOAD(score + PIX(s, y, 0, H, W), x) / foot;
-            w = select(w, w * exp(-0.5f * u * u), foot > 0.0f);
-#endif
-            w = select((floatN)(0.0f), w, lanes_finite(w) & us & (n >= 2.0f) & e_finite);
-        }
+        const floatN w = s == r ? select((floatN)(0.0f), (floatN)(1.0f), centre_ok)
+            : sw_sample_weight(luma, luma_ok, score, rows, H, W, x, y, inside, s, ym, nvy, nexp,
+                               kappa, foot);
         lanes_store(weights + PIX(s, y, 0, H, W), x, W, w);
         s1w += w;
         s2w += w * w;
@@ -482,22 +540,12 @@ inline void acceptance_item(__global const float *samples, __global const uchar 
     /* spatial noise variance of the centre frame, per channel: half the smaller of the mean
      * squared horizontal and vertical neighbour differences over the box (pairs counted at
      * their left / upper pixel, both usable as gathered), from the box sums above */
-    floatN nvar_c[NCW];
-    for (int c = 0; c < NCW; ++c)
-        nvar_c[c] = sw_half_min(shc[c], nh, svc[c], nv);
-
     for (int c = 0; c < NC; ++c) {
         lanes_store(centre + PIX(c, y, 0, H, W), x, W, cen[c]);
-        if (c < NCW) lanes_store(noise_var + PIX(c, y, 0, H, W), x, W, nvar_c[c]);
+        if (c < NCW)
+            lanes_store(noise_var + PIX(c, y, 0, H, W), x, W, sw_half_min(shc[c], nh, svc[c], nv));
     }
     lanes_store(conf + PIX(0, y, 0, H, W), x, W, cf);
-#undef SW_ROW
-#undef SW_UROW
-#undef SW_CROW
-#undef SW_TAP
-#undef SW_RTAP
-#undef SW_LOAD
-#undef SW_MASK
 }
 
 __kernel void acceptance(__global const float *samples, __global const uchar *valid,
@@ -514,9 +562,9 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
     /* plain loads where the lanes' boxes stay on the row (all but a row's first and last
      * work-items), else 0 off the row */
     if (x - BOX >= 0 && x + VW - 1 + BOX < W)
-        acceptance_item(samples, valid, score, ident, weights, centre, noise_var, conf, luma,
-                        luma_ok, prep, rows, H, W, CI, s0, kappa, x, y, 1);
+        acceptance_item(samples, score, ident, weights, centre, noise_var, conf, luma, luma_ok,
+                        prep, rows, H, W, CI, s0, kappa, x, y, 1);
     else
-        acceptance_item(samples, valid, score, ident, weights, centre, noise_var, conf, luma,
-                        luma_ok, prep, rows, H, W, CI, s0, kappa, x, y, 0);
+        acceptance_item(samples, score, ident, weights, centre, noise_var, conf, luma, luma_ok,
+                        prep, rows, H, W, CI, s0, kappa, x, y, 0);
 }

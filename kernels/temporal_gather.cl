@@ -103,6 +103,129 @@ inline void tg_taps(intN x, int y, floatN ox, floatN oy, int H, int W, intN *ti,
 #endif
 }
 
+/* ---- the kernel's steps, each inlined into it. */
+#define TG_INLINE static inline __attribute__((always_inline))
+
+/* Slot R of the outputs: the centre frame's pixels, valid, score 0. */
+TG_INLINE void tg_write_centre(__global const float *values, __global float *samples,
+                               __global uchar *valid, __global float *score, int H, int W,
+                               int C, int R, int s0, int write_score, int x, int y)
+{
+    for (int c = 0; c < C; ++c)
+        lanes_store(samples + RING(R, c, y, 0, C, H, W), x, W,
+                    lanes_or_zero(values + RING(s0, c, y, 0, C, H, W), x, W));
+    lanes_store_mask(valid + PIX(R, y, 0, H, W), x, W, (intN)(LANES_TRUE));
+    if (write_score) lanes_store(score + PIX(R, y, 0, H, W), x, W, (floatN)(0.0f));
+}
+
+/* One link of a chain: the vector of ring slot sf (mask vmask where has_mask) at the chain's
+ * position, added to its offset (*ox, *oy); *alive drops lanes whose vector is masked or not
+ * finite or whose new position leaves the image. */
+TG_INLINE void tg_follow_vector(__global const float *vec, __global const uchar *vmask,
+                                int has_mask, int sf, intN xl, int y, int H, int W,
+                                intN *alive, floatN *ox, floatN *oy)
+{
+    const size_t plane = (size_t)H * (size_t)W;
+    intN ti[TG_TAPS];
+    floatN tw[TG_TAPS];
+    /* the vector at the chain's position, weights > 0 only (a lane adds +0 for the others: the
+     * sums start at +0 and never become -0, so the bits are those of skipping them) */
+    floatN vx = (floatN)(0.0f), vy = (floatN)(0.0f);
+    tg_taps(xl, y, select((floatN)(0.0f), *ox, *alive), select((floatN)(0.0f), *oy, *alive),
+            H, W, ti, tw);
+    __global const float *vb = vec + RING(sf, 0, 0, 0, 2, H, W);
+    for (int i = 0; i < TG_TAPS; ++i) {
+        const intN use = tw[i] > 0.0f;
+        if (has_mask)
+            *alive = *alive & ((use == 0) | tg_gather_mask(vmask + PIX(sf, 0, 0, H, W), ti[i]));
+        vx += select((floatN)(0.0f), tw[i] * tg_gather(vb, ti[i]), use);
+        vy += select((floatN)(0.0f), tw[i] * tg_gather(vb + plane, ti[i]), use);
+    }
+    *alive = *alive & lanes_finite(vx) & lanes_finite(vy);
+    *ox += vx;
+    *oy += vy;
+    *alive = *alive & tg_inside(xl, y, *ox, *oy, H, W);
+}
+
+#if IDENT_MODE != IDENT_NONE
+/* The identifier test at the taps (ti, tw) of ring slot st against the centre's src: drops from
+ * *alive the lanes it rejects; returns the identifier distance d (IDENT_DISTANCE: of the
+ * interpolated identifier, thr its bound, slack the per-tap one of bilinear reads; 0 for
+ * IDENT_EXACT). */
+TG_INLINE floatN tg_ident_test(__global const float *ident, int st, const intN *ti,
+                               const floatN *tw, const floatN *src, int nci, floatN thr,
+                               floatN slack, int H, int W, int CI, intN *alive)
+{
+    floatN d = (floatN)(0.0f);
+#if IDENT_MODE == IDENT_EXACT
+    for (int i = 0; i < TG_TAPS; ++i) {
+        const floatN va = tg_gather(ident + RING(st, 0, 0, 0, CI, H, W), ti[i]);
+        *alive = *alive & (((tw[i] > 0.0f) == 0) | (lanes_finite(va) & (va == src[0])));
+    }
+#elif IDENT_MODE == IDENT_DISTANCE
+    const size_t plane = (size_t)H * (size_t)W;
+    floatN acc[3] = {(floatN)(0.0f), (floatN)(0.0f), (floatN)(0.0f)};
+    for (int i = 0; i < TG_TAPS; ++i) {
+        const intN use = tw[i] > 0.0f;
+        __global const float *tap = ident + RING(st, 0, 0, 0, CI, H, W);
+#if BILINEAR
+        floatN s = (floatN)(0.0f);
+#endif
+        for (int c = 0; c < nci; ++c) {
+            const floatN t = tg_gather(tap + c * plane, ti[i]);
+            acc[c] += select((floatN)(0.0f), tw[i] * t, use);
+#if BILINEAR
+            const floatN e = t - src[c];
+            s += e * e;
+#endif
+        }
+#if BILINEAR
+        const floatN dt = select((floatN)(NAN), sqrt(s), lanes_finite(s));
+        *alive = *alive & ((use == 0) | (dt <= slack));
+#endif
+    }
+    floatN s2 = (floatN)(0.0f);
+    for (int c = 0; c < nci; ++c) {
+        const floatN e = acc[c] - src[c];
+        s2 += e * e;
+    }
+    d = select((floatN)(NAN), sqrt(s2), lanes_finite(s2));
+    *alive = *alive & (d <= thr);
+#endif
+    return d;
+}
+#endif
+
+/* Window slot jt's outputs: every channel of ring slot st read at the taps (ti, tw) where alive
+ * (0 elsewhere), its mask and score (the identifier distance d). */
+TG_INLINE void tg_write_sample(__global const float *values, __global float *samples,
+                               __global uchar *valid, __global float *score, int H, int W,
+                               int C, int st, int jt, int write_score, int x, int y,
+                               const intN *ti, const floatN *tw, intN alive, floatN d)
+{
+    const int live = lanes_any(alive);
+    /* the taps' adjacency and masks are the same for every channel (light AOVs make C large):
+     * decided once */
+    int adj[TG_TAPS];
+    intN use[TG_TAPS];
+    for (int i = 0; i < TG_TAPS; ++i) {
+        adj[i] = tg_adjacent(ti[i]);
+        use[i] = alive & (tw[i] > 0.0f);
+    }
+    for (int c = 0; c < C; ++c) {
+        floatN v = (floatN)(0.0f);
+        if (live) {
+            __global const float *vc = values + RING(st, c, 0, 0, C, H, W);
+            for (int i = 0; i < TG_TAPS; ++i)
+                v += select((floatN)(0.0f), tw[i] * tg_gather_at(vc, ti[i], adj[i]), use[i]);
+        }
+        lanes_store(samples + RING(jt, c, y, 0, C, H, W), x, W, v);
+    }
+    lanes_store_mask(valid + PIX(jt, y, 0, H, W), x, W, alive);
+    if (write_score)
+        lanes_store(score + PIX(jt, y, 0, H, W), x, W, select((floatN)(0.0f), d, alive));
+}
+
 __kernel void temporal_gather(
     __global const float *values, __global const int *slots,
     __global const float *fwd, __global const uchar *fwd_valid,
@@ -115,16 +238,10 @@ __kernel void temporal_gather(
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
-    const size_t plane = (size_t)H * (size_t)W;
     const intN xl = x + lanes_iota();          /* each lane's pixel */
     const intN inb = xl < W;                   /* lanes on the row */
     const int s0 = slots[R];
-
-    for (int c = 0; c < C; ++c)
-        lanes_store(samples + RING(R, c, y, 0, C, H, W), x, W,
-                    lanes_or_zero(values + RING(s0, c, y, 0, C, H, W), x, W));
-    lanes_store_mask(valid + PIX(R, y, 0, H, W), x, W, (intN)(LANES_TRUE));
-    if (write_score) lanes_store(score + PIX(R, y, 0, H, W), x, W, (floatN)(0.0f));
+    tg_write_centre(values, samples, valid, score, H, W, C, R, s0, write_score, x, y);
 
 #if IDENT_MODE != IDENT_NONE
     const int nci = IDENT_MODE == IDENT_DISTANCE ? (CI < 3 ? CI : 3) : 1;
@@ -155,86 +272,17 @@ __kernel void temporal_gather(
             for (int i = 0; i < TG_TAPS; ++i) { ti[i] = (intN)(0); tw[i] = (floatN)(0.0f); }
             const int sf = slots[R + step * (k - 1)], st = slots[jt];
             if (!(sf >= 0 && st >= 0)) alive = (intN)(0);
-            if (lanes_any(alive)) {
-                /* the vector at the chain's position, weights > 0 only (a lane adds +0 for the
-                 * others: the sums start at +0 and never become -0, so the bits are those of
-                 * skipping them) */
-                floatN vx = (floatN)(0.0f), vy = (floatN)(0.0f);
-                tg_taps(xl, y, select((floatN)(0.0f), ox, alive), select((floatN)(0.0f), oy, alive),
-                        H, W, ti, tw);
-                __global const float *vb = vec + RING(sf, 0, 0, 0, 2, H, W);
-                for (int i = 0; i < TG_TAPS; ++i) {
-                    const intN use = tw[i] > 0.0f;
-                    if (has_mask)
-                        alive = alive & ((use == 0) | tg_gather_mask(vmask + PIX(sf, 0, 0, H, W), ti[i]));
-                    vx += select((floatN)(0.0f), tw[i] * tg_gather(vb, ti[i]), use);
-                    vy += select((floatN)(0.0f), tw[i] * tg_gather(vb + plane, ti[i]), use);
-                }
-                alive = alive & lanes_finite(vx) & lanes_finite(vy);
-                ox += vx;
-                oy += vy;
-                alive = alive & tg_inside(xl, y, ox, oy, H, W);
-            }
+            if (lanes_any(alive))
+                tg_follow_vector(vec, vmask, has_mask, sf, xl, y, H, W, &alive, &ox, &oy);
             if (lanes_any(alive)) {
                 tg_taps(xl, y, select((floatN)(0.0f), ox, alive), select((floatN)(0.0f), oy, alive),
                         H, W, ti, tw);
-#if IDENT_MODE == IDENT_EXACT
-                for (int i = 0; i < TG_TAPS; ++i) {
-                    const floatN va = tg_gather(ident + RING(st, 0, 0, 0, CI, H, W), ti[i]);
-                    alive = alive & (((tw[i] > 0.0f) == 0) | (lanes_finite(va) & (va == src[0])));
-                }
-#elif IDENT_MODE == IDENT_DISTANCE
-                floatN acc[3] = {(floatN)(0.0f), (floatN)(0.0f), (floatN)(0.0f)};
-                for (int i = 0; i < TG_TAPS; ++i) {
-                    const intN use = tw[i] > 0.0f;
-                    __global const float *tap = ident + RING(st, 0, 0, 0, CI, H, W);
-#if BILINEAR
-                    floatN s = (floatN)(0.0f);
-#endif
-                    for (int c = 0; c < nci; ++c) {
-                        const floatN t = tg_gather(tap + c * plane, ti[i]);
-                        acc[c] += select((floatN)(0.0f), tw[i] * t, use);
-#if BILINEAR
-                        const floatN e = t - src[c];
-                        s += e * e;
-#endif
-                    }
-#if BILINEAR
-                    const floatN dt = select((floatN)(NAN), sqrt(s), lanes_finite(s));
-                    alive = alive & ((use == 0) | (dt <= slack));
-#endif
-                }
-                floatN s2 = (floatN)(0.0f);
-                for (int c = 0; c < nci; ++c) {
-                    const floatN e = acc[c] - src[c];
-                    s2 += e * e;
-                }
-                d = select((floatN)(NAN), sqrt(s2), lanes_finite(s2));
-                alive = alive & (d <= thr);
+#if IDENT_MODE != IDENT_NONE
+                d = tg_ident_test(ident, st, ti, tw, src, nci, thr, slack, H, W, CI, &alive);
 #endif
             }
-            const int live = lanes_any(alive);
-            /* the taps' adjacency and masks are the same for every channel (light AOVs make
-             * C large): decided once */
-            int adj[TG_TAPS];
-            intN use[TG_TAPS];
-            for (int i = 0; i < TG_TAPS; ++i) {
-                adj[i] = tg_adjacent(ti[i]);
-                use[i] = alive & (tw[i] > 0.0f);
-            }
-            for (int c = 0; c < C; ++c) {
-                floatN v = (floatN)(0.0f);
-                if (live) {
-                    __global const float *vc = values + RING(st, c, 0, 0, C, H, W);
-                    for (int i = 0; i < TG_TAPS; ++i)
-                        v += select((floatN)(0.0f), tw[i] * tg_gather_at(vc, ti[i], adj[i]),
-                                    use[i]);
-                }
-                lanes_store(samples + RING(jt, c, y, 0, C, H, W), x, W, v);
-            }
-            lanes_store_mask(valid + PIX(jt, y, 0, H, W), x, W, alive);
-            if (write_score)
-                lanes_store(score + PIX(jt, y, 0, H, W), x, W, select((floatN)(0.0f), d, alive));
+            tg_write_sample(values, samples, valid, score, H, W, C, st, jt, write_score, x, y, ti,
+                            tw, alive, d);
         }
     }
 }

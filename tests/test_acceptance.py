@@ -350,17 +350,36 @@ def test_vector_widths_and_row_tails(device, W, vw):
         Acceptance(device, vector_width=3)
 
 
-def test_plane_counts_reach_the_kernel_which_checks_them(device):
-    # the counts live in one Python table (PREP_PLANES, ROW_PLANES) and are build defines; the
-    # kernel refuses to build when its layout does not fill them exactly
+def test_plane_layout_reaches_the_kernel_which_checks_it(device):
+    # the planes' order and counts live in one Python table (PREP_PLANES, ROW_PLANES), which
+    # plane_defines turns into the kernel's P_<name>/R_<name> indices and NPREP/NROW counts; the
+    # kernel refuses to build without them or when a count does not end at its last plane
     from quieten.errors import DeviceError
     from quieten.stages import acceptance as qa
     defines = {"NS": 5, "NC": 3, "BOX": 3, "HAS_REG": 0, "VW": 1}
-    ok = dict(defines, NPREP=qa.Acceptance.prep_planes(5, 3), NROW=qa.Acceptance.row_planes(5, 3))
-    device.program("acceptance.cl", ok)
-    assert ok["NPREP"] == 2 * 4 + 5 + 2 * 3 and ok["NROW"] == 4 * 4 + 5 + 2 * 3
+    planes = qa.plane_defines(5, 3)
+    assert planes["NPREP"] == qa.Acceptance.prep_planes(5, 3) == 2 * 4 + 5 + 2 * 3
+    assert planes["NROW"] == qa.Acceptance.row_planes(5, 3) == 4 * 4 + 5 + 2 * 3
+    assert (planes["P_DZ"], planes["P_MF"], planes["P_UH"], planes["P_VZ"]) == (0, 4, 8, 16)
+    assert (planes["R_Q"], planes["R_UH"], planes["R_HZ"], planes["R_VZ"]) == (12, 16, 21, 24)
+    device.program("acceptance.cl", dict(defines, **planes))
     with pytest.raises(DeviceError):
-        device.program("acceptance.cl", dict(ok, NPREP=ok["NPREP"] + 1))
+        device.program("acceptance.cl", {**defines, **planes, "NPREP": planes["NPREP"] + 1})
+    with pytest.raises(DeviceError):
+        device.program("acceptance.cl", defines)
+
+
+def test_argument_table_is_the_kernels_parameter_lists():
+    # ARGS (quieten.stages.acceptance) is the one statement of the four kernels' argument order,
+    # by which enqueue sets them: it must read as kernels/acceptance.cl declares them
+    import re
+    from quieten.device import load_source
+    from quieten.stages.acceptance import ARGS
+    src = load_source("acceptance.cl")
+    declared = re.findall(r"__kernel void (\w+)\(([^)]*)\)", src)
+    assert sorted(name for name, _ in declared) == sorted(ARGS)
+    for name, params in declared:
+        assert tuple(re.findall(r"(\w+)\s*(?:,|$)", params.strip())) == ARGS[name], name
 
 
 def test_values_up_to_flt_max_finite_and_bounded(any_device):

@@ -22,16 +22,44 @@ from quieten.method import BOX, KAPPA
 from quieten.stages import Needs
 
 
-# The planes of acceptance_prep's and acceptance_rows' outputs (their layouts: kernels/
-# acceptance.cl): so many per non-centre sample, single ones, and so many per weighting
-# channel. The counts reach the kernel as the NPREP and NROW build defines, which it checks
-# against its layout.
-PREP_PLANES = {"per_sample": 2, "single": 5, "per_channel": 2}
-ROW_PLANES = {"per_sample": 4, "single": 5, "per_channel": 2}
+# The planes of acceptance_prep's output and of acceptance_rows' (what each holds: kernels/
+# acceptance.cl, where they are read by these names): in buffer order, each a name and how many
+# planes it takes: one per non-centre sample ("sample"), one ("single") or one per weighting
+# channel ("channel"). plane_defines makes from them the kernel's first-plane indices (P_<name>,
+# R_<name>) and counts (NPREP, NROW), build defines: the layout is stated here only.
+PREP_PLANES = (("DZ", "sample"), ("MF", "sample"), ("UH", "single"), ("UV", "single"),
+               ("MAX", "single"), ("DH", "single"), ("DV", "single"), ("HZ", "channel"),
+               ("VZ", "channel"))
+ROW_PLANES = (("N", "sample"), ("S", "sample"), ("E", "sample"), ("Q", "sample"),
+              ("UH", "single"), ("UV", "single"), ("EY", "single"), ("QH", "single"),
+              ("QV", "single"), ("HZ", "channel"), ("VZ", "channel"))
+# Each kernel's arguments in kernels/acceptance.cl's order: enqueue sets them by name from this
+# table (tests/test_acceptance.py reads it against the kernel source).
+ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "H", "W"),
+        "acceptance_prep": ("samples", "luma", "luma_ok", "prep", "H", "W"),
+        "acceptance_rows": ("prep", "rows", "H", "W"),
+        "acceptance": ("samples", "valid", "score", "ident", "weights", "centre", "noise_var",
+                       "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "CI", "s0",
+                       "kappa")}
 
 
-def _planes(table: dict, S: int, C: int) -> int:
-    return table["per_sample"] * (S - 1) + table["single"] + table["per_channel"] * C
+def plane_layout(table, S: int, C: int) -> tuple[dict[str, int], int]:
+    """Each plane name's first plane in a buffer laid out by ``table`` (PREP_PLANES,
+    ROW_PLANES) for S slots and C weighting channels, and the buffer's plane count."""
+    size = {"sample": S - 1, "single": 1, "channel": C}
+    first, n = {}, 0
+    for name, kind in table:
+        first[name], n = n, n + size[kind]
+    return first, n
+
+
+def plane_defines(S: int, C: int) -> dict[str, int]:
+    """The kernel's plane build defines: P_<name> and NPREP (the prep planes), R_<name> and
+    NROW (the row planes), C the weighting channels (NCW)."""
+    prep, nprep = plane_layout(PREP_PLANES, S, C)
+    rows, nrow = plane_layout(ROW_PLANES, S, C)
+    return {**{f"P_{k}": v for k, v in prep.items()}, "NPREP": nprep,
+            **{f"R_{k}": v for k, v in rows.items()}, "NROW": nrow}
 
 
 class Acceptance:
@@ -64,21 +92,20 @@ class Acceptance:
         if cw is not None and int(cw) != int(C):  # light AOVs: the first cw channels weigh
             defines["NCW"] = int(cw)
         nw = int(C) if cw is None else int(cw)
-        defines.update(NPREP=self.prep_planes(S, nw), NROW=self.row_planes(S, nw))
+        defines.update(plane_defines(S, nw))
         prog = self.device.program("acceptance.cl", defines)
-        return (cl.Kernel(prog, "acceptance_luma"), cl.Kernel(prog, "acceptance_prep"),
-                cl.Kernel(prog, "acceptance_rows"), cl.Kernel(prog, "acceptance"))
+        return {name: cl.Kernel(prog, name) for name in ARGS}
 
     @staticmethod
     def prep_planes(S: int, C: int) -> int:
         """Float32 planes of acceptance_prep's output (the NPREP build define), C the
         weighting channels (NCW)."""
-        return _planes(PREP_PLANES, S, C)
+        return plane_layout(PREP_PLANES, S, C)[1]
 
     @staticmethod
     def row_planes(S: int, C: int) -> int:
         """Float32 planes of acceptance_rows' output (the NROW build define)."""
-        return _planes(ROW_PLANES, S, C)
+        return plane_layout(ROW_PLANES, S, C)[1]
 
     def _luma(self, n: int):
         """The pre-pass's (S, H, W) luminance and usability buffers, grown as needed (kept)."""
@@ -118,25 +145,25 @@ class Acceptance:
         reg = score is not None and ident is not None and CI > 0
         if cw is not None and not 1 <= int(cw) <= int(C):
             raise ValueError(f"cw must be in 1..{C}, not {cw}")
-        d = self._dummy
-        kl, kp, kr, k = self._kernels(S, C, reg, cw)
+        k = self._kernels(S, C, reg, cw)
         luma, luma_ok = self._luma(S * H * W)
         nw = C if cw is None else int(cw)
         prep, rows = self._prep_buffers(self.prep_planes(S, nw) * H * W,
                                         self.row_planes(S, nw) * H * W)
-        q = self.device.queue
-        kl.set_args(samples, valid, luma, luma_ok, np.int32(H), np.int32(W))
-        glob, local = self.device.lanes_ndrange(W, self.vector_width, H, S)  # quieten.device
-        ev = cl.enqueue_nd_range_kernel(q, kl, glob, local, wait_for=wait_for)
-        kp.set_args(samples, luma, luma_ok, prep, np.int32(H), np.int32(W))
-        glob, local = self.device.lanes_ndrange(W, self.vector_width, H)
-        ev = cl.enqueue_nd_range_kernel(q, kp, glob, local, wait_for=[ev])
-        kr.set_args(prep, rows, np.int32(H), np.int32(W))
-        ev = cl.enqueue_nd_range_kernel(q, kr, glob, local, wait_for=[ev])
-        k.set_args(samples, valid, score if reg else d, ident if reg else d, weights, centre,
-                   noise_var, conf, luma, luma_ok, prep, rows, np.int32(H), np.int32(W),
-                   np.int32(max(CI, 1)), np.int32(ident_slot), np.float32(self.kappa))
-        return cl.enqueue_nd_range_kernel(q, k, glob, local, wait_for=[ev])
+        value = dict(samples=samples, valid=valid, score=score if reg else self._dummy,
+                     ident=ident if reg else self._dummy, weights=weights, centre=centre,
+                     noise_var=noise_var, conf=conf, luma=luma, luma_ok=luma_ok, prep=prep,
+                     rows=rows, H=np.int32(H), W=np.int32(W), CI=np.int32(max(CI, 1)),
+                     s0=np.int32(ident_slot), kappa=np.float32(self.kappa))
+        for name, args in ARGS.items():
+            k[name].set_args(*(value[a] for a in args))
+        q, vw = self.device.queue, self.vector_width
+        glob, local = self.device.lanes_ndrange(W, vw, H, S)  # quieten.device
+        ev = cl.enqueue_nd_range_kernel(q, k["acceptance_luma"], glob, local, wait_for=wait_for)
+        glob, local = self.device.lanes_ndrange(W, vw, H)
+        for name in ("acceptance_prep", "acceptance_rows", "acceptance"):
+            ev = cl.enqueue_nd_range_kernel(q, k[name], glob, local, wait_for=[ev])
+        return ev
 
     def run(self, samples, valid, score=None, ident=None, cw: int | None = None):
         """numpy in/out (tests); ident (CI,H,W) is the centre frame's identifier.
