@@ -96,6 +96,76 @@ inline float median_sorted(const float *a, int n)
     return 0.5f * (lo + hi);
 }
 
+/* The mean (with the C++'s defect), the std, the 1/N variance and the counted range of the n
+ * counted slots (mean and std as the normal mode's: shifted two-pass, scaled squares). */
+static inline float gd_moments(const float *v, const int *use, int n, float shift,
+                               float *std_dev, float *var, float *vmin, float *vmax)
+{
+    float dsum = 0.0f;
+    for (int s = 0; s < NS; ++s) if (use[s]) dsum += v[s] - shift;
+    const float dmean = dsum / (float)n;
+    float mean = shift + dmean;
+    float amax = 0.0f;
+    for (int s = 0; s < NS; ++s) if (use[s]) amax = fmax(amax, fabs(v[s] - shift));
+    const int amax_ok = amax > 0.0f && finite_f(amax);
+    const int sexp = amax_ok ? ilogb(amax) + 1 : 0; /* amax = m 2^sexp, 0.5 <= m < 1 (frexp's) */
+    const float sc = amax_ok ? ldexp(1.0f, sexp) : 1.0f;
+    float dev2 = 0.0f;
+    *vmin = INFINITY; *vmax = -INFINITY;
+    for (int s = 0; s < NS; ++s) {
+        if (!use[s]) continue;
+        float d = ((v[s] - shift) - dmean) / sc;
+        dev2 += d * d;
+        *vmin = fmin(*vmin, v[s]);
+        *vmax = fmax(*vmax, v[s]);
+    }
+    *std_dev = sc * sqrt(dev2 / (float)n);
+    const float norm = 1.0f / (float)NS;
+    *var = 0.0f;
+    for (int s = 0; s < NS; ++s)
+        if (use[s]) { float d = (v[s] - shift) - dmean; *var += d * d * norm; }
+    *vmax = fmax(*vmax, FLT_MIN);              /* the C++ starts its max at the smallest normal */
+    if (n < NS) {                              /* the C++'s mean defect: (zeros / N) * mean */
+        float defect = 0.0f;
+        for (int s = 0; s < NS; ++s) if (!use[s]) defect += mean * norm;
+        mean = defect;
+    }
+    return mean;
+}
+
+/* The blend of the n counted slots: Gaussian weights of the rule's width around their median. */
+static inline float gd_blend(const float *v, const int *use, int n, float std_dev,
+                             float width_scale, float time_sigma)
+{
+    float srt[NS];
+    for (int s = 0; s < NS; ++s) srt[s] = use[s] ? v[s] : INFINITY;
+    SORT_NETWORK(float, srt, NS);
+    const float med = median_sorted(srt, n);
+#if WIDTH_RULE == 1
+    float h = width_scale * std_dev;
+#else
+    for (int s = 0; s < NS; ++s) srt[s] = use[s] ? fabs(v[s] - med) : INFINITY;
+    SORT_NETWORK(float, srt, NS);
+    float h = MAD_TO_SIGMA * median_sorted(srt, n);
+#if WIDTH_RULE == 2
+    h = h > 0.0f ? h : std_dev;
+#endif
+    h *= width_scale;
+#endif
+    const int r = (NS - 1) / 2;
+    float wsum = 0.0f, wdev = 0.0f;
+    for (int s = 0; s < NS; ++s) {
+        if (!use[s]) continue;
+        float w;
+        if (h > 0.0f) { float z = (v[s] - med) / h; w = exp(-0.5f * z * z); }
+        else w = v[s] == med ? 1.0f : 0.0f;
+        if (time_sigma > 0.0f) { float q = (float)(s - r) / time_sigma; w *= exp(-0.5f * q * q); }
+        wsum += w;
+        wdev += w * (v[s] - med);
+    }
+    return wsum > 0.0f ? med + wdev / wsum : med;
+}
+
 __kernel void temporal_blend(TB_ARGS)
 {
     const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
@@ -118,61 +188,9 @@ __kernel void temporal_blend(TB_ARGS)
     const int big = vabs >= TB_BIG;           /* the pixel on v 2^-24, as the normal mode's */
     if (big) { for (int s = 0; s < NS; ++s) v[s] *= TB_DOWN; shift *= TB_DOWN; }
     if (n > 0) {
-        /* mean and std as the normal mode's (shifted two-pass, scaled squares) */
-        float dsum = 0.0f;
-        for (int s = 0; s < NS; ++s) if (use[s]) dsum += v[s] - shift;
-        const float dmean = dsum / (float)n;
-        mean = shift + dmean;
-        float amax = 0.0f;
-        for (int s = 0; s < NS; ++s) if (use[s]) amax = fmax(amax, fabs(v[s] - shift));
-        const int amax_ok = amax > 0.0f && finite_f(amax);
-        const int sexp = amax_ok ? ilogb(amax) + 1 : 0; /* amax = m 2^sexp, 0.5 <= m < 1 (frexp's) */
-        const float sc = amax_ok ? ldexp(1.0f, sexp) : 1.0f;
-        float dev2 = 0.0f;
-        vmin = INFINITY; vmax = -INFINITY;
-        for (int s = 0; s < NS; ++s) {
-            if (!use[s]) continue;
-            float d = ((v[s] - shift) - dmean) / sc;
-            dev2 += d * d;
-            vmin = fmin(vmin, v[s]);
-            vmax = fmax(vmax, v[s]);
-        }
-        const float std_dev = sc * sqrt(dev2 / (float)n);
-        const float norm = 1.0f / (float)NS;
-        for (int s = 0; s < NS; ++s) if (use[s]) { float d = (v[s] - shift) - dmean; var += d * d * norm; }
-        vmax = fmax(vmax, FLT_MIN);            /* the C++ starts its max at the smallest normal */
-        if (n < NS) {                          /* the C++'s mean defect: (zeros / N) * mean */
-            float defect = 0.0f;
-            for (int s = 0; s < NS; ++s) if (!use[s]) defect += mean * norm;
-            mean = defect;
-        }
-        float srt[NS];
-        for (int s = 0; s < NS; ++s) srt[s] = use[s] ? v[s] : INFINITY;
-        SORT_NETWORK(float, srt, NS);
-        const float med = median_sorted(srt, n);
-#if WIDTH_RULE == 1
-        float h = width_scale * std_dev;
-#else
-        for (int s = 0; s < NS; ++s) srt[s] = use[s] ? fabs(v[s] - med) : INFINITY;
-        SORT_NETWORK(float, srt, NS);
-        float h = MAD_TO_SIGMA * median_sorted(srt, n);
-#if WIDTH_RULE == 2
-        h = h > 0.0f ? h : std_dev;
-#endif
-        h *= width_scale;
-#endif
-        const int r = (NS - 1) / 2;
-        float wsum = 0.0f, wdev = 0.0f;
-        for (int s = 0; s < NS; ++s) {
-            if (!use[s]) continue;
-            float w;
-            if (h > 0.0f) { float z = (v[s] - med) / h; w = exp(-0.5f * z * z); }
-            else w = v[s] == med ? 1.0f : 0.0f;
-            if (time_sigma > 0.0f) { float q = (float)(s - r) / time_sigma; w *= exp(-0.5f * q * q); }
-            wsum += w;
-            wdev += w * (v[s] - med);
-        }
-        t = wsum > 0.0f ? med + wdev / wsum : med;
+        float std_dev;
+        mean = gd_moments(v, use, n, shift, &std_dev, &var, &vmin, &vmax);
+        t = gd_blend(v, use, n, std_dev, width_scale, time_sigma);
         if (big) {   /* back to the values' scale; a rounding past FLT_MAX saturates */
             t = clamp(t * TB_UP, -FLT_MAX, FLT_MAX);
             mean = clamp(mean * TB_UP, -FLT_MAX, FLT_MAX);
@@ -214,35 +232,184 @@ inline floatN tb_median(const floatN *a, intN n)
     return 0.5f * (lo + hi);
 }
 
+/* ---- the normal-mode kernel's steps, each inlined into it. */
+#define TB_INLINE static inline __attribute__((always_inline))
+
+/* Slot s's value of channel c, its acceptance weight *aw (1 without WEIGHTED) and whether it is
+ * counted; WEIGHTED: the repaired centre replaces the centre's sample (and is stored there), and
+ * channel 0's item writes the accepted mask. */
+TB_INLINE floatN tb_read_sample(__global float *samples, __global uchar *valid,
+                                __global const float *weights, __global const float *centre,
+                                int C, int H, int W, int x, int y, int c, int s, floatN *aw,
+                                intN *ok)
+{
+#if WEIGHTED
+    const int rc = (NS - 1) / 2;
+    const floatN a = s == rc ? lanes_clamped(centre + PIX(c, y, 0, H, W), x, W)
+                             : lanes_clamped(samples + RING(s, c, y, 0, C, H, W), x, W);
+    *aw = lanes_clamped(weights + PIX(s, y, 0, H, W), x, W);
+    const intN acc = *aw >= ACCEPT;
+    *ok = acc & lanes_finite(a);
+    if (s == rc) lanes_store(samples + RING(s, c, y, 0, C, H, W), x, W, a);
+    if (c == 0) lanes_store_mask(valid + PIX(s, y, 0, H, W), x, W, acc);
+#else
+    const floatN a = lanes_clamped(samples + RING(s, c, y, 0, C, H, W), x, W);
+    *ok = lanes_mask_clamped(valid + PIX(s, y, 0, H, W), x, W) & lanes_finite(a);
+    *aw = (floatN)(1.0f);
+#endif
+    return a;
+}
+
+/* Shifted two-pass over the counted slots (n of them, nf as a float): offsets from the first
+ * counted sample (shift) are exact for nearby values, so the mean of the offsets and the
+ * deviations from it keep full precision on 1e6 + noise. Returns the mean; *std_dev and *var
+ * the standard deviation and population variance, *vmin, *vmax the counted range. */
+TB_INLINE floatN tb_moments(const floatN *v, const intN *use, floatN nf, floatN shift,
+                            floatN *std_dev, floatN *var, floatN *vmin, floatN *vmax)
+{
+    const floatN zero = (floatN)(0.0f);
+    floatN dsum = zero;
+    for (int s = 0; s < NS; ++s) dsum += select(zero, v[s] - shift, use[s]);
+    const floatN dmean = dsum / nf;
+    /* Scaled squares: the deviations are divided by sc, the power of two just above the largest
+     * |v - shift|, before squaring, so that d * d neither underflows (values below ~1e-19: the
+     * std became 0 and the blend collapsed to the median) nor overflows (above ~1e19). sc is a
+     * power of two, so d / sc, the sum, dev2 / n, sqrt and the products with sc are exact
+     * rescalings: wherever the unscaled squares did not underflow or overflow, std_dev and var
+     * have the same bits as without the scale. */
+    floatN amax = zero;
+    for (int s = 0; s < NS; ++s) amax = select(amax, fmax(amax, fabs(v[s] - shift)), use[s]);
+    const intN amax_ok = (amax > 0.0f) & lanes_finite(amax);
+    /* frexp's exponent as ilogb + 1 (exact; no pointer argument, docs/gpu.md), 1 on other lanes */
+    const intN sexp = ilogb(select((floatN)(1.0f), amax, amax_ok)) + 1;
+    const floatN sc = select((floatN)(1.0f), ldexp((floatN)(1.0f), sexp), amax_ok);
+    floatN dev2 = zero;
+    *vmin = (floatN)(INFINITY);
+    *vmax = (floatN)(-INFINITY);
+    for (int s = 0; s < NS; ++s) {
+        const floatN d = ((v[s] - shift) - dmean) / sc;
+        dev2 += select(zero, d * d, use[s]);
+        *vmin = select(*vmin, fmin(*vmin, v[s]), use[s]);
+        *vmax = select(*vmax, fmax(*vmax, v[s]), use[s]);
+    }
+    *std_dev = sc * sqrt(dev2 / nf);
+    /* The var plane is float32 and cannot hold every variance std_dev has: below FLT_MIN (std
+     * below ~1.1e-19) it is stored as a denormal with fewer bits, and below ~7e-46 (std below
+     * ~2.6e-23) as 0, although std_dev (and so the blend width) keeps it. Stage 4
+     * (kernels/spatial_filter.cl) passes a pixel with var 0 through as its mu_i unfiltered and
+     * skips it as a neighbour, as for a zero-variance window. */
+    *var = ((dev2 / nf) * sc) * sc;
+    return shift + dmean;
+}
+
+/* The blend's width from the rule chosen at build time (med: the counted slots' median). */
+TB_INLINE floatN tb_width(const floatN *v, const intN *use, intN n, floatN med, floatN std_dev,
+                          float width_scale)
+{
+#if WIDTH_RULE == 1
+    return width_scale * std_dev;
+#else
+    floatN srt[NS];
+    for (int s = 0; s < NS; ++s) srt[s] = select((floatN)(INFINITY), fabs(v[s] - med), use[s]);
+    tb_sort(srt);
+    floatN h = MAD_TO_SIGMA * tb_median(srt, n);
+#if WIDTH_RULE == 2
+    h = select(std_dev, h, h > 0.0f);
+#endif
+    h *= width_scale;
+    return h;
+#endif
+}
+
+/* Blend: Gaussian weights of width h around the median med, times the time weight and the
+ * acceptance weight aw; wk[s] each counted slot's weight (0 where not counted). */
+TB_INLINE floatN tb_blend(const floatN *v, const intN *use, const floatN *aw, floatN med,
+                          floatN h, float time_sigma, floatN *wk)
+{
+    const floatN zero = (floatN)(0.0f);
+    const int r = (NS - 1) / 2;
+    floatN wsum = zero, wdev = zero;
+    for (int s = 0; s < NS; ++s) {
+        const floatN z = (v[s] - med) / h;
+        floatN w = select(select(zero, (floatN)(1.0f), v[s] == med), exp(-0.5f * z * z),
+                          h > 0.0f);                       /* h -> 0: the limit */
+        if (time_sigma > 0.0f) { float q = (float)(s - r) / time_sigma; w *= exp(-0.5f * q * q); }
+        w *= aw[s];
+        wk[s] = select(zero, w, use[s]);
+        wsum += select(zero, w, use[s]);
+        wdev += select(zero, w * (v[s] - med), use[s]);   /* offsets from the median */
+    }
+    return select(med, med + wdev / wsum, wsum > 0.0f);
+}
+
+#if NA > 0
+/* Light AOV channel ca, mapped to weighting channel c: c's weights wk, normalised, applied to
+ * its samples (use: the slots c counts); AOV_STATS: its count and population variance. */
+TB_INLINE void tb_blend_aov(__global float *samples, __global float *blend, __global float *stats,
+                            __global const float *centre, __global const float *noise_var,
+                            int C, int H, int W, int x, int y, int c, int ca, const intN *use,
+                            const floatN *wk)
+{
+    const floatN zero = (floatN)(0.0f);
+    floatN sw = zero, swa = zero, sa = zero, na = zero;
+    floatN av[NS], amx = zero;
+    for (int s = 0; s < NS; ++s) {
+#if WEIGHTED
+        av[s] = s == (NS - 1) / 2
+            ? lanes_clamped(centre + PIX(ca, y, 0, H, W), x, W)
+            : lanes_clamped(samples + RING(s, ca, y, 0, C, H, W), x, W);
+        if (s == (NS - 1) / 2) lanes_store(samples + RING(s, ca, y, 0, C, H, W), x, W, av[s]);
+#else
+        av[s] = lanes_clamped(samples + RING(s, ca, y, 0, C, H, W), x, W);
+#endif
+        amx = select(amx, fmax(amx, fabs(av[s])), use[s] & lanes_finite(av[s]));
+    }
+    const intN abig = amx >= TB_BIG;   /* the AOV's own huge values, as the pixel's */
+    const floatN adown = select((floatN)(1.0f), (floatN)(TB_DOWN), abig);
+    for (int s = 0; s < NS; ++s) {
+        const floatN a = av[s] * adown;
+        const intN ok = use[s] & lanes_finite(a);
+        sw += select(zero, wk[s], ok);
+        swa += select(zero, wk[s] * a, ok);
+        sa += select(zero, a, ok);
+        na += select(zero, (floatN)(1.0f), ok);
+    }
+    const floatN am = select(zero, sa / na, na > 0.0f);
+    const floatN ab = select(am, swa / sw, sw > 0.0f);
+    lanes_store(blend + PIX(ca, y, 0, H, W), x, W,
+                select(ab, clamp(ab * (floatN)(TB_UP), -FLT_MAX, FLT_MAX), abig));
+#if AOV_STATS
+    /* the AOV's own noise for stage 4's joint distance: count, and the population variance of
+     * the samples it took (c's below MIN_COUNT: the spatial estimate of its pass) */
+    floatN d2 = zero;
+    for (int s = 0; s < NS; ++s) {
+        const floatN dv = av[s] * adown - am;
+        d2 += select(zero, dv * dv, use[s] & lanes_finite(av[s] * adown));
+    }
+    floatN avar = select(zero, d2 / na, na > 0.0f);
+    avar = select(avar, (avar * (floatN)(TB_UP)) * (floatN)(TB_UP), abig);
+    avar = fmin(avar, FLT_MAX);
+#if WEIGHTED
+    avar = select(avar, lanes_clamped(noise_var + PIX(c, y, 0, H, W), x, W),
+                  (na < (float)MIN_COUNT) & (na > 0.0f));
+#endif
+    lanes_store(stats + RING(0, ca, y, 0, C, H, W), x, W, na);
+    lanes_store(stats + RING(2, ca, y, 0, C, H, W), x, W, avar);
+#endif
+}
+#endif
+
 __kernel void temporal_blend(TB_ARGS)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), c = get_global_id(2);
     if (x >= W || y >= H || c >= C - NA) return;
     const floatN zero = (floatN)(0.0f);
-#if NA > 0
-    floatN wk[NS];   /* each slot's weight (0 where not counted), for the AOV channels */
-#endif
-
-    floatN v[NS];
-    intN use[NS];
-    floatN aw[NS];
-    intN n = (intN)(0);
-    floatN shift = zero;
+    floatN v[NS], aw[NS], shift = zero;
+    intN use[NS], n = (intN)(0);
     for (int s = 0; s < NS; ++s) {
-#if WEIGHTED
-        const int rc = (NS - 1) / 2;
-        const floatN a = s == rc ? lanes_clamped(centre + PIX(c, y, 0, H, W), x, W)
-                                 : lanes_clamped(samples + RING(s, c, y, 0, C, H, W), x, W);
-        aw[s] = lanes_clamped(weights + PIX(s, y, 0, H, W), x, W);
-        const intN acc = aw[s] >= ACCEPT;
-        const intN ok = acc & lanes_finite(a);
-        if (s == rc) lanes_store(samples + RING(s, c, y, 0, C, H, W), x, W, a);
-        if (c == 0) lanes_store_mask(valid + PIX(s, y, 0, H, W), x, W, acc);
-#else
-        const floatN a = lanes_clamped(samples + RING(s, c, y, 0, C, H, W), x, W);
-        const intN ok = lanes_mask_clamped(valid + PIX(s, y, 0, H, W), x, W) & lanes_finite(a);
-        aw[s] = (floatN)(1.0f);
-#endif
+        intN ok;
+        const floatN a = tb_read_sample(samples, valid, weights, centre, C, H, W, x, y, c, s,
+                                        &aw[s], &ok);
         shift = select(shift, a, ok & (n == 0));
         v[s] = a; use[s] = ok; n += lanes_one(ok);
     }
@@ -257,74 +424,18 @@ __kernel void temporal_blend(TB_ARGS)
         for (int s = 0; s < NS; ++s) v[s] *= down;
         shift *= down;
     }
-
-    /* Shifted two-pass: offsets from the first counted sample are exact for nearby values, so
-     * the mean of the offsets and the deviations from it keep full precision on 1e6 + noise. */
-    floatN dsum = zero;
-    for (int s = 0; s < NS; ++s) dsum += select(zero, v[s] - shift, use[s]);
-    const floatN dmean = dsum / nf;
-    floatN mean = shift + dmean;
-    /* Scaled squares: the deviations are divided by sc, the power of two just above the largest
-     * |v - shift|, before squaring, so that d * d neither underflows (values below ~1e-19: the
-     * std became 0 and the blend collapsed to the median) nor overflows (above ~1e19). sc is a
-     * power of two, so d / sc, the sum, dev2 / n, sqrt and the products with sc are exact
-     * rescalings: wherever the unscaled squares did not underflow or overflow, std_dev and var
-     * have the same bits as without the scale. */
-    floatN amax = zero;
-    for (int s = 0; s < NS; ++s) amax = select(amax, fmax(amax, fabs(v[s] - shift)), use[s]);
-    const intN amax_ok = (amax > 0.0f) & lanes_finite(amax);
-    /* frexp's exponent as ilogb + 1 (exact; no pointer argument, docs/gpu.md), 1 on other lanes */
-    const intN sexp = ilogb(select((floatN)(1.0f), amax, amax_ok)) + 1;
-    const floatN sc = select((floatN)(1.0f), ldexp((floatN)(1.0f), sexp), amax_ok);
-    floatN dev2 = zero;
-    floatN vmin = (floatN)(INFINITY), vmax = (floatN)(-INFINITY);
-    for (int s = 0; s < NS; ++s) {
-        const floatN d = ((v[s] - shift) - dmean) / sc;
-        dev2 += select(zero, d * d, use[s]);
-        vmin = select(vmin, fmin(vmin, v[s]), use[s]);
-        vmax = select(vmax, fmax(vmax, v[s]), use[s]);
-    }
-    const floatN std_dev = sc * sqrt(dev2 / nf);
-    /* The var plane is float32 and cannot hold every variance std_dev has: below FLT_MIN (std
-     * below ~1.1e-19) it is stored as a denormal with fewer bits, and below ~7e-46 (std below
-     * ~2.6e-23) as 0, although std_dev (and so the blend width) keeps it. Stage 4
-     * (kernels/spatial_filter.cl) passes a pixel with var 0 through as its mu_i unfiltered and
-     * skips it as a neighbour, as for a zero-variance window. */
-    floatN var = ((dev2 / nf) * sc) * sc;
+    floatN std_dev, var, vmin, vmax;
+    floatN mean = tb_moments(v, use, nf, shift, &std_dev, &var, &vmin, &vmax);
 #if WEIGHTED
     var = select(var, lanes_clamped(noise_var + PIX(c, y, 0, H, W), x, W), n < MIN_COUNT);
 #endif
-    /* Blend: Gaussian weights around the median, width from the rule chosen at build time. */
     floatN srt[NS];
     for (int s = 0; s < NS; ++s) srt[s] = select((floatN)(INFINITY), v[s], use[s]);
     tb_sort(srt);
     const floatN med = tb_median(srt, n);
-#if WIDTH_RULE == 1
-    const floatN h = width_scale * std_dev;
-#else
-    for (int s = 0; s < NS; ++s) srt[s] = select((floatN)(INFINITY), fabs(v[s] - med), use[s]);
-    tb_sort(srt);
-    floatN h = MAD_TO_SIGMA * tb_median(srt, n);
-#if WIDTH_RULE == 2
-    h = select(std_dev, h, h > 0.0f);
-#endif
-    h *= width_scale;
-#endif
-    const int r = (NS - 1) / 2;
-    floatN wsum = zero, wdev = zero;
-    for (int s = 0; s < NS; ++s) {
-        const floatN z = (v[s] - med) / h;
-        floatN w = select(select(zero, (floatN)(1.0f), v[s] == med), exp(-0.5f * z * z),
-                          h > 0.0f);                       /* h -> 0: the limit */
-        if (time_sigma > 0.0f) { float q = (float)(s - r) / time_sigma; w *= exp(-0.5f * q * q); }
-        w *= aw[s];
-#if NA > 0
-        wk[s] = select(zero, w, use[s]);
-#endif
-        wsum += select(zero, w, use[s]);
-        wdev += select(zero, w * (v[s] - med), use[s]);   /* offsets from the median */
-    }
-    floatN t = select(med, med + wdev / wsum, wsum > 0.0f);
+    floatN wk[NS];   /* each slot's weight (0 where not counted), for the AOV channels */
+    floatN t = tb_blend(v, use, aw, med, tb_width(v, use, n, med, std_dev, width_scale),
+                        time_sigma, wk);
     if (any_big) {   /* back to the values' scale; a rounding past FLT_MAX saturates */
         const floatN up = select((floatN)(1.0f), (floatN)(TB_UP), big);
         t = clamp(t * up, -FLT_MAX, FLT_MAX);
@@ -339,69 +450,19 @@ __kernel void temporal_blend(TB_ARGS)
     }
     var = fmin(var, FLT_MAX);                  /* the float32 plane saturates */
     const intN live = n > 0;
-    t = select(zero, t, live);
-    mean = select(zero, mean, live);
-    var = select(zero, var, live);
-    vmin = select(zero, vmin, live);
-    vmax = select(zero, vmax, live);
-    lanes_store(blend + PIX(c, y, 0, H, W), x, W, t);
+    lanes_store(blend + PIX(c, y, 0, H, W), x, W, select(zero, t, live));
     lanes_store(stats + RING(0, c, y, 0, C, H, W), x, W, nf);
-    lanes_store(stats + RING(1, c, y, 0, C, H, W), x, W, mean);
-    lanes_store(stats + RING(2, c, y, 0, C, H, W), x, W, var);
-    lanes_store(stats + RING(3, c, y, 0, C, H, W), x, W, vmin);
-    lanes_store(stats + RING(4, c, y, 0, C, H, W), x, W, vmax);
+    lanes_store(stats + RING(1, c, y, 0, C, H, W), x, W, select(zero, mean, live));
+    lanes_store(stats + RING(2, c, y, 0, C, H, W), x, W, select(zero, var, live));
+    lanes_store(stats + RING(3, c, y, 0, C, H, W), x, W, select(zero, vmin, live));
+    lanes_store(stats + RING(4, c, y, 0, C, H, W), x, W, select(zero, vmax, live));
 #if NA > 0
     /* light AOVs: channel c's weights, normalised, applied to each AOV channel mapped to c */
     const int amap[NA] = {AMAP};
-    for (int j = 0; j < NA; ++j) {
-        if (amap[j] != c) continue;
-        const int ca = C - NA + j;
-        floatN sw = zero, swa = zero, sa = zero, na = zero;
-        floatN av[NS], amx = zero;
-        for (int s = 0; s < NS; ++s) {
-#if WEIGHTED
-            av[s] = s == (NS - 1) / 2
-                ? lanes_clamped(centre + PIX(ca, y, 0, H, W), x, W)
-                : lanes_clamped(samples + RING(s, ca, y, 0, C, H, W), x, W);
-            if (s == (NS - 1) / 2) lanes_store(samples + RING(s, ca, y, 0, C, H, W), x, W, av[s]);
-#else
-            av[s] = lanes_clamped(samples + RING(s, ca, y, 0, C, H, W), x, W);
-#endif
-            amx = select(amx, fmax(amx, fabs(av[s])), use[s] & lanes_finite(av[s]));
-        }
-        const intN abig = amx >= TB_BIG;   /* the AOV's own huge values, as the pixel's above */
-        const floatN adown = select((floatN)(1.0f), (floatN)(TB_DOWN), abig);
-        for (int s = 0; s < NS; ++s) {
-            const floatN a = av[s] * adown;
-            const intN ok = use[s] & lanes_finite(a);
-            sw += select(zero, wk[s], ok);
-            swa += select(zero, wk[s] * a, ok);
-            sa += select(zero, a, ok);
-            na += select(zero, (floatN)(1.0f), ok);
-        }
-        const floatN am = select(zero, sa / na, na > 0.0f);
-        const floatN ab = select(am, swa / sw, sw > 0.0f);
-        lanes_store(blend + PIX(ca, y, 0, H, W), x, W,
-                    select(ab, clamp(ab * (floatN)(TB_UP), -FLT_MAX, FLT_MAX), abig));
-#if AOV_STATS
-        /* the AOV's own noise for stage 4's joint distance: count, and the population variance
-         * of the samples it took (c's below MIN_COUNT: the spatial estimate of its pass) */
-        floatN d2 = zero;
-        for (int s = 0; s < NS; ++s) {
-            const floatN dv = av[s] * adown - am;
-            d2 += select(zero, dv * dv, use[s] & lanes_finite(av[s] * adown));
-        }
-        floatN avar = select(zero, d2 / na, na > 0.0f);
-        avar = select(avar, (avar * (floatN)(TB_UP)) * (floatN)(TB_UP), abig);
-        avar = fmin(avar, FLT_MAX);
-#if WEIGHTED
-        avar = select(avar, lanes_clamped(noise_var + PIX(c, y, 0, H, W), x, W),
-                      (na < (float)MIN_COUNT) & (na > 0.0f));
-#endif
-        lanes_store(stats + RING(0, ca, y, 0, C, H, W), x, W, na);
-        lanes_store(stats + RING(2, ca, y, 0, C, H, W), x, W, avar);
-#endif
-    }
+    for (int j = 0; j < NA; ++j)
+        if (amap[j] == c)
+            tb_blend_aov(samples, blend, stats, centre, noise_var, C, H, W, x, y, c, C - NA + j,
+                         use, wk);
 #endif
 }
 #endif
