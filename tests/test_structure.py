@@ -198,10 +198,6 @@ def test_the_script_import_check_sees_one():
 
 # ---- kernels/: the same bound on the OpenCL C sources (issue 30) ----
 KERNELS = ROOT / "kernels"
-# Kernel functions still over MAX_LINES (a shrinking list): acceptance_item,
-# temporal_blend and temporal_gather are being split in another branch (issue 30 item 4).
-KERNEL_LONG_ALLOWED = {"acceptance.cl:acceptance_item", "temporal_blend.cl:temporal_blend",
-                       "temporal_gather.cl:temporal_gather"}
 
 
 def _blank_comments_and_directives(src: str) -> str:
@@ -279,5 +275,4 @@ def test_no_kernel_function_over_80_lines():
         for name, lines in _c_functions(f.read_text()):
             if lines > MAX_LINES:
                 long.add(f"{f.name}:{name}")
-    assert long <= KERNEL_LONG_ALLOWED, f"functions over {MAX_LINES} lines: {sorted(long - KERNEL_LONG_ALLOWED)}"
-    assert KERNEL_LONG_ALLOWED <= long, f"split now, drop from KERNEL_LONG_ALLOWED: {sorted(KERNEL_LONG_ALLOWED - long)}"
+    assert long == set(), f"functions over {MAX_LINES} lines: {sorted(long)}"
