@@ -12,7 +12,9 @@ and method: two-group relMSE (scripts/harness.py's score, restricted to the regi
 ``kept``, the share of the reference's high-pass (x minus its 3x3 box mean) that the result
 reproduces (<hp(x), hp(ref)> / <hp(ref), hp(ref)>, each pixel weighted by 1 / (ref^2 + eps) as
 relMSE is): below 1 is texture blurred away, and ``extra``, the result's high-pass energy not
-explained by the reference's, relative to the reference's (noise left). Methods: ``defaults``, ``stage3`` (--no-spatial), ``finish``
+explained by the reference's, relative to the reference's (noise left); ``seen_through`` (the
+Transmission Color pass's luminance above SEEN_THROUGH: glass, where the vectors describe the
+surface and not what is seen through it) where the frame has that pass. Methods: ``defaults``, ``stage3`` (--no-spatial), ``finish``
 (--finish oidn), ``r0`` (--radius 0, the single-frame fallback), ``demod`` (--demodulate with the
 shot's albedo pass, where it has one), ``oidn`` (per frame, high, albedo + normal) and every
 ``--variant NAME:field=value,...`` (Settings fields, e.g. ``r3:radius=3``); ``--methods`` picks a
@@ -36,6 +38,8 @@ from hard_shots import RAW   # where the corpus's renders (and their anim.json) 
 from quality import run_oidn, run_pipeline
 
 TEXTURED = 0.04             # albedo luminance step to a 4-neighbour that makes a pixel textured
+SEEN_THROUGH = 0.1          # Transmission Color luminance above which a pixel is seen through glass
+TRANSMISSION = "ViewLayer.Transmission Color"
 BASE_METHODS = {"defaults": {}, "stage3": {"spatial": False}, "finish": {"finish": "oidn"},
                 "r0": {"radius": 0}}
 ALBEDO_METHODS = ("demod",)  # the built-in methods that need the shot's albedo pass
@@ -99,6 +103,9 @@ def regions(shot, t: int, names: dict[int, str]) -> dict[str, np.ndarray]:
         step = np.max([np.abs(p[1:-1, 1:-1] - p[:-2, 1:-1]), np.abs(p[1:-1, 1:-1] - p[2:, 1:-1]),
                        np.abs(p[1:-1, 1:-1] - p[1:-1, :-2]), np.abs(p[1:-1, 1:-1] - p[1:-1, 2:])], 0)
         out["textured"], out["flat"] = step > TEXTURED, step <= TEXTURED
+    if TRANSMISSION in img.layers():   # where the vectors describe the glass, not what it shows
+        tc = img.get_pass(TRANSMISSION)[:3].astype(np.float64)
+        out["seen_through"] = 0.2126 * tc[0] + 0.7152 * tc[1] + 0.0722 * tc[2] > SEEN_THROUGH
     return out
 
 
