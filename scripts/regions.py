@@ -147,35 +147,55 @@ def region_scores(shot, images: dict, masks: dict) -> dict:
     return res
 
 
+def seen_through_swaps(shot, images: dict, masks: dict) -> dict:
+    """What the seen-through pixels cost: the whole frame's two-group relMSE when each method's
+    result outside them is kept and another method's is put inside ({outside: {inside: relMSE}});
+    an oracle bound for treating glass differently, not a method."""
+    from quieten import metrics as M
+    out = {}
+    for outer in ("defaults", "finish"):
+        if outer not in images:
+            continue
+        out[outer] = {}
+        for inner, imgs in images.items():
+            rel = [M.relmse_unbiased(np.where(masks[t]["seen_through"][None], imgs[t],
+                                              images[outer][t]), shot.ref_a[t], shot.ref_b[t])
+                   for t in shot.frames]
+            out[outer][inner] = float(np.mean(rel))
+    return out
+
+
+def _scored(shot, imgs: dict, masks: dict, fields: dict, sec: float) -> dict:
+    return {"fields": fields, "seconds": sec, "regions": region_scores(shot, imgs, masks),
+            "flicker": score(shot, imgs, with_flip=False)["flicker"]}
+
+
 def run_shot(key: str, variants: dict, work: Path, device, with_oidn: bool,
              picked: list[str] | None = None) -> dict:
     from quieten import oidn
     shot = shot_by_key(key, work)
     shot_dir = Path(shot.input).parents[1]
-    names = object_names(shot_dir)
-    masks = {t: regions(shot, t, names) for t in shot.frames}
+    masks = {t: regions(shot, t, object_names(shot_dir)) for t in shot.frames}
     mid = masks[shot.frames[len(shot.frames) // 2]]
     out = {"frames": shot.frames, "pixels": {n: int(m.sum()) if m is not None else None
                                             for n, m in mid.items()},
            "methods": {}}
-    methods = base_methods(shot, picked) | variants
-    for name, fields in methods.items():
+    images = {}
+    for name, fields in (base_methods(shot, picked) | variants).items():
         t0 = time.perf_counter()
-        imgs, sec = run_pipeline(shot, device, work / shot.name, name,
-                                 lambda s, f=fields: dataclasses.replace(s, **f))
-        out["methods"][name] = {"fields": fields, "seconds": sec,
-                                "regions": region_scores(shot, imgs, masks),
-                                "flicker": score(shot, imgs, with_flip=False)["flicker"]}
+        images[name], sec = run_pipeline(shot, device, work / shot.name, name,
+                                         lambda s, f=fields: dataclasses.replace(s, **f))
+        out["methods"][name] = _scored(shot, images[name], masks, fields, sec)
         print(f"  {name:14s} " + " ".join(f"{n} {v['relmse']:.5f}"
               for n, v in out["methods"][name]["regions"].items())
               + f" ({time.perf_counter() - t0:.0f} s)", flush=True)
     if with_oidn and oidn.available():
-        imgs, sec = run_oidn(shot, work / shot.name / "oidn")
-        out["methods"]["oidn"] = {"fields": {}, "seconds": sec,
-                                  "regions": region_scores(shot, imgs, masks),
-                                  "flicker": score(shot, imgs, with_flip=False)["flicker"]}
+        images["oidn"], sec = run_oidn(shot, work / shot.name / "oidn")
+        out["methods"]["oidn"] = _scored(shot, images["oidn"], masks, {}, sec)
         print("  oidn           " + " ".join(f"{n} {v['relmse']:.5f}" for n, v in
                                               out["methods"]["oidn"]["regions"].items()), flush=True)
+    if all("seen_through" in m for m in masks.values()):
+        out["seen_through_swaps"] = seen_through_swaps(shot, images, masks)
     return out
 
 
@@ -209,6 +229,12 @@ def markdown(report: dict) -> str:
                 flc = "n/a" if fl is None else f"{fl:.5f}"
             lines.append(f"| {m} | " + " | ".join(cells) + f" | {flc} |")
         lines.append("")
+        oidn_all = oidn["regions"]["all"]["relmse"] if oidn else None
+        for outer, row in sh.get("seen_through_swaps", {}).items():
+            lines += [f"Oracle, whole frame: {outer} outside the seen-through pixels, another "
+                      "method inside: " + ", ".join(
+                          f"{inner} {v / oidn_all:.2f}x" if oidn_all else f"{inner} {v:.5f}"
+                          for inner, v in row.items()), ""]
     return "\n".join(lines)
 
 
