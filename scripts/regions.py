@@ -18,7 +18,7 @@ surface and not what is seen through it) where the frame has that pass. Methods:
 (--finish oidn), ``r0`` (--radius 0, the single-frame fallback), ``demod`` (--demodulate with the
 shot's albedo pass, where it has one), ``oidn`` (per frame, high, albedo + normal) and every
 ``--variant NAME:field=value,...`` (Settings fields, e.g. ``r3:radius=3``); ``--methods`` picks a
-subset of the built-in ones.
+subset of the built-in ones. Whole-frame FLIP and flicker come from scripts/harness.py's score.
 """
 from __future__ import annotations
 
@@ -166,8 +166,9 @@ def seen_through_swaps(shot, images: dict, masks: dict) -> dict:
 
 
 def _scored(shot, imgs: dict, masks: dict, fields: dict, sec: float) -> dict:
+    whole = score(shot, imgs, with_flip=True)   # the harness's FLIP and flicker, whole frame
     return {"fields": fields, "seconds": sec, "regions": region_scores(shot, imgs, masks),
-            "flicker": score(shot, imgs, with_flip=False)["flicker"]}
+            "flicker": whole["flicker"], "flip": whole["flip"]}
 
 
 def run_shot(key: str, variants: dict, work: Path, device, with_oidn: bool,
@@ -208,8 +209,8 @@ def markdown(report: dict) -> str:
         lines += [f"#### {shot} (frames {sh['frames'][0]}..{sh['frames'][-1]}; relMSE "
                   + ("as x OIDN's" if oidn else "") + "; texture kept / extra high-pass)", "",
                   "| method | " + " | ".join(f"{r} ({sh['pixels'].get(r) or 'all'} px)" for r in regs)
-                  + " | flicker |",
-                  "|---" * (len(regs) + 2) + "|"]
+                  + " | FLIP | flicker |",
+                  "|---" * (len(regs) + 3) + "|"]
         for m, r in sh["methods"].items():
             cells = []
             for reg in regs:
@@ -227,7 +228,9 @@ def markdown(report: dict) -> str:
                 flc = f"{fl / oidn['flicker']:.2f}x"
             else:
                 flc = "n/a" if fl is None else f"{fl:.5f}"
-            lines.append(f"| {m} | " + " | ".join(cells) + f" | {flc} |")
+            fp = r.get("flip")   # absolute: FLIP is a perceptual score, not an error energy
+            lines.append(f"| {m} | " + " | ".join(cells)
+                         + f" | {'n/a' if fp is None else format(fp, '.4f')} | {flc} |")
         lines.append("")
         oidn_all = oidn["regions"]["all"]["relmse"] if oidn else None
         for outer, row in sh.get("seen_through_swaps", {}).items():
