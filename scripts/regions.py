@@ -105,7 +105,9 @@ def regions(shot, t: int, names: dict[int, str]) -> dict[str, np.ndarray]:
         out["textured"], out["flat"] = step > TEXTURED, step <= TEXTURED
     if TRANSMISSION in img.layers():   # where the vectors describe the glass, not what it shows
         tc = img.get_pass(TRANSMISSION)[:3].astype(np.float64)
-        out["seen_through"] = 0.2126 * tc[0] + 0.7152 * tc[1] + 0.0722 * tc[2] > SEEN_THROUGH
+        seen = 0.2126 * tc[0] + 0.7152 * tc[1] + 0.0722 * tc[2] > SEEN_THROUGH
+        if seen.sum() >= 100:                    # Cycles writes the pass on shots without glass
+            out["seen_through"] = seen
     return out
 
 
