@@ -8,7 +8,8 @@ albedo, so the albedo's own noise goes back into the output unfiltered. This stu
 remodulating by a denoised albedo would give, without changing the pipeline: the demodulated
 run's output divided by the factor it was multiplied by (quieten.guides.demodulation_factor of
 the noisy albedo) and multiplied by the factor of the albedo pass denoised by the pipeline itself
-(the albedo as the denoised pass, the shot's other settings unchanged). Prints relMSE and flicker
+(the albedo as the denoised pass, the shot's other settings unchanged; --albedo-stage3: stages
+1-3 only). Prints relMSE and flicker
 (scripts/harness.py's score) of the defaults, --demodulate and the rebuilt variant, and OIDN's.
 """
 from __future__ import annotations
@@ -42,6 +43,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shots", nargs="+", default=["dynamic_light", "fast_object"])
+    ap.add_argument("--albedo-stage3", action="store_true",
+                    help="denoise the albedo with stages 1-3 only (stage 4 blurs its texture)")
     a = ap.parse_args(argv)
     from quieten.device import Device
     device = Device()
@@ -54,7 +57,7 @@ def main(argv=None) -> int:
                    s, demodulate=shot.albedo))[0]}
         alb_shot = dataclasses.replace(shot, layer=shot.albedo)   # read the albedo back
         albedo = run_pipeline(alb_shot, device, d, "albedo", lambda s: dataclasses.replace(
-            s, passes=[shot.albedo]))[0]
+            s, passes=[shot.albedo], spatial=not a.albedo_stage3))[0]
         res["demod, denoised albedo"] = rebuilt(shot, res["demod"], albedo)
         res["oidn"] = run_oidn(shot, d / "oidn")[0]
         scores = {m: score(shot, imgs, with_flip=False) for m, imgs in res.items()}
