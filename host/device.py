@@ -200,7 +200,7 @@ def choose_shape(info: DeviceInfo, vector_width: int | None = None, source: str 
     * CPU devices: 16 lanes where the native float vector width is 8 or more, else the native
       width (at least 4). 16 measured fastest on PoCL's AVX-512 device (native 16) and on its
       AVX2 one (native 8: two registers a lane vector, 0.88-0.90x the whole frame's time of 8
-      lanes, docs/benchmarks.md); the lanes are the SIMD, so work-groups stay small (VEC_GROUP
+      lanes, 5dd71a4:docs/benchmarks.md); the lanes are the SIMD, so work-groups stay small (VEC_GROUP
       items, Device.lanes_ndrange).
     * GPU-type (and accelerator) devices: 1 lane, the scalar build of each kernel (SIMT
       hardware vectorises across work-items: NVIDIA and AMD report native width 1), with

@@ -92,8 +92,8 @@ def use_cpus(n: int | None = None) -> int:
     this process may run on, ``os.sched_getaffinity``, which a farm's CPU set limits); returns
     the count set. The bindings start with 0, every chunk in the calling thread: a 33 MB
     10-channel ZIP frame at 1080p took 0.2 s to read and 0.6 s to write on this project's
-    2-core machine, 0.11 s and 0.33 s on 2 threads (docs/benchmarks.md "Stage speed against
-    peak"). The bytes written do not depend on it (tests/test_exr_threads.py)."""
+    2-core machine, 0.11 s and 0.33 s on 2 threads (5dd71a4:docs/benchmarks.md, "Stage
+    speed against peak"). The bytes written do not depend on it (tests/test_exr_threads.py)."""
     if n is None:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     n = max(0, int(n or 0))

@@ -50,7 +50,7 @@ def test_moving_shot_lowers_relmse_and_has_no_nonfinite(pan_shot, tmp_path, devi
     # measured 2.08 -> 1.88 with the default stage 4 (the NLM filter at search 4, patch 2; patch
     # 1 gave 1.46-1.54) and 0.51 with stages 1-3 alone: fireflies on dark pixels dominate
     # relMSE at 8 spp and a spatial average spreads what is left of them (docs/benchmarks.md
-    # "Stage 4: NLM", where it loses). The temporal stages' cut is the large one, so it is the
+    # "Stage 4: NLM", on the 16-spp pan). The temporal stages' cut is the large one, so it is the
     # one asserted strongly; the whole default pipeline must still improve on the input.
     assert after < 0.95 * before, (before, after)
     off = tmp_path / "off.####.exr"

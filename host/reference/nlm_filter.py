@@ -21,7 +21,7 @@ of the centre frame with ``guide_scale`` (NG,) = 1 / (sqrt(2) h_g) (quieten.guid
    are left alone, and so is a value that is not finite. u is what is filtered.
 3. The taps: the offsets o = (dy, dx) of the search window, the disc dx^2 + dy^2 <= R^2 + R
    (radius R + 1/2, R = ``search``; :func:`window_offsets`): 69 taps at R = 4 where the square
-   has 81, the corners' 12 being the farthest (docs/benchmarks.md: the same error, 15 % less
+   has 81, the corners' 12 being the farthest (5dd71a4:docs/benchmarks.md: the same error, 15 % less
    time). Per-pixel distance of x to its neighbour at offset o (q = x + o, clamped to the
    image), per channel c, then the mean over the channels:
        t_c = ((u_x - u_q)^2 - (vs_x + min(vs_x, vs_q))) / (k^2 (vs_x + vs_q) + EPS (u_x^2 + u_q^2))

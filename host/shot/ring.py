@@ -154,7 +154,7 @@ def logged_bound(log_text: str) -> float | None:
 
 # Without --max-memory, a run whose device memory is the host's keeps its peak to this share of
 # the machine's RAM (fewer frames in flight, then bands: the same bytes); a farm host runs
-# several jobs, and whole 4K frames on a CPU device would take 8 GiB (docs/benchmarks.md)
+# several jobs, and whole 4K frames on a CPU device would take 8 GiB (5dd71a4:docs/benchmarks.md)
 DEFAULT_RAM_SHARE = 0.25
 
 

@@ -20,8 +20,8 @@ class Needs:
 
 # Rows per launch strip on CPU devices of a stage whose passes hand each other whole planes
 # (stage 4's distances and sums, when run as passes: tiles=False; CPU devices tile by default):
-# a strip's planes are still in the cores' caches when the next pass reads them (docs/
-# benchmarks.md "Launch strips": best on the AVX-512 machine's 2 MiB L2, slower than one strip
+# a strip's planes are still in the cores' caches when the next pass reads them (git show
+# 5dd71a4:docs/benchmarks.md, "Launch strips": best on the AVX-512 machine's 2 MiB L2, slower than one strip
 # on the AVX2 one's 512 KiB). Strips are not the pipeline's bands (quieten.shot.window.
 # denoise_in_bands, for memory): they need no halo of their own.
 CPU_STRIP_ROWS = 128

@@ -29,8 +29,8 @@ PASS_ARGS = {"nlm_distance": ("u", "sd", "scale", "D", "H", "W", "R", "dy", "k2"
              "nlm_accumulate": ("u", "Dv", "guides", "B", "Z", "V", "H", "W", "R", "dy", "gslot")}
 DY_ARG = {name: args.index("dy") for name, args in PASS_ARGS.items()}
 # CPU devices run nlm_tile (one pass over the window per tile) unless strips are asked for;
-# its work-item: TILE_VECTORS vectors of lanes by TILE_ROWS rows (docs/benchmarks.md, "Stage 4
-# in tiles": 8 x 32 fastest of 1-16 x 16-64).
+# its work-item: TILE_VECTORS vectors of lanes by TILE_ROWS rows (git show 5dd71a4:docs/benchmarks.md,
+# "Stage 4 in tiles": 8 x 32 fastest of 1-16 x 16-64).
 CPU_TILES = True
 TILE_VECTORS = 8
 TILE_ROWS = 32

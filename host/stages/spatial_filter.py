@@ -33,7 +33,7 @@ class SpatialFilter:
     packed code for VW > 1. One kernel body serves every width, 1 building it as a scalar kernel
     (kernels/lanes.h); widths differ only by float rounding (vector vs scalar exp). Reference
     mode (the author's rules) builds its own scalar kernel, and its vector_width is 1. Default
-    16, the width PoCL packs best on a CPU (figures: docs/benchmarks.md, "Stage speed").
+    16, the width PoCL packs best on a CPU (figures: 5dd71a4:docs/benchmarks.md, "Stage speed against peak").
     """
 
     def __init__(self, device, K: int = 7, alpha: float = 0.005, beta: float = 5.0,
