@@ -151,6 +151,7 @@ class DenoiseResult:
     window: int | None = None                   # frames in a window: 2r+1
     frame_size: tuple[int, int] | None = None   # (width, height)
     launches: dict[str, int] = field(default_factory=dict)
+    io_seconds: dict[str, float] = field(default_factory=dict)  # reader/writer threads' sums
     log_lines: tuple[str, ...] = ()             # the plan's lines, as logged
 
     @property
@@ -162,6 +163,7 @@ def result_of(run: RunResult, settings: Settings, device: Device | None) -> Deno
     base = dict(written=tuple(run.written), skipped=tuple(run.skipped),
                 requested=tuple(run.requested), seconds=run.seconds,
                 frame_seconds=dict(run.frame_seconds), settings=settings,
+                io_seconds=dict(run.io_seconds),
                 device=device.info.name if device is not None and run.plan else None,
                 launches=dict(run.launches))
     plan = run.plan

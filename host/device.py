@@ -332,6 +332,7 @@ class Device:
         self._lock = threading.Lock()
         self.builds = 0  # programs built (from source or binary cache) in this process
         self.sources: dict[str, str] = {}  # kernel file -> source text used instead (with_sources)
+        self.reuse_kernels = True  # False: a new cl.Kernel per launch (with_kernel_per_launch)
 
     def with_sources(self, sources: dict[str, str]) -> "Device":
         """This device (same context, queue and shape: buffers are shared) building each kernel
@@ -342,6 +343,14 @@ class Device:
         other.sources = {**self.sources, **sources}
         other._programs, other._transfer_kernels = {}, {}
         other._lock = threading.Lock()
+        return other
+
+    def with_kernel_per_launch(self) -> "Device":
+        """This device (same context, queue, programs and buffers) making a new cl.Kernel for
+        every launch instead of reusing one: the cost the kernel cache saves, timed in one
+        process (scripts/frame_costs.py --compare kernel-cache)."""
+        other = copy.copy(self)
+        other.reuse_kernels = False
         return other
 
     def __repr__(self) -> str:
@@ -438,6 +447,8 @@ class Device:
         """Kernel ``name`` of ``program``, made once per thread and reused: a new cl.Kernel per
         launch costs pyopencl's invoker lookup (an SQLite read) and the driver's kernel setup,
         milliseconds a frame at small sizes (issue 31). Callers set every argument each launch."""
+        if not self.reuse_kernels:
+            return cl.Kernel(program, name)
         cache = getattr(self._kernels, "by_program", None)
         if cache is None:
             cache = self._kernels.by_program = {}

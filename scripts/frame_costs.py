@@ -3,9 +3,10 @@
 
 Each round runs ``quieten denoise`` (the command's own settings: the recognised layout, the
 defaults, or the flags after ``--``) on the first N frames and on the first frame alone; the
-marginal seconds per frame are (wall N - wall 1) / (N - 1). The N-frame run is split: EXR decode
-(``exr.read_exr``, on the reader thread), input preparation (``frame_inputs``: planes,
-vectors, guides), EXR encode (``exr._write_file``, on the writer thread), kernel time (OpenCL
+marginal seconds per frame are (wall N - wall 1) / (N - 1). The N-frame run is split by the
+run's own ``RunResult.io_seconds``: EXR decode and input preparation (``frame_inputs``: planes,
+vectors, guides) on the reader thread, the write (header and EXR encode) on the writer thread;
+kernel time (OpenCL
 profiling of every launch), host work on the main thread (each frame's ``frame_seconds`` less
 its kernels) and the launches per frame. The threads overlap, so the parts do not add up to the
 wall. In the same round OIDN high (pyoidn, HDR, albedo and normal) denoises each of the N frames
@@ -18,9 +19,8 @@ wall: they depend less on what else runs.
     python scripts/frame_costs.py --input IN.####.exr -- --radius 1 --no-spatial
 
 ``--compare kernel-cache`` adds, in each round, the same two runs with a new cl.Kernel made
-for every launch (as before ``Device.kernel``); ``--compare exr-threads`` the same two runs with
-OpenEXR's chunks in the calling thread (``exr.use_cpus(0)``) instead of on every CPU: each
-alternative measured in the same rounds as the default.
+for every launch (``Device.with_kernel_per_launch``, as before ``Device.kernel``), measured in
+the same rounds as the default.
 """
 from __future__ import annotations
 
@@ -35,38 +35,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))   # speed.py's Recorder
 from speed import Recorder  # noqa: E402
-
-
-class Split:
-    """Wall seconds of the instrumented functions, summed per name, while it is entered."""
-
-    def __init__(self):
-        self.seconds: dict[str, float] = {}
-
-    def _wrap(self, module, attr: str, label: str):
-        inner = getattr(module, attr)
-
-        def timed(*a, **kw):
-            t0 = time.perf_counter()
-            try:
-                return inner(*a, **kw)
-            finally:
-                self.seconds[label] = self.seconds.get(label, 0.0) + time.perf_counter() - t0
-        setattr(module, attr, timed)
-        self._undo.append((module, attr, inner))
-
-    def __enter__(self):
-        from quieten import exr
-        import quieten.shot.inputs as inputs
-        self._undo = []
-        self._wrap(exr, "read_exr", "decode")
-        self._wrap(inputs, "frame_inputs", "prepare")
-        self._wrap(exr, "_write_file", "encode")
-        return self
-
-    def __exit__(self, *exc):
-        for module, attr, inner in reversed(self._undo):
-            setattr(module, attr, inner)
 
 
 def _settings(pattern: str, frames: str, output: str, extra: list[str]):
@@ -98,30 +66,21 @@ def _layer(im, suffix: str) -> str:
 
 
 def one_run(device, pattern, frames, scratch, extra, label, alternative=None):
-    import pyopencl as cl
     from quieten.progress import Progress
     from quieten.shot.run import denoise
     out = os.path.join(scratch, label, "o.####.exr")
     quiet = Progress(1, stream=open(os.devnull, "w"), tty=False)
     s = _settings(pattern, frames, out, extra)
-    from quieten import exr
-    use_cpus = exr.use_cpus
     if alternative == "kernel-cache":  # a kernel per launch, as before Device.kernel
-        device.kernel = lambda program, name: cl.Kernel(program, name)
-    elif alternative == "exr-threads":  # every chunk in the reading or writing thread
-        exr.use_cpus = lambda n=None: use_cpus(0)
-    try:
-        with Split() as split, Recorder() as rec:
-            t0, c0 = time.perf_counter(), _cpu()
-            res = denoise(s, device=device, progress=quiet)
-            wall, cpu = time.perf_counter() - t0, _cpu() - c0
-    finally:
-        device.__dict__.pop("kernel", None)
-        exr.use_cpus = use_cpus
+        device = device.with_kernel_per_launch()
+    with Recorder() as rec:
+        t0, c0 = time.perf_counter(), _cpu()
+        res = denoise(s, device=device, progress=quiet)
+        wall, cpu = time.perf_counter() - t0, _cpu() - c0
     kernels = rec.times()
     return {"wall": wall, "cpu": cpu, "frames": len(res.written), "launches": len(rec.events),
             "kernel": sum(kernels.values()), "kernels": kernels,
-            "frame_seconds": sum(res.frame_seconds.values()), **split.seconds}
+            "frame_seconds": sum(res.frame_seconds.values()), **res.io_seconds}
 
 
 def _cpu() -> float:
@@ -136,7 +95,7 @@ def per_frame(run_n: dict, n: int) -> dict:
     plan's reads)."""
     return {"decode": run_n.get("decode", 0.0) / n,
             "prepare": run_n.get("prepare", 0.0) / n,
-            "encode": run_n.get("encode", 0.0) / n,
+            "write": run_n.get("write", 0.0) / n,
             "kernel": run_n["kernel"] / n,
             "host": (run_n["frame_seconds"] - run_n["kernel"]) / n,
             "launches": run_n["launches"] / n}
@@ -220,16 +179,14 @@ def report(res: dict, label: str) -> str:
                      f"OIDN high {m['oidn_cpu'] * ms:.1f} ms: "
                      f"{m['marginal_cpu'] / m['oidn_cpu']:.2f}x")
     lines.append(f"  per frame: decode {p['decode'] * ms:.1f} ms, prepare {p['prepare'] * ms:.1f} "
-                 f"ms (reader thread), encode {p['encode'] * ms:.1f} ms (writer thread), kernels "
+                 f"ms (reader thread), write {p['write'] * ms:.1f} ms (writer thread), kernels "
                  f"{p['kernel'] * ms:.1f} ms, host {p['host'] * ms:.1f} ms (main thread), "
                  f"{p['launches']:.1f} launches")
     if "alternative" in m:
         x, q = m["alternative"], m["alternative"]["parts"]
-        what = {"kernel-cache": "a new cl.Kernel per launch",
-                "exr-threads": "OpenEXR chunks in the calling thread"}[x["name"]]
-        lines.append(f"  with {what}: marginal {x['marginal'] * ms:.1f} ms, CPU "
-                     f"{x['marginal_cpu'] * ms:.1f} ms; decode {q['decode'] * ms:.1f} ms, encode "
-                     f"{q['encode'] * ms:.1f} ms, host {q['host'] * ms:.1f} ms (main thread)")
+        lines.append(f"  with a new cl.Kernel per launch: marginal {x['marginal'] * ms:.1f} ms, CPU "
+                     f"{x['marginal_cpu'] * ms:.1f} ms; decode {q['decode'] * ms:.1f} ms, write "
+                     f"{q['write'] * ms:.1f} ms, host {q['host'] * ms:.1f} ms (main thread)")
     return "\n".join(lines)
 
 
@@ -245,7 +202,7 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=180)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--device")
-    ap.add_argument("--compare", choices=["kernel-cache", "exr-threads"],
+    ap.add_argument("--compare", choices=["kernel-cache"],
                     help="also time each round with this alternative (module docstring)")
     ap.add_argument("--json", metavar="FILE")
     a = ap.parse_args(argv)

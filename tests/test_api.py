@@ -51,6 +51,9 @@ def test_denoise_writes_the_commands_bytes(shot, tmp_path, device):
             (tmp_path / f"out2/s.{f:04d}.exr").read_bytes()
     assert result.written == (3, 4, 5) and result.complete and calls == [(1, 3), (2, 3), (3, 3)]
     assert set(result.frame_seconds) == {3, 4, 5}
+    # the reader and writer threads' time, by part (frame 3 decoded by the plan, 2-6 read)
+    assert set(result.io_seconds) == {"decode", "prepare", "write"}
+    assert all(v > 0 for v in result.io_seconds.values())
     # the plan's facts, as the log states them
     assert [(q.name, q.radius, q.stage4) for q in result.passes] == [(L + "Combined", 1, "nlm")]
     assert (result.identifier, result.id_mode) == (L + "Pref", "distance")

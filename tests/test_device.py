@@ -165,3 +165,14 @@ def test_kernel_is_made_once_per_program_and_thread(device):
     t.start()
     t.join()
     assert other[0] is not k and other[0].function_name == "fill_bytes"
+
+
+def test_kernel_per_launch_device_makes_a_new_kernel_each_call(device):
+    """with_kernel_per_launch (the A/B of scripts/frame_costs.py) shares the programs but not
+    the cache; the device it came from still reuses."""
+    prog = device.program("transfer.cl")
+    other = device.with_kernel_per_launch()
+    a, b = other.kernel(prog, "fill_bytes"), other.kernel(prog, "fill_bytes")
+    assert a is not b and a.function_name == b.function_name == "fill_bytes"
+    assert other.program("transfer.cl") is prog
+    assert device.kernel(prog, "fill_bytes") is device.kernel(prog, "fill_bytes")

@@ -39,6 +39,10 @@ class RunResult:
     plan: Plan | None = None
     seconds: float = 0.0
     frame_seconds: dict[int, float] = field(default_factory=dict)  # each frame's denoising
+    # seconds the reader and writer threads spent, summed over the run: "decode" (EXR files
+    # read), "prepare" (frame_inputs), "write" (write_frame: the header and the EXR encoded)
+    io_seconds: dict[str, float] = field(
+        default_factory=lambda: {"decode": 0.0, "prepare": 0.0, "write": 0.0})
 
     @property
     def complete(self) -> bool:
@@ -144,7 +148,8 @@ class ShotDenoiser:
                     g = load_order[next_read]
                     # the first frame's window holds it: held until then, it is counted there
                     image, first = (first, None) if g == job.todo[0] else (None, first)
-                    pending_reads[g] = reader.submit(load_frame, plan, s, job.inp, g, image)
+                    pending_reads[g] = reader.submit(_timed_load, plan, s, job.inp, g, image,
+                                                     result.io_seconds)
                     next_read += 1
                 for g in needed[f]:
                     if g not in frames:
@@ -164,7 +169,7 @@ class ShotDenoiser:
                 finish_frame(plan, s, frames[f], denoised, confidence)
                 result.frame_seconds[f] = time.perf_counter() - t0
                 pending_writes.append(writer.submit(
-                    write_frame, s, self.device.info.name, frames[f].image, job.out.path(f), f,
+                    _timed_write, result.io_seconds, s, self.device.info.name, frames[f].image, job.out.path(f), f,
                     result.frame_seconds[f], absent.get(f),
                     provenance.inputs_attribute(job.inp, needed[f], sizes)))
                 # a bounded number of frames wait on the writer: memory stays O(window)
@@ -229,6 +234,28 @@ class ShotDenoiser:
             raise BadInputError(f"the device's largest allocation {info.max_alloc / 2 ** 20:.1f} "
                                 "MiB is too small for bands of 16 rows of this shot")
         return dataclasses.replace(budget, rows=rows)
+
+
+def _timed_load(plan: Plan, settings: Settings, pattern, frame: int, image, seconds: dict):
+    """load_frame on the reader thread, its decode and preparation timed apart into
+    ``seconds`` (RunResult.io_seconds; the first frame's decode was _plan's, not counted)."""
+    t0 = time.perf_counter()
+    if image is None:
+        image = exr.read_exr(pattern.path(frame))
+    t1 = time.perf_counter()
+    fi = load_frame(plan, settings, pattern, frame, image=image)
+    seconds["decode"] += t1 - t0
+    seconds["prepare"] += time.perf_counter() - t1
+    return fi
+
+
+def _timed_write(seconds: dict, *args):
+    """write_frame on the writer thread, timed into ``seconds["write"]``."""
+    t0 = time.perf_counter()
+    try:
+        return write_frame(*args)
+    finally:
+        seconds["write"] += time.perf_counter() - t0
 
 
 def denoise(settings: Settings, device: Device | None = None, progress=None) -> RunResult:
