@@ -529,10 +529,11 @@ class Device:
     def empty(self, nbytes: int) -> "cl.Buffer":
         return cl.Buffer(self.context, cl.mem_flags.READ_WRITE, max(int(nbytes), 4))
 
-    def read(self, buf: "cl.Buffer", shape, dtype=np.float32) -> np.ndarray:
+    def read(self, buf: "cl.Buffer", shape, dtype=np.float32, offset: int = 0) -> np.ndarray:
+        """``shape`` of ``dtype`` from ``buf``, starting ``offset`` bytes in."""
         out = np.empty(shape, dtype)
         if out.nbytes:
-            cl.enqueue_copy(self.queue, out, buf)
+            cl.enqueue_copy(self.queue, out, buf, src_offset=offset)
         return out
 
 

@@ -87,13 +87,26 @@ COMPRESSIONS = {
 }
 
 
+ENV_EXR_THREADS = "QUIETEN_EXR_THREADS"  # OpenEXR's thread count for use_cpus(None); 0: none
+
+
+def _env_threads() -> int:
+    text = os.environ[ENV_EXR_THREADS].strip()
+    if not text.isdigit():
+        raise BadInputError(f"{ENV_EXR_THREADS}={text!r}: a thread count (0 or more) is needed")
+    return int(text)
+
+
 def use_cpus(n: int | None = None) -> int:
-    """Let OpenEXR decode and encode a file's chunks on ``n`` threads (None: as many as the CPUs
-    this process may run on, ``os.sched_getaffinity``, which a farm's CPU set limits); returns
+    """Let OpenEXR decode and encode a file's chunks on ``n`` threads (None: $QUIETEN_EXR_THREADS
+    when set, else as many as the CPUs this process may run on, ``os.sched_getaffinity``, which a
+    farm's CPU set limits); returns
     the count set. The bindings start with 0, every chunk in the calling thread: a 33 MB
     10-channel ZIP frame at 1080p took 0.2 s to read and 0.6 s to write on this project's
     2-core machine, 0.11 s and 0.33 s on 2 threads (5dd71a4:docs/benchmarks.md, "Stage
     speed against peak"). The bytes written do not depend on it (tests/test_exr_threads.py)."""
+    if n is None and os.environ.get(ENV_EXR_THREADS, "").strip():
+        n = _env_threads()
     if n is None:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     n = max(0, int(n or 0))

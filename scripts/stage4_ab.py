@@ -30,30 +30,11 @@ import speed  # noqa: E402
 
 def capture(device, h: int, w: int) -> dict:
     """What stage 4 receives for one bench frame: blend, stats, guides and their constants."""
-    import pyopencl as cl
-
-    from quieten.stages import nlm_filter as nf
-    got = {}
-    orig = nf.NLMFilter.enqueue
-
-    def spy(self, stats, blend, out, shape, guides=None, guide_scale=None, guide_slot=0,
-            guide_features=None, wait_for=None, aov_map=()):
-        C, H, W = shape
-        got.update(st=device.read(stats, (5, C, H, W)), b=device.read(blend, (C, H, W)),
-                   scale=np.array(guide_scale, np.float32), feats=guide_features)
-        NG = got["scale"].size
-        g = np.empty((NG, H, W), np.float32)
-        cl.enqueue_copy(device.queue, g, guides, src_offset=guide_slot * NG * H * W * 4)
-        got["g"] = g
-        return orig(self, stats, blend, out, shape, guides, guide_scale, guide_slot,
-                    guide_features, wait_for, aov_map)
-
-    nf.NLMFilter.enqueue = spy
-    try:
-        speed.Bench(device, h, w, 2, 7, "nearest").frame(2)
-    finally:
-        nf.NLMFilter.enqueue = orig
-    return got
+    bench = speed.Bench(device, h, w, 2, 7, "nearest")
+    bench.frame(2)
+    got = bench.win.stage4_inputs(bench.plan.passes[0].name)
+    return {"st": got["stats"], "b": got["blend"], "g": got["guides"],
+            "scale": got["guide_scale"], "feats": got["guide_features"]}
 
 
 def variant(device, source: str, **knobs):

@@ -35,9 +35,8 @@ def _child(spec: dict) -> dict:
     import logging
     logging.getLogger("quieten").setLevel(logging.WARNING)
     if spec.get("exr_threads") is not None:   # the baseline of --compare exr-threads
-        from quieten import exr
-        keep = exr.use_cpus
-        exr.use_cpus = lambda n=None: keep(spec["exr_threads"])
+        from quieten.exr import ENV_EXR_THREADS
+        os.environ[ENV_EXR_THREADS] = str(spec["exr_threads"])
     device = Device(spec["device"])
     base = dict(input=spec["input"], passes=spec["passes"] or [""], ident=spec["ident"],
                 motion=spec["motion"], motion_convention=spec["motion_convention"],

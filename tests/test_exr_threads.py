@@ -28,3 +28,18 @@ def test_thread_count_changes_no_byte(tmp_path):
         assert exr.use_cpus() == len(os.sched_getaffinity(0)) == OpenEXR.global_thread_count()
     finally:
         OpenEXR.set_global_thread_count(kept)
+
+
+def test_environment_sets_the_default_count_and_refuses_a_non_count(monkeypatch):
+    import pytest
+    from quieten.errors import BadInputError
+    kept = OpenEXR.global_thread_count()
+    try:
+        monkeypatch.setenv(exr.ENV_EXR_THREADS, "0")   # every chunk in the calling thread
+        assert exr.use_cpus() == 0 == OpenEXR.global_thread_count()
+        assert exr.use_cpus(2) == 2                    # an explicit count wins
+        monkeypatch.setenv(exr.ENV_EXR_THREADS, "two")
+        with pytest.raises(BadInputError, match="QUIETEN_EXR_THREADS"):
+            exr.use_cpus()
+    finally:
+        OpenEXR.set_global_thread_count(kept)

@@ -196,6 +196,46 @@ def test_the_script_import_check_sees_one():
     assert _script_imports(ast.parse(src), {"speed", "harness"}) == [1, 2, 4]
 
 
+
+def _package_patches(tree) -> list[int]:
+    """Lines of ``tree`` (a script) that rebind an attribute of a quieten module it imported:
+    ``mod.NAME = ...``, ``mod.NAME += ...`` or ``setattr(mod, ...)``."""
+    mods = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            mods |= {a.asname or a.name.split(".")[0] for a in node.names
+                     if a.name.split(".")[0] == "quieten"}
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "quieten":
+            mods |= {a.asname or a.name for a in node.names}
+    lines = []
+    for node in ast.walk(tree):
+        targets = (node.targets if isinstance(node, ast.Assign) else
+                   [node.target] if isinstance(node, (ast.AugAssign, ast.AnnAssign)) else [])
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) \
+                and node.func.id == "setattr" and node.args:
+            targets = [ast.Attribute(value=node.args[0], attr="?")]
+        for t in targets:
+            base = t
+            while isinstance(base, ast.Attribute):
+                base = base.value
+            if isinstance(t, ast.Attribute) and isinstance(base, ast.Name) and base.id in mods:
+                lines.append(node.lineno)
+    return lines
+
+
+def test_no_script_patches_the_package():
+    # what a script needs from the package is an option of it (issue 30), not a patched global
+    bad = [f"{f.relative_to(ROOT)}:{line}" for f in sorted(SCRIPTS.glob("*.py"))
+           for line in _package_patches(ast.parse(f.read_text(), str(f)))]
+    assert bad == []
+
+
+def test_the_patch_check_sees_one():
+    src = ("import quieten.exr as exr\nfrom quieten import stages\nimport numpy as np\n"
+           "exr.read_exr = None\nstages.nlm_filter.CPU_TILES = 1\nsetattr(exr, 'x', 1)\n"
+           "np.x = 1\nd = {}\nd.x = 2\n")
+    assert _package_patches(ast.parse(src)) == [4, 5, 6]
+
 # ---- kernels/: the same bound on the OpenCL C sources (issue 30) ----
 KERNELS = ROOT / "kernels"
 

@@ -84,6 +84,24 @@ class Window:
                 self.device.read(wk.valid, (wk.S, H, W), np.uint8))
 
 
+    def stage4_inputs(self, name: str) -> dict:
+        """What the last ``denoise`` gave pass ``name``'s NLM stage 4, read back: ``stats``
+        (5, C, H, W), ``blend`` (C, H, W), ``guides`` (G, H, W) at the centre's slot (None
+        without guides), ``guide_scale`` and ``guide_features`` (scripts/stage4_ab.py)."""
+        wk = self.stages.work[name]
+        H, W = self.plan.height, self.plan.width
+        scale = getattr(self.ring, "guide_scale", None)
+        guides = None
+        if getattr(self.ring, "guides", None) is not None and scale is not None:
+            G = np.asarray(scale).size
+            guides = self.device.read(self.ring.guides, (G, H, W),
+                                      offset=wk.guide_slot * G * H * W * 4)
+        return {"stats": self.device.read(wk.stats, (5, wk.C, H, W)),
+                "blend": self.device.read(wk.blend_buf, (wk.C, H, W)),
+                "guides": guides, "guide_scale": np.asarray(scale, np.float32),
+                "guide_features": [f.channels for f in self.plan.guides]}
+
+
 def denoise_in_bands(window: Window, plan, settings, frames: dict, needed: list[int], f: int,
                      step: int) -> tuple[dict, dict]:
     """Frame ``f`` of the whole-frame ``plan`` in horizontal bands of the window's height: each

@@ -228,10 +228,11 @@ class StageSet:
         # feature-guided stage 4 when the ring holds guides (normal mode only: the reference
         # mode is the author's unguided filter); they are read at the centre frame's slot
         if isinstance(wk.spatial, nlm_filter.NLMFilter):
+            wk.guide_slot = int(slots[(wk.S - 1) // 2])   # kept for Window.stage4_inputs
             wk.spatial.enqueue(wk.stats, wk.blend_buf, wk.out, (wk.C, h, w),
                                guides=getattr(ring, "guides", None),
                                guide_scale=getattr(ring, "guide_scale", None),
-                               guide_slot=int(slots[(wk.S - 1) // 2]),
+                               guide_slot=wk.guide_slot,
                                guide_features=[f.channels for f in plan.guides],
                                aov_map=wk.aov_map)
             self.launches["spatial_filter"] += 1
