@@ -7,9 +7,8 @@ Everything runs in subprocesses with RUSTICL_ENABLE=llvmpipe (the ICD reads it o
 process first lists platforms). What it asserts:
 * REFERENCE_SUBSET, a CI-sized list of every kernel file's reference tests (the scalar shape,
   QUIETEN_VECTOR_WIDTH=1, and builds of 1 or 2 lanes), passes with QUIETEN_DEVICE=rusticl;
-  DENORMAL_CASES
-  fail there only because llvmpipe flushes denormals (CL_FP_DENORM unset; issue 29, item 2)
-  and are expected to fail until that work lands;
+  DENORMAL_CASES, the stability tests on values near and below FLT_MIN (every parameter), pass
+  there too, on a device that flushes denormals (CL_FP_DENORM unset; issue 29, item 2);
 * a whole denoise of a Cycles-layout synthetic shot with every layer (guides, light AOVs),
   scalar shape on rusticl, matches PoCL within the GPU tolerance of docs/gpu.md: relative to max(|PoCL|, 1e-3), at
   most 1e-3 at the 99.9th percentile and 1e-2 anywhere, finite everywhere (measured 2026-12-24:
@@ -59,8 +58,8 @@ REFERENCE_SUBSET = (
     "tests/test_spatial_filter.py::test_normal_mode_random[kw6-shape0-7]",
     "tests/test_spatial_filter.py::test_vector_widths_odd_widths[kw0-1-17]",
 )
-# fail on rusticl only because llvmpipe flushes denormals (issue 29, item 2); run by
-# test_denormal_cases_on_rusticl, expected to fail until then
+# tiny values on a device that flushes denormals (issue 29, item 2): each node id's every
+# parameter (any_device: as it is and with -cl-denorms-are-zero) must pass
 DENORMAL_CASES = (
     "tests/test_temporal_blend.py::test_tiny_values_do_not_collapse_to_the_median",
 )
@@ -126,11 +125,12 @@ def test_every_kernels_reference_subset_passes_on_rusticl(reference_results):
     assert not bad, (bad, log)
 
 
-@pytest.mark.xfail(reason="llvmpipe flushes denormals (CL_FP_DENORM unset): issue 29, item 2",
-                   strict=False)
-def test_denormal_cases_on_rusticl(rusticl, reference_results):
-    assert not rusticl["denorm"]
-    assert all(reference_results[0].get(i) == "passed" for i in DENORMAL_CASES)
+def test_denormal_cases_pass_on_rusticl(rusticl, reference_results):
+    res, log = reference_results
+    assert not rusticl["denorm"]            # llvmpipe flushes: what these cases are about
+    for case in DENORMAL_CASES:              # a parametrised test's node ids end in [...]
+        got = {n: r for n, r in res.items() if n == case or n.startswith(case + "[")}
+        assert got and all(r == "passed" for r in got.values()), (case, got, log)
 
 
 def _denoise(shot: Path, out: Path, device: str, env: dict) -> None:
