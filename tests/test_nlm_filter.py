@@ -431,7 +431,11 @@ def test_launch_strips_give_the_same_bits(device, vw):
     g[4, 11, 7] = np.nan
     scale = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 1.5], np.float32)
     runs = {}
-    for rows in (None, H, 1, 2, 3, 5, 8, 22):
+    # 1 lane: the driver picks the groups per grid, so each strip height is a build of its own;
+    # there the whole frame, the thinnest strips and one height past the patch's reach with a
+    # shorter last strip (16 lanes, one build for every height, take all of them)
+    heights = (None, H, 1, 2, 3, 5, 8, 22) if vw > 1 else (None, H, 1, 8)
+    for rows in heights:
         f = NLMFilter(device, search=3, patch=2, vector_width=vw, strip_rows=rows)
         runs[rows] = (f.run(b, st, guides=g, guide_scale=scale, guide_features=(3, 3),
                             aov_map=(0, 1)),
@@ -469,13 +473,18 @@ def test_tiles_give_the_passes_bits(device, vw, H, W):
     g = rng.random((6, H, W)).astype(np.float32)
     g[4, H // 2, W // 2] = np.nan
     scale = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 1.5], np.float32)
+    # colour alone (NG = 0: no feature code) at the default patch only: the patch radius's code
+    # (ring, row sums) is the guided run's, and each further patch is two builds (the cost)
     for patch, search in ((2, 4), (0, 2), (1, 1), (3, 3), (4, 8), (2, 0)):
         runs = []
         for tiles in (False, True):
             f = NLMFilter(device, search=search, patch=patch, vector_width=vw, tiles=tiles)
             assert f.tiles is tiles
-            runs.append((f.run(b, st, guides=g, guide_scale=scale, guide_features=(3, 3),
-                               aov_map=(0, 1)), f.run(b[:3], st[:, :3])))
+            outs = [f.run(b, st, guides=g, guide_scale=scale, guide_features=(3, 3),
+                          aov_map=(0, 1))]
+            if patch == 2:
+                outs.append(f.run(b[:3], st[:, :3]))
+            runs.append(outs)
         for passes, tiled in zip(*runs):
             assert np.array_equal(passes.view(np.uint32), tiled.view(np.uint32)), (patch, search)
 
