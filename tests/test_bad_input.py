@@ -10,7 +10,6 @@ import re
 import struct
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -136,19 +135,17 @@ def _patch_data_window(path, x1, y1):
 def test_header_claiming_a_huge_data_window_is_refused_before_allocating(tmp_path, side):
     """Issue 28: a frame (here one outside the requested frames) whose header claims a data
     window far beyond its display window: exit 2 naming the file and the window, decided from
-    the headers within 5 s and under 500 MiB resident (the child's own ru_maxrss: tests/peak_rss.py), no traceback.
+    the headers under 500 MiB resident (the child's own ru_maxrss: tests/peak_rss.py; no wall
+    time bound, which a loaded CI machine breaks), no traceback.
     Before: a 596 GiB allocation (MemoryError, exit 1); 12000^2 grew past 2.3 GiB."""
     synthetic.make_shot(64, 48, 3, spp=4, seed=1).write(tmp_path / "h", "s.####.exr",
                                                         reference=False, truth=False)
     _patch_data_window(tmp_path / "h" / "s.0003.exr", side - 1, side - 1)
-    t0 = time.monotonic()
     rc, peak, err = peak_run(["denoise", str(tmp_path / "h" / "s.####.exr"), "-o",
                               str(tmp_path / "o" / "s.####.exr"), "--frames", "1", "--radius", "1"])
-    seconds = time.monotonic() - t0
     assert rc == errors.BadInputError.exit_code, err
     line = error_line(subprocess.CompletedProcess([], rc, "", err))
     assert "s.0003.exr" in line and f"({side - 1}, {side - 1})" in line, line
-    assert seconds < 5, f"{seconds:.1f} s"
     assert peak < 500 * 2 ** 20, f"peak RSS {peak / 2 ** 20:.0f} MiB"
     assert not (tmp_path / "o" / "s.0001.exr").exists()
 

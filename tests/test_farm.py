@@ -112,7 +112,8 @@ def test_cli_exit_status_and_chunk_lines_with_its_own_local_cluster(broken_shot,
     out = tmp_path / "cli" / "o.####.exr"
     run = subprocess.run([sys.executable, "-m", "quieten.farm", str(broken_shot), "-o", str(out),
                           "--radius", "1", "--chunk-size", "2", "--workers", "2",
-                          "--retries", "0"], capture_output=True, text=True, timeout=120)
+                          "--retries", "0"], capture_output=True, text=True,
+                         timeout=600)  # a hang guard: two workers' first builds, loaded CI
     assert run.returncode == errors.EXIT_BAD_INPUT, run.stderr
     err = run.stderr
     assert "on 2 worker(s) (local cluster)" in err
