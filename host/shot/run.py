@@ -16,8 +16,8 @@ from quieten.errors import BadInputError, DeviceError
 from quieten.progress import Progress, for_run
 from quieten.recognition import unused_motion_warning
 from quieten.settings import Settings, parse_bytes
-from quieten.shot.inputs import (check_windows, first_bytes, load_frame, log_input_defects,
-                                 shot_canvas)
+from quieten.shot.inputs import (check_windows, first_bytes, frame_inputs, load_frame,
+                                 log_input_defects, shot_canvas)
 from quieten.shot.job import Job, job_windows, make_job
 from quieten.shot.outputs import finish_frame, write_frame
 from quieten.shot.plan import Plan, log_compression, make_plan
@@ -169,8 +169,8 @@ class ShotDenoiser:
                 finish_frame(plan, s, frames[f], denoised, confidence)
                 result.frame_seconds[f] = time.perf_counter() - t0
                 pending_writes.append(writer.submit(
-                    _timed_write, result.io_seconds, s, self.device.info.name, frames[f].image, job.out.path(f), f,
-                    result.frame_seconds[f], absent.get(f),
+                    _timed_write, result.io_seconds, s, self.device.info.name, frames[f].image,
+                    job.out.path(f), f, result.frame_seconds[f], absent.get(f),
                     provenance.inputs_attribute(job.inp, needed[f], sizes)))
                 # a bounded number of frames wait on the writer: memory stays O(window)
                 while len(pending_writes) > max_pending_writes:
@@ -240,10 +240,9 @@ def _timed_load(plan: Plan, settings: Settings, pattern, frame: int, image, seco
     """load_frame on the reader thread, its decode and preparation timed apart into
     ``seconds`` (RunResult.io_seconds; the first frame's decode was _plan's, not counted)."""
     t0 = time.perf_counter()
-    if image is None:
-        image = exr.read_exr(pattern.path(frame))
+    image = exr.read_exr(pattern.path(frame)) if image is None else image
     t1 = time.perf_counter()
-    fi = load_frame(plan, settings, pattern, frame, image=image)
+    fi = frame_inputs(plan, settings, image, frame)
     seconds["decode"] += t1 - t0
     seconds["prepare"] += time.perf_counter() - t1
     return fi
