@@ -32,6 +32,7 @@ ENV_KERNEL_TRANSFERS = "QUIETEN_KERNEL_TRANSFERS"  # 1: uploads/copies/fills by 
 ENV_FLUSH_DENORMALS = "QUIETEN_FLUSH_DENORMALS"    # 1: build with -cl-denorms-are-zero (Device)
 FLUSH_OPTION = "-cl-denorms-are-zero"   # PoCL honours it: FLT_MIN * 0.5f -> 0 (tests/test_device.py)
 VEC_GROUP = 4   # work-items per group of the lane kernels (stages 2b-4) on CPU devices (Device.lanes_ndrange)
+SCALAR_GROUP = 16   # items along x of a one-item-per-pixel kernel's group on CPU devices (Device.items_ndrange)
 VECTOR_WIDTHS = (1, 2, 4, 8, 16)   # lanes per work-item the lane kernels are built for
 GPU_GROUP_ITEMS = 256   # work-items per group on GPU-type devices (DeviceShape)
 GPU_GROUP_X = 32        # of which along x: one warp / half a wavefront of adjacent pixels
@@ -168,8 +169,8 @@ class DeviceShape:
 
     ``vector_width``: x-adjacent pixels per work-item of the lane kernels of stages 2b, 3
     and 4 (1 = their scalar kernels). ``group``: (x, y) work-group of every image kernel on a
-    GPU-type device, None = the driver's choice (CPU devices: the lane kernels take VEC_GROUP
-    items along x, see Device.lanes_ndrange). ``source`` says where the width came from."""
+    GPU-type device, None on CPU devices (the lane kernels take VEC_GROUP items along x, their
+    1-lane builds SCALAR_GROUP, see Device.lanes_ndrange). ``source`` says where the width came from."""
     vector_width: int
     group: tuple[int, int] | None
     source: str = "device"
@@ -177,7 +178,7 @@ class DeviceShape:
 
     def describe(self) -> str:
         g = f"work-groups {self.group[0]}x{self.group[1]}" if self.group else \
-            f"work-groups: driver's choice (vector kernels {VEC_GROUP} items along x)"
+            f"work-groups along x: {VEC_GROUP} items (vector kernels), {SCALAR_GROUP} (1-lane)"
         lanes = "1 lane per work-item (scalar kernels)" if self.vector_width == 1 else \
             f"{self.vector_width} lanes per work-item"
         return f"{lanes} [{self.source}], {g}" + (f"; {self.why}" if self.why else "")
@@ -367,6 +368,18 @@ class Device:
         """Override the lanes of this device's shape (None: back to the device's choice)."""
         self.shape = choose_shape(self.info, vector_width, source if vector_width is not None else "")
 
+    def items_ndrange(self, *sizes: int):
+        """(global, local) sizes of a kernel with one work-item per element of ``sizes`` (x
+        first) that returns for items past them. On CPU devices groups of SCALAR_GROUP items
+        along x, the grid padded: with the driver's choice PoCL compiled a work-group function
+        for every new grid size (issue 29: most of the test suite's time). Elsewhere the
+        driver's choice."""
+        sizes = tuple(int(n) for n in sizes)
+        if self.shape.group is not None:
+            return sizes, None
+        gx = -(-sizes[0] // SCALAR_GROUP) * SCALAR_GROUP
+        return (gx,) + sizes[1:], (SCALAR_GROUP,) + (1,) * (len(sizes) - 1)
+
     def lanes_ndrange(self, width: int, vw: int, *rest: int):
         """(global, local) sizes of a kernel whose work-items take ``vw`` x-adjacent pixels of
         rows ``width`` wide (the lane kernels; vw = 1: one pixel per item): x items =
@@ -382,13 +395,13 @@ class Device:
         (24 x 120 was seen) and kept each item's private lane arrays for all of them on its
         worker's stack, which overflowed (a segfault). The lanes are the vectorisation there, so
         small groups cost nothing (stage 4, 1920x540: 0.86 s driver's choice, 0.84 s groups of 4).
-        The scalar kernels (vw = 1) keep the driver's choice on CPU devices."""
+        Their 1-lane builds (vw = 1) take items_ndrange's groups."""
         gx = (width + vw - 1) // vw
         rest = tuple(int(r) for r in rest)
         group = self.shape.group
         if group is None:
             if vw == 1:
-                return (gx,) + rest, None
+                return self.items_ndrange(gx, *rest)
             gx = (gx + VEC_GROUP - 1) // VEC_GROUP * VEC_GROUP
             return (gx,) + rest, (VEC_GROUP,) + (1,) * len(rest)
         lx = max(1, min(group[0], _pow2_at_least(gx)))

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from quieten import exr
-from quieten.device import (GPU_GROUP_ITEMS, GPU_GROUP_X, VEC_GROUP, Device, DeviceInfo,
-                            DeviceShape, choose_shape)
+from quieten.device import (GPU_GROUP_ITEMS, GPU_GROUP_X, SCALAR_GROUP, VEC_GROUP, Device,
+                            DeviceInfo, DeviceShape, choose_shape)
 from quieten.errors import DeviceError
 from quieten.shot.run import denoise
 from quieten.settings import Settings
@@ -32,10 +32,11 @@ def _info(kind="CPU", native=16, preferred=None, cu=2, wg=4096, items=(4096, 409
 
 
 class _Dev:
-    """What Device.lanes_ndrange reads: the info and the shape."""
+    """What Device.lanes_ndrange and items_ndrange read: the info and the shape."""
     def __init__(self, info, shape=None):
         self.info, self.shape = info, shape or choose_shape(info)
     lanes_ndrange = Device.lanes_ndrange
+    items_ndrange = Device.items_ndrange
 
 
 def test_cpu_lanes_follow_the_native_width():
@@ -81,6 +82,7 @@ def test_gpu_launch_sizes(W, H, rest):
         groups = np.prod([g // l for g, l in zip(glob, local)])
         if local[1] > 1:
             assert groups >= cu
+        assert d.items_ndrange(W, H, *rest) == ((W, H) + rest, None)  # the driver's choice
 
 
 def test_cpu_launch_sizes():
@@ -90,7 +92,11 @@ def test_cpu_launch_sizes():
         glob, local = d.lanes_ndrange(W, vw, 7, 3)
         assert local == (VEC_GROUP, 1, 1) and glob[1:] == (7, 3)
         assert glob[0] % VEC_GROUP == 0 and items <= glob[0] < items + VEC_GROUP
-    assert d.lanes_ndrange(33, 1, 7, 3) == ((33, 7, 3), None)  # scalar: the driver's choice
+    for W in (1, 16, 33):  # 1-lane builds: fixed groups, so one work-group compile per kernel
+        assert d.lanes_ndrange(W, 1, 7, 3) == ((-(-W // SCALAR_GROUP) * SCALAR_GROUP, 7, 3),
+                                               (SCALAR_GROUP, 1, 1))
+        assert d.items_ndrange(W, 5) == ((-(-W // SCALAR_GROUP) * SCALAR_GROUP, 5),
+                                         (SCALAR_GROUP, 1))
 
 
 def test_this_device_reports_a_shape(device):

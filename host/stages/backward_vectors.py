@@ -92,7 +92,7 @@ class BackwardVectors:
         if (ident_prev is None) != (ident_cur is None):
             raise ValueError("give both identifiers (previous and current frame) or neither")
         o = self.options
-        q = self.device.queue
+        q, nd = self.device.queue, self.device.items_ndrange
         M = margin(o.radius)
         GW, GH = W + 2 * M, H + 2 * M
         N = H * W
@@ -107,26 +107,26 @@ class BackwardVectors:
         k.set_args(forward_prev, _or(forward_valid_prev, d), np.int32(forward_valid_prev is not None),
                    np.int32(H), np.int32(W), np.int32(M), np.float32(o.max_motion),
                    b["counts"], b["pt_bin"])
-        cl.enqueue_nd_range_kernel(q, k, (N,), None)
+        cl.enqueue_nd_range_kernel(q, k, *nd(N))
         k = self.device.kernel(prog, "bv_scan_rows")
         k.set_args(b["counts"], b["offsets"], b["row_total"], np.int32(GW), np.int32(GH))
-        cl.enqueue_nd_range_kernel(q, k, (GH,), None)
+        cl.enqueue_nd_range_kernel(q, k, *nd(GH))
         k = self.device.kernel(prog, "bv_scan_total")
         k.set_args(b["row_total"], b["row_base"], np.int32(GH))
-        cl.enqueue_nd_range_kernel(q, k, (1,), None)
+        cl.enqueue_nd_range_kernel(q, k, *nd(1))
         k = self.device.kernel(prog, "bv_fill")
         k.set_args(b["pt_bin"], b["offsets"], b["row_base"], b["cursor"], b["entries"],
                    np.int32(GW), np.int32(N))
-        cl.enqueue_nd_range_kernel(q, k, (N,), None)
+        cl.enqueue_nd_range_kernel(q, k, *nd(N))
         k = self.device.kernel(prog, "bv_sort")
         k.set_args(b["counts"], b["offsets"], b["row_base"], b["entries"], np.int32(GW), np.int32(GH))
-        cl.enqueue_nd_range_kernel(q, k, (GW, GH), None)
+        cl.enqueue_nd_range_kernel(q, k, *nd(GW, GH))
         k = self.device.kernel(prog, "bv_gather")
         k.set_args(forward_prev, _or(ident_prev, d), _or(ident_cur, d), b["counts"], b["offsets"],
                    b["row_base"], b["entries"], backward, valid, np.int32(H), np.int32(W),
                    np.int32(M), np.int32(max(CI, 1)), np.float32(o.radius),
                    np.float32(o.ident_threshold), np.float32(o.ident_relative))
-        return cl.enqueue_nd_range_kernel(q, k, (W, H), None)
+        return cl.enqueue_nd_range_kernel(q, k, *nd(W, H))
 
     def run(self, forward_prev, ident_prev=None, ident_cur=None, *, forward_valid_prev=None,
             prefill: float | None = None):

@@ -115,7 +115,7 @@ class SpatialFilter:
                    np.int32(W), np.int32((self.K - 1) // 2), np.float32(self.alpha),
                    np.float32(self.beta), gbuf, sbuf, np.int32(guide_slot),
                    np.float32(1.0 / self.texture if self.texture else 0.0))
-        if self.rules == "goddard":
+        if self.rules == "goddard":  # the driver's groups: 16 along x took 1.18x the time at 512x512
             return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
                                               wait_for=wait_for)
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H, C)

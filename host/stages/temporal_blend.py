@@ -114,7 +114,8 @@ class TemporalBlend:
                    weights if weighted else d, centre if weighted else d,
                    noise_var if weighted else d)
         if self.rules == "goddard":
-            return cl.enqueue_nd_range_kernel(self.device.queue, k, (W, H, C), None,
+            return cl.enqueue_nd_range_kernel(self.device.queue, k,
+                                              *self.device.items_ndrange(W, H, C),
                                               wait_for=wait_for)
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H, C - len(aov_map))
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
