@@ -27,18 +27,20 @@ with the very bits it was decoded to (half NaN payloads included: numpy float16 
 never converted), with its pixel type and pLinear flag, and each part keeps its
 header dict as read (compression, windows, tiling, line order, every custom attribute, typed
 as on disk: double stays double, rational, timecode, keycode and opaque attributes pass
-through). It adds a ``quieten`` string attribute to every part.
+through). It adds a ``quieten`` string attribute to every part. A multi-part file read unchanged
+from disk has the parts no stage changed copied (:mod:`quieten.chunk_copy`: their attributes and
+compressed chunks byte for byte) and only the others encoded; anything that writer does not
+handle is encoded whole, as it says in a debug line.
 
-Lossy compressions: what is written is the re-encoding of the decoded pixels (the bindings
-cannot copy compressed chunks), so an untouched channel is bit-exact in the output when
-re-encoding is idempotent. Measured with OpenEXR 3.5 (and tested): lossless codecs (NONE, RLE,
+Lossy compressions: what is encoded is the re-encoding of the decoded pixels, so an untouched
+channel of an encoded part is bit-exact in the output when re-encoding is idempotent. Measured with OpenEXR 3.5 (and tested): lossless codecs (NONE, RLE,
 ZIPS, ZIP, PIZ, ZSTD, HTJ2K256, HTJ2K32, LJ2K) are bit-exact; PXR24 (lossy for FLOAT) and
 B44/B44A (lossy for HALF) are idempotent, so untouched channels are bit-exact too; DWAA/DWAB are
 not: their lossy channels (R, G, B, Y, BY, RY of HALF/FLOAT type) drift a little on every
 re-encode. The output compression is a policy (:data:`COMPRESSIONS`, ``--compression``):
 ``lossless-when-needed`` (quieten's default) writes DWAA/DWAB parts with ZIP so that every
 untouched channel and every part not denoised keeps its bits, ``keep`` keeps every part's codec
-(DWA parts drift), a codec name writes every part with that codec. :func:`write_exr_atomic`'s
+(the encoded DWA parts drift; copied ones do not), a codec name writes every part with that codec. :func:`write_exr_atomic`'s
 own default is ``keep`` (a plain round trip).
 
 Single-part files: the writer always stores a ``type`` attribute; a single-part file read
@@ -52,6 +54,7 @@ import contextlib
 import io
 import ctypes
 import json
+import logging
 import os
 import stat
 import sys
@@ -63,10 +66,12 @@ from pathlib import Path
 import numpy as np
 import OpenEXR
 
-from quieten import atomic
+from quieten import atomic, chunk_copy
 from quieten import channels as chan
 from quieten.errors import BadInputError, OutputError, printable
 from quieten.version import __version__
+
+log = logging.getLogger(__name__)
 
 QUIETEN_ATTRIBUTE = "quieten"
 
@@ -209,6 +214,8 @@ class ExrImage:
         self.modified: set[tuple[int, str]] = set()  # (part index, channel) set by set_pass
         # a single-part file read without a `type` attribute is written without one
         self.had_type = True
+        # the multi-part file decoded, as it was then: the writer copies untouched parts from it
+        self.source: chunk_copy.Source | None = None
 
     def as_read(self) -> "ExrImage":
         """A read-only view of the pixels as they are now: what set_channels/add_channel later
@@ -756,6 +763,7 @@ def read_exr(path: str | os.PathLike) -> ExrImage:
     _check_readable(path)
     header = _open(path, header_only=True)
     _check_layout(path, header)
+    identity = chunk_copy.file_identity(path)
     exr_file = _open(path, header_only=False)
     if len(exr_file.parts) != len(header.parts):
         _check_names_utf8(path, len(header.parts))
@@ -771,6 +779,8 @@ def read_exr(path: str | os.PathLike) -> ExrImage:
             if channel is None or channel.pixels is None:
                 raise BadInputError(
                     f"{path}: corrupt or truncated EXR (channel {name!r} of {part.label()} unreadable)")
+    if image.multipart:
+        image.source = chunk_copy.snapshot(path, identity)
     return image
 
 
@@ -863,7 +873,12 @@ def recorded_attribute(path: str | os.PathLike) -> dict | None:
 
 
 def _write_file(image: ExrImage, filename: str) -> None:
-    """The one call that encodes; tests replace it to simulate a failure mid-write."""
+    """The one call that writes (tests replace it to simulate a failure mid-write): the
+    untouched parts' chunks copied from the input (quieten.chunk_copy), else every part encoded."""
+    why_not = chunk_copy.write_copying(image, filename)
+    if why_not is None:
+        return
+    log.debug("%s: every part re-encoded (chunk copy: %s)", image.path, why_not)
     image._file.write(filename)
     if not image.had_type and len(image.parts) == 1:
         _strip_type_attribute(filename)
