@@ -20,11 +20,13 @@ wall: they depend less on what else runs.
 
 ``--compare kernel-cache`` adds, in each round, the same two runs with a new cl.Kernel made
 for every launch (``Device.with_kernel_per_launch``, as before ``Device.kernel``), measured in
-the same rounds as the default.
+the same rounds as the default; ``--compare encode-all`` the same with every part of each output
+encoded ($QUIETEN_CHUNK_COPY=0, as before quieten.chunk_copy).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -73,7 +75,7 @@ def one_run(device, pattern, frames, scratch, extra, label, alternative=None):
     s = _settings(pattern, frames, out, extra)
     if alternative == "kernel-cache":  # a kernel per launch, as before Device.kernel
         device = device.with_kernel_per_launch()
-    with Recorder() as rec:
+    with Recorder() as rec, _writer(alternative):
         t0, c0 = time.perf_counter(), _cpu()
         res = denoise(s, device=device, progress=quiet)
         wall, cpu = time.perf_counter() - t0, _cpu() - c0
@@ -81,6 +83,28 @@ def one_run(device, pattern, frames, scratch, extra, label, alternative=None):
     return {"wall": wall, "cpu": cpu, "frames": len(res.written), "launches": len(rec.events),
             "kernel": sum(kernels.values()), "kernels": kernels,
             "frame_seconds": sum(res.frame_seconds.values()), **res.io_seconds}
+
+
+ALTERNATIVES = {"kernel-cache": "with a new cl.Kernel per launch",
+                "encode-all": "with every part encoded (no chunk copy)"}
+
+
+@contextlib.contextmanager
+def _writer(alternative):
+    """$QUIETEN_CHUNK_COPY=0 for the encode-all alternative's runs, as it was otherwise."""
+    from quieten import chunk_copy
+    if alternative != "encode-all":
+        yield
+        return
+    before = os.environ.get(chunk_copy.ENV_CHUNK_COPY)
+    os.environ[chunk_copy.ENV_CHUNK_COPY] = "0"
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ[chunk_copy.ENV_CHUNK_COPY]
+        else:
+            os.environ[chunk_copy.ENV_CHUNK_COPY] = before
 
 
 def _cpu() -> float:
@@ -184,7 +208,7 @@ def report(res: dict, label: str) -> str:
                  f"{p['launches']:.1f} launches")
     if "alternative" in m:
         x, q = m["alternative"], m["alternative"]["parts"]
-        lines.append(f"  with a new cl.Kernel per launch: marginal {x['marginal'] * ms:.1f} ms, CPU "
+        lines.append(f"  {ALTERNATIVES[x['name']]}: marginal {x['marginal'] * ms:.1f} ms, CPU "
                      f"{x['marginal_cpu'] * ms:.1f} ms; decode {q['decode'] * ms:.1f} ms, write "
                      f"{q['write'] * ms:.1f} ms, host {q['host'] * ms:.1f} ms (main thread)")
     return "\n".join(lines)
@@ -202,7 +226,7 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=180)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--device")
-    ap.add_argument("--compare", choices=["kernel-cache"],
+    ap.add_argument("--compare", choices=sorted(ALTERNATIVES),
                     help="also time each round with this alternative (module docstring)")
     ap.add_argument("--json", metavar="FILE")
     a = ap.parse_args(argv)
