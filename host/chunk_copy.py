@@ -259,8 +259,8 @@ def copied_header(part, as_read: dict, layout: PartLayout) -> dict | None:
 
 def _encoded(image, indices: list[int]) -> tuple[int, list[PartLayout], bytes]:
     """The parts ``indices`` encoded by the bindings into a multi-part file in memory: its
-    version field, its parts parsed and its bytes;
-    a 1x1 spare part makes a lone part's file multi-part (its header then as in the full file)."""
+    version field, its parts parsed and its bytes. A 1x1 scanline spare part makes a lone
+    part's file multi-part (its header then as in the full file)."""
     parts = [OpenEXR.Part(dict(image.parts[i].header), dict(image.parts[i].channels),
                           image.parts[i].name) for i in indices]
     if len(parts) == 1:
@@ -269,7 +269,7 @@ def _encoded(image, indices: list[int]) -> tuple[int, list[PartLayout], bytes]:
             header.pop(key, None)
         (x0, y0), _ = image.parts[indices[0]].data_window
         header.update(type=OpenEXR.scanlineimage, compression=OpenEXR.NO_COMPRESSION,
-                      dataWindow=((x0, y0), (x0, y0)))
+                      lineOrder=OpenEXR.INCREASING_Y, dataWindow=((x0, y0), (x0, y0)))
         spare = "quieten.spare" if image.parts[indices[0]].name != "quieten.spare" else "spare"
         parts.append(OpenEXR.Part(header, {"Z": np.zeros((1, 1), np.float16)}, spare))
     buffer = io.BytesIO()
@@ -323,8 +323,8 @@ def _output_bytes(image, data: bytes) -> tuple[bytes | None, int]:
 
 
 def _assemble(data: bytes, version: int, layouts, headers, fresh: list[int], image) -> bytes:
-    """The output file: magic, version, headers, offset tables and
-    chunks, the copied parts' from ``data``, the others from their new encoding."""
+    """The output file: magic, version, headers, offset tables and chunks, the copied parts'
+    from ``data``, the others' from their new encoding."""
     sources = [(data, layouts[i], headers[i]) for i in range(len(headers))]
     if fresh:
         new_version, encoded, new_data = _encoded(image, fresh)

@@ -190,11 +190,12 @@ def test_tiled_and_scanline_parts_odd_sizes_and_windows(tmp_path, monkeypatch, c
     assert_untouched_parts_copied(src, copied, [1, 2, 3, 4])
 
 
-def test_a_lone_re_encoded_part_among_many(tmp_path, monkeypatch, caplog):
+@pytest.mark.parametrize("lone", [{}, tiled(2, 2, lineOrder=OpenEXR.RANDOM_Y)], ids=["lines", "tiles"])
+def test_a_lone_re_encoded_part_among_many(tmp_path, monkeypatch, caplog, lone):
     # one part to encode: the bindings get a spare 1x1 part (its name taken by a real part here)
-    src = write_parts(tmp_path / "in.exr", [("quieten.spare", {}, (1, 1)), ("b", {}, (4, 3))])
+    src = write_parts(tmp_path / "in.exr", [("quieten.spare", lone, (3, 5)), ("b", {}, (4, 3))])
     image = read_exr(src)
-    image.set_channels(["quieten.spare.R"], np.ones((1, 1, 1), np.float32), 0)
+    image.set_channels(["quieten.spare.R"], np.ones((1, 3, 5), np.float32), 0)
     copied, encoded, said = both_writers(image, tmp_path, monkeypatch, caplog)
     assert "1 of 2 parts copied" in said
     assert_same_file(copied, encoded)
