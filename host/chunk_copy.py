@@ -6,7 +6,9 @@ writer builds the output from the input file's own bytes: each untouched part ke
 (attribute by attribute, byte for byte, with quieten's string attributes added or replaced),
 its offset table rewritten to the new positions and its chunks byte for byte; only the parts
 that changed (a denoised pass, an added channel, a codec the output policy changes) are
-encoded, by the OpenEXR bindings into memory, and their headers and chunks spliced in.
+encoded, by the OpenEXR bindings into memory, and their headers and chunks spliced in. Added
+attributes go where the library puts them (sorted by name), so a file the library wrote, with
+a lossless codec, comes out with the bytes the re-encoding writer gives (tested).
 
 The layout (https://openexr.com/en/latest/OpenEXRFileLayout.html): magic, version (2 with the
 multi-part bit 0x1000, and 0x400 for names over 31 bytes), one header per part (attributes
@@ -252,9 +254,18 @@ def copied_header(part, as_read: dict, layout: PartLayout) -> dict | None:
         if not isinstance(value, str) or key == "name":
             return None
         name, typed = _string_attribute(key, value)
-        attrs.pop(name, None)
-        attrs[name] = typed
+        attrs = _with_attribute(attrs, name, typed)
     return attrs
+
+
+def _with_attribute(attrs: dict, name: bytes, typed: tuple) -> dict:
+    """``attrs`` with ``name`` replaced in place, or inserted before the first greater name:
+    the library writes a header's attributes sorted by name, so its files keep their bytes."""
+    if name in attrs:
+        return {n: (typed if n == name else v) for n, v in attrs.items()}
+    items = list(attrs.items())
+    at = next((i for i, (n, _) in enumerate(items) if n > name), len(items))
+    return dict(items[:at] + [(name, typed)] + items[at:])
 
 
 def _encoded(image, indices: list[int]) -> tuple[int, list[PartLayout], bytes]:

@@ -127,6 +127,7 @@ def test_cycles_shot_copies_every_part_not_denoised(tmp_path, monkeypatch, caplo
     n = len(image.parts)
     assert f"{n - 2} of {n} parts copied" in said
     assert_same_file(copied, encoded)
+    assert copied.read_bytes() == encoded.read_bytes()  # new attributes at their sorted place
     touched = {image.locate(p)[0].index for p in ("ViewLayer.Combined", "ViewLayer.Diffuse Direct")}
     assert_untouched_parts_copied(src, copied, [i for i in range(n) if i not in touched],
                                   written=("quieten", "quieten.inputs"))
@@ -162,6 +163,9 @@ def test_every_codec_copied_as_written(tmp_path, monkeypatch, caplog, codec):
     assert_untouched_parts_copied(src, copied, [1, 2])
     if codec not in DRIFTING:
         assert_same_file(copied, encoded)
+    if codec not in DRIFTING | {OpenEXR.B44_COMPRESSION, OpenEXR.B44A_COMPRESSION}:
+        # an input the library wrote: its attributes sorted, its chunks what it re-encodes to
+        assert copied.read_bytes() == encoded.read_bytes()
     back = read_exr(copied)
     for name in back.parts[1].channels:  # DWA included: copied, so not re-encoded, exact
         assert back.parts[1].pixels(name).tobytes() == decoded.parts[1].pixels(name).tobytes()
