@@ -142,8 +142,9 @@ class Settings:
                             "output compression: lossless-when-needed keeps each part's codec "
                             "except DWAA/DWAB, written as ZIP so that every channel and part not "
                             "denoised keeps its bits (DWA files grow: 1.3-1.6x on Cycles renders, "
-                            "docs/robustness.md); keep: each part's own codec (DWAA/DWAB "
-                            "re-encoding changes untouched channels by up to a few %); none, rle, "
+                            "docs/robustness.md); keep: each part's own codec (an encoded DWAA/DWAB "
+                            "part's untouched channels change by up to a few %; parts copied "
+                            "from a multi-part input keep their bits); none, rle, "
                             "zips, zip, piz, zstd: every part lossless (none/rle largest); pxr24, "
                             "b44, b44a, dwaa, dwab: every part lossy, smaller, untouched channels "
                             "change", group="io", metavar="CODEC", choices=COMPRESSIONS)
