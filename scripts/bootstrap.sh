@@ -94,7 +94,8 @@ fi
 
 case "$job" in
   demo) exec "$venv/bin/quieten" demo "$@" ;;
-  test) exec "$vpy" -m pytest -q -rs -p no:cacheprovider --durations=25 "$@" tests ;;
+  # one worker per CPU, a file per worker: the suite's time is PoCL's kernel builds, one thread each
+  test) exec "$vpy" -m pytest -q -rs -p no:cacheprovider -n auto --dist loadfile --durations=25 "$@" tests ;;
   env)  say "ready: source $venv/bin/activate" ;;
   *)    say "unknown job '$job' (demo, test or env)"; exit 2 ;;
 esac

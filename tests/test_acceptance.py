@@ -71,7 +71,8 @@ def test_random_matches_reference(device, shape):
     score = (rng.random((S, H, W)) * 0.02).astype(np.float32)
     ident = rng.random((3, H, W)).astype(np.float32)
     _close(device, x, valid, score, ident)
-    _close(device, x, valid)          # no identifier: no registration weight
+    if (S, C) in ((5, 3), (1, 3)):    # no identifier: no registration weight (HAS_REG 0); its
+        _close(device, x, valid)      # other (S, C) would be two more builds each, the cost
 
 
 def test_light_change_rejected_steady_kept(device):

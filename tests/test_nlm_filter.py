@@ -474,8 +474,12 @@ def test_tiles_give_the_passes_bits(device, vw, H, W):
     g[4, H // 2, W // 2] = np.nan
     scale = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 1.5], np.float32)
     # colour alone (NG = 0: no feature code) at the default patch only: the patch radius's code
-    # (ring, row sums) is the guided run's, and each further patch is two builds (the cost)
-    for patch, search in ((2, 4), (0, 2), (1, 1), (3, 3), (4, 8), (2, 0)):
+    # (ring, row sums) is the guided run's, and each further patch is two builds (the cost).
+    # 4 and 8 lanes: the default and the largest ring only; every patch's shuffles at 8 lanes
+    # are checked against the reference by test_every_patch_radius_matches_the_reference
+    rings = ((2, 4), (0, 2), (1, 1), (3, 3), (4, 8), (2, 0)) if vw in (1, 16) else \
+        ((2, 4), (4, 8), (2, 0))
+    for patch, search in rings:
         runs = []
         for tiles in (False, True):
             f = NLMFilter(device, search=search, patch=patch, vector_width=vw, tiles=tiles)
