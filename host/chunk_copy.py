@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import logging
+import mmap
 import os
 import struct
 import zlib
@@ -305,21 +306,23 @@ def write_copying(image, filename: str) -> str | None:
     if data is None:
         return f"{source.path} changed since it was read"
     try:
-        out, copied = _output_bytes(image, data)
+        pieces, copied = _output_pieces(image, data)
+        if pieces is None:
+            return "every part changed"
+        with open(filename, "wb") as fh:  # piece by piece: no second copy of the file in memory
+            fh.writelines(pieces)
+        with open(filename, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as out:
+            read_layout(out)  # the container written must parse as one this writer copies from
     except LayoutError as exc:
         return str(exc)
     except Exception as exc:  # noqa: BLE001  the whole re-encode then says what is wrong
         return f"{type(exc).__name__}: {exc}"
-    if out is None:
-        return "every part changed"
-    with open(filename, "wb") as fh:
-        fh.write(out)
     log.debug("%s: %d of %d parts copied", source.path, copied, len(image.parts))
     return None
 
 
-def _output_bytes(image, data: bytes) -> tuple[bytes | None, int]:
-    """(the output file, parts copied); (None, 0) when no part can be copied."""
+def _output_pieces(image, data: bytes) -> tuple[list | None, int]:
+    """(the output file's pieces in order, parts copied); (None, 0) when no part can be copied."""
     version, layouts = read_layout(data)
     as_read = OpenEXR.File(io.BytesIO(data), separate_channels=True, header_only=True)
     if len(layouts) != len(image.parts) or len(as_read.parts) != len(layouts):
@@ -333,9 +336,9 @@ def _output_bytes(image, data: bytes) -> tuple[bytes | None, int]:
     return _assemble(data, version, layouts, headers, fresh, image), len(headers) - len(fresh)
 
 
-def _assemble(data: bytes, version: int, layouts, headers, fresh: list[int], image) -> bytes:
-    """The output file: magic, version, headers, offset tables and chunks, the copied parts'
-    from ``data``, the others' from their new encoding."""
+def _assemble(data: bytes, version: int, layouts, headers, fresh: list[int], image) -> list:
+    """The output file's pieces: magic, version, headers, offset tables and chunks, the copied
+    parts' from ``data``, the others' from their new encoding."""
     sources = [(data, layouts[i], headers[i]) for i in range(len(headers))]
     if fresh:
         new_version, encoded, new_data = _encoded(image, fresh)
@@ -355,6 +358,4 @@ def _assemble(data: bytes, version: int, layouts, headers, fresh: list[int], ima
             body += [struct.pack("<i", index), memoryview(blob)[start + 4:end]]
             at += end - start
         tables.append(struct.pack(f"<{len(offsets)}Q", *offsets))
-    out = b"".join(head + tables + body)
-    read_layout(out)  # the container just built must parse as one this writer copies from
-    return out
+    return head + tables + body
