@@ -221,6 +221,15 @@ def test_denormal_samples_keep_their_weights(device):
     assert np.all(np.abs(kf - rf) <= 1e-5 * S)
 
 
+def test_tiny_normal_samples_keep_their_weights(any_device):
+    """Samples far below 1 but above ~1e-35 keep the reference's weights with denormals
+    flushed too (their luminance differences stay normal; below that, docs/robustness.md)."""
+    rng = np.random.default_rng(33)
+    x = rng.uniform(1e-35, 1e-31, (5, 3, 14, 18)).astype(np.float32)
+    kw, rw = _close(any_device, x, np.ones((5, 14, 18), np.uint8))
+    assert rw[[0, 1, 3, 4]].mean() > 0.5   # not a trivial all-rejected case
+
+
 @pytest.mark.parametrize("k", [-100, 100])
 def test_weights_scale_free_under_powers_of_two(any_device, k):
     """z^2 and the consistency ratio are ratios of squares: 2^k times the samples gives the same
