@@ -45,6 +45,7 @@ NOT_IN_MEMORY = {
     "passes": "the frame's 'beauty' is denoised", "ident": "give the frame's 'ident'",
     "motion": "give the frame's 'motion'", "guides": "give the frame's 'albedo', 'normal'",
     "light_aovs": "give the frame's 'aovs'", "demodulate": "quieten.denoise takes it",
+    "seen_through": "quieten.denoise takes it",
     "confidence_aov": "the confidence is returned", "frames": "the window is given",
     "input": "the window is given",
 }

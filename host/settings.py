@@ -179,6 +179,13 @@ class Settings:
                        "per-sample acceptance: weigh each traced sample by light change, "
                        "consistency with the noise level and Pref registration",
                        choices=ACCEPT_MODES, record=True)
+    seen_through: str = knob("auto", "--seen-through", "defaults.seen_through",
+                             "layer marking pixels seen through glass: there each temporal "
+                             "sample's acceptance is scaled by 1 - the layer's largest colour "
+                             "channel (clamped to 0..1), so they keep the frame's own estimate; "
+                             "auto = the first pass's view layer's 'Transmission Color' where "
+                             "the frame has one, none = off", group="temporal", metavar="LAYER",
+                             record=True)
     confidence_aov: bool = knob(False, "--confidence-aov", "defaults.confidence_aov",
                                 "also write each pass's effective number of temporal samples as "
                                 "a channel <pass>.quieten_confidence")

@@ -6,7 +6,8 @@
  * (identifier distance of each sample) and ident (the ring, centre slot s0) for the footprint.
  * Outputs: weights (S,H,W), centre (C,H,W) the repaired centre, noise_var (C,H,W),
  * conf (H,W) the effective number of samples.
- * Defines: NS (slots), NC (channels), BOX (box radius), HAS_REG (score/ident given), VW (lanes
+ * Defines: NS (slots), NC (channels), BOX (box radius), HAS_REG (score/ident given), HAS_SEEN
+ * (seen: the ring of seen-through shares (H,W) per slot, centre slot s0; --seen-through), VW (lanes
  * per work-item, kernels/lanes.h: 1 builds the one body below as a scalar kernel), NCW (the
  * weighting channels, default NC: with light AOVs, --light-aov, the first NCW channels are the
  * main pass's and only they decide usability, luminance and the noise variance; the centre of
@@ -34,6 +35,9 @@
 #endif
 #ifndef HAS_REG
 #define HAS_REG 0
+#endif
+#ifndef HAS_SEEN
+#define HAS_SEEN 0
 #endif
 #ifndef VW
 #define VW 16
@@ -505,7 +509,8 @@ SW_INLINE floatN sw_sample_weight(__global const float *luma, __global const uch
 }
 
 SW_INLINE void acceptance_item(__global const float *samples, __global const float *score,
-                               __global const float *ident, __global float *weights,
+                               __global const float *ident, __global const float *seen,
+                               __global float *weights,
                                __global float *centre, __global float *noise_var,
                                __global float *conf, __global const float *luma,
                                __global const uchar *luma_ok, __global const float *prep,
@@ -525,12 +530,18 @@ SW_INLINE void acceptance_item(__global const float *samples, __global const flo
     floatN nh, nv, shc[NCW], svc[NCW];
     intN nexp;
     const floatN nvy = sw_pair_sums(prep, rows, H, W, x, y, inside, &nh, &nv, shc, svc, &nexp);
+    floatN keep = (floatN)(1.0f);
+#if HAS_SEEN
+    /* the vectors follow the glass's surface, not what is seen through it: a share t seen
+     * through keeps 1 - t of each temporal sample's weight (the host clamps t to [0, 1]) */
+    keep = (floatN)(1.0f) - sw_load(seen + PIX(s0, y, 0, H, W), x, W, inside);
+#endif
 
     floatN s1w = (floatN)(0.0f), s2w = (floatN)(0.0f);
     for (int s = 0; s < NS; ++s) {
         const floatN w = s == r ? select((floatN)(0.0f), (floatN)(1.0f), centre_ok)
-            : sw_sample_weight(luma, luma_ok, score, rows, H, W, x, y, inside, s, ym, nvy, nexp,
-                               kappa, foot);
+            : keep * sw_sample_weight(luma, luma_ok, score, rows, H, W, x, y, inside, s, ym, nvy,
+                                      nexp, kappa, foot);
         lanes_store(weights + PIX(s, y, 0, H, W), x, W, w);
         s1w += w;
         s2w += w * w;
@@ -550,7 +561,7 @@ SW_INLINE void acceptance_item(__global const float *samples, __global const flo
 
 __kernel void acceptance(__global const float *samples, __global const uchar *valid,
                          __global const float *score, __global const float *ident,
-                         __global float *weights, __global float *centre,
+                         __global const float *seen, __global float *weights, __global float *centre,
                          __global float *noise_var, __global float *conf,
                          __global const float *luma, __global const uchar *luma_ok,
                          __global const float *prep, __global const float *rows,
@@ -562,9 +573,9 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
     /* plain loads where the lanes' boxes stay on the row (all but a row's first and last
      * work-items), else 0 off the row */
     if (x - BOX >= 0 && x + VW - 1 + BOX < W)
-        acceptance_item(samples, score, ident, weights, centre, noise_var, conf, luma, luma_ok,
-                        prep, rows, H, W, CI, s0, kappa, x, y, 1);
+        acceptance_item(samples, score, ident, seen, weights, centre, noise_var, conf, luma,
+                        luma_ok, prep, rows, H, W, CI, s0, kappa, x, y, 1);
     else
-        acceptance_item(samples, score, ident, weights, centre, noise_var, conf, luma, luma_ok,
-                        prep, rows, H, W, CI, s0, kappa, x, y, 0);
+        acceptance_item(samples, score, ident, seen, weights, centre, noise_var, conf, luma,
+                        luma_ok, prep, rows, H, W, CI, s0, kappa, x, y, 0);
 }

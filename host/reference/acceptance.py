@@ -34,8 +34,12 @@ Rules (kernels/acceptance.cl follows them line for line):
 - Registration (only with score and foot, foot > 0): u = score / foot is the sample's
   misregistration in pixels of the source surface; w_reg = exp(-u^2 / 2) (one pixel = one sigma:
   a read one pixel off samples the neighbour's texture, half a pixel off still mostly the pixel).
-- w_s = w_light * w_cons * w_struct * w_reg for usable samples with n >= 2, 0 otherwise; centre
-  w_r = 1 when usable.
+- Seen through (only with ``seen``, --seen-through): t (H, W) = the share of the centre pixel
+  seen through glass, in [0, 1] (quieten.shot.inputs.seen_through_share); w_seen = 1 - t. The
+  vectors follow the glass's surface, not what is seen through it, so a temporal sample there
+  shows another point of the scene; 1 - t keeps the share that is the surface's own.
+- w_s = w_light * w_cons * w_struct * w_reg * w_seen for usable samples with n >= 2, 0
+  otherwise; centre w_r = 1 when usable.
 - noise_var (C, H, W): per channel, the spatial noise variance of the centre frame: over the box,
   the mean of the squared differences of horizontal and of vertical neighbours (both usable), half
   of the smaller of the two (a textured axis inflates only its own estimate). 0 where the box has
@@ -130,7 +134,7 @@ def noise_variance(centre, ok, R: int = BOX):
 
 def acceptance(samples, valid, score=None, foot=None, *, kappa: float = KAPPA,
                    box: int = BOX, use_light=True, use_cons=True, use_struct=True,
-                   use_reg=True, cw: int | None = None):
+                   use_reg=True, cw: int | None = None, seen=None):
     """-> (weights (S,H,W), centre (C,H,W) repaired, noise_var (C,H,W), confidence (H,W)).
 
     The box statistics and the noise variance use the samples as gathered (usable ones only); the
@@ -194,6 +198,8 @@ def acceptance(samples, valid, score=None, foot=None, *, kappa: float = KAPPA,
             with np.errstate(invalid="ignore", divide="ignore"):
                 u = np.where(foot > 0, np.asarray(score, np.float64)[s] / foot, 0.0)
             ws = ws * np.exp(-0.5 * u * u)
+        if seen is not None:
+            ws = ws * (1.0 - np.asarray(seen, np.float64))
         w[s] = np.where(ok[s] & np.isfinite(ws), ws, 0.0)
     conf = confidence(w)
     nv = noise_variance(np.where(ok[r][None], v[r], 0.0), ok[r], box)

@@ -40,6 +40,7 @@ class FrameInputs:
     fills: dict = field(default_factory=dict)  # pass -> the non-finite fill (c, y, x, value)
     motion_y: float | None = None        # max_motion_y, kept when the planes are released
     source: "exr.ExrImage | None" = None  # the image as read, for bands (release_planes)
+    seen: np.ndarray | None = None       # (H, W) seen-through share in [0, 1] (seen_through_share)
 
     def band(self, y0: int, rows: int) -> "FrameInputs":
         """Rows y0..y0+rows of every per-pixel array (for a frame processed in bands)."""
@@ -48,7 +49,7 @@ class FrameInputs:
                            {}, cut(self.ident), cut(self.forward), cut(self.forward_valid),
                            cut(self.backward), cut(self.backward_valid), self.nonfinite,
                            self.bad_vectors, cut(self.guides), guide_spreads=self.guide_spreads,
-                           id_integer=self.id_integer)
+                           id_integer=self.id_integer, seen=cut(self.seen))
 
     def release_planes(self, keep_guides: bool, bands: bool = False) -> None:
         """Drop the float32 planes once the ring holds them (whole frames), or once the frame's
@@ -60,7 +61,7 @@ class FrameInputs:
             self.source = self.image.as_read()  # the inputs, whatever the output stores
         self.passes, self.full = {}, {}
         self.ident = self.forward = self.forward_valid = self.backward = None
-        self.backward_valid = None
+        self.backward_valid = self.seen = None
         if not keep_guides:
             self.guides = None
 
@@ -68,7 +69,7 @@ class FrameInputs:
         """Bytes of the per-pixel arrays this frame holds (each underlying buffer once)."""
         arrays = list(self.passes.values()) + list(self.full.values()) + [
             self.ident, self.forward, self.forward_valid, self.backward, self.backward_valid,
-            self.guides] + list((self.factors or {}).values())
+            self.guides, self.seen] + list((self.factors or {}).values())
         bases = {}
         for a in arrays:
             if a is not None:
@@ -246,9 +247,21 @@ def frame_inputs(plan: Plan, settings: Settings, image, frame: int,
             passes[p.name] = qguides.demodulate(passes[p.name], factors[p.name])
     nonfinite = ({name: r for name, r in reports.items() if r.total} if band is None
                  else whole.nonfinite)  # inside the data window
+    seen = None if plan.seen_through is None else seen_through_share(
+        _placed_pass(image, plan.seen_through, canvas))
     return FrameInputs(frame, image, passes, full, ident, fwd, fv, bwd, bv, nonfinite,
                        bad_vectors, guides=g, factors=factors, guide_spreads=spreads,
-                       id_integer=id_integer, fills=fills)
+                       id_integer=id_integer, fills=fills, seen=seen)
+
+
+def seen_through_share(layer: np.ndarray) -> np.ndarray:
+    """(H, W) float32 share of a pixel seen through glass from a transmission-colour layer
+    (C, H, W): its largest colour channel (the first three), clamped to [0, 1]; not finite: 0
+    (the layer then says nothing, so the samples keep their acceptance)."""
+    a = np.asarray(layer, np.float32)[:3]
+    with np.errstate(invalid="ignore"):
+        m = np.where(np.isfinite(a), a, 0.0).max(0)
+    return np.ascontiguousarray(np.clip(m, 0.0, 1.0), np.float32)
 
 
 def _pass_planes(plan: Plan, image, canvas, band, whole) -> tuple[dict, dict, dict, dict]:

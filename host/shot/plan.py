@@ -53,6 +53,7 @@ class Plan:
     demodulate: str | None = None                 # albedo layer dividing the passes
     id_auto: bool = False                         # --id-mode auto: decided per frame's window
     nlm_tiles: bool | None = None                 # stage 4 in tiles (a CPU device); None: unknown
+    seen_through: str | None = None               # --seen-through layer (stage 2b reads it)
 
     @property
     def guide_channels(self) -> int:
@@ -107,6 +108,9 @@ class Plan:
                          "its own window of frames (not fixed in the settings)")
         if self.demodulate:
             lines.append(f"passes demodulated by {self.demodulate!r}")
+        if self.seen_through:
+            lines.append(f"temporal samples scaled down where {self.seen_through!r} says the "
+                         "pixel is seen through glass")
         return lines
 
 
@@ -182,8 +186,30 @@ def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
         log.warning("--finish oidn without an albedo guide: OIDN sees colour alone")
     if settings.demodulate is not None:
         first.get_pass(settings.demodulate)  # a missing layer fails here, not on frame 1
+    seen = seen_through_layer(settings.seen_through, first, passes[0].name)
+    # only the acceptance (stage 2b) reads it: without temporal samples nothing changes
+    if radius == 0 or not any(p.settings.rules == "normal" and p.settings.accept != "off"
+                              for p in passes):
+        seen = None
     return Plan(passes, radius, ident, id_mode, id_ch, settings.motion, fwd_given, bwd_given, h, w,
-                window, feats, guide_ring, settings.demodulate, id_auto)
+                window, feats, guide_ring, settings.demodulate, id_auto, seen_through=seen)
+
+
+SEEN_THROUGH_AUTO = "Transmission Color"   # Cycles' pass: the colour light keeps through glass
+
+
+def seen_through_layer(value: str, first: "exr.ExrImage", pass_name: str) -> str | None:
+    """--seen-through's layer: 'none' (or None) -> None; 'auto' -> the Transmission Color layer
+    of the first pass's view layer (its name's prefix) where the frame has one, else None; a
+    name -> that layer, which must exist (refused here, not on frame 1)."""
+    if value is None or value == "none":
+        return None
+    if value != "auto":
+        first.get_pass(value)
+        return value
+    prefix = pass_name.rpartition(".")[0]
+    want = f"{prefix}.{SEEN_THROUGH_AUTO}" if prefix else SEEN_THROUGH_AUTO
+    return want if want in first.layers() else None
 
 
 def _replace(s: Settings, **kw) -> Settings:

@@ -263,6 +263,8 @@ class FrameRing:
         # stage 4's guides: (s, G, H, W), read at the centre frame's slot (quieten.stages.stage_set)
         self.guides = device.empty(s * plan.guide_channels * px * 4) if plan.guide_ring else None
         self.guide_scale = None  # per written frame, from its own window (Window.choose)
+        # stage 2b's seen-through share (s, H, W), read at the centre frame's slot
+        self.seen = device.empty(s * px * 4) if plan.seen_through else None
         vectors = plan.gather
         self.forward = device.empty(s * 2 * px * 4) if vectors else None
         self.forward_valid = device.empty(s * px) if vectors else None
@@ -282,12 +284,13 @@ class FrameRing:
         per_frame = sum(4 * len(p.channels) for p in plan.passes)
         per_frame += 4 * plan.id_channels if plan.reject else 0
         per_frame += 4 * plan.guide_channels if plan.guide_ring else 0
+        per_frame += 4 if plan.seen_through else 0
         per_frame += 2 * (8 + 1) if plan.gather else 0   # forward and backward, with masks
         return (2 * plan.radius + 1) * per_frame
 
     def nbytes(self) -> int:
         bufs = list(self.values.values()) + [self.ident, self.forward, self.forward_valid,
-                                             self.backward, self.backward_valid]
+                                             self.backward, self.backward_valid, self.seen]
         return sum(b.size for b in bufs if b is not None)
 
     def reset(self) -> None:
@@ -300,10 +303,10 @@ class FrameRing:
 
     def view(self, name: str, slot: int, pass_name: str | None = None) -> "SlotView":
         """Frame slot ``slot`` of the ring buffer ``name`` (values of ``pass_name``, ident,
-        guides, forward, forward_valid, backward, backward_valid), shaped."""
+        guides, seen, forward, forward_valid, backward, backward_valid), shaped."""
         h, w, plan = self.plan.height, self.plan.width, self.plan
         planes = {"ident": plan.id_channels, "guides": plan.guide_channels, "forward": 2,
-                  "backward": 2, "forward_valid": 0, "backward_valid": 0}
+                  "backward": 2, "forward_valid": 0, "backward_valid": 0, "seen": 0}
         if name == "values":
             buf = self.values[pass_name]
             shape = (len(next(p.channels for p in plan.passes if p.name == pass_name)), h, w)
@@ -331,6 +334,8 @@ class FrameRing:
             self._upload(self.view("ident", slot), fi.ident)
         if self.guides is not None:
             self._upload(self.view("guides", slot), fi.guides)
+        if self.seen is not None:
+            self._upload(self.view("seen", slot), fi.seen)
         if self.plan.trace:
             self._upload(self.view("forward", slot), fi.forward)
             self._upload(self.view("forward_valid", slot), fi.forward_valid)

@@ -9,7 +9,9 @@ differences, their masks and per channel their squares), a third (acceptance_row
 along each pixel's box row (``row_planes(S, C)`` planes), then acceptance adds the 2 BOX + 1 row
 sums of each box.
 Inputs are the gather's outputs (window order) plus, for the registration weight, its score
-buffer and the identifier ring with the centre's ring slot. Outputs: weights (S,H,W), the
+buffer and the identifier ring with the centre's ring slot, and with --seen-through the ring of
+seen-through shares (the same slot), which scale the non-centre weights. Outputs: weights
+(S,H,W), the
 repaired centre (C,H,W), the spatial noise variance (C,H,W) and the confidence (H,W), all float32;
 stage 3's weighted mode consumes the first three.
 """
@@ -38,7 +40,8 @@ ROW_PLANES = (("N", "sample"), ("S", "sample"), ("E", "sample"), ("Q", "sample")
 ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "H", "W"),
         "acceptance_prep": ("samples", "luma", "luma_ok", "prep", "H", "W"),
         "acceptance_rows": ("prep", "rows", "H", "W"),
-        "acceptance": ("samples", "valid", "score", "ident", "weights", "centre", "noise_var",
+        "acceptance": ("samples", "valid", "score", "ident", "seen", "weights", "centre",
+                       "noise_var",
                        "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "CI", "s0",
                        "kappa")}
 
@@ -86,9 +89,11 @@ class Acceptance:
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
         self._scratch_floats, self._prep, self._rows = (0, 0), None, None
 
-    def _kernels(self, S: int, C: int, reg: bool, cw: int | None = None):
+    def _kernels(self, S: int, C: int, reg: bool, cw: int | None = None, seen: bool = False):
         defines = {"NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg),
                    "VW": self.vector_width}
+        if seen:  # --seen-through: without it the build is the one before it (the same bits)
+            defines["HAS_SEEN"] = 1
         if cw is not None and int(cw) != int(C):  # light AOVs: the first cw channels weigh
             defines["NCW"] = int(cw)
         nw = int(C) if cw is None else int(cw)
@@ -137,21 +142,24 @@ class Acceptance:
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
                 score=None, ident=None, ident_slot: int = 0, CI: int = 0, wait_for=None,
-                cw: int | None = None):
+                cw: int | None = None, seen=None):
         """Launch on buffers. ``score`` and ``ident`` (ring, centre at ``ident_slot``) together
-        switch the registration weight on; either missing leaves it out. ``cw`` (light AOVs):
+        switch the registration weight on; either missing leaves it out. ``seen`` (a ring of
+        (H, W) seen-through shares in [0, 1], centre at ``ident_slot``; --seen-through) scales
+        each non-centre weight by 1 - the centre's share. ``cw`` (light AOVs):
         the first cw of the C channels decide (kernels/acceptance.cl NCW); noise_var is then
         written for those only."""
         reg = score is not None and ident is not None and CI > 0
         if cw is not None and not 1 <= int(cw) <= int(C):
             raise ValueError(f"cw must be in 1..{C}, not {cw}")
-        k = self._kernels(S, C, reg, cw)
+        k = self._kernels(S, C, reg, cw, seen is not None)
         luma, luma_ok = self._luma(S * H * W)
         nw = C if cw is None else int(cw)
         prep, rows = self._prep_buffers(self.prep_planes(S, nw) * H * W,
                                         self.row_planes(S, nw) * H * W)
         value = dict(samples=samples, valid=valid, score=score if reg else self._dummy,
-                     ident=ident if reg else self._dummy, weights=weights, centre=centre,
+                     ident=ident if reg else self._dummy,
+                     seen=self._dummy if seen is None else seen, weights=weights, centre=centre,
                      noise_var=noise_var, conf=conf, luma=luma, luma_ok=luma_ok, prep=prep,
                      rows=rows, H=np.int32(H), W=np.int32(W), CI=np.int32(max(CI, 1)),
                      s0=np.int32(ident_slot), kappa=np.float32(self.kappa))
@@ -165,8 +173,9 @@ class Acceptance:
             ev = cl.enqueue_nd_range_kernel(q, k[name], glob, local, wait_for=[ev])
         return ev
 
-    def run(self, samples, valid, score=None, ident=None, cw: int | None = None):
-        """numpy in/out (tests); ident (CI,H,W) is the centre frame's identifier.
+    def run(self, samples, valid, score=None, ident=None, cw: int | None = None, seen=None):
+        """numpy in/out (tests); ident (CI,H,W) is the centre frame's identifier, seen (H,W)
+        its seen-through share (quieten.shot.inputs.seen_through_share).
         -> (weights (S,H,W), centre (C,H,W), noise_var (C,H,W), conf (H,W))."""
         dev = self.device
         x = np.ascontiguousarray(samples, np.float32)
@@ -177,7 +186,8 @@ class Acceptance:
         up = lambda a, t: None if a is None else dev.to_device(np.ascontiguousarray(a, t))
         self.enqueue(dev.to_device(x), dev.to_device(np.ascontiguousarray(valid, np.uint8)),
                      bw, bc, bn, bf, S=S, C=C, H=H, W=W, score=up(score, np.float32),
-                     ident=up(ident, np.float32), ident_slot=0, CI=CI, cw=cw)
+                     ident=up(ident, np.float32), ident_slot=0, CI=CI, cw=cw,
+                     seen=up(seen, np.float32))
         nw = C if cw is None else int(cw)
         return (dev.read(bw, (S, H, W)), dev.read(bc, (C, H, W)), dev.read(bn, (nw, H, W)),
                 dev.read(bf, (H, W)))

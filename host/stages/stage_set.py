@@ -214,7 +214,8 @@ class StageSet:
                               S=wk.S, C=wk.C, H=h, W=w, score=wk.score,
                               ident=ring.ident if plan.reject else None, ident_slot=centre_slot,
                               CI=plan.id_channels if plan.reject else 0,
-                              cw=wk.cw if wk.aov_map else None)
+                              cw=wk.cw if wk.aov_map else None,
+                              seen=getattr(ring, "seen", None))
             self.launches["acceptance"] = self.launches.get("acceptance", 0) + 1
             wk.blend.enqueue(wk.samples, wk.valid, wk.blend_buf, wk.stats, shape,
                              weights=wk.weights, centre=wk.centre, noise_var=wk.noise_var,
