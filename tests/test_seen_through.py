@@ -174,3 +174,18 @@ def test_absent_layer_refused_and_radius_0_unchanged(glass, tmp_path, device):
                          seen_through=TRANS if on else "none", **CYCLES), device=device)
         outs.append(_combined(out, 5))
     np.testing.assert_array_equal(outs[0], outs[1])
+
+
+def test_bands_equal_the_whole_frame(glass, tmp_path, device):
+    """The share is per pixel of the centre: a run in bands gives the whole frame's bits."""
+    from quieten.shot.run import ShotDenoiser
+    s, pattern, disc = glass
+    outs = []
+    for name, rows in (("w", None), ("b", 45)):   # 45: the halo (22 rows a side) and 1
+        out = tmp_path / f"{name}.####.exr"
+        res = ShotDenoiser(Settings(input=str(pattern), output=str(out), frames="5",
+                                    seen_through=TRANS, **CYCLES), device,
+                           band_rows=rows).run(lambda *a: None)
+        assert res.complete
+        outs.append(_combined(out, 5))
+    assert outs[0].tobytes() == outs[1].tobytes()
