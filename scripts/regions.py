@@ -14,11 +14,15 @@ reproduces (<hp(x), hp(ref)> / <hp(ref), hp(ref)>, each pixel weighted by 1 / (r
 relMSE is): below 1 is texture blurred away, and ``extra``, the result's high-pass energy not
 explained by the reference's, relative to the reference's (noise left); ``seen_through`` (the
 Transmission Color pass's luminance above SEEN_THROUGH: glass, where the vectors describe the
-surface and not what is seen through it) where the frame has that pass. Methods: ``defaults``, ``stage3`` (--no-spatial), ``finish``
+surface and not what is seen through it) where the frame has that pass. Methods: ``defaults``
+(with --confidence-aov: the same colour), ``stage3`` (--no-spatial), ``finish``
 (--finish oidn), ``r0`` (--radius 0, the single-frame fallback), ``demod`` (--demodulate with the
 shot's albedo pass, where it has one), ``oidn`` (per frame, high, albedo + normal) and every
 ``--variant NAME:field=value,...`` (Settings fields, e.g. ``r3:radius=3``); ``--methods`` picks a
 subset of the built-in ones. Whole-frame FLIP and flicker come from scripts/harness.py's score.
+Two oracles (bounds, not methods): each method's result put on the seen-through pixels of the
+defaults' (or finish's) frame, and on the pixels where stage 2b accepted fewer than FALLBACK
+effective samples (the defaults' confidence: the single-frame fallback's share of the shot).
 """
 from __future__ import annotations
 
@@ -40,8 +44,10 @@ from quality import run_oidn, run_pipeline
 TEXTURED = 0.04             # albedo luminance step to a 4-neighbour that makes a pixel textured
 SEEN_THROUGH = 0.1          # Transmission Color luminance above which a pixel is seen through glass
 TRANSMISSION = "ViewLayer.Transmission Color"
-BASE_METHODS = {"defaults": {}, "stage3": {"spatial": False}, "finish": {"finish": "oidn"},
-                "r0": {"radius": 0}}
+# the defaults also write stage 2b's confidence (an extra channel: the colour is the same)
+BASE_METHODS = {"defaults": {"confidence_aov": True}, "stage3": {"spatial": False},
+                "finish": {"finish": "oidn"}, "r0": {"radius": 0}}
+FALLBACK = 3.0              # stage 3's MIN_COUNT: fewer effective samples -> the fallback
 ALBEDO_METHODS = ("demod",)  # the built-in methods that need the shot's albedo pass
 
 
@@ -167,6 +173,44 @@ def seen_through_swaps(shot, images: dict, masks: dict) -> dict:
     return out
 
 
+def confidence(shot, out_dir: Path) -> dict:
+    """Frame -> (H, W) effective number of accepted samples from a run with confidence_aov;
+    None where a frame has no such channel (a run without stage 2b)."""
+    from quieten import exr
+    from quieten.frames import FramePattern
+    pat, out = FramePattern(str(out_dir / "o.####.exr")), {}
+    for t in shot.frames:
+        img = exr.read_exr(pat.path(t))
+        part, _ = img.locate(shot.layer)
+        names = [c for c in part.channel_types if c.endswith("quieten_confidence")]
+        if not names:
+            return None
+        out[t] = img.get_channels(names[:1], part.index)[0]
+    return out
+
+
+def fallback_swaps(shot, images: dict, conf: dict) -> dict:
+    """What the pixels with fewer than FALLBACK effective samples (stage 2b's confidence, about
+    those stage 3 hands to the single-frame fallback) cost: the share of pixels, the share of
+    the defaults' error on them, and the whole frame's two-group relMSE with another method's
+    result there ({"pixels", "error", "swap": {inside: relMSE}}); an oracle bound, not a method."""
+    from quieten import metrics as M
+    low = {t: conf[t] < FALLBACK for t in shot.frames}
+    err = []
+    for t in shot.frames:
+        a, b = shot.ref_a[t], shot.ref_b[t]
+        r = 0.5 * (a + b)
+        e = ((images["defaults"][t] - a) * (images["defaults"][t] - b) / (r * r + M.EPS)).mean(0)
+        err.append(float(e[low[t]].sum() / e.sum()) if e.sum() > 0 else float("nan"))
+    swap = {inner: float(np.mean([M.relmse_unbiased(np.where(low[t][None], imgs[t],
+                                                             images["defaults"][t]),
+                                                    shot.ref_a[t], shot.ref_b[t])
+                                  for t in shot.frames]))
+            for inner, imgs in images.items()}
+    return {"pixels": float(np.mean([low[t].mean() for t in shot.frames])),
+            "error": float(np.nanmean(err)), "swap": swap}
+
+
 def _scored(shot, imgs: dict, masks: dict, fields: dict, sec: float) -> dict:
     whole = score(shot, imgs, with_flip=True)   # the harness's FLIP and flicker, whole frame
     return {"fields": fields, "seconds": sec, "regions": region_scores(shot, imgs, masks),
@@ -199,6 +243,9 @@ def run_shot(key: str, variants: dict, work: Path, device, with_oidn: bool,
                                               out["methods"]["oidn"]["regions"].items()), flush=True)
     if all("seen_through" in m for m in masks.values()):
         out["seen_through_swaps"] = seen_through_swaps(shot, images, masks)
+    conf = confidence(shot, work / shot.name / "defaults") if "defaults" in images else None
+    if conf is not None:
+        out["fallback_swaps"] = fallback_swaps(shot, images, conf)
     return out
 
 
@@ -235,11 +282,17 @@ def markdown(report: dict) -> str:
                          + f" | {'n/a' if fp is None else format(fp, '.4f')} | {flc} |")
         lines.append("")
         oidn_all = oidn["regions"]["all"]["relmse"] if oidn else None
+        val = lambda v: f"{v / oidn_all:.2f}x" if oidn_all else f"{v:.5f}"
         for outer, row in sh.get("seen_through_swaps", {}).items():
             lines += [f"Oracle, whole frame: {outer} outside the seen-through pixels, another "
-                      "method inside: " + ", ".join(
-                          f"{inner} {v / oidn_all:.2f}x" if oidn_all else f"{inner} {v:.5f}"
-                          for inner, v in row.items()), ""]
+                      "method inside: " + ", ".join(f"{inner} {val(v)}" for inner, v in row.items()),
+                      ""]
+        fb = sh.get("fallback_swaps")
+        if fb:
+            lines += [f"Oracle, whole frame: defaults where >= {FALLBACK:g} effective samples were "
+                      f"accepted, another method on the rest ({fb['pixels']:.0%} of the pixels, "
+                      f"{fb['error']:.0%} of the defaults' error): "
+                      + ", ".join(f"{inner} {val(v)}" for inner, v in fb["swap"].items()), ""]
     return "\n".join(lines)
 
 
