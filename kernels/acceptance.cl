@@ -11,7 +11,8 @@
  * per work-item, kernels/lanes.h: 1 builds the one body below as a scalar kernel), NCW (the
  * weighting channels, default NC: with light AOVs, --light-aov, the first NCW channels are the
  * main pass's and only they decide usability, luminance and the noise variance; the centre of
- * every channel is repaired; noise_var is written for the first NCW channels only).
+ * every channel is repaired; noise_var is written for the first NCW channels only),
+ * LUMA_SCALE (1 on devices that flush denormals: acceptance_luma_scale, below).
  * Four kernels, launched in order: acceptance_luma (NDRange (ceil(W / VW), H, NS)) writes each
  * sample's luminance and usability once; acceptance_prep (NDRange (ceil(W / VW), H)) writes per pixel
  * the terms the box loops sum (the prep planes, below); acceptance_rows (the same NDRange) their
@@ -45,13 +46,35 @@
 #ifndef NCW
 #define NCW NC
 #endif
+#ifndef LUMA_SCALE
+#define LUMA_SCALE 0
+#endif
 #include "lanes.h"
 
 /* Pre-pass, VW pixels a work-item: luma[s, y, x] = Y of the sample (the mean of its weighting
  * channels, summed in channel order), luma_ok = whether it is usable (mask 1 and every
  * weighting channel finite; luma 0 if not). */
+#if LUMA_SCALE
+/* The largest |Y| of the usable lanes, as float bits (a non-negative float's bits order as
+ * its value), into *luma_max: the window's largest, for acceptance_luma_scale. */
+inline void sw_note_largest(floatN yv, intN u, volatile __global int *luma_max)
+{
+    const intN b = select((intN)(0), as_intN(fabs(yv)), u);
+#if VW == 1
+    const int m = b;
+#else
+    int a[VW];
+    vstoreN(b, 0, a);
+    int m = 0;
+    for (int i = 0; i < VW; ++i) m = max(m, a[i]);
+#endif
+    if (m > 0) atomic_max(luma_max, m);
+}
+#endif
+
 __kernel void acceptance_luma(__global const float *samples, __global const uchar *valid,
-                          __global float *luma, __global uchar *luma_ok, const int H, const int W)
+                          __global float *luma, __global uchar *luma_ok,
+                          __global int *luma_max, const int H, const int W)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1), s = get_global_id(2);
     if (x >= W || y >= H || s >= NS) return;
@@ -62,8 +85,25 @@ __kernel void acceptance_luma(__global const float *samples, __global const ucha
         u &= lanes_finite(a);
         acc += a;
     }
-    lanes_store(luma + PIX(s, y, 0, H, W), x, W, select((floatN)(0.0f), acc / (float)NCW, u));
+    const floatN yv = select((floatN)(0.0f), acc / (float)NCW, u);
+    lanes_store(luma + PIX(s, y, 0, H, W), x, W, yv);
     lanes_store_mask(luma_ok + PIX(s, y, 0, H, W), x, W, u);
+#if LUMA_SCALE
+    sw_note_largest(yv, u, luma_max);
+#endif
+}
+
+/* LUMA_SCALE 1 (devices that flush denormals): a window whose largest |Y| is below 2^-62 has
+ * its luminance multiplied by 2^64 (exact), so that its differences are not denormals flushed
+ * to 0; every weight is a ratio of them (scale-free, as test_weights_scale_free_under_powers_
+ * of_two checks). Launched after acceptance_luma, only with LUMA_SCALE 1. */
+__kernel void acceptance_luma_scale(__global float *luma, __global const int *luma_max,
+                                    const int H, const int W)
+{
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1), s = get_global_id(2);
+    if (x >= W || y >= H || s >= NS || as_float(luma_max[0]) >= 0x1p-62f) return;
+    __global float *row = luma + PIX(s, y, 0, H, W);
+    lanes_store(row, x, W, lanes_or_zero(row, x, W) * 0x1p64f);
 }
 
 /* ---- acceptance: VW x-adjacent pixels per work-item as lanes. Per lane: box taps in
@@ -515,14 +555,15 @@ SW_INLINE void acceptance_item(__global const float *samples, __global const flo
                                __global float *conf, __global const float *luma,
                                __global const uchar *luma_ok, __global const float *prep,
                                __global const float *rows, const int H, const int W,
-                               const int CI, const int s0, const float kappa, const int x,
-                               const int y, const int inside)
+                               const int CI, const int s0, const float kappa,
+                               const float luma_scale, const int x, const int y,
+                               const int inside)
 {
     const int r = (NS - 1) / 2;
     floatN cen[NC];
     intN centre_ok;
     const floatN yc = sw_centre(samples, luma_ok, H, W, x, y, inside, cen, &centre_ok);
-    const floatN ym = sw_median(luma, luma_ok, H, W, x, y, inside, yc, centre_ok);
+    const floatN ym = sw_median(luma, luma_ok, H, W, x, y, inside, yc * luma_scale, centre_ok);
     floatN foot = (floatN)(0.0f);
 #if HAS_REG
     foot = lanes_ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x, y, H, W, CI);
@@ -566,16 +607,18 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
                          __global const float *luma, __global const uchar *luma_ok,
                          __global const float *prep, __global const float *rows,
                          const int H, const int W, const int CI, const int s0,
-                         const float kappa)
+                         const float kappa, __global const int *luma_max)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
+    /* the centre's luminance from its channels on the luma buffer's scale (LUMA_SCALE) */
+    const float ls = LUMA_SCALE && as_float(luma_max[0]) < 0x1p-62f ? 0x1p64f : 1.0f;
     /* plain loads where the lanes' boxes stay on the row (all but a row's first and last
      * work-items), else 0 off the row */
     if (x - BOX >= 0 && x + VW - 1 + BOX < W)
         acceptance_item(samples, score, ident, seen, weights, centre, noise_var, conf, luma,
-                        luma_ok, prep, rows, H, W, CI, s0, kappa, x, y, 1);
+                        luma_ok, prep, rows, H, W, CI, s0, kappa, ls, x, y, 1);
     else
         acceptance_item(samples, score, ident, seen, weights, centre, noise_var, conf, luma,
-                        luma_ok, prep, rows, H, W, CI, s0, kappa, x, y, 0);
+                        luma_ok, prep, rows, H, W, CI, s0, kappa, ls, x, y, 0);
 }

@@ -221,11 +221,13 @@ def test_denormal_samples_keep_their_weights(device):
     assert np.all(np.abs(kf - rf) <= 1e-5 * S)
 
 
-def test_tiny_normal_samples_keep_their_weights(any_device):
-    """Samples far below 1 but above ~1e-35 keep the reference's weights with denormals
-    flushed too (their luminance differences stay normal; below that, docs/robustness.md)."""
+@pytest.mark.parametrize("lo, hi", [(1e-35, 1e-31), (2e-38, 1e-35), (2e-38, 1e-37)])
+def test_tiny_normal_samples_keep_their_weights(any_device, lo, hi):
+    """Samples down to FLT_MIN keep the reference's weights with denormals flushed too: a
+    window whose largest luminance is below 2^-62 has it scaled by 2^64 (LUMA_SCALE), else its
+    differences are denormals, flushed to 0 (weights off by up to 0.74 at 2e-38..1e-37)."""
     rng = np.random.default_rng(33)
-    x = rng.uniform(1e-35, 1e-31, (5, 3, 14, 18)).astype(np.float32)
+    x = rng.uniform(lo, hi, (5, 3, 14, 18)).astype(np.float32)
     kw, rw = _close(any_device, x, np.ones((5, 14, 18), np.uint8))
     assert rw[[0, 1, 3, 4]].mean() > 0.5   # not a trivial all-rejected case
 

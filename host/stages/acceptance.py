@@ -37,13 +37,14 @@ ROW_PLANES = (("N", "sample"), ("S", "sample"), ("E", "sample"), ("Q", "sample")
               ("QV", "single"), ("HZ", "channel"), ("VZ", "channel"))
 # Each kernel's arguments in kernels/acceptance.cl's order: enqueue sets them by name from this
 # table (tests/test_acceptance.py reads it against the kernel source).
-ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "H", "W"),
+ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "luma_max", "H", "W"),
+        "acceptance_luma_scale": ("luma", "luma_max", "H", "W"),
         "acceptance_prep": ("samples", "luma", "luma_ok", "prep", "H", "W"),
         "acceptance_rows": ("prep", "rows", "H", "W"),
         "acceptance": ("samples", "valid", "score", "ident", "seen", "weights", "centre",
                        "noise_var",
                        "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "CI", "s0",
-                       "kappa")}
+                       "kappa", "luma_max")}
 
 
 def plane_layout(table, S: int, C: int) -> tuple[dict[str, int], int]:
@@ -86,12 +87,15 @@ class Acceptance:
         self.device = device
         self.kappa, self.box = float(kappa), int(box)
         self._dummy = device.empty(4)
+        self._luma_max = device.empty(4)  # one int: float bits (kernels/acceptance.cl LUMA_SCALE)
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
         self._scratch_floats, self._prep, self._rows = (0, 0), None, None
 
     def _kernels(self, S: int, C: int, reg: bool, cw: int | None = None, seen: bool = False):
         defines = {"NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg),
                    "VW": self.vector_width}
+        if not self.device.keeps_denormals:  # tiny windows scaled (kernels/acceptance.cl)
+            defines["LUMA_SCALE"] = 1
         if seen:  # --seen-through: without it the build is the one before it (the same bits)
             defines["HAS_SEEN"] = 1
         if cw is not None and int(cw) != int(C):  # light AOVs: the first cw channels weigh
@@ -162,12 +166,19 @@ class Acceptance:
                      seen=self._dummy if seen is None else seen, weights=weights, centre=centre,
                      noise_var=noise_var, conf=conf, luma=luma, luma_ok=luma_ok, prep=prep,
                      rows=rows, H=np.int32(H), W=np.int32(W), CI=np.int32(max(CI, 1)),
-                     s0=np.int32(ident_slot), kappa=np.float32(self.kappa))
+                     s0=np.int32(ident_slot), kappa=np.float32(self.kappa),
+                     luma_max=self._luma_max)
         for name, args in ARGS.items():
             k[name].set_args(*(value[a] for a in args))
         q, vw = self.device.queue, self.vector_width
+        scaled = not self.device.keeps_denormals
+        if scaled:  # the window's largest |Y|, taken by acceptance_luma (an in-order queue)
+            self.device.fill(self._luma_max, np.int32(0), 0, 4, wait_for=wait_for)
         glob, local = self.device.lanes_ndrange(W, vw, H, S)  # quieten.device
         ev = cl.enqueue_nd_range_kernel(q, k["acceptance_luma"], glob, local, wait_for=wait_for)
+        if scaled:
+            ev = cl.enqueue_nd_range_kernel(q, k["acceptance_luma_scale"], glob, local,
+                                            wait_for=[ev])
         glob, local = self.device.lanes_ndrange(W, vw, H)
         for name in ("acceptance_prep", "acceptance_rows", "acceptance"):
             ev = cl.enqueue_nd_range_kernel(q, k[name], glob, local, wait_for=[ev])
