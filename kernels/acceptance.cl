@@ -56,10 +56,11 @@
  * weighting channel finite; luma 0 if not). */
 #if LUMA_SCALE
 /* The largest |Y| of the usable lanes, as float bits (a non-negative float's bits order as
- * its value), into *luma_max: the window's largest, for acceptance_luma_scale. */
+ * its value), into *luma_max, capped at 2^-62 (all acceptance_luma_scale asks): a plain read
+ * first, so that once the window's largest is in, no work-item contends for the atomic. */
 inline void sw_note_largest(floatN yv, intN u, volatile __global int *luma_max)
 {
-    const intN b = select((intN)(0), as_intN(fabs(yv)), u);
+    const intN b = select((intN)(0), min(as_intN(fabs(yv)), (intN)(as_int(0x1p-62f))), u);
 #if VW == 1
     const int m = b;
 #else
@@ -68,7 +69,7 @@ inline void sw_note_largest(floatN yv, intN u, volatile __global int *luma_max)
     int m = 0;
     for (int i = 0; i < VW; ++i) m = max(m, a[i]);
 #endif
-    if (m > 0) atomic_max(luma_max, m);
+    if (m > *luma_max) atomic_max(luma_max, m);
 }
 #endif
 
