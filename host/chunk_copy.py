@@ -65,7 +65,10 @@ class Source:
 
 
 def file_identity(path: os.PathLike) -> tuple:
-    st = os.stat(path)
+    return _identity(os.stat(path))
+
+
+def _identity(st: os.stat_result) -> tuple:
     return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
 
 
@@ -81,8 +84,7 @@ def snapshot(path: os.PathLike, identity_before: tuple) -> Source | None:
 def _unchanged_bytes(source: Source) -> bytes | None:
     with open(source.path, "rb") as fh:
         data = fh.read()
-        after = os.fstat(fh.fileno())
-    identity = (after.st_dev, after.st_ino, after.st_size, after.st_mtime_ns, after.st_ctime_ns)
+        identity = _identity(os.fstat(fh.fileno()))
     if identity != source.identity or zlib.crc32(data) != source.crc:
         return None
     return data

@@ -779,7 +779,7 @@ def read_exr(path: str | os.PathLike) -> ExrImage:
             if channel is None or channel.pixels is None:
                 raise BadInputError(
                     f"{path}: corrupt or truncated EXR (channel {name!r} of {part.label()} unreadable)")
-    if image.multipart:
+    if image.multipart and chunk_copy.enabled():  # switched off: no second read for the CRC
         image.source = chunk_copy.snapshot(path, identity)
     return image
 

@@ -91,10 +91,16 @@ class Acceptance:
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
         self._scratch_floats, self._prep, self._rows = (0, 0), None, None
 
+    @property
+    def luma_scaled(self) -> bool:
+        """Whether tiny windows' luminance is scaled (kernels/acceptance.cl LUMA_SCALE): on
+        devices that flush denormals only, so that the others keep their builds and bits."""
+        return not self.device.keeps_denormals
+
     def _kernels(self, S: int, C: int, reg: bool, cw: int | None = None, seen: bool = False):
         defines = {"NS": int(S), "NC": int(C), "BOX": self.box, "HAS_REG": int(reg),
                    "VW": self.vector_width}
-        if not self.device.keeps_denormals:  # tiny windows scaled (kernels/acceptance.cl)
+        if self.luma_scaled:
             defines["LUMA_SCALE"] = 1
         if seen:  # --seen-through: without it the build is the one before it (the same bits)
             defines["HAS_SEEN"] = 1
@@ -171,7 +177,7 @@ class Acceptance:
         for name, args in ARGS.items():
             k[name].set_args(*(value[a] for a in args))
         q, vw = self.device.queue, self.vector_width
-        scaled = not self.device.keeps_denormals
+        scaled = self.luma_scaled
         if scaled:  # the window's largest |Y|, taken by acceptance_luma (an in-order queue)
             self.device.fill(self._luma_max, np.int32(0), 0, 4, wait_for=wait_for)
         glob, local = self.device.lanes_ndrange(W, vw, H, S)  # quieten.device
