@@ -20,6 +20,8 @@ Run with a venv that has bpy 5.0 (``pip install bpy numpy openexr``):
     python scripts/hard_shots.py jobs   [--only SHOT]  # render everything, resumable (hours on 2 cores)
     python scripts/hard_shots.py post   [--only SHOT]  # merge parts, truth, the compact layout
     python scripts/hard_shots.py render SHOT KIND SPP   # one render (KIND noisy | ref_a | ref_b | truth_src)
+    python scripts/hard_shots.py vectors OUT            # motion_blur with its unblurred Vector pass
+                                                        # (QUIETEN_CORPUS=OUT scripts/regions.py ...)
 
 The renders go to $QUIETEN_CORPUS_RAW (default ../corpus_raw beside the checkout) and the compact
 layout the harness reads to $QUIETEN_CORPUS (default ../corpus beside the checkout):
@@ -321,6 +323,28 @@ def post(shots):
         print(s, "->", dst, flush=True)
 
 
+def unblurred_vectors(out: Path):
+    """motion_blur as a user with a second, unblurred Vector pass would hand it to quieten: the
+    noisy frames with their zero Vector pass replaced by the truth_src render's (16 spp, blur
+    off), under out/cycles/motion_blur, the reference, truth and baselines linked from CORPUS."""
+    import OpenEXR
+    src, dst = CORPUS / "cycles" / "motion_blur", out / "cycles" / "motion_blur"
+    (dst / "noisy_016spp").mkdir(parents=True, exist_ok=True)
+    for name in ("reference", "reference_passes", "truth", "baselines.json"):
+        if not (dst / name).exists():
+            (dst / name).symlink_to(src / name)
+    vec = RAW / "motion_blur" / "reference_parts" / "c"   # where post() keeps the truth source
+    for f in sorted((src / "noisy_016spp").glob("*.exr")):
+        noisy, unblurred = OpenEXR.File(str(f)), OpenEXR.File(str(vec / f.name))
+        v = next(p for p in unblurred.parts if p.name() == "ViewLayer.Vector")
+        for part in noisy.parts:
+            if part.name() == "ViewLayer.Vector":
+                for k, c in part.channels.items():
+                    c.pixels = v.channels[k].pixels.copy()
+        noisy.write(str(dst / "noisy_016spp" / f.name))
+    print("motion_blur with unblurred vectors ->", dst, flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sp = ap.add_subparsers(dest="cmd", required=True)
@@ -331,8 +355,12 @@ def main():
     for name in ("jobs", "post"):
         p = sp.add_parser(name)
         p.add_argument("--only", choices=SHOTS, action="append")
+    v = sp.add_parser("vectors", help="motion_blur with the unblurred Vector pass, into OUT")
+    v.add_argument("out", type=Path)
     a = ap.parse_args()
-    if a.cmd == "render":
+    if a.cmd == "vectors":
+        unblurred_vectors(a.out)
+    elif a.cmd == "render":
         render(a.shot, a.kind, a.spp)
     elif a.cmd == "jobs":
         jobs(a.only or SHOTS)
