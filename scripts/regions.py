@@ -20,9 +20,12 @@ surface and not what is seen through it) where the frame has that pass. Methods:
 shot's albedo pass, where it has one), ``oidn`` (per frame, high, albedo + normal) and every
 ``--variant NAME:field=value,...`` (Settings fields, e.g. ``r3:radius=3``); ``--methods`` picks a
 subset of the built-in ones. Whole-frame FLIP and flicker come from scripts/harness.py's score.
-Two oracles (bounds, not methods): each method's result put on the seen-through pixels of the
-defaults' (or finish's) frame, and on the pixels where stage 2b accepted fewer than FALLBACK
-effective samples (the defaults' confidence: the single-frame fallback's share of the shot).
+Three oracles (bounds, not methods): each method's result put on the seen-through pixels of the
+defaults' (or finish's) frame; on the pixels where stage 2b accepted fewer than FALLBACK
+effective samples (the defaults' confidence: the single-frame fallback's share of the shot); and
+``finish`` with OIDN per frame mixed in by that confidence, after the finish or into the blend
+it finishes (finish_swaps). A ``--variant`` named like a built-in method replaces it (e.g.
+``defaults:zero_motion=trust,confidence_aov=true`` on a shot whose vectors are zero).
 """
 from __future__ import annotations
 
@@ -211,6 +214,48 @@ def fallback_swaps(shot, images: dict, conf: dict) -> dict:
             "error": float(np.nanmean(err)), "swap": swap}
 
 
+def frame_guides(shot, t: int):
+    """The noisy frame's albedo and normal as OIDN takes them (quality.run_oidn's clipping)."""
+    from quieten import exr
+    from quieten.frames import FramePattern
+    img = exr.read_exr(FramePattern(shot.input).path(t))
+    return (np.clip(img.get_pass(shot.albedo)[:3], 0, 1),
+            np.clip(img.get_pass(shot.normal)[:3], -1, 1))
+
+
+def finish_weight(conf: np.ndarray, rule: str) -> np.ndarray:
+    """The finish's share per pixel (the rest: OIDN on the raw frame) under an oracle rule."""
+    if rule == "low":                      # OIDN's own value where the fallback takes the pixel
+        return (conf >= FALLBACK).astype(np.float64)
+    if rule == "c/3":
+        return np.minimum(1.0, conf / FALLBACK)
+    return np.clip((conf - 1.0) / (FALLBACK - 1.0), 0.0, 1.0)   # "(c-1)/2": c = 1 is one sample
+
+
+def finish_swaps(shot, images: dict, conf: dict) -> dict:
+    """--finish oidn with OIDN-on-the-raw-frame where stage 2b accepted few samples: the finish
+    blended with OIDN per frame by finish_weight (after: OIDN's result mixed in) or the blend
+    OIDN finishes pre-filled with it (before: a second OIDN run on the mixed input); the whole
+    frame's two-group relMSE and flicker ({rule: {"relmse", "flicker"}}); an oracle, not a method."""
+    from quieten.oidn import denoise_oidn
+    fin, raw = images["finish"], images["oidn"]
+    out = {"finish": fin}
+    for rule in ("low", "c/3", "(c-1)/2"):
+        w = {t: finish_weight(conf[t], rule)[None] for t in shot.frames}
+        out[f"after {rule}"] = {t: w[t] * fin[t] + (1 - w[t]) * raw[t] for t in shot.frames}
+        if "stage3" in images and shot.albedo and shot.normal:
+            pre = {t: (w[t] * images["stage3"][t] + (1 - w[t]) * raw[t]).astype(np.float32)
+                   for t in shot.frames}
+            out[f"before {rule}"] = {t: denoise_oidn(pre[t], *frame_guides(shot, t), hdr=True,
+                                                     quality="high").astype(np.float64)
+                                     for t in shot.frames}
+    res = {}
+    for name, imgs in out.items():
+        sc = score(shot, imgs, with_flip=False)
+        res[name] = {"relmse": sc["relmse"], "flicker": sc["flicker"]}
+    return res
+
+
 def _scored(shot, imgs: dict, masks: dict, fields: dict, sec: float) -> dict:
     whole = score(shot, imgs, with_flip=True)   # the harness's FLIP and flicker, whole frame
     return {"fields": fields, "seconds": sec, "regions": region_scores(shot, imgs, masks),
@@ -246,6 +291,8 @@ def run_shot(key: str, variants: dict, work: Path, device, with_oidn: bool,
     conf = confidence(shot, work / shot.name / "defaults") if "defaults" in images else None
     if conf is not None:
         out["fallback_swaps"] = fallback_swaps(shot, images, conf)
+        if "finish" in images and "oidn" in images:
+            out["finish_swaps"] = finish_swaps(shot, images, conf)
     return out
 
 
@@ -293,6 +340,13 @@ def markdown(report: dict) -> str:
                       f"accepted, another method on the rest ({fb['pixels']:.0%} of the pixels, "
                       f"{fb['error']:.0%} of the defaults' error): "
                       + ", ".join(f"{inner} {val(v)}" for inner, v in fb["swap"].items()), ""]
+        fs = sh.get("finish_swaps")
+        if fs and oidn:
+            lines += ["Oracle, whole frame: --finish oidn with OIDN per frame where few samples "
+                      "were accepted (relMSE / flicker): "
+                      + ", ".join(f"{k} {v['relmse'] / oidn_all:.2f}x / "
+                                  f"{v['flicker'] / oidn['flicker']:.2f}x" for k, v in fs.items()),
+                      ""]
     return "\n".join(lines)
 
 
