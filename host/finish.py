@@ -12,8 +12,8 @@ import numpy as np
 
 from quieten import oidn
 from quieten.errors import BadInputError
+from quieten.method import MIN_COUNT
 from quieten.settings import FINISHES
-
 
 
 def check_finish(name: str, quality: str = "high") -> None:
@@ -73,3 +73,26 @@ def finish(name: str, image: np.ndarray, albedo: np.ndarray | None = None,
         a = np.clip(a, 0.0, 1.0)  # OIDN's albedo range; emissive albedos above 1 carry no extra sense
     out = oidn.denoise_oidn(x, a, n, hdr=hdr, quality=quality)
     return out.mean(axis=0, keepdims=True) if grey else out
+
+
+def own_share(confidence: np.ndarray) -> np.ndarray:
+    """(H, W) float32 share of the frame's own pass finished in --finish-fallback oidn's mix:
+    1 - min(1, c / MIN_COUNT) for stage 2b's effective sample count c (negative: 0), so 1 at
+    c = 0, 2/3 where only the pixel's own sample was accepted (its blend is then the raw frame
+    inside a clean image, a mix of noise levels OIDN does poorly on), 0 from MIN_COUNT samples
+    (stage 3 trusted its blend); not finite: 1 (nothing says the samples helped)."""
+    c = np.asarray(confidence, np.float32)
+    with np.errstate(invalid="ignore"):
+        share = np.float32(1.0) - np.clip(c / np.float32(MIN_COUNT), 0.0, 1.0)
+    return np.where(np.isfinite(c), share, np.float32(1.0)).astype(np.float32)
+
+
+def mix_own(finished: np.ndarray, own_finished: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+    """The finish of the blend and that of the frame's own pass, mixed per pixel by own_share:
+    (C, H, W) float32 each, (H, W) confidence -> (C, H, W) float32."""
+    a = np.asarray(own_share(confidence))[None]
+    f, o = np.asarray(finished, np.float32), np.asarray(own_finished, np.float32)
+    with np.errstate(invalid="ignore", over="ignore"):
+        mixed = (np.float32(1.0) - a) * f + a * o
+    # the ends exactly: a share of 0 or 1 keeps that value's bits (and its Inf, never 0 x Inf)
+    return np.where(a == 0, f, np.where(a == 1, o, mixed)).astype(np.float32)

@@ -24,6 +24,7 @@ RULES = ("normal", "goddard")
 SPATIAL_FILTERS = ("auto", "nlm", "goddard")   # stage 4: stage4() below
 RULES_ALIASES = {"reference": "goddard"}   # --stats reference, the old spelling
 FINISHES = ("none", "oidn")
+FINISH_FALLBACKS = ("oidn", "none")   # quieten.finish.mix_own, or the blend's finish alone
 AOV_DISTANCES = ("beauty", "mean", "max")   # quieten.stages.nlm_filter.JOINT_CODE
 OIDN_QUALITIES = ("fast", "balanced", "high", "default")
 # Output compression (quieten.exr.COMPRESSIONS maps each to its rule or codec).
@@ -279,6 +280,12 @@ class Settings:
     finish_quality: str = knob("high", "--finish-quality", "defaults.finish_quality",
                                "OIDN quality", group="spatial", choices=OIDN_QUALITIES,
                                record=True)
+    finish_fallback: str = knob("oidn", "--finish-fallback", "defaults.finish_fallback",
+                                "--finish oidn where stage 2b accepted fewer than 3 effective "
+                                "samples (c): oidn = mix in OIDN on the frame's own pass, with "
+                                "weight 1 - c/3 (a second OIDN run a frame); none = OIDN on "
+                                "the blend alone", group="spatial",
+                                choices=FINISH_FALLBACKS, record=True)
     device: str | None = knob(None, "--device", "device",
                               "device index or name substring (pocl, nvidia, gpu); default "
                               "$QUIETEN_DEVICE, else the first GPU, else the first CPU",

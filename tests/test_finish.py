@@ -62,3 +62,93 @@ def test_split_guides():
     a, n = fin.split_guides(st, feats)
     assert np.array_equal(n, st[:3]) and np.array_equal(a, st[4:7])
     assert fin.split_guides(None, feats) == (None, None)
+
+
+# --------------------------------------------------------------- --finish-fallback oidn's mix
+def _mix_inputs(shape, seed):
+    """Finished / own-finished values with HDR, tiny, zero, NaN and Inf entries, and confidences
+    over the rule's range (0, 1 sample, the MIN_COUNT edge, far above it, not finite)."""
+    rng = np.random.default_rng(seed)
+    f = (rng.random(shape) * 2).astype(np.float32)
+    o = (rng.random(shape) * 2).astype(np.float32)
+    f.flat[::5], o.flat[::7] = 1e6, 1e-30
+    f.flat[1::11], o.flat[2::13] = 0.0, 0.0
+    f.flat[3::17], o.flat[4::19] = np.inf, np.nan
+    c = rng.uniform(-1.0, 5.0, shape[1:]).astype(np.float32)
+    picks = [0.0, 1.0, 3.0, 1e6, np.nan, np.inf, -np.inf, 2.9999998]
+    c.flat[:min(len(picks), c.size)] = picks[:c.size]
+    return f, o, c
+
+
+@pytest.mark.parametrize("shape", [(3, 1, 1), (3, 7, 5), (1, 4, 9)])
+def test_mix_own_matches_the_float64_reference(shape):
+    from quieten.reference import finish as ref
+    f, o, c = _mix_inputs(shape, seed=shape[1] * 10 + shape[2])
+    out = fin.mix_own(f, o, c)
+    want = ref.mix_own(f, o, c)
+    assert out.dtype == np.float32 and out.shape == shape
+    assert np.array_equal(np.isnan(out), np.isnan(want))
+    assert np.array_equal(np.isinf(out), np.isinf(want))
+    ok = np.isfinite(want)
+    # both weights are in 0..1: float32's error is relative to the two values mixed
+    size = lambda v: np.abs(np.nan_to_num(v.astype(np.float64), nan=0.0, posinf=0.0))
+    bound = 1e-6 * (size(f) + size(o))
+    assert np.all(np.abs(out[ok] - want[ok]) <= bound[ok])
+    np.testing.assert_allclose(fin.own_share(c), ref.own_share(c), rtol=1e-6, atol=1e-7)
+
+
+def test_mix_own_ends_are_each_finish_bit_for_bit():
+    """c = 0 (no sample) gives OIDN on the own pass, c >= MIN_COUNT today's finish of the blend,
+    a confidence that is not finite the own pass's; one sample gives 2/3 of the own pass."""
+    from quieten.method import MIN_COUNT
+    f, o, _ = _mix_inputs((3, 3, 4), seed=1)
+    c = np.array([[0.0, MIN_COUNT, 1e6, 7.0], [np.nan, np.inf, -np.inf, -2.0],
+                  [1.0, 1.0, 1.0, 1.0]], np.float32)
+    out = fin.mix_own(f, o, c)
+    for y, x in [(0, 0), (1, 0), (1, 1), (1, 2), (1, 3)]:
+        assert np.array_equal(out[:, y, x], o[:, y, x], equal_nan=True), (y, x)
+    for y, x in [(0, 1), (0, 2), (0, 3)]:
+        assert np.array_equal(out[:, y, x], f[:, y, x], equal_nan=True), (y, x)
+    one = np.isfinite(f[:, 2]) & np.isfinite(o[:, 2])
+    want = f[:, 2].astype(np.float64) / 3 + 2 * o[:, 2].astype(np.float64) / 3
+    np.testing.assert_allclose(out[:, 2][one], want[one], rtol=1e-6)
+
+
+def _finished(tiny, tmp_path, device, name, **kw):
+    from quieten import exr
+    from quieten.frames import FramePattern
+    from quieten.settings import Settings
+    from quieten.shot.run import denoise
+    out = tmp_path / name / "o.####.exr"
+    denoise(Settings(input=str(tiny), output=str(out), ident="Pref", motion="motion",
+                     frames="3", finish="oidn", confidence_aov=True, **kw), device=device)
+    img = exr.read_exr(FramePattern(str(out)).path(3))
+    part, _ = img.locate("")
+    conf = img.get_channels(["quieten.confidence"], part.index)[0]
+    return img.get_pass("")[:3], conf
+
+
+def test_finish_fallback_mixes_oidn_on_the_own_frame(tmp_path, device):
+    """--finish oidn (--finish-fallback oidn, the default) is mix_own of the blend's finish
+    (--finish-fallback none) and the own frame's (--radius 0: the blend is then the frame),
+    by the confidence; where >= MIN_COUNT samples were accepted it is the blend's, bit for bit."""
+    pytest.importorskip("pyoidn")
+    from quieten import synthetic
+    from quieten.method import MIN_COUNT
+    from quieten.reference import finish as ref
+    shot = synthetic.make_shot(24, 16, 5, camera="pan", spp=8, light="switch", light_frame=3,
+                               seed=2)
+    tiny = shot.write(tmp_path / "in", "t.####.exr", layout="simple", reference=False,
+                      truth=False)["noisy"]
+    mixed, c = _finished(tiny, tmp_path, device, "mixed")
+    blend, c_none = _finished(tiny, tmp_path, device, "none", finish_fallback="none")
+    own, _ = _finished(tiny, tmp_path, device, "own", radius=0)
+    assert np.array_equal(c, c_none)
+    hi = c >= MIN_COUNT
+    assert hi.any() and (~hi).any()      # both kinds of pixel are in the shot
+    assert np.array_equal(mixed[:, hi], blend[:, hi])
+    assert not np.array_equal(mixed, blend)
+    want = ref.mix_own(blend, own, c)
+    # the confidence AOV is stored as half: its rounding (2^-11 of c) moves the share c / 3
+    half = np.abs(blend - own) * (c * 2.0 ** -11 / MIN_COUNT)
+    assert np.all(np.abs(mixed - want) <= half + 1e-6 * (np.abs(blend) + np.abs(own)))

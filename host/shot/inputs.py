@@ -354,6 +354,20 @@ def _refill(own: np.ndarray, fill, rows: tuple[int, int]) -> np.ndarray:
     return out
 
 
+def own_pass(plan: Plan, fi: FrameInputs, p) -> np.ndarray:
+    """Pass ``p``'s own channels of frame ``fi`` as stage 1 read them (the non-finite fill
+    applied) on the shot's canvas, from its image (the planes may be released): (cw, H, W)."""
+    image = fi.source if fi.source is not None else fi.image
+    canvas = plan.data_window
+    rows, cut = _rows_in(image.locate(p.name)[0].data_window, canvas)
+    own = image.get_pass(p.name, rows)[:p.weighting]
+    fill = fi.fills.get(p.name)
+    if fill is not None:   # the fill's channels beyond the pass's own are its light AOVs'
+        keep = fill[0] < p.weighting
+        fill = tuple(a[keep] for a in fill)
+    return np.asarray(place(_refill(own, fill, rows), cut, canvas), np.float32)
+
+
 def _aov_values(image, aov, window, rows=None) -> np.ndarray:
     """A light AOV's denoised channels (C, h, w) float32, checked against its pass's window."""
     part = image.locate(aov.name)[0]

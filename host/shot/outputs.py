@@ -14,8 +14,9 @@ import numpy as np
 from quieten import exr, provenance
 from quieten import guides as qguides
 from quieten.errors import printable
-from quieten.finish import finish, split_guides
-from quieten.shot.inputs import crop
+from quieten.finish import finish, mix_own, split_guides
+from quieten.method import MIN_COUNT
+from quieten.shot.inputs import crop, own_pass
 from quieten.shot.job import MISSING_HANDLES_ATTRIBUTE
 from quieten.stages import Needs
 
@@ -50,13 +51,21 @@ class OidnFinish(HostStep):
     def apply(plan, settings, fi, p, d, confidence):
         albedo, normal = split_guides(fi.guides, plan.guides)
         cw = p.weighting
+        done = finish(settings.finish, d[:cw], albedo, normal, settings.finish_quality)
+        if settings.finish_fallback == "oidn" and confidence is not None \
+                and np.any(~(confidence >= MIN_COUNT)):
+            # where few samples were accepted the blend holds the frame's own noise inside a
+            # clean image: OIDN on the whole raw frame does better there (docs/hard_shots.md)
+            raw = own_pass(plan, fi, p)
+            raw = np.where(np.isfinite(raw), raw, d[:cw])   # outside its data window
+            mine = finish(settings.finish, raw, albedo, normal, settings.finish_quality)
+            done = mix_own(done, mine, confidence)
         if cw == d.shape[0]:
-            return finish(settings.finish, d, albedo, normal, settings.finish_quality)
+            return done
         # light AOVs bypass OIDN, which is not linear (one network per image): they keep stage
         # 4's result and stay composable among themselves; the beauty is finished (logged once
         # by make_plan: it then no longer equals their sum exactly)
-        own = finish(settings.finish, d[:cw], albedo, normal, settings.finish_quality)
-        return np.concatenate([np.asarray(own, np.float32), d[cw:]])
+        return np.concatenate([np.asarray(done, np.float32), d[cw:]])
 
 
 class Store(HostStep):
