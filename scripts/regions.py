@@ -77,8 +77,10 @@ def parse_variant(text: str) -> tuple[str, dict]:
             out[key] = val.lower() in ("1", "true", "on")
         elif isinstance(default, (int, float)):
             out[key] = type(default)(val)
-        else:
-            out[key] = None if val == "none" else val
+        else:   # "none" is a knob's choice where it has one (--finish none), else unset
+            knob = fields[key].metadata.get("knob")
+            out[key] = None if val == "none" and "none" not in (knob and knob.choices or ()) \
+                else val
     if not name:
         raise argparse.ArgumentTypeError(f"{text!r}: expected NAME:field=value,...")
     return name, out
