@@ -34,10 +34,11 @@ PRESETS = MappingProxyType({
     # the temporal stages (r = 1) and OIDN's fast model on their blend, stage 4 off (--spatial
     # auto): lower error, flicker and time than OIDN high per frame on every shot in ../shared
     # (docs/benchmarks.md "Presets"); needs pyoidn (pip install quieten[oidn]),
-    # and says so before any frame when it is missing
+    # and says so before any frame when it is missing; one OIDN run a frame, as measured
+    # (--finish-fallback oidn's second run is not measured at r = 1 with OIDN fast)
     "oidn": MappingProxyType({"radius": 1, "window": 3, "search": 2, "read": "nearest",
                               "temporal": True, "spatial": True, "finish": "oidn",
-                              "finish_quality": "fast"}),
+                              "finish_quality": "fast", "finish_fallback": "none"}),
 })
 PRESET_NAMES = tuple(PRESETS)
 _FIELDS = {f.name for f in dataclasses.fields(Settings)}
