@@ -21,7 +21,9 @@ wall: they depend less on what else runs.
 ``--compare kernel-cache`` adds, in each round, the same two runs with a new cl.Kernel made
 for every launch (``Device.with_kernel_per_launch``, as before ``Device.kernel``), measured in
 the same rounds as the default; ``--compare encode-all`` the same with every part of each output
-encoded ($QUIETEN_CHUNK_COPY=0, as before quieten.chunk_copy).
+encoded ($QUIETEN_CHUNK_COPY=0, as before quieten.chunk_copy); ``--compare one-finish`` (with
+``-- --finish oidn``) the same with ``--finish-fallback none``: the cost of the own pass's second
+OIDN run.
 """
 from __future__ import annotations
 
@@ -72,6 +74,8 @@ def one_run(device, pattern, frames, scratch, extra, label, alternative=None):
     from quieten.shot.run import denoise
     out = os.path.join(scratch, label, "o.####.exr")
     quiet = Progress(1, stream=open(os.devnull, "w"), tty=False)
+    if alternative == "one-finish":   # the OIDN finish without the own pass's second run
+        extra = [*extra, "--finish-fallback", "none"]
     s = _settings(pattern, frames, out, extra)
     if alternative == "kernel-cache":  # a kernel per launch, as before Device.kernel
         device = device.with_kernel_per_launch()
@@ -86,7 +90,8 @@ def one_run(device, pattern, frames, scratch, extra, label, alternative=None):
 
 
 ALTERNATIVES = {"kernel-cache": "with a new cl.Kernel per launch",
-                "encode-all": "with every part encoded (no chunk copy)"}
+                "encode-all": "with every part encoded (no chunk copy)",
+                "one-finish": "with --finish-fallback none (one OIDN run a frame)"}
 
 
 @contextlib.contextmanager
