@@ -152,3 +152,31 @@ def test_finish_fallback_mixes_oidn_on_the_own_frame(tmp_path, device):
     # the confidence AOV is stored as half: its rounding (2^-11 of c) moves the share c / 3
     half = np.abs(blend - own) * (c * 2.0 ** -11 / MIN_COUNT)
     assert np.all(np.abs(mixed - want) <= half + 1e-6 * (np.abs(blend) + np.abs(own)))
+
+
+def test_own_pass_is_the_pass_as_stage_1_read_it(tmp_path):
+    """own_pass, read back after the planes are released: the pass's own channels with the NaN
+    policy's fill, equal to the planes stage 1 held (NaN and Inf inputs; an odd 9x7 frame)."""
+    from quieten import exr, synthetic
+    from quieten.frames import FramePattern
+    from quieten.settings import Settings
+    from quieten.shot.inputs import load_frame, own_pass
+    from quieten.shot.plan import make_plan
+    shot = synthetic.make_shot(9, 7, 3, camera="pan", spp=4, seed=4)
+    shot.write(tmp_path, "t.####.exr", layout="simple", reference=False, truth=False)
+    pat = FramePattern(str(tmp_path / "t.####.exr"))
+    img = exr.read_exr(pat.path(2))
+    rgb = img.get_pass("")
+    rgb[0, 3, 4], rgb[2, 6, 8] = np.nan, np.inf
+    img.set_pass("", rgb)
+    exr.write_exr_atomic(img, pat.path(2))
+    s = Settings(input=str(pat.pattern), output=str(tmp_path / "o.####.exr"), ident="Pref",
+                 motion="motion").validate()
+    plan = make_plan(s, exr.read_exr(pat.path(1)), pat.path(1))
+    fi = load_frame(plan, s, pat, 2)
+    p = plan.passes[0]
+    held = fi.passes[p.name][:p.weighting].copy()
+    assert np.isfinite(held).all() and fi.fills   # the fill replaced both values
+    fi.release_planes(keep_guides=True)
+    got = own_pass(plan, fi, p)
+    assert got.dtype == np.float32 and np.array_equal(got, held)
