@@ -77,7 +77,7 @@ def finish(name: str, image: np.ndarray, albedo: np.ndarray | None = None,
 
 def own_share(confidence: np.ndarray) -> np.ndarray:
     """(H, W) float32 share of the frame's own pass finished in --finish-fallback oidn's mix:
-    1 - min(1, c / MIN_COUNT) for stage 2b's effective sample count c (negative: 0), so 1 at
+    1 - min(1, c / MIN_COUNT) for stage 2b's effective sample count c (below 0: 0), so 1 at
     c = 0, 2/3 where only the pixel's own sample was accepted (its blend is then the raw frame
     inside a clean image, a mix of noise levels OIDN does poorly on), 0 from MIN_COUNT samples
     (stage 3 trusted its blend); not finite: 1 (nothing says the samples helped)."""

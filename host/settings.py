@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 from quieten.errors import BadInputError
 from quieten.frames import parse_frames
+from quieten.method import MIN_COUNT
 
 MOTION_CONVENTIONS = ("forward", "cycles")
 ID_MODES = ("auto", "distance", "exact")
@@ -281,10 +282,10 @@ class Settings:
                                "OIDN quality", group="spatial", choices=OIDN_QUALITIES,
                                record=True)
     finish_fallback: str = knob("oidn", "--finish-fallback", "defaults.finish_fallback",
-                                "--finish oidn where stage 2b accepted fewer than 3 effective "
-                                "samples (c): oidn = mix in OIDN on the frame's own pass, with "
-                                "weight 1 - c/3 (a second OIDN run a frame); none = OIDN on "
-                                "the blend alone", group="spatial",
+                                f"--finish oidn where stage 2b accepted fewer than {MIN_COUNT} "
+                                "effective samples (c): oidn = mix in OIDN on the frame's own "
+                                f"pass, with weight 1 - c/{MIN_COUNT} (a second OIDN run a "
+                                "frame); none = OIDN on the blend alone", group="spatial",
                                 choices=FINISH_FALLBACKS, record=True)
     device: str | None = knob(None, "--device", "device",
                               "device index or name substring (pocl, nvidia, gpu); default "
