@@ -2,7 +2,12 @@
 """Light AOVs on fast_object: each light pass co-denoised with the beauty (--light-aov) against
 the same pass denoised alone (its own --pass, its own statistics), frames 3-12.
 
-    python scripts/aov_quality.py [--update-docs] [--data DIR] [--work DIR]
+    python scripts/aov_quality.py [--update-docs] [--data DIR] [--work DIR] [--shot NAME]
+        [--no-spatial]
+
+--shot NAME: fast_object (../shared/data) or a hard-shot corpus shot with light passes and
+reference_passes/ (QUIETEN_CORPUS: refraction, light_change, thin_fence). --no-spatial: stages
+1-3 only (stage 4 skipped in every run), which splits the co / alone ratio by stage.
 
 Input: ../shared/data/cycles/fast_object/noisy_016spp (Combined and the four light passes
 Diffuse/Glossy Direct/Indirect). References: reference_passes/ holds, per frame, the mean over
@@ -39,7 +44,7 @@ import numpy as np
 
 from quieten.settings import AOV_DISTANCES
 
-from harness import CYCLES_BASE, CYCLES_FRAMES, DATA, machine_line, read_rgb, update_docs
+from harness import CORPUS, CYCLES_BASE, CYCLES_FRAMES, DATA, machine_line, read_rgb, update_docs
 
 L = "ViewLayer."
 LIGHT = [L + n for n in ("Diffuse Direct", "Diffuse Indirect", "Glossy Direct",
@@ -87,6 +92,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--distances", default=",".join(AOV_DISTANCES),
                     help="the --aov-distance choices to measure, comma separated")
+    ap.add_argument("--shot", default=SHOT, help="fast_object (--data) or a corpus shot")
+    ap.add_argument("--no-spatial", action="store_true", help="skip stage 4 in every run")
+    ap.add_argument("--accept", choices=("on", "off"), default="on",
+                    help="stage 2b's acceptance in every run (off: stage 3's weights alone)")
     ap.add_argument("--cost", action="store_true", help="also time stage 4 (see above)")
     ap.add_argument("--cost-size", default="1920x1080", help="WxH of the timed frame")
     ap.add_argument("--cost-rounds", type=int, default=5)
@@ -113,17 +122,18 @@ def _denoise_runs(device, base: dict, work: Path, dists: list[str]):
     return alone, cos, t_alone, t_co
 
 
-def _scores(d: Path, frames: list[int], dists: list[str], alone: Path, cos: dict) -> dict:
+def _scores(d: Path, frames: list[int], dists: list[str], alone: Path, cos: dict,
+            shot: str = SHOT) -> dict:
     """relMSE per light AOV and of their sum against reference_passes/, the beauty's
     two-group relMSE, and whether each co-denoised beauty is alone's, bit for bit."""
     from quieten import metrics
-    fn = lambda t: f"{SHOT}.{t:04d}.exr"
+    fn = lambda t: f"{shot}.{t:04d}.exr"
     base_json = json.loads((d / "baselines.json").read_text())
     parts = base_json["reference_parts"]
     ga, gb = parts[:len(parts) // 2], parts[len(parts) // 2:]
     keys = ["noisy", "alone"] + dists
     out_of = lambda k, t: (d / "noisy_016spp" / fn(t) if k == "noisy" else
-                           (alone if k == "alone" else cos[k]).parent / fn(t).replace(SHOT, "o"))
+                           (alone if k == "alone" else cos[k]).parent / fn(t).replace(shot, "o"))
     rows, sums = {}, {k: [] for k in keys}
     beauty = {k: [] for k in keys[1:]}
     same_beauty = {k: True for k in dists}
@@ -161,7 +171,7 @@ def _table(rep: dict, dists: list[str], machine: str) -> list[str]:
     frames, same_beauty = rep["frames"], rep["beauty_bit_identical"]
     t_alone, t_co = rep["seconds"]["alone"], {k: rep["seconds"][k] for k in dists}
     lines = [
-        f"fast_object, 16 spp, frames {frames[0]}-{frames[-1]}, the defaults (r = 2, NLM stage "
+        f"{rep.get('shot', SHOT)}, 16 spp, frames {frames[0]}-{frames[-1]}, the defaults (r = 2, NLM stage "
         "4, Pref, Vector, the Denoising guides). relMSE (mean over frames) against "
         "`reference_passes/` (the mean of the reference parts: plain relMSE, biased up by the "
         "reference's own noise by the same amount in every column); co / alone the ratio of "
@@ -207,23 +217,32 @@ def main(argv=None) -> int:
         ap.error(f"--distances: choose among {', '.join(AOV_DISTANCES)}")
     from quieten.device import Device
 
-    d = a.data / "cycles" / SHOT
+    d = a.data / "cycles" / a.shot
+    if not d.is_dir():
+        d = CORPUS / "cycles" / a.shot
     if not (d / "reference_passes").is_dir():
         print(f"{d}/reference_passes not found", file=sys.stderr)
         return 2
     work = a.work or Path(tempfile.mkdtemp(prefix="aov_quality_"))
     frames = list(range(CYCLES_FRAMES[0], CYCLES_FRAMES[1] + 1))
-    inp = str(d / "noisy_016spp" / f"{SHOT}.####.exr")
+    inp = str(d / "noisy_016spp" / f"{a.shot}.####.exr")
     device = Device()
     base = dict(input=inp, frames=f"{frames[0]}-{frames[-1]}", **CYCLES_BASE)
+    if a.no_spatial:
+        base["spatial"] = False
+    base["accept"] = a.accept
     alone, cos, t_alone, t_co = _denoise_runs(device, base, work, dists)
-    rep = _scores(d, frames, dists, alone, cos)
+    rep = _scores(d, frames, dists, alone, cos, a.shot)
     rep["seconds"] = {"alone": t_alone, **t_co}
-    cmd = "python scripts/aov_quality.py" + (" --cost" if a.cost else "") + \
+    rep["shot"] = a.shot + (" --no-spatial" if a.no_spatial else "") + \
+        (" --accept off" if a.accept == "off" else "")
+    cmd = "python scripts/aov_quality.py" + (f" --shot {a.shot}" if a.shot != SHOT else "") + \
+        (" --no-spatial" if a.no_spatial else "") + (" --accept off" if a.accept == "off" else "") + \
+        (" --cost" if a.cost else "") + \
         (" --update-docs" if a.update_docs else "")
     lines = _table(rep, dists, machine_line(device, cmd))
     if a.cost:
-        rep["stage4_cost"] = stage4_cost(device, d / "noisy_016spp" / f"{SHOT}.{frames[0]:04d}.exr",
+        rep["stage4_cost"] = stage4_cost(device, d / "noisy_016spp" / f"{a.shot}.{frames[0]:04d}.exr",
                                          a.cost_size, dists, a.cost_rounds)
         lines += _cost_lines(rep["stage4_cost"], a, dists)
     md = "\n".join(lines)
