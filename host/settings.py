@@ -25,6 +25,7 @@ SPATIAL_FILTERS = ("auto", "nlm", "goddard")   # stage 4: stage4() below
 RULES_ALIASES = {"reference": "goddard"}   # --stats reference, the old spelling
 FINISHES = ("none", "oidn")
 AOV_DISTANCES = ("beauty", "mean", "max")   # quieten.stages.nlm_filter.JOINT_CODE
+AOV_ACCEPTS = ("beauty", "joint")   # stage 2b with light AOVs: quieten.stages.acceptance
 OIDN_QUALITIES = ("fast", "balanced", "high", "default")
 # Output compression (quieten.exr.COMPRESSIONS maps each to its rule or codec).
 COMPRESSIONS = ("lossless-when-needed", "keep", "none", "rle", "zips", "zip", "piz", "zstd",
@@ -109,6 +110,11 @@ class Settings:
                              "own noise (docs/light_aovs.md: on fast_object beauty is best)",
                              group="io", choices=AOV_DISTANCES,
                              record=True)
+    aov_accept: str = knob("beauty", "--aov-accept", "defaults.aov_accept",
+                           "with --light-aov, stage 2b's temporal acceptance (one weight per "
+                           "sample for every pass) from: beauty = the beauty's tests alone, "
+                           "joint = the smallest of the beauty's and each AOV's own weight "
+                           "(docs/light_aovs.md)", group="io", choices=AOV_ACCEPTS, record=True)
     skip_existing: bool = knob(False, "--skip-existing", "output.skip_existing",
                                "skip frames whose complete output already exists", group="io")
     overwrite_input: bool = knob(False, "--overwrite-input", "output.overwrite_input",

@@ -623,3 +623,27 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
         acceptance_item(samples, score, ident, seen, weights, centre, noise_var, conf, luma,
                         luma_ok, prep, rows, H, W, CI, s0, kappa, ls, x, y, 0);
 }
+
+/* Light AOVs under --aov-accept joint (host/reference/acceptance.py joint_acceptance): a
+ * temporal sample is kept only as far as every pass keeps it. aux holds the weights of the same
+ * rules on one AOV's channels alone (their own build); weights[s] = min(weights[s], aux[s]) for
+ * every s but the centre's, then conf again from the joint weights. NDRange (ceil(W / VW), H). */
+__kernel void acceptance_joint(__global float *weights, __global const float *aux,
+                               __global float *conf, const int H, const int W)
+{
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1);
+    if (x >= W || y >= H) return;
+    const int r = (NS - 1) / 2;
+    floatN s1w = (floatN)(0.0f), s2w = (floatN)(0.0f);
+    for (int s = 0; s < NS; ++s) {
+        floatN w = lanes_or_zero(weights + PIX(s, y, 0, H, W), x, W);
+        if (s != r) {
+            w = fmin(w, lanes_or_zero(aux + PIX(s, y, 0, H, W), x, W));
+            lanes_store(weights + PIX(s, y, 0, H, W), x, W, w);
+        }
+        s1w += w;
+        s2w += w * w;
+    }
+    lanes_store(conf + PIX(0, y, 0, H, W), x, W,
+                select((floatN)(0.0f), s1w * s1w / s2w, s2w > 0.0f));
+}

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from quieten.settings import AOV_DISTANCES
+from quieten.settings import AOV_ACCEPTS, AOV_DISTANCES
 
 from harness import CORPUS, CYCLES_BASE, CYCLES_FRAMES, DATA, machine_line, read_rgb, update_docs
 
@@ -94,6 +94,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="the --aov-distance choices to measure, comma separated")
     ap.add_argument("--shot", default=SHOT, help="fast_object (--data) or a corpus shot")
     ap.add_argument("--no-spatial", action="store_true", help="skip stage 4 in every run")
+    ap.add_argument("--aov-accept", choices=AOV_ACCEPTS, default="beauty",
+                    help="stage 2b with the light AOVs in the co-denoised runs")
     ap.add_argument("--accept", choices=("on", "off"), default="on",
                     help="stage 2b's acceptance in every run (off: stage 3's weights alone)")
     ap.add_argument("--cost", action="store_true", help="also time stage 4 (see above)")
@@ -102,7 +104,7 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _denoise_runs(device, base: dict, work: Path, dists: list[str]):
+def _denoise_runs(device, base: dict, work: Path, dists: list[str], aov_accept="beauty"):
     """The five layers as passes of their own, then one run per distance with the four as
     light AOVs: (alone's output pattern, {distance: pattern}, seconds alone, {distance: s})."""
     from quieten.settings import Settings
@@ -117,7 +119,7 @@ def _denoise_runs(device, base: dict, work: Path, dists: list[str]):
         cos[dist] = work / f"co_{dist}" / "o.####.exr"
         t0 = time.perf_counter()
         denoise(Settings(output=str(cos[dist]), light_aovs=list(LIGHT), aov_distance=dist,
-                         **base), device=device)
+                         aov_accept=aov_accept, **base), device=device)
         t_co[dist] = time.perf_counter() - t0
     return alone, cos, t_alone, t_co
 
@@ -231,13 +233,15 @@ def main(argv=None) -> int:
     if a.no_spatial:
         base["spatial"] = False
     base["accept"] = a.accept
-    alone, cos, t_alone, t_co = _denoise_runs(device, base, work, dists)
+    alone, cos, t_alone, t_co = _denoise_runs(device, base, work, dists, a.aov_accept)
     rep = _scores(d, frames, dists, alone, cos, a.shot)
     rep["seconds"] = {"alone": t_alone, **t_co}
     rep["shot"] = a.shot + (" --no-spatial" if a.no_spatial else "") + \
-        (" --accept off" if a.accept == "off" else "")
+        (" --accept off" if a.accept == "off" else "") + \
+        (f" --aov-accept {a.aov_accept}" if a.aov_accept != "beauty" else "")
     cmd = "python scripts/aov_quality.py" + (f" --shot {a.shot}" if a.shot != SHOT else "") + \
         (" --no-spatial" if a.no_spatial else "") + (" --accept off" if a.accept == "off" else "") + \
+        (f" --aov-accept {a.aov_accept}" if a.aov_accept != "beauty" else "") + \
         (" --cost" if a.cost else "") + \
         (" --update-docs" if a.update_docs else "")
     lines = _table(rep, dists, machine_line(device, cmd))

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from quieten.reference.acceptance import acceptance as acceptance_ref
+from quieten.reference.acceptance import joint_acceptance as joint_acceptance_ref
 from quieten.reference.nlm_filter import nlm_filter as nlm_ref
 from quieten.reference.temporal_blend import temporal_blend as blend_ref
 from quieten.reference.temporal_blend import temporal_blend_weighted as blend_weighted_ref
@@ -148,6 +149,50 @@ def test_acceptance_weighting_channels(device, vw, kind):
     assert np.array_equal(np.isfinite(cen[3:]), fin)
     scale = np.nanmax(np.where(np.isfinite(aovs), np.abs(aovs), 0), axis=0)
     assert np.all(np.abs(cen[3:][fin] - rcen[3:][fin]) <= 8 * EPS * scale[fin] + TINY)
+
+
+# Joint acceptance (--aov-accept joint): the bounds of tests/test_acceptance.py (weights 2e-4 on
+# O(1) data, confidence 1e-5 S); the minimum of two weights within them is within them too.
+@pytest.mark.parametrize("vw", [1, 16])
+@pytest.mark.parametrize("shape", [(5, 9, 21), (3, 1, 1), (1, 7, 5), (5, 6, 1)])
+@pytest.mark.parametrize("kind", ["random", "nonfinite", "zeros", "hdr", "tiny"])
+def test_joint_acceptance_matches_reference(device, vw, shape, kind):
+    """Every weight against the float64 reference; the centre, the main noise variance and
+    the centre slot's weight are the beauty mode's bit for bit, and no weight rises."""
+    rng = np.random.default_rng(31 + vw)
+    S, H, W = shape
+    main = _noisy(rng, S, 3, H, W)
+    aovs = _noisy(rng, S, 6, H, W)
+    if H * W > 1:
+        aovs[max(S - 2, 0), 0:3, : H // 2 + 1, : W // 2 + 1] *= 4   # an AOV alone changes
+    main, aovs = _adversarial(main, rng, kind), _adversarial(aovs, rng, kind)
+    x = np.concatenate([main, aovs], axis=1)
+    valid = (rng.random((S, H, W)) < 0.9).astype(np.uint8)
+    acc = Acceptance(device, vector_width=vw)
+    w0, cen0, nv0, _ = acc.run(x, valid, cw=3)
+    w, cen, nv, conf = acc.run(x, valid, cw=3, joint=True)
+    rw, _, _, rconf = joint_acceptance_ref(x.astype(np.float64), valid, cw=3)
+    assert np.all(np.isfinite(w)) and np.all((w >= 0) & (w <= 1))
+    assert np.all(np.abs(w - rw) <= 2e-4), float(np.abs(w - rw).max())
+    assert np.all(np.abs(conf - rconf) <= 1e-5 * S)
+    r = (S - 1) // 2
+    assert np.array_equal(w[r], w0[r]) and np.all(w <= w0)
+    assert np.array_equal(cen, cen0, equal_nan=True) and np.array_equal(nv, nv0)
+
+
+def test_joint_acceptance_rejects_what_only_an_aov_shows(device):
+    """A sample whose AOV jumps (a reflection that moved) while the beauty stays: the beauty's
+    tests keep it, the joint acceptance drops it; a sample that agrees in every pass keeps its
+    weight (noise-free data, so the weights are exact)."""
+    S, H, W = 5, 15, 17
+    x = np.ones((S, 6, H, W), np.float32)
+    x[3, 3:6, 4:11, 4:11] = 3.0          # the AOV alone differs in slot 3
+    valid = np.ones((S, H, W), np.uint8)
+    w0 = Acceptance(device).run(x, valid, cw=3)[0]
+    w = Acceptance(device).run(x, valid, cw=3, joint=True)[0]
+    assert np.all(w0 == 1.0)
+    assert np.all(w[3, 4:11, 4:11] == 0.0)
+    assert np.all(w[[0, 1, 2, 4]] == 1.0)
 
 
 # ------------------------------------------------------------------------------ stage 4
@@ -396,6 +441,10 @@ def _options():
         "aov distance mean": {"aov_distance": "mean"},
         "aov distance max": {"aov_distance": "max"},
         "aov distance mean, accept off": {"aov_distance": "mean", "accept": "off"},
+        "aov accept joint": {"aov_accept": "joint"},
+        "aov accept joint, distance max": {"aov_accept": "joint", "aov_distance": "max"},
+        "aov accept joint, id exact": {"aov_accept": "joint", "ident": L + "Object Index",
+                                       "id_mode": "exact"},
         **{f"preset {n}": {"preset": n} for n in ("fast", "balanced", "quality")},
     }
 

@@ -61,7 +61,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from quieten.method import BOX, KAPPA  # noqa: F401 (re-exported for the tests)
+from quieten.method import AOV_KAPPA, BOX, KAPPA  # noqa: F401 (re-exported for the tests)
 from quieten.reference.temporal_blend import nanmedian
 
 
@@ -204,6 +204,29 @@ def acceptance(samples, valid, score=None, foot=None, *, kappa: float = KAPPA,
     conf = confidence(w)
     nv = noise_variance(np.where(ok[r][None], v[r], 0.0), ok[r], box)
     return w, centre_all, nv, conf
+
+
+def joint_acceptance(samples, valid, score=None, foot=None, *, cw: int,
+                     aov_kappa: float = AOV_KAPPA, kappa: float = KAPPA, box: int = BOX,
+                     seen=None):
+    """Light AOVs under --aov-accept joint: :func:`acceptance` of the main pass (its first cw
+    channels weigh, ``cw``), each non-centre weight then lowered to the smallest of it and
+    each AOV's own weight (the same rules on that AOV's cw channels alone, tolerance
+    ``aov_kappa``; its registration and seen-through factors are the main pass's, counted once).
+    One weight per sample for every channel: stage 3 stays one linear operator for all passes.
+    The AOVs are the channels after the first cw, cw at a time. An AOV sample that is not
+    finite is unusable to that AOV, so the sample gets weight 0. The centre keeps the main
+    pass's weight, and the confidence is that of the joint weights.
+    -> (weights (S,H,W), centre (C,H,W), noise_var (cw,H,W), confidence (H,W))."""
+    v = np.asarray(samples, np.float64)
+    if (v.shape[1] - cw) % cw:
+        raise ValueError("joint acceptance needs whole passes of the main pass's channels")
+    w, centre, nv, _ = acceptance(v, valid, score, foot, kappa=kappa, box=box, cw=cw, seen=seen)
+    others = np.arange(v.shape[0]) != (v.shape[0] - 1) // 2
+    for k in range((v.shape[1] - cw) // cw):
+        wk = acceptance(v[:, cw * (k + 1):cw * (k + 2)], valid, kappa=aov_kappa, box=box)[0]
+        w[others] = np.minimum(w[others], wk[others])
+    return w, centre, nv, confidence(w)
 
 
 def confidence(w):

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
-from quieten.method import BOX, KAPPA
+from quieten.method import AOV_KAPPA, BOX, KAPPA
 from quieten.stages import Needs
 
 
@@ -44,7 +44,8 @@ ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "luma_max", "
         "acceptance": ("samples", "valid", "score", "ident", "seen", "weights", "centre",
                        "noise_var",
                        "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "CI", "s0",
-                       "kappa", "luma_max")}
+                       "kappa", "luma_max"),
+        "acceptance_joint": ("weights", "aux", "conf", "H", "W")}
 
 
 def plane_layout(table, S: int, C: int) -> tuple[dict[str, int], int]:
@@ -90,6 +91,7 @@ class Acceptance:
         self._luma_max = device.empty(4)  # one int: float bits (kernels/acceptance.cl LUMA_SCALE)
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
         self._scratch_floats, self._prep, self._rows = (0, 0), None, None
+        self._aov_floats, self._aov, self._aov_bufs = 0, None, {}   # --aov-accept joint
 
     @property
     def luma_scaled(self) -> bool:
@@ -142,13 +144,17 @@ class Acceptance:
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         """Scores and weights (S float32 each), centre and noise variance (C each), confidence,
         the luminance pre-pass (S float32 + S bytes), the box terms (prep_planes float32) and
-        their row sums (row_planes float32);
+        their row sums (row_planes float32); with --aov-accept joint the same again for one
+        AOV (:meth:`enqueue_joint`) and its copied samples (S cw float32);
         its box statistics reach BOX + 1 rows."""
         S, C = 2 * p.settings.radius + 1, len(p.channels)
-        return Needs(S * 4 * 2 + C * 4 * 2 + 4 + S * 5
-                     + 4 * Acceptance.prep_planes(S, p.weighting)
-                     + 4 * Acceptance.row_planes(S, p.weighting),
-                     BOX + 1)
+        own = (S * 4 * 2 + C * 4 * 2 + 4 + S * 5 + 4 * Acceptance.prep_planes(S, p.weighting)
+               + 4 * Acceptance.row_planes(S, p.weighting))
+        if p.aov_map and p.settings.aov_accept == "joint":   # one AOV's copy and acceptance
+            cw = p.weighting
+            own += (S * cw * 4 + S * 4 + cw * 4 * 2 + 4 + S * 5
+                    + 4 * Acceptance.prep_planes(S, cw) + 4 * Acceptance.row_planes(S, cw))
+        return Needs(own, BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
                 score=None, ident=None, ident_slot: int = 0, CI: int = 0, wait_for=None,
@@ -173,7 +179,7 @@ class Acceptance:
                      noise_var=noise_var, conf=conf, luma=luma, luma_ok=luma_ok, prep=prep,
                      rows=rows, H=np.int32(H), W=np.int32(W), CI=np.int32(max(CI, 1)),
                      s0=np.int32(ident_slot), kappa=np.float32(self.kappa),
-                     luma_max=self._luma_max)
+                     luma_max=self._luma_max, aux=self._dummy)
         for name, args in ARGS.items():
             k[name].set_args(*(value[a] for a in args))
         q, vw = self.device.queue, self.vector_width
@@ -190,9 +196,49 @@ class Acceptance:
             ev = cl.enqueue_nd_range_kernel(q, k[name], glob, local, wait_for=[ev])
         return ev
 
-    def run(self, samples, valid, score=None, ident=None, cw: int | None = None, seen=None):
+    def enqueue_joint(self, samples, valid, weights, conf, *, S, C, H, W, cw: int, wait_for=None):
+        """--aov-accept joint, after :meth:`enqueue` of the main pass (its first ``cw`` of the
+        C channels) into ``weights`` and ``conf``: each AOV (the channels after, cw at a time)
+        is copied out and accepted on its own (tolerance AOV_KAPPA, no registration or
+        seen-through factor: the main pass's carry them), and each non-centre weight becomes
+        the smaller of the two (kernels/acceptance.cl acceptance_joint; reference:
+        quieten.reference.acceptance.joint_acceptance)."""
+        if (C - cw) % cw:
+            raise ValueError("joint acceptance needs whole passes of the main pass's channels")
+        aux = self._aov_scratch(S, cw, H, W)
+        k = self._kernels(S, C, False, cw)["acceptance_joint"]
+        dev, plane = self.device, 4 * H * W
+        glob, local = dev.lanes_ndrange(W, self.vector_width, H)
+        ev = wait_for
+        for a in range((C - cw) // cw):
+            for s in range(S):   # slot s's channels of AOV a are contiguous
+                dev.copy(aux["samples"], samples, s * cw * plane,
+                         (s * C + cw * (a + 1)) * plane, cw * plane)
+            ev = [self._aov.enqueue(aux["samples"], valid, aux["weights"], aux["centre"],
+                                    aux["noise_var"], aux["conf"], S=S, C=cw, H=H, W=W)]
+            k.set_args(weights, aux["weights"], conf, np.int32(H), np.int32(W))
+            ev = [cl.enqueue_nd_range_kernel(dev.queue, k, glob, local, wait_for=ev)]
+        return ev[0] if ev else None
+
+    def _aov_scratch(self, S: int, cw: int, H: int, W: int) -> dict:
+        """One AOV's samples and its acceptance's outputs (kept, grown as needed), and the
+        Acceptance that computes them (tolerance AOV_KAPPA)."""
+        n = S * cw * H * W
+        if self._aov_floats < n:
+            self._aov = Acceptance(self.device, kappa=AOV_KAPPA, box=self.box,
+                                   vector_width=self.vector_width)
+            e = self.device.empty
+            self._aov_bufs = {"samples": e(4 * n), "weights": e(4 * S * H * W),
+                              "centre": e(4 * cw * H * W), "noise_var": e(4 * cw * H * W),
+                              "conf": e(4 * H * W)}
+            self._aov_floats = n
+        return self._aov_bufs
+
+    def run(self, samples, valid, score=None, ident=None, cw: int | None = None, seen=None,
+            joint: bool = False):
         """numpy in/out (tests); ident (CI,H,W) is the centre frame's identifier, seen (H,W)
-        its seen-through share (quieten.shot.inputs.seen_through_share).
+        its seen-through share (quieten.shot.inputs.seen_through_share); ``joint`` (with cw)
+        adds :meth:`enqueue_joint`.
         -> (weights (S,H,W), centre (C,H,W), noise_var (C,H,W), conf (H,W))."""
         dev = self.device
         x = np.ascontiguousarray(samples, np.float32)
@@ -201,10 +247,12 @@ class Acceptance:
         bn, bf = dev.empty(4 * C * H * W), dev.empty(4 * H * W)
         CI = 0 if ident is None else ident.shape[0]
         up = lambda a, t: None if a is None else dev.to_device(np.ascontiguousarray(a, t))
-        self.enqueue(dev.to_device(x), dev.to_device(np.ascontiguousarray(valid, np.uint8)),
-                     bw, bc, bn, bf, S=S, C=C, H=H, W=W, score=up(score, np.float32),
+        bx, bv = dev.to_device(x), dev.to_device(np.ascontiguousarray(valid, np.uint8))
+        self.enqueue(bx, bv, bw, bc, bn, bf, S=S, C=C, H=H, W=W, score=up(score, np.float32),
                      ident=up(ident, np.float32), ident_slot=0, CI=CI, cw=cw,
                      seen=up(seen, np.float32))
+        if joint:
+            self.enqueue_joint(bx, bv, bw, bf, S=S, C=C, H=H, W=W, cw=cw)
         nw = C if cw is None else int(cw)
         return (dev.read(bw, (S, H, W)), dev.read(bc, (C, H, W)), dev.read(bn, (nw, H, W)),
                 dev.read(bf, (H, W)))

@@ -216,6 +216,9 @@ class StageSet:
                               CI=plan.id_channels if plan.reject else 0,
                               cw=wk.cw if wk.aov_map else None,
                               seen=getattr(ring, "seen", None))
+            if wk.aov_map and p.settings.aov_accept == "joint":   # every pass's tests
+                wk.accept.enqueue_joint(wk.samples, wk.valid, wk.weights, wk.conf, S=wk.S,
+                                        C=wk.C, H=h, W=w, cw=wk.cw)
             self.launches["acceptance"] = self.launches.get("acceptance", 0) + 1
             wk.blend.enqueue(wk.samples, wk.valid, wk.blend_buf, wk.stats, shape,
                              weights=wk.weights, centre=wk.centre, noise_var=wk.noise_var,
