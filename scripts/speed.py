@@ -441,6 +441,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-peak", action="store_true", help="use the documented peak only")
     ap.add_argument("--aov-runs", type=int, default=5,
                     help="section aovs: runs of each configuration (interleaved)")
+    ap.add_argument("--aov-accept", action="store_true",
+                    help="section aovs: also 4 AOVs under --aov-accept joint, interleaved")
     ap.add_argument("--axes", nargs="+", default=["resolution", "radius", "search", "window"],
                     choices=["resolution", "radius", "search", "window"],
                     help="the scaling table's axes (--sections scaling)")
@@ -624,19 +626,23 @@ def run_round_robin(device, h, w, radius, window, rounds, configs):
 
 def run_aovs(device, a, rep):
     """1920x1080 RGB, r=2, the defaults: the beauty alone and with 4 RGB light AOVs
-    (--light-aov), in one process, the two interleaved run by run (--aov-runs each); each run is
-    the median over --repeat written frames. Marginal cost per AOV = (t4 - t0) / 4 / t0."""
-    runs = {0: [], 4: []}
-    kern = {0: {}, 4: {}}
+    (--light-aov; with --aov-accept also under --aov-accept joint), in one process, the
+    configurations interleaved run by run (--aov-runs each); each run is the median over
+    --repeat written frames. Marginal cost per AOV = (t4 - t0) / 4 / t0."""
+    configs = {0: (0, {}), 4: (4, {})}
+    if getattr(a, "aov_accept", False):
+        configs["4 joint"] = (4, {"aov_accept": "joint"})
+    runs = {n: [] for n in configs}
+    kern = {n: {} for n in configs}
     benches = {}
-    for n in (0, 4):  # programs built untimed on a tiny frame
-        Bench(device, 32, 48, 2, 7, aovs=n).frame(2)
-    for n in (0, 4):
-        benches[n] = Bench(device, 1080, 1920, 2, 7, aovs=n)
+    for n, (k, extra) in configs.items():  # programs built untimed on a tiny frame
+        Bench(device, 32, 48, 2, 7, aovs=k, **extra).frame(2)
+    for n, (k, extra) in configs.items():
+        benches[n] = Bench(device, 1080, 1920, 2, 7, aovs=k, **extra)
         benches[n].frame(2)  # first frame at this size: buffers allocated, untimed
-    step = {0: 3, 4: 3}
+    step = {n: 3 for n in configs}
     for i in range(a.aov_runs):
-        for n in (0, 4):
+        for n in configs:
             walls = []
             for _ in range(a.repeat):
                 wall, k = benches[n].frame(step[n])
@@ -658,6 +664,14 @@ def run_aovs(device, a, rep):
         "kernels_beauty": {k: statistics.median(v) for k, v in kern[0].items()},
         "kernels_4aovs": {k: statistics.median(v) for k, v in kern[4].items()},
         "loadavg": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
+    if "4 joint" in runs:
+        tj = statistics.median(runs["4 joint"])
+        rep["aovs_1080p"].update(
+            runs_4aovs_joint=runs["4 joint"], aovs4_joint_s=tj,
+            marginal_per_aov_joint=(tj - t0) / 4 / t0,
+            marginal_per_aov_joint_pairs_median=statistics.median(
+                [b / a_ - 1 for a_, b in zip(runs[0], runs["4 joint"])]) / 4,
+            kernels_4aovs_joint={k: statistics.median(v) for k, v in kern["4 joint"].items()})
     print(json.dumps({k: v for k, v in rep["aovs_1080p"].items() if not k.startswith("kernels")},
                      default=float), flush=True)
 

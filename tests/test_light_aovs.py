@@ -785,3 +785,41 @@ def test_a_highlight_only_one_pass_shows_is_kept(dist, tmp_path, device):
             assert abs(peak - HL) <= 0.1 * HL, peak
         parts = _read(out, f, L + "Diffuse Direct") + g
         assert np.all(np.isfinite(parts))
+
+
+def _pass_light_change_shot(d, frames=5, H=24, W=32):
+    """A static shot whose beauty stays a smooth ramp while Glossy Direct doubles from frame
+    3 on (a light that only that pass shows: Combined is not the plain sum of the light
+    passes in Cycles); Diffuse Direct is the ramp's share. Noise ~10 % of each value."""
+    rng = np.random.default_rng(34)
+    xx = np.mgrid[0:H, 0:W][1]
+    ramp = 0.3 + 0.4 * xx / W
+    for f in range(1, frames + 1):
+        clean = {"Combined": ramp, "Diffuse Direct": 0.6 * ramp,
+                 "Glossy Direct": np.full((H, W), GLOSS * (2.0 if f >= 3 else 1.0))}
+        ch = {f"{L}{layer}.{c}": (v * (1 + 0.1 * rng.standard_normal((H, W)))).astype(np.float32)
+              for layer, v in clean.items() for c in "RGB"}
+        synthetic._write_exr(d / f"c.{f:04d}.exr", [("", ch)], {})
+    return d / "c.####.exr"
+
+
+GLOSS = 0.2   # Glossy Direct before its light change (twice that from frame 3)
+
+
+@pytest.mark.parametrize("accept", ["joint", "beauty"])
+def test_a_light_change_only_one_pass_shows_is_not_blended_in(accept, tmp_path, device):
+    """Frame 3 (window 1-5, its light on from frame 3) without stage 4: under --aov-accept
+    joint, Glossy Direct's own tests drop frames 1-2 and it keeps its level within 5 %; under
+    the beauty's acceptance (which sees no change) their dimmer samples pull it down by
+    more than 10 %. The sum of the two passes stays that of their denoised values."""
+    shot = _pass_light_change_shot(tmp_path)
+    out = tmp_path / "o.####.exr"
+    assert denoise(Settings(input=str(shot), output=str(out), passes=[L + "Combined"],
+                            light_aovs=[L + "Diffuse Direct", L + "Glossy Direct"],
+                            aov_accept=accept, spatial=False, frames="3"),
+                   device=device).complete
+    level = _read(out, 3, L + "Glossy Direct").mean() / (2 * GLOSS)
+    if accept == "joint":
+        assert abs(level - 1) <= 0.05, level
+    else:
+        assert level < 0.9, level
