@@ -168,6 +168,11 @@ def _scores(d: Path, frames: list[int], dists: list[str], alone: Path, cos: dict
             "beauty_bit_identical": same_beauty}
 
 
+def _ratio(a: float, b: float, digits: int) -> str:
+    """a / b, or "-" where b is 0 (a pass that is black in the reference: relMSE 0)."""
+    return f"{a / b:.{digits}f}" if b else "-"
+
+
 def _table(rep: dict, dists: list[str], machine: str) -> list[str]:
     """The block's lines: what was measured, the table, the beauty and the wall times."""
     frames, same_beauty = rep["frames"], rep["beauty_bit_identical"]
@@ -185,7 +190,8 @@ def _table(rep: dict, dists: list[str], machine: str) -> list[str]:
     allrows = list(rep["per_aov"].items()) + [("sum of the four", rep["sum_of_four"])]
     for n, r in allrows:
         lines.append(f"| {n.removeprefix(L)} | {r['noisy']:.5f} | {r['alone']:.5f} | " +
-                     " | ".join(f"{r[k]:.5f}, **{r[k] / r['alone']:.2f}**" for k in dists) + " |")
+                     " | ".join(f"{r[k]:.5f}, **{_ratio(r[k], r['alone'], 2)}**"
+                                for k in dists) + " |")
     b = rep["beauty_two_group"]
     lines.append("| Combined (two-group relMSE) | | " + f"{b['alone']:.5f} | " +
                  " | ".join(f"{b[k]:.5f}, **{b[k] / b['alone']:.3f}**" for k in dists) + " |")
