@@ -96,6 +96,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-spatial", action="store_true", help="skip stage 4 in every run")
     ap.add_argument("--aov-accept", choices=AOV_ACCEPTS, default="beauty",
                     help="stage 2b with the light AOVs in the co-denoised runs")
+    ap.add_argument("--zero-motion", choices=("auto", "trust", "invalid"), default="auto",
+                    help="as denoise's (motion_blur's Vector pass is all zero: trust)")
     ap.add_argument("--accept", choices=("on", "off"), default="on",
                     help="stage 2b's acceptance in every run (off: stage 3's weights alone)")
     ap.add_argument("--cost", action="store_true", help="also time stage 4 (see above)")
@@ -239,6 +241,7 @@ def main(argv=None) -> int:
     if a.no_spatial:
         base["spatial"] = False
     base["accept"] = a.accept
+    base["zero_motion"] = a.zero_motion
     alone, cos, t_alone, t_co = _denoise_runs(device, base, work, dists, a.aov_accept)
     rep = _scores(d, frames, dists, alone, cos, a.shot)
     rep["seconds"] = {"alone": t_alone, **t_co}
@@ -247,6 +250,7 @@ def main(argv=None) -> int:
         (f" --aov-accept {a.aov_accept}" if a.aov_accept != "beauty" else "")
     cmd = "python scripts/aov_quality.py" + (f" --shot {a.shot}" if a.shot != SHOT else "") + \
         (" --no-spatial" if a.no_spatial else "") + (" --accept off" if a.accept == "off" else "") + \
+        (f" --zero-motion {a.zero_motion}" if a.zero_motion != "auto" else "") + \
         (f" --aov-accept {a.aov_accept}" if a.aov_accept != "beauty" else "") + \
         (" --cost" if a.cost else "") + \
         (" --update-docs" if a.update_docs else "")
