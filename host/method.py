@@ -11,9 +11,6 @@ import numpy as np
 # Stage 2b (acceptance): the 3-sigma rule of every test, and the box the statistics are taken on.
 KAPPA = 3.0
 BOX = 3  # box radius: 7 x 7 = 49 pixels, so a t statistic's own noise is small (dof 48)
-# --aov-accept joint: a light AOV's own tests veto a sample only past this many sigma, so that
-# its noisier statistics do not reject what the beauty keeps (docs/light_aovs.md: 3, 5, 8)
-AOV_KAPPA = 5.0
 
 # Stage 3 (blend): the planes of the statistics buffer and the Gaussian's width around the median.
 STAT_FIELDS = ("count", "mean", "var", "min", "max")

@@ -182,8 +182,9 @@ def test_joint_acceptance_matches_reference(device, vw, shape, kind):
 
 def test_joint_acceptance_rejects_what_only_an_aov_shows(device):
     """A sample whose AOV jumps (a reflection that moved) while the beauty stays: the beauty's
-    tests keep it, the joint acceptance drops it; a sample that agrees in every pass keeps its
-    weight (noise-free data, so the weights are exact)."""
+    tests keep it, the joint acceptance (the beauty's and the AOV's channels tested together)
+    drops it; a sample that agrees in every pass keeps its weight (noise-free data, so the
+    weights are exact)."""
     S, H, W = 5, 15, 17
     x = np.ones((S, 6, H, W), np.float32)
     x[3, 3:6, 4:11, 4:11] = 3.0          # the AOV alone differs in slot 3
@@ -193,6 +194,22 @@ def test_joint_acceptance_rejects_what_only_an_aov_shows(device):
     assert np.all(w0 == 1.0)
     assert np.all(w[3, 4:11, 4:11] == 0.0)
     assert np.all(w[[0, 1, 2, 4]] == 1.0)
+
+
+def test_joint_acceptance_ignores_a_change_below_the_beauty_s_noise(device):
+    """An AOV that is black in the centre frame and faintly lit (1e-4 of the beauty's noise)
+    in the others: tested alone its flat centre would admit no change at all; tested with the
+    beauty it vetoes nothing, and every weight stays the beauty mode's within 1e-3."""
+    rng = np.random.default_rng(35)
+    S, H, W = 5, 15, 17
+    main = _noisy(rng, S, 3, H, W)
+    aov = np.full((S, 3, H, W), 1e-5, np.float32)
+    aov[2] = 0.0
+    x = np.concatenate([main, aov], axis=1)
+    valid = np.ones((S, H, W), np.uint8)
+    w0 = Acceptance(device).run(x, valid, cw=3)[0]
+    w = Acceptance(device).run(x, valid, cw=3, joint=True)[0]
+    assert np.all(np.abs(w - w0) <= 1e-3), float(np.abs(w - w0).max())
 
 
 # ------------------------------------------------------------------------------ stage 4
@@ -809,7 +826,8 @@ GLOSS = 0.2   # Glossy Direct before its light change (twice that from frame 3)
 @pytest.mark.parametrize("accept", ["joint", "beauty"])
 def test_a_light_change_only_one_pass_shows_is_not_blended_in(accept, tmp_path, device):
     """Frame 3 (window 1-5, its light on from frame 3) without stage 4: under --aov-accept
-    joint, Glossy Direct's own tests drop frames 1-2 and it keeps its level within 5 %; under
+    joint, the tests on the beauty with Glossy Direct drop frames 1-2 and Glossy Direct keeps
+    its level within 5 %; under
     the beauty's acceptance (which sees no change) their dimmer samples pull it down by
     more than 10 %. The sum of the two passes stays that of their denoised values."""
     shot = _pass_light_change_shot(tmp_path)

@@ -61,7 +61,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from quieten.method import AOV_KAPPA, BOX, KAPPA  # noqa: F401 (re-exported for the tests)
+from quieten.method import BOX, KAPPA  # noqa: F401 (re-exported for the tests)
 from quieten.reference.temporal_blend import nanmedian
 
 
@@ -206,17 +206,19 @@ def acceptance(samples, valid, score=None, foot=None, *, kappa: float = KAPPA,
     return w, centre_all, nv, conf
 
 
-def joint_acceptance(samples, valid, score=None, foot=None, *, cw: int,
-                     aov_kappa: float = AOV_KAPPA, kappa: float = KAPPA, box: int = BOX,
-                     seen=None):
+def joint_acceptance(samples, valid, score=None, foot=None, *, cw: int, kappa: float = KAPPA,
+                     box: int = BOX, seen=None):
     """Light AOVs under --aov-accept joint: :func:`acceptance` of the main pass (its first cw
     channels weigh, ``cw``), each non-centre weight then lowered to the smallest of it and
-    each AOV's own weight (the same rules on that AOV's cw channels alone, tolerance
-    ``aov_kappa``; its registration and seen-through factors are the main pass's, counted once).
-    One weight per sample for every channel: stage 3 stays one linear operator for all passes.
-    The AOVs are the channels after the first cw, cw at a time. An AOV sample that is not
-    finite is unusable to that AOV, so the sample gets weight 0. The centre keeps the main
-    pass's weight, and the confidence is that of the joint weights.
+    each AOV's weight: the same rules on the main pass's cw channels and that AOV's together
+    (their luminance is the mean of both, so an AOV vetoes a sample only where its change
+    shows above the beauty's noise too: a pass that is black or noise-free somewhere would
+    otherwise reject any change there, however small); its registration and seen-through
+    factors are the main pass's, counted once. One weight per sample for every channel: stage
+    3 stays one linear operator for all passes. The AOVs are the channels after the first cw,
+    cw at a time. An AOV sample that is not finite is unusable to that test, so the sample
+    gets weight 0. The centre keeps the main pass's weight, and the confidence is that of the
+    joint weights.
     -> (weights (S,H,W), centre (C,H,W), noise_var (cw,H,W), confidence (H,W))."""
     v = np.asarray(samples, np.float64)
     if (v.shape[1] - cw) % cw:
@@ -224,7 +226,8 @@ def joint_acceptance(samples, valid, score=None, foot=None, *, cw: int,
     w, centre, nv, _ = acceptance(v, valid, score, foot, kappa=kappa, box=box, cw=cw, seen=seen)
     others = np.arange(v.shape[0]) != (v.shape[0] - 1) // 2
     for k in range((v.shape[1] - cw) // cw):
-        wk = acceptance(v[:, cw * (k + 1):cw * (k + 2)], valid, kappa=aov_kappa, box=box)[0]
+        both = np.concatenate([v[:, :cw], v[:, cw * (k + 1):cw * (k + 2)]], axis=1)
+        wk = acceptance(both, valid, kappa=kappa, box=box)[0]
         w[others] = np.minimum(w[others], wk[others])
     return w, centre, nv, confidence(w)
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
-from quieten.method import AOV_KAPPA, BOX, KAPPA
+from quieten.method import BOX, KAPPA
 from quieten.stages import Needs
 
 
@@ -144,16 +144,17 @@ class Acceptance:
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         """Scores and weights (S float32 each), centre and noise variance (C each), confidence,
         the luminance pre-pass (S float32 + S bytes), the box terms (prep_planes float32) and
-        their row sums (row_planes float32); with --aov-accept joint the same again for one
-        AOV (:meth:`enqueue_joint`) and its copied samples (S cw float32);
+        their row sums (row_planes float32); with --aov-accept joint the same again for the
+        main pass's and one AOV's channels together (:meth:`enqueue_joint`: 2 cw of them) and
+        their copied samples (S 2 cw float32);
         its box statistics reach BOX + 1 rows."""
         S, C = 2 * p.settings.radius + 1, len(p.channels)
         own = (S * 4 * 2 + C * 4 * 2 + 4 + S * 5 + 4 * Acceptance.prep_planes(S, p.weighting)
                + 4 * Acceptance.row_planes(S, p.weighting))
         if p.aov_map and p.settings.aov_accept == "joint":   # one AOV's copy and acceptance
-            cw = p.weighting
-            own += (S * cw * 4 + S * 4 + cw * 4 * 2 + 4 + S * 5
-                    + 4 * Acceptance.prep_planes(S, cw) + 4 * Acceptance.row_planes(S, cw))
+            nt = 2 * p.weighting
+            own += (S * nt * 4 + S * 4 + nt * 4 * 2 + 4 + S * 5
+                    + 4 * Acceptance.prep_planes(S, nt) + 4 * Acceptance.row_planes(S, nt))
         return Needs(own, BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
@@ -198,38 +199,40 @@ class Acceptance:
 
     def enqueue_joint(self, samples, valid, weights, conf, *, S, C, H, W, cw: int, wait_for=None):
         """--aov-accept joint, after :meth:`enqueue` of the main pass (its first ``cw`` of the
-        C channels) into ``weights`` and ``conf``: each AOV (the channels after, cw at a time)
-        is copied out and accepted on its own (tolerance AOV_KAPPA, no registration or
-        seen-through factor: the main pass's carry them), and each non-centre weight becomes
-        the smaller of the two (kernels/acceptance.cl acceptance_joint; reference:
-        quieten.reference.acceptance.joint_acceptance)."""
+        C channels) into ``weights`` and ``conf``: for each AOV (the channels after, cw at a
+        time) the main pass's channels and the AOV's are copied out and accepted together (the
+        luminance of both: an AOV vetoes only a change that shows at the beauty's noise; no
+        registration or seen-through factor, the main pass's carry them), and each non-centre
+        weight becomes the smaller of the two (kernels/acceptance.cl acceptance_joint;
+        reference: quieten.reference.acceptance.joint_acceptance)."""
         if (C - cw) % cw:
             raise ValueError("joint acceptance needs whole passes of the main pass's channels")
-        aux = self._aov_scratch(S, cw, H, W)
+        aux = self._aov_scratch(S, 2 * cw, H, W)
         k = self._kernels(S, C, False, cw)["acceptance_joint"]
         dev, plane = self.device, 4 * H * W
         glob, local = dev.lanes_ndrange(W, self.vector_width, H)
         ev = wait_for
         for a in range((C - cw) // cw):
-            for s in range(S):   # slot s's channels of AOV a are contiguous
-                dev.copy(aux["samples"], samples, s * cw * plane,
+            for s in range(S):   # slot s: the main pass's channels, then AOV a's (contiguous)
+                dev.copy(aux["samples"], samples, 2 * s * cw * plane, s * C * plane, cw * plane)
+                dev.copy(aux["samples"], samples, (2 * s + 1) * cw * plane,
                          (s * C + cw * (a + 1)) * plane, cw * plane)
             ev = [self._aov.enqueue(aux["samples"], valid, aux["weights"], aux["centre"],
-                                    aux["noise_var"], aux["conf"], S=S, C=cw, H=H, W=W)]
+                                    aux["noise_var"], aux["conf"], S=S, C=2 * cw, H=H, W=W)]
             k.set_args(weights, aux["weights"], conf, np.int32(H), np.int32(W))
             ev = [cl.enqueue_nd_range_kernel(dev.queue, k, glob, local, wait_for=ev)]
         return ev[0] if ev else None
 
-    def _aov_scratch(self, S: int, cw: int, H: int, W: int) -> dict:
-        """One AOV's samples and its acceptance's outputs (kept, grown as needed), and the
-        Acceptance that computes them (tolerance AOV_KAPPA)."""
-        n = S * cw * H * W
+    def _aov_scratch(self, S: int, C: int, H: int, W: int) -> dict:
+        """The C channels one AOV is accepted on and that acceptance's outputs (kept, grown as
+        needed), and the Acceptance that computes them (the same tolerance)."""
+        n = S * C * H * W
         if self._aov_floats < n:
-            self._aov = Acceptance(self.device, kappa=AOV_KAPPA, box=self.box,
+            self._aov = Acceptance(self.device, kappa=self.kappa, box=self.box,
                                    vector_width=self.vector_width)
             e = self.device.empty
             self._aov_bufs = {"samples": e(4 * n), "weights": e(4 * S * H * W),
-                              "centre": e(4 * cw * H * W), "noise_var": e(4 * cw * H * W),
+                              "centre": e(4 * C * H * W), "noise_var": e(4 * C * H * W),
                               "conf": e(4 * H * W)}
             self._aov_floats = n
         return self._aov_bufs
