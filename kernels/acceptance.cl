@@ -624,10 +624,30 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
                         luma_ok, prep, rows, H, W, CI, s0, kappa, ls, x, y, 0);
 }
 
-/* Light AOVs under --aov-accept joint (host/reference/acceptance.py joint_acceptance): a
- * temporal sample is kept only as far as every pass keeps it. aux holds the weights of the same
- * rules on one AOV's channels alone (their own build); weights[s] = min(weights[s], aux[s]) for
- * every s but the centre's, then conf again from the joint weights. NDRange (ceil(W / VW), H). */
+/* Light AOVs under --aov-accept joint (host/reference/acceptance.py joint_acceptance). First
+ * acceptance_joint_luma writes AOV a's test channel: per slot the mean of the main pass's NCW
+ * channels and AOV a's (channels NCW (a + 1) on), each term divided first so that values near
+ * FLT_MAX cannot overflow the sum (NaN and Inf stay not finite). Its luminance is what the
+ * tests read, so the same rules on this one channel give the weights of the 2 NCW channels.
+ * NDRange (ceil(W / VW), H, NS). */
+__kernel void acceptance_joint_luma(__global const float *samples, __global float *joint_in,
+                                    const int aov, const int H, const int W)
+{
+    const int x = VW * (int)get_global_id(0), y = get_global_id(1), s = get_global_id(2);
+    if (x >= W || y >= H || s >= NS) return;
+    const float n = (float)(2 * NCW);
+    floatN acc = (floatN)(0.0f);
+    for (int c = 0; c < NCW; ++c)
+        acc += lanes_or_zero(samples + RING(s, c, y, 0, NC, H, W), x, W) / n;
+    for (int c = 0; c < NCW; ++c)
+        acc += lanes_or_zero(samples + RING(s, NCW * (aov + 1) + c, y, 0, NC, H, W), x, W) / n;
+    lanes_store(joint_in + PIX(s, y, 0, H, W), x, W, acc);
+}
+
+/* Then, with aux the weights of the same rules on that channel (its own build, one channel),
+ * a temporal sample is kept only as far as every test keeps it: weights[s] = min(weights[s],
+ * aux[s]) for every s but the centre's, then conf again from the joint weights. NDRange
+ * (ceil(W / VW), H). */
 __kernel void acceptance_joint(__global float *weights, __global const float *aux,
                                __global float *conf, const int H, const int W)
 {

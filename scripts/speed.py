@@ -441,6 +441,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-peak", action="store_true", help="use the documented peak only")
     ap.add_argument("--aov-runs", type=int, default=5,
                     help="section aovs: runs of each configuration (interleaved)")
+    ap.add_argument("--aov-accept-also", choices=["beauty", "joint"], default=None,
+                    help="section aovs: also 4 AOVs under this --aov-accept, interleaved")
     ap.add_argument("--aov-accept", action="store_true",
                     help="section aovs: also 4 AOVs under --aov-accept joint, interleaved")
     ap.add_argument("--axes", nargs="+", default=["resolution", "radius", "search", "window"],
@@ -626,12 +628,11 @@ def run_round_robin(device, h, w, radius, window, rounds, configs):
 
 def run_aovs(device, a, rep):
     """1920x1080 RGB, r=2, the defaults: the beauty alone and with 4 RGB light AOVs
-    (--light-aov; with --aov-accept also under --aov-accept joint), in one process, the
-    configurations interleaved run by run (--aov-runs each); each run is the median over
+    (--light-aov; with --aov-accept-also MODE also under --aov-accept MODE), in one process,
+    the configurations interleaved run by run (--aov-runs each); each run is the median over
     --repeat written frames. Marginal cost per AOV = (t4 - t0) / 4 / t0."""
-    configs = {0: (0, {}), 4: (4, {})}
-    if getattr(a, "aov_accept", False):
-        configs["4 joint"] = (4, {"aov_accept": "joint"})
+    also = getattr(a, "aov_accept_also", None)
+    configs = {0: (0, {}), 4: (4, {})} | ({also: (4, {"aov_accept": also})} if also else {})
     runs = {n: [] for n in configs}
     kern = {n: {} for n in configs}
     benches = {}
@@ -664,14 +665,14 @@ def run_aovs(device, a, rep):
         "kernels_beauty": {k: statistics.median(v) for k, v in kern[0].items()},
         "kernels_4aovs": {k: statistics.median(v) for k, v in kern[4].items()},
         "loadavg": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M")}
-    if "4 joint" in runs:
-        tj = statistics.median(runs["4 joint"])
-        rep["aovs_1080p"].update(
-            runs_4aovs_joint=runs["4 joint"], aovs4_joint_s=tj,
-            marginal_per_aov_joint=(tj - t0) / 4 / t0,
-            marginal_per_aov_joint_pairs_median=statistics.median(
-                [b / a_ - 1 for a_, b in zip(runs[0], runs["4 joint"])]) / 4,
-            kernels_4aovs_joint={k: statistics.median(v) for k, v in kern["4 joint"].items()})
+    if also:
+        tm = statistics.median(runs[also])
+        rep["aovs_1080p"] |= {
+            f"runs_4aovs_{also}": runs[also], f"aovs4_{also}_s": tm,
+            f"marginal_per_aov_{also}": (tm - t0) / 4 / t0,
+            f"marginal_per_aov_{also}_pairs_median": statistics.median(
+                [b / a_ - 1 for a_, b in zip(runs[0], runs[also])]) / 4,
+            f"kernels_4aovs_{also}": {k: statistics.median(v) for k, v in kern[also].items()}}
     print(json.dumps({k: v for k, v in rep["aovs_1080p"].items() if not k.startswith("kernels")},
                      default=float), flush=True)
 

@@ -210,11 +210,12 @@ def joint_acceptance(samples, valid, score=None, foot=None, *, cw: int, kappa: f
                      box: int = BOX, seen=None):
     """Light AOVs under --aov-accept joint: :func:`acceptance` of the main pass (its first cw
     channels weigh, ``cw``), each non-centre weight then lowered to the smallest of it and
-    each AOV's weight: the same rules on the main pass's cw channels and that AOV's together
-    (their luminance is the mean of both, so an AOV vetoes a sample only where its change
-    shows above the beauty's noise too: a pass that is black or noise-free somewhere would
-    otherwise reject any change there, however small); its registration and seen-through
-    factors are the main pass's, counted once. One weight per sample for every channel: stage
+    each AOV's weight: the same rules on one channel, the mean of the main pass's cw channels
+    and that AOV's (the luminance of both together, so an AOV vetoes a sample only where its
+    change shows above the beauty's noise too: a pass that is black or noise-free somewhere
+    would otherwise reject any change there, however small; the kernel divides each term
+    before adding, so that values near FLT_MAX do not overflow); its registration and
+    seen-through factors are the main pass's, counted once. One weight per sample for every channel: stage
     3 stays one linear operator for all passes. The AOVs are the channels after the first cw,
     cw at a time. An AOV sample that is not finite is unusable to that test, so the sample
     gets weight 0. The centre keeps the main pass's weight, and the confidence is that of the
@@ -227,7 +228,9 @@ def joint_acceptance(samples, valid, score=None, foot=None, *, cw: int, kappa: f
     others = np.arange(v.shape[0]) != (v.shape[0] - 1) // 2
     for k in range((v.shape[1] - cw) // cw):
         both = np.concatenate([v[:, :cw], v[:, cw * (k + 1):cw * (k + 2)]], axis=1)
-        wk = acceptance(both, valid, kappa=kappa, box=box)[0]
+        with np.errstate(invalid="ignore", over="ignore"):
+            test = (both / (2 * cw)).sum(axis=1, keepdims=True)
+        wk = acceptance(test, valid, kappa=kappa, box=box)[0]
         w[others] = np.minimum(w[others], wk[others])
     return w, centre, nv, confidence(w)
 

@@ -45,6 +45,7 @@ ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "luma_max", "
                        "noise_var",
                        "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "CI", "s0",
                        "kappa", "luma_max"),
+        "acceptance_joint_luma": ("samples", "joint_in", "aov", "H", "W"),
         "acceptance_joint": ("weights", "aux", "conf", "H", "W")}
 
 
@@ -144,17 +145,15 @@ class Acceptance:
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         """Scores and weights (S float32 each), centre and noise variance (C each), confidence,
         the luminance pre-pass (S float32 + S bytes), the box terms (prep_planes float32) and
-        their row sums (row_planes float32); with --aov-accept joint the same again for the
-        main pass's and one AOV's channels together (:meth:`enqueue_joint`: 2 cw of them) and
-        their copied samples (S 2 cw float32);
+        their row sums (row_planes float32); with --aov-accept joint the same again for one
+        AOV's test channel (:meth:`enqueue_joint`: one channel) and that channel (S float32);
         its box statistics reach BOX + 1 rows."""
         S, C = 2 * p.settings.radius + 1, len(p.channels)
         own = (S * 4 * 2 + C * 4 * 2 + 4 + S * 5 + 4 * Acceptance.prep_planes(S, p.weighting)
                + 4 * Acceptance.row_planes(S, p.weighting))
         if p.aov_map and p.settings.aov_accept == "joint":   # one AOV's copy and acceptance
-            nt = 2 * p.weighting
-            own += (S * nt * 4 + S * 4 + nt * 4 * 2 + 4 + S * 5
-                    + 4 * Acceptance.prep_planes(S, nt) + 4 * Acceptance.row_planes(S, nt))
+            own += (S * 4 + S * 4 + 4 * 2 + 4 + S * 5
+                    + 4 * Acceptance.prep_planes(S, 1) + 4 * Acceptance.row_planes(S, 1))
         return Needs(own, BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
@@ -180,7 +179,8 @@ class Acceptance:
                      noise_var=noise_var, conf=conf, luma=luma, luma_ok=luma_ok, prep=prep,
                      rows=rows, H=np.int32(H), W=np.int32(W), CI=np.int32(max(CI, 1)),
                      s0=np.int32(ident_slot), kappa=np.float32(self.kappa),
-                     luma_max=self._luma_max, aux=self._dummy)
+                     luma_max=self._luma_max, aux=self._dummy, joint_in=self._dummy,
+                     aov=np.int32(0))
         for name, args in ARGS.items():
             k[name].set_args(*(value[a] for a in args))
         q, vw = self.device.queue, self.vector_width
@@ -200,40 +200,43 @@ class Acceptance:
     def enqueue_joint(self, samples, valid, weights, conf, *, S, C, H, W, cw: int, wait_for=None):
         """--aov-accept joint, after :meth:`enqueue` of the main pass (its first ``cw`` of the
         C channels) into ``weights`` and ``conf``: for each AOV (the channels after, cw at a
-        time) the main pass's channels and the AOV's are copied out and accepted together (the
-        luminance of both: an AOV vetoes only a change that shows at the beauty's noise; no
-        registration or seen-through factor, the main pass's carry them), and each non-centre
-        weight becomes the smaller of the two (kernels/acceptance.cl acceptance_joint;
-        reference: quieten.reference.acceptance.joint_acceptance)."""
+        time) the mean of the main pass's channels and the AOV's is accepted as one channel
+        (the luminance of both: an AOV vetoes only a change that shows above the beauty's
+        noise; no registration or seen-through factor, the main pass's carry them), and each
+        non-centre weight becomes the smaller of the two (kernels/acceptance.cl
+        acceptance_joint_luma, acceptance_joint; reference:
+        quieten.reference.acceptance.joint_acceptance)."""
         if (C - cw) % cw:
             raise ValueError("joint acceptance needs whole passes of the main pass's channels")
-        aux = self._aov_scratch(S, 2 * cw, H, W)
-        k = self._kernels(S, C, False, cw)["acceptance_joint"]
-        dev, plane = self.device, 4 * H * W
-        glob, local = dev.lanes_ndrange(W, self.vector_width, H)
+        aux = self._aov_scratch(S, H, W)
+        k = self._kernels(S, C, False, cw)
+        dev, vw, q = self.device, self.vector_width, self.device.queue
         ev = wait_for
         for a in range((C - cw) // cw):
-            for s in range(S):   # slot s: the main pass's channels, then AOV a's (contiguous)
-                dev.copy(aux["samples"], samples, 2 * s * cw * plane, s * C * plane, cw * plane)
-                dev.copy(aux["samples"], samples, (2 * s + 1) * cw * plane,
-                         (s * C + cw * (a + 1)) * plane, cw * plane)
+            k["acceptance_joint_luma"].set_args(samples, aux["samples"], np.int32(a),
+                                                np.int32(H), np.int32(W))
+            glob, local = dev.lanes_ndrange(W, vw, H, S)
+            ev = [cl.enqueue_nd_range_kernel(q, k["acceptance_joint_luma"], glob, local,
+                                             wait_for=ev)]
             ev = [self._aov.enqueue(aux["samples"], valid, aux["weights"], aux["centre"],
-                                    aux["noise_var"], aux["conf"], S=S, C=2 * cw, H=H, W=W)]
-            k.set_args(weights, aux["weights"], conf, np.int32(H), np.int32(W))
-            ev = [cl.enqueue_nd_range_kernel(dev.queue, k, glob, local, wait_for=ev)]
+                                    aux["noise_var"], aux["conf"], S=S, C=1, H=H, W=W,
+                                    wait_for=ev)]
+            k["acceptance_joint"].set_args(weights, aux["weights"], conf, np.int32(H),
+                                           np.int32(W))
+            glob, local = dev.lanes_ndrange(W, vw, H)
+            ev = [cl.enqueue_nd_range_kernel(q, k["acceptance_joint"], glob, local, wait_for=ev)]
         return ev[0] if ev else None
 
-    def _aov_scratch(self, S: int, C: int, H: int, W: int) -> dict:
-        """The C channels one AOV is accepted on and that acceptance's outputs (kept, grown as
-        needed), and the Acceptance that computes them (the same tolerance)."""
-        n = S * C * H * W
+    def _aov_scratch(self, S: int, H: int, W: int) -> dict:
+        """One AOV's test channel and its acceptance's outputs (kept, grown as needed), and
+        the Acceptance that computes them (the same tolerance)."""
+        n = S * H * W
         if self._aov_floats < n:
             self._aov = Acceptance(self.device, kappa=self.kappa, box=self.box,
                                    vector_width=self.vector_width)
             e = self.device.empty
-            self._aov_bufs = {"samples": e(4 * n), "weights": e(4 * S * H * W),
-                              "centre": e(4 * C * H * W), "noise_var": e(4 * C * H * W),
-                              "conf": e(4 * H * W)}
+            self._aov_bufs = {"samples": e(4 * n), "weights": e(4 * n), "centre": e(4 * H * W),
+                              "noise_var": e(4 * H * W), "conf": e(4 * H * W)}
             self._aov_floats = n
         return self._aov_bufs
 
