@@ -528,9 +528,10 @@ def test_bands_and_chunks_write_the_whole_runs_bytes(aov_shot, tmp_path, device,
     _check_linear(banded)
 
 
-def test_memory_plan_bounds_what_a_window_with_aovs_allocates(aov_shot, device):
+@pytest.mark.parametrize("accept", ["beauty", "joint"])
+def test_memory_plan_bounds_what_a_window_with_aovs_allocates(accept, aov_shot, device):
     from memory_plan import allocated_and_planned
-    s = _base(aov_shot, "unused.####.exr")
+    s = _base(aov_shot, "unused.####.exr", aov_accept=accept)
     pattern = FramePattern(s.input)
     plan = make_plan(s, exr.read_exr(pattern.path(1)), pattern.path(1))
     allocated, planned = allocated_and_planned(device, plan, s, pattern, range(1, 5))
