@@ -501,11 +501,13 @@ def test_main_pass_and_other_layers_are_unchanged_by_aovs(dist, aov_shot, tmp_pa
                     assert np.array_equal(ch.pixels, pi.channels[n].pixels), n
 
 
-def test_bands_and_chunks_write_the_whole_runs_bytes(aov_shot, tmp_path, device, caplog):
+@pytest.mark.parametrize("accept", ["beauty", "joint"])
+def test_bands_and_chunks_write_the_whole_runs_bytes(accept, aov_shot, tmp_path, device,
+                                                     caplog):
     """The farm contract with light AOVs: bands under --max-memory (which counts every
-    co-denoised layer) and chunks write the whole run's bytes."""
+    co-denoised layer) and chunks write the whole run's bytes, under each --aov-accept."""
     whole, banded, chunks = (tmp_path / f"{n}.####.exr" for n in ("w", "b", "c"))
-    s = _base(aov_shot, whole)
+    s = _base(aov_shot, whole, aov_accept=accept)
     pattern = FramePattern(s.input)
     first = exr.read_exr(pattern.path(1))
     plan, plan0 = make_plan(s, first, pattern.path(1)), make_plan(
