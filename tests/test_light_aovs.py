@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from quieten.reference.acceptance import acceptance as acceptance_ref
+from quieten.reference.acceptance import joint_acceptance as joint_acceptance_ref
 from quieten.reference.nlm_filter import nlm_filter as nlm_ref
 from quieten.reference.temporal_blend import temporal_blend as blend_ref
 from quieten.reference.temporal_blend import temporal_blend_weighted as blend_weighted_ref
@@ -148,6 +149,67 @@ def test_acceptance_weighting_channels(device, vw, kind):
     assert np.array_equal(np.isfinite(cen[3:]), fin)
     scale = np.nanmax(np.where(np.isfinite(aovs), np.abs(aovs), 0), axis=0)
     assert np.all(np.abs(cen[3:][fin] - rcen[3:][fin]) <= 8 * EPS * scale[fin] + TINY)
+
+
+# Joint acceptance (--aov-accept joint): the bounds of tests/test_acceptance.py (weights 2e-4 on
+# O(1) data, confidence 1e-5 S); the minimum of two weights within them is within them too.
+@pytest.mark.parametrize("vw", [1, 16])
+@pytest.mark.parametrize("shape", [(5, 9, 21), (3, 1, 1), (1, 7, 5), (5, 6, 1)])
+@pytest.mark.parametrize("kind", ["random", "nonfinite", "zeros", "hdr", "tiny"])
+def test_joint_acceptance_matches_reference(device, vw, shape, kind):
+    """Every weight against the float64 reference; the centre, the main noise variance and
+    the centre slot's weight are the beauty mode's bit for bit, and no weight rises."""
+    rng = np.random.default_rng(31 + vw)
+    S, H, W = shape
+    main = _noisy(rng, S, 3, H, W)
+    aovs = _noisy(rng, S, 6, H, W)
+    if H * W > 1:
+        aovs[max(S - 2, 0), 0:3, : H // 2 + 1, : W // 2 + 1] *= 4   # an AOV alone changes
+    main, aovs = _adversarial(main, rng, kind), _adversarial(aovs, rng, kind)
+    x = np.concatenate([main, aovs], axis=1)
+    valid = (rng.random((S, H, W)) < 0.9).astype(np.uint8)
+    acc = Acceptance(device, vector_width=vw)
+    w0, cen0, nv0, _ = acc.run(x, valid, cw=3)
+    w, cen, nv, conf = acc.run(x, valid, cw=3, joint=True)
+    rw, _, _, rconf = joint_acceptance_ref(x.astype(np.float64), valid, cw=3)
+    assert np.all(np.isfinite(w)) and np.all((w >= 0) & (w <= 1))
+    assert np.all(np.abs(w - rw) <= 2e-4), float(np.abs(w - rw).max())
+    assert np.all(np.abs(conf - rconf) <= 1e-5 * S)
+    r = (S - 1) // 2
+    assert np.array_equal(w[r], w0[r]) and np.all(w <= w0)
+    assert np.array_equal(cen, cen0, equal_nan=True) and np.array_equal(nv, nv0)
+
+
+def test_joint_acceptance_rejects_what_only_an_aov_shows(device):
+    """A sample whose AOV jumps (a reflection that moved) while the beauty stays: the beauty's
+    tests keep it, the joint acceptance (the beauty's and the AOV's channels tested together)
+    drops it; a sample that agrees in every pass keeps its weight (noise-free data, so the
+    weights are exact)."""
+    S, H, W = 5, 15, 17
+    x = np.ones((S, 6, H, W), np.float32)
+    x[3, 3:6, 4:11, 4:11] = 3.0          # the AOV alone differs in slot 3
+    valid = np.ones((S, H, W), np.uint8)
+    w0 = Acceptance(device).run(x, valid, cw=3)[0]
+    w = Acceptance(device).run(x, valid, cw=3, joint=True)[0]
+    assert np.all(w0 == 1.0)
+    assert np.all(w[3, 4:11, 4:11] == 0.0)
+    assert np.all(w[[0, 1, 2, 4]] == 1.0)
+
+
+def test_joint_acceptance_ignores_a_change_below_the_beauty_s_noise(device):
+    """An AOV that is black in the centre frame and faintly lit (1e-4 of the beauty's noise)
+    in the others: tested alone its flat centre would admit no change at all; tested with the
+    beauty it vetoes nothing, and every weight stays the beauty mode's within 1e-3."""
+    rng = np.random.default_rng(35)
+    S, H, W = 5, 15, 17
+    main = _noisy(rng, S, 3, H, W)
+    aov = np.full((S, 3, H, W), 1e-5, np.float32)
+    aov[2] = 0.0
+    x = np.concatenate([main, aov], axis=1)
+    valid = np.ones((S, H, W), np.uint8)
+    w0 = Acceptance(device).run(x, valid, cw=3)[0]
+    w = Acceptance(device).run(x, valid, cw=3, joint=True)[0]
+    assert np.all(np.abs(w - w0) <= 1e-3), float(np.abs(w - w0).max())
 
 
 # ------------------------------------------------------------------------------ stage 4
@@ -396,6 +458,10 @@ def _options():
         "aov distance mean": {"aov_distance": "mean"},
         "aov distance max": {"aov_distance": "max"},
         "aov distance mean, accept off": {"aov_distance": "mean", "accept": "off"},
+        "aov accept joint": {"aov_accept": "joint"},
+        "aov accept joint, distance max": {"aov_accept": "joint", "aov_distance": "max"},
+        "aov accept joint, id exact": {"aov_accept": "joint", "ident": L + "Object Index",
+                                       "id_mode": "exact"},
         **{f"preset {n}": {"preset": n} for n in ("fast", "balanced", "quality")},
     }
 
@@ -435,11 +501,13 @@ def test_main_pass_and_other_layers_are_unchanged_by_aovs(dist, aov_shot, tmp_pa
                     assert np.array_equal(ch.pixels, pi.channels[n].pixels), n
 
 
-def test_bands_and_chunks_write_the_whole_runs_bytes(aov_shot, tmp_path, device, caplog):
+@pytest.mark.parametrize("accept", ["beauty", "joint"])
+def test_bands_and_chunks_write_the_whole_runs_bytes(accept, aov_shot, tmp_path, device,
+                                                     caplog):
     """The farm contract with light AOVs: bands under --max-memory (which counts every
-    co-denoised layer) and chunks write the whole run's bytes."""
+    co-denoised layer) and chunks write the whole run's bytes, under each --aov-accept."""
     whole, banded, chunks = (tmp_path / f"{n}.####.exr" for n in ("w", "b", "c"))
-    s = _base(aov_shot, whole)
+    s = _base(aov_shot, whole, aov_accept=accept)
     pattern = FramePattern(s.input)
     first = exr.read_exr(pattern.path(1))
     plan, plan0 = make_plan(s, first, pattern.path(1)), make_plan(
@@ -462,9 +530,10 @@ def test_bands_and_chunks_write_the_whole_runs_bytes(aov_shot, tmp_path, device,
     _check_linear(banded)
 
 
-def test_memory_plan_bounds_what_a_window_with_aovs_allocates(aov_shot, device):
+@pytest.mark.parametrize("accept", ["beauty", "joint"])
+def test_memory_plan_bounds_what_a_window_with_aovs_allocates(accept, aov_shot, device):
     from memory_plan import allocated_and_planned
-    s = _base(aov_shot, "unused.####.exr")
+    s = _base(aov_shot, "unused.####.exr", aov_accept=accept)
     pattern = FramePattern(s.input)
     plan = make_plan(s, exr.read_exr(pattern.path(1)), pattern.path(1))
     allocated, planned = allocated_and_planned(device, plan, s, pattern, range(1, 5))
@@ -736,3 +805,42 @@ def test_a_highlight_only_one_pass_shows_is_kept(dist, tmp_path, device):
             assert abs(peak - HL) <= 0.1 * HL, peak
         parts = _read(out, f, L + "Diffuse Direct") + g
         assert np.all(np.isfinite(parts))
+
+
+def _pass_light_change_shot(d, frames=5, H=24, W=32):
+    """A static shot whose beauty stays a smooth ramp while Glossy Direct doubles from frame
+    3 on (a light that only that pass shows: Combined is not the plain sum of the light
+    passes in Cycles); Diffuse Direct is the ramp's share. Noise ~10 % of each value."""
+    rng = np.random.default_rng(34)
+    xx = np.mgrid[0:H, 0:W][1]
+    ramp = 0.3 + 0.4 * xx / W
+    for f in range(1, frames + 1):
+        clean = {"Combined": ramp, "Diffuse Direct": 0.6 * ramp,
+                 "Glossy Direct": np.full((H, W), GLOSS * (2.0 if f >= 3 else 1.0))}
+        ch = {f"{L}{layer}.{c}": (v * (1 + 0.1 * rng.standard_normal((H, W)))).astype(np.float32)
+              for layer, v in clean.items() for c in "RGB"}
+        synthetic._write_exr(d / f"c.{f:04d}.exr", [("", ch)], {})
+    return d / "c.####.exr"
+
+
+GLOSS = 0.2   # Glossy Direct before its light change (twice that from frame 3)
+
+
+@pytest.mark.parametrize("accept", ["joint", "beauty"])
+def test_a_light_change_only_one_pass_shows_is_not_blended_in(accept, tmp_path, device):
+    """Frame 3 (window 1-5, its light on from frame 3) without stage 4: under --aov-accept
+    joint, the tests on the beauty with Glossy Direct drop frames 1-2 and Glossy Direct keeps
+    its level within 5 %; under
+    the beauty's acceptance (which sees no change) their dimmer samples pull it down by
+    more than 10 %. The sum of the two passes stays that of their denoised values."""
+    shot = _pass_light_change_shot(tmp_path)
+    out = tmp_path / "o.####.exr"
+    assert denoise(Settings(input=str(shot), output=str(out), passes=[L + "Combined"],
+                            light_aovs=[L + "Diffuse Direct", L + "Glossy Direct"],
+                            aov_accept=accept, spatial=False, frames="3"),
+                   device=device).complete
+    level = _read(out, 3, L + "Glossy Direct").mean() / (2 * GLOSS)
+    if accept == "joint":
+        assert abs(level - 1) <= 0.05, level
+    else:
+        assert level < 0.9, level

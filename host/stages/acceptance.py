@@ -44,7 +44,9 @@ ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "luma_max", "
         "acceptance": ("samples", "valid", "score", "ident", "seen", "weights", "centre",
                        "noise_var",
                        "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "CI", "s0",
-                       "kappa", "luma_max")}
+                       "kappa", "luma_max"),
+        "acceptance_joint_luma": ("samples", "joint_in", "aov", "H", "W"),
+        "acceptance_joint": ("weights", "aux", "conf", "H", "W")}
 
 
 def plane_layout(table, S: int, C: int) -> tuple[dict[str, int], int]:
@@ -90,6 +92,7 @@ class Acceptance:
         self._luma_max = device.empty(4)  # one int: float bits (kernels/acceptance.cl LUMA_SCALE)
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
         self._scratch_floats, self._prep, self._rows = (0, 0), None, None
+        self._aov_floats, self._aov, self._aov_bufs = 0, None, {}   # --aov-accept joint
 
     @property
     def luma_scaled(self) -> bool:
@@ -142,13 +145,16 @@ class Acceptance:
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         """Scores and weights (S float32 each), centre and noise variance (C each), confidence,
         the luminance pre-pass (S float32 + S bytes), the box terms (prep_planes float32) and
-        their row sums (row_planes float32);
+        their row sums (row_planes float32); with --aov-accept joint the same again for one
+        AOV's test channel (:meth:`enqueue_joint`: one channel) and that channel (S float32);
         its box statistics reach BOX + 1 rows."""
         S, C = 2 * p.settings.radius + 1, len(p.channels)
-        return Needs(S * 4 * 2 + C * 4 * 2 + 4 + S * 5
-                     + 4 * Acceptance.prep_planes(S, p.weighting)
-                     + 4 * Acceptance.row_planes(S, p.weighting),
-                     BOX + 1)
+        own = (S * 4 * 2 + C * 4 * 2 + 4 + S * 5 + 4 * Acceptance.prep_planes(S, p.weighting)
+               + 4 * Acceptance.row_planes(S, p.weighting))
+        if p.aov_map and p.settings.aov_accept == "joint":   # one AOV's copy and acceptance
+            own += (S * 4 + S * 4 + 4 * 2 + 4 + S * 5
+                    + 4 * Acceptance.prep_planes(S, 1) + 4 * Acceptance.row_planes(S, 1))
+        return Needs(own, BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
                 score=None, ident=None, ident_slot: int = 0, CI: int = 0, wait_for=None,
@@ -173,7 +179,8 @@ class Acceptance:
                      noise_var=noise_var, conf=conf, luma=luma, luma_ok=luma_ok, prep=prep,
                      rows=rows, H=np.int32(H), W=np.int32(W), CI=np.int32(max(CI, 1)),
                      s0=np.int32(ident_slot), kappa=np.float32(self.kappa),
-                     luma_max=self._luma_max)
+                     luma_max=self._luma_max, aux=self._dummy, joint_in=self._dummy,
+                     aov=np.int32(0))
         for name, args in ARGS.items():
             k[name].set_args(*(value[a] for a in args))
         q, vw = self.device.queue, self.vector_width
@@ -190,9 +197,54 @@ class Acceptance:
             ev = cl.enqueue_nd_range_kernel(q, k[name], glob, local, wait_for=[ev])
         return ev
 
-    def run(self, samples, valid, score=None, ident=None, cw: int | None = None, seen=None):
+    def enqueue_joint(self, samples, valid, weights, conf, *, S, C, H, W, cw: int, wait_for=None):
+        """--aov-accept joint, after :meth:`enqueue` of the main pass (its first ``cw`` of the
+        C channels) into ``weights`` and ``conf``: for each AOV (the channels after, cw at a
+        time) the mean of the main pass's channels and the AOV's is accepted as one channel
+        (the luminance of both: an AOV vetoes only a change that shows above the beauty's
+        noise; no registration or seen-through factor, the main pass's carry them), and each
+        non-centre weight becomes the smaller of the two (kernels/acceptance.cl
+        acceptance_joint_luma, acceptance_joint; reference:
+        quieten.reference.acceptance.joint_acceptance)."""
+        if (C - cw) % cw:
+            raise ValueError("joint acceptance needs whole passes of the main pass's channels")
+        aux = self._aov_scratch(S, H, W)
+        k = self._kernels(S, C, False, cw)
+        dev, vw, q = self.device, self.vector_width, self.device.queue
+        ev = wait_for
+        for a in range((C - cw) // cw):
+            k["acceptance_joint_luma"].set_args(samples, aux["samples"], np.int32(a),
+                                                np.int32(H), np.int32(W))
+            glob, local = dev.lanes_ndrange(W, vw, H, S)
+            ev = [cl.enqueue_nd_range_kernel(q, k["acceptance_joint_luma"], glob, local,
+                                             wait_for=ev)]
+            ev = [self._aov.enqueue(aux["samples"], valid, aux["weights"], aux["centre"],
+                                    aux["noise_var"], aux["conf"], S=S, C=1, H=H, W=W,
+                                    wait_for=ev)]
+            k["acceptance_joint"].set_args(weights, aux["weights"], conf, np.int32(H),
+                                           np.int32(W))
+            glob, local = dev.lanes_ndrange(W, vw, H)
+            ev = [cl.enqueue_nd_range_kernel(q, k["acceptance_joint"], glob, local, wait_for=ev)]
+        return ev[0] if ev else None
+
+    def _aov_scratch(self, S: int, H: int, W: int) -> dict:
+        """One AOV's test channel and its acceptance's outputs (kept, grown as needed), and
+        the Acceptance that computes them (the same tolerance)."""
+        n = S * H * W
+        if self._aov_floats < n:
+            self._aov = Acceptance(self.device, kappa=self.kappa, box=self.box,
+                                   vector_width=self.vector_width)
+            e = self.device.empty
+            self._aov_bufs = {"samples": e(4 * n), "weights": e(4 * n), "centre": e(4 * H * W),
+                              "noise_var": e(4 * H * W), "conf": e(4 * H * W)}
+            self._aov_floats = n
+        return self._aov_bufs
+
+    def run(self, samples, valid, score=None, ident=None, cw: int | None = None, seen=None,
+            joint: bool = False):
         """numpy in/out (tests); ident (CI,H,W) is the centre frame's identifier, seen (H,W)
-        its seen-through share (quieten.shot.inputs.seen_through_share).
+        its seen-through share (quieten.shot.inputs.seen_through_share); ``joint`` (with cw)
+        adds :meth:`enqueue_joint`.
         -> (weights (S,H,W), centre (C,H,W), noise_var (C,H,W), conf (H,W))."""
         dev = self.device
         x = np.ascontiguousarray(samples, np.float32)
@@ -201,10 +253,12 @@ class Acceptance:
         bn, bf = dev.empty(4 * C * H * W), dev.empty(4 * H * W)
         CI = 0 if ident is None else ident.shape[0]
         up = lambda a, t: None if a is None else dev.to_device(np.ascontiguousarray(a, t))
-        self.enqueue(dev.to_device(x), dev.to_device(np.ascontiguousarray(valid, np.uint8)),
-                     bw, bc, bn, bf, S=S, C=C, H=H, W=W, score=up(score, np.float32),
+        bx, bv = dev.to_device(x), dev.to_device(np.ascontiguousarray(valid, np.uint8))
+        self.enqueue(bx, bv, bw, bc, bn, bf, S=S, C=C, H=H, W=W, score=up(score, np.float32),
                      ident=up(ident, np.float32), ident_slot=0, CI=CI, cw=cw,
                      seen=up(seen, np.float32))
+        if joint:
+            self.enqueue_joint(bx, bv, bw, bf, S=S, C=C, H=H, W=W, cw=cw)
         nw = C if cw is None else int(cw)
         return (dev.read(bw, (S, H, W)), dev.read(bc, (C, H, W)), dev.read(bn, (nw, H, W)),
                 dev.read(bf, (H, W)))
