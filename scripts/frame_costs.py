@@ -18,6 +18,16 @@ wall: they depend less on what else runs.
     python scripts/frame_costs.py --width 320 --height 180 --frames 8 --rounds 3
     python scripts/frame_costs.py --input IN.####.exr -- --radius 1 --no-spatial
 
+``--cpp DIR`` adds the author's C++ (scripts/cpp_speed.py's build of a goddardl/temporalDenoise
+checkout, g++ ``--cpp-flags``, default -O2): each round also runs ``denoise -n 5`` on his
+sequence ``--sequence`` (one 512x512 frame from 5 samples, wall seconds as a user sees them) and
+prints the C++'s seconds over quieten's marginal seconds a frame (median of the rounds' ratios).
+Without ``--input`` quieten then reads the same sequence's EXRs (../shared/data/goddard/seqS),
+whose 5 samples are radius 2, the default; OIDN is skipped where a frame has no albedo and
+normal (the Cornell frames are RGB only).
+
+    python scripts/frame_costs.py --cpp /work/src/temporalDenoise --frames 8 --rounds 3
+
 ``--compare kernel-cache`` adds, in each round, the same two runs with a new cl.Kernel made
 for every launch (``Device.with_kernel_per_launch``, as before ``Device.kernel``), measured in
 the same rounds as the default; ``--compare encode-all`` the same with every part of each output
@@ -37,6 +47,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))   # speed.py's Recorder
 from speed import Recorder  # noqa: E402
+from harness import DATA  # noqa: E402
+import cpp_speed  # noqa: E402
 
 
 def _settings(pattern: str, frames: str, output: str, extra: list[str]):
@@ -46,25 +58,30 @@ def _settings(pattern: str, frames: str, output: str, extra: list[str]):
     return denoise_settings(ns)
 
 
-def _oidn_inputs(pattern: str, frames: list[int]):
-    """(colour, albedo, normal) planes of each frame, as OIDN takes them (decoded untimed)."""
+def _oidn_inputs(pattern: str, frames: list[int], required: bool = True):
+    """(colour, albedo, normal) planes of each frame, as OIDN takes them (decoded untimed); None
+    when a layer is missing and OIDN is not required."""
     from quieten import exr
     from quieten.frames import FramePattern
     fp = FramePattern(pattern)
     out = []
     for f in frames:
         im = exr.read_exr(fp.path(f))
-        out.append((im.get_pass(_layer(im, "Combined"))[:3],
-                    im.get_pass(_layer(im, "Denoising Albedo"))[:3],
-                    im.get_pass(_layer(im, "Denoising Normal"))[:3]))
+        names = [_layer(im, s, required) for s in ("Combined", "Denoising Albedo",
+                                                     "Denoising Normal")]
+        if None in names:
+            print(f"{im.path}: no Combined, albedo and normal layers: OIDN not timed",
+                  file=sys.stderr)
+            return None
+        out.append(tuple(im.get_pass(n)[:3] for n in names))
     return out
 
 
-def _layer(im, suffix: str) -> str:
+def _layer(im, suffix: str, required: bool = True) -> str | None:
     names = [n for n in im.layers() if n.endswith(suffix)]
-    if not names:
+    if not names and required:
         sys.exit(f"{im.path}: no layer ending in {suffix!r} for OIDN")
-    return names[0]
+    return names[0] if names else None
 
 
 def one_run(device, pattern, frames, scratch, extra, label, alternative=None):
@@ -125,6 +142,27 @@ def per_frame(run_n: dict, n: int) -> dict:
             "launches": run_n["launches"] / n}
 
 
+def _options(pattern: str, frames: list[int], scratch: str, extra: list[str]) -> str:
+    """The settings the runs use that decide the work: the defaults unless flags are given."""
+    s = _settings(pattern, str(frames[0]), os.path.join(scratch, "o.####.exr"), extra)
+    return (f"{'flags ' + ' '.join(extra) if extra else 'defaults'}: radius {s.radius} "
+            f"({2 * s.radius + 1} samples), window K={s.window}, identifier {s.ident}, motion "
+            f"{s.motion}, accept {s.accept}, stage 4 {s.spatial_filter if s.spatial else 'off'} "
+            f"(search {s.search}, patch {s.patch}), guides {s.guides or 'recognised/none'}")
+
+
+class _CppTimer:
+    """The author's C++ built once (cpp_speed.build), then timed one run a round."""
+
+    def __init__(self, a, scratch: str):
+        self.source, self.sequence = a.cpp.resolve(), a.sequence
+        self.out = Path(scratch) / "cpp.bmp"
+        self.binary = cpp_speed.build(self.source, a.cpp_flags, Path(scratch) / "denoise")
+
+    def run(self) -> float:
+        return cpp_speed.run_once(self.binary, self.source, self.sequence, self.out)
+
+
 def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
     from quieten import oidn
     from quieten.device import Device
@@ -132,7 +170,8 @@ def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
     n = len(frames)
     span, first = f"{frames[0]}-{frames[-1]}", str(frames[0])
     one_run(device, pattern, first, scratch, a.extra, "warm")   # programs built, untimed
-    oidn_in = _oidn_inputs(pattern, frames) if oidn.available() else None
+    oidn_in = _oidn_inputs(pattern, frames, a.cpp is None) if oidn.available() else None
+    cpp = _CppTimer(a, scratch) if a.cpp else None
     if oidn_in:
         oidn.denoise_oidn(*oidn_in[0], hdr=True, quality="high")  # OIDN's filter built
     rounds = []
@@ -150,7 +189,8 @@ def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
         marginal = (rn["wall"] - r1["wall"]) / (n - 1)
         rounds.append({"marginal": marginal, "one": r1["wall"], "all": rn["wall"],
                        "marginal_cpu": (rn["cpu"] - r1["cpu"]) / (n - 1), "oidn_cpu": oidn_cpu,
-                       "oidn": oidn_s, "parts": per_frame(rn, n), "kernels": rn["kernels"]})
+                       "oidn": oidn_s, "parts": per_frame(rn, n), "kernels": rn["kernels"],
+                       "cpp": cpp.run() if cpp else None})
         if a.compare:
             b1 = one_run(device, pattern, first, scratch, a.extra, f"bone{i}", a.compare)
             bn = one_run(device, pattern, span, scratch, a.extra, f"ball{i}", a.compare)
@@ -158,8 +198,8 @@ def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
                                          "marginal_cpu": (bn["cpu"] - b1["cpu"]) / (n - 1),
                                          "parts": per_frame(bn, n)}
         print(f"round {i + 1}/{a.rounds}: marginal {marginal * 1e3:.1f} ms/frame, OIDN high "
-              f"{(oidn_s or 0) * 1e3:.1f} ms; load {os.getloadavg()[0]:.1f}", file=sys.stderr,
-              flush=True)
+              f"{(oidn_s or 0) * 1e3:.1f} ms, C++ {rounds[-1]['cpp'] or 0:.2f} s; load "
+              f"{os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
     med = {k: statistics.median(r[k] for r in rounds)
            for k in ("marginal", "one", "all", "marginal_cpu")}
     med["oidn"] = statistics.median(r["oidn"] for r in rounds) if oidn_in else None
@@ -168,6 +208,12 @@ def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
         else None
     med["parts"] = {k: statistics.median(r["parts"][k] for r in rounds)
                     for k in rounds[0]["parts"]}
+    med["kernels"] = {k: statistics.median(r["kernels"].get(k, 0.0) for r in rounds) / n
+                      for k in rounds[0]["kernels"]}
+    if cpp:
+        med["cpp"] = statistics.median(r["cpp"] for r in rounds)
+        med["cpp_ratio"] = statistics.median(r["cpp"] / r["marginal"] for r in rounds)
+        med["cpp_flags"] = a.cpp_flags
     if a.compare:
         alt = [r["alternative"] for r in rounds]
         med["alternative"] = {
@@ -202,6 +248,10 @@ def report(res: dict, label: str) -> str:
                      "(marginal), "
                      f"OIDN high {m['oidn_cpu'] * ms:.1f} ms: "
                      f"{m['marginal_cpu'] / m['oidn_cpu']:.2f}x")
+    if m.get("cpp") is not None:
+        lines.append(f"  author's C++ (g++ {m['cpp_flags']}, denoise -n 5, one 512x512 frame) "
+                     f"{m['cpp']:.2f} s: {m['cpp_ratio']:.0f}x quieten's marginal time "
+                     "(median of the rounds' ratios)")
     lines.append(f"  per frame: decode {p['decode'] * ms:.1f} ms, prepare {p['prepare'] * ms:.1f} "
                  f"ms (reader thread), write {p['write'] * ms:.1f} ms (writer thread), kernels "
                  f"{p['kernel'] * ms:.1f} ms, host {p['host'] * ms:.1f} ms (main thread), "
@@ -211,6 +261,8 @@ def report(res: dict, label: str) -> str:
         lines.append(f"  {ALTERNATIVES[x['name']]}: marginal {x['marginal'] * ms:.1f} ms, CPU "
                      f"{x['marginal_cpu'] * ms:.1f} ms; decode {q['decode'] * ms:.1f} ms, write "
                      f"{q['write'] * ms:.1f} ms, host {q['host'] * ms:.1f} ms (main thread)")
+    kernels = sorted(m["kernels"].items(), key=lambda kv: -kv[1])
+    lines.append("  kernels per frame (ms): " + ", ".join(f"{k} {v * ms:.1f}" for k, v in kernels))
     return "\n".join(lines)
 
 
@@ -228,8 +280,16 @@ def main(argv=None) -> int:
     ap.add_argument("--device")
     ap.add_argument("--compare", choices=sorted(ALTERNATIVES),
                     help="also time each round with this alternative (module docstring)")
+    ap.add_argument("--cpp", type=Path, metavar="DIR",
+                    help="a checkout of goddardl/temporalDenoise: time the author's C++ each "
+                         "round and print its time over quieten's (module docstring)")
+    ap.add_argument("--cpp-flags", default="-O2", help="g++ flags of the C++'s build")
+    ap.add_argument("--sequence", type=int, default=0,
+                    help="with --cpp: the author's sequence (and without --input its EXRs)")
     ap.add_argument("--json", metavar="FILE")
     a = ap.parse_args(argv)
+    if a.cpp and not a.input:
+        a.input = str(DATA / "goddard" / f"seq{a.sequence}" / "cornell.####.exr")
     a.extra = extra
     import logging
     logging.getLogger("quieten").setLevel(logging.WARNING)
@@ -252,6 +312,7 @@ def main(argv=None) -> int:
             sys.exit("need at least 2 frames")
         parts = len(exr.read_header(FramePattern(pattern).path(frames[0])).parts)
         label += f" ({parts} parts)" + (f", flags {' '.join(extra)}" if extra else "")
+        label += "; quieten " + _options(pattern, frames, tmp, extra)
         res = measure(a, pattern, frames, tmp)
     print(report(res, label))
     if a.json:
