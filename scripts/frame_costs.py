@@ -24,7 +24,7 @@ sequence ``--sequence`` (one 512x512 frame from 5 samples, wall seconds as a use
 prints the C++'s seconds over quieten's marginal seconds a frame (median of the rounds' ratios).
 Without ``--input`` quieten then reads the same sequence's EXRs (../shared/data/goddard/seqS),
 whose 5 samples are radius 2, the default; OIDN is skipped where a frame has no albedo and
-normal (the Cornell frames are RGB only).
+normal (the Cornell frames are RGB only; so it is on any such --input).
 
     python scripts/frame_costs.py --cpp /work/src/temporalDenoise --frames 8 --rounds 3
 
@@ -58,16 +58,16 @@ def _settings(pattern: str, frames: str, output: str, extra: list[str]):
     return denoise_settings(ns)
 
 
-def _oidn_inputs(pattern: str, frames: list[int], required: bool = True):
+def _oidn_inputs(pattern: str, frames: list[int]):
     """(colour, albedo, normal) planes of each frame, as OIDN takes them (decoded untimed); None
-    when a layer is missing and OIDN is not required."""
+    when a frame lacks one of them (OIDN is then not timed)."""
     from quieten import exr
     from quieten.frames import FramePattern
     fp = FramePattern(pattern)
     out = []
     for f in frames:
         im = exr.read_exr(fp.path(f))
-        names = [_layer(im, s, required) for s in ("Combined", "Denoising Albedo",
+        names = [_layer(im, s) for s in ("Combined", "Denoising Albedo",
                                                      "Denoising Normal")]
         if None in names:
             print(f"{im.path}: no Combined, albedo and normal layers: OIDN not timed",
@@ -77,10 +77,8 @@ def _oidn_inputs(pattern: str, frames: list[int], required: bool = True):
     return out
 
 
-def _layer(im, suffix: str, required: bool = True) -> str | None:
+def _layer(im, suffix: str) -> str | None:
     names = [n for n in im.layers() if n.endswith(suffix)]
-    if not names and required:
-        sys.exit(f"{im.path}: no layer ending in {suffix!r} for OIDN")
     return names[0] if names else None
 
 
@@ -151,6 +149,12 @@ def _options(pattern: str, frames: list[int], scratch: str, extra: list[str]) ->
             f"(search {s.search}, patch {s.patch}), guides {s.guides or 'recognised/none'}")
 
 
+def _cpp_round(cpp) -> dict:
+    """The C++'s wall and CPU seconds of this round (None without --cpp)."""
+    wall, cpu = cpp.run() if cpp else (None, None)
+    return {"cpp": wall, "cpp_cpu": cpu}
+
+
 class _CppTimer:
     """The author's C++ built once (cpp_speed.build), then timed one run a round."""
 
@@ -159,8 +163,13 @@ class _CppTimer:
         self.out = Path(scratch) / "cpp.bmp"
         self.binary = cpp_speed.build(self.source, a.cpp_flags, Path(scratch) / "denoise")
 
-    def run(self) -> float:
-        return cpp_speed.run_once(self.binary, self.source, self.sequence, self.out)
+    def run(self) -> tuple[float, float]:
+        """(wall seconds, CPU seconds) of one run (the CPU time of the child, every thread)."""
+        import resource
+        c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        wall = cpp_speed.run_once(self.binary, self.source, self.sequence, self.out)
+        c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return wall, (c1.ru_utime + c1.ru_stime) - (c0.ru_utime + c0.ru_stime)
 
 
 def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
@@ -170,7 +179,7 @@ def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
     n = len(frames)
     span, first = f"{frames[0]}-{frames[-1]}", str(frames[0])
     one_run(device, pattern, first, scratch, a.extra, "warm")   # programs built, untimed
-    oidn_in = _oidn_inputs(pattern, frames, a.cpp is None) if oidn.available() else None
+    oidn_in = _oidn_inputs(pattern, frames) if oidn.available() else None
     cpp = _CppTimer(a, scratch) if a.cpp else None
     if oidn_in:
         oidn.denoise_oidn(*oidn_in[0], hdr=True, quality="high")  # OIDN's filter built
@@ -190,7 +199,7 @@ def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
         rounds.append({"marginal": marginal, "one": r1["wall"], "all": rn["wall"],
                        "marginal_cpu": (rn["cpu"] - r1["cpu"]) / (n - 1), "oidn_cpu": oidn_cpu,
                        "oidn": oidn_s, "parts": per_frame(rn, n), "kernels": rn["kernels"],
-                       "cpp": cpp.run() if cpp else None})
+                       **_cpp_round(cpp)})
         if a.compare:
             b1 = one_run(device, pattern, first, scratch, a.extra, f"bone{i}", a.compare)
             bn = one_run(device, pattern, span, scratch, a.extra, f"ball{i}", a.compare)
@@ -213,6 +222,9 @@ def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
     if cpp:
         med["cpp"] = statistics.median(r["cpp"] for r in rounds)
         med["cpp_ratio"] = statistics.median(r["cpp"] / r["marginal"] for r in rounds)
+        med["cpp_cpu"] = statistics.median(r["cpp_cpu"] for r in rounds)
+        med["cpp_cpu_ratio"] = statistics.median(r["cpp_cpu"] / r["marginal_cpu"]
+                                                 for r in rounds)
         med["cpp_flags"] = a.cpp_flags
     if a.compare:
         alt = [r["alternative"] for r in rounds]
@@ -252,6 +264,9 @@ def report(res: dict, label: str) -> str:
         lines.append(f"  author's C++ (g++ {m['cpp_flags']}, denoise -n 5, one 512x512 frame) "
                      f"{m['cpp']:.2f} s: {m['cpp_ratio']:.0f}x quieten's marginal time "
                      "(median of the rounds' ratios)")
+        lines.append(f"  CPU seconds: C++ {m['cpp_cpu']:.2f} s (one thread), quieten marginal "
+                     f"{m['marginal_cpu'] * ms:.1f} ms (every thread): {m['cpp_cpu_ratio']:.0f}x "
+                     "(less load-dependent; an idle machine's wall ratio is at most cores x it)")
     lines.append(f"  per frame: decode {p['decode'] * ms:.1f} ms, prepare {p['prepare'] * ms:.1f} "
                  f"ms (reader thread), write {p['write'] * ms:.1f} ms (writer thread), kernels "
                  f"{p['kernel'] * ms:.1f} ms, host {p['host'] * ms:.1f} ms (main thread), "
