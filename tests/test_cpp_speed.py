@@ -70,3 +70,38 @@ def test_no_source_is_a_clear_error(tmp_path):
     p = subprocess.run([sys.executable, str(SCRIPT), "--source", str(tmp_path)],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode != 0 and "no src/*.cpp" in p.stderr
+
+
+FRAME_COSTS = ROOT / "scripts" / "frame_costs.py"
+
+
+def test_frame_costs_times_the_cpp_beside_quieten(tmp_path):
+    """frame_costs.py --cpp: each round runs the C++ (a stand-in that exits at once) and both
+    quieten runs on RGB-only frames (as the Cornell sequence's: OIDN is skipped, with a line)
+    and reports the C++'s seconds over quieten's marginal ones, wall and CPU."""
+    if shutil.which("g++") is None:
+        pytest.skip("no g++ on this machine")
+    from quieten import exr
+    source = tmp_path / "src_checkout"
+    (source / "src").mkdir(parents=True)
+    (source / "include").mkdir()
+    (source / "src" / "Main.cpp").write_text("int main() { return 0; }\n")
+    rng = np.random.default_rng(0)
+    (tmp_path / "in").mkdir()
+    for f in range(3):
+        planes = {c: rng.gamma(4.0, 0.1, (9, 13)).astype(np.float16) for c in "RGB"}
+        exr.write_exr_atomic(exr.in_memory(planes), tmp_path / "in" / f"c.{f:04d}.exr")
+    out = tmp_path / "costs.json"
+    p = subprocess.run([sys.executable, str(FRAME_COSTS), "--cpp", str(source), "--input",
+                        str(tmp_path / "in" / "c.####.exr"), "--frames", "3", "--rounds", "2",
+                        "--json", str(out)], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr
+    rep = json.loads(out.read_text())
+    assert "OIDN not timed" in p.stderr and rep["median"]["oidn"] is None
+    assert [r["cpp"] > 0 for r in rep["rounds"]] == [True, True]
+    assert all(r["cpp_cpu"] >= 0 for r in rep["rounds"])
+    m = rep["median"]
+    assert m["cpp_flags"] == "-O2" and m["cpp_ratio"] > 0
+    assert m["cpp_ratio"] == pytest.approx(np.median([r["cpp"] / r["marginal"]
+                                                      for r in rep["rounds"]]))
+    assert "x quieten's marginal time" in p.stdout and "radius 2 (5 samples)" in p.stdout
