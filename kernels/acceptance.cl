@@ -147,9 +147,14 @@ inline floatN sw_half_min(floatN sh, floatN nh, floatN sv, floatN nv)
     return select((floatN)(0.0f), r, lanes_finite(r));
 }
 
-/* ---- the prep planes, (NPREP, H, W) float32. Their order and counts are the host's
- * (quieten.stages.acceptance.PREP_PLANES), which passes each name's first plane as the build
- * define P_<name>; plane P_DZ + j is DZ's for non-centre sample j:
+/* The prep and row planes' element (p, yy, 0): planes PS floats apart (PS >= H W, the host's
+ * quieten.stages.acceptance.scratch_stride), so that a pixel's planes do not share cache sets
+ * where H W is a multiple of 1024 (512 x 512, 1080p). */
+#define SPIX(p, yy, PS, W) ((size_t)(p) * (size_t)(PS) + (size_t)(yy) * (size_t)(W))
+
+/* ---- the prep planes, (NPREP, PS) float32 (rows W floats apart). Their order and counts are
+ * the host's (quieten.stages.acceptance.PREP_PLANES), which passes each name's first plane
+ * as the build define P_<name>; plane P_DZ + j is DZ's for non-centre sample j:
  * for each slot s != r, j = s - (s > r):
  *   DZ  d = Y_s - Y_r where both are usable, else 0
  *   MF  1 where both are usable, else 0
@@ -166,12 +171,12 @@ typedef char nprep_ends_with_the_vz_planes[(NPREP == P_VZ + NCW) ? 1 : -1];
 
 __kernel void acceptance_prep(__global const float *samples, __global const float *luma,
                               __global const uchar *luma_ok, __global float *prep, const int H,
-                              const int W)
+                              const int W, const int PS)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
     const int r = (NS - 1) / 2;
-#define SW_PLANE(p, yy) (prep + PIX(p, yy, 0, H, W))
+#define SW_PLANE(p, yy) (prep + SPIX(p, yy, PS, W))
     const intN ur = lanes_mask_or_zero(luma_ok + PIX(r, y, 0, H, W), x, W);
     const floatN yr = lanes_or_zero(luma + PIX(r, y, 0, H, W), x, W);
     for (int s = 0; s < NS; ++s) {
@@ -209,9 +214,9 @@ __kernel void acceptance_prep(__global const float *samples, __global const floa
 #undef SW_PLANE
 }
 
-/* ---- the row planes, (NROW, H, W) float32 (order, counts and the R_<name> defines: the host's
- * ROW_PLANES, as the prep planes): per pixel, over its box row x - BOX .. x + BOX (taps in dx
- * order, taps off the image 0), for each non-centre sample j:
+/* ---- the row planes, (NROW, PS) float32 as the prep planes (order, counts and the R_<name>
+ * defines: the host's ROW_PLANES, as the prep planes): per pixel, over its box row
+ * x - BOX .. x + BOX (taps in dx order, taps off the image 0), for each non-centre sample j:
  *   N, S     the sums of its MF and of its DZ prep planes
  *   E        the row's exponent: the power of two just above its largest |DZ| (sw_exp2_above)
  *            as a float, -inf where that is 0, +inf where not finite
@@ -249,8 +254,8 @@ inline floatN sw_pow2_between(floatN e, floatN emax)
 #define SW_ROW_SUM(LOAD, p, out)                                                               \
     {                                                                                          \
         floatN acc = (floatN)(0.0f);                                                           \
-        for (int dx = -BOX; dx <= BOX; ++dx) acc += LOAD(prep + PIX(p, y, 0, H, W), x + dx);   \
-        lanes_store(rows + PIX(out, y, 0, H, W), x, W, acc);                                   \
+        for (int dx = -BOX; dx <= BOX; ++dx) acc += LOAD(prep + SPIX(p, y, PS, W), x + dx);    \
+        lanes_store(rows + SPIX(out, y, PS, W), x, W, acc);                                    \
     }
 /* the exponent of plane pm's row maximum (of F(value)) into eout, and the sums of the squares of
  * the planes pa (and pb) over 2^exponent into qa (and qb) */
@@ -258,20 +263,20 @@ inline floatN sw_pow2_between(floatN e, floatN emax)
     {                                                                                          \
         floatN m = (floatN)(0.0f);                                                             \
         for (int dx = -BOX; dx <= BOX; ++dx)                                                   \
-            m = fmax(m, F(LOAD(prep + PIX(pm, y, 0, H, W), x + dx)));                          \
+            m = fmax(m, F(LOAD(prep + SPIX(pm, y, PS, W), x + dx)));                           \
         floatN sa, sb, qsa = (floatN)(0.0f), qsb = (floatN)(0.0f);                             \
         sw_inv_pow2(sw_exp2_above(m), &sa, &sb);                                               \
         for (int dx = -BOX; dx <= BOX; ++dx) {                                                 \
-            const floatN ea = (LOAD(prep + PIX(pa, y, 0, H, W), x + dx) * sa) * sb;            \
+            const floatN ea = (LOAD(prep + SPIX(pa, y, PS, W), x + dx) * sa) * sb;             \
             qsa += ea * ea;                                                                    \
             if (TWO) {                                                                         \
-                const floatN eb = (LOAD(prep + PIX(pb, y, 0, H, W), x + dx) * sa) * sb;        \
+                const floatN eb = (LOAD(prep + SPIX(pb, y, PS, W), x + dx) * sa) * sb;         \
                 qsb += eb * eb;                                                                \
             }                                                                                  \
         }                                                                                      \
-        lanes_store(rows + PIX(eout, y, 0, H, W), x, W, sw_exponent(m));                       \
-        lanes_store(rows + PIX(qa, y, 0, H, W), x, W, qsa);                                    \
-        if (TWO) lanes_store(rows + PIX(qb, y, 0, H, W), x, W, qsb);                           \
+        lanes_store(rows + SPIX(eout, y, PS, W), x, W, sw_exponent(m));                        \
+        lanes_store(rows + SPIX(qa, y, PS, W), x, W, qsa);                                     \
+        if (TWO) lanes_store(rows + SPIX(qb, y, PS, W), x, W, qsb);                            \
     }
 #define SW_SAME(v) (v)
 #define SW_ROWS(LOAD)                                                                          \
@@ -291,7 +296,7 @@ inline floatN sw_pow2_between(floatN e, floatN emax)
 #define SW_LOAD_OR_ZERO(p, xx) lanes_or_zero(p, xx, W)
 
 __kernel void acceptance_rows(__global const float *prep, __global float *rows, const int H,
-                              const int W)
+                              const int W, const int PS)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
@@ -407,16 +412,16 @@ SW_INLINE floatN sw_median(__global const float *luma, __global const uchar *lum
 }
 
 /* Row plane p at (x, yy). */
-SW_INLINE floatN sw_row_tap(__global const float *rows, int p, int yy, int H, int W, int x,
+SW_INLINE floatN sw_row_tap(__global const float *rows, int p, int yy, int PS, int W, int x,
                             int inside)
 {
-    return sw_load(rows + PIX(p, yy, 0, H, W), x, W, inside);
+    return sw_load(rows + SPIX(p, yy, PS, W), x, W, inside);
 }
 
 /* The box sums of the squares of the centre's neighbour Y differences tap by tap, as the rule
  * states (scale 1): for lanes whose largest difference is not finite (rare). */
-SW_INLINE void sw_pair_squares_by_tap(__global const float *prep, int H, int W, int x, int y,
-                                      int inside, floatN *th, floatN *tv)
+SW_INLINE void sw_pair_squares_by_tap(__global const float *prep, int H, int W, int PS, int x,
+                                      int y, int inside, floatN *th, floatN *tv)
 {
     *th = *tv = (floatN)(0.0f);
     for (int dy = -BOX; dy <= BOX; ++dy) {
@@ -424,8 +429,8 @@ SW_INLINE void sw_pair_squares_by_tap(__global const float *prep, int H, int W, 
         if (yy < 0 || yy >= H) continue;
         for (int dx = -BOX; dx <= BOX; ++dx) {
             const int xx = x + dx;
-            const floatN eh = sw_load(prep + PIX(P_DH, yy, 0, H, W), xx, W, inside);
-            const floatN ev = sw_load(prep + PIX(P_DV, yy, 0, H, W), xx, W, inside);
+            const floatN eh = sw_load(prep + SPIX(P_DH, yy, PS, W), xx, W, inside);
+            const floatN ev = sw_load(prep + SPIX(P_DV, yy, PS, W), xx, W, inside);
             *th += eh * eh;
             *tv += ev * ev;
         }
@@ -439,7 +444,7 @@ SW_INLINE void sw_pair_squares_by_tap(__global const float *prep, int H, int W, 
  * powers of two. Returns the noise level of the centre's luminance (for the structure test),
  * scaled by 2^(-2 *nexp). */
 SW_INLINE floatN sw_pair_sums(__global const float *prep, __global const float *rows, int H,
-                              int W, int x, int y, int inside, floatN *nh, floatN *nv,
+                              int W, int PS, int x, int y, int inside, floatN *nh, floatN *nv,
                               floatN *shc, floatN *svc, intN *nexp)
 {
     floatN eymax = (floatN)(-INFINITY);
@@ -449,13 +454,13 @@ SW_INLINE floatN sw_pair_sums(__global const float *prep, __global const float *
     for (int dy = -BOX; dy <= BOX; ++dy) {
         const int yy = y + dy;
         if (yy < 0 || yy >= H) continue;
-        *nh += sw_row_tap(rows, R_UH, yy, H, W, x, inside);
-        *nv += sw_row_tap(rows, R_UV, yy, H, W, x, inside);
-        eymax = fmax(eymax, sw_row_tap(rows, R_EY, yy, H, W, x, inside));
+        *nh += sw_row_tap(rows, R_UH, yy, PS, W, x, inside);
+        *nv += sw_row_tap(rows, R_UV, yy, PS, W, x, inside);
+        eymax = fmax(eymax, sw_row_tap(rows, R_EY, yy, PS, W, x, inside));
 #pragma unroll
         for (int c = 0; c < NCW; ++c) {
-            shc[c] += sw_row_tap(rows, R_HZ + c, yy, H, W, x, inside);
-            svc[c] += sw_row_tap(rows, R_VZ + c, yy, H, W, x, inside);
+            shc[c] += sw_row_tap(rows, R_HZ + c, yy, PS, W, x, inside);
+            svc[c] += sw_row_tap(rows, R_VZ + c, yy, PS, W, x, inside);
         }
     }
     const intN ey_finite = eymax < INFINITY;
@@ -464,13 +469,13 @@ SW_INLINE floatN sw_pair_sums(__global const float *prep, __global const float *
     for (int dy = -BOX; dy <= BOX; ++dy) {
         const int yy = y + dy;
         if (yy < 0 || yy >= H) continue;
-        const floatN f = sw_pow2_between(sw_row_tap(rows, R_EY, yy, H, W, x, inside), eymax);
-        shy += sw_row_tap(rows, R_QH, yy, H, W, x, inside) * f;
-        svy += sw_row_tap(rows, R_QV, yy, H, W, x, inside) * f;
+        const floatN f = sw_pow2_between(sw_row_tap(rows, R_EY, yy, PS, W, x, inside), eymax);
+        shy += sw_row_tap(rows, R_QH, yy, PS, W, x, inside) * f;
+        svy += sw_row_tap(rows, R_QV, yy, PS, W, x, inside) * f;
     }
     if (lanes_any(ey_finite == 0)) {
         floatN th, tv;
-        sw_pair_squares_by_tap(prep, H, W, x, y, inside, &th, &tv);
+        sw_pair_squares_by_tap(prep, H, W, PS, x, y, inside, &th, &tv);
         shy = select(th, shy, ey_finite);
         svy = select(tv, svy, ey_finite);
     }
@@ -479,17 +484,17 @@ SW_INLINE floatN sw_pair_sums(__global const float *prep, __global const float *
 
 /* Count *n, sum *sd and largest row exponent *emax of d = Y_s - Y_r (non-centre sample j) over
  * each lane's box, from the row sums (d = 0 where not both usable: adds nothing). */
-SW_INLINE void sw_box_of_sample(__global const float *rows, int H, int W, int x, int y,
-                                int inside, int j, floatN *n, floatN *sd, floatN *emax)
+SW_INLINE void sw_box_of_sample(__global const float *rows, int H, int W, int PS, int x,
+                                int y, int inside, int j, floatN *n, floatN *sd, floatN *emax)
 {
     *n = *sd = (floatN)(0.0f);
     *emax = (floatN)(-INFINITY);
     for (int dy = -BOX; dy <= BOX; ++dy) {
         const int yy = y + dy;
         if (yy < 0 || yy >= H) continue;
-        *n += sw_row_tap(rows, R_N + j, yy, H, W, x, inside);
-        *sd += sw_row_tap(rows, R_S + j, yy, H, W, x, inside);
-        *emax = fmax(*emax, sw_row_tap(rows, R_E + j, yy, H, W, x, inside));
+        *n += sw_row_tap(rows, R_N + j, yy, PS, W, x, inside);
+        *sd += sw_row_tap(rows, R_S + j, yy, PS, W, x, inside);
+        *emax = fmax(*emax, sw_row_tap(rows, R_E + j, yy, PS, W, x, inside));
     }
 }
 
@@ -498,15 +503,15 @@ SW_INLINE void sw_box_of_sample(__global const float *rows, int H, int W, int x,
  * registration weight where HAS_REG (foot: the footprint); 0 where not usable. */
 SW_INLINE floatN sw_sample_weight(__global const float *luma, __global const uchar *luma_ok,
                                   __global const float *score, __global const float *rows,
-                                  int H, int W, int x, int y, int inside, int s, floatN ym,
-                                  floatN nvy, intN nexp, float kappa, floatN foot)
+                                  int H, int W, int PS, int x, int y, int inside, int s,
+                                  floatN ym, floatN nvy, intN nexp, float kappa, floatN foot)
 {
     const int r = (NS - 1) / 2, j = s - (s > r);
     const float k2 = kappa * kappa;
     const intN us = sw_mask(luma_ok + PIX(s, y, 0, H, W), x, W, inside);
     const floatN ys = sw_load(luma + PIX(s, y, 0, H, W), x, W, inside);
     floatN n, sd, emax;
-    sw_box_of_sample(rows, H, W, x, y, inside, j, &n, &sd, &emax);
+    sw_box_of_sample(rows, H, W, PS, x, y, inside, j, &n, &sd, &emax);
     /* Scaled squares: d, its box mean m and e are divided by 2^sexp, the power of two just
      * above the box's largest |d|, before squaring, so that denormal-sized differences do not
      * underflow to var = 0 (z2 = INFINITY: every sample rejected) and huge ones do not
@@ -523,8 +528,8 @@ SW_INLINE floatN sw_sample_weight(__global const float *luma, __global const uch
     for (int dy = -BOX; dy <= BOX; ++dy) {
         const int yy = y + dy;
         if (yy < 0 || yy >= H) continue;
-        q2 += sw_row_tap(rows, R_Q + j, yy, H, W, x, inside) *
-              sw_pow2_between(sw_row_tap(rows, R_E + j, yy, H, W, x, inside), emax);
+        q2 += sw_row_tap(rows, R_Q + j, yy, PS, W, x, inside) *
+              sw_pow2_between(sw_row_tap(rows, R_E + j, yy, PS, W, x, inside), emax);
     }
     /* the squared deviations from the box mean: sum of d^2 less n m^2 (its cancellation costs
      * relative eps (n + n m^2 / var), small where a weight is not ~0) */
@@ -556,7 +561,7 @@ SW_INLINE void acceptance_item(__global const float *samples, __global const flo
                                __global float *conf, __global const float *luma,
                                __global const uchar *luma_ok, __global const float *prep,
                                __global const float *rows, const int H, const int W,
-                               const int CI, const int s0, const float kappa,
+                               const int PS, const int CI, const int s0, const float kappa,
                                const float luma_scale, const int x, const int y,
                                const int inside)
 {
@@ -571,7 +576,8 @@ SW_INLINE void acceptance_item(__global const float *samples, __global const flo
 #endif
     floatN nh, nv, shc[NCW], svc[NCW];
     intN nexp;
-    const floatN nvy = sw_pair_sums(prep, rows, H, W, x, y, inside, &nh, &nv, shc, svc, &nexp);
+    const floatN nvy = sw_pair_sums(prep, rows, H, W, PS, x, y, inside, &nh, &nv, shc, svc,
+                                    &nexp);
     floatN keep = (floatN)(1.0f);
 #if HAS_SEEN
     /* the vectors follow the glass's surface, not what is seen through it: a share t seen
@@ -582,8 +588,8 @@ SW_INLINE void acceptance_item(__global const float *samples, __global const flo
     floatN s1w = (floatN)(0.0f), s2w = (floatN)(0.0f);
     for (int s = 0; s < NS; ++s) {
         const floatN w = s == r ? select((floatN)(0.0f), (floatN)(1.0f), centre_ok)
-            : keep * sw_sample_weight(luma, luma_ok, score, rows, H, W, x, y, inside, s, ym, nvy,
-                                      nexp, kappa, foot);
+            : keep * sw_sample_weight(luma, luma_ok, score, rows, H, W, PS, x, y, inside, s, ym,
+                                      nvy, nexp, kappa, foot);
         lanes_store(weights + PIX(s, y, 0, H, W), x, W, w);
         s1w += w;
         s2w += w * w;
@@ -607,7 +613,7 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
                          __global float *noise_var, __global float *conf,
                          __global const float *luma, __global const uchar *luma_ok,
                          __global const float *prep, __global const float *rows,
-                         const int H, const int W, const int CI, const int s0,
+                         const int H, const int W, const int PS, const int CI, const int s0,
                          const float kappa, __global const int *luma_max)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
@@ -618,8 +624,8 @@ __kernel void acceptance(__global const float *samples, __global const uchar *va
      * work-items), else 0 off the row */
     if (x - BOX >= 0 && x + VW - 1 + BOX < W)
         acceptance_item(samples, score, ident, seen, weights, centre, noise_var, conf, luma,
-                        luma_ok, prep, rows, H, W, CI, s0, kappa, ls, x, y, 1);
+                        luma_ok, prep, rows, H, W, PS, CI, s0, kappa, ls, x, y, 1);
     else
         acceptance_item(samples, score, ident, seen, weights, centre, noise_var, conf, luma,
-                        luma_ok, prep, rows, H, W, CI, s0, kappa, ls, x, y, 0);
+                        luma_ok, prep, rows, H, W, PS, CI, s0, kappa, ls, x, y, 0);
 }

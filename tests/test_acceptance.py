@@ -410,3 +410,35 @@ def test_values_up_to_flt_max_finite_and_bounded(any_device):
         assert np.all(np.isfinite(a))
     assert np.all((kw >= 0) & (kw <= 1))
     assert huge[0] <= kc[0, 3, 4] <= huge[2]
+
+
+def test_scratch_stride_moves_only_planes_that_would_alias():
+    """scratch_stride: at least H W; H W itself where the planes do not nearly alias (1080p,
+    odd and small sizes: the layout and allocation as before), else far from a multiple of the
+    period (512 x 512)."""
+    from quieten.stages import acceptance as qa
+    P, G = qa.STRIDE_PERIOD, qa.STRIDE_GUARD
+    for H, W in ((1080, 1920), (509, 509), (180, 320), (1, 1), (1, P - 1), (2160, 3840)):
+        assert qa.scratch_stride(H, W) == H * W, (H, W)
+    for H, W in ((512, 512), (128, 128), (1, P), (1, P + G - 1), (1, 2 * P - G + 1),
+                 (1024, 1024)):
+        n = qa.scratch_stride(H, W)
+        assert n > H * W and min(n % P, P - n % P) >= G, (H, W, n)
+        assert n % 16 == (H * W) % 16   # rows keep their alignment to a cache line
+
+
+@pytest.mark.parametrize("H, W", [(128, 128), (64, 257)])
+def test_scratch_stride_changes_no_bit(device, monkeypatch, H, W):
+    """The padded stride (both sizes lie near a multiple of the period) and another one give the
+    same bits, only addresses move: H W itself at 128 x 128, an odd stride at 64 x 257."""
+    from quieten.stages import acceptance as qa
+    assert qa.scratch_stride(H, W) > H * W
+    rng = np.random.default_rng(5)
+    x = rng.lognormal(0.0, 1.0, (5, 3, H, W)).astype(np.float32)
+    x[:, :, ::7, ::5] = 0.0                                  # zeros read as missing
+    valid = (rng.random((5, H, W)) > 0.1).astype(np.uint8)
+    padded = Acceptance(device).run(x, valid)
+    monkeypatch.setattr(qa, "scratch_stride", lambda h, w: h * w + 3 * (w % 2))
+    plain = Acceptance(device).run(x, valid)
+    for a, b in zip(padded, plain):
+        np.testing.assert_array_equal(a.view(np.uint32), b.view(np.uint32))

@@ -39,12 +39,28 @@ ROW_PLANES = (("N", "sample"), ("S", "sample"), ("E", "sample"), ("Q", "sample")
 # table (tests/test_acceptance.py reads it against the kernel source).
 ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "luma_max", "H", "W"),
         "acceptance_luma_scale": ("luma", "luma_max", "H", "W"),
-        "acceptance_prep": ("samples", "luma", "luma_ok", "prep", "H", "W"),
-        "acceptance_rows": ("prep", "rows", "H", "W"),
+        "acceptance_prep": ("samples", "luma", "luma_ok", "prep", "H", "W", "PS"),
+        "acceptance_rows": ("prep", "rows", "H", "W", "PS"),
         "acceptance": ("samples", "valid", "score", "ident", "seen", "weights", "centre",
                        "noise_var",
-                       "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "CI", "s0",
+                       "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "PS", "CI", "s0",
                        "kappa", "luma_max")}
+# The prep and row planes' stride (kernels/acceptance.cl SPIX): H W floats, moved by half an L2
+# set period and one cache line where H W lies within STRIDE_GUARD floats of a multiple of
+# STRIDE_PERIOD (64 KiB, this machine's L2 size over its ways): there a pixel's planes fell into
+# one L2 set (512 x 512: kernel acceptance took 1.4x the time; docs/studies.md).
+STRIDE_PERIOD = 16384
+STRIDE_GUARD = 1024
+
+
+def scratch_stride(H: int, W: int) -> int:
+    """Floats from one prep or row plane to the next: H W unless planes of STRIDE_PERIOD floats
+    or more would nearly alias (above), then H W + STRIDE_PERIOD / 2 + 16."""
+    n = int(H) * int(W)
+    r = n % STRIDE_PERIOD
+    if n >= STRIDE_PERIOD and min(r, STRIDE_PERIOD - r) < STRIDE_GUARD:
+        return n + STRIDE_PERIOD // 2 + 16
+    return n
 
 
 def plane_layout(table, S: int, C: int) -> tuple[dict[str, int], int]:
@@ -165,13 +181,14 @@ class Acceptance:
         k = self._kernels(S, C, reg, cw, seen is not None)
         luma, luma_ok = self._luma(S * H * W)
         nw = C if cw is None else int(cw)
-        prep, rows = self._prep_buffers(self.prep_planes(S, nw) * H * W,
-                                        self.row_planes(S, nw) * H * W)
+        PS = scratch_stride(H, W)
+        prep, rows = self._prep_buffers(self.prep_planes(S, nw) * PS, self.row_planes(S, nw) * PS)
         value = dict(samples=samples, valid=valid, score=score if reg else self._dummy,
                      ident=ident if reg else self._dummy,
                      seen=self._dummy if seen is None else seen, weights=weights, centre=centre,
                      noise_var=noise_var, conf=conf, luma=luma, luma_ok=luma_ok, prep=prep,
-                     rows=rows, H=np.int32(H), W=np.int32(W), CI=np.int32(max(CI, 1)),
+                     rows=rows, H=np.int32(H), W=np.int32(W), PS=np.int32(PS),
+                     CI=np.int32(max(CI, 1)),
                      s0=np.int32(ident_slot), kappa=np.float32(self.kappa),
                      luma_max=self._luma_max)
         for name, args in ARGS.items():
