@@ -148,8 +148,8 @@ inline floatN sw_half_min(floatN sh, floatN nh, floatN sv, floatN nv)
 }
 
 /* The prep and row planes' element (p, yy, 0): planes PS floats apart (PS >= H W, the host's
- * quieten.stages.acceptance.scratch_stride), so that a pixel's planes do not share cache sets
- * where H W is a multiple of 1024 (512 x 512, 1080p). */
+ * quieten.stages.acceptance.scratch_stride), so that a pixel's planes do not share one L2 set
+ * where H W is near a multiple of 64 KiB (512 x 512). */
 #define SPIX(p, yy, PS, W) ((size_t)(p) * (size_t)(PS) + (size_t)(yy) * (size_t)(W))
 
 /* ---- the prep planes, (NPREP, PS) float32 (rows W floats apart). Their order and counts are

@@ -414,23 +414,27 @@ def test_values_up_to_flt_max_finite_and_bounded(any_device):
 
 def test_scratch_stride_moves_only_planes_that_would_alias():
     """scratch_stride: at least H W; H W itself where the planes do not nearly alias (1080p,
-    odd and small sizes: the layout and allocation as before), else far from a multiple of the
-    period (512 x 512)."""
+    4K, odd and small sizes: the layout and allocation as before), else far from a multiple of
+    the period (512 x 512); needs counts the padding (the run's budget is per pixel)."""
     from quieten.stages import acceptance as qa
-    P, G = qa.STRIDE_PERIOD, qa.STRIDE_GUARD
-    for H, W in ((1080, 1920), (509, 509), (180, 320), (1, 1), (1, P - 1), (2160, 3840)):
+    P, G, M = qa.STRIDE_PERIOD, qa.STRIDE_GUARD, qa.STRIDE_MIN
+    for H, W in ((1080, 1920), (509, 509), (180, 320), (1, 1), (128, 128), (2160, 3840),
+                 (1, M - 1)):
         assert qa.scratch_stride(H, W) == H * W, (H, W)
-    for H, W in ((512, 512), (128, 128), (1, P), (1, P + G - 1), (1, 2 * P - G + 1),
-                 (1024, 1024)):
+    for H, W in ((512, 512), (1, M), (1, M + G - 1), (1, 2 * M - G + 1), (1024, 1024)):
         n = qa.scratch_stride(H, W)
         assert n > H * W and min(n % P, P - n % P) >= G, (H, W, n)
         assert n % 16 == (H * W) % 16   # rows keep their alignment to a cache line
+    planes = qa.Acceptance.prep_planes(5, 3) + qa.Acceptance.row_planes(5, 3)
+    for H, W in ((512, 512), (1, M), (256, 1025)):
+        padding = 4 * planes * (qa.scratch_stride(H, W) - H * W)
+        assert 0 < padding <= qa.padding_bytes_per_pixel(planes) * H * W, (H, W)
 
 
-@pytest.mark.parametrize("H, W", [(128, 128), (64, 257)])
+@pytest.mark.parametrize("H, W", [(256, 1024), (256, 1025)])
 def test_scratch_stride_changes_no_bit(device, monkeypatch, H, W):
     """The padded stride (both sizes lie near a multiple of the period) and another one give the
-    same bits, only addresses move: H W itself at 128 x 128, an odd stride at 64 x 257."""
+    same bits, only addresses move: H W itself at 256 x 1024, an odd stride at 256 x 1025."""
     from quieten.stages import acceptance as qa
     assert qa.scratch_stride(H, W) > H * W
     rng = np.random.default_rng(5)

@@ -46,21 +46,30 @@ ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "luma_max", "
                        "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "PS", "CI", "s0",
                        "kappa", "luma_max")}
 # The prep and row planes' stride (kernels/acceptance.cl SPIX): H W floats, moved by half an L2
-# set period and one cache line where H W lies within STRIDE_GUARD floats of a multiple of
-# STRIDE_PERIOD (64 KiB, this machine's L2 size over its ways): there a pixel's planes fell into
-# one L2 set (512 x 512: kernel acceptance took 1.4x the time; docs/studies.md).
+# set period and one cache line where planes of STRIDE_MIN floats or more lie within
+# STRIDE_GUARD floats of a multiple of STRIDE_PERIOD (64 KiB, this machine's L2 size over its
+# ways): there a pixel's planes fell into one L2 set (512 x 512: acceptance's kernels took
+# 1.13-1.17x the time; docs/studies.md). From STRIDE_MIN up the padding is at most
+# PADDING_BYTES_PER_PIXEL a pixel, which needs counts (quieten.shot.ring's budget is per pixel).
 STRIDE_PERIOD = 16384
 STRIDE_GUARD = 1024
+STRIDE_MIN = 1 << 18
+STRIDE_PAD = STRIDE_PERIOD // 2 + 16
 
 
 def scratch_stride(H: int, W: int) -> int:
-    """Floats from one prep or row plane to the next: H W unless planes of STRIDE_PERIOD floats
-    or more would nearly alias (above), then H W + STRIDE_PERIOD / 2 + 16."""
+    """Floats from one prep or row plane to the next: H W unless planes of STRIDE_MIN floats
+    or more would nearly alias (above), then H W + STRIDE_PAD."""
     n = int(H) * int(W)
     r = n % STRIDE_PERIOD
-    if n >= STRIDE_PERIOD and min(r, STRIDE_PERIOD - r) < STRIDE_GUARD:
-        return n + STRIDE_PERIOD // 2 + 16
+    if n >= STRIDE_MIN and min(r, STRIDE_PERIOD - r) < STRIDE_GUARD:
+        return n + STRIDE_PAD
     return n
+
+
+def padding_bytes_per_pixel(planes: int) -> int:
+    """The most bytes a pixel that ``planes`` planes strided by scratch_stride add."""
+    return -(-4 * int(planes) * STRIDE_PAD // STRIDE_MIN)
 
 
 def plane_layout(table, S: int, C: int) -> tuple[dict[str, int], int]:
@@ -158,13 +167,12 @@ class Acceptance:
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         """Scores and weights (S float32 each), centre and noise variance (C each), confidence,
         the luminance pre-pass (S float32 + S bytes), the box terms (prep_planes float32) and
-        their row sums (row_planes float32);
+        their row sums (row_planes float32), with their strides' padding (scratch_stride);
         its box statistics reach BOX + 1 rows."""
         S, C = 2 * p.settings.radius + 1, len(p.channels)
-        return Needs(S * 4 * 2 + C * 4 * 2 + 4 + S * 5
-                     + 4 * Acceptance.prep_planes(S, p.weighting)
-                     + 4 * Acceptance.row_planes(S, p.weighting),
-                     BOX + 1)
+        scratch = Acceptance.prep_planes(S, p.weighting) + Acceptance.row_planes(S, p.weighting)
+        return Needs(S * 4 * 2 + C * 4 * 2 + 4 + S * 5 + 4 * scratch
+                     + padding_bytes_per_pixel(scratch), BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
                 score=None, ident=None, ident_slot: int = 0, CI: int = 0, wait_for=None,
