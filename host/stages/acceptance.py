@@ -49,8 +49,8 @@ ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "luma_max", "
 # set period and one cache line where planes of STRIDE_MIN floats or more lie within
 # STRIDE_GUARD floats of a multiple of STRIDE_PERIOD (64 KiB, this machine's L2 size over its
 # ways): there a pixel's planes fell into one L2 set (512 x 512: acceptance's kernels took
-# 1.13-1.17x the time; docs/studies.md). From STRIDE_MIN up the padding is at most
-# PADDING_BYTES_PER_PIXEL a pixel, which needs counts (quieten.shot.ring's budget is per pixel).
+# 1.13-1.17x the time; docs/studies.md). Planes of STRIDE_MIN floats or more keep the padding
+# under padding_bytes_per_pixel, which needs counts (quieten.shot.ring's budget is per pixel).
 STRIDE_PERIOD = 16384
 STRIDE_GUARD = 1024
 STRIDE_MIN = 1 << 18
@@ -68,7 +68,7 @@ def scratch_stride(H: int, W: int) -> int:
 
 
 def padding_bytes_per_pixel(planes: int) -> int:
-    """The most bytes a pixel that ``planes`` planes strided by scratch_stride add."""
+    """The most bytes a pixel that scratch_stride's padding of ``planes`` planes adds."""
     return -(-4 * int(planes) * STRIDE_PAD // STRIDE_MIN)
 
 
