@@ -121,14 +121,18 @@ NLM_INLINE int nlm_in_window(int dy, int dx, int R) { return dx * dx + dy * dy <
 #define NLM_PLAIN 0
 #define NLM_CLAMPED 1
 #define NLM_CLAMPED_TWICE 2
+/* Lanes on the row read clamp(xs + l + dx), lanes_clamped's (a plain load where those lie on
+ * the row); lanes off it the end pixel's offset, one value each end. */
 NLM_INLINE floatN nlm_offset_clamped(__global const float *p, int xs, int dx, int W)
 {
 #if VW == 1
     return p[clamp_index(clamp_index(xs, W) + dx, W)];
 #else
-    float v[VW];
-    for (int l = 0; l < VW; ++l) v[l] = p[clamp_index(clamp_index(xs + l, W) + dx, W)];
-    return vloadN(0, v);
+    floatN v = lanes_clamped(p, xs + dx, W);
+    const intN lane = lanes_iota();
+    if (xs < 0) v = select(v, (floatN)(p[clamp_index(dx, W)]), xs + lane < 0);
+    if (xs + VW - 1 >= W) v = select(v, (floatN)(p[clamp_index(W - 1 + dx, W)]), xs + lane >= W);
+    return v;
 #endif
 }
 NLM_INLINE floatN nlm_load(__global const float *p, int x, int dx, int mode, int W)
