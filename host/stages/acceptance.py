@@ -39,14 +39,39 @@ ROW_PLANES = (("N", "sample"), ("S", "sample"), ("E", "sample"), ("Q", "sample")
 # table (tests/test_acceptance.py reads it against the kernel source).
 ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "luma_max", "H", "W"),
         "acceptance_luma_scale": ("luma", "luma_max", "H", "W"),
-        "acceptance_prep": ("samples", "luma", "luma_ok", "prep", "H", "W"),
-        "acceptance_rows": ("prep", "rows", "H", "W"),
+        "acceptance_prep": ("samples", "luma", "luma_ok", "prep", "H", "W", "PS"),
+        "acceptance_rows": ("prep", "rows", "H", "W", "PS"),
         "acceptance": ("samples", "valid", "score", "ident", "seen", "weights", "centre",
                        "noise_var",
-                       "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "CI", "s0",
+                       "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "PS", "CI", "s0",
                        "kappa", "luma_max"),
         "acceptance_joint_luma": ("samples", "joint_in", "aov", "H", "W"),
         "acceptance_joint": ("weights", "aux", "conf", "H", "W")}
+# The prep and row planes' stride (kernels/acceptance.cl SPIX): H W floats, moved by half an L2
+# set period and one cache line where planes of STRIDE_MIN floats or more lie within
+# STRIDE_GUARD floats of a multiple of STRIDE_PERIOD (64 KiB, this machine's L2 size over its
+# ways): there a pixel's planes fell into one L2 set (512 x 512: acceptance's kernels took
+# 1.13-1.17x the time; docs/studies.md). Planes of STRIDE_MIN floats or more keep the padding
+# under padding_bytes_per_pixel, which needs counts (quieten.shot.ring's budget is per pixel).
+STRIDE_PERIOD = 16384
+STRIDE_GUARD = 1024
+STRIDE_MIN = 1 << 18
+STRIDE_PAD = STRIDE_PERIOD // 2 + 16
+
+
+def scratch_stride(H: int, W: int) -> int:
+    """Floats from one prep or row plane to the next: H W unless planes of STRIDE_MIN floats
+    or more would nearly alias (above), then H W + STRIDE_PAD."""
+    n = int(H) * int(W)
+    r = n % STRIDE_PERIOD
+    if n >= STRIDE_MIN and min(r, STRIDE_PERIOD - r) < STRIDE_GUARD:
+        return n + STRIDE_PAD
+    return n
+
+
+def padding_bytes_per_pixel(planes: int) -> int:
+    """The most bytes a pixel that scratch_stride's padding of ``planes`` planes adds."""
+    return -(-4 * int(planes) * STRIDE_PAD // STRIDE_MIN)
 
 
 def plane_layout(table, S: int, C: int) -> tuple[dict[str, int], int]:
@@ -145,15 +170,17 @@ class Acceptance:
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         """Scores and weights (S float32 each), centre and noise variance (C each), confidence,
         the luminance pre-pass (S float32 + S bytes), the box terms (prep_planes float32) and
-        their row sums (row_planes float32); with --aov-accept joint the same again for one
-        AOV's test channel (:meth:`enqueue_joint`: one channel) and that channel (S float32);
-        its box statistics reach BOX + 1 rows."""
+        their row sums (row_planes float32), with their strides' padding (scratch_stride);
+        with --aov-accept joint the same again for one AOV's test channel (:meth:`enqueue_joint`:
+        one channel) and that channel (S float32); its box statistics reach BOX + 1 rows."""
         S, C = 2 * p.settings.radius + 1, len(p.channels)
-        own = (S * 4 * 2 + C * 4 * 2 + 4 + S * 5 + 4 * Acceptance.prep_planes(S, p.weighting)
-               + 4 * Acceptance.row_planes(S, p.weighting))
+        scratch = Acceptance.prep_planes(S, p.weighting) + Acceptance.row_planes(S, p.weighting)
+        own = (S * 4 * 2 + C * 4 * 2 + 4 + S * 5 + 4 * scratch
+               + padding_bytes_per_pixel(scratch))
         if p.aov_map and p.settings.aov_accept == "joint":   # one AOV's copy and acceptance
-            own += (S * 4 + S * 4 + 4 * 2 + 4 + S * 5
-                    + 4 * Acceptance.prep_planes(S, 1) + 4 * Acceptance.row_planes(S, 1))
+            aov = Acceptance.prep_planes(S, 1) + Acceptance.row_planes(S, 1)
+            own += (S * 4 + S * 4 + 4 * 2 + 4 + S * 5 + 4 * aov
+                    + padding_bytes_per_pixel(aov))
         return Needs(own, BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
@@ -171,13 +198,14 @@ class Acceptance:
         k = self._kernels(S, C, reg, cw, seen is not None)
         luma, luma_ok = self._luma(S * H * W)
         nw = C if cw is None else int(cw)
-        prep, rows = self._prep_buffers(self.prep_planes(S, nw) * H * W,
-                                        self.row_planes(S, nw) * H * W)
+        PS = scratch_stride(H, W)
+        prep, rows = self._prep_buffers(self.prep_planes(S, nw) * PS, self.row_planes(S, nw) * PS)
         value = dict(samples=samples, valid=valid, score=score if reg else self._dummy,
                      ident=ident if reg else self._dummy,
                      seen=self._dummy if seen is None else seen, weights=weights, centre=centre,
                      noise_var=noise_var, conf=conf, luma=luma, luma_ok=luma_ok, prep=prep,
-                     rows=rows, H=np.int32(H), W=np.int32(W), CI=np.int32(max(CI, 1)),
+                     rows=rows, H=np.int32(H), W=np.int32(W), PS=np.int32(PS),
+                     CI=np.int32(max(CI, 1)),
                      s0=np.int32(ident_slot), kappa=np.float32(self.kappa),
                      luma_max=self._luma_max, aux=self._dummy, joint_in=self._dummy,
                      aov=np.int32(0))
