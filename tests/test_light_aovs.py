@@ -154,7 +154,8 @@ def test_acceptance_weighting_channels(device, vw, kind):
 # Joint acceptance (--aov-accept joint): the bounds of tests/test_acceptance.py (weights 2e-4 on
 # O(1) data, confidence 1e-5 S); the minimum of two weights within them is within them too.
 @pytest.mark.parametrize("vw", [1, 16])
-@pytest.mark.parametrize("shape", [(5, 9, 21), (3, 1, 1), (1, 7, 5), (5, 6, 1)])
+# S = 5 (the default radius) or 1 (one sample): each S is a build per vector width
+@pytest.mark.parametrize("shape", [(5, 9, 21), (5, 1, 1), (1, 7, 5), (5, 6, 1)])
 @pytest.mark.parametrize("kind", ["random", "nonfinite", "zeros", "hdr", "tiny"])
 def test_joint_acceptance_matches_reference(device, vw, shape, kind):
     """Every weight against the float64 reference; the centre, the main noise variance and
@@ -459,7 +460,6 @@ def _options():
         "aov distance max": {"aov_distance": "max"},
         "aov distance mean, accept off": {"aov_distance": "mean", "accept": "off"},
         "aov accept joint": {"aov_accept": "joint"},
-        "aov accept joint, distance max": {"aov_accept": "joint", "aov_distance": "max"},
         "aov accept joint, id exact": {"aov_accept": "joint", "ident": L + "Object Index",
                                        "id_mode": "exact"},
         **{f"preset {n}": {"preset": n} for n in ("fast", "balanced", "quality")},

@@ -96,7 +96,9 @@ def test_without_a_cap_a_cpu_device_run_keeps_to_a_share_of_the_ram(shot, tmp_pa
         r.getMessage() for r in caplog.records if "memory" in r.getMessage()]
     assert "frames processed in bands of" in caplog.text
     banded = logged_bound(caplog.text)
-    assert banded <= ring.CAP_HEADROOM * ring.DEFAULT_RAM_SHARE * ram < whole
+    cap = ring.CAP_HEADROOM * ring.DEFAULT_RAM_SHARE * ram
+    # the log states the bound to 0.1 MiB, so a band planned up to the cap can read above it
+    assert banded <= cap + 0.05 * 2 ** 20 and cap < whole
     assert _bytes(tmp_path / "band" / "o.####.exr") == _bytes(tmp_path / "whole" / "o.####.exr")
     assert ring.default_memory_cap(False) is None  # a GPU's buffers are its own
 
