@@ -118,6 +118,7 @@ class Acceptance:
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
         self._scratch_floats, self._prep, self._rows = (0, 0), None, None
         self._aov_floats, self._aov, self._aov_bufs = 0, None, {}   # --aov-accept joint
+        self._main = None   # the kernels of the last enqueue, whose window enqueue_joint reads
 
     @property
     def luma_scaled(self) -> bool:
@@ -195,7 +196,7 @@ class Acceptance:
         reg = score is not None and ident is not None and CI > 0
         if cw is not None and not 1 <= int(cw) <= int(C):
             raise ValueError(f"cw must be in 1..{C}, not {cw}")
-        k = self._kernels(S, C, reg, cw, seen is not None)
+        k = self._main = self._kernels(S, C, reg, cw, seen is not None)
         luma, luma_ok = self._luma(S * H * W)
         nw = C if cw is None else int(cw)
         PS = scratch_stride(H, W)
@@ -237,7 +238,9 @@ class Acceptance:
         if (C - cw) % cw:
             raise ValueError("joint acceptance needs whole passes of the main pass's channels")
         aux = self._aov_scratch(S, H, W)
-        k = self._kernels(S, C, False, cw)
+        if self._main is None:
+            raise RuntimeError("enqueue_joint follows enqueue of the main pass")
+        k = self._main   # the main pass's build: the joint kernels do not read its options
         dev, vw, q = self.device, self.vector_width, self.device.queue
         ev = wait_for
         for a in range((C - cw) // cw):
