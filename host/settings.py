@@ -18,7 +18,7 @@ MOTION_CONVENTIONS = ("forward", "cycles")
 ID_MODES = ("auto", "distance", "exact")
 BLUR_MODES = ("aggressive", "gentle")
 READ_MODES = ("nearest", "bilinear")
-ZERO_MOTION = ("auto", "trust", "invalid")
+ZERO_MOTION = ("auto", "trust", "invalid", "camera")
 ACCEPT_MODES = ("on", "off")
 MU_MODES = ("mean", "blend")
 RULES = ("normal", "goddard")
@@ -181,9 +181,18 @@ class Settings:
                                   "cycles: Blender's 4-channel Vector pass",
                                   choices=MOTION_CONVENTIONS, record=True)
     zero_motion: str = knob("auto", "--zero-motion", "motion.zero",
-                            "exactly-zero vectors: trust them, or take them as unknown; auto = "
-                            "unknown for cycles, whose world background is always 0",
+                            "exactly-zero vectors: trust them, or take them as unknown; camera: "
+                            "unknown, except the world background's (0 in --position too), "
+                            "moved by the camera fitted to the frame's Position pass "
+                            "(quieten.camera; unknown where the fit is poor); auto = camera for "
+                            "cycles where the frame has a Position layer, else unknown for "
+                            "cycles, whose world background is always 0",
                             choices=ZERO_MOTION, record=True)
+    position: str = knob("auto", "--position", "motion.position",
+                         "world-position layer (0 on the background) the camera is fitted to "
+                         "for --zero-motion camera; auto = the first pass's view layer's "
+                         "'Position' where the frame has one, none = off", metavar="LAYER",
+                         record=True)
     accept: str = knob("on", "--accept", "defaults.accept",
                        "per-sample acceptance: weigh each traced sample by light change, "
                        "consistency with the noise level and Pref registration",
@@ -376,9 +385,18 @@ class Settings:
 
         Blender writes 0 for the world background however the camera moves, so for the cycles
         convention they are taken as unknown (those pixels fall back to the current frame)."""
+        if self.zero_motion == "camera":   # unknown, but the background's (camera_background)
+            return "invalid"
         if self.zero_motion != "auto":
             return self.zero_motion
         return "invalid" if self.motion_convention == "cycles" else "trust"
+
+    @property
+    def camera_background(self) -> bool:
+        """Whether the world background's exactly-zero vectors are replaced by the camera's
+        motion fitted to the Position layer (quieten.camera) where the frame has one."""
+        return self.zero_motion == "camera" or (
+            self.zero_motion == "auto" and self.motion_convention == "cycles")
 
     def for_pass(self, name: str) -> "Settings":
         """The settings one pass runs with: the shot's, with that pass's overrides applied."""

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from quieten import exr, motion
+from quieten import camera, exr, motion
 from quieten import guides as qguides
 from quieten.aovs import check_frame
 from quieten.errors import BadInputError, printable
@@ -41,6 +41,7 @@ class FrameInputs:
     motion_y: float | None = None        # max_motion_y, kept when the planes are released
     source: "exr.ExrImage | None" = None  # the image as read, for bands (release_planes)
     seen: np.ndarray | None = None       # (H, W) seen-through share in [0, 1] (seen_through_share)
+    camera: "camera.CameraFit | None" = None  # the background's motion (--zero-motion camera)
 
     def band(self, y0: int, rows: int) -> "FrameInputs":
         """Rows y0..y0+rows of every per-pixel array (for a frame processed in bands)."""
@@ -49,7 +50,7 @@ class FrameInputs:
                            {}, cut(self.ident), cut(self.forward), cut(self.forward_valid),
                            cut(self.backward), cut(self.backward_valid), self.nonfinite,
                            self.bad_vectors, cut(self.guides), guide_spreads=self.guide_spreads,
-                           id_integer=self.id_integer, seen=cut(self.seen))
+                           id_integer=self.id_integer, seen=cut(self.seen), camera=self.camera)
 
     def release_planes(self, keep_guides: bool, bands: bool = False) -> None:
         """Drop the float32 planes once the ring holds them (whole frames), or once the frame's
@@ -222,10 +223,10 @@ def frame_inputs(plan: Plan, settings: Settings, image, frame: int,
             whole_id = image.get_pass(plan.ident)
             id_integer = whole_id.shape[0] == 1 and bool(
                 np.all(np.isfinite(whole_id) & (whole_id == np.round(whole_id))))
-    fwd = fv = bwd = bv = None
+    fwd = fv = bwd = bv = fit = None
     bad_vectors = 0 if band is None else whole.bad_vectors
     if plan.motion is not None:
-        fwd, fv, bwd, bv, bad_vectors = _vectors(plan, settings, image, canvas, band, bad_vectors)
+        fwd, fv, bwd, bv, bad_vectors, fit = _vectors(plan, settings, image, canvas, band, whole)
     g = None
     if plan.guides:
         g = qguides.load_guides(image, plan.guides) if band is None and all(
@@ -251,7 +252,7 @@ def frame_inputs(plan: Plan, settings: Settings, image, frame: int,
         _placed_pass(image, plan.seen_through, canvas))
     return FrameInputs(frame, image, passes, full, ident, fwd, fv, bwd, bv, nonfinite,
                        bad_vectors, guides=g, factors=factors, guide_spreads=spreads,
-                       id_integer=id_integer, fills=fills, seen=seen)
+                       id_integer=id_integer, fills=fills, seen=seen, camera=fit)
 
 
 def seen_through_share(layer: np.ndarray) -> np.ndarray:
@@ -297,13 +298,14 @@ def _pass_planes(plan: Plan, image, canvas, band, whole) -> tuple[dict, dict, di
     return passes, full, reports, fills
 
 
-def _vectors(plan: Plan, settings: Settings, image, canvas, band, bad_vectors: int) -> tuple:
+def _vectors(plan: Plan, settings: Settings, image, canvas, band, whole) -> tuple:
     """The motion layer on ``canvas`` as internal vectors and masks (frame_inputs), with the
     count of unusable vectors and the refusals, decided on the whole frame (a band: ``band``
-    set, ``bad_vectors`` its whole frame's)."""
+    set, ``whole`` its whole frame's inputs), and the background's camera fit (or None)."""
     path = image.path
     conv = motion.convention(settings.motion_convention)
     bound = motion.DEFAULT_BOUND_FACTOR * max(plan.height, plan.width)
+    bad_vectors = 0 if band is None else whole.bad_vectors
     if band is None:
         raw = image.get_pass(plan.motion)
         with np.errstate(invalid="ignore", over="ignore"):
@@ -321,7 +323,41 @@ def _vectors(plan: Plan, settings: Settings, image, canvas, band, bad_vectors: i
         raw, image.locate(plan.motion)[0].data_window, canvas)
     m = motion.to_internal(conv.name, layer[:conv.channels], bound=bound,
                            zero_vectors=settings.zero_vectors)
-    return m.forward, m.forward_valid, m.backward, m.backward_valid, bad_vectors
+    fit = None
+    if plan.position is not None:
+        m, fit = _camera_background(plan, image, canvas, layer[:conv.channels], m, bound,
+                                    whole.camera if band is not None else None, band is None)
+    return m.forward, m.forward_valid, m.backward, m.backward_valid, bad_vectors, fit
+
+
+def _camera_background(plan: Plan, image, canvas, layer: np.ndarray, m: "motion.Motion",
+                       bound: float, fit, whole: bool) -> tuple:
+    """``m`` with the world background's vectors (0 in the motion layer and in the Position
+    layer) moved by the camera fitted to the whole frame (quieten.camera; ``fit``: the whole
+    frame's, for a band), where the fit is good; elsewhere ``m`` as it was (unknown there)."""
+    position = _placed_pass(image, plan.position, canvas)
+    background = ~camera.geometry(position) & (layer == 0).all(axis=0)
+    if whole:
+        if not background.any():
+            return m, None   # nothing to move: no fit (the frame's outputs cannot change)
+        fit = camera.fit_camera(position, m.backward, m.backward_valid, m.forward,
+                                m.forward_valid, origin=canvas[0])
+        if fit.why is not None:   # the frame keeps today's behaviour (--zero-motion invalid)
+            log.info("%s: the world background's zero vectors stay unknown: %s",
+                     printable(image.path), fit.describe())
+    if fit is None or fit.why is not None or not background.any():
+        return m, fit
+    out = []
+    for vec, ok, hom in ((m.forward, m.forward_valid, fit.forward),
+                         (m.backward, m.backward_valid, fit.backward)):
+        if vec is None:
+            out += [None, None]
+            continue
+        v, good = camera.background_vectors(hom, background.shape, origin=canvas[0])
+        good &= motion.validity(v, bound).astype(bool) & background
+        out += [np.where(good[None], v, vec).astype(np.float32) + np.float32(0.0),
+                np.where(good, np.uint8(1), ok).astype(np.uint8)]
+    return motion.Motion(out[0], out[2], out[1], out[3]), fit
 
 
 def band_inputs(plan: Plan, settings: Settings, fi: FrameInputs, y0: int,

@@ -7,7 +7,7 @@ import logging
 from dataclasses import dataclass, field
 
 from quieten import aovs as qaovs
-from quieten import exr, motion
+from quieten import camera, exr, motion
 from quieten import guides as qguides
 from quieten.errors import BadInputError, printable
 from quieten.finish import check_finish
@@ -54,6 +54,7 @@ class Plan:
     id_auto: bool = False                         # --id-mode auto: decided per frame's window
     nlm_tiles: bool | None = None                 # stage 4 in tiles (a CPU device); None: unknown
     seen_through: str | None = None               # --seen-through layer (stage 2b reads it)
+    position: str | None = None                   # --position layer: the background's camera
 
     @property
     def guide_channels(self) -> int:
@@ -108,6 +109,9 @@ class Plan:
                          "its own window of frames (not fixed in the settings)")
         if self.demodulate:
             lines.append(f"passes demodulated by {self.demodulate!r}")
+        if self.position:
+            lines.append(f"world background's zero vectors moved by the camera fitted to "
+                         f"{self.position!r} in each frame (else unknown)")
         if self.seen_through:
             lines.append(f"temporal samples scaled down where {self.seen_through!r} says the "
                          "pixel is seen through glass")
@@ -191,8 +195,10 @@ def make_plan(settings: Settings, first: "exr.ExrImage", path) -> Plan:
     if radius == 0 or not any(p.settings.rules == "normal" and p.settings.accept != "off"
                               for p in passes):
         seen = None
+    position = position_layer(settings, first, passes[0].name) if fwd_given and radius else None
     return Plan(passes, radius, ident, id_mode, id_ch, settings.motion, fwd_given, bwd_given, h, w,
-                window, feats, guide_ring, settings.demodulate, id_auto, seen_through=seen)
+                window, feats, guide_ring, settings.demodulate, id_auto, seen_through=seen,
+                position=position)
 
 
 SEEN_THROUGH_AUTO = "Transmission Color"   # Cycles' pass: the colour light keeps through glass
@@ -210,6 +216,39 @@ def seen_through_layer(value: str, first: "exr.ExrImage", pass_name: str) -> str
     prefix = pass_name.rpartition(".")[0]
     want = f"{prefix}.{SEEN_THROUGH_AUTO}" if prefix else SEEN_THROUGH_AUTO
     return want if want in first.layers() else None
+
+
+POSITION_AUTO = "Position"   # Cycles' pass: each pixel's world position, 0 on the background
+
+
+def position_layer(settings: Settings, first: "exr.ExrImage", pass_name: str) -> str | None:
+    """The layer the background's camera is fitted to (--zero-motion camera, --position), or
+    None: the background's zero vectors stay unknown. auto takes the first pass's view layer's
+    Position where the frame has one; --zero-motion camera needs the layer (refused here). One
+    line gives the first frame's fit; each frame is fitted and judged on its own."""
+    if not settings.camera_background or settings.position == "none":
+        return None
+    if settings.position != "auto":
+        first.get_pass(settings.position)   # a missing layer fails here, not on frame 1
+        layer = settings.position
+    else:
+        prefix = pass_name.rpartition(".")[0]
+        layer = f"{prefix}.{POSITION_AUTO}" if prefix else POSITION_AUTO
+        if layer not in first.layers():
+            if settings.zero_motion == "camera":
+                raise BadInputError(f"{printable(first.path)}: --zero-motion camera needs a "
+                                    f"world-position layer ({layer!r} is not in the frame): "
+                                    "name it with --position")
+            return None
+    conv = motion.convention(settings.motion_convention)
+    m = motion.to_internal(conv.name, first.get_pass(settings.motion)[:conv.channels],
+                           zero_vectors=settings.zero_vectors)
+    fit = camera.fit_camera(first.get_pass(layer), m.backward, m.backward_valid, m.forward,
+                            m.forward_valid, origin=first.locate(layer)[0].data_window[0])
+    # decided per frame (quieten.shot.inputs), so that any chunk of the shot gives the same bits
+    log.info("world background's zero vectors moved by the camera fitted to %r in each frame "
+             "where the fit is good; the first frame: %s", layer, fit.describe())
+    return layer
 
 
 def _replace(s: Settings, **kw) -> Settings:
