@@ -94,7 +94,8 @@ def _dlt(world: np.ndarray, pixels: np.ndarray) -> tuple[np.ndarray | None, floa
     # the normal equations' 12x12 eigenproblem: the same null vector as A's SVD, far cheaper
     vals, vecs = np.linalg.eigh(a.T @ a)
     vals = np.sqrt(np.clip(vals, 0.0, None))
-    ambiguity = float(vals[1] / vals[0]) if vals[0] > 0 else float("inf")
+    # a floor of 1e-6 of the largest: exact planar data's 2nd null vector is rounding, not fit
+    ambiguity = float(vals[1] / max(vals[0], 1e-6 * vals[-1])) if vals[-1] > 0 else 0.0
     p = np.linalg.inv(tp) @ vecs[:, 0].reshape(3, 4) @ tw
     return p, ambiguity
 
