@@ -16,12 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MAX_POINTS = 8000         # geometry pixels a fit uses (a regular subsample): enough for 12 unknowns
+MAX_POINTS = 4000         # geometry pixels a fit uses (a regular subsample): enough for 12 unknowns
 MIN_POINTS = 64           # fewer geometry pixels than this: no fit (a frame of background)
 MAX_ERROR = 0.5           # px, median reprojection error of a good fit (half-float Position: ~0.1)
 MIN_INLIERS = 0.6         # share of the points a good fit explains (the rest: moving, edges)
 MIN_AMBIGUITY = 30.0      # 2nd-smallest / smallest singular value: below, a planar or degenerate scene
-TRIM_ROUNDS = 4           # refits on the inliers of the last fit
+TRIM_ROUNDS = 2           # refits on the inliers of the last fit
 TRIM_SIGMAS = 3.0         # inlier: error within this many robust sigmas of the last fit's inliers
 TRIM_FLOOR = 0.05         # px: an inlier threshold never below this (exact data has sigma ~ 0)
 
@@ -88,11 +88,16 @@ def _dlt(world: np.ndarray, pixels: np.ndarray) -> tuple[np.ndarray | None, floa
     tw, tp = _normaliser(world), _normaliser(pixels)
     xw = np.hstack([world, np.ones((len(world), 1))]) @ tw.T
     xp = np.hstack([pixels, np.ones((len(pixels), 1))]) @ tp.T
-    zero = np.zeros_like(xw)
-    a = np.vstack([np.hstack([xw, zero, -xp[:, :1] * xw]),
-                   np.hstack([zero, xw, -xp[:, 1:2] * xw])])
-    # the normal equations' 12x12 eigenproblem: the same null vector as A's SVD, far cheaper
-    vals, vecs = np.linalg.eigh(a.T @ a)
+    # A^T A of the 2N x 12 system (rows [X, 0, -u X] and [0, X, -v X]) block by block: the
+    # normal equations' eigenproblem has the same null vector as A's SVD, without forming A
+    u, v = xp[:, :1] / xp[:, 2:], xp[:, 1:2] / xp[:, 2:]
+    xx, ux, vx = xw.T @ xw, xw.T @ (u * xw), xw.T @ (v * xw)
+    ata = np.zeros((12, 12))
+    ata[0:4, 0:4] = ata[4:8, 4:8] = xx
+    ata[0:4, 8:12], ata[4:8, 8:12] = -ux, -vx
+    ata[8:12, 0:4], ata[8:12, 4:8] = -ux.T, -vx.T
+    ata[8:12, 8:12] = xw.T @ ((u * u + v * v) * xw)
+    vals, vecs = np.linalg.eigh(ata)
     vals = np.sqrt(np.clip(vals, 0.0, None))
     # a floor of 1e-6 of the largest: exact planar data's 2nd null vector is rounding, not fit
     ambiguity = float(vals[1] / max(vals[0], 1e-6 * vals[-1])) if vals[-1] > 0 else 0.0
