@@ -254,6 +254,8 @@ def test_no_position_layer_or_position_none(tmp_path):
         _frame(_settings(tmp_path, noisy, zero_motion="camera", position=L + "NoSuchLayer"))
     plan, _, _ = _frame(_settings(tmp_path, noisy, zero_motion="trust"))
     assert plan.position is None
+    with pytest.raises(BadInputError, match="needs 3"):
+        _frame(_settings(tmp_path, noisy, position=L + "Object Index"))
 
 
 def test_bands_and_chunks_give_the_whole_frames_bits(tmp_path):

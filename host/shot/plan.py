@@ -240,10 +240,18 @@ def position_layer(settings: Settings, first: "exr.ExrImage", pass_name: str) ->
                                     f"world-position layer ({layer!r} is not in the frame): "
                                     "name it with --position")
             return None
+    position = first.get_pass(layer)
+    if position.shape[0] < 3:
+        raise BadInputError(f"{printable(first.path)}: position layer {printable(layer)!r} has "
+                            f"{position.shape[0]} channel(s), a world position needs 3 (X, Y, Z)")
     conv = motion.convention(settings.motion_convention)
     m = motion.to_internal(conv.name, first.get_pass(settings.motion)[:conv.channels],
                            zero_vectors=settings.zero_vectors)
-    fit = camera.fit_camera(first.get_pass(layer), m.backward, m.backward_valid, m.forward,
+    if first.locate(layer)[0].data_window != first.locate(settings.motion)[0].data_window:
+        log.info("world background's zero vectors moved by the camera fitted to %r in each "
+                 "frame where the fit is good", layer)
+        return layer
+    fit = camera.fit_camera(position, m.backward, m.backward_valid, m.forward,
                             m.forward_valid, origin=first.locate(layer)[0].data_window[0])
     # decided per frame (quieten.shot.inputs), so that any chunk of the shot gives the same bits
     log.info("world background's zero vectors moved by the camera fitted to %r in each frame "
