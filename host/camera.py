@@ -155,6 +155,11 @@ def geometry(position: np.ndarray) -> np.ndarray:
         return np.isfinite(pos).all(axis=0) & (pos != 0).any(axis=0)
 
 
+def background(position: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the world background (Position exactly 0 in every channel; not NaN/Inf)."""
+    return (np.asarray(position)[:3] == 0).all(axis=0)
+
+
 def _sample(mask: np.ndarray) -> np.ndarray:
     """Flat indices of ``mask``'s pixels, every k-th so that at most MAX_POINTS (deterministic)."""
     idx = np.flatnonzero(mask)
@@ -221,3 +226,40 @@ def background_vectors(homography: np.ndarray, shape: tuple[int, int],
         v = np.stack([q[0] / q[2] - xs, q[1] / q[2] - ys])
     ok = (q[2] > 0) & np.isfinite(v).all(axis=0)
     return np.where(ok[None], v, 0.0).astype(np.float32), ok
+
+
+def fit_now(position: np.ndarray, origin=(0, 0)) -> Projection | None:
+    """The frame's own camera P_t from its Position layer alone (every geometry pixel projects
+    to its own pixel centre), or None with fewer than MIN_POINTS geometry pixels."""
+    pos = np.asarray(position, np.float64)[:3]
+    geo = geometry(pos)
+    if geo.sum() < MIN_POINTS:
+        return None
+    xs, ys = _grid(geo.shape, origin)
+    idx = _sample(geo)
+    return fit_projection(pos.reshape(3, -1)[:, idx].T,
+                          np.stack([xs.ravel()[idx], ys.ravel()[idx]], axis=1))
+
+
+def static_vectors(position: np.ndarray, now: Projection, other: Projection | None,
+                   origin=(0, 0)) -> np.ndarray:
+    """Internal vectors (2, H, W) float32 to the frame of camera ``other`` as if every surface
+    stood still (x' = P_other X) and the background were at infinity (M_other M_now^-1); 0
+    (unknown) where ``other`` is None, where a point falls behind it and on non-finite
+    positions. For a shot whose renderer wrote no vectors (scripts/camera_vectors.py)."""
+    pos = np.asarray(position, np.float64)[:3]
+    shape = pos.shape[1:]
+    if other is None:
+        return np.zeros((2,) + shape, np.float32)
+    hom = _homography(other, now)
+    out = background_vectors(hom, shape, origin)[0].astype(np.float64) if hom is not None \
+        else np.zeros((2,) + shape)
+    geo = geometry(pos)
+    xs, ys = _grid(shape, origin)
+    q = np.einsum("ij,jhw->ihw", other.matrix[:, :3], np.where(geo[None], pos, 0.0)) \
+        + other.matrix[:, 3][:, None, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.stack([q[0] / q[2] - xs, q[1] / q[2] - ys])
+    good = geo & (q[2] > 0) & np.isfinite(v).all(axis=0)
+    out = np.where(good[None], v, np.where(background(pos)[None], out, 0.0))
+    return out.astype(np.float32)

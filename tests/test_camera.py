@@ -178,11 +178,46 @@ def test_hdr_scale_positions():
                       - analytic(40, 50, MOVES["pan"][0])).max() < TOL
 
 
+def test_non_finite_positions_are_not_background(tmp_path):
+    # in the pipeline a NaN/Inf position with a zero vector stays unknown, not moved as sky
+    noisy, (prev, nxt, geo) = _shot(tmp_path, frames=3)
+    path = str(noisy).replace("####", "0002")
+    image = exr.read_exr(path)
+    part, names = image.locate(L + "Position")
+    pos = image.get_channels(names, part.index)
+    pos[:, 0, :5] = np.nan          # on the background
+    pos[:, 0, 5:9] = np.inf
+    image.set_channels(names, pos, part.index)
+    exr.write_exr_atomic(image, path)
+    _, fi, _ = _frame(_settings(tmp_path, noisy))
+    assert fi.camera.why is None
+    assert (fi.backward_valid[0, :9] == 0).all() and (fi.backward_valid[0, 9:] == 1).all()
+
+
 def test_a_point_behind_the_other_camera_is_invalid():
     # a 100 degree turn: part of the view at t is behind the camera at t-1
     hom = Cam(yaw=100.0).k(20, 30) @ rotation(100.0) @ np.linalg.inv(Cam().k(20, 30))
     v, ok = camera.background_vectors(hom, (20, 30))
     assert not ok.all() and np.isfinite(v).all() and (v[:, ~ok] == 0).all()
+
+
+def test_static_vectors_from_each_frames_own_camera():
+    # what scripts/camera_vectors.py writes for a shot without vectors: P_t and P_t+1 each from
+    # its own frame's Position, static geometry projected, the background by the homography
+    h, w = 41, 57
+    prev, nxt = MOVES["all"]
+    pos, fwd, bwd, geo = scene(h, w, prev, nxt)
+    now = camera.fit_now(pos)
+    later = camera.fit_now(scene(h, w, Cam(), Cam(), now=nxt)[0])
+    assert now.problem() is None and later.problem() is None
+    got = camera.static_vectors(pos, now, later)
+    assert np.abs(got[:, geo] - fwd[:, geo]).max() < TOL
+    assert np.abs(got[:, ~geo] - analytic(h, w, nxt)[:, ~geo]).max() < TOL
+    assert not camera.static_vectors(pos, now, None).any()
+    assert camera.fit_now(np.zeros((3, 1, 1), np.float32)) is None
+    bad = pos.copy()
+    bad[:, -1, -1] = np.nan
+    assert camera.static_vectors(bad, now, later)[:, -1, -1].tolist() == [0.0, 0.0]
 
 
 # --- in the pipeline's inputs -------------------------------------------------------------

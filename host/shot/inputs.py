@@ -336,7 +336,7 @@ def _camera_background(plan: Plan, image, canvas, layer: np.ndarray, m: "motion.
     layer) moved by the camera fitted to the whole frame (quieten.camera; ``fit``: the whole
     frame's, for a band), where the fit is good; elsewhere ``m`` as it was (unknown there)."""
     position = _placed_pass(image, plan.position, canvas)
-    background = ~camera.geometry(position) & (layer == 0).all(axis=0)
+    background = camera.background(position) & (layer == 0).all(axis=0)
     if whole:
         if not background.any():
             return m, None   # nothing to move: no fit (the frame's outputs cannot change)
