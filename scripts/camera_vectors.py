@@ -34,11 +34,10 @@ def truth_error(truth: Path, estimate: np.ndarray, ids: np.ndarray, moving: set)
     t = exr.read_exr(truth)
     if "backward" not in t.layers():
         return "no truth"
-    layer = t.get_pass("backward")   # X, Y, valid (render_kit.py's truth layout)
-    true = layer[:2]
-    ok = np.isfinite(true).all(axis=0) & ~np.isin(np.round(ids), list(moving))
-    if layer.shape[0] > 2:
-        ok &= layer[2] > 0.5
+    true = t.get_pass("backward")[:2]   # X, Y and backward.valid (render_kit.py's truth)
+    part, _ = t.locate("backward")
+    valid = t.get_channels(["backward.valid"], part.index)[0]
+    ok = np.isfinite(true).all(axis=0) & ~np.isin(np.round(ids), list(moving)) & (valid > 0.5)
     err = np.hypot(*(estimate - true))[ok]
     return f"static error median {np.median(err):.3f} px, p95 {np.percentile(err, 95):.3f} px"
 
