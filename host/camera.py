@@ -24,6 +24,7 @@ MIN_AMBIGUITY = 30.0      # 2nd-smallest / smallest singular value: below, a pla
 TRIM_ROUNDS = 2           # refits on the inliers of the last fit
 TRIM_SIGMAS = 3.0         # inlier: error within this many robust sigmas of the last fit's inliers
 TRIM_FLOOR = 0.05         # px: an inlier threshold never below this (exact data has sigma ~ 0)
+SMOOTH = 0.25             # px: largest vector step to a neighbour of a pixel a camera is fitted on
 
 
 @dataclass(frozen=True)
@@ -37,7 +38,7 @@ class Projection:
     def problem(self) -> str | None:
         """Why this fit is not good enough to move the background, or None."""
         if self.matrix is None:
-            return "no fit"
+            return f"too few points to fit (< {MIN_POINTS} geometry pixels with known, smooth vectors)"
         if not self.ambiguity >= MIN_AMBIGUITY:
             return f"degenerate scene (planar or too little depth: ambiguity {self.ambiguity:.3g})"
         if not self.error <= MAX_ERROR:
@@ -167,6 +168,27 @@ def _sample(mask: np.ndarray) -> np.ndarray:
     return idx[::step]
 
 
+def _smooth(vectors: np.ndarray, valid, geo: np.ndarray) -> np.ndarray:
+    """(H, W) bool: valid geometry pixels whose vector is within SMOOTH px of each valid
+    4-neighbour's. Elsewhere a pixel's vector (a mean over its samples) mixes two surfaces
+    while its Position is its centre's alone: at thin geometry most pixels are such edges."""
+    v = np.asarray(vectors, np.float64)
+    good = geo & (np.ones(geo.shape, bool) if valid is None else np.asarray(valid).astype(bool))
+    out = good.copy()
+    for axis in (1, 2):
+        for step in (1, -1):
+            other = np.roll(v, step, axis=axis)
+            ok = np.roll(good, step, axis=axis - 1)
+            edge = np.zeros(geo.shape, bool)   # np.roll wraps: the wrapped row/column is no neighbour
+            if axis == 1:
+                edge[0 if step == 1 else -1, :] = True
+            else:
+                edge[:, 0 if step == 1 else -1] = True
+            near = np.abs(v - other).max(axis=0) <= SMOOTH
+            out &= near | ~ok | edge
+    return out
+
+
 def _homography(previous: Projection, now: Projection) -> np.ndarray | None:
     """M_other M_now^-1 (3, 3), or None where M_now is singular."""
     m = now.matrix[:, :3]
@@ -195,7 +217,7 @@ def fit_camera(position: np.ndarray, backward: np.ndarray | None, backward_valid
     for name, vec, ok in (("previous", backward, backward_valid), ("next", forward, forward_valid)):
         if vec is None:
             continue
-        sel = idx[np.asarray(ok).ravel()[idx].astype(bool)] if ok is not None else idx
+        sel = idx[_smooth(vec, ok, geo).ravel()[idx]]
         if len(sel) < MIN_POINTS:
             fits[name] = Projection(None, float("inf"), 0.0, 0.0)
             continue

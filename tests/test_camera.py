@@ -120,6 +120,22 @@ def test_moving_objects_and_depth_edges_do_not_pull_the_fit():
     assert np.abs(got - analytic(h, w, prev)).max() < TOL
 
 
+def test_mixed_vectors_at_thin_geometry_do_not_pull_the_fit():
+    # a fence of 1-px bars: a pixel's vector is a mean over its samples (bar and wall behind)
+    # while its Position is its centre's alone, on every 6th column
+    h, w = 50, 70
+    prev, nxt = MOVES["all"]
+    pos, fwd, bwd, geo = scene(h, w, prev, nxt)
+    bars = (np.arange(w) % 6 == 0)
+    for v in (fwd, bwd):
+        v[:, :, bars] = np.where(geo[None][:, :, bars], 0.5 * v[:, :, bars] + 1.5, 0.0)
+    fit = _fit(pos, fwd, bwd)
+    assert fit.why is None, fit.describe()
+    assert fit.previous.error < TOL and fit.next.error < TOL
+    for hom, cam in ((fit.backward, prev), (fit.forward, nxt)):
+        assert np.abs(camera.background_vectors(hom, (h, w))[0] - analytic(h, w, cam)).max() < TOL
+
+
 def test_half_float_positions_fit_within_the_bound():
     # Cycles writes Position as half: the fit is judged good, and its motion close to the truth
     h, w = 90, 160
