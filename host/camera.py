@@ -263,25 +263,44 @@ def fit_now(position: np.ndarray, origin=(0, 0)) -> Projection | None:
                           np.stack([xs.ravel()[idx], ys.ravel()[idx]], axis=1))
 
 
-def static_vectors(position: np.ndarray, now: Projection, other: Projection | None,
-                   origin=(0, 0)) -> np.ndarray:
+def _project(m: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Homogeneous coordinates (3 planes) of ``m (3, 4)`` times [pos, 1] per pixel: element-wise
+    products and sums in a fixed order, so that a band's rows give the whole frame's bits."""
+    return tuple(m[i, 0] * pos[0] + m[i, 1] * pos[1] + m[i, 2] * pos[2] + m[i, 3]
+                 for i in range(3))
+
+
+def estimated_vectors(position: np.ndarray, now: Projection, other: Projection | None,
+                      origin=(0, 0)) -> tuple[np.ndarray, np.ndarray]:
     """Internal vectors (2, H, W) float32 to the frame of camera ``other`` as if every surface
-    stood still (x' = P_other X) and the background were at infinity (M_other M_now^-1); 0
-    (unknown) where ``other`` is None, where a point falls behind it and on non-finite
-    positions. For a shot whose renderer wrote no vectors (scripts/camera_vectors.py)."""
+    stood still (x' = P_other X) and the background (Position 0) were at infinity
+    (M_other M_now^-1), and their validity (H, W) bool: False (vector 0) where ``other`` is
+    None, where a point falls behind it, where M_now is singular (the background) and on
+    non-finite positions. Per pixel: any rows of a frame give the same bits."""
     pos = np.asarray(position, np.float64)[:3]
     shape = pos.shape[1:]
-    if other is None:
-        return np.zeros((2,) + shape, np.float32)
-    hom = _homography(other, now)
-    out = background_vectors(hom, shape, origin)[0].astype(np.float64) if hom is not None \
-        else np.zeros((2,) + shape)
-    geo = geometry(pos)
+    if other is None or now is None:
+        return np.zeros((2,) + shape, np.float32), np.zeros(shape, bool)
+    geo, sky = geometry(pos), background(pos)
     xs, ys = _grid(shape, origin)
-    q = np.einsum("ij,jhw->ihw", other.matrix[:, :3], np.where(geo[None], pos, 0.0)) \
-        + other.matrix[:, 3][:, None, None]
+    hom = _homography(other, now)
+    if hom is None:
+        sky = np.zeros(shape, bool)
+    else:   # a point at infinity: the direction (M_now^-1 p), no translation
+        sky_point = np.stack([xs, ys, np.ones_like(xs)])
+        q_sky = tuple(hom[i, 0] * sky_point[0] + hom[i, 1] * sky_point[1] + hom[i, 2]
+                      for i in range(3))
+    q = _project(other.matrix, np.where(geo[None], pos, 0.0))
+    if hom is not None:
+        q = tuple(np.where(sky, a, b) for a, b in zip(q_sky, q))
     with np.errstate(divide="ignore", invalid="ignore"):
         v = np.stack([q[0] / q[2] - xs, q[1] / q[2] - ys])
-    good = geo & (q[2] > 0) & np.isfinite(v).all(axis=0)
-    out = np.where(good[None], v, np.where(background(pos)[None], out, 0.0))
-    return out.astype(np.float32)
+    good = (geo | sky) & (q[2] > 0) & np.isfinite(v).all(axis=0)
+    return np.where(good[None], v, 0.0).astype(np.float32), good
+
+
+def static_vectors(position: np.ndarray, now: Projection, other: Projection | None,
+                   origin=(0, 0)) -> np.ndarray:
+    """:func:`estimated_vectors`' vectors alone (0 where unknown), for a shot whose renderer
+    wrote no vectors (scripts/camera_vectors.py)."""
+    return estimated_vectors(position, now, other, origin)[0]

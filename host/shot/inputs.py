@@ -14,6 +14,7 @@ from quieten.errors import BadInputError, printable
 from quieten.frames import FramePattern
 from quieten.nonfinite import describe as describe_nonfinite, fill_nonfinite
 from quieten.settings import Settings
+from quieten.shot.cameras import Estimate, estimated_motion
 from quieten.shot.plan import Plan
 
 log = logging.getLogger(__name__)
@@ -42,6 +43,7 @@ class FrameInputs:
     source: "exr.ExrImage | None" = None  # the image as read, for bands (release_planes)
     seen: np.ndarray | None = None       # (H, W) seen-through share in [0, 1] (seen_through_share)
     camera: "camera.CameraFit | None" = None  # the background's motion (--zero-motion camera)
+    estimate: Estimate | None = None     # motion estimated from the cameras (all-zero layer)
 
     def band(self, y0: int, rows: int) -> "FrameInputs":
         """Rows y0..y0+rows of every per-pixel array (for a frame processed in bands)."""
@@ -50,7 +52,8 @@ class FrameInputs:
                            {}, cut(self.ident), cut(self.forward), cut(self.forward_valid),
                            cut(self.backward), cut(self.backward_valid), self.nonfinite,
                            self.bad_vectors, cut(self.guides), guide_spreads=self.guide_spreads,
-                           id_integer=self.id_integer, seen=cut(self.seen), camera=self.camera)
+                           id_integer=self.id_integer, seen=cut(self.seen), camera=self.camera,
+                           estimate=self.estimate)
 
     def release_planes(self, keep_guides: bool, bands: bool = False) -> None:
         """Drop the float32 planes once the ring holds them (whole frames), or once the frame's
@@ -189,8 +192,10 @@ def check_motion_recorded(path, plan: Plan, settings: Settings, vectors: np.ndar
         "pixel, which its convention reads as motion not recorded (Blender writes it so when "
         "motion blur is on, and for a shot where nothing moves), so no pixel can be followed to "
         "the other frames. Render the Vector pass without motion blur, or say what to do: "
-        "--zero-motion trust (nothing moves: the frames are aligned) or --radius 0 (each frame "
-        "denoised from itself alone)")
+        "--zero-motion trust (nothing moves: the frames are aligned), --radius 0 (each frame "
+        "denoised from itself alone) or --zero-motion camera (with a Position pass: the motion "
+        "of every surface as if it stood still and of the background, from the camera fitted "
+        "to each frame's Position; moving objects are left to the identifier's rejection)")
 
 
 def load_frame(plan: Plan, settings: Settings, pattern: FramePattern, frame: int,
@@ -223,10 +228,11 @@ def frame_inputs(plan: Plan, settings: Settings, image, frame: int,
             whole_id = image.get_pass(plan.ident)
             id_integer = whole_id.shape[0] == 1 and bool(
                 np.all(np.isfinite(whole_id) & (whole_id == np.round(whole_id))))
-    fwd = fv = bwd = bv = fit = None
+    fwd = fv = bwd = bv = fit = est = None
     bad_vectors = 0 if band is None else whole.bad_vectors
     if plan.motion is not None:
-        fwd, fv, bwd, bv, bad_vectors, fit = _vectors(plan, settings, image, canvas, band, whole)
+        fwd, fv, bwd, bv, bad_vectors, fit, est = _vectors(plan, settings, image, canvas, band,
+                                                           whole, frame)
     g = None
     if plan.guides:
         g = qguides.load_guides(image, plan.guides) if band is None and all(
@@ -252,7 +258,8 @@ def frame_inputs(plan: Plan, settings: Settings, image, frame: int,
         _placed_pass(image, plan.seen_through, canvas))
     return FrameInputs(frame, image, passes, full, ident, fwd, fv, bwd, bv, nonfinite,
                        bad_vectors, guides=g, factors=factors, guide_spreads=spreads,
-                       id_integer=id_integer, fills=fills, seen=seen, camera=fit)
+                       id_integer=id_integer, fills=fills, seen=seen, camera=fit,
+                       estimate=est)
 
 
 def seen_through_share(layer: np.ndarray) -> np.ndarray:
@@ -298,10 +305,11 @@ def _pass_planes(plan: Plan, image, canvas, band, whole) -> tuple[dict, dict, di
     return passes, full, reports, fills
 
 
-def _vectors(plan: Plan, settings: Settings, image, canvas, band, whole) -> tuple:
+def _vectors(plan: Plan, settings: Settings, image, canvas, band, whole, frame: int) -> tuple:
     """The motion layer on ``canvas`` as internal vectors and masks (frame_inputs), with the
     count of unusable vectors and the refusals, decided on the whole frame (a band: ``band``
-    set, ``whole`` its whole frame's inputs), and the background's camera fit (or None)."""
+    set, ``whole`` its whole frame's inputs), the background's camera fit (or None) and, for
+    an all-zero layer under --zero-motion camera, the cameras the motion is estimated from."""
     path = image.path
     conv = motion.convention(settings.motion_convention)
     bound = motion.DEFAULT_BOUND_FACTOR * max(plan.height, plan.width)
@@ -316,8 +324,14 @@ def _vectors(plan: Plan, settings: Settings, image, canvas, band, whole) -> tupl
             raise BadInputError(f"{path}: motion layer {plan.motion!r} has no usable vector "
                                 f"(every one is NaN, Inf or longer than "
                                 f"{motion.DEFAULT_BOUND_FACTOR:g}x the frame size)")
+        if estimates_motion(plan, settings, raw[:conv.channels]):
+            est = plan.cameras.estimate(frame, image)
+            return _estimated(plan, image, canvas, est, bound) + (bad_vectors, None, est)
         check_motion_recorded(path, plan, settings, raw[:conv.channels])
         del usable
+    elif whole.estimate is not None:
+        return _estimated(plan, image, canvas, whole.estimate, bound) + (
+            bad_vectors, None, whole.estimate)
     # vectors are display-window pixel offsets: placing them moves no vector
     layer = _placed_pass(image, plan.motion, canvas) if band is not None else place(
         raw, image.locate(plan.motion)[0].data_window, canvas)
@@ -327,7 +341,24 @@ def _vectors(plan: Plan, settings: Settings, image, canvas, band, whole) -> tupl
     if plan.position is not None:
         m, fit = _camera_background(plan, image, canvas, layer[:conv.channels], m, bound,
                                     whole.camera if band is not None else None, band is None)
-    return m.forward, m.forward_valid, m.backward, m.backward_valid, bad_vectors, fit
+    return m.forward, m.forward_valid, m.backward, m.backward_valid, bad_vectors, fit, None
+
+
+def estimates_motion(plan: Plan, settings: Settings, vectors: np.ndarray) -> bool:
+    """Whether a frame's motion is estimated from the cameras (quieten.shot.cameras): asked for
+    (--zero-motion camera, never auto), a Position layer and a motion layer exactly zero."""
+    return (settings.zero_motion == "camera" and plan.cameras is not None and plan.radius > 0
+            and not np.any(vectors != 0))
+
+
+def _estimated(plan: Plan, image, canvas, est: Estimate, bound: float) -> tuple:
+    """(forward, forward_valid, backward, backward_valid) estimated from ``est``'s cameras on
+    ``canvas`` (a band's rows or the whole frame's: the same values per pixel), absurd
+    vectors (quieten.motion's bound) invalid."""
+    fwd, fv, bwd, bv = estimated_motion(est, _placed_pass(image, plan.position, canvas), canvas[0])
+    fv &= motion.validity(fwd, bound)
+    bv &= motion.validity(bwd, bound)
+    return fwd, fv, bwd, bv
 
 
 def _camera_background(plan: Plan, image, canvas, layer: np.ndarray, m: "motion.Motion",

@@ -55,6 +55,7 @@ class Plan:
     nlm_tiles: bool | None = None                 # stage 4 in tiles (a CPU device); None: unknown
     seen_through: str | None = None               # --seen-through layer (stage 2b reads it)
     position: str | None = None                   # --position layer: the background's camera
+    cameras: object | None = None                 # quieten.shot.cameras.ShotCameras (run's)
 
     @property
     def guide_channels(self) -> int:
@@ -112,6 +113,10 @@ class Plan:
         if self.position:
             lines.append(f"world background's zero vectors moved by the camera fitted to "
                          f"{self.position!r} in each frame (else unknown)")
+        if self.cameras is not None:
+            lines.append("a frame whose motion layer is exactly zero: motion ESTIMATED from the "
+                         f"cameras fitted to {self.position!r} of frames t-1, t, t+1 (surfaces "
+                         "as if static, the background at infinity; --zero-motion camera)")
         if self.seen_through:
             lines.append(f"temporal samples scaled down where {self.seen_through!r} says the "
                          "pixel is seen through glass")
@@ -245,8 +250,14 @@ def position_layer(settings: Settings, first: "exr.ExrImage", pass_name: str) ->
         raise BadInputError(f"{printable(first.path)}: position layer {printable(layer)!r} has "
                             f"{position.shape[0]} channel(s), a world position needs 3 (X, Y, Z)")
     conv = motion.convention(settings.motion_convention)
-    m = motion.to_internal(conv.name, first.get_pass(settings.motion)[:conv.channels],
-                           zero_vectors=settings.zero_vectors)
+    raw = first.get_pass(settings.motion)[:conv.channels]
+    if settings.zero_motion == "camera" and not (raw != 0).any():
+        log.info("motion layer %r exactly zero: motion estimated (not rendered) from the cameras "
+                 "fitted to %r of frames t-1, t, t+1, every surface taken as static (moving "
+                 "objects left to the identifier), in each frame whose layer is zero",
+                 settings.motion, layer)
+        return layer
+    m = motion.to_internal(conv.name, raw, zero_vectors=settings.zero_vectors)
     if first.locate(layer)[0].data_window != first.locate(settings.motion)[0].data_window:
         log.info("world background's zero vectors moved by the camera fitted to %r in each "
                  "frame where the fit is good", layer)

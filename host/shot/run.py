@@ -18,6 +18,7 @@ from quieten.recognition import unused_motion_warning
 from quieten.settings import Settings, parse_bytes
 from quieten.shot.inputs import (check_windows, first_bytes, frame_inputs, load_frame,
                                  log_input_defects, shot_canvas)
+from quieten.shot.cameras import ShotCameras
 from quieten.shot.job import Job, job_windows, make_job
 from quieten.shot.outputs import finish_frame, write_frame
 from quieten.shot.plan import Plan, log_compression, make_plan
@@ -106,6 +107,9 @@ class ShotDenoiser:
             log.info("data windows differ between frames: each frame is placed on their union "
                      "%s (display-window pixels; outside its own data window a frame has no "
                      "samples) and written back with its own data window", canvas)
+        if plan.position is not None and s.zero_motion == "camera":   # the cross-frame read
+            plan = dataclasses.replace(plan, cameras=ShotCameras(
+                job.inp, frozenset(job.shot) & frozenset(job.existing), job.step, plan.position))
         for line in plan.describe():
             log.info("%s", line)
         log_compression(first, s.compression)
