@@ -5,7 +5,8 @@ box moving through it: frame t's vectors from the cameras of t-1, t, t+1 (each f
 frame's Position) match the analytic ones to 1e-3 px (the fit is exact up to float32 rounding);
 the shot's first and last frames have no motion out of the shot; the moving box's samples are
 all rejected by the Pref identifier (stage 2's reference); a degenerate fit leaves the frame
-without motion and says so in one log line; bands and chunks give the whole run's bits; auto
+without motion and says so in one log line; bands and chunks give the whole run's bits (inputs
+and outputs), and each output's header says its motion was estimated; auto
 keeps refusing the shot, naming the camera as a way on."""
 import dataclasses
 import logging
@@ -20,12 +21,15 @@ from quieten.settings import Settings
 from quieten.stages.temporal_gather import GatherOptions
 from quieten.shot.cameras import ShotCameras
 from quieten.shot.inputs import band_inputs, load_frame
+from quieten.frames import FramePattern
 from quieten.shot.job import make_job
+from quieten.shot.outputs import MOTION_ESTIMATED_ATTRIBUTE
 from quieten.shot.plan import make_plan
+from quieten.shot.run import ShotDenoiser
 
 TOL = 1e-3      # px: cameras fitted to exact float32 positions reproduce them to rounding
 L = "ViewLayer."
-H, W, FRAMES = 40, 57, 5   # odd sizes
+H, W, FRAMES = 61, 57, 5   # odd sizes; 61 rows: room for bands (a 22-row halo a side)
 F = 60.0                   # focal length, px: a wide view, so the ground reaches near the camera
 GROUND, WALL, WALL_TOP = 1.0, 12.0, -2.5   # y = GROUND (y down), z = WALL for y >= WALL_TOP
 BOX = 0.5                  # the box's half size; it moves along x, centre (box_x(t), 0.4, 6)
@@ -192,7 +196,7 @@ def test_bands_and_chunks_give_the_whole_runs_bits(shot):
     plan, fi = frame(s, 3)
     whole = dataclasses.replace(fi)
     fi.release_planes(keep_guides=False, bands=True)
-    for y0, rows in ((0, 9), (5, 13), (20, 16), (39, 1)):
+    for y0, rows in ((0, 9), (5, 13), (20, 16), (60, 1)):
         a, b = whole.band(y0, rows), band_inputs(plan, s, fi, y0, rows)
         for name in ("forward", "forward_valid", "backward", "backward_valid"):
             assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), (name, y0)
@@ -200,6 +204,21 @@ def test_bands_and_chunks_give_the_whole_runs_bits(shot):
     _, other = frame(dataclasses.replace(s, frames="3-4").validate(), 3)
     for name in ("forward", "forward_valid", "backward", "backward_valid"):
         assert getattr(other, name).tobytes() == getattr(whole, name).tobytes()
+
+
+def test_a_run_in_bands_or_chunks_writes_the_whole_runs_bits(shot, device):
+    # the pipeline end to end: frame 3 denoised whole, in bands of 50 rows (6 rows each beside
+    # the halo) and as a chunk of its own; the header says the motion was estimated
+    tmp, noisy = shot
+    outs = []
+    for name, frames, rows in (("whole", "2-4", None), ("bands", "2-4", 50), ("chunk", "3", None)):
+        s = dataclasses.replace(settings(tmp, noisy), frames=frames,
+                                output=str(tmp / name / "o.####.exr")).validate()
+        assert ShotDenoiser(s, device, band_rows=rows).run(lambda *a: None).complete
+        image = exr.read_exr(FramePattern(s.output).path(3))
+        outs.append(image.get_pass(L + "Combined").tobytes())
+        assert "Position" in str(image.parts[0].header[MOTION_ESTIMATED_ATTRIBUTE])
+    assert outs[0] == outs[1] == outs[2]
 
 
 def test_auto_refuses_and_names_the_camera(shot):

@@ -87,6 +87,14 @@ class ShotCameras:
         return Estimate(now, near["previous"], near["next"], why)
 
 
+def estimated_line(plan, est: Estimate | None) -> str | None:
+    """The output header's line for a frame whose motion was estimated (None: the renderer's)."""
+    if est is None:
+        return None
+    return (f"from the cameras fitted to {plan.position} of frames t-1, t, t+1 (surfaces as if "
+            "static, the background at infinity)" + (f"; {est.why}" if est.why else ""))
+
+
 def estimated_motion(est: Estimate, position: np.ndarray, origin) -> tuple:
     """(forward, forward_valid, backward, backward_valid) of frame's ``est`` on a canvas whose
     Position is ``position`` (C, H, W) and whose first pixel is ``origin``: float32 vectors,

@@ -129,17 +129,22 @@ def confidence_channel(pass_name: str) -> str:
 # Each output frame's header: the seconds its denoising took on the device (JSON, read back by
 # quieten.report); the settings are in the ``quieten`` attribute (quieten.exr).
 TIMING_ATTRIBUTE = "quieten.timing"
+# a frame whose motion quieten estimated (quieten.shot.cameras), not the renderer's: how
+MOTION_ESTIMATED_ATTRIBUTE = "quieten.motion_estimated"
 
 
 def write_frame(settings, device_name: str, image, path, frame, seconds,
-                missing_handles=None, inputs=None) -> int:
+                missing_handles=None, inputs=None, estimated=None) -> int:
     """Frame ``frame``'s finished image written atomically to ``path``, with the settings
-    record, its inputs (quieten.provenance: file names and sizes), the handles it lacked and
-    (--record-timing) its denoising time in its header."""
+    record, its inputs (quieten.provenance: file names and sizes), the handles it lacked, how
+    its motion was estimated (``estimated``, a line) and (--record-timing) its denoising time
+    in its header."""
     t0 = time.perf_counter()
     extra = {provenance.INPUTS_ATTRIBUTE: inputs} if inputs else {}
     if missing_handles:
         extra[MISSING_HANDLES_ATTRIBUTE] = ",".join(map(str, missing_handles))
+    if estimated:
+        extra[MOTION_ESTIMATED_ATTRIBUTE] = estimated
     if settings.record_timing:  # off by default: reruns and chunks write equal bytes
         extra[TIMING_ATTRIBUTE] = json.dumps({"denoise_seconds": round(seconds, 4),
                                               "device": device_name})

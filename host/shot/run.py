@@ -18,7 +18,7 @@ from quieten.recognition import unused_motion_warning
 from quieten.settings import Settings, parse_bytes
 from quieten.shot.inputs import (check_windows, first_bytes, frame_inputs, load_frame,
                                  log_input_defects, shot_canvas)
-from quieten.shot.cameras import ShotCameras
+from quieten.shot.cameras import ShotCameras, estimated_line
 from quieten.shot.job import Job, job_windows, make_job
 from quieten.shot.outputs import finish_frame, write_frame
 from quieten.shot.plan import Plan, log_compression, make_plan
@@ -175,7 +175,8 @@ class ShotDenoiser:
                 pending_writes.append(writer.submit(
                     _timed_write, result.io_seconds, s, self.device.info.name, frames[f].image,
                     job.out.path(f), f, result.frame_seconds[f], absent.get(f),
-                    provenance.inputs_attribute(job.inp, needed[f], sizes)))
+                    provenance.inputs_attribute(job.inp, needed[f], sizes),
+                    estimated_line(plan, frames[f].estimate)))
                 # a bounded number of frames wait on the writer: memory stays O(window)
                 while len(pending_writes) > max_pending_writes:
                     result.written.append(pending_writes.pop(0).result())
