@@ -184,7 +184,10 @@ class Settings:
                             "exactly-zero vectors: trust them, or take them as unknown; camera: "
                             "unknown, except the world background's (0 in --position too), "
                             "moved by the camera fitted to the frame's Position pass "
-                            "(quieten.camera; unknown where the fit is poor); auto = camera for "
+                            "(quieten.camera; unknown where the fit is poor), and on a frame "
+                            "whose layer is all zero (motion blur) every vector estimated from "
+                            "the cameras of frames t-1, t, t+1 (surfaces as if static); auto = "
+                            "camera for "
                             "cycles where the frame has a Position layer, else unknown for "
                             "cycles, whose world background is always 0",
                             choices=ZERO_MOTION, record=True)

@@ -1,8 +1,10 @@
 """A Cycles render with motion blur on: Blender writes the Vector pass as zeros (verified on a
 render of scripts/hard_shots.py's motion_blur shot: all four channels 0 at every pixel), so its
 motion is not recorded. quieten refuses such a frame (exit 2, the file and what to do named)
-rather than denoising it as if it had been traced; --zero-motion trust (nothing moves) and
---radius 0 (each frame from itself) are the two explicit ways on (docs/robustness.md)."""
+rather than denoising it as if it had been traced; --zero-motion trust (nothing moves),
+--radius 0 (each frame from itself) and --zero-motion camera (motion estimated from the cameras
+fitted to the Position pass: tests/test_camera_motion.py) are the explicit ways on
+(docs/robustness.md)."""
 import subprocess
 import sys
 
@@ -37,10 +39,12 @@ def test_all_zero_cycles_vectors_are_refused(blurred, tmp_path):
     assert r.returncode == 2, r.stderr[-2000:]
     assert "is exactly zero at every pixel" in r.stderr and "motion blur" in r.stderr
     assert "--zero-motion trust" in r.stderr and "--radius 0" in r.stderr
+    assert "--zero-motion camera" in r.stderr
     assert "Traceback" not in r.stderr and not list(tmp_path.glob("o.*.exr"))
 
 
-@pytest.mark.parametrize("way", [["--zero-motion", "trust"], ["--radius", "0"]])
+@pytest.mark.parametrize("way", [["--zero-motion", "trust"], ["--radius", "0"],
+                                 ["--zero-motion", "camera"]])
 def test_an_explicit_choice_denoises_it(blurred, tmp_path, way):
     r = _denoise(blurred, tmp_path / "o.####.exr", *way)
     assert r.returncode == 0, r.stderr[-2000:]
