@@ -206,15 +206,18 @@ def test_bands_and_chunks_give_the_whole_runs_bits(shot):
         assert getattr(other, name).tobytes() == getattr(whole, name).tobytes()
 
 
-def test_a_run_in_bands_or_chunks_writes_the_whole_runs_bits(shot, device):
+def test_a_run_in_bands_or_chunks_writes_the_whole_runs_bits(shot, device, caplog):
     # the pipeline end to end: frame 3 denoised whole, in bands of 50 rows (6 rows each beside
-    # the halo) and as a chunk of its own; the header says the motion was estimated
+    # the halo) and as a chunk of its own; the header says the motion was estimated, and the
+    # memory bound counts the neighbour's file decoded for its camera
     tmp, noisy = shot
     outs = []
     for name, frames, rows in (("whole", "2-4", None), ("bands", "2-4", 50), ("chunk", "3", None)):
         s = dataclasses.replace(settings(tmp, noisy), frames=frames,
                                 output=str(tmp / name / "o.####.exr")).validate()
-        assert ShotDenoiser(s, device, band_rows=rows).run(lambda *a: None).complete
+        with caplog.at_level(logging.INFO, logger="quieten.shot.run"):
+            assert ShotDenoiser(s, device, band_rows=rows).run(lambda *a: None).complete
+        assert "a neighbour read for its camera" in caplog.text
         image = exr.read_exr(FramePattern(s.output).path(3))
         outs.append(image.get_pass(L + "Combined").tobytes())
         assert "Position" in str(image.parts[0].header[MOTION_ESTIMATED_ATTRIBUTE])

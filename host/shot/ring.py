@@ -81,6 +81,7 @@ class MemoryBudget:
     rows: int = 0
     prefetch: int = 0     # decoded frames read ahead
     pending: int = 0      # written frames waiting on the writer
+    neighbour: int = 0    # files decoded beside the run's: a neighbour read for its camera
 
     @property
     def banded(self) -> bool:
@@ -94,8 +95,8 @@ class MemoryBudget:
         held = self.held(p)
         band = self.band_bytes * rows // self.height if rows < self.height else 0
         # + 1 decoded frame: the encoder's copy of the frame being written
-        return (self.baseline + (self.in_flight(p, w) + 1) * self.decoded + held * self.planes
-                + band + self.output)
+        return (self.baseline + (self.in_flight(p, w) + 1 + self.neighbour) * self.decoded
+                + held * self.planes + band + self.output)
 
     @property
     def band_bytes(self) -> int:
@@ -128,7 +129,8 @@ class MemoryBudget:
     def describe(self) -> str:
         mib = 2 ** 20
         parts = (f"baseline {self.baseline / mib:.0f} MiB, "
-                 f"{self.in_flight()} decoded frames (+ the encoder's copy) of "
+                 f"{self.in_flight()} decoded frames (+ the encoder's copy"
+                 + (", + a neighbour read for its camera" if self.neighbour else "") + ") of "
                  f"{self.decoded / mib:.1f} MiB, float32 "
                  "planes of "
                  f"{self.held()}"

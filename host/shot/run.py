@@ -213,7 +213,8 @@ class ShotDenoiser:
                                                                           plan.radius + 1)}
                     & set(job.existing))
         budget = MemoryBudget(baseline, decoded, planes, output, device_bytes(plan, 1),
-                              plan.height, 2 * plan.radius + 1, info.host_unified, reads)
+                              plan.height, 2 * plan.radius + 1, info.host_unified, reads,
+                              neighbour=int(plan.cameras is not None))
         device_cap = int(0.8 * info.global_mem)
         if s.max_device_memory:
             device_cap = min(device_cap, parse_bytes(s.max_device_memory))
