@@ -91,15 +91,17 @@ def analytic(t, other):
     return np.stack([q[0] / q[2] - xs.ravel(), q[1] / q[2] - ys.ravel()]).reshape(2, H, W)
 
 
-def write_shot(tmp_path, planar=False, frames=FRAMES):
-    """A Cycles-layout shot of the ray-cast scene whose Vector pass is all zero."""
+def write_shot(tmp_path, planar=False, frames=FRAMES, planar_frames=()):
+    """A Cycles-layout shot of the ray-cast scene whose Vector pass is all zero (the wall alone,
+    a plane, when ``planar`` or in ``planar_frames``)."""
     shot = synthetic.make_shot(W, H, frames, spp=4, seed=3)
     paths = shot.write(tmp_path, "c.####.exr", layout="cycles", reference=False, truth=False,
                        guides=True)
     for t in range(1, frames + 1):
         path = str(paths["noisy"]).replace("####", f"{t:04d}")
         image = exr.read_exr(path)
-        pos, pref, _ = raycast(t, box=not planar, planar=planar)
+        flat = planar or t in planar_frames
+        pos, pref, _ = raycast(t, box=not flat, planar=flat)
         for layer, values in (("Position", pos), ("Pref", pref)):
             part, names = image.locate(L + layer)
             image.set_channels(names[:3], values.astype(np.float32), part.index)
@@ -187,7 +189,17 @@ def test_a_degenerate_fit_leaves_the_frame_without_motion(tmp_path, caplog):
     for name in ("forward", "forward_valid", "backward", "backward_valid"):
         assert not getattr(fi, name).any()
     lines = [r for r in caplog.records if r.name == "quieten.shot.cameras"]
-    assert len(lines) == 1 and "both directions" in lines[0].getMessage()
+    assert len(lines) == 1 and "previous and next frame" in lines[0].getMessage()
+
+
+def test_a_poor_neighbour_loses_its_direction_alone(tmp_path, caplog):
+    noisy = write_shot(tmp_path, planar_frames=(4,))
+    with caplog.at_level(logging.INFO, logger="quieten.shot.cameras"):
+        _, fi = frame(settings(tmp_path, noisy), 3)
+    assert "frame 4" in fi.estimate.why and "degenerate" in fi.estimate.why
+    assert not fi.forward_valid.any() and not fi.forward.any() and fi.backward_valid.all()
+    lines = [r.getMessage() for r in caplog.records if r.name == "quieten.shot.cameras"]
+    assert len(lines) == 1 and "towards the next frame" in lines[0]
 
 
 def test_bands_and_chunks_give_the_whole_runs_bits(shot):

@@ -65,25 +65,24 @@ class ShotCameras:
         without motion, a poor neighbour's its direction; the shot's first and last frames have
         no camera before or after them (that direction invalid, nothing logged)."""
         now = self.projection(frame, image)
-        problems = []
+        problems, lost = [], []
         if _problem(now):
             problems.append(f"this frame's camera: {_problem(now)}")
-            now = None
-        near = {}
+            now, lost = None, ["previous", "next"]
+        near = {"previous": None, "next": None}
         for name, other in (("previous", frame - self.step), ("next", frame + self.step)):
-            near[name] = None
             if now is None or other not in self.frames:
                 continue
             p = self.projection(other)
             if _problem(p):
                 problems.append(f"frame {other}'s camera: {_problem(p)}")
+                lost.append(name)
             else:
                 near[name] = p
         why = "; ".join(problems) or None
         if why:
-            log.info("%s: motion estimated from the cameras is unknown in %s: %s",
-                     printable(image.path), "both directions" if now is None else
-                     " and ".join(k for k, v in near.items() if v is None) + " direction", why)
+            log.info("%s: motion estimated from the cameras is unknown towards the %s frame: %s",
+                     printable(image.path), " and ".join(lost), why)
         return Estimate(now, near["previous"], near["next"], why)
 
 
