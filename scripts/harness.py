@@ -260,7 +260,7 @@ class Gathered:
         from quieten.frames import FramePattern
         from quieten.shot.plan import make_plan
         from quieten.shot.window import Window
-        s = shot_settings(shot, "unused.####.exr", spatial=False, **kw)
+        s = shot_settings(shot, "unused.####.exr", **({"spatial": False} | kw))
         if not ident:
             s = dataclasses.replace(s, ident=None)
         s.validate()
@@ -274,6 +274,15 @@ class Gathered:
 
     def window(self, f: int):
         """(samples (S,C,H,W), valid (S,H,W)) of frame f, and the seconds the device took."""
+        self.load(f)
+        self.device.queue.finish()
+        t0 = time.perf_counter()
+        self.win.denoise(f)
+        samples, valid = self.win.samples(self.plan.passes[0].name)
+        return samples, valid, time.perf_counter() - t0
+
+    def load(self, f: int) -> None:
+        """Frame f's window in the ring and its choices made, nothing denoised yet."""
         from quieten.shot.inputs import load_frame
         r = self.plan.radius
         needed = [f + k for k in range(-r, r + 1) if f + k in self.existing]
@@ -284,11 +293,6 @@ class Gathered:
             if g not in self.win:
                 self.win.insert(self.frames[g], 1, self.frames.get(g - 1))
         self.win.choose([self.frames[g] for g in needed])
-        self.device.queue.finish()
-        t0 = time.perf_counter()
-        self.win.denoise(f)
-        samples, valid = self.win.samples(self.plan.passes[0].name)
-        return samples, valid, time.perf_counter() - t0
 
 
 def parse_points(text: str) -> list[tuple[int, int]]:
