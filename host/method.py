@@ -11,6 +11,11 @@ import numpy as np
 # Stage 2b (acceptance): the 3-sigma rule of every test, and the box the statistics are taken on.
 KAPPA = 3.0
 BOX = 3  # box radius: 7 x 7 = 49 pixels, so a t statistic's own noise is small (dof 48)
+# --light-match gain (docs/hard_shots.md, scripts/light_match_oracle.py window_all:7:1): each
+# temporal sample's per-channel level matched to the centre's over a 15 x 15 box, then every
+# test again at tolerance 1 sigma (the oracle: 1.5 sigma let wrong samples in on fast_object)
+LEVEL_BOX = 7
+MATCH_KAPPA = 1.0
 
 # Stage 3 (blend): the planes of the statistics buffer and the Gaussian's width around the median.
 STAT_FIELDS = ("count", "mean", "var", "min", "max")

@@ -28,6 +28,7 @@ FINISHES = ("none", "oidn")
 FINISH_FALLBACKS = ("oidn", "none")   # quieten.finish.mix_own, or the blend's finish alone
 AOV_DISTANCES = ("beauty", "mean", "max")   # quieten.stages.nlm_filter.JOINT_CODE
 AOV_ACCEPTS = ("beauty", "joint")   # stage 2b with light AOVs: quieten.stages.acceptance
+LIGHT_MATCHES = ("off", "gain")   # stage 2b's level-matched samples: quieten.stages.acceptance
 OIDN_QUALITIES = ("fast", "balanced", "high", "default")
 # Output compression (quieten.exr.COMPRESSIONS maps each to its rule or codec).
 COMPRESSIONS = ("lossless-when-needed", "keep", "none", "rle", "zips", "zip", "piz", "zstd",
@@ -188,6 +189,12 @@ class Settings:
                        "per-sample acceptance: weigh each traced sample by light change, "
                        "consistency with the noise level and Pref registration",
                        choices=ACCEPT_MODES, record=True)
+    light_match: str = knob("off", "--light-match", "defaults.light_match",
+                            "gain: a temporal sample is also tried with its level matched to "
+                            "the frame's (per channel, over a 15x15 box) and tested again at a "
+                            "1-sigma tolerance, and kept where that weighs more: more samples "
+                            "where the light changes smoothly (docs/hard_shots.md); not with "
+                            "--light-aov", choices=LIGHT_MATCHES, record=True)
     seen_through: str = knob("auto", "--seen-through", "defaults.seen_through",
                              "layer marking pixels seen through glass: there each temporal "
                              "sample's acceptance is scaled by 1 - the layer's largest colour "
@@ -364,6 +371,9 @@ class Settings:
                 parse_frames(self.shot_range)
             except BadInputError as exc:
                 bad("--shot-range", str(exc))
+        if self.light_match != "off" and self.light_aovs:
+            bad("--light-match", "cannot be combined with --light-aov: the matched samples' "
+                "gains are the beauty's, and an AOV's sum with the others would not hold")
         if self.overwrite_input and self.skip_existing:
             bad("--skip-existing", "cannot be combined with --overwrite-input: every input frame "
                 "exists as its own output, so nothing would be denoised (and a frame already "

@@ -673,3 +673,93 @@ __kernel void acceptance_joint(__global float *weights, __global const float *au
     lanes_store(conf + PIX(0, y, 0, H, W), x, W,
                 select((floatN)(0.0f), s1w * s1w / s2w, s2w > 0.0f));
 }
+
+/* Light match (--light-match gain; host/reference/acceptance.py light_match), after acceptance
+ * on the main pass (its luma_ok: which samples are usable) and without light AOVs (NCW = NC).
+ * First acceptance_level_rows, NDRange (W, H, NS), one pixel an item: for each non-centre slot
+ * s (plane group j = s, or s - 1 past the centre) and channel c, the sums along the row
+ * x - LB .. x + LB (in the image), where slot s and the centre are both usable, of the centre's
+ * values (plane 2 NC j + c) and the sample's (plane 2 NC j + NC + c). */
+__kernel void acceptance_level_rows(__global const float *samples, __global const uchar *luma_ok,
+                                    __global float *lrows, const int H, const int W, const int LB)
+{
+    const int x = get_global_id(0), y = get_global_id(1), s = get_global_id(2);
+    const int r = (NS - 1) / 2;
+    if (x >= W || y >= H || s >= NS || s == r) return;
+    const int j = s < r ? s : s - 1;
+    for (int c = 0; c < NC; ++c) {
+        float a = 0.0f, b = 0.0f;
+        for (int xx = max(x - LB, 0); xx <= min(x + LB, W - 1); ++xx) {
+            if (luma_ok[PIX(s, y, xx, H, W)] && luma_ok[PIX(r, y, xx, H, W)]) {
+                a += samples[RING(r, c, y, xx, NC, H, W)];
+                b += samples[RING(s, c, y, xx, NC, H, W)];
+            }
+        }
+        lrows[PIX(2 * NC * j + c, y, x, H, W)] = a;
+        lrows[PIX(2 * NC * j + NC + c, y, x, H, W)] = b;
+    }
+}
+
+/* Then acceptance_level, NDRange (W, H, NS): the box sums A (the centre's) and B (the
+ * sample's) as the column y - LB .. y + LB of the row sums, the gains g_c = A / B where A, B and
+ * g are all in FLT_MIN .. FLT_MAX (a sum of denormals is no level, flushed or not), and the
+ * matched window: slot s's sample times its gains where every channel has one (its mask
+ * kept), else 0 and unusable; the centre slot as gathered. */
+__kernel void acceptance_level(__global const float *samples, __global const uchar *valid,
+                               __global const float *lrows, __global float *matched,
+                               __global uchar *mvalid, const int H, const int W, const int LB)
+{
+    const int x = get_global_id(0), y = get_global_id(1), s = get_global_id(2);
+    if (x >= W || y >= H || s >= NS) return;
+    const int r = (NS - 1) / 2;
+    if (s == r) {
+        for (int c = 0; c < NC; ++c)
+            matched[RING(r, c, y, x, NC, H, W)] = samples[RING(r, c, y, x, NC, H, W)];
+        mvalid[PIX(r, y, x, H, W)] = valid[PIX(r, y, x, H, W)];
+        return;
+    }
+    const int j = s < r ? s : s - 1;
+    float g[NC];
+    int has = 1;
+    for (int c = 0; c < NC; ++c) {
+        float a = 0.0f, b = 0.0f;
+        for (int yy = max(y - LB, 0); yy <= min(y + LB, H - 1); ++yy) {
+            a += lrows[PIX(2 * NC * j + c, yy, x, H, W)];
+            b += lrows[PIX(2 * NC * j + NC + c, yy, x, H, W)];
+        }
+        g[c] = a / b;
+        has = has && a >= FLT_MIN && a <= FLT_MAX && b >= FLT_MIN && b <= FLT_MAX
+            && g[c] >= FLT_MIN && g[c] <= FLT_MAX;
+    }
+    for (int c = 0; c < NC; ++c)
+        matched[RING(s, c, y, x, NC, H, W)] = has ? samples[RING(s, c, y, x, NC, H, W)] * g[c]
+                                                  : 0.0f;
+    mvalid[PIX(s, y, x, H, W)] = has ? valid[PIX(s, y, x, H, W)] : (uchar)0;
+}
+
+/* Last, after acceptance at MATCH_KAPPA on the matched window (mweights), acceptance_level_pick,
+ * NDRange (W, H): a non-centre sample whose matched weight is larger than its own takes the
+ * matched sample (every channel) and that weight; then conf again from the weights. */
+__kernel void acceptance_level_pick(__global float *samples, __global float *weights,
+                                    __global const float *matched,
+                                    __global const float *mweights, __global float *conf,
+                                    const int H, const int W)
+{
+    const int x = get_global_id(0), y = get_global_id(1);
+    if (x >= W || y >= H) return;
+    const int r = (NS - 1) / 2;
+    float s1w = 0.0f, s2w = 0.0f;
+    for (int s = 0; s < NS; ++s) {
+        float w = weights[PIX(s, y, x, H, W)];
+        const float wm = mweights[PIX(s, y, x, H, W)];
+        if (s != r && wm > w) {
+            w = wm;
+            weights[PIX(s, y, x, H, W)] = w;
+            for (int c = 0; c < NC; ++c)
+                samples[RING(s, c, y, x, NC, H, W)] = matched[RING(s, c, y, x, NC, H, W)];
+        }
+        s1w += w;
+        s2w += w * w;
+    }
+    conf[PIX(0, y, x, H, W)] = s2w > 0.0f ? s1w * s1w / s2w : 0.0f;
+}

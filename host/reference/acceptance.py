@@ -45,6 +45,20 @@ Rules (kernels/acceptance.cl follows them line for line):
   of the smaller of the two (a textured axis inflates only its own estimate). 0 where the box has
   no such pair.
 
+Light match (--light-match gain; :func:`light_match`, after the above): per non-centre slot s
+and channel c, over the (2 LEVEL_BOX + 1)^2 box around p (zero outside the image; pixels where
+slot s and the centre are both usable), A = the sum of the centre's values, B = the sum of the
+sample's; its level gain g_c = A / B where A, B and g are all >= FLT_MIN and g finite in float32
+(a sum below FLT_MIN: no level; the same on a device that flushes denormals), else the slot has
+no matched sample at p. The matched window: slot s's sample times its gains (every channel) where
+all its gains exist (else unusable), the centre slot as gathered. The rules above weigh it at
+tolerance MATCH_KAPPA (registration and seen-through factors as the sample's own), and a
+non-centre sample whose matched weight is larger than its own takes the matched sample and
+weight; the confidence again. Why: where the light changes smoothly over the box (a sweeping
+spot's falloff, a flickering lamp), a sample the light test rejects still shows the same detail
+at another level; the stricter tolerance keeps out what a level cannot explain (moving shadow
+edges, disocclusions).
+
 Range of the squares: z^2 and c are ratios of squares, so any common scale of d, m and e cancels.
 The float64 squares here cannot underflow or overflow for float32 inputs, so the reference uses
 them as they are; the float32 kernel divides d - m and e by sc, the power of two just above the
@@ -61,7 +75,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from quieten.method import BOX, KAPPA  # noqa: F401 (re-exported for the tests)
+from quieten.method import BOX, KAPPA, LEVEL_BOX, MATCH_KAPPA  # noqa: F401 (re-exported)
 from quieten.reference.temporal_blend import nanmedian
 
 
@@ -233,6 +247,64 @@ def joint_acceptance(samples, valid, score=None, foot=None, *, cw: int, kappa: f
         wk = acceptance(test, valid, kappa=kappa, box=box)[0]
         w[others] = np.minimum(w[others], wk[others])
     return w, centre, nv, confidence(w)
+
+
+FLT_MIN = float(np.finfo(np.float32).tiny)
+FLT_MAX = float(np.finfo(np.float32).max)
+
+
+def level_gains(samples, valid, level_box: int = LEVEL_BOX):
+    """(S, C, H, W) per-channel level gains of each slot to the centre (module doc, light match),
+    NaN where a slot has none; the centre slot's are 1."""
+    v = np.asarray(samples, np.float64)
+    S, C = v.shape[:2]
+    r = (S - 1) // 2
+    ok = usable(v, valid)
+    g = np.ones(v.shape)
+    for s in range(S):
+        if s == r:
+            continue
+        both = (ok[s] & ok[r])[None]
+        with np.errstate(invalid="ignore", over="ignore"):
+            a = _boxsum(np.where(both, v[r], 0.0), level_box)
+            b = _boxsum(np.where(both, v[s], 0.0), level_box)
+            gs = a / np.where(b >= FLT_MIN, b, np.nan)
+        fine = (a >= FLT_MIN) & (b >= FLT_MIN) & (a <= FLT_MAX) & (b <= FLT_MAX) \
+            & (gs >= FLT_MIN) & (gs <= FLT_MAX)
+        g[s] = np.where(fine, gs, np.nan)
+    return g
+
+
+def matched_window(samples, valid, level_box: int = LEVEL_BOX):
+    """(samples (S,C,H,W), mask (S,H,W)) of the light match's matched window: each non-centre
+    sample times its level gains where every channel has one (else 0, unusable), the centre
+    slot as gathered."""
+    v = np.asarray(samples, np.float64)
+    r = (v.shape[0] - 1) // 2
+    g = level_gains(v, valid, level_box)
+    has = np.all(np.isfinite(g), axis=1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        mv = np.where(has[:, None], v * np.where(np.isfinite(g), g, 0.0), 0.0)
+    mv[r] = v[r]
+    mvalid = (np.asarray(valid) != 0) & has
+    mvalid[r] = np.asarray(valid)[r] != 0
+    return mv, mvalid
+
+
+def light_match(samples, valid, weights, score=None, foot=None, *, seen=None,
+                kappa: float = MATCH_KAPPA, box: int = BOX, level_box: int = LEVEL_BOX):
+    """--light-match gain after :func:`acceptance`'s ``weights`` (module doc, light match).
+    -> (samples (S,C,H,W) with the matched samples taken, weights (S,H,W), confidence (H,W))."""
+    v = np.asarray(samples, np.float64)
+    w = np.array(weights, np.float64)
+    r = (v.shape[0] - 1) // 2
+    mv, mvalid = matched_window(v, valid, level_box)
+    wm = acceptance(mv, mvalid, score, foot, kappa=kappa, box=box, seen=seen)[0]
+    take = wm > w
+    take[r] = False
+    out = np.where(take[:, None], mv, v)
+    w = np.where(take, wm, w)
+    return out, w, confidence(w)
 
 
 def confidence(w):

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
-from quieten.method import BOX, KAPPA
+from quieten.method import BOX, KAPPA, LEVEL_BOX, MATCH_KAPPA
 from quieten.stages import Needs
 
 
@@ -46,7 +46,11 @@ ARGS = {"acceptance_luma": ("samples", "valid", "luma", "luma_ok", "luma_max", "
                        "conf", "luma", "luma_ok", "prep", "rows", "H", "W", "PS", "CI", "s0",
                        "kappa", "luma_max"),
         "acceptance_joint_luma": ("samples", "joint_in", "aov", "H", "W"),
-        "acceptance_joint": ("weights", "aux", "conf", "H", "W")}
+        "acceptance_joint": ("weights", "aux", "conf", "H", "W"),
+        "acceptance_level_rows": ("samples", "luma_ok", "lrows", "H", "W", "LB"),
+        "acceptance_level": ("samples", "valid", "lrows", "matched", "mvalid", "H", "W", "LB"),
+        "acceptance_level_pick": ("samples", "weights", "matched", "mweights", "conf", "H",
+                                  "W")}
 # The prep and row planes' stride (kernels/acceptance.cl SPIX): H W floats, moved by half an L2
 # set period and one cache line where planes of STRIDE_MIN floats or more lie within
 # STRIDE_GUARD floats of a multiple of STRIDE_PERIOD (64 KiB, this machine's L2 size over its
@@ -118,6 +122,7 @@ class Acceptance:
         self._luma_px, self._luma_buf, self._luma_ok = 0, None, None
         self._scratch_floats, self._prep, self._rows = (0, 0), None, None
         self._aov_floats, self._aov, self._aov_bufs = 0, None, {}   # --aov-accept joint
+        self._match_floats, self._match, self._match_bufs = 0, None, {}  # --light-match gain
         self._main = None   # the kernels of the last enqueue, whose window enqueue_joint reads
 
     @property
@@ -182,6 +187,10 @@ class Acceptance:
             aov = Acceptance.prep_planes(S, 1) + Acceptance.row_planes(S, 1)
             own += (S * 4 + S * 4 + 4 * 2 + 4 + S * 5 + 4 * aov
                     + padding_bytes_per_pixel(aov))
+        if p.settings.light_match == "gain":   # enqueue_light_match: its scratch, a 2nd pass
+            own += (max(S - 1, 1) * 2 * C * 4 + S * C * 4 + S + S * 4 + C * 4 * 2 + 4
+                    + S * 5 + 4 * scratch + padding_bytes_per_pixel(scratch))
+            return Needs(own, BOX + 1 + LEVEL_BOX)   # the matched window's gains reach LEVEL_BOX
         return Needs(own, BOX + 1)
 
     def enqueue(self, samples, valid, weights, centre, noise_var, conf, *, S, C, H, W,
@@ -209,7 +218,8 @@ class Acceptance:
                      CI=np.int32(max(CI, 1)),
                      s0=np.int32(ident_slot), kappa=np.float32(self.kappa),
                      luma_max=self._luma_max, aux=self._dummy, joint_in=self._dummy,
-                     aov=np.int32(0))
+                     aov=np.int32(0), lrows=self._dummy, matched=self._dummy,
+                     mvalid=self._dummy, mweights=self._dummy, LB=np.int32(LEVEL_BOX))
         for name, args in ARGS.items():
             k[name].set_args(*(value[a] for a in args))
         q, vw = self.device.queue, self.vector_width
@@ -258,6 +268,55 @@ class Acceptance:
             ev = [cl.enqueue_nd_range_kernel(q, k["acceptance_joint"], glob, local, wait_for=ev)]
         return ev[0] if ev else None
 
+    def enqueue_light_match(self, samples, valid, weights, conf, *, S, C, H, W, score=None,
+                            ident=None, ident_slot: int = 0, CI: int = 0, seen=None,
+                            wait_for=None):
+        """--light-match gain, after :meth:`enqueue` of the same window (its usability flags)
+        into ``weights`` and ``conf``, without light AOVs: each sample's per-channel level
+        matched to the centre's over a (2 LEVEL_BOX + 1)^2 box, the matched window weighed by
+        the same rules at MATCH_KAPPA (the same score, identifier and seen-through inputs), and
+        a sample whose matched weight is larger takes the matched sample into ``samples`` and
+        that weight; ``conf`` again (kernels/acceptance.cl acceptance_level_rows,
+        acceptance_level, acceptance_level_pick; reference:
+        quieten.reference.acceptance.light_match)."""
+        if self._main is None:
+            raise RuntimeError("enqueue_light_match follows enqueue of the same window")
+        k, dev, q = self._main, self.device, self.device.queue
+        m = self._match_scratch(S, C, H, W)
+        LB = np.int32(LEVEL_BOX)
+        k["acceptance_level_rows"].set_args(samples, self._luma_ok, m["lrows"], np.int32(H),
+                                            np.int32(W), LB)
+        glob, local = dev.items_ndrange(W, H, S)
+        ev = cl.enqueue_nd_range_kernel(q, k["acceptance_level_rows"], glob, local,
+                                        wait_for=wait_for)
+        k["acceptance_level"].set_args(samples, valid, m["lrows"], m["samples"], m["valid"],
+                                       np.int32(H), np.int32(W), LB)
+        ev = cl.enqueue_nd_range_kernel(q, k["acceptance_level"], glob, local, wait_for=[ev])
+        ev = self._match.enqueue(m["samples"], m["valid"], m["weights"], m["centre"],
+                                 m["noise_var"], m["conf"], S=S, C=C, H=H, W=W, score=score,
+                                 ident=ident, ident_slot=ident_slot, CI=CI, seen=seen,
+                                 wait_for=[ev])
+        k["acceptance_level_pick"].set_args(samples, weights, m["samples"], m["weights"], conf,
+                                            np.int32(H), np.int32(W))
+        glob, local = dev.items_ndrange(W, H)
+        return cl.enqueue_nd_range_kernel(q, k["acceptance_level_pick"], glob, local,
+                                          wait_for=[ev])
+
+    def _match_scratch(self, S: int, C: int, H: int, W: int) -> dict:
+        """The light match's row sums, matched window and its acceptance's outputs (kept, grown
+        as needed), and the Acceptance at MATCH_KAPPA that weighs it."""
+        n = S * C * H * W
+        if self._match_floats < n:
+            self._match = Acceptance(self.device, kappa=MATCH_KAPPA, box=self.box,
+                                     vector_width=self.vector_width)
+            e = self.device.empty
+            self._match_bufs = {"lrows": e(4 * max(S - 1, 1) * 2 * C * H * W),
+                                "samples": e(4 * n), "valid": e(S * H * W),
+                                "weights": e(4 * S * H * W), "centre": e(4 * C * H * W),
+                                "noise_var": e(4 * C * H * W), "conf": e(4 * H * W)}
+            self._match_floats = n
+        return self._match_bufs
+
     def _aov_scratch(self, S: int, H: int, W: int) -> dict:
         """One AOV's test channel and its acceptance's outputs (kept, grown as needed), and
         the Acceptance that computes them (the same tolerance)."""
@@ -272,11 +331,12 @@ class Acceptance:
         return self._aov_bufs
 
     def run(self, samples, valid, score=None, ident=None, cw: int | None = None, seen=None,
-            joint: bool = False):
+            joint: bool = False, light_match: bool = False):
         """numpy in/out (tests); ident (CI,H,W) is the centre frame's identifier, seen (H,W)
         its seen-through share (quieten.shot.inputs.seen_through_share); ``joint`` (with cw)
-        adds :meth:`enqueue_joint`.
-        -> (weights (S,H,W), centre (C,H,W), noise_var (C,H,W), conf (H,W))."""
+        adds :meth:`enqueue_joint`, ``light_match`` :meth:`enqueue_light_match` (then the
+        samples are returned too, last).
+        -> (weights (S,H,W), centre (C,H,W), noise_var (C,H,W), conf (H,W)[, samples])."""
         dev = self.device
         x = np.ascontiguousarray(samples, np.float32)
         S, C, H, W = x.shape
@@ -285,11 +345,15 @@ class Acceptance:
         CI = 0 if ident is None else ident.shape[0]
         up = lambda a, t: None if a is None else dev.to_device(np.ascontiguousarray(a, t))
         bx, bv = dev.to_device(x), dev.to_device(np.ascontiguousarray(valid, np.uint8))
-        self.enqueue(bx, bv, bw, bc, bn, bf, S=S, C=C, H=H, W=W, score=up(score, np.float32),
-                     ident=up(ident, np.float32), ident_slot=0, CI=CI, cw=cw,
-                     seen=up(seen, np.float32))
+        bs, bi, bseen = up(score, np.float32), up(ident, np.float32), up(seen, np.float32)
+        self.enqueue(bx, bv, bw, bc, bn, bf, S=S, C=C, H=H, W=W, score=bs, ident=bi,
+                     ident_slot=0, CI=CI, cw=cw, seen=bseen)
         if joint:
             self.enqueue_joint(bx, bv, bw, bf, S=S, C=C, H=H, W=W, cw=cw)
+        if light_match:
+            self.enqueue_light_match(bx, bv, bw, bf, S=S, C=C, H=H, W=W, score=bs, ident=bi,
+                                     ident_slot=0, CI=CI, seen=bseen)
         nw = C if cw is None else int(cw)
-        return (dev.read(bw, (S, H, W)), dev.read(bc, (C, H, W)), dev.read(bn, (nw, H, W)),
-                dev.read(bf, (H, W)))
+        out = (dev.read(bw, (S, H, W)), dev.read(bc, (C, H, W)), dev.read(bn, (nw, H, W)),
+               dev.read(bf, (H, W)))
+        return out + (dev.read(bx, x.shape),) if light_match else out

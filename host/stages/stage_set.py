@@ -219,6 +219,13 @@ class StageSet:
             if wk.aov_map and p.settings.aov_accept == "joint":   # every pass's tests
                 wk.accept.enqueue_joint(wk.samples, wk.valid, wk.weights, wk.conf, S=wk.S,
                                         C=wk.C, H=h, W=w, cw=wk.cw)
+            if p.settings.light_match == "gain" and wk.S > 1:   # settings refuse light AOVs
+                wk.accept.enqueue_light_match(wk.samples, wk.valid, wk.weights, wk.conf,
+                                              S=wk.S, C=wk.C, H=h, W=w, score=wk.score,
+                                              ident=ring.ident if plan.reject else None,
+                                              ident_slot=centre_slot,
+                                              CI=plan.id_channels if plan.reject else 0,
+                                              seen=getattr(ring, "seen", None))
             self.launches["acceptance"] = self.launches.get("acceptance", 0) + 1
             wk.blend.enqueue(wk.samples, wk.valid, wk.blend_buf, wk.stats, shape,
                              weights=wk.weights, centre=wk.centre, noise_var=wk.noise_var,
