@@ -109,8 +109,7 @@ def test_zeros_nan_inf_and_extremes(any_device):
     x[3, 2, 7, 8] = np.nan
     x[2, 1, 9, 9] = np.nan
     valid = np.ones((S, H, W), np.uint8)
-    kw, _, kf, ks = (lambda o: (o[0], None, o[3], o[4]))(
-        Acceptance(any_device).run(x, valid, light_match=True))
+    kw, _, _, kf, ks = Acceptance(any_device).run(x, valid, light_match=True)
     assert np.all((kw >= 0) & (kw <= 1)) and np.all(np.isfinite(kf))
     assert kw[1, 6, 6] == 0 and kw[3, 7, 8] == 0
     finite = np.isfinite(x)
@@ -134,7 +133,7 @@ def _smooth_light(rng, S=5, C=3, H=32, W=40, sigma=0.04):
     return truth + rng.normal(0, sigma, truth.shape), truth
 
 
-def _blend_error(device, x, w, truth):
+def _blend_error(x, w, truth):
     """Mean squared error at the centre of the weighted mean of the samples (stage 3's weights
     without its Gaussian): what more samples that belong buy."""
     r = (x.shape[0] - 1) // 2
@@ -154,8 +153,7 @@ def test_smooth_light_change_keeps_more_samples_and_lowers_the_error(device):
     others = np.arange(x.shape[0]) != r
     assert match[0][others].mean() > plain[0][others].mean()
     assert match[3].mean() > plain[3].mean()                          # confidence
-    assert _blend_error(device, match[4], match[0], truth) < _blend_error(device, x, plain[0],
-                                                                            truth)
+    assert _blend_error(match[4], match[0], truth) < _blend_error(x, plain[0], truth)
 
 
 def test_a_moving_shadow_edge_stays_rejected(device):
