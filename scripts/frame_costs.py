@@ -33,7 +33,7 @@ for every launch (``Device.with_kernel_per_launch``, as before ``Device.kernel``
 the same rounds as the default; ``--compare encode-all`` the same with every part of each output
 encoded ($QUIETEN_CHUNK_COPY=0, as before quieten.chunk_copy); ``--compare one-finish`` (with
 ``-- --finish oidn``) the same with ``--finish-fallback none``: the cost of the own pass's second
-OIDN run.
+OIDN run; ``--compare light-match`` the same with ``--light-match gain`` (its cost).
 """
 from __future__ import annotations
 
@@ -91,6 +91,8 @@ def one_run(device, pattern, frames, scratch, extra, label, alternative=None):
     quiet = Progress(1, stream=open(os.devnull, "w"), tty=False)
     if alternative == "one-finish":   # the OIDN finish without the own pass's second run
         extra = [*extra, "--finish-fallback", "none"]
+    if alternative == "light-match":  # stage 2b's level-matched samples (a second pass)
+        extra = [*extra, "--light-match", "gain"]
     s = _settings(pattern, frames, out, extra)
     if alternative == "kernel-cache":  # a kernel per launch, as before Device.kernel
         device = device.with_kernel_per_launch()
@@ -106,7 +108,8 @@ def one_run(device, pattern, frames, scratch, extra, label, alternative=None):
 
 ALTERNATIVES = {"kernel-cache": "with a new cl.Kernel per launch",
                 "encode-all": "with every part encoded (no chunk copy)",
-                "one-finish": "with --finish-fallback none (one OIDN run a frame)"}
+                "one-finish": "with --finish-fallback none (one OIDN run a frame)",
+                "light-match": "with --light-match gain"}
 
 
 @contextlib.contextmanager
