@@ -212,13 +212,14 @@ def level_matched(got: dict, mode: str, level_box: int, target=None, struct_k: f
 
 
 def image_matched(got: dict, level_box: int, struct_k: float = 0.0, all_k: bool = False,
-                  any_sample: bool = False):
+                  any_sample: bool = False, target=None):
     """(samples, weights) as level_matched with gain_rgb, but each pixel matched with its own
     gains (a matched window is an image): stage 2b's unchanged rules (the float64 reference,
     the structure test at ``struct_k`` where > 0) weigh the matched window, and each sample the
     light test rejects takes its matched value where that weighs more than the device's.
     ``all_k``: every test of the matched window at ``struct_k`` (stage 2b's kernel run once more
-    with that tolerance); ``any_sample``: any sample, not only those the light test rejects."""
+    with that tolerance); ``any_sample``: any sample, not only those the light test rejects;
+    ``target`` as level_matched's."""
     from quieten.method import KAPPA
     from quieten.reference import acceptance as ra
     v = np.asarray(got["samples"], np.float64)
@@ -229,7 +230,7 @@ def image_matched(got: dict, level_box: int, struct_k: float = 0.0, all_k: bool 
     mv = v.copy()
     for s in range(S):
         if s != r:
-            a, _ = level_factors(v, ok, r, s, "gain_rgb", level_box)
+            a, _ = level_factors(v, ok, r, s, "gain_rgb", level_box, target)
             mv[s] = C * a * v[s]
     valid = np.asarray(got["valid"]) & np.all(np.isfinite(mv), 1)
     mv = np.where(valid[:, None], mv, 0.0)
@@ -253,7 +254,7 @@ def mean_weight(w: np.ndarray) -> float:
 
 
 def run_shot(key: str, variants: list[tuple[str, str, int, float]], device, work: Path,
-             with_oidn: bool, frames: list[int] | None = None) -> dict:
+             with_oidn: bool, frames: list[int] | None = None, clean: bool = False) -> dict:
     shot = shot_by_key(key, work)
     if frames:
         shot.frames = [t for t in shot.frames if frames[0] <= t <= frames[-1]]
@@ -267,10 +268,11 @@ def run_shot(key: str, variants: list[tuple[str, str, int, float]], device, work
         images["defaults"][t] = got["default"][:3].astype(np.float64)
         weights["defaults"].append(mean_weight(got["weights"]))
         for name, mode, lbox, struct_k in variants:
+            target = shot.reference(t) if clean else None   # a bound: no centre noise
             if mode in WINDOW_MODES:
-                v, w = image_matched(got, lbox, struct_k, **WINDOW_MODES[mode])
+                v, w = image_matched(got, lbox, struct_k, target=target, **WINDOW_MODES[mode])
             else:
-                v, w = level_matched(got, mode, lbox, struct_k=struct_k)
+                v, w = level_matched(got, mode, lbox, target=target, struct_k=struct_k)
             images[name][t] = stages_3_4(g, got, v, w)[:3].astype(np.float64)
             weights[name].append(mean_weight(w))
         print(f"  frame {t}: baseline rerun |diff| {same:.3g}, mean weight "
@@ -311,6 +313,8 @@ def main(argv=None) -> int:
                     default=[parse_variant(v) for v in ("gain", "gain_rgb", "offset")])
     ap.add_argument("--frames", type=int, nargs=2, metavar=("FIRST", "LAST"),
                     help="score only these of the shot's frames (default all)")
+    ap.add_argument("--clean-level", action="store_true",
+                    help="match to the reference's box means, not the centre's (a bound)")
     ap.add_argument("--no-oidn", action="store_true")
     ap.add_argument("--json", type=Path, default=Path("build") / "light_match.json")
     a = ap.parse_args(argv)
@@ -323,7 +327,8 @@ def main(argv=None) -> int:
     for key in a.shots:
         print(f"== {key}", flush=True)
         report["shots"][key] = run_shot(key, a.variants, device, work,
-                                        not a.no_oidn and oidn.available(), a.frames)
+                                        not a.no_oidn and oidn.available(), a.frames,
+                                        a.clean_level)
         for name, m in report["shots"][key]["methods"].items():
             x = (f"{m['relmse_x']:.3f}x / {m['flicker_x']:.3f}x" if "relmse_x" in m
                  else f"{m['relmse']:.5f} / {m['flicker']:.5f}")
