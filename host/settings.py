@@ -374,6 +374,8 @@ class Settings:
         if self.light_match != "off" and self.light_aovs:
             bad("--light-match", "cannot be combined with --light-aov: the matched samples' "
                 "gains are the beauty's, and an AOV's sum with the others would not hold")
+        if self.light_match != "off" and (self.accept == "off" or self.rules != "normal"):
+            bad("--light-match", "needs stage 2b's acceptance (--accept on, --rules normal)")
         if self.overwrite_input and self.skip_existing:
             bad("--skip-existing", "cannot be combined with --overwrite-input: every input frame "
                 "exists as its own output, so nothing would be denoised (and a frame already "

@@ -1,7 +1,8 @@
 """--light-match gain: stage 2b's level-matched samples (kernels/acceptance.cl
 acceptance_level_rows, acceptance_level, acceptance_level_pick against
 host/reference/acceptance.py light_match), a light that changes smoothly (more samples kept, a
-lower error), a moving shadow edge (still rejected) and the pipeline (bands, refusals).
+lower error, also through the pipeline), a moving shadow edge (still rejected) and the pipeline
+(bands, the memory plan, refusals).
 
 Bounds (eps = float32 epsilon): the weights as tests/test_acceptance.py's (2e-4 on O(1) data):
 each final weight is the larger of two such weights, which moves it by no more than either.
@@ -209,6 +210,21 @@ def test_bands_equal_the_whole_frame(ramp, tmp_path, device):
     assert outs[0].tobytes() == outs[1].tobytes()
 
 
+def test_a_ramping_light_is_denoised_better(ramp, tmp_path, device):
+    """The synthetic shot's key light ramps over the shot: with the match, frames 3-7 (a full
+    window each) come out closer to the clean frames."""
+    from quieten import metrics
+    s, pattern = ramp
+    err = {}
+    for lm in ("off", "gain"):
+        out = tmp_path / f"{lm}.####.exr"
+        denoise(Settings(input=str(pattern), output=str(out), frames="3-7", light_match=lm,
+                         **CYCLES), device=device)
+        err[lm] = np.mean([metrics.relmse(_read(out, f)[:3], s.clean[f - 1])
+                           for f in range(3, 8)])
+    assert err["gain"] < err["off"], err
+
+
 def test_needs_count_the_level_box():
     """Stage 2b's halo grows by LEVEL_BOX rows with the match (what the band test relies on),
     and its bytes by the match's buffers."""
@@ -242,6 +258,9 @@ def test_off_by_default_and_refused_with_light_aovs(ramp, tmp_path, device):
     with pytest.raises(BadInputError, match="--light-match"):
         Settings(input=str(pattern), output=str(tmp_path / "x.####.exr"), light_match="gain",
                  light_aovs=["ViewLayer.Diffuse Direct"], **CYCLES).validate()
+    for other in ({"accept": "off"}, {"rules": "goddard"}):   # no stage 2b: nothing to match
+        with pytest.raises(BadInputError, match="--light-match"):
+            Settings(light_match="gain", **other).validate()
     outs = []
     for lm in ("off", "gain"):   # radius 0: no temporal sample, nothing to match
         out = tmp_path / f"r0{lm}.####.exr"
