@@ -1,24 +1,29 @@
 #!/usr/bin/env python3
-"""Oracle (issue 27, stage 2b): temporal samples that the light test rejects, level-matched to
-the centre and tested again, fed to stages 3-4 in-process. A bound, not a method.
+"""Oracle (issue 27, stage 2b): temporal samples level-matched to the centre and weighed
+again, fed to stages 3-4 in-process. A bound, not a method (docs/hard_shots.md, "Temporal
+samples under a changing light"; the one built is --light-match gain, ``window_all:7:1``).
 
-    QUIETEN_CORPUS=/work/corpus python scripts/light_match_oracle.py \\
-        --shots light_change dynamic_light refraction --json build/light_match.json
+    QUIETEN_CORPUS=/work/corpus python scripts/light_match_oracle.py \
+        --shots light_change dynamic_light refraction --variants gain gain_rgb window_all:7:1
 
 Each scored frame runs the defaults through scripts/harness.py's window (the pipeline's plan,
 ring and stage objects): stages 2-4 once (the baseline: stage 2b's device weights), then stage 2
 again to read back the gathered samples, its masks and identifier scores (stage 3 overwrites
-the masks). In float64 (quieten.reference.acceptance's rules), for each non-centre sample s and
-pixel p whose light weight is below ACCEPT, the sample is matched to the centre's level over a
-box of radius ``--level-box`` around p (pixels where both are usable; Y the channels' mean):
-``gain`` multiplies every channel by g = mean(Y_r) / mean(Y_s) (none where mean(Y_s) <= 0),
-``offset`` adds o = mean(Y_r) - mean(Y_s) to every channel. The matched sample is tested
-again with all four tests on stage 2b's 7x7 box (light, consistency against the median of the
-pixel's matched values, structure, registration, seen-through), its box statistics those of
-g Y_s - Y_r (or Y_s + o - Y_r), and replaces the sample where its weight is higher than the
-device's. The new samples and weights go to the device's stages 3-4 (the pass's own stage
-objects, as StageSet.denoise_pass calls them). Scores: scripts/harness.py's two-group relMSE
-and flicker, as x OIDN high per frame (albedo + normal), and the mean non-centre weight.
+the masks). In float64 (quieten.reference.acceptance's rules) each non-centre sample is
+matched to the centre's level over a box of radius BOX (the variant's ``MODE:BOX:K``; pixels
+where both are usable; Y the channels' mean):
+- ``gain``: every channel times g = mean(Y_r) / mean(Y_s); ``gain_rgb``: channel c times
+  mean(c_r) / mean(c_s); ``offset``: o = mean(Y_r) - mean(Y_s) added to every channel. Only
+  samples whose light weight is below ACCEPT are matched, each pixel p with its own level, and
+  tested again on stage 2b's 7x7 box with p's level (light, consistency against the median of
+  the pixel's matched values, structure at K, registration, seen-through).
+- ``window``, ``window_any``, ``window_all`` (WINDOW_MODES): the per-channel gains make a
+  matched window (each pixel its own gains), weighed by stage 2b's unchanged rules.
+A matched sample replaces the sample where its weight is higher than the device's. The new
+samples and weights go to the device's stages 3-4 (the pass's own stage objects, as
+StageSet.denoise_pass calls them). ``--clean-level``: matched to the reference's box means (a
+bound without the centre's noise). Scores: scripts/harness.py's two-group relMSE and flicker,
+as x OIDN high per frame (albedo + normal), and the mean non-centre weight.
 """
 from __future__ import annotations
 
