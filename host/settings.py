@@ -200,6 +200,13 @@ class Settings:
                                 "a channel <pass>.quieten_confidence")
     read: str = knob("nearest", "--read", "defaults.read", "how traced samples are read",
                      choices=READ_MODES, record=True)
+    hidden_frames: int = knob(0, "--hidden-frames", "defaults.hidden_frames",
+                              "frames in a row a traced chain may cross where its point is "
+                              "hidden (its identifier rejected there) or its vector invalid, "
+                              "going on with the vector last read where it was seen; only the "
+                              "identifier test accepts a sample (0 = a chain stops at the first "
+                              "miss)", group="temporal", unit="frames", metavar="N", low=0,
+                              high=MAX_RADIUS, record=True)
     preset: str | None = knob(None, "--preset", "preset",
                               "speed/accuracy preset chosen by measurement (docs/benchmarks.md, "
                               "Presets): fast, balanced, quality set the temporal radius and "

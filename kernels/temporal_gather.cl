@@ -4,8 +4,10 @@
  * For each pixel p of the centre frame, chain the forward vectors to t+1..t+r and the backward
  * vectors to t-1..t-r, reading value and identifier at every landing point. A chain stops (this
  * and later samples invalid) at a missing frame (slots[] = -1), an invalid or non-finite vector,
- * a position outside the image (-0.5 <= x < W - 0.5) or a rejected identifier. Every choice is
- * mirrored by host/reference/temporal_gather.py, whose docstring explains them.
+ * a position outside the image (-0.5 <= x < W - 0.5) or a rejected identifier, except that with
+ * hidden = h > 0 it may cross up to h frames in a row where its landing is rejected (the point is
+ * hidden there) or its vector invalid, carrying the vector read at its last accepted landing.
+ * Every choice is mirrored by host/reference/temporal_gather.py, whose docstring explains them.
  *
  * Inputs are rings of NR frames (planar, RING layout); slots[k + r] is the ring slot of time
  * offset k or -1. Outputs are in window order: samples (S,C,H,W), valid (S,H,W), score (S,H,W).
@@ -118,12 +120,15 @@ TG_INLINE void tg_write_centre(__global const float *values, __global float *sam
     if (write_score) lanes_store(score + PIX(R, y, 0, H, W), x, W, (floatN)(0.0f));
 }
 
-/* One link of a chain: the vector of ring slot sf (mask vmask where has_mask) at the chain's
- * position, added to its offset (*ox, *oy); *alive drops lanes whose vector is masked or not
- * finite or whose new position leaves the image. */
+/* One link of a chain: the vector of ring slot sf (mask vmask where has_mask) read at the chain's
+ * position on the lanes whose landing there was accepted (ok), or else the carried vector
+ * (*cvx, *cvy: the one read at the last accepted landing) while the lane has taken fewer than
+ * hide carried steps in a row (*carried); added to the offset (*ox, *oy). *chain drops lanes
+ * that can do neither or whose new position leaves the image. */
 TG_INLINE void tg_follow_vector(__global const float *vec, __global const uchar *vmask,
-                                int has_mask, int sf, intN xl, int y, int H, int W,
-                                intN *alive, floatN *ox, floatN *oy)
+                                int has_mask, int sf, intN xl, int y, int H, int W, int hide,
+                                intN ok, intN *chain, intN *carried, floatN *cvx, floatN *cvy,
+                                floatN *ox, floatN *oy)
 {
     const size_t plane = (size_t)H * (size_t)W;
     intN ti[TG_TAPS];
@@ -131,20 +136,25 @@ TG_INLINE void tg_follow_vector(__global const float *vec, __global const uchar 
     /* the vector at the chain's position, weights > 0 only (a lane adds +0 for the others: the
      * sums start at +0 and never become -0, so the bits are those of skipping them) */
     floatN vx = (floatN)(0.0f), vy = (floatN)(0.0f);
-    tg_taps(xl, y, select((floatN)(0.0f), *ox, *alive), select((floatN)(0.0f), *oy, *alive),
+    intN read = ok;
+    tg_taps(xl, y, select((floatN)(0.0f), *ox, ok), select((floatN)(0.0f), *oy, ok),
             H, W, ti, tw);
     __global const float *vb = vec + RING(sf, 0, 0, 0, 2, H, W);
     for (int i = 0; i < TG_TAPS; ++i) {
         const intN use = tw[i] > 0.0f;
         if (has_mask)
-            *alive = *alive & ((use == 0) | tg_gather_mask(vmask + PIX(sf, 0, 0, H, W), ti[i]));
+            read = read & ((use == 0) | tg_gather_mask(vmask + PIX(sf, 0, 0, H, W), ti[i]));
         vx += select((floatN)(0.0f), tw[i] * tg_gather(vb, ti[i]), use);
         vy += select((floatN)(0.0f), tw[i] * tg_gather(vb + plane, ti[i]), use);
     }
-    *alive = *alive & lanes_finite(vx) & lanes_finite(vy);
-    *ox += vx;
-    *oy += vy;
-    *alive = *alive & tg_inside(xl, y, *ox, *oy, H, W);
+    read = read & lanes_finite(vx) & lanes_finite(vy);
+    *cvx = select(*cvx, vx, read);
+    *cvy = select(*cvy, vy, read);
+    *chain = *chain & (read | (*carried < hide));   /* a miss: carry the vector, if allowed */
+    *carried = select(*carried + 1, (intN)(0), read);
+    *ox += *cvx;
+    *oy += *cvy;
+    *chain = *chain & tg_inside(xl, y, *ox, *oy, H, W);
 }
 
 #if IDENT_MODE != IDENT_NONE
@@ -234,7 +244,7 @@ __kernel void temporal_gather(
     __global float *samples, __global uchar *valid, __global float *score,
     const int H, const int W, const int C, const int CI, const int R,
     const int has_fwd, const int has_fwd_valid, const int has_bwd, const int has_bwd_valid,
-    const int write_score, const float thr_abs, const float thr_rel)
+    const int write_score, const float thr_abs, const float thr_rel, const int hidden)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
@@ -244,6 +254,7 @@ __kernel void temporal_gather(
     tg_write_centre(values, samples, valid, score, H, W, C, R, s0, write_score, x, y);
 
 #if IDENT_MODE != IDENT_NONE
+    const int hide = hidden;                   /* carried steps in a row a chain may take */
     const int nci = IDENT_MODE == IDENT_DISTANCE ? (CI < 3 ? CI : 3) : 1;
     floatN src[3];                             /* the centre's identifier */
     for (int c = 0; c < 3; ++c)
@@ -255,6 +266,8 @@ __kernel void temporal_gather(
     thr = thr_abs + thr_rel * foot;
     slack = thr + 2.0f * foot;
 #endif
+#else
+    const int hide = 0;                        /* nothing is rejected: no point is hidden */
 #endif
 
     for (int dir = 0; dir < 2; ++dir) {
@@ -262,7 +275,10 @@ __kernel void temporal_gather(
         __global const float *vec = dir == 0 ? fwd : bwd;
         __global const uchar *vmask = dir == 0 ? fwd_valid : bwd_valid;
         const int has_mask = dir == 0 ? has_fwd_valid : has_bwd_valid;
-        intN alive = (dir == 0 ? has_fwd : has_bwd) ? inb : (intN)(0);
+        intN chain = (dir == 0 ? has_fwd : has_bwd) ? inb : (intN)(0);  /* traced on */
+        intN ok = chain;                       /* its last landing accepted (k = 1: the centre) */
+        intN carried = (intN)(hide);           /* carried steps in a row: none before a read */
+        floatN cvx = (floatN)(0.0f), cvy = (floatN)(0.0f);  /* the carried vector */
         floatN ox = (floatN)(0.0f), oy = (floatN)(0.0f);  /* offset from (x, y): see tg_inside */
         for (int k = 1; k <= R; ++k) {
             const int jt = R + step * k;
@@ -271,18 +287,20 @@ __kernel void temporal_gather(
             floatN tw[TG_TAPS];
             for (int i = 0; i < TG_TAPS; ++i) { ti[i] = (intN)(0); tw[i] = (floatN)(0.0f); }
             const int sf = slots[R + step * (k - 1)], st = slots[jt];
-            if (!(sf >= 0 && st >= 0)) alive = (intN)(0);
-            if (lanes_any(alive))
-                tg_follow_vector(vec, vmask, has_mask, sf, xl, y, H, W, &alive, &ox, &oy);
-            if (lanes_any(alive)) {
-                tg_taps(xl, y, select((floatN)(0.0f), ox, alive), select((floatN)(0.0f), oy, alive),
+            if (!(sf >= 0 && st >= 0)) chain = (intN)(0);
+            if (lanes_any(chain))
+                tg_follow_vector(vec, vmask, has_mask, sf, xl, y, H, W, hide, ok, &chain,
+                                 &carried, &cvx, &cvy, &ox, &oy);
+            ok = chain;
+            if (lanes_any(ok)) {
+                tg_taps(xl, y, select((floatN)(0.0f), ox, ok), select((floatN)(0.0f), oy, ok),
                         H, W, ti, tw);
 #if IDENT_MODE != IDENT_NONE
-                d = tg_ident_test(ident, st, ti, tw, src, nci, thr, slack, H, W, CI, &alive);
+                d = tg_ident_test(ident, st, ti, tw, src, nci, thr, slack, H, W, CI, &ok);
 #endif
             }
             tg_write_sample(values, samples, valid, score, H, W, C, st, jt, write_score, x, y, ti,
-                            tw, alive, d);
+                            tw, ok, d);
         }
     }
 }

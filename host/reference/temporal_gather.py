@@ -20,6 +20,13 @@ Choices, mirrored exactly by kernels/temporal_gather.cl:
   weighted tap within thr + 2 * footprint (a tap may sit ~1.4 px from the sample point, so on its
   own surface it differs by about a footprint or so; more means it is on another surface).
 - rejected or unreachable samples are written as 0 with valid 0; the centre is always valid.
+- hidden frames (``hidden`` = h > 0, with an identifier only): where the identifier test rejects
+  a landing (the point is hidden behind something in that frame) or the vector read at an
+  accepted landing is invalid, the chain goes on from that landing with the carried vector, the
+  one read at the last accepted landing (the centre's own at k = 1: constant velocity), and the
+  next landing is tested as usual. At most h such carried steps in a row; a vector read at an
+  accepted landing resets the count. Only the identifier test accepts a sample, so this adds
+  only samples whose identifier matches; h = 0 is the plain chain (stops at the first miss).
 
 The float32 steps, taken as the device takes them so that both sides trace the same positions
 and take the same taps: a chain carries its offset (ox, oy) from the start pixel (x, y) in
@@ -121,14 +128,15 @@ def _taps(x, y, ox, oy, H, W, bilinear):
 def temporal_gather(values, present, forward, forward_valid, backward, backward_valid, ident,
                     *, bilinear: bool = False, ident_mode: str = "distance",
                     ident_threshold: float = 0.01, ident_relative: float = 0.0,
-                    return_score: bool = False):
+                    hidden: int = 0, return_score: bool = False):
     """Gather each pixel's samples along the motion through the window.
 
     values (S,C,H,W); present (S,) bool; forward/backward (S,2,H,W) or None (that direction is
     unavailable: its samples are invalid); forward_valid/backward_valid (S,H,W) (None = all
     valid); ident (S,CI,H,W) or None (no rejection). Returns samples (S,C,H,W) float64 and
     valid (S,H,W) uint8, plus score (S,H,W) (identifier distance of each accepted sample,
-    0 for exact ids or no identifier) when return_score.
+    0 for exact ids or no identifier) when return_score. hidden: the carried steps a chain may
+    take in a row across frames where its point is hidden (module doc; 0 without identifier).
     """
     values = np.asarray(values, np.float64)
     S, C, H, W = values.shape
@@ -137,6 +145,9 @@ def temporal_gather(values, present, forward, forward_valid, backward, backward_
     mode = "none" if ident is None else ident_mode
     if mode not in MODES:
         raise ValueError(f"ident_mode must be one of {MODES}, not {ident_mode!r}")
+    if int(hidden) < 0:
+        raise ValueError(f"hidden must be >= 0, not {hidden!r}")
+    hidden = 0 if mode == "none" else int(hidden)  # without an identifier nothing is rejected
     samples = np.zeros((S, C, H, W))
     valid = np.zeros((S, H, W), np.uint8)
     score = np.zeros((S, H, W))
@@ -159,29 +170,41 @@ def temporal_gather(values, present, forward, forward_valid, backward, backward_
         # the chain's offset from the start pixel, float32 as the device carries it (module doc)
         ox = np.zeros((H, W), f32)
         oy = np.zeros((H, W), f32)
-        alive = np.ones((H, W), bool)
+        chain = np.ones((H, W), bool)   # the chain goes on (its position is traced)
+        ok = np.ones((H, W), bool)      # its last landing was accepted (the centre at k = 1)
+        cvx = np.zeros((H, W), f32)     # the carried vector: read at the last accepted landing
+        cvy = np.zeros((H, W), f32)
+        carried = np.full((H, W), hidden)  # carried steps in a row; none before a first read
         for k in range(1, r + 1):
             jf = r + step * (k - 1)  # frame we move from
             jt = r + step * k        # frame we land in
             if not (present[jf] and present[jt]):
                 break  # end of the shot: this and every further sample are missing
-            # the vector at the current position, in the frame we move from: float32 products
-            # summed in tap order, as the device does
+            # the vector at an accepted landing, in the frame we move from (offset 0 elsewhere,
+            # as the device reads): float32 products summed in tap order, as the device does
+            rx = np.where(ok, ox, f32(0))
+            ry = np.where(ok, oy, f32(0))
             vx = np.zeros((H, W), f32)
             vy = np.zeros((H, W), f32)
+            read = ok.copy()
             with np.errstate(invalid="ignore", over="ignore"):  # 0 * Inf in unused taps is masked
-                for ix, iy, w in _taps(xs, ys, ox, oy, H, W, bilinear):
+                for ix, iy, w in _taps(xs, ys, rx, ry, H, W, bilinear):
                     used = w > 0
-                    alive &= ~used | vmask[jf, iy, ix]
+                    read &= ~used | vmask[jf, iy, ix]
                     vx = vx + np.where(used, w * vec[jf, 0, iy, ix], f32(0))
                     vy = vy + np.where(used, w * vec[jf, 1, iy, ix], f32(0))
             with np.errstate(invalid="ignore", over="ignore"):
-                alive &= np.isfinite(vx) & np.isfinite(vy)
-                ox = np.where(alive, ox + vx, f32(0))
-                oy = np.where(alive, oy + vy, f32(0))
-                alive &= _inside(xs, ys, ox, oy, H, W)
-            ox = np.where(alive, ox, f32(0))
-            oy = np.where(alive, oy, f32(0))
+                read &= np.isfinite(vx) & np.isfinite(vy)
+                cvx = np.where(read, vx, cvx)
+                cvy = np.where(read, vy, cvy)
+                chain &= read | (carried < hidden)  # a miss: carry the vector, if allowed
+                carried = np.where(read, 0, carried + 1)
+                ox = np.where(chain, ox + cvx, f32(0))
+                oy = np.where(chain, oy + cvy, f32(0))
+                chain &= _inside(xs, ys, ox, oy, H, W)
+            ox = np.where(chain, ox, f32(0))
+            oy = np.where(chain, oy, f32(0))
+            alive = chain.copy()
             taps = [(ix, iy, w.astype(np.float64)) for ix, iy, w in _taps(xs, ys, ox, oy, H, W, bilinear)]
             d = np.zeros((H, W))
             if mode == "exact":
@@ -210,6 +233,7 @@ def temporal_gather(values, present, forward, forward_valid, backward, backward_
             samples[jt] = np.where(alive, v, 0.0)
             valid[jt] = alive
             score[jt] = np.where(alive, d, 0.0)
+            ok = alive
     if return_score:
         return samples, valid, score
     return samples, valid

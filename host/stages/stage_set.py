@@ -88,7 +88,7 @@ class _PassWork:
         px = plan.height * plan.width
         self.gather = TemporalGather(device, GatherOptions(
             bilinear=s.read == "bilinear", ident_mode=plan.id_mode or "distance",
-            ident_threshold=s.id_threshold)) if plan.gather else None
+            ident_threshold=s.id_threshold, hidden=s.hidden_frames)) if plan.gather else None
         rules = s.rules
         vw = device.shape.vector_width  # lanes per work-item: the device's shape (quieten.device)
         self.blend = TemporalBlend(device, rules=rules, vector_width=vw)

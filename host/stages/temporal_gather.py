@@ -31,10 +31,15 @@ class GatherOptions:
     # scripts/backward_vector_error.py --gather: an absolute 1 cm with nearest reads rejects
     # 50-62 % of truly visible samples.
     ident_relative: float | None = None
+    # carried steps in a row a chain may take across frames where its point is hidden (its
+    # landing's identifier rejected) or its vector invalid; 0 = a chain stops at the first miss
+    hidden: int = 0
 
     def __post_init__(self):
         if self.ident_relative is None:
             object.__setattr__(self, "ident_relative", 0.0 if self.bilinear else 0.5)
+        if not (isinstance(self.hidden, int) and self.hidden >= 0):
+            raise ValueError(f"hidden must be an int >= 0, not {self.hidden!r}")
 
     @classmethod
     def coerce(cls, options) -> "GatherOptions":
@@ -101,7 +106,7 @@ class TemporalGather:
                    np.int32(forward is not None), np.int32(forward_valid is not None),
                    np.int32(backward is not None), np.int32(backward_valid is not None),
                    np.int32(score is not None), np.float32(self.options.ident_threshold),
-                   np.float32(self.options.ident_relative))
+                   np.float32(self.options.ident_relative), np.int32(self.options.hidden))
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H)  # quieten.device
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
 
