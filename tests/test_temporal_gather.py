@@ -36,9 +36,9 @@ def _inputs(rng, S=5, C=3, H=13, W=17, motion=1.5, ident="distance"):
     return values, fw, bw, idn
 
 
-def _compare(device, args, *, bilinear, mode="distance", thr=0.5, rel=0.0, score=False):
+def _compare(device, args, *, bilinear, mode="distance", thr=0.5, rel=0.0, score=False, hidden=0):
     g = TemporalGather(device, dict(bilinear=bilinear, ident_mode=mode, ident_threshold=thr,
-                                    ident_relative=rel))
+                                    ident_relative=rel, hidden=hidden))
     out = g.run(*args, return_score=score)
     ref = reference(*args, return_score=score, **g.reference_kwargs())
     np.testing.assert_array_equal(out[1], ref[1])
@@ -59,16 +59,17 @@ def _compare(device, args, *, bilinear, mode="distance", thr=0.5, rel=0.0, score
     return out
 
 
+@pytest.mark.parametrize("hidden", [0, 1, 3])
 @pytest.mark.parametrize("bilinear", [False, True])
 @pytest.mark.parametrize("mode", ["distance", "exact", None])
-def test_random_vs_reference(device, bilinear, mode):
+def test_random_vs_reference(device, bilinear, mode, hidden):
     rng = np.random.default_rng(1 + bilinear + 2 * ["distance", "exact", None].index(mode))
-    values, fw, bw, idn = _inputs(rng, ident=mode or "none")
+    values, fw, bw, idn = _inputs(rng, S=9, ident=mode or "none")
     S = values.shape[0]
     fv = (rng.random((S,) + values.shape[2:]) > 0.05).astype(np.uint8)
     bv = (rng.random((S,) + values.shape[2:]) > 0.05).astype(np.uint8)
     out = _compare(device, (values, np.ones(S, bool), fw, fv, bw, bv, idn), bilinear=bilinear,
-                   mode=mode or "distance", score=True)
+                   mode=mode or "distance", score=True, hidden=hidden)
     assert 0.05 < out[1].mean() < 0.95  # the case exercises both acceptance and rejection
 
 
@@ -77,7 +78,9 @@ def test_small_and_odd_sizes(device, shape):
     rng = np.random.default_rng(sum(shape))
     values, fw, bw, idn = _inputs(rng, S=5, C=2, H=shape[0], W=shape[1], motion=0.6)
     for bil in (False, True):
-        _compare(device, (values, np.ones(5, bool), fw, None, bw, None, idn), bilinear=bil)
+        for hidden in (0, 1):
+            _compare(device, (values, np.ones(5, bool), fw, None, bw, None, idn), bilinear=bil,
+                     hidden=hidden)
 
 
 def test_adversarial(device):
@@ -94,9 +97,10 @@ def test_adversarial(device):
     bw[:, 0, 6] = 1e30
     for bil in (False, True):
         for mode, ident in (("distance", idn), ("distance", None)):
-            out = _compare(device, (values, np.ones(S, bool), fw, None, bw, None, ident), bilinear=bil,
-                           mode=mode)
-            assert np.isfinite(out[0]).all()
+            for hidden in (0, 2):
+                out = _compare(device, (values, np.ones(S, bool), fw, None, bw, None, ident),
+                               bilinear=bil, mode=mode, hidden=hidden)
+                assert np.isfinite(out[0]).all()
 
 
 def test_absent_frames_and_missing_directions(device):
@@ -229,8 +233,9 @@ def _subpixel_case(rng, S=5, C=2, H=29, W=23):
     return values, fw, bw, ident
 
 
+@pytest.mark.parametrize("hidden", [0, 1])
 @pytest.mark.parametrize("bilinear", [False, True])
-def test_crop_rows_bit_identical_to_whole_frame(device, bilinear):
+def test_crop_rows_bit_identical_to_whole_frame(device, bilinear, hidden):
     """What banding needs: rows y0..y1 (y0 > 0) of a frame, gathered as a crop, give the whole
     frame's samples bit for bit away from the crop edges (the chain carries its offset from the
     start pixel, never an absolute float position), on the device and in the reference."""
@@ -240,7 +245,7 @@ def test_crop_rows_bit_identical_to_whole_frame(device, bilinear):
     present = np.ones(S, bool)
     y0, y1, halo = 7, 24, 4             # chains move < 1 px a frame, r = 2: 4 rows is ample
     cut = lambda a: np.ascontiguousarray(a[..., y0:y1, :])
-    g = TemporalGather(device, dict(bilinear=bilinear, ident_threshold=0.05))
+    g = TemporalGather(device, dict(bilinear=bilinear, ident_threshold=0.05, hidden=hidden))
     whole = g.run(values, present, fw, None, bw, None, ident, return_score=True)
     part = g.run(cut(values), present, cut(fw), None, cut(bw), None, cut(ident), return_score=True)
     inner = slice(halo, (y1 - y0) - halo)
@@ -292,7 +297,8 @@ def test_vector_widths_and_row_tails(device, W, vw):
     for vec, mask in ((const, None), (wavy, fv)):
         for bil in (False, True):
             for idn, mode in ((idd, "distance"), (ide, "exact"), (None, "distance")):
-                opts = dict(bilinear=bil, ident_mode=mode, ident_threshold=0.5)
+                opts = dict(bilinear=bil, ident_mode=mode, ident_threshold=0.5,
+                            hidden=int(vec is wavy))
                 args = (values, present, vec, mask, -vec, mask, idn)
                 a = TemporalGather(device, opts, vector_width=1).run(*args, return_score=True)
                 b = TemporalGather(device, opts, vector_width=vw).run(*args, return_score=True)
@@ -318,3 +324,132 @@ def test_values_up_to_flt_max(any_device):
         out = _compare(any_device, (values, np.ones(S, bool), fw, None, bw, None, idn),
                        bilinear=bil, mode="distance")
         assert np.isfinite(out[0]).all()
+
+
+# ------------------------------------------------- hidden frames (--hidden-frames, GatherOptions.hidden)
+def _fence_shot(S=9, H=5, W=80, scale=1.0):
+    """A textured wall panning 1 px/frame behind 2 px bars every 10 px moving 5 px/frame (faster
+    than their width relative to the wall), integer motion: every read is one exact pixel.
+    Returns the gather's arguments and, per slot and pixel, whether the centre pixel's wall
+    point is visible in that frame (None on bar pixels of the centre)."""
+    r = (S - 1) // 2
+    x = np.arange(W)
+    values = np.zeros((S, 1, H, W), np.float32)
+    ident = np.zeros((S, 3, H, W), np.float32)
+    fw = np.zeros((S, 2, H, W), np.float32)
+    bar = lambda k, xs: (xs - 5 * k - 3) % 10 < 2          # bar pixels of frame offset k
+    tex = lambda u: 0.2 + 0.5 * (1 + np.sin(0.9 * u))      # the wall's texture at wall point u
+    for s in range(S):
+        k = s - r
+        on = bar(k, x)
+        u = x - k                                           # the wall point at pixel x
+        values[s, 0] = scale * np.where(on, 50.0, tex(u))[None]
+        ident[s, 0] = np.where(on, 1000.0 + x - 5 * k, u)[None]
+        ident[s, 2] = np.where(on, 7.0, 0.0)[None]
+        fw[s, 0] = np.where(on, 5.0, 1.0)[None]
+    visible = np.stack([~bar(s - r, x + (s - r)) for s in range(S)])   # wall point x of the centre
+    visible = np.where(bar(0, x)[None], False, visible)
+    return (values, np.ones(S, bool), fw, None, -fw, None, ident), visible, bar(0, x)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e6, 1e-30])
+def test_occluder_more_wall_samples_none_from_the_bar(device, scale):
+    """The thin-occluder case: a chain carried across the frames where a bar hides its wall point
+    accepts the point wherever it is visible (not only up to the first bar), every accepted
+    sample is the centre's own wall point (its colour exactly, never the bar's), and bar pixels
+    keep following the bar; the device matches the reference."""
+    args, visible, on_bar = _fence_shot(scale=scale)
+    S, W = args[0].shape[0], args[0].shape[3]
+    r = (S - 1) // 2
+    x = np.arange(W)
+    wall = (x >= r) & (x < W - r) & ~on_bar          # chains that stay on the image
+    bar = (x >= 5 * r) & (x < W - 5 * r) & on_bar
+    counts = {}
+    for bil in (False, True):
+        for hidden in (0, 1):
+            out = _compare(device, args, bilinear=bil, mode="distance", thr=0.25, hidden=hidden)
+            samples, valid = out[0][:, 0], out[1].astype(bool)
+            # every accepted sample is the pixel's own point: its colour, never the bar's 50
+            same = samples == args[0][r, 0][None]
+            assert np.all(same[valid])
+            assert valid[:, :, bar].all()                          # the bar follows itself
+            counts[hidden] = valid[:, :, wall].sum()
+            if hidden == 1:   # hidden at most one frame in a row here: valid where visible
+                np.testing.assert_array_equal(valid[:, 0, wall], visible[:, wall])
+            else:             # a plain chain stops at the first frame its point is hidden
+                seen = visible.copy()
+                for k in range(1, r + 1):
+                    seen[r + k] &= seen[r + k - 1]
+                    seen[r - k] &= seen[r - k + 1]
+                np.testing.assert_array_equal(valid[:, 0, wall], seen[:, wall])
+    assert counts[1] > counts[0]
+
+
+def test_hidden_chain_crosses_at_most_h_frames_reference():
+    # static line, exact ids: t+1 and t+2 show another object, t+3 and t+4 the pixel's own again
+    S, H, W = 9, 1, 4
+    values = np.arange(S * H * W, dtype=np.float32).reshape(S, 1, H, W)
+    fw = np.zeros((S, 2, H, W), np.float32)
+    idn = np.zeros((S, 1, H, W), np.float32)
+    idn[5:7] = 1.0
+    got = {h: reference(values, np.ones(S, bool), fw, None, fw, None, idn, ident_mode="exact",
+                        hidden=h)[1][:, 0, 0].tolist() for h in (0, 1, 2, 3)}
+    assert got[0] == [1, 1, 1, 1, 1, 0, 0, 0, 0]
+    assert got[1] == [1, 1, 1, 1, 1, 0, 0, 0, 0]   # two hidden frames in a row: one is the most
+    assert got[2] == [1, 1, 1, 1, 1, 0, 0, 1, 1]
+    assert got[3] == got[2]
+    # a single sample (radius 0) and a window with only the centre present: the centre alone
+    one = reference(values[:1], np.ones(1, bool), fw[:1], None, fw[:1], None, idn[:1],
+                    ident_mode="exact", hidden=2)[1]
+    assert one.all() and one.shape == (1, 1, 4)
+    alone = reference(values, np.arange(S) == 4, fw, None, fw, None, np.zeros_like(idn),
+                      ident_mode="exact", hidden=2)[1]
+    assert alone[4].all() and alone.sum() == W
+
+
+@pytest.mark.parametrize("bad", ["mask", "nan", "inf"])
+def test_invalid_vector_at_an_accepted_landing_is_carried(device, bad):
+    """t+1's landing is accepted but its vector is masked or not finite: with hidden = 1 the
+    chain goes on with the centre's own vector (constant velocity), without it stops."""
+    S, H, W = 5, 1, 8
+    values = np.arange(S * W, dtype=np.float32).reshape(S, 1, H, W)
+    fw = np.ones((S, 2, H, W), np.float32)
+    fw[:, 1] = 0.0
+    fv = np.ones((S, H, W), np.uint8)
+    if bad == "mask":
+        fv[3, 0, 3] = 0
+        fw[3, 0, 0, 3] = 3.0           # the masked vector is never read
+    else:
+        fw[3, 0, 0, 3] = np.nan if bad == "nan" else np.inf
+    idn = np.zeros((S, 1, H, W), np.float32)
+    args = (values, np.ones(S, bool), fw, fv, None, None, idn)
+    plain = _compare(device, args, bilinear=False, mode="exact", hidden=0)
+    carried = _compare(device, args, bilinear=True, mode="exact", hidden=1)
+    assert plain[1][3, 0, 2] == 1 and plain[1][4, 0, 2] == 0
+    assert carried[1][4, 0, 2] == 1 and carried[0][4, 0, 0, 2] == values[4, 0, 0, 4]
+
+
+def test_chain_off_the_image_stops_and_no_identifier_changes_nothing(device):
+    rng = np.random.default_rng(23)
+    values, fw, bw, idn = _inputs(rng, S=7, H=6, W=9, motion=2.0)
+    fv = (rng.random((7, 6, 9)) > 0.3).astype(np.uint8)
+    fw[3, 0, :, 0] = -1.0                     # pixel 0 leaves the image at t+1
+    for bil in (False, True):
+        out = _compare(device, (values, np.ones(7, bool), fw, fv, bw, None, idn), bilinear=bil,
+                       hidden=3)
+        assert not out[1][4:, :, 0].any()
+        # without an identifier nothing is rejected: hidden changes no bit (vectors masked too)
+        args = (values, np.ones(7, bool), fw, fv, bw, None, None)
+        a = _compare(device, args, bilinear=bil, hidden=0)
+        b = _compare(device, args, bilinear=bil, hidden=3)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x.view(np.uint8), y.view(np.uint8))
+
+
+def test_hidden_option_checked(device):
+    for bad in (-1, 1.5, "1"):
+        with pytest.raises(ValueError):
+            TemporalGather(device, {"hidden": bad})
+    with pytest.raises(ValueError):
+        reference(np.zeros((3, 1, 1, 1), np.float32), np.ones(3, bool), None, None, None, None,
+                  None, hidden=-1)
