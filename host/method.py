@@ -12,6 +12,11 @@ import numpy as np
 KAPPA = 3.0
 BOX = 3  # box radius: 7 x 7 = 49 pixels, so a t statistic's own noise is small (dof 48)
 
+# Stage 2 (gather): a landing reached by a carried step (--hidden-frames) passes the distance
+# test at this share of the absolute identifier threshold, without the footprint part (which
+# mixed pixels at object edges inflate: a carried chain from one accepted any point nearby).
+HIDDEN_ID_SHARE = 0.5
+
 # Stage 3 (blend): the planes of the statistics buffer and the Gaussian's width around the median.
 STAT_FIELDS = ("count", "mean", "var", "min", "max")
 WIDTH_RULES = ("mad", "std", "mad_std")

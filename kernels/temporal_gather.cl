@@ -244,7 +244,8 @@ __kernel void temporal_gather(
     __global float *samples, __global uchar *valid, __global float *score,
     const int H, const int W, const int C, const int CI, const int R,
     const int has_fwd, const int has_fwd_valid, const int has_bwd, const int has_bwd_valid,
-    const int write_score, const float thr_abs, const float thr_rel, const int hidden)
+    const int write_score, const float thr_abs, const float thr_rel, const int hidden,
+    const float thr_hidden)
 {
     const int x = VW * (int)get_global_id(0), y = get_global_id(1);
     if (x >= W || y >= H) return;
@@ -296,7 +297,9 @@ __kernel void temporal_gather(
                 tg_taps(xl, y, select((floatN)(0.0f), ox, ok), select((floatN)(0.0f), oy, ok),
                         H, W, ti, tw);
 #if IDENT_MODE != IDENT_NONE
-                d = tg_ident_test(ident, st, ti, tw, src, nci, thr, slack, H, W, CI, &ok);
+                /* a landing reached by a carried step: the bound without the footprint part */
+                const floatN thr_k = select(thr, (floatN)(thr_hidden), carried > 0);
+                d = tg_ident_test(ident, st, ti, tw, src, nci, thr_k, slack, H, W, CI, &ok);
 #endif
             }
             tg_write_sample(values, samples, valid, score, H, W, C, st, jt, write_score, x, y, ti,

@@ -36,9 +36,11 @@ def _inputs(rng, S=5, C=3, H=13, W=17, motion=1.5, ident="distance"):
     return values, fw, bw, idn
 
 
-def _compare(device, args, *, bilinear, mode="distance", thr=0.5, rel=0.0, score=False, hidden=0):
+def _compare(device, args, *, bilinear, mode="distance", thr=0.5, rel=0.0, score=False, hidden=0,
+             hidden_threshold=None):
     g = TemporalGather(device, dict(bilinear=bilinear, ident_mode=mode, ident_threshold=thr,
-                                    ident_relative=rel, hidden=hidden))
+                                    ident_relative=rel, hidden=hidden,
+                                    hidden_threshold=hidden_threshold))
     out = g.run(*args, return_score=score)
     ref = reference(*args, return_score=score, **g.reference_kwargs())
     np.testing.assert_array_equal(out[1], ref[1])
@@ -446,10 +448,36 @@ def test_chain_off_the_image_stops_and_no_identifier_changes_nothing(device):
             np.testing.assert_array_equal(x.view(np.uint8), y.view(np.uint8))
 
 
+@pytest.mark.parametrize("bilinear", [False, True])
+def test_a_carried_landing_takes_the_tighter_bound(device, bilinear):
+    """A landing reached by a carried step passes at hidden_threshold (default HIDDEN_ID_SHARE x
+    the absolute threshold, no footprint part), an ordinary landing at the usual bound: t+2's
+    identifier is 0.3 off (thr 0.5 + 0.5 footprints), reached after a hidden t+1."""
+    from quieten.method import HIDDEN_ID_SHARE
+    S, H, W = 5, 3, 6
+    values = np.arange(S * H * W, dtype=np.float32).reshape(S, 1, H, W)
+    fw = np.zeros((S, 2, H, W), np.float32)
+    idn = np.zeros((S, 3, H, W), np.float32)
+    idn[:, 1] = 0.25 * np.arange(W, dtype=np.float32)      # a footprint of 0.25 everywhere
+    idn[3, 0] = 10.0                                       # t+1: another object
+    idn[4, 2] = 0.3                                        # t+2: the point, 0.3 off
+    args = (values, np.ones(S, bool), fw, None, fw, None, idn)
+    assert HIDDEN_ID_SHARE * 0.5 < 0.3
+    tight = _compare(device, args, bilinear=bilinear, rel=0.5, hidden=1)
+    assert not tight[1][4].any() and tight[1][1].all()      # the ordinary t-1 landing passes
+    loose = _compare(device, args, bilinear=bilinear, rel=0.5, hidden=1, hidden_threshold=0.4)
+    assert loose[1][4].all()
+    idn[3, 0] = 0.0                                        # t+1 visible: t+2 an ordinary landing
+    assert _compare(device, args, bilinear=bilinear, rel=0.5, hidden=1)[1][4].all()
+
+
 def test_hidden_option_checked(device):
     for bad in (-1, 1.5, "1"):
         with pytest.raises(ValueError):
             TemporalGather(device, {"hidden": bad})
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError):
+            TemporalGather(device, {"hidden": 1, "hidden_threshold": bad})
     with pytest.raises(ValueError):
         reference(np.zeros((3, 1, 1, 1), np.float32), np.ones(3, bool), None, None, None, None,
                   None, hidden=-1)

@@ -27,6 +27,8 @@ Choices, mirrored exactly by kernels/temporal_gather.cl:
   next landing is tested as usual. At most h such carried steps in a row; a vector read at an
   accepted landing resets the count. Only the identifier test accepts a sample, so this adds
   only samples whose identifier matches; h = 0 is the plain chain (stops at the first miss).
+  Distance mode: a landing reached by a carried step must be within ``hidden_threshold``
+  (default quieten.method.HIDDEN_ID_SHARE x ident_threshold: no footprint part) instead of thr.
 
 The float32 steps, taken as the device takes them so that both sides trace the same positions
 and take the same taps: a chain carries its offset (ox, oy) from the start pixel (x, y) in
@@ -40,6 +42,8 @@ the whole frame's bits (the kernel's translation invariance). Tap weights are th
 from __future__ import annotations
 
 import numpy as np
+
+from quieten.method import HIDDEN_ID_SHARE
 
 MODES = ("none", "distance", "exact")
 
@@ -128,7 +132,8 @@ def _taps(x, y, ox, oy, H, W, bilinear):
 def temporal_gather(values, present, forward, forward_valid, backward, backward_valid, ident,
                     *, bilinear: bool = False, ident_mode: str = "distance",
                     ident_threshold: float = 0.01, ident_relative: float = 0.0,
-                    hidden: int = 0, return_score: bool = False):
+                    hidden: int = 0, hidden_threshold: float | None = None,
+                    return_score: bool = False):
     """Gather each pixel's samples along the motion through the window.
 
     values (S,C,H,W); present (S,) bool; forward/backward (S,2,H,W) or None (that direction is
@@ -148,6 +153,8 @@ def temporal_gather(values, present, forward, forward_valid, backward, backward_
     if int(hidden) < 0:
         raise ValueError(f"hidden must be >= 0, not {hidden!r}")
     hidden = 0 if mode == "none" else int(hidden)  # without an identifier nothing is rejected
+    if hidden_threshold is None:
+        hidden_threshold = HIDDEN_ID_SHARE * ident_threshold
     samples = np.zeros((S, C, H, W))
     valid = np.zeros((S, H, W), np.uint8)
     score = np.zeros((S, H, W))
@@ -224,7 +231,7 @@ def temporal_gather(values, present, forward, forward_valid, backward, backward_
                             alive &= ~used | (dt <= slack)
                 d = ident_distance(interp, src, "distance")
                 with np.errstate(invalid="ignore"):
-                    alive &= d <= thr
+                    alive &= d <= np.where(carried > 0, hidden_threshold, thr)
             v = np.zeros((C, H, W))
             with np.errstate(invalid="ignore", over="ignore"):
                 for ix, iy, w in taps:

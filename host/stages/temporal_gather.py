@@ -14,6 +14,7 @@ import numpy as np
 import pyopencl as cl
 
 from quieten.device import Device
+from quieten.method import HIDDEN_ID_SHARE
 from quieten.stages.identifier import MODE_DEFINE as _MODE_DEFINE
 from quieten.stages.identifier import mask_prefill as _mask_fill
 from quieten.stages.identifier import or_placeholder as _or
@@ -34,10 +35,16 @@ class GatherOptions:
     # carried steps in a row a chain may take across frames where its point is hidden (its
     # landing's identifier rejected) or its vector invalid; 0 = a chain stops at the first miss
     hidden: int = 0
+    # a carried landing's distance bound (None: quieten.method.HIDDEN_ID_SHARE x ident_threshold)
+    hidden_threshold: float | None = None
 
     def __post_init__(self):
         if self.ident_relative is None:
             object.__setattr__(self, "ident_relative", 0.0 if self.bilinear else 0.5)
+        if self.hidden_threshold is None:
+            object.__setattr__(self, "hidden_threshold", HIDDEN_ID_SHARE * self.ident_threshold)
+        if not float(self.hidden_threshold) >= 0.0:   # NaN too
+            raise ValueError(f"hidden_threshold must be >= 0, not {self.hidden_threshold!r}")
         if not (isinstance(self.hidden, int) and self.hidden >= 0):
             raise ValueError(f"hidden must be an int >= 0, not {self.hidden!r}")
 
@@ -106,7 +113,8 @@ class TemporalGather:
                    np.int32(forward is not None), np.int32(forward_valid is not None),
                    np.int32(backward is not None), np.int32(backward_valid is not None),
                    np.int32(score is not None), np.float32(self.options.ident_threshold),
-                   np.float32(self.options.ident_relative), np.int32(self.options.hidden))
+                   np.float32(self.options.ident_relative), np.int32(self.options.hidden),
+                   np.float32(self.options.hidden_threshold))
         glob, local = self.device.lanes_ndrange(W, self.vector_width, H)  # quieten.device
         return cl.enqueue_nd_range_kernel(self.device.queue, k, glob, local, wait_for=wait_for)
 
