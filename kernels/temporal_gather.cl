@@ -126,7 +126,7 @@ TG_INLINE void tg_write_centre(__global const float *values, __global float *sam
  * hide carried steps in a row (*carried); added to the offset (*ox, *oy). *chain drops lanes
  * that can do neither or whose new position leaves the image. */
 TG_INLINE void tg_follow_vector(__global const float *vec, __global const uchar *vmask,
-                                int has_mask, int sf, intN xl, int y, int H, int W, int hide,
+                                int has_mask, int sf, intN xl, int y, int H, int W, intN hide,
                                 intN ok, intN *chain, intN *carried, floatN *cvx, floatN *cvy,
                                 floatN *ox, floatN *oy)
 {
@@ -255,7 +255,6 @@ __kernel void temporal_gather(
     tg_write_centre(values, samples, valid, score, H, W, C, R, s0, write_score, x, y);
 
 #if IDENT_MODE != IDENT_NONE
-    const int hide = hidden;                   /* carried steps in a row a chain may take */
     const int nci = IDENT_MODE == IDENT_DISTANCE ? (CI < 3 ? CI : 3) : 1;
     floatN src[3];                             /* the centre's identifier */
     for (int c = 0; c < 3; ++c)
@@ -266,9 +265,14 @@ __kernel void temporal_gather(
     const floatN foot = lanes_ident_footprint(ident + RING(s0, 0, 0, 0, CI, H, W), x, y, H, W, CI);
     thr = thr_abs + thr_rel * foot;
     slack = thr + 2.0f * foot;
+    /* carried steps in a row a chain may take: none from a pixel whose footprint part of the
+     * bound passes the absolute one (it straddles two surfaces, its vector a mix of theirs) */
+    const intN hide = select((intN)(0), (intN)(hidden), thr_rel * foot <= thr_abs);
+#else
+    const intN hide = (intN)(hidden);
 #endif
 #else
-    const int hide = 0;                        /* nothing is rejected: no point is hidden */
+    const intN hide = (intN)(0);               /* nothing is rejected: no point is hidden */
 #endif
 
     for (int dir = 0; dir < 2; ++dir) {
@@ -278,7 +282,7 @@ __kernel void temporal_gather(
         const int has_mask = dir == 0 ? has_fwd_valid : has_bwd_valid;
         intN chain = (dir == 0 ? has_fwd : has_bwd) ? inb : (intN)(0);  /* traced on */
         intN ok = chain;                       /* its last landing accepted (k = 1: the centre) */
-        intN carried = (intN)(hide);           /* carried steps in a row: none before a read */
+        intN carried = hide;                   /* carried steps in a row: none before a read */
         floatN cvx = (floatN)(0.0f), cvy = (floatN)(0.0f);  /* the carried vector */
         floatN ox = (floatN)(0.0f), oy = (floatN)(0.0f);  /* offset from (x, y): see tg_inside */
         for (int k = 1; k <= R; ++k) {

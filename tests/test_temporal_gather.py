@@ -452,7 +452,8 @@ def test_chain_off_the_image_stops_and_no_identifier_changes_nothing(device):
 def test_a_carried_landing_takes_the_tighter_bound(device, bilinear):
     """A landing reached by a carried step passes at hidden_threshold (default HIDDEN_ID_SHARE x
     the absolute threshold, no footprint part), an ordinary landing at the usual bound: t+2's
-    identifier is 0.3 off (thr 0.5 + 0.5 footprints), reached after a hidden t+1."""
+    identifier is 0.3 off (thr 0.5 + 0.5 footprints), reached after a hidden t+1; no carrying
+    from a pixel whose footprint part passes the absolute part."""
     from quieten.method import HIDDEN_ID_SHARE
     S, H, W = 5, 3, 6
     values = np.arange(S * H * W, dtype=np.float32).reshape(S, 1, H, W)
@@ -467,6 +468,10 @@ def test_a_carried_landing_takes_the_tighter_bound(device, bilinear):
     assert not tight[1][4].any() and tight[1][1].all()      # the ordinary t-1 landing passes
     loose = _compare(device, args, bilinear=bilinear, rel=0.5, hidden=1, hidden_threshold=0.4)
     assert loose[1][4].all()
+    # a pixel whose footprint part of the bound (3 x 0.25) passes the absolute one (0.5)
+    # straddles two surfaces: its chain carries nothing, however loose the carried bound
+    edge = _compare(device, args, bilinear=bilinear, rel=3.0, hidden=1, hidden_threshold=0.4)
+    assert not edge[1][4].any() and edge[1][1].all()
     idn[3, 0] = 0.0                                        # t+1 visible: t+2 an ordinary landing
     assert _compare(device, args, bilinear=bilinear, rel=0.5, hidden=1)[1][4].all()
 

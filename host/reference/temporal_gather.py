@@ -28,7 +28,12 @@ Choices, mirrored exactly by kernels/temporal_gather.cl:
   accepted landing resets the count. Only the identifier test accepts a sample, so this adds
   only samples whose identifier matches; h = 0 is the plain chain (stops at the first miss).
   Distance mode: a landing reached by a carried step must be within ``hidden_threshold``
-  (default quieten.method.HIDDEN_ID_SHARE x ident_threshold: no footprint part) instead of thr.
+  (default quieten.method.HIDDEN_ID_SHARE x ident_threshold: no footprint part) instead of thr,
+  and a chain carries nothing from a centre pixel whose footprint part of thr exceeds the
+  absolute part (ident_relative x footprint > ident_threshold, float32 as the device forms it):
+  such a pixel straddles two surfaces (an anti-aliased edge), its identifier and vector a mix of
+  theirs, and a chain carried from it accepts points of neither (thin_fence: 0.4 % of the new
+  samples, most of their error).
 
 The float32 steps, taken as the device takes them so that both sides trace the same positions
 and take the same taps: a chain carries its offset (ox, oy) from the start pixel (x, y) in
@@ -166,6 +171,9 @@ def temporal_gather(values, present, forward, forward_valid, backward, backward_
         src = ident[r]
         thr, foot = ident_threshold_map(src, mode, ident_threshold, ident_relative)
         slack = thr + 2.0 * foot
+        if mode == "distance":  # no carrying from a pixel straddling two surfaces (module doc)
+            hidden = np.where(np.float32(ident_relative) * foot.astype(np.float32)
+                              <= np.float32(ident_threshold), hidden, 0)
 
     ys, xs = np.mgrid[0:H, 0:W]
     f32 = np.float32
