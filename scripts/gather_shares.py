@@ -46,19 +46,17 @@ def frame_inputs(shot, t: int):
 
 
 def window(shot, t: int, r: int):
-    """The reference gather's arguments for centre frame t, radius r."""
+    """The reference gather's arguments for centre frame t, radius r (absent frames: zeros)."""
     frames = [frame_inputs(shot, t + k) for k in range(-r, r + 1)]
     first = next(f for f in frames if f is not None)
-    blank = lambda a: np.zeros_like(a)
-    pick = lambda i, f: (f[i] if f is not None else None)
-    values = np.stack([f[0] if f else blank(first[0]) for f in frames])
-    fw = np.stack([f[1].forward if f else blank(first[1].forward) for f in frames])
-    fv = np.stack([f[1].forward_valid if f else blank(first[1].forward_valid) for f in frames])
-    bw = np.stack([f[1].backward if f else blank(first[1].backward) for f in frames])
-    bv = np.stack([f[1].backward_valid if f else blank(first[1].backward_valid) for f in frames])
-    ident = np.stack([pick(2, f) if f else blank(first[2]) for f in frames])
-    present = np.array([f is not None for f in frames])
-    return values, present, fw, fv, bw, bv, ident
+
+    def stack(get):
+        return np.stack([get(f) if f is not None else np.zeros_like(get(first)) for f in frames])
+
+    return (stack(lambda f: f[0]), np.array([f is not None for f in frames]),
+            stack(lambda f: f[1].forward), stack(lambda f: f[1].forward_valid),
+            stack(lambda f: f[1].backward), stack(lambda f: f[1].backward_valid),
+            stack(lambda f: f[2]))
 
 
 def luminance(x: np.ndarray) -> np.ndarray:
