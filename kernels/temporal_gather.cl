@@ -306,6 +306,9 @@ __kernel void temporal_gather(
                 d = tg_ident_test(ident, st, ti, tw, src, nci, thr_k, slack, H, W, CI, &ok);
 #endif
             }
+            /* a rejected landing that may not be carried past ends its chain now (the next
+             * link would drop it): lanes_any above skips what the plain chain skipped */
+            chain = chain & (ok | (carried < hide));
             tg_write_sample(values, samples, valid, score, H, W, C, st, jt, write_score, x, y, ti,
                             tw, ok, d);
         }

@@ -249,6 +249,7 @@ def temporal_gather(values, present, forward, forward_valid, backward, backward_
             valid[jt] = alive
             score[jt] = np.where(alive, d, 0.0)
             ok = alive
+            chain &= ok | (carried < hidden)  # rejected and not to be carried past: ends now
     if return_score:
         return samples, valid, score
     return samples, valid
