@@ -196,15 +196,16 @@ def _builds(dev) -> int:
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
     pref = np.stack([xs * 0.01, ys * 0.01, np.ones_like(xs)]).astype(np.float32)
     BackwardVectors(dev).run(fw, pref, pref + 0.006)
-    S = 3
+    S = 5
     vals = np.random.default_rng(5).random((S, 2, H, W)).astype(np.float32)
     vec = np.full((S, 2, H, W), 0.4, np.float32)
     ok = np.ones((S, H, W), np.uint8)
     ids = np.zeros((S, 1, H, W), np.float32)
     ids[:, :, :, 5:] = 2.0
-    TemporalGather(dev, GatherOptions(bilinear=True, ident_mode="exact")).run(
-        vals, [True, True, False], vec, ok, -vec, ok, ids, return_score=True)
-    print("stage 1 (distance), stage 2 (exact, bilinear): ok")
+    ids[3, :, :, 2:4] = 2.0                         # hidden at t+1: chains carried past it
+    TemporalGather(dev, GatherOptions(bilinear=True, ident_mode="exact", hidden=1)).run(
+        vals, [False, True, True, True, True], vec, ok, -vec, ok, ids, return_score=True)
+    print("stage 1 (distance), stage 2 (exact, bilinear, --hidden-frames 1): ok")
     return 0
 
 
