@@ -147,9 +147,15 @@ def test_zero_images(device):
     z = np.zeros((3, 2, 4, 6), np.float32)
     zm = np.zeros((3, 2, 4, 6), np.float32)
     for bil in (False, True):
-        out = _compare(device, (z, np.ones(3, bool), zm, None, zm, None, np.zeros((3, 3, 4, 6), np.float32)),
-                       bilinear=bil, thr=0.0)
-        assert out[1].all() and not out[0].any()
+        for hidden in (0, 1):
+            out = _compare(device, (z, np.ones(3, bool), zm, None, zm, None,
+                                    np.zeros((3, 3, 4, 6), np.float32)),
+                           bilinear=bil, thr=0.0, hidden=hidden)
+            assert out[1].all() and not out[0].any()
+    # one sample (radius 0): the centre alone, with or without carrying
+    one = _compare(device, (z[:1], np.ones(1, bool), zm[:1], None, zm[:1], None,
+                            np.zeros((1, 3, 4, 6), np.float32)), bilinear=False, hidden=2)
+    assert one[1].all()
 
 
 def test_chain_stops_after_rejection_reference():
