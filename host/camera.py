@@ -210,9 +210,7 @@ def fit_camera(position: np.ndarray, backward: np.ndarray | None, backward_valid
                          f"{npts} geometry pixel(s) (< {MIN_POINTS})")
     xs, ys = _grid(geo.shape, origin)
     idx = _sample(geo)
-    world = pos.reshape(3, -1)[:, idx].T
-    here = np.stack([xs.ravel()[idx], ys.ravel()[idx]], axis=1)
-    now = fit_projection(world, here)
+    now = _fit_own(pos, xs, ys, idx)
     fits, homs = {"now": now}, {}
     for name, vec, ok in (("previous", backward, backward_valid), ("next", forward, forward_valid)):
         if vec is None:
@@ -258,7 +256,11 @@ def fit_now(position: np.ndarray, origin=(0, 0)) -> Projection | None:
     if geo.sum() < MIN_POINTS:
         return None
     xs, ys = _grid(geo.shape, origin)
-    idx = _sample(geo)
+    return _fit_own(pos, xs, ys, _sample(geo))
+
+
+def _fit_own(pos: np.ndarray, xs: np.ndarray, ys: np.ndarray, idx: np.ndarray) -> Projection:
+    """P_t fitted to the pixels ``idx``: each one's Position projects to its own pixel centre."""
     return fit_projection(pos.reshape(3, -1)[:, idx].T,
                           np.stack([xs.ravel()[idx], ys.ravel()[idx]], axis=1))
 
@@ -298,9 +300,3 @@ def estimated_vectors(position: np.ndarray, now: Projection, other: Projection |
     good = (geo | sky) & (q[2] > 0) & np.isfinite(v).all(axis=0)
     return np.where(good[None], v, 0.0).astype(np.float32), good
 
-
-def static_vectors(position: np.ndarray, now: Projection, other: Projection | None,
-                   origin=(0, 0)) -> np.ndarray:
-    """:func:`estimated_vectors`' vectors alone (0 where unknown), for a shot whose renderer
-    wrote no vectors (scripts/camera_vectors.py)."""
-    return estimated_vectors(position, now, other, origin)[0]

@@ -66,7 +66,7 @@ def main() -> int:
             if cam is None:
                 prev = nxt = None
                 cam = camera.Projection(np.eye(3, 4), 0.0, 0.0, 0.0)
-            bwd, fwd = camera.static_vectors(pos, cam, prev), camera.static_vectors(pos, cam, nxt)
+            bwd, fwd = (camera.estimated_vectors(pos, cam, other)[0] for other in (prev, nxt))
             part, names = im.locate(VECTOR)
             im.set_channels(names, motion.from_internal("cycles", fwd, bwd), part.index)
             exr.write_exr_atomic(im, a.out / noisy.name / f.name)

@@ -226,14 +226,14 @@ def test_static_vectors_from_each_frames_own_camera():
     now = camera.fit_now(pos)
     later = camera.fit_now(scene(h, w, Cam(), Cam(), now=nxt)[0])
     assert now.problem() is None and later.problem() is None
-    got = camera.static_vectors(pos, now, later)
+    got = camera.estimated_vectors(pos, now, later)[0]
     assert np.abs(got[:, geo] - fwd[:, geo]).max() < TOL
     assert np.abs(got[:, ~geo] - analytic(h, w, nxt)[:, ~geo]).max() < TOL
-    assert not camera.static_vectors(pos, now, None).any()
+    assert not camera.estimated_vectors(pos, now, None)[0].any()
     assert camera.fit_now(np.zeros((3, 1, 1), np.float32)) is None
     bad = pos.copy()
     bad[:, -1, -1] = np.nan
-    assert camera.static_vectors(bad, now, later)[:, -1, -1].tolist() == [0.0, 0.0]
+    assert camera.estimated_vectors(bad, now, later)[0][:, -1, -1].tolist() == [0.0, 0.0]
 
 
 # --- in the pipeline's inputs -------------------------------------------------------------
