@@ -217,6 +217,11 @@ def measure(a, pattern: str, frames: list[int], scratch: str) -> dict:
         print(f"round {i + 1}/{a.rounds}: marginal {marginal * 1e3:.1f} ms/frame, OIDN high "
               f"{(oidn_s or 0) * 1e3:.1f} ms, C++ {rounds[-1]['cpp'] or 0:.2f} s; load "
               f"{os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
+    short = sum(r["marginal"] <= 0 for r in rounds)
+    if short:   # the N-frame run no slower than the 1-frame one: per-frame time below the noise
+        print(f"warning: quieten's marginal time was <= 0 in {short} of {len(rounds)} rounds: "
+              "the frames are too small or too few to time, so its ratios are noise",
+              file=sys.stderr, flush=True)
     med = {k: statistics.median(r[k] for r in rounds)
            for k in ("marginal", "one", "all", "marginal_cpu")}
     med["oidn"] = statistics.median(r["oidn"] for r in rounds) if oidn_in else None

@@ -101,7 +101,9 @@ def test_frame_costs_times_the_cpp_beside_quieten(tmp_path):
     assert [r["cpp"] > 0 for r in rep["rounds"]] == [True, True]
     assert all(r["cpp_cpu"] >= 0 for r in rep["rounds"])
     m = rep["median"]
-    assert m["cpp_flags"] == "-O2" and m["cpp_ratio"] > 0
+    assert m["cpp_flags"] == "-O2"
+    # 9x13 frames: the marginal time is timing noise, so its sign is not asserted, only said
+    assert m["cpp_ratio"] > 0 or "too small or too few to time" in p.stderr
     assert m["cpp_ratio"] == pytest.approx(np.median([r["cpp"] / r["marginal"]
                                                       for r in rep["rounds"]]))
     assert "x quieten's marginal time" in p.stdout and "radius 2 (5 samples)" in p.stdout
