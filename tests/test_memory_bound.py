@@ -1,12 +1,15 @@
 """Issue 28: `--max-memory` bounds the whole process's peak resident memory, and the bound the
-log states is the measured one. On PoCL (a CPU device) the device's buffers are host memory,
-so the bound counts them with the baseline, the decoded frames, their float32 planes and the
-output (quieten.shot.ring.MemoryBudget).
+log states is what a farm requests (docs/farm.md): an upper bound of the measured peak at every
+cap the run accepts (issue 31: at a small cap it was 1.06x under the peak), at most
+BOUND_OVER_PEAK above it. On PoCL (a CPU device) the device's buffers are host memory, so the
+bound counts them with the baseline, the runtime's growth after it, the decoded frames, their
+float32 planes (the one being made at its peak) and the output (quieten.shot.ring.MemoryBudget).
 
 Shot: 512x288, 5 frames, r=2 (Cycles-like: RGBA half, Vector and Pref float32), so that the
 buffers (~300 MiB) dominate the ~120 MiB baseline; each run takes a few seconds. The peak is
 the child's ru_maxrss (os.wait4: that child's own, whatever ran before it).
 """
+import dataclasses
 import logging
 import os
 import re
@@ -17,10 +20,13 @@ from pathlib import Path
 import pytest
 
 from peak_rss import peak_run
-from quieten.shot.ring import MemoryBudget, logged_bound
+from quieten.shot.ring import CAP_HEADROOM, RUNTIME_GROWTH, MemoryBudget, logged_bound
 from quieten.synthetic import write_pan_shot  # the shot scripts/memory_peak.py's 4K figures use
 
 W, H, FRAMES = 512, 288, 5
+# How far the logged bound may stand above the peak: it counts the runtime's growth at
+# RUNTIME_GROWTH, above what PoCL was measured adding, and the encoder's copy at every moment
+BOUND_OVER_PEAK = 1.15
 
 
 @pytest.fixture(scope="module")
@@ -50,20 +56,48 @@ def _bytes(out):
     return [p.read_bytes() for p in sorted(Path(out).parent.glob("o.*.exr"))]
 
 
-def test_logged_bound_is_the_measured_peak_and_a_tight_cap_holds(shot, tmp_path):
-    # the uncapped run: its logged bound within 10 % of its measured peak (before issue 28 the
-    # log said "9 decoded frames of 4.9 MiB", a fifth of the peak: no plane, no device buffer)
-    peak, bound, err = _run(shot, tmp_path / "a" / "o.####.exr")
+@pytest.fixture(scope="module")
+def uncapped(shot, tmp_path_factory):
+    """The uncapped run: (peak, logged bound, log, output bytes)."""
+    out = tmp_path_factory.mktemp("uncapped") / "o.####.exr"
+    peak, bound, err = _run(shot, out)
+    return peak, bound, err, _bytes(out)
+
+
+def _holds(peak, bound):
+    assert peak <= bound <= BOUND_OVER_PEAK * peak, (peak / 2 ** 20, bound / 2 ** 20)
+
+
+def test_logged_bound_is_above_the_peak_and_a_tight_cap_holds(shot, uncapped, tmp_path):
+    # the uncapped run: its logged bound above its measured peak and close to it (before issue
+    # 28 the log said "9 decoded frames of 4.9 MiB", a fifth of the peak: no plane, no device)
+    peak, bound, err, whole = uncapped
     assert "the device's memory is the host's" in err
-    assert abs(peak - bound) <= 0.10 * peak, (peak / 2 ** 20, bound / 2 ** 20)
+    _holds(peak, bound)
     # a cap well under the uncapped peak: bands and no overlap, the peak under the cap, the
-    # logged bound still the truth, every output byte-identical
+    # logged bound still above it, every output byte-identical
     cap = int(0.85 * peak)
     capped, cbound, cerr = _run(shot, tmp_path / "b" / "o.####.exr", "--max-memory", str(cap))
     assert "frames processed in bands of" in cerr
-    assert capped <= cap, (capped / 2 ** 20, cap / 2 ** 20)
-    assert cbound <= cap and abs(capped - cbound) <= 0.10 * capped, (capped, cbound)
-    assert _bytes(tmp_path / "b" / "o.####.exr") == _bytes(tmp_path / "a" / "o.####.exr")
+    assert capped <= cap and cbound <= cap, (capped / 2 ** 20, cbound / 2 ** 20, cap / 2 ** 20)
+    _holds(capped, cbound)
+    assert _bytes(tmp_path / "b" / "o.####.exr") == whole
+
+
+def test_at_the_smallest_cap_accepted_the_bound_is_above_the_peak(shot, uncapped, tmp_path):
+    # issue 31: at 960x540 `--max-memory 320M` peaked at 1.06x its logged bound (the planes'
+    # temporaries while made and the programs loaded after the baseline were not counted),
+    # and a farm kills a job over its request; the smallest cap accepted is the need a cap far
+    # too small is refused with, over the headroom
+    rc, _, err = peak_run(["denoise", str(shot), "-o", str(tmp_path / "r" / "o.####.exr"),
+                           "--radius", "2", "--max-memory", "1M"])
+    assert rc == 2, err[-2000:]
+    cap = int(logged_bound(err) / CAP_HEADROOM) + 2 ** 20
+    peak, bound, cerr = _run(shot, tmp_path / "c" / "o.####.exr", "--max-memory", str(cap))
+    assert "frames processed in bands of" in cerr
+    _holds(peak, bound)
+    assert peak <= cap, (peak / 2 ** 20, cap / 2 ** 20)
+    assert _bytes(tmp_path / "c" / "o.####.exr") == uncapped[3]
 
 
 def test_cap_below_what_the_shot_needs_is_refused_before_allocating(shot, tmp_path):
@@ -113,3 +147,28 @@ def test_logged_bound_reads_back_the_peak_describe_states(unified):
     stated = budget.peak() if unified else budget.host()
     assert logged_bound(budget.describe()) == pytest.approx(stated, abs=0.05 * mib)
     assert logged_bound("no bound here") is None
+
+
+def test_allocation_peak_sees_the_temporaries_not_only_what_is_kept():
+    # a frame's planes peak at about twice what they keep while made (quieten.shot.ring
+    # .allocation_peak): the temporary, freed before the return, is what the peak counts
+    import numpy as np
+    from quieten.shot.ring import allocation_peak
+
+    def make():
+        temporary = np.ones(4 << 20)           # 32 MiB of float64, freed on return
+        return temporary[: 1 << 20].astype(np.float32)   # 4 MiB kept
+    kept, peak = allocation_peak(make)
+    assert kept.nbytes == 4 << 20
+    assert peak >= (32 << 20) + kept.nbytes
+
+
+def test_the_plane_being_made_is_counted_at_its_peak():
+    mib = 2 ** 20
+    budget = MemoryBudget(baseline=120 * mib, decoded=5 * mib, planes=9 * mib, output=6 * mib,
+                          device_row=3 * 4096, height=288, size=5, unified=True, rows=288,
+                          prefetch=2)
+    making = dataclasses.replace(budget, making=20 * mib)
+    assert making.host() - budget.host() == 11 * mib   # one frame made at once, not every one
+    assert "20.0 MiB while made" in making.describe()
+    assert f"the runtime's growth {RUNTIME_GROWTH / mib:.0f} MiB" in budget.describe()

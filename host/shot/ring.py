@@ -8,6 +8,7 @@ import ctypes
 import dataclasses
 import os
 import re
+import tracemalloc
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +56,28 @@ def resident_bytes() -> int:
     return 0
 
 
+def allocation_peak(make):
+    """(make(), the most bytes Python's allocator, numpy's arrays included, held at once for it
+    beyond what it held before): a frame's planes peak at about twice their final size while
+    they are made (float64 checks, casts), and that peak, not the planes kept, is resident."""
+    started = not tracemalloc.is_tracing()
+    if started:
+        tracemalloc.start(1)
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        result = make()
+        return result, max(tracemalloc.get_traced_memory()[1] - before, 0)
+    finally:
+        if started:
+            tracemalloc.stop()
+
+
+# What the OpenCL runtime adds to the process after the baseline is taken (the programs loaded
+# and their first launches: PoCL's compiled work-group functions mapped, its threads' buffers):
+# 16-20 MiB on PoCL 3.1 from 320x180 to 1920x1080, whatever the frame size (docs/farm.md)
+RUNTIME_GROWTH = 24 * 2 ** 20
+
 # A band's planes at their peak, in frames' planes of its rows: the frame's band being made, the
 # float64 temporaries of its vectors' checks (quieten.motion.validity) and the one uploaded
 BAND_PLANE_COPIES = 3
@@ -62,13 +85,14 @@ BAND_PLANE_COPIES = 3
 
 @dataclass
 class MemoryBudget:
-    """Every buffer of a run, counted so that the logged peak is the measured one (issue 28):
-    the process's baseline (Python, OpenCL, programs), each decoded frame in flight (the whole
-    file as read), each frame's float32 planes while they live on the host (from the read until
-    the ring holds them, or until its whole-frame statistics are taken for bands; then each band's
-    rows of the window's frames, made from the decoded images), the output
-    (the denoised planes and their stored copy) and the device ring and scratch, which are host
-    memory too where the device's memory is the host's (``unified``)."""
+    """Every buffer of a run, counted so that the logged peak bounds the measured one (issue 28):
+    the process's baseline (Python, OpenCL) and what the runtime adds after it (the programs
+    loaded: RUNTIME_GROWTH), each decoded frame in flight (the whole file as read), each
+    frame's float32 planes while they live on the host, the one being made at its peak
+    (``making``; from the read until the ring holds them, or until its whole-frame statistics
+    are taken for bands; then each band's rows of the window's frames, made from the decoded
+    images), the output (the denoised planes and their stored copy) and the device ring and
+    scratch, which are host memory too where the device's memory is the host's (``unified``)."""
     baseline: int
     decoded: int          # one frame's file, decoded
     planes: int           # one frame's float32 planes (FrameInputs.plane_bytes)
@@ -82,6 +106,8 @@ class MemoryBudget:
     prefetch: int = 0     # decoded frames read ahead
     pending: int = 0      # written frames waiting on the writer
     neighbour: int = 0    # files decoded beside the run's: a neighbour read for its camera
+    making: int = 0       # one frame's planes at their peak while made (allocation_peak)
+    runtime: int = RUNTIME_GROWTH  # the OpenCL runtime's growth after the baseline
 
     @property
     def banded(self) -> bool:
@@ -95,8 +121,10 @@ class MemoryBudget:
         held = self.held(p)
         band = self.band_bytes * rows // self.height if rows < self.height else 0
         # + 1 decoded frame: the encoder's copy of the frame being written
-        return (self.baseline + (self.in_flight(p, w) + 1 + self.neighbour) * self.decoded
-                + held * self.planes + band + self.output)
+        made = (held - 1) * self.planes + max(self.making, self.planes)  # one being made
+        return (self.baseline + self.runtime
+                + (self.in_flight(p, w) + 1 + self.neighbour) * self.decoded
+                + made + band + self.output)
 
     @property
     def band_bytes(self) -> int:
@@ -128,14 +156,15 @@ class MemoryBudget:
 
     def describe(self) -> str:
         mib = 2 ** 20
-        parts = (f"baseline {self.baseline / mib:.0f} MiB, "
-                 f"{self.in_flight()} decoded frames (+ the encoder's copy"
+        parts = (f"baseline {self.baseline / mib:.0f} MiB + the runtime's growth "
+                 f"{self.runtime / mib:.0f} MiB, {self.in_flight()} decoded frames (+ the encoder's copy"
                  + (", + a neighbour read for its camera" if self.neighbour else "") + ") of "
                  f"{self.decoded / mib:.1f} MiB, float32 "
                  "planes of "
                  f"{self.held()}"
                  " frames of "
-                 f"{self.planes / mib:.1f} MiB, output {self.output / mib:.1f} MiB")
+                 f"{self.planes / mib:.1f} MiB ({max(self.making, self.planes) / mib:.1f} MiB "
+                 f"while made), output {self.output / mib:.1f} MiB")
         if self.unified:
             return (f"memory bound: peak {self.peak() / mib:.1f} MiB resident ({parts}, device "
                     f"ring and scratch {self.device() / mib:.1f} MiB: the device's memory is "

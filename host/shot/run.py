@@ -22,9 +22,9 @@ from quieten.shot.cameras import ShotCameras, estimated_line
 from quieten.shot.job import Job, job_windows, make_job
 from quieten.shot.outputs import finish_frame, write_frame
 from quieten.shot.plan import Plan, log_compression, make_plan
-from quieten.shot.ring import (DEFAULT_RAM_SHARE, MemoryBudget, band_halo, default_memory_cap,
-                               device_bytes, fit_memory, largest_buffer, resident_bytes,
-                               return_freed_memory)
+from quieten.shot.ring import (DEFAULT_RAM_SHARE, MemoryBudget, allocation_peak, band_halo,
+                               default_memory_cap, device_bytes, fit_memory, largest_buffer,
+                               resident_bytes, return_freed_memory)
 from quieten.shot.window import Window, denoise_in_bands
 from quieten.stages.nlm_filter import CPU_TILES
 
@@ -204,7 +204,8 @@ class ShotDenoiser:
         s, info = self.settings, self.device.info
         decoded = first_bytes(first)
         baseline = max(resident_bytes() - decoded, 0)
-        fi = load_frame(plan, s, job.inp, job.todo[0], image=first)  # its planes, measured
+        fi, making = allocation_peak(  # its planes, measured, and their peak while made
+            lambda: load_frame(plan, s, job.inp, job.todo[0], image=first))
         planes = fi.plane_bytes()
         del fi
         px = plan.height * plan.width
@@ -214,7 +215,7 @@ class ShotDenoiser:
                     & set(job.existing))
         budget = MemoryBudget(baseline, decoded, planes, output, device_bytes(plan, 1),
                               plan.height, 2 * plan.radius + 1, info.host_unified, reads,
-                              neighbour=int(plan.cameras is not None))
+                              neighbour=int(plan.cameras is not None), making=making)
         device_cap = int(0.8 * info.global_mem)
         if s.max_device_memory:
             device_cap = min(device_cap, parse_bytes(s.max_device_memory))
