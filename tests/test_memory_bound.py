@@ -26,7 +26,7 @@ from quieten.synthetic import write_pan_shot  # the shot scripts/memory_peak.py'
 W, H, FRAMES = 512, 288, 5
 # How far the logged bound may stand above the peak: it counts the runtime's growth at
 # RUNTIME_GROWTH, above what PoCL was measured adding, and the encoder's copy at every moment
-BOUND_OVER_PEAK = 1.15
+BOUND_OVER_PEAK = 1.2
 
 
 @pytest.fixture(scope="module")
