@@ -172,3 +172,17 @@ def test_the_plane_being_made_is_counted_at_its_peak():
     assert making.host() - budget.host() == 11 * mib   # one frame made at once, not every one
     assert "20.0 MiB while made" in making.describe()
     assert f"the runtime's growth {RUNTIME_GROWTH / mib:.0f} MiB" in budget.describe()
+
+
+def test_without_overlap_a_frame_made_banded_and_written_in_turn_counts_the_largest():
+    # without read-ahead and write-behind the reader, the bands and the writer wait for each
+    # other (quieten.shot.run): a frame's planes being made, a band and the encoder's copy
+    # never coincide, so the bound counts the largest of them, not their sum (with overlap:
+    # the sum)
+    mib = 2 ** 20
+    budget = MemoryBudget(baseline=120 * mib, decoded=5 * mib, planes=9 * mib, output=6 * mib,
+                          device_row=0, height=288, size=5, unified=True, making=40 * mib)
+    assert budget.host(rows=36) == budget.host(rows=72)          # under the planes' peak
+    assert budget.host(rows=36, prefetch=2, pending=2) < budget.host(rows=72, prefetch=2,
+                                                                      pending=2)
+    assert budget.host(rows=36) < budget.host(rows=36, prefetch=2, pending=2)

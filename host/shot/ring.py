@@ -75,8 +75,8 @@ def allocation_peak(make):
 
 # What the OpenCL runtime adds to the process after the baseline is taken (the programs loaded
 # and their first launches: PoCL's compiled work-group functions mapped, its threads' buffers):
-# 16-20 MiB on PoCL 3.1 from 320x180 to 1920x1080, whatever the frame size (docs/farm.md)
-RUNTIME_GROWTH = 24 * 2 ** 20
+# about 19 MiB on PoCL 3.1 at 320x180 and 960x540 alike (VmRSS at each step), with a margin
+RUNTIME_GROWTH = 32 * 2 ** 20
 
 # A band's planes at their peak, in frames' planes of its rows: the frame's band being made, the
 # float64 temporaries of its vectors' checks (quieten.motion.validity) and the one uploaded
@@ -118,13 +118,17 @@ class MemoryBudget:
         rows = self.rows if rows is None else rows
         p = self.prefetch if prefetch is None else prefetch
         w = self.pending if pending is None else pending
-        held = self.held(p)
+        made = (self.held(p) - 1) * self.planes + max(self.making, self.planes)  # one made
         band = self.band_bytes * rows // self.height if rows < self.height else 0
-        # + 1 decoded frame: the encoder's copy of the frame being written
-        made = (held - 1) * self.planes + max(self.making, self.planes)  # one being made
-        return (self.baseline + self.runtime
-                + (self.in_flight(p, w) + 1 + self.neighbour) * self.decoded
-                + made + band + self.output)
+        # a band's buffers beside the frame's denoised planes being put together (the last
+        # frame's are the output's); the encoder's copy of the frame being written
+        banding, writing = band + (self.output if band else 0), self.decoded
+        # without overlap a frame is made, then denoised, then written, each waiting for the
+        # last (quieten.shot.run): their own buffers never coincide
+        moment = (max(made, banding, writing) if p == 0 and w == 0
+                  else made + banding + writing)
+        return (self.baseline + self.runtime + (self.in_flight(p, w) + self.neighbour)
+                * self.decoded + moment + self.output)
 
     @property
     def band_bytes(self) -> int:
@@ -224,15 +228,14 @@ def fit_memory(budget: MemoryBudget, cap: int | None, device_cap: int, overlap: 
         if budget.device(h) <= device_cap and (cap is None or budget.peak(h, p, w) <= cap):
             return dataclasses.replace(budget, rows=h, prefetch=p, pending=w)
     p, w = flights[-1]
-    rows = device_cap // max(budget.device_row, 1)
-    if cap is not None:
-        band = budget.band_bytes
-        fixed = budget.host(h - 1, p, w) - band * (h - 1) // h
-        per_row = band / h + (budget.device_row if budget.unified else 0)
-        rows = min(rows, int((cap - fixed) // per_row))
-        if not budget.unified and fixed > cap:
-            rows = 0
-    rows = min(rows, h)
+    rows = min(device_cap // max(budget.device_row, 1), h)
+    if cap is not None:  # the tallest band that fits: below whole frames the peak grows with rows
+        fits = budget.peak if budget.unified else budget.host
+        low, high = 0, rows
+        while low < high:
+            mid = (low + high + 1) // 2
+            low, high = (mid, high) if fits(mid, p, w) <= cap else (low, mid - 1)
+        rows = low
     if rows < min_rows:
         need = dataclasses.replace(budget, rows=min(min_rows, h), prefetch=p, pending=w)
         what = (f"--max-memory {cap / CAP_HEADROOM / 2 ** 20:.1f} MiB" if cap is not None and
