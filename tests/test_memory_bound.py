@@ -93,11 +93,14 @@ def test_at_the_smallest_cap_accepted_the_bound_is_above_the_peak(shot, uncapped
                            "--radius", "2", "--max-memory", "1M"])
     assert rc == 2, err[-2000:]
     cap = int(logged_bound(err) / CAP_HEADROOM) + 2 ** 20
-    peak, bound, cerr = _run(shot, tmp_path / "c" / "o.####.exr", "--max-memory", str(cap))
+    # frames 1-3 of 5 (seconds, not a minute, of the smallest bands): frames 4 and 5 are still
+    # read and made beside the first frames' outputs, where the peak of a longer shot is
+    peak, bound, cerr = _run(shot, tmp_path / "c" / "o.####.exr", "--max-memory", str(cap),
+                             "--frames", "1-3")
     assert "frames processed in bands of" in cerr
     _holds(peak, bound)
     assert peak <= cap, (peak / 2 ** 20, cap / 2 ** 20)
-    assert _bytes(tmp_path / "c" / "o.####.exr") == uncapped[3]
+    assert _bytes(tmp_path / "c" / "o.####.exr") == uncapped[3][:3]
 
 
 def test_cap_below_what_the_shot_needs_is_refused_before_allocating(shot, tmp_path):
