@@ -59,7 +59,8 @@ def resident_bytes() -> int:
 def allocation_peak(make):
     """(make(), the most bytes Python's allocator, numpy's arrays included, held at once for it
     beyond what it held before): a frame's planes peak at about twice their final size while
-    they are made (float64 checks, casts), and that peak, not the planes kept, is resident."""
+    they are made (float64 checks, casts), and that peak, not the planes kept, is resident.
+    tracemalloc runs for this call only (an outer trace stays on, its peak reset)."""
     started = not tracemalloc.is_tracing()
     if started:
         tracemalloc.start(1)
@@ -161,14 +162,17 @@ class MemoryBudget:
     def describe(self) -> str:
         mib = 2 ** 20
         parts = (f"baseline {self.baseline / mib:.0f} MiB + the runtime's growth "
-                 f"{self.runtime / mib:.0f} MiB, {self.in_flight()} decoded frames (+ the encoder's copy"
+                 f"{self.runtime / mib:.0f} MiB, {self.in_flight()} decoded frames (+ the "
+                 "encoder's copy"
                  + (", + a neighbour read for its camera" if self.neighbour else "") + ") of "
                  f"{self.decoded / mib:.1f} MiB, float32 "
                  "planes of "
                  f"{self.held()}"
                  " frames of "
                  f"{self.planes / mib:.1f} MiB ({max(self.making, self.planes) / mib:.1f} MiB "
-                 f"while made), output {self.output / mib:.1f} MiB")
+                 f"while made), output {self.output / mib:.1f} MiB"
+                 + ("; made, denoised and written in turn, the largest step counted"
+                    if not (self.prefetch or self.pending) else ""))
         if self.unified:
             return (f"memory bound: peak {self.peak() / mib:.1f} MiB resident ({parts}, device "
                     f"ring and scratch {self.device() / mib:.1f} MiB: the device's memory is "
