@@ -74,6 +74,9 @@ def test_logged_bound_is_above_the_peak_and_a_tight_cap_holds(shot, uncapped, tm
     peak, bound, err, whole = uncapped
     assert "the device's memory is the host's" in err
     _holds(peak, bound)
+    # the run says its own peak against the bound (VmHWM, what ru_maxrss reads)
+    assert re.search(r"peak resident [\d.]+ MiB \(VmHWM\), [\d.]+ of the memory bound", err), \
+        err[-2000:]
     # a cap well under the uncapped peak: bands and no overlap, the peak under the cap, the
     # logged bound still above it, every output byte-identical
     cap = int(0.85 * peak)
@@ -189,3 +192,22 @@ def test_without_overlap_a_frame_made_banded_and_written_in_turn_counts_the_larg
     assert budget.host(rows=36, prefetch=2, pending=2) < budget.host(rows=72, prefetch=2,
                                                                       pending=2)
     assert budget.host(rows=36) < budget.host(rows=36, prefetch=2, pending=2)
+
+
+def test_a_peak_over_the_bound_is_a_warning_and_a_caller_s_own_peak_says_nothing(monkeypatch):
+    # a cold kernel cache compiles during the first window (about 175 MiB on PoCL, not counted):
+    # the log says so where the process's peak (VmHWM) passed the bound it logged; a process
+    # that had peaked above the bound before the run (a test session) cannot tell
+    from quieten.shot import ring
+    mib = 2 ** 20
+    budget = MemoryBudget(baseline=120 * mib, decoded=5 * mib, planes=9 * mib, output=6 * mib,
+                          device_row=0, height=288, size=5, unified=True, rows=288)
+    bound = budget.peak()
+    monkeypatch.setattr(ring, "peak_resident_bytes", lambda: bound + mib)
+    exceeded, line = ring.peak_against_bound(budget, peak_before=50 * mib)
+    assert exceeded and "exceeded the logged memory bound" in line
+    monkeypatch.setattr(ring, "peak_resident_bytes", lambda: bound - mib)
+    assert ring.peak_against_bound(budget, peak_before=50 * mib)[0] is False
+    assert ring.peak_against_bound(budget, peak_before=bound) is None
+    monkeypatch.setattr(ring, "peak_resident_bytes", lambda: 0)   # no /proc
+    assert ring.peak_against_bound(budget, peak_before=0) is None

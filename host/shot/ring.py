@@ -44,16 +44,26 @@ def return_freed_memory() -> None:
         pass
 
 
-def resident_bytes() -> int:
-    """This process's resident memory now (VmRSS; 0 where /proc is absent)."""
+def _status_bytes(field: str) -> int:
+    """A figure of /proc/self/status in bytes (0 where /proc is absent)."""
     try:
         with open("/proc/self/status") as fh:
             for line in fh:
-                if line.startswith("VmRSS:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) * 1024
     except OSError:
         pass
     return 0
+
+
+def resident_bytes() -> int:
+    """This process's resident memory now (VmRSS; 0 where /proc is absent)."""
+    return _status_bytes("VmRSS")
+
+
+def peak_resident_bytes() -> int:
+    """This process's peak resident memory so far (VmHWM; 0 where /proc is absent)."""
+    return _status_bytes("VmHWM")
 
 
 def allocation_peak(make):
@@ -179,6 +189,22 @@ class MemoryBudget:
                     "the host's)")
         return (f"memory bound: peak {self.host() / mib:.1f} MiB resident on the host ({parts}); "
                 f"device memory bound {self.device() / mib:.1f} MiB")
+
+
+def peak_against_bound(budget: MemoryBudget, peak_before: int) -> tuple[bool, str] | None:
+    """(exceeded, a line): the run's measured peak (VmHWM) against the bound it logged, so a
+    farm sees a job's real figure in its log; None where that says nothing: no /proc, or the
+    process had peaked above the bound before the run began (a caller's own memory)."""
+    bound, peak, mib = (budget.peak() if budget.unified else budget.host()), \
+        peak_resident_bytes(), 2 ** 20
+    if not peak or peak_before >= bound:
+        return None
+    if peak > bound:
+        return True, (f"peak resident {peak / mib:.1f} MiB (VmHWM) exceeded the logged memory "
+                      f"bound {bound / mib:.1f} MiB, by what it does not count (a cold kernel "
+                      "cache's compile, about 175 MiB; --finish oidn; docs/farm.md)")
+    return False, (f"peak resident {peak / mib:.1f} MiB (VmHWM), {peak / bound:.3f} of the "
+                   "memory bound")
 
 
 # MemoryBudget.describe's figure, read back by the scripts and tests that check it against a peak

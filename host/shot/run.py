@@ -24,7 +24,8 @@ from quieten.shot.outputs import finish_frame, write_frame
 from quieten.shot.plan import Plan, log_compression, make_plan
 from quieten.shot.ring import (DEFAULT_RAM_SHARE, MemoryBudget, allocation_peak, band_halo,
                                default_memory_cap, device_bytes, fit_memory, largest_buffer,
-                               resident_bytes, return_freed_memory)
+                               peak_against_bound, peak_resident_bytes, resident_bytes,
+                               return_freed_memory)
 from quieten.shot.window import Window, denoise_in_bands
 from quieten.stages.nlm_filter import CPU_TILES
 
@@ -67,7 +68,7 @@ class ShotDenoiser:
     def run(self, progress=None) -> RunResult:
         """``progress``: None (the command's bar or lines), a Progress or a callable(done,
         total) (quieten.progress.for_run)."""
-        t_start = time.perf_counter()
+        t_start, peak_before = time.perf_counter(), peak_resident_bytes()
         exr.use_cpus()   # EXR chunks decoded and encoded on every CPU the job may use
         return_freed_memory()
         job = make_job(self.settings)
@@ -89,6 +90,9 @@ class ShotDenoiser:
         result.launches = dict(self.launches)
         result.seconds = time.perf_counter() - t_start
         log.info("%d frame(s) written in %.2f s", len(result.written), result.seconds)
+        measured = peak_against_bound(budget, peak_before)
+        if measured is not None:
+            (log.warning if measured[0] else log.info)("%s", measured[1])
         return result
 
     def _plan(self, job: Job) -> tuple[Plan, "exr.ExrImage"]:
