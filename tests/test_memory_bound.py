@@ -25,7 +25,8 @@ from quieten.synthetic import write_pan_shot  # the shot scripts/memory_peak.py'
 
 W, H, FRAMES = 512, 288, 5
 # How far the logged bound may stand above the peak: it counts the runtime's growth at
-# RUNTIME_GROWTH, above what PoCL was measured adding, and the encoder's copy at every moment
+# RUNTIME_GROWTH, above what PoCL was measured adding, and with read-ahead and write-behind
+# the frames being made and written at once, which a short shot rarely reaches
 BOUND_OVER_PEAK = 1.2
 
 
