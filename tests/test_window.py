@@ -109,3 +109,16 @@ def test_stage4_modes_give_the_same_bits_and_run_their_kernels(shot, device):
         assert np.array_equal(outs["tiles"].view(np.uint32), outs[mode].view(np.uint32)), mode
     with pytest.raises(ValueError, match="stage 4 mode"):
         Window(device, plan, stage4_mode="strips")
+
+
+def test_confidence_is_read_back_only_where_a_step_reads_it(shot, tmp_path):
+    """The run reads stage 2b's counts back only when an enabled host step uses them
+    (quieten.shot.outputs.needs_confidence): --confidence-aov, and --finish oidn with its own-frame
+    fallback; the defaults skip the read (issue 31: a frame's fixed costs)."""
+    from quieten.shot.outputs import needs_confidence
+    base = dict(input=str(shot["noisy"]), output=str(tmp_path / "o.####.exr"))
+    cases = [({}, False), ({"confidence_aov": True}, True),
+             ({"finish": "oidn"}, True), ({"finish": "oidn", "finish_fallback": "none"}, False),
+             ({"finish": "oidn", "finish_fallback": "none", "confidence_aov": True}, True)]
+    for kw, expected in cases:
+        assert needs_confidence(None, Settings(**base, **kw)) is expected, kw

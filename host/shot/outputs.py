@@ -29,6 +29,11 @@ class HostStep:
     def needs(plan, p, motion_y: float = 0.0) -> Needs:
         return Needs()
 
+    @staticmethod
+    def reads_confidence(settings) -> bool:
+        """Whether ``apply`` reads stage 2b's confidence (else the run does not read it back)."""
+        return False
+
 
 class Remodulate(HostStep):
     """--demodulate: the pass was denoised divided by albedo; multiply it back."""
@@ -46,6 +51,10 @@ class OidnFinish(HostStep):
     @staticmethod
     def enabled(plan, settings) -> bool:
         return settings.finish != "none"
+
+    @staticmethod
+    def reads_confidence(settings) -> bool:
+        return settings.finish_fallback == "oidn"
 
     @staticmethod
     def apply(plan, settings, fi, p, d, confidence):
@@ -100,6 +109,10 @@ class ConfidenceAOV(HostStep):
         return settings.confidence_aov
 
     @staticmethod
+    def reads_confidence(settings) -> bool:
+        return True
+
+    @staticmethod
     def apply(plan, settings, fi, p, d, confidence):
         if confidence is None:  # no acceptance ran: every pixel used only its own sample
             confidence = np.ones((plan.height, plan.width), np.float32)
@@ -110,6 +123,11 @@ class ConfidenceAOV(HostStep):
 
 
 STEPS = (Remodulate, OidnFinish, Store, ConfidenceAOV)
+
+
+def needs_confidence(plan, settings) -> bool:
+    """Whether an enabled step reads the confidence (finish_frame's ``confidence``)."""
+    return any(st.enabled(plan, settings) and st.reads_confidence(settings) for st in STEPS)
 
 
 def finish_frame(plan, settings, fi, denoised: dict, confidence: dict) -> None:

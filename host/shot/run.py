@@ -20,7 +20,7 @@ from quieten.shot.inputs import (check_windows, first_bytes, frame_inputs, load_
                                  log_input_defects, shot_canvas)
 from quieten.shot.cameras import ShotCameras, estimated_line
 from quieten.shot.job import Job, job_windows, make_job
-from quieten.shot.outputs import finish_frame, write_frame
+from quieten.shot.outputs import finish_frame, needs_confidence, write_frame
 from quieten.shot.plan import Plan, log_compression, make_plan
 from quieten.shot.ring import (DEFAULT_RAM_SHARE, MemoryBudget, band_halo, default_memory_cap,
                                device_bytes, fit_memory, largest_buffer, resident_bytes,
@@ -141,6 +141,7 @@ class ShotDenoiser:
         # works; as many as the memory budget allows (fit_memory)
         prefetch, max_pending_writes = budget.prefetch, budget.pending
         keep_guides = s.finish != "none"   # the finisher reads the centre frame's guides
+        confidence = needs_confidence(plan, s)   # else stage 2b's counts are not read back
         next_read = 0  # load_order[:next_read] are read or being read: each frame once per run
         try:
             for f in job.todo:
@@ -166,11 +167,11 @@ class ShotDenoiser:
                 t0 = time.perf_counter()
                 window.choose([frames[g] for g in needed[f]])  # from its own window (farm.md)
                 if banded:
-                    denoised, confidence = denoise_in_bands(window, plan, s, frames, needed[f], f,
-                                                            step)
+                    denoised, counts = denoise_in_bands(window, plan, s, frames, needed[f], f,
+                                                        step, confidence)
                 else:
-                    denoised, confidence = window.denoise(f, step)
-                finish_frame(plan, s, frames[f], denoised, confidence)
+                    denoised, counts = window.denoise(f, step, confidence)
+                finish_frame(plan, s, frames[f], denoised, counts)
                 result.frame_seconds[f] = time.perf_counter() - t0
                 pending_writes.append(writer.submit(
                     _timed_write, result.io_seconds, s, self.device.info.name, frames[f].image,

@@ -65,14 +65,16 @@ class Window:
             self.ring.guide_scale = qguides.window_scales([fi.guide_spreads for fi in frames],
                                                           self.plan.guides)
 
-    def denoise(self, frame: int, step: int = 1) -> tuple[dict, dict]:
+    def denoise(self, frame: int, step: int = 1, confidence: bool = True) -> tuple[dict, dict]:
         """Stages 2-4 of every pass for ``frame`` at the window's centre: (pass -> (C, H, W)
-        float32, pass -> (H, W) effective sample count or None)."""
+        float32, pass -> (H, W) effective sample count or None); ``confidence`` False: the
+        second dict is empty (the counts are not read back: no step of the run reads them)."""
         out, conf = {}, {}
         for p in self.plan.passes:
             out[p.name] = self.stages.denoise_pass(self.ring, p, self.ring.slots(
                 frame, p.settings.radius, step))
-            conf[p.name] = self.stages.confidence(p.name)
+            if confidence:
+                conf[p.name] = self.stages.confidence(p.name)
         return out, conf
 
     def samples(self, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +105,7 @@ class Window:
 
 
 def denoise_in_bands(window: Window, plan, settings, frames: dict, needed: list[int], f: int,
-                     step: int) -> tuple[dict, dict]:
+                     step: int, confidence: bool = True) -> tuple[dict, dict]:
     """Frame ``f`` of the whole-frame ``plan`` in horizontal bands of the window's height: each
     band's frames are uploaded, traced and filtered with a halo wide enough that the rows it
     owns equal a whole-frame run bit for bit. A frame whose planes are released is cut into
@@ -117,17 +119,18 @@ def denoise_in_bands(window: Window, plan, settings, frames: dict, needed: list[
             f"rows ({device_bytes(plan, 2 * halo + 1) / 2 ** 20:.0f} MiB); raise --max-memory")
     out = {p.name: np.empty((len(p.channels), plan.height, plan.width), np.float32)
            for p in plan.passes}
-    conf = {p.name: np.zeros((plan.height, plan.width), np.float32) for p in plan.passes}
+    conf = {p.name: np.zeros((plan.height, plan.width), np.float32) for p in plan.passes} \
+        if confidence else {}
     for start, own0, own1 in band_layout(plan.height, rows, halo):
         window.reset()
         for g in needed:
             window.insert(band_inputs(plan, settings, frames[g], start, rows), step,
                           frames.get(g - step))
         window.choose([frames[g] for g in needed])  # the frame's own choice (stage 1: each pair's)
-        res, res_conf = window.denoise(f, step)
+        res, res_conf = window.denoise(f, step, confidence)
         for p in plan.passes:
             out[p.name][:, own0:own1] = res[p.name][:, own0 - start:own1 - start]
-            c = res_conf[p.name]
+            c = res_conf.get(p.name)
             if c is not None:
                 conf[p.name][own0:own1] = c[own0 - start:own1 - start]
     return out, conf

@@ -181,17 +181,18 @@ class StageSet:
 
     # ------------------------------------------------------------------------ stages 2-4
     def _samples_without_gather(self, ring, name: str, wk: _PassWork, slots: np.ndarray) -> None:
-        """Static shot, no identifier: the samples are the co-located pixels, copied, no kernel."""
+        """Static shot, no identifier: the samples are the co-located pixels, copied, no kernel;
+        the mask filled on the device (stage 3 rewrites it each frame, so it is set each frame,
+        but no host array is made and copied: issue 31, a 512x512 frame's fixed costs)."""
         dev, n = self.device, wk.C * self.px * 4
-        mask = np.zeros((wk.S, self.px), np.uint8)
         for k, slot in enumerate(slots):
-            if slot >= 0:
+            present = slot >= 0
+            if present:
                 v = ring.view("values", int(slot), name)
                 dev.copy(wk.samples, v.buffer, k * n, v.offset, v.nbytes)
-                mask[k] = 1
             else:  # absent frame: zeros, so that even the zero-as-missing rules see "missing"
                 dev.fill(wk.samples, np.float32(0), k * n, n)
-        dev.write(wk.valid, mask)
+            dev.fill(wk.valid, np.uint8(present), k * self.px, self.px)
 
     def denoise_pass(self, ring, p, slots: np.ndarray) -> np.ndarray:
         """Stages 2-4 for one pass of the frame at the window centre; returns (C, H, W) float32."""
