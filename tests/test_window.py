@@ -122,3 +122,53 @@ def test_confidence_is_read_back_only_where_a_step_reads_it(shot, tmp_path):
              ({"finish": "oidn", "finish_fallback": "none", "confidence_aov": True}, True)]
     for kw, expected in cases:
         assert needs_confidence(None, Settings(**base, **kw)) is expected, kw
+
+
+def _loaded_window(s, device, f):
+    """A Window holding frame ``f``'s window of the shot ``s`` reads (chosen, not denoised)."""
+    pattern = FramePattern(s.input)
+    first = exr.read_exr(pattern.path(1))
+    plan = make_plan(s, first, pattern.path(1))
+    win = Window(device, plan)
+    frames = {g: load_frame(plan, s, pattern, g) for g in pattern.existing_frames()}
+    needed = [g for g in range(f - plan.radius, f + plan.radius + 1) if g in frames]
+    for g in needed:
+        win.insert(frames[g], 1, frames.get(g - 1))
+    win.choose([frames[g] for g in needed])
+    return win, plan
+
+
+def test_denoise_without_reading_the_counts_gives_the_same_bits(shot, device):
+    """Window.denoise(confidence=False) (the run when no host step reads stage 2b's counts) gives
+    the same denoised bytes as with the read, and no counts, on the shot with every layer."""
+    s = _settings(shot, "o.####.exr", confidence_aov=True)
+    for f in (1, 3):   # a window's edge (absent frames) and its middle
+        win, plan = _loaded_window(s, device, f)
+        with_counts, counts = win.denoise(f)
+        without, none = win.denoise(f, confidence=False)
+        assert counts["ViewLayer.Combined"] is not None and none == {}
+        for name, d in with_counts.items():
+            assert np.array_equal(d.view(np.uint32), without[name].view(np.uint32)), (f, name)
+
+
+def test_static_window_copies_each_present_frame_and_masks_the_absent(tmp_path, device):
+    """A static shot without identifier (no gather kernel): each present frame's values are
+    copied into its sample and its mask set on the device, an absent frame's sample is zeros
+    and masked out (at the shot's first frame, radius 2: two absent)."""
+    shot = synthetic.make_shot(19, 7, 4, camera="static", spp=4, seed=8)
+    paths = shot.write(tmp_path, "s.####.exr", layout="simple", reference=False, truth=False)
+    s = Settings(input=str(paths["noisy"]), output=str(tmp_path / "o.####.exr")).validate()
+    for f in (1, 2, 3):
+        win, plan = _loaded_window(s, device, f)
+        assert not plan.gather
+        p = plan.passes[0]
+        wk = win.stages.work[p.name]
+        slots = win.ring.slots(f, plan.radius, 1)
+        win.device.fill(wk.valid, np.uint8(7))   # whatever the last frame left
+        win.stages._samples_without_gather(win.ring, p.name, wk, slots)
+        samples, valid = win.samples(p.name)
+        for k, slot in enumerate(slots):
+            assert np.all(valid[k] == (slot >= 0)), (f, k)
+            want = win.device.read(win.ring.values[p.name], samples.shape[1:],
+                                   offset=int(slot) * samples[k].nbytes) if slot >= 0 else 0.0
+            assert np.array_equal(samples[k], np.broadcast_to(want, samples[k].shape)), (f, k)
