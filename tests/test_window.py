@@ -172,3 +172,23 @@ def test_static_window_copies_each_present_frame_and_masks_the_absent(tmp_path, 
             want = win.device.read(win.ring.values[p.name], samples.shape[1:],
                                    offset=int(slot) * samples[k].nbytes) if slot >= 0 else 0.0
             assert np.array_equal(samples[k], np.broadcast_to(want, samples[k].shape)), (f, k)
+
+
+def test_banded_confidence_aov_without_acceptance_equals_whole_frames(tmp_path, caplog):
+    """--confidence-aov on a pass without acceptance (--accept off): every pixel used only its
+    own sample, 1, in bands as in whole frames (bands wrote 0 until issue 31's session)."""
+    shot = synthetic.make_shot(48, 200, 5, camera="pan", spp=8, seed=11)
+    paths = shot.write(tmp_path, "c.####.exr", layout="cycles", guides=True, reference=False,
+                       truth=False)
+    planes = {}
+    for name, kw in (("whole", {}), ("banded", {"max_device_memory": "3M"})):
+        s = _settings(paths, tmp_path / name / "o.####.exr", confidence_aov=True,
+                      accept="off", frames="3", **kw)
+        caplog.clear()
+        with caplog.at_level("INFO", logger="quieten.shot.run"):
+            denoise(s)
+        assert ("frames processed in bands" in caplog.text) == (name == "banded")
+        im = exr.read_exr(FramePattern(s.output).path(3))
+        planes[name] = im.get_channels(["ViewLayer.Combined.quieten_confidence"])
+    assert np.all(planes["whole"] == 1.0)
+    assert np.array_equal(planes["banded"], planes["whole"])

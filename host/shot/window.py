@@ -119,8 +119,8 @@ def denoise_in_bands(window: Window, plan, settings, frames: dict, needed: list[
             f"rows ({device_bytes(plan, 2 * halo + 1) / 2 ** 20:.0f} MiB); raise --max-memory")
     out = {p.name: np.empty((len(p.channels), plan.height, plan.width), np.float32)
            for p in plan.passes}
-    conf = {p.name: np.zeros((plan.height, plan.width), np.float32) for p in plan.passes} \
-        if confidence else {}
+    # a pass without acceptance keeps None, as a whole frame gives (not a plane of zeros)
+    conf = {p.name: None for p in plan.passes} if confidence else {}
     for start, own0, own1 in band_layout(plan.height, rows, halo):
         window.reset()
         for g in needed:
@@ -132,6 +132,8 @@ def denoise_in_bands(window: Window, plan, settings, frames: dict, needed: list[
             out[p.name][:, own0:own1] = res[p.name][:, own0 - start:own1 - start]
             c = res_conf.get(p.name)
             if c is not None:
+                if conf[p.name] is None:
+                    conf[p.name] = np.zeros((plan.height, plan.width), np.float32)
                 conf[p.name][own0:own1] = c[own0 - start:own1 - start]
     return out, conf
 
