@@ -172,9 +172,10 @@ def test_registration_weight(device):
     assert np.all(kw[2] == 1)
 
 
+@pytest.mark.parametrize("time_sigma", [None, 1.5, 1e-3])
 @pytest.mark.parametrize("shape", [(5, 3, 7, 9), (3, 1, 1, 1), (5, 2, 1, 6), (5, 3, 4, 37),
                                    (1, 3, 7, 9), (1, 1, 1, 1)])
-def test_weighted_blend_matches_reference(device, shape):
+def test_weighted_blend_matches_reference(device, shape, time_sigma):
     rng = np.random.default_rng(sum(shape) + 1)
     S, C, H, W = shape
     x = rng.normal(1.0, 0.3, shape).astype(np.float32)
@@ -184,15 +185,16 @@ def test_weighted_blend_matches_reference(device, shape):
     w[0, 0, 0] = 0.0
     centre = rng.normal(1.0, 0.3, (C, H, W)).astype(np.float32)
     nv = (rng.random((C, H, W)) * 0.1).astype(np.float32)
-    kb, ks, ka, kx = TemporalBlend(device).run_weighted(x, w, centre, nv)
+    kb, ks, ka, kx = TemporalBlend(device, time_sigma=time_sigma).run_weighted(x, w, centre, nv)
     # the vector kernel (default) against the scalar one: same bits but the blend's exp
-    sb, ss, sa, sx = TemporalBlend(device, vector_width=1).run_weighted(x, w, centre, nv)
+    sb, ss, sa, sx = TemporalBlend(device, vector_width=1,
+                                   time_sigma=time_sigma).run_weighted(x, w, centre, nv)
     for a, b in zip(ks, ss):
         np.testing.assert_array_equal(a.view(np.uint32), b.view(np.uint32))
     np.testing.assert_array_equal(ka, sa)
     np.testing.assert_array_equal(kx.view(np.uint32), sx.view(np.uint32))
     np.testing.assert_allclose(kb, sb, rtol=8 * EPS, atol=TINY)
-    rb, rs, ra, rx = temporal_blend_weighted(x, w, centre, nv)
+    rb, rs, ra, rx = temporal_blend_weighted(x, w, centre, nv, time_sigma=time_sigma)
     assert np.array_equal(ka, ra)
     assert np.array_equal(ks.count, rs.count)
     assert np.array_equal(kx[(S - 1) // 2], centre)

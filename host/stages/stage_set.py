@@ -91,7 +91,9 @@ class _PassWork:
             ident_threshold=s.id_threshold, hidden=s.hidden_frames)) if plan.gather else None
         rules = s.rules
         vw = device.shape.vector_width  # lanes per work-item: the device's shape (quieten.device)
-        self.blend = TemporalBlend(device, rules=rules, vector_width=vw)
+        # the Goddard rules keep the author's blend: no falloff in time there
+        self.blend = TemporalBlend(device, rules=rules, vector_width=vw,
+                                   time_sigma=s.time_sigma if rules == "normal" else None)
         if uses_nlm(s):
             self.spatial = nlm_filter.NLMFilter(device, search=s.search, patch=s.patch,
                                                 k=s.nlm_k, firefly=s.firefly,
