@@ -81,9 +81,10 @@ def _run(shot, out, device, **kw):
 
 
 def test_the_run_takes_it_under_the_normal_rules_only(shot, tmp_path, device):
-    base = _run(shot, tmp_path / "a.####.exr", device)
-    falloff = _run(shot, tmp_path / "b.####.exr", device, time_sigma=1.0)
-    assert not np.array_equal(base, falloff)
+    off = _run(shot, tmp_path / "a.####.exr", device, time_sigma=0.0)
+    falloff = _run(shot, tmp_path / "b.####.exr", device)   # the default: on
+    assert Settings().time_sigma > 0
+    assert not np.array_equal(off, falloff)
     assert np.all(np.isfinite(falloff))
     g0 = _run(shot, tmp_path / "c.####.exr", device, rules="goddard")
     g1 = _run(shot, tmp_path / "d.####.exr", device, rules="goddard", time_sigma=1.0)
