@@ -322,14 +322,17 @@ inline floatN nlm_term(floatN upc, floatN spc, floatN cpc, floatN uq, floatN sq,
     const floatN d = a - b;
     const floatN num = d * d - (vp + nlm_min(vp, vq));
     const floatN den = k2 * (vp + vq) + NLM_EPS * (a * a + b * b);
-    return select(num / den, (floatN)(0.0f), (den == 0.0f) & (num == 0.0f));
+    /* 0 / 0 (both pixels 0 without noise) as 0 in one maxps, where a select took four: a den
+     * of 0 has num 0, and a den > 0 is >= FLT_MIN (the pair's larger magnitude scaled into
+     * [1, 2), k2 >= FLT_MIN); a NaN den has a NaN num */
+    return num / nlm_max(den, (floatN)(FLT_MIN));
 }
 
 /* The channel mean of the terms, +inf where not finite (what the D plane holds). */
 inline floatN nlm_mean(floatN acc)
 {
     const floatN Dm = acc * (1.0f / (float)(NLM_JOINT == 1 ? NC : NCW));
-    return select((floatN)(INFINITY), Dm, lanes_finite(Dm));
+    return select((floatN)(INFINITY), Dm, fabs(Dm) <= FLT_MAX);   /* false for NaN too */
 }
 /* D of offset (dy, dx) for the pixels x .. x + VW - 1 (centre values up, sp, cp of channels
  * 0 .. NDC - 1), the offset pixels in row yq read by mode: the terms of the channels added in
@@ -484,7 +487,9 @@ NLM_INLINE void nlm_add_tap(floatN P, int exact, int mode, __global const float 
     e = nlm_max(e, exact ? nlm_feature_exact(guides, B, gslot, y, yq, xp, xq, H, W)
                          : nlm_feature_fast(guides, sb, gs, bad, gslot, yq, xq, mode, H, W));
 #endif
-    const floatN w = select((floatN)(0.0f), exp(-fmin(e, NLM_E_CUT)), inx & (e < NLM_E_CUT));
+    /* nlm_min: fmin's bits here (a NaN e gives the cut, as fmin does) in one instruction */
+    const floatN w = select((floatN)(0.0f), exp(-nlm_min(e, (floatN)(NLM_E_CUT))),
+                            inx & (e < NLM_E_CUT));
     const intN pos = w > 0.0f;
     *Zs += w;
     _Pragma("unroll") for (int c = 0; c < NC; ++c) {
