@@ -323,8 +323,8 @@ inline floatN nlm_term(floatN upc, floatN spc, floatN cpc, floatN uq, floatN sq,
     const floatN num = d * d - (vp + nlm_min(vp, vq));
     const floatN den = k2 * (vp + vq) + NLM_EPS * (a * a + b * b);
     /* 0 / 0 (both pixels 0 without noise) as 0 in one maxps, where a select took four: a den
-     * of 0 has num 0, and a den > 0 is >= FLT_MIN (the pair's larger magnitude scaled into
-     * [1, 2), k2 >= FLT_MIN); a NaN den has a NaN num */
+     * of 0 has num 0, a NaN den a NaN num, and a den > 0 is >= FLT_MIN for k >= 1e-12 (the
+     * pair's larger magnitude scaled to >= 2^-23); below, finite as in the reference */
     return num / nlm_max(den, (floatN)(FLT_MIN));
 }
 
