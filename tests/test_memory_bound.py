@@ -69,6 +69,15 @@ def _holds(peak, bound):
     assert peak <= bound <= BOUND_OVER_PEAK * peak, (peak / 2 ** 20, bound / 2 ** 20)
 
 
+def _smallest_cap(shot, tmp_path):
+    """The smallest --max-memory the run accepts: the need a cap far too small is refused with,
+    over the headroom."""
+    rc, _, err = peak_run(["denoise", str(shot), "-o", str(tmp_path / "r" / "o.####.exr"),
+                           "--radius", "2", "--max-memory", "1M"])
+    assert rc == 2, err[-2000:]
+    return int(logged_bound(err) / CAP_HEADROOM) + 2 ** 20
+
+
 def test_logged_bound_is_above_the_peak_and_a_tight_cap_holds(shot, uncapped, tmp_path):
     # the uncapped run: its logged bound above its measured peak and close to it (before issue
     # 28 the log said "9 decoded frames of 4.9 MiB", a fifth of the peak: no plane, no device)
@@ -80,7 +89,9 @@ def test_logged_bound_is_above_the_peak_and_a_tight_cap_holds(shot, uncapped, tm
         err[-2000:]
     # a cap well under the uncapped peak: bands and no overlap, the peak under the cap, the
     # logged bound still above it, every output byte-identical
-    cap = int(0.85 * peak)
+    # (not below the smallest cap accepted: the baseline, and so the margin between the two,
+    # depends on the environment's libraries; a clean clone's CI had 221 MiB and was refused)
+    cap = max(int(0.85 * peak), _smallest_cap(shot, tmp_path))
     capped, cbound, cerr = _run(shot, tmp_path / "b" / "o.####.exr", "--max-memory", str(cap))
     assert "frames processed in bands of" in cerr
     assert capped <= cap and cbound <= cap, (capped / 2 ** 20, cbound / 2 ** 20, cap / 2 ** 20)
@@ -91,12 +102,8 @@ def test_logged_bound_is_above_the_peak_and_a_tight_cap_holds(shot, uncapped, tm
 def test_at_the_smallest_cap_accepted_the_bound_is_above_the_peak(shot, uncapped, tmp_path):
     # issue 31: at 960x540 `--max-memory 320M` peaked at 1.06x its logged bound (the planes'
     # temporaries while made and the programs loaded after the baseline were not counted),
-    # and a farm kills a job over its request; the smallest cap accepted is the need a cap far
-    # too small is refused with, over the headroom
-    rc, _, err = peak_run(["denoise", str(shot), "-o", str(tmp_path / "r" / "o.####.exr"),
-                           "--radius", "2", "--max-memory", "1M"])
-    assert rc == 2, err[-2000:]
-    cap = int(logged_bound(err) / CAP_HEADROOM) + 2 ** 20
+    # and a farm kills a job over its request
+    cap = _smallest_cap(shot, tmp_path)
     # frames 1-3 of 5 (seconds, not a minute, of the smallest bands): frames 4 and 5 are still
     # read and made beside the first frames' outputs, where the peak of a longer shot is
     peak, bound, cerr = _run(shot, tmp_path / "c" / "o.####.exr", "--max-memory", str(cap),
