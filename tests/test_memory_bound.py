@@ -69,16 +69,19 @@ def _holds(peak, bound):
     assert peak <= bound <= BOUND_OVER_PEAK * peak, (peak / 2 ** 20, bound / 2 ** 20)
 
 
-def _smallest_cap(shot, tmp_path):
+@pytest.fixture(scope="module")
+def smallest_cap(shot, tmp_path_factory):
     """The smallest --max-memory the run accepts: the need a cap far too small is refused with,
     over the headroom."""
-    rc, _, err = peak_run(["denoise", str(shot), "-o", str(tmp_path / "r" / "o.####.exr"),
-                           "--radius", "2", "--max-memory", "1M"])
+    out = tmp_path_factory.mktemp("refused") / "o.####.exr"
+    rc, _, err = peak_run(["denoise", str(shot), "-o", str(out), "--radius", "2",
+                           "--max-memory", "1M"])
     assert rc == 2, err[-2000:]
     return int(logged_bound(err) / CAP_HEADROOM) + 2 ** 20
 
 
-def test_logged_bound_is_above_the_peak_and_a_tight_cap_holds(shot, uncapped, tmp_path):
+def test_logged_bound_is_above_the_peak_and_a_tight_cap_holds(shot, uncapped, smallest_cap,
+                                                               tmp_path):
     # the uncapped run: its logged bound above its measured peak and close to it (before issue
     # 28 the log said "9 decoded frames of 4.9 MiB", a fifth of the peak: no plane, no device)
     peak, bound, err, whole = uncapped
@@ -91,7 +94,7 @@ def test_logged_bound_is_above_the_peak_and_a_tight_cap_holds(shot, uncapped, tm
     # logged bound still above it, every output byte-identical
     # (not below the smallest cap accepted: the baseline, and so the margin between the two,
     # depends on the environment's libraries; a clean clone's CI had 221 MiB and was refused)
-    cap = max(int(0.85 * peak), _smallest_cap(shot, tmp_path))
+    cap = max(int(0.85 * peak), smallest_cap)
     capped, cbound, cerr = _run(shot, tmp_path / "b" / "o.####.exr", "--max-memory", str(cap))
     assert "frames processed in bands of" in cerr
     assert capped <= cap and cbound <= cap, (capped / 2 ** 20, cbound / 2 ** 20, cap / 2 ** 20)
@@ -99,11 +102,12 @@ def test_logged_bound_is_above_the_peak_and_a_tight_cap_holds(shot, uncapped, tm
     assert _bytes(tmp_path / "b" / "o.####.exr") == whole
 
 
-def test_at_the_smallest_cap_accepted_the_bound_is_above_the_peak(shot, uncapped, tmp_path):
+def test_at_the_smallest_cap_accepted_the_bound_is_above_the_peak(shot, uncapped, smallest_cap,
+                                                                 tmp_path):
     # issue 31: at 960x540 `--max-memory 320M` peaked at 1.06x its logged bound (the planes'
     # temporaries while made and the programs loaded after the baseline were not counted),
     # and a farm kills a job over its request
-    cap = _smallest_cap(shot, tmp_path)
+    cap = smallest_cap
     # frames 1-3 of 5 (seconds, not a minute, of the smallest bands): frames 4 and 5 are still
     # read and made beside the first frames' outputs, where the peak of a longer shot is
     peak, bound, cerr = _run(shot, tmp_path / "c" / "o.####.exr", "--max-memory", str(cap),
