@@ -220,7 +220,6 @@ def _options(cyc_shot):
         "accept-off": dict(accept="off"),
         "read-bilinear": dict(read="bilinear"),
         "hidden-frames": dict(hidden_frames=1),
-        "time-sigma": dict(time_sigma=1.5),
         # any layer in 0..1 exercises --seen-through's path (the shot has no Transmission Color)
         "seen-through": dict(seen_through=L + "Denoising Albedo"),
         "id-auto-object-index": dict(ident=L + "Object Index", id_mode="auto"),

@@ -2,7 +2,7 @@
 reference quieten.reference.temporal_blend._gaussian_blend): the kernel against the reference is
 tests/test_acceptance.py's weighted-blend matrix (time_sigma None, 1.5, 1e-3) and
 tests/test_temporal_blend.py's width rules; chunks against a whole run is
-tests/test_farm_contract.py's option matrix. Here: the property it is for (a light change that
+tests/test_farm_contract.py's defaults (the falloff is on by default). Here: the property it is for (a light change that
 is not linear in time biases the blend less), its limits, and that the run takes it (normal
 rules only)."""
 import dataclasses
