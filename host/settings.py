@@ -229,11 +229,11 @@ class Settings:
     time_sigma: float = knob(2.0, "--time-sigma", "defaults.time_sigma",
                              "stage 3's falloff in time: each temporal sample's blend weight "
                              "times exp(-(dt / SIGMA)^2 / 2), dt its distance from the centre "
-                             "in the window (1: the next frame used), so far frames count less where a slow light change "
-                             "or drift passes the acceptance, and more frames cost less where "
-                             "they do not belong (docs/hard_shots.md \"A falloff in time\"; "
-                             "0 = off; normal rules only: the Goddard rules keep the author's "
-                             "blend)", group="temporal",
+                             "in the window (1: the next frame used), so far frames count less "
+                             "where a slow light change or drift passes the acceptance, and "
+                             "more frames cost less where they do not belong "
+                             "(docs/hard_shots.md \"A falloff in time\"; 0 = off; normal rules "
+                             "only: the Goddard rules keep the author's blend)", group="temporal",
                              unit="frames", metavar="SIGMA", low=0.0, high=1e6, record=True)
     preset: str | None = knob(None, "--preset", "preset",
                               "speed/accuracy preset chosen by measurement (docs/benchmarks.md, "
